@@ -1,0 +1,16 @@
+"""dipole-rs: consistent, outward-facing normals for unoriented point clouds.
+
+Implements *Orienting Point Clouds with Dipole Propagation* (Metzer et al., ACM TOG 2021)
+with a Rust core: jet normals, voxel patches, patch coherence, dipole propagation, diffusion
+and a winding-number global sign.
+
+>>> import dipole_rs
+>>> normals = dipole_rs.orient(points)          # (n, 3) float32, outward
+"""
+
+from ._core import DipoleRsError
+from .field import dipole_field, winding_number
+from .pipeline import estimate_normals, orient
+
+__all__ = ["orient", "estimate_normals", "winding_number", "dipole_field", "DipoleRsError"]
+__version__ = "0.1.0"

@@ -1,0 +1,133 @@
+"""The orientation pipeline: Rust stages, with the patch network in between."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _core
+from ._validate import as_rows, choice, non_negative_float, positive_int
+
+METHODS = ("jet", "pca")
+
+
+def _unit_float32(normals):
+    out = np.asarray(normals, dtype=np.float32)
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return np.ascontiguousarray(out / np.where(length > 0, length, 1), dtype=np.float32)
+
+
+def orient(
+    points,
+    normals=None,
+    *,
+    network=False,
+    k=20,
+    method="jet",
+    grid=0,
+    min_patch_size=100,
+    softening=1.0,
+    diffusion_passes=1,
+    progress=None,
+):
+    """Consistent, outward-facing unit normals for an unoriented point cloud.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud, any real dtype (float32/float64/ints); converted to float64.
+    normals : (n, 3) array_like of float, optional
+        Unoriented normals to orient instead of estimating them (their sign is ignored).
+    network : bool, optional
+        Make patches coherent with the shipped network ensemble (the paper's method). When
+        False, the non-learned rule is used: minimum-spanning-tree propagation inside each
+        patch, which needs no model.
+    k : int, optional
+        Neighbours for normal estimation, patch connectivity and point areas (>= 3).
+    method : {"jet", "pca"}, optional
+        Normal estimator when `normals` is not given: degree-2 jets (default) or PCA.
+    grid : int, optional
+        Voxel cells along each axis of the unit cube; 0 picks about 200 points a patch.
+    min_patch_size : int, optional
+        Patches with fewer points are merged into a neighbour.
+    softening : float, optional
+        Dipole softening length in units of the mean point spacing (>= 0).
+    diffusion_passes : int, optional
+        Passes of the diffusion step after propagation (0 turns it off).
+    progress : callable, optional
+        ``progress(stage: str, fraction: float)`` called as the stages advance.
+
+    Returns
+    -------
+    (n, 3) float32
+        Unit normals in input order. On a closed surface they point outward; on an open one,
+        towards the side where the cloud's winding number is lower (the convex side).
+
+    Raises
+    ------
+    TypeError
+        `points` or `normals` is not a real numeric array, or an option has the wrong type.
+    ValueError
+        Wrong shape, NaN/inf coordinates (the message gives their count and first index),
+        or a bad option value.
+    DipoleRsError
+        A cloud that cannot be oriented: fewer than 3 points, or all points coincide.
+    """
+    points = as_rows(points, "points")
+    if normals is not None:
+        normals = as_rows(normals, "normals")
+        if len(normals) != len(points):
+            raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    k = positive_int(k, "k", minimum=3)
+    method = choice(method, "method", METHODS)
+    grid = positive_int(grid, "grid", minimum=0)
+    min_patch_size = positive_int(min_patch_size, "min_patch_size")
+    softening = non_negative_float(softening, "softening")
+    diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
+    if not isinstance(network, bool):
+        raise TypeError(f"network must be True or False, got {network!r}")
+    report = progress if progress is not None else (lambda stage, fraction: None)
+
+    report("prepare", 0.0)
+    prep = _core.prepare(points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size)
+    report("prepare", 1.0)
+    report("coherence", 0.0)
+    if network:
+        from .network import coherent_patches
+
+        coherent, confidence = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"])
+    else:
+        coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
+        confidence = np.ones(len(points))
+    report("coherence", 1.0)
+    report("propagation", 0.0)
+    result = _core.propagate(
+        prep["points"],
+        coherent,
+        prep["labels"],
+        prep["areas"] * confidence,
+        softening=softening * prep["spacing"],
+        diffusion_passes=diffusion_passes,
+    )
+    report("propagation", 1.0)
+    return _unit_float32(result["normals"])
+
+
+def estimate_normals(points, *, k=20, method="jet"):
+    """Unoriented unit normals (the sign of each is arbitrary).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    k : int, optional
+        Neighbours of each fit (>= 3; clamped to the number of points).
+    method : {"jet", "pca"}, optional
+        Degree-2 jet fitting in the local PCA frame (CGAL-style) or plain PCA.
+
+    Returns
+    -------
+    (n, 3) float32
+    """
+    points = as_rows(points, "points")
+    k = positive_int(k, "k", minimum=3)
+    method = choice(method, "method", METHODS)
+    return _unit_float32(_core.estimate_normals(points, k, method))

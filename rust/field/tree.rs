@@ -1,0 +1,1054 @@
+//! Barnes-Hut octree evaluator with a multipole far field, for the dipole potential and field.
+//!
+//! # Structure
+//!
+//! The sources are sorted along a 63-bit Morton curve of their bounding cube; the octree is the
+//! implicit radix tree of the sorted codes (a node splits at the highest 3-bit digit in which
+//! its codes differ, so chains of one-child cells never appear). A range whose codes are all
+//! equal (duplicate points, or points within 2^-21 of the cube side) is a leaf whatever its size.
+//! Nodes are stored flat in depth-first preorder with a `skip` index (the node after the subtree),
+//! so a query walks the tree with a single index and no stack: accepted or leaf → `skip`,
+//! opened → the next node.
+//!
+//! # Far field
+//!
+//! Each node stores, about its expansion centre `c` (the |m|-weighted centroid of its sources),
+//! the three lowest multipole moments of its dipole distribution, `delta = x - c`:
+//!
+//! * `M = sum m` (the total dipole moment),
+//! * `Q = sum sym(m (x) delta)`, detraced,
+//! * `O = 1/2 sum sym(m (x) delta (x) delta)`, detraced,
+//!
+//! which is the second-order Taylor expansion of the kernel in `delta`. With `r = q - c`,
+//! `a = 1 / (|r|^2 + eps^2)`, and the moments pre-divided by `4 pi`:
+//!
+//! ```text
+//! u(q) = -(M.r a^3/2 + 3 r.Q.r a^5/2 + 15 O(r,r,r) a^7/2)
+//! E(q) = M a^3/2 + 6 Q.r a^5/2 + 45 O(r,r,.) a^7/2
+//!        - r (3 M.r a^5/2 + 15 r.Q.r a^7/2 + 105 O(r,r,r) a^9/2)
+//! ```
+//!
+//! The order-0 term is exactly `kernel::field` of one dipole `M` at `c`. The detracing uses
+//! that the derivatives of `1/|r|` are traceless; with softening that holds only up to a relative
+//! `eps^2 / |r|^2`, negligible at the distances where a node is accepted.
+//!
+//! A node of bounding radius `rho` (about its centre) is accepted for a query at distance `R`
+//! when `rho / R < theta`; otherwise it is opened, and leaves are summed exactly with
+//! [`kernel`]. The truncation error of each accepted node is then bounded by about
+//! `theta^3` times its order-0 term; measured errors on surface clouds are in the tests.
+//!
+//! # Determinism
+//!
+//! The tree depends only on the sources (sort keys are unique), the moments of large nodes are
+//! summed over fixed-size chunks in a fixed order, and every query is evaluated on its own.
+//! Results are therefore bitwise identical for any number of threads.
+
+use rayon::prelude::*;
+
+use super::{kernel, Dipoles, FieldEvaluator};
+
+const INV_4PI: f64 = 1.0 / (4.0 * std::f64::consts::PI);
+
+/// Morton bits per axis.
+const MORTON_BITS: u32 = 21;
+/// Ranges at least this large are built (and their moments summed) in parallel, in fixed chunks.
+const PAR_CHUNK: usize = 1 << 15;
+/// Leaves this small are always summed directly: cheaper than applying an expansion.
+const SMALL_LEAF: usize = 2;
+/// Queries handed to one rayon task.
+const QUERY_CHUNK: usize = 256;
+/// Expansion order used by [`DipoleTree::new`]: 0 = dipole only, 1 = + quadrupole, 2 = + octupole.
+const DEFAULT_ORDER: u8 = 2;
+
+/// Parameters of the tree.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TreeParams {
+    /// Opening angle: a node of radius `rho` at distance `R` is used as a whole when
+    /// `rho / R < theta`. Must lie in `[0, 1)`: `0` sums everything exactly, and at 1 or above
+    /// a node could be accepted for a query inside its own bounding sphere.
+    pub theta: f64,
+    /// Most sources in a leaf (a leaf of identical points may hold more).
+    pub leaf_size: usize,
+    /// Plummer softening `eps`, as in [`super::DirectEvaluator::new`].
+    pub softening: f64,
+}
+
+impl Default for TreeParams {
+    /// `theta = 0.5`: the classic Barnes-Hut opening angle. With the second-order (octupole)
+    /// expansion used here it gives a median relative error of the field of about 1e-4 and a
+    /// 99th percentile about 1e-3 on surface clouds (sphere, torus, noisy normals; see the tests),
+    /// well below what the orientation needs, while smaller angles cost roughly `theta^-2` more
+    /// node interactions on a surface. `leaf_size = 16`: leaves are summed exactly, and 16
+    /// balances walk overhead against direct pairs. `softening = 0`: the exact kernel.
+    fn default() -> Self {
+        Self { theta: 0.5, leaf_size: 16, softening: 0.0 }
+    }
+}
+
+/// One node as the walk reads it (hot data; the expansion is kept apart).
+#[derive(Clone, Copy, Debug)]
+struct Node {
+    /// Expansion centre.
+    c: [f64; 3],
+    /// `(radius / theta)^2`: the node is accepted when `|q - c|^2 > crit2`.
+    crit2: f64,
+    /// Index of the first node after this subtree; `skip == index + 1` for leaves.
+    skip: u32,
+    /// Source range `start..end` in tree order.
+    start: u32,
+    end: u32,
+}
+
+/// Tree topology before the moments are known (indices local to the vector while building).
+#[derive(Clone, Copy, Debug)]
+struct Topo {
+    start: u32,
+    end: u32,
+    skip: u32,
+}
+
+/// Number of `f64` per expansion: M (3), Q (6: xx yy zz xy xz yz), O (10).
+const EXP_LEN: usize = 19;
+type Expansion = [f64; EXP_LEN];
+
+/// Sources in tree order, structure of arrays.
+struct Sources {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+    mx: Vec<f64>,
+    my: Vec<f64>,
+    mz: Vec<f64>,
+}
+
+impl Sources {
+    #[inline(always)]
+    fn point(&self, j: usize) -> [f64; 3] {
+        [self.x[j], self.y[j], self.z[j]]
+    }
+
+    #[inline(always)]
+    fn moment(&self, j: usize) -> [f64; 3] {
+        [self.mx[j], self.my[j], self.mz[j]]
+    }
+}
+
+/// Barnes-Hut octree over a set of dipoles. Owns a copy of the sources, sorted into tree order.
+pub struct DipoleTree {
+    src: Sources,
+    nodes: Vec<Node>,
+    exps: Vec<Expansion>,
+    params: TreeParams,
+    eps2: f64,
+    order: u8,
+    /// Cube used for the Morton codes (also used to order the queries).
+    lo: [f64; 3],
+    scale: f64,
+}
+
+impl DipoleTree {
+    /// Builds the tree: O(n log n) time, O(n) memory (48 bytes per source plus about
+    /// 200 bytes per node, with about `2 n / leaf_size` nodes).
+    ///
+    /// # Panics
+    /// When `theta` is not in `[0, 1)`, `softening` is negative or not finite, or there are
+    /// `2^32 - 1` sources or more.
+    pub fn new(sources: Dipoles<'_>, params: TreeParams) -> Self {
+        Self::with_order(sources, params, DEFAULT_ORDER)
+    }
+
+    /// As [`new`](Self::new) with an explicit expansion order (0, 1 or 2), for tests.
+    pub(crate) fn with_order(sources: Dipoles<'_>, params: TreeParams, order: u8) -> Self {
+        assert!(params.theta >= 0.0 && params.theta < 1.0, "theta must be in [0, 1)");
+        assert!(params.softening.is_finite() && params.softening >= 0.0, "softening must be finite and >= 0");
+        assert!(order <= 2, "expansion order must be 0, 1 or 2");
+        let n = sources.len();
+        assert!(n < u32::MAX as usize, "too many sources for one tree");
+        let leaf_size = params.leaf_size.max(1);
+
+        let (lo, scale) = bounding_cube(sources.points);
+        let mut keys: Vec<(u64, u32)> = sources
+            .points
+            .par_iter()
+            .enumerate()
+            .map(|(i, p)| (morton(p, lo, scale), i as u32))
+            .collect();
+        keys.par_sort_unstable();
+
+        let gather = |f: &(dyn Fn(usize) -> f64 + Sync)| -> Vec<f64> {
+            keys.par_iter().map(|&(_, i)| f(i as usize)).collect()
+        };
+        let (p, nn, w) = (sources.points, sources.normals, sources.weights);
+        let src = Sources {
+            x: gather(&|i| p[i][0]),
+            y: gather(&|i| p[i][1]),
+            z: gather(&|i| p[i][2]),
+            mx: gather(&|i| w[i] * nn[i][0]),
+            my: gather(&|i| w[i] * nn[i][1]),
+            mz: gather(&|i| w[i] * nn[i][2]),
+        };
+        let codes: Vec<u64> = keys.into_iter().map(|(c, _)| c).collect();
+
+        let topo = if n == 0 { Vec::new() } else { build_par(&codes, 0, n, leaf_size) };
+        drop(codes);
+
+        let inv_theta2 = if params.theta > 0.0 { 1.0 / (params.theta * params.theta) } else { f64::INFINITY };
+        let (nodes, exps): (Vec<Node>, Vec<Expansion>) = topo
+            .par_iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let (s, e) = (t.start as usize, t.end as usize);
+                let (c, r2, exp) = node_expansion(&src, s, e, order);
+                let is_leaf = t.skip as usize == i + 1;
+                let crit2 = if is_leaf && e - s <= SMALL_LEAF {
+                    f64::INFINITY
+                } else if r2 == 0.0 {
+                    0.0
+                } else {
+                    r2 * inv_theta2
+                };
+                (Node { c, crit2, skip: t.skip, start: t.start, end: t.end }, exp)
+            })
+            .unzip();
+
+        Self { src, nodes, exps, params, eps2: params.softening * params.softening, order, lo, scale }
+    }
+
+    /// Number of sources.
+    pub fn len(&self) -> usize {
+        self.src.x.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.src.x.is_empty()
+    }
+
+    /// Number of tree nodes.
+    pub fn num_nodes(&self) -> usize {
+        self.nodes.len()
+    }
+
+    pub fn params(&self) -> TreeParams {
+        self.params
+    }
+
+    /// Evaluates `f` at every query, in Morton order of the queries for locality, in parallel,
+    /// and returns the results in input order.
+    fn map_queries<T, F>(&self, queries: &[[f64; 3]], f: F) -> Vec<T>
+    where
+        T: Copy + Default + Send + Sync,
+        F: Fn(&Self, [f64; 3]) -> T + Sync,
+    {
+        if self.nodes.is_empty() {
+            return vec![T::default(); queries.len()];
+        }
+        let mut keys: Vec<(u64, u32)> = queries
+            .par_iter()
+            .enumerate()
+            .map(|(i, q)| (morton(q, self.lo, self.scale), i as u32))
+            .collect();
+        keys.par_sort_unstable();
+        let sorted: Vec<T> =
+            keys.par_iter().with_min_len(QUERY_CHUNK).map(|&(_, i)| f(self, queries[i as usize])).collect();
+        let mut out = vec![T::default(); queries.len()];
+        for (&(_, i), v) in keys.iter().zip(sorted) {
+            out[i as usize] = v;
+        }
+        out
+    }
+
+    fn field_one<const P: u8>(&self, q: [f64; 3]) -> [f64; 3] {
+        let nodes = &self.nodes[..];
+        let mut acc = [0.0f64; 3];
+        let mut i = 0usize;
+        while i < nodes.len() {
+            let nd = &nodes[i];
+            let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
+            let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+            if r2 > nd.crit2 {
+                let e = apply_field::<P>(r, r2 + self.eps2, &self.exps[i]);
+                acc[0] += e[0];
+                acc[1] += e[1];
+                acc[2] += e[2];
+                i = nd.skip as usize;
+            } else if nd.skip as usize == i + 1 {
+                for j in nd.start as usize..nd.end as usize {
+                    let e = kernel::field(q, self.src.point(j), self.src.moment(j), self.eps2);
+                    acc[0] += e[0];
+                    acc[1] += e[1];
+                    acc[2] += e[2];
+                }
+                i += 1;
+            } else {
+                i += 1;
+            }
+        }
+        acc
+    }
+
+    fn potential_one<const P: u8>(&self, q: [f64; 3]) -> f64 {
+        let nodes = &self.nodes[..];
+        let mut acc = 0.0f64;
+        let mut i = 0usize;
+        while i < nodes.len() {
+            let nd = &nodes[i];
+            let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
+            let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+            if r2 > nd.crit2 {
+                acc += apply_potential::<P>(r, r2 + self.eps2, &self.exps[i]);
+                i = nd.skip as usize;
+            } else if nd.skip as usize == i + 1 {
+                for j in nd.start as usize..nd.end as usize {
+                    acc += kernel::potential(q, self.src.point(j), self.src.moment(j), self.eps2);
+                }
+                i += 1;
+            } else {
+                i += 1;
+            }
+        }
+        acc
+    }
+}
+
+impl FieldEvaluator for DipoleTree {
+    fn potential(&self, queries: &[[f64; 3]]) -> Vec<f64> {
+        match self.order {
+            0 => self.map_queries(queries, Self::potential_one::<0>),
+            1 => self.map_queries(queries, Self::potential_one::<1>),
+            _ => self.map_queries(queries, Self::potential_one::<2>),
+        }
+    }
+
+    fn field(&self, queries: &[[f64; 3]]) -> Vec<[f64; 3]> {
+        match self.order {
+            0 => self.map_queries(queries, Self::field_one::<0>),
+            1 => self.map_queries(queries, Self::field_one::<1>),
+            _ => self.map_queries(queries, Self::field_one::<2>),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Expansions
+
+/// Field of an expansion at offset `r = q - c`, with `s = |r|^2 + eps^2 > 0`.
+#[inline(always)]
+fn apply_field<const P: u8>(r: [f64; 3], s: f64, e: &Expansion) -> [f64; 3] {
+    let a = 1.0 / s;
+    let a32 = a * a.sqrt();
+    let a52 = a32 * a;
+    let mr = e[0] * r[0] + e[1] * r[1] + e[2] * r[2];
+    let mut v = [e[0] * a32, e[1] * a32, e[2] * a32];
+    let mut coef = -3.0 * mr * a52;
+    if P >= 1 {
+        let a72 = a52 * a;
+        let qr = [
+            e[3] * r[0] + e[6] * r[1] + e[7] * r[2],
+            e[6] * r[0] + e[4] * r[1] + e[8] * r[2],
+            e[7] * r[0] + e[8] * r[1] + e[5] * r[2],
+        ];
+        let rqr = qr[0] * r[0] + qr[1] * r[1] + qr[2] * r[2];
+        let k = 6.0 * a52;
+        v[0] += k * qr[0];
+        v[1] += k * qr[1];
+        v[2] += k * qr[2];
+        coef -= 15.0 * rqr * a72;
+        if P >= 2 {
+            let a92 = a72 * a;
+            let orr = octupole_rr(r, e);
+            let orrr = orr[0] * r[0] + orr[1] * r[1] + orr[2] * r[2];
+            let k = 45.0 * a72;
+            v[0] += k * orr[0];
+            v[1] += k * orr[1];
+            v[2] += k * orr[2];
+            coef -= 105.0 * orrr * a92;
+        }
+    }
+    [v[0] + coef * r[0], v[1] + coef * r[1], v[2] + coef * r[2]]
+}
+
+/// Potential of an expansion at offset `r = q - c`, with `s = |r|^2 + eps^2 > 0`.
+#[inline(always)]
+fn apply_potential<const P: u8>(r: [f64; 3], s: f64, e: &Expansion) -> f64 {
+    let a = 1.0 / s;
+    let a32 = a * a.sqrt();
+    let mut u = (e[0] * r[0] + e[1] * r[1] + e[2] * r[2]) * a32;
+    if P >= 1 {
+        let a52 = a32 * a;
+        let qr = [
+            e[3] * r[0] + e[6] * r[1] + e[7] * r[2],
+            e[6] * r[0] + e[4] * r[1] + e[8] * r[2],
+            e[7] * r[0] + e[8] * r[1] + e[5] * r[2],
+        ];
+        u += 3.0 * (qr[0] * r[0] + qr[1] * r[1] + qr[2] * r[2]) * a52;
+        if P >= 2 {
+            let orr = octupole_rr(r, e);
+            u += 15.0 * (orr[0] * r[0] + orr[1] * r[1] + orr[2] * r[2]) * a52 * a;
+        }
+    }
+    -u
+}
+
+/// `O(r, r, .)` for the octupole stored in `e[9..19]` as xxx yyy zzz xxy xxz xyy yyz xzz yzz xyz.
+#[inline(always)]
+fn octupole_rr(r: [f64; 3], e: &Expansion) -> [f64; 3] {
+    let o = &e[9..19];
+    let (xx, yy, zz) = (r[0] * r[0], r[1] * r[1], r[2] * r[2]);
+    let (xy2, xz2, yz2) = (2.0 * r[0] * r[1], 2.0 * r[0] * r[2], 2.0 * r[1] * r[2]);
+    [
+        o[0] * xx + o[5] * yy + o[7] * zz + o[3] * xy2 + o[4] * xz2 + o[9] * yz2,
+        o[3] * xx + o[1] * yy + o[8] * zz + o[5] * xy2 + o[9] * xz2 + o[6] * yz2,
+        o[4] * xx + o[6] * yy + o[2] * zz + o[9] * xy2 + o[7] * xz2 + o[8] * yz2,
+    ]
+}
+
+/// Sums `f` over `s..e`: directly when short, else over fixed chunks in parallel, combined in
+/// order (so the rounding does not depend on the thread count).
+fn chunked_sum<T, F, C>(s: usize, e: usize, f: F, combine: C) -> T
+where
+    T: Send,
+    F: Fn(usize, usize) -> T + Sync,
+    C: Fn(T, T) -> T,
+{
+    if e - s <= PAR_CHUNK {
+        return f(s, e);
+    }
+    let parts: Vec<T> = (s..e).step_by(PAR_CHUNK).collect::<Vec<_>>().into_par_iter().map(|a| f(a, (a + PAR_CHUNK).min(e))).collect();
+    let mut it = parts.into_iter();
+    let first = it.next().expect("non-empty range");
+    it.fold(first, combine)
+}
+
+fn add_arrays<const N: usize>(mut a: [f64; N], b: [f64; N]) -> [f64; N] {
+    for k in 0..N {
+        a[k] += b[k];
+    }
+    a
+}
+
+/// Centre, squared radius and expansion (divided by `4 pi`, up to `order`) of sources `s..e`.
+fn node_expansion(src: &Sources, s: usize, e: usize, order: u8) -> ([f64; 3], f64, Expansion) {
+    // Pass 1: |m|-weighted centroid (plain centroid when all moments vanish).
+    let sums = chunked_sum(
+        s,
+        e,
+        |a, b| {
+            let mut t = [0.0f64; 7];
+            for j in a..b {
+                let p = src.point(j);
+                let m = src.moment(j);
+                let w = (m[0] * m[0] + m[1] * m[1] + m[2] * m[2]).sqrt();
+                t[0] += w;
+                for k in 0..3 {
+                    t[1 + k] += w * p[k];
+                    t[4 + k] += p[k];
+                }
+            }
+            t
+        },
+        add_arrays,
+    );
+    let c = if sums[0] > 0.0 {
+        [sums[1] / sums[0], sums[2] / sums[0], sums[3] / sums[0]]
+    } else {
+        let n = (e - s) as f64;
+        [sums[4] / n, sums[5] / n, sums[6] / n]
+    };
+
+    // Pass 2: radius and moments about c.
+    let acc = chunked_sum(
+        s,
+        e,
+        |a, b| {
+            // [M 3, Q 6, O 10, r2max]
+            let mut t = [0.0f64; EXP_LEN + 1];
+            for j in a..b {
+                let p = src.point(j);
+                let m = src.moment(j);
+                let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+                let r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+                if r2 > t[EXP_LEN] {
+                    t[EXP_LEN] = r2;
+                }
+                t[0] += m[0];
+                t[1] += m[1];
+                t[2] += m[2];
+                if order >= 1 {
+                    for (k, &(i, jj)) in Q_IDX.iter().enumerate() {
+                        t[3 + k] += 0.5 * (m[i] * d[jj] + m[jj] * d[i]);
+                    }
+                }
+                if order >= 2 {
+                    for (k, &(i, jj, l)) in O_IDX.iter().enumerate() {
+                        t[9 + k] += (m[i] * d[jj] * d[l] + m[jj] * d[i] * d[l] + m[l] * d[i] * d[jj]) * (1.0 / 6.0);
+                    }
+                }
+            }
+            t
+        },
+        |mut x, y| {
+            for k in 0..EXP_LEN {
+                x[k] += y[k];
+            }
+            x[EXP_LEN] = x[EXP_LEN].max(y[EXP_LEN]);
+            x
+        },
+    );
+
+    let mut exp = [0.0f64; EXP_LEN];
+    exp.copy_from_slice(&acc[..EXP_LEN]);
+    // Detrace Q: subtract tr/3 from the diagonal.
+    let tr = (exp[3] + exp[4] + exp[5]) / 3.0;
+    for v in &mut exp[3..6] {
+        *v -= tr;
+    }
+    // Detrace O: O_abc -= (d_ab t_c + d_ac t_b + d_bc t_a) / 5 with t_c = O_aac.
+    let o = &exp[9..19];
+    let t = [o[0] + o[5] + o[7], o[3] + o[1] + o[8], o[4] + o[6] + o[2]];
+    let mut od = [0.0f64; 10];
+    for (k, &(a, b, cc)) in O_IDX.iter().enumerate() {
+        let mut v = o[k];
+        if a == b {
+            v -= t[cc] / 5.0;
+        }
+        if a == cc {
+            v -= t[b] / 5.0;
+        }
+        if b == cc {
+            v -= t[a] / 5.0;
+        }
+        od[k] = v;
+    }
+    exp[9..19].copy_from_slice(&od);
+    for v in &mut exp {
+        *v *= INV_4PI;
+    }
+    (c, acc[EXP_LEN], exp)
+}
+
+/// Index pairs of the stored symmetric 2-tensor components.
+const Q_IDX: [(usize, usize); 6] = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)];
+/// Index triples of the stored symmetric 3-tensor components.
+const O_IDX: [(usize, usize, usize); 10] =
+    [(0, 0, 0), (1, 1, 1), (2, 2, 2), (0, 0, 1), (0, 0, 2), (0, 1, 1), (1, 1, 2), (0, 2, 2), (1, 2, 2), (0, 1, 2)];
+
+// ---------------------------------------------------------------------------------------------
+// Morton order and tree topology
+
+/// Lower corner and `2^21 / side` of a cube holding all points.
+fn bounding_cube(points: &[[f64; 3]]) -> ([f64; 3], f64) {
+    if points.is_empty() {
+        return ([0.0; 3], 1.0);
+    }
+    let (lo, hi) = points
+        .par_iter()
+        .fold(
+            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(mut lo, mut hi), p| {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(p[k]);
+                    hi[k] = hi[k].max(p[k]);
+                }
+                (lo, hi)
+            },
+        )
+        .reduce(
+            || ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]),
+            |(mut lo, mut hi), (l2, h2)| {
+                for k in 0..3 {
+                    lo[k] = lo[k].min(l2[k]);
+                    hi[k] = hi[k].max(h2[k]);
+                }
+                (lo, hi)
+            },
+        );
+    let side = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f64, f64::max);
+    let side = if side > 0.0 && side.is_finite() { side * (1.0 + 1e-12) } else { 1.0 };
+    (lo, (1u64 << MORTON_BITS) as f64 / side)
+}
+
+/// Spreads the low 21 bits of `v` to every third bit.
+#[inline]
+fn spread3(v: u64) -> u64 {
+    let mut x = v & 0x1f_ffff;
+    x = (x | (x << 32)) & 0x001f_0000_0000_ffff;
+    x = (x | (x << 16)) & 0x001f_0000_ff00_00ff;
+    x = (x | (x << 8)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x << 4)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x << 2)) & 0x1249_2492_4924_9249;
+    x
+}
+
+/// 63-bit Morton code of `p` in the cube (points outside are clamped).
+#[inline]
+fn morton(p: &[f64; 3], lo: [f64; 3], scale: f64) -> u64 {
+    let max = ((1u64 << MORTON_BITS) - 1) as f64;
+    let q = |k: usize| ((p[k] - lo[k]) * scale).clamp(0.0, max) as u64;
+    (spread3(q(0)) << 2) | (spread3(q(1)) << 1) | spread3(q(2))
+}
+
+/// Child ranges of the node over sorted `codes[s..e]`, or `None` for a leaf.
+fn split(codes: &[u64], s: usize, e: usize, leaf_size: usize) -> Option<Vec<(usize, usize)>> {
+    let (first, last) = (codes[s], codes[e - 1]);
+    if e - s <= leaf_size || first == last {
+        return None;
+    }
+    let top_bit = 63 - (first ^ last).leading_zeros();
+    let shift = top_bit / 3 * 3;
+    let digit = |c: u64| (c >> shift) & 7;
+    let mut out = Vec::with_capacity(8);
+    let mut a = s;
+    while a < e {
+        let d = digit(codes[a]);
+        let b = a + codes[a..e].partition_point(|&c| digit(c) <= d);
+        out.push((a, b));
+        a = b;
+    }
+    Some(out)
+}
+
+fn build_seq(codes: &[u64], s: usize, e: usize, leaf_size: usize, out: &mut Vec<Topo>) {
+    let me = out.len();
+    out.push(Topo { start: s as u32, end: e as u32, skip: 0 });
+    if let Some(children) = split(codes, s, e, leaf_size) {
+        for (a, b) in children {
+            build_seq(codes, a, b, leaf_size, out);
+        }
+    }
+    out[me].skip = out.len() as u32;
+}
+
+/// Preorder topology of `codes[s..e]`, indices local to the returned vector.
+fn build_par(codes: &[u64], s: usize, e: usize, leaf_size: usize) -> Vec<Topo> {
+    if e - s < PAR_CHUNK {
+        let mut out = Vec::with_capacity(2 * (e - s) / leaf_size + 1);
+        build_seq(codes, s, e, leaf_size, &mut out);
+        return out;
+    }
+    let Some(children) = split(codes, s, e, leaf_size) else {
+        return vec![Topo { start: s as u32, end: e as u32, skip: 1 }];
+    };
+    let subs: Vec<Vec<Topo>> = children.par_iter().map(|&(a, b)| build_par(codes, a, b, leaf_size)).collect();
+    let total = 1 + subs.iter().map(Vec::len).sum::<usize>();
+    let mut out = Vec::with_capacity(total);
+    out.push(Topo { start: s as u32, end: e as u32, skip: total as u32 });
+    for sub in subs {
+        let off = out.len() as u32;
+        out.extend(sub.into_iter().map(|t| Topo { skip: t.skip + off, ..t }));
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::DirectEvaluator;
+    use super::*;
+    use std::f64::consts::PI;
+
+    /// splitmix64 in [0, 1).
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn unit(&mut self) -> [f64; 3] {
+            let z = 2.0 * self.next() - 1.0;
+            let phi = 2.0 * PI * self.next();
+            let r = (1.0 - z * z).sqrt();
+            [r * phi.cos(), r * phi.sin(), z]
+        }
+    }
+
+    struct Cloud {
+        p: Vec<[f64; 3]>,
+        n: Vec<[f64; 3]>,
+        w: Vec<f64>,
+    }
+    impl Cloud {
+        fn dipoles(&self) -> Dipoles<'_> {
+            Dipoles::new(&self.p, &self.n, &self.w)
+        }
+    }
+
+    /// Random points on a sphere of radius `r`, outward normals, area weights.
+    fn sphere(n: usize, r: f64, seed: u64) -> Cloud {
+        let mut rng = Rng(seed);
+        let n_: Vec<[f64; 3]> = (0..n).map(|_| rng.unit()).collect();
+        let p = n_.iter().map(|u| [r * u[0], r * u[1], r * u[2]]).collect();
+        Cloud { p, n: n_, w: vec![4.0 * PI * r * r / n as f64; n] }
+    }
+
+    /// Fibonacci sphere: quasi-uniform, for winding numbers.
+    fn fibonacci_sphere(n: usize) -> Cloud {
+        let ga = PI * (3.0 - 5f64.sqrt());
+        let n_: Vec<[f64; 3]> = (0..n)
+            .map(|i| {
+                let z = 1.0 - (2.0 * i as f64 + 1.0) / n as f64;
+                let r = (1.0 - z * z).sqrt();
+                let phi = ga * i as f64;
+                [r * phi.cos(), r * phi.sin(), z]
+            })
+            .collect();
+        Cloud { p: n_.clone(), n: n_, w: vec![4.0 * PI / n as f64; n] }
+    }
+
+    /// Random points on a torus (R = 1, r = 0.3), outward normals, area weights.
+    fn torus(n: usize, seed: u64) -> Cloud {
+        let (big, small) = (1.0, 0.3);
+        let mut rng = Rng(seed);
+        let mut c = Cloud { p: vec![], n: vec![], w: vec![] };
+        while c.p.len() < n {
+            let (u, v) = (2.0 * PI * rng.next(), 2.0 * PI * rng.next());
+            // Rejection sampling for uniform area density.
+            if rng.next() * (big + small) > big + small * v.cos() {
+                continue;
+            }
+            let nn = [v.cos() * u.cos(), v.cos() * u.sin(), v.sin()];
+            c.p.push([(big + small * v.cos()) * u.cos(), (big + small * v.cos()) * u.sin(), small * v.sin()]);
+            c.n.push(nn);
+        }
+        c.w = vec![4.0 * PI * PI * big * small / n as f64; n];
+        c
+    }
+
+    /// Random points in the unit cube with random unit normals and random weights.
+    fn random_cloud(n: usize, seed: u64) -> Cloud {
+        let mut rng = Rng(seed);
+        let p = (0..n).map(|_| [rng.next(), rng.next(), rng.next()]).collect();
+        let nn = (0..n).map(|_| rng.unit()).collect();
+        let w = (0..n).map(|_| 0.5 + rng.next()).collect();
+        Cloud { p, n: nn, w }
+    }
+
+    fn flip_some(c: &mut Cloud, frac: f64, seed: u64) {
+        let mut rng = Rng(seed);
+        for n in &mut c.n {
+            if rng.next() < frac {
+                *n = [-n[0], -n[1], -n[2]];
+            }
+        }
+    }
+
+    fn norm(v: [f64; 3]) -> f64 {
+        (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt()
+    }
+
+    /// (median, 99th percentile, max) of |a - b| / (|b| + tiny).
+    fn field_errors(a: &[[f64; 3]], b: &[[f64; 3]]) -> (f64, f64, f64) {
+        let scale = b.iter().map(|v| norm(*v)).sum::<f64>() / b.len() as f64;
+        let mut e: Vec<f64> = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| norm([x[0] - y[0], x[1] - y[1], x[2] - y[2]]) / (norm(*y) + 1e-9 * scale))
+            .collect();
+        e.sort_by(f64::total_cmp);
+        (e[e.len() / 2], e[e.len() * 99 / 100], e[e.len() - 1])
+    }
+
+    fn field_err_for(c: &Cloud, q: &[[f64; 3]], params: TreeParams, order: u8) -> (f64, f64, f64) {
+        let tree = DipoleTree::with_order(c.dipoles(), params, order);
+        let direct = DirectEvaluator::new(c.dipoles(), params.softening);
+        field_errors(&tree.field(q), &direct.field(q))
+    }
+
+    #[test]
+    fn expansion_orders_converge_for_a_far_cluster() {
+        // One node: a ball of radius 0.1 seen from distance ~1: error should drop ~10x per order.
+        let c = {
+            let mut rng = Rng(7);
+            let p: Vec<[f64; 3]> = (0..200)
+                .map(|_| {
+                    let u = rng.unit();
+                    let r = 0.1 * rng.next();
+                    [0.3 + r * u[0], -0.2 + r * u[1], 0.1 + r * u[2]]
+                })
+                .collect();
+            let n = (0..200).map(|_| rng.unit()).collect();
+            let w = (0..200).map(|_| rng.next()).collect();
+            Cloud { p, n, w }
+        };
+        let src = Sources {
+            x: c.p.iter().map(|p| p[0]).collect(),
+            y: c.p.iter().map(|p| p[1]).collect(),
+            z: c.p.iter().map(|p| p[2]).collect(),
+            mx: c.n.iter().zip(&c.w).map(|(n, w)| n[0] * w).collect(),
+            my: c.n.iter().zip(&c.w).map(|(n, w)| n[1] * w).collect(),
+            mz: c.n.iter().zip(&c.w).map(|(n, w)| n[2] * w).collect(),
+        };
+        let direct = DirectEvaluator::new(c.dipoles(), 0.0);
+        let mut rng = Rng(8);
+        let qs: Vec<[f64; 3]> = (0..50).map(|_| rng.unit()).map(|u| [0.3 + u[0], -0.2 + u[1], 0.1 + u[2]]).collect();
+        let ef = direct.field(&qs);
+        let eu = direct.potential(&qs);
+        let (cen, _, e2) = node_expansion(&src, 0, 200, 2);
+        let mut prev = (f64::INFINITY, f64::INFINITY);
+        for order in 0..=2u8 {
+            let (_, _, ex) = node_expansion(&src, 0, 200, order);
+            assert!(order < 2 || ex == e2);
+            let (mut ferr, mut uerr) = (0.0f64, 0.0f64);
+            for (k, q) in qs.iter().enumerate() {
+                let r = [q[0] - cen[0], q[1] - cen[1], q[2] - cen[2]];
+                let s = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+                let (f, u) = match order {
+                    0 => (apply_field::<0>(r, s, &ex), apply_potential::<0>(r, s, &ex)),
+                    1 => (apply_field::<1>(r, s, &ex), apply_potential::<1>(r, s, &ex)),
+                    _ => (apply_field::<2>(r, s, &ex), apply_potential::<2>(r, s, &ex)),
+                };
+                let d = [f[0] - ef[k][0], f[1] - ef[k][1], f[2] - ef[k][2]];
+                ferr = ferr.max(norm(d) / norm(ef[k]));
+                uerr = uerr.max((u - eu[k]).abs() / eu[k].abs().max(1e-3 * eu.iter().map(|v| v.abs()).fold(0.0, f64::max)));
+            }
+            eprintln!("order {order}: max rel field err {ferr:.2e}, potential err {uerr:.2e}");
+            assert!(ferr < prev.0 / 4.0 && uerr < prev.1 / 4.0, "order {order} does not improve");
+            prev = (ferr, uerr);
+        }
+        assert!(prev.0 < 1e-2);
+    }
+
+    #[test]
+    fn field_matches_direct_on_surfaces() {
+        let p = TreeParams::default();
+        let mut cases: Vec<(&str, Cloud)> = vec![("sphere", sphere(4000, 1.3, 1)), ("torus", torus(4000, 2))];
+        let mut flipped = sphere(4000, 1.0, 3);
+        flipped.p.iter_mut().for_each(|x| x[0] *= 2.0);
+        flip_some(&mut flipped, 0.3, 4);
+        cases.push(("ellipsoid, 30% flipped", flipped));
+        for (name, c) in &cases {
+            for order in 0..=2 {
+                let (med, p99, max) = field_err_for(c, &c.p, p, order);
+                eprintln!("{name}, order {order}: median {med:.2e}, p99 {p99:.2e}, max {max:.2e}");
+                if order == DEFAULT_ORDER {
+                    assert!(med < 1e-3 && p99 < 1e-2 && max < 0.1, "{name}: {med} {p99} {max}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn field_matches_direct_on_a_random_cloud() {
+        let c = random_cloud(3000, 5);
+        let mut rng = Rng(6);
+        let q: Vec<[f64; 3]> = (0..1000).map(|_| [1.4 * rng.next() - 0.2, 1.4 * rng.next() - 0.2, 1.4 * rng.next() - 0.2]).collect();
+        let p = TreeParams::default();
+        let (med, p99, max) = field_err_for(&c, &q, p, DEFAULT_ORDER);
+        eprintln!("random cloud: median {med:.2e}, p99 {p99:.2e}, max {max:.2e}");
+        assert!(med < 1e-3 && p99 < 1e-2 && max < 0.1);
+        // Softened kernel: the expansions use the same softened distance.
+        let soft = TreeParams { softening: 0.01, ..p };
+        let (med_s, _, max_s) = field_err_for(&c, &q, soft, DEFAULT_ORDER);
+        eprintln!("random cloud, eps = 0.01: median {med_s:.2e}, max {max_s:.2e}");
+        assert!(med_s < 1e-3 && max_s < 0.1);
+    }
+
+    #[test]
+    fn error_decreases_with_theta() {
+        let c = torus(3000, 9);
+        let mut last = f64::INFINITY;
+        for theta in [0.7, 0.5, 0.3, 0.2] {
+            let (med, _, max) = field_err_for(&c, &c.p, TreeParams { theta, ..Default::default() }, DEFAULT_ORDER);
+            eprintln!("theta {theta}: median {med:.2e}, max {max:.2e}");
+            assert!(med < last, "theta {theta}: {med} >= {last}");
+            last = med;
+        }
+        assert!(last < 1e-5);
+        // theta = 0 is exact up to rounding.
+        let (_, _, max) = field_err_for(&c, &c.p, TreeParams { theta: 0.0, ..Default::default() }, DEFAULT_ORDER);
+        assert!(max < 1e-10);
+    }
+
+    #[test]
+    fn winding_numbers_on_a_closed_sphere() {
+        let c = fibonacci_sphere(3000);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
+        let direct = DirectEvaluator::new(c.dipoles(), 0.0);
+        let mut rng = Rng(11);
+        let mut q = vec![];
+        let mut inside = vec![];
+        for _ in 0..400 {
+            let u = rng.unit();
+            let r = if rng.next() < 0.5 { 0.8 * rng.next() } else { 1.2 + 2.0 * rng.next() };
+            q.push([r * u[0], r * u[1], r * u[2]]);
+            inside.push(r < 1.0);
+        }
+        let ut = tree.potential(&q);
+        let ud = direct.potential(&q);
+        let mut max_diff = 0.0f64;
+        for k in 0..q.len() {
+            let want = if inside[k] { 1.0 } else { 0.0 };
+            assert!((ut[k] - want).abs() < 1e-2, "query {k}: {} (direct {})", ut[k], ud[k]);
+            max_diff = max_diff.max((ut[k] - ud[k]).abs());
+        }
+        eprintln!("winding numbers: max |tree - direct| = {max_diff:.2e}");
+        assert!(max_diff < 1e-3);
+    }
+
+    #[test]
+    fn bitwise_identical_across_thread_counts() {
+        let c = torus(20000, 12);
+        let q: Vec<[f64; 3]> = c.p.iter().step_by(3).copied().collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let tree = DipoleTree::new(c.dipoles(), TreeParams { leaf_size: 8, ..Default::default() });
+                (tree.field(&q), tree.potential(&q))
+            })
+        };
+        let (f1, u1) = run(1);
+        let (f2, u2) = run(2);
+        let (f3, u3) = run(3);
+        let bits = |f: &[[f64; 3]]| f.iter().flat_map(|v| v.map(f64::to_bits)).collect::<Vec<_>>();
+        assert_eq!(bits(&f1), bits(&f2));
+        assert_eq!(bits(&f1), bits(&f3));
+        assert_eq!(u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), u2.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), u3.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn large_nodes_use_chunked_moments_deterministically() {
+        // More sources than PAR_CHUNK so the parallel build and chunked sums are exercised.
+        let c = sphere(PAR_CHUNK * 2 + 17, 1.0, 13);
+        let q: Vec<[f64; 3]> = c.p.iter().step_by(97).copied().collect();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| DipoleTree::new(c.dipoles(), TreeParams::default()).field(&q))
+        };
+        let f1 = run(1);
+        assert_eq!(f1, run(2));
+        let direct = DirectEvaluator::new(c.dipoles(), 0.0).field(&q);
+        let (med, _, max) = field_errors(&f1, &direct);
+        eprintln!("sphere {}: median {med:.2e}, max {max:.2e}", c.p.len());
+        assert!(med < 1e-3 && max < 0.1);
+    }
+
+    #[test]
+    fn preorder_skips_are_consistent() {
+        let c = torus(5000, 14);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams { leaf_size: 4, ..Default::default() });
+        let nodes = &tree.nodes;
+        assert_eq!(nodes[0].skip as usize, nodes.len());
+        assert_eq!((nodes[0].start, nodes[0].end), (0, 5000));
+        let mut covered = 0;
+        for (i, nd) in nodes.iter().enumerate() {
+            assert!(nd.skip as usize > i && nd.skip as usize <= nodes.len());
+            if nd.skip as usize == i + 1 {
+                assert_eq!(nd.start as usize, covered, "leaves tile the sources in order");
+                covered = nd.end as usize;
+                assert!(nd.end - nd.start <= 4);
+            } else {
+                // Children tile the parent.
+                let mut k = i + 1;
+                let mut at = nd.start;
+                while k < nd.skip as usize {
+                    assert_eq!(nodes[k].start, at);
+                    at = nodes[k].end;
+                    k = nodes[k].skip as usize;
+                }
+                assert_eq!(at, nd.end);
+            }
+        }
+        assert_eq!(covered, 5000);
+    }
+
+    #[test]
+    fn empty_single_and_duplicate_sources() {
+        let q = vec![[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]];
+        let empty = DipoleTree::new(Dipoles::new(&[], &[], &[]), TreeParams::default());
+        assert!(empty.is_empty());
+        assert_eq!(empty.field(&q), vec![[0.0; 3]; 2]);
+        assert_eq!(empty.potential(&q), vec![0.0; 2]);
+        assert!(empty.field(&[]).is_empty());
+
+        let (p, n, w) = ([[0.5, 0.5, 0.5]], [[0.0, 0.0, 1.0]], [2.0]);
+        let one = DipoleTree::new(Dipoles::new(&p, &n, &w), TreeParams::default());
+        assert_eq!(one.len(), 1);
+        let qs = vec![[0.5, 0.5, 0.5], [0.5, 0.5, 2.5], [3.0, 0.0, 0.5]];
+        let d = DirectEvaluator::new(Dipoles::new(&p, &n, &w), 0.0);
+        assert_eq!(one.field(&qs), d.field(&qs));
+        assert_eq!(one.potential(&qs), d.potential(&qs));
+
+        // 1000 copies of one point plus two others: the duplicate leaf exceeds leaf_size.
+        let mut p = vec![[0.1, 0.2, 0.3]; 1000];
+        let mut n = vec![[0.0, 1.0, 0.0]; 1000];
+        p.push([1.0, 1.0, 1.0]);
+        n.push([1.0, 0.0, 0.0]);
+        p.push([-1.0, 0.0, 0.0]);
+        n.push([0.0, 0.0, -1.0]);
+        let w = vec![1e-3; p.len()];
+        let src = Dipoles::new(&p, &n, &w);
+        for softening in [0.0, 1e-2] {
+            let params = TreeParams { softening, ..Default::default() };
+            let tree = DipoleTree::new(src, params);
+            let qs = vec![[0.1, 0.2, 0.3], [1.0, 1.0, 1.0], [0.5, 0.5, 0.5], [0.1, 0.2, 0.31], [5.0, 5.0, 5.0]];
+            let (ft, fd) = (tree.field(&qs), DirectEvaluator::new(src, softening).field(&qs));
+            let (med, _, max) = field_errors(&ft, &fd);
+            assert!(ft.iter().all(|v| v.iter().all(|x| x.is_finite())));
+            assert!(med < 1e-9 && max < 1e-6, "softening {softening}: {med} {max}");
+            let (ut, ud) = (tree.potential(&qs), DirectEvaluator::new(src, softening).potential(&qs));
+            for (a, b) in ut.iter().zip(&ud) {
+                assert!((a - b).abs() <= 1e-9 * b.abs().max(1.0));
+            }
+        }
+
+        // All sources at one point.
+        let p = vec![[2.0, 2.0, 2.0]; 50];
+        let n = vec![[0.0, 0.0, 1.0]; 50];
+        let w = vec![1.0; 50];
+        let tree = DipoleTree::new(Dipoles::new(&p, &n, &w), TreeParams::default());
+        assert_eq!(tree.num_nodes(), 1);
+        let f = tree.field(&[[2.0, 2.0, 2.0], [2.0, 2.0, 3.0]]);
+        assert_eq!(f[0], [0.0; 3]);
+        let want = kernel::field([2.0, 2.0, 3.0], [2.0; 3], [0.0, 0.0, 50.0], 0.0);
+        assert!(norm([f[1][0] - want[0], f[1][1] - want[1], f[1][2] - want[2]]) < 1e-12);
+    }
+
+    #[test]
+    fn zero_weights_are_harmless() {
+        let mut c = sphere(500, 1.0, 15);
+        c.w.iter_mut().for_each(|w| *w = 0.0);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
+        assert!(tree.field(&c.p).iter().all(|v| *v == [0.0; 3]));
+    }
+
+    /// `cargo test --release --lib field::tree -- --ignored --nocapture speed`
+    #[test]
+    #[ignore]
+    fn speed() {
+        use std::time::Instant;
+        let n: usize = std::env::var("TREE_SPEED_N").ok().and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
+        let mut c = torus(n, 21);
+        // A lumpy surface rather than a perfect one: perturb radially and flip 10 % of normals.
+        let mut rng = Rng(22);
+        for p in &mut c.p {
+            let f = 1.0 + 0.01 * (rng.next() - 0.5);
+            *p = [p[0] * f, p[1] * f, p[2] * f];
+        }
+        flip_some(&mut c, 0.1, 23);
+        let theta: f64 = std::env::var("TREE_SPEED_THETA").ok().and_then(|s| s.parse().ok()).unwrap_or(0.5);
+        let leaf: usize = std::env::var("TREE_SPEED_LEAF").ok().and_then(|s| s.parse().ok()).unwrap_or(16);
+        let params = TreeParams { theta, leaf_size: leaf, ..Default::default() };
+        let t = Instant::now();
+        let tree = DipoleTree::new(c.dipoles(), params);
+        let build = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let f = tree.field(&c.p);
+        let eval = t.elapsed().as_secs_f64();
+        let m = 2000.min(n);
+        let sub: Vec<[f64; 3]> = c.p.iter().step_by(n / m).take(m).copied().collect();
+        let t = Instant::now();
+        let fd = DirectEvaluator::new(c.dipoles(), 0.0).field(&sub);
+        let direct = t.elapsed().as_secs_f64();
+        let ft: Vec<[f64; 3]> = (0..m).map(|k| f[k * (n / m)]).collect();
+        let (med, p99, max) = field_errors(&ft, &fd);
+        eprintln!(
+            "n = {n}, theta = {theta}, leaf = {leaf}, threads = {}: build {build:.3} s ({} nodes), field at all sources {eval:.3} s = {:.3e} queries/s; direct {:.3e} queries/s; errors median {med:.2e} p99 {p99:.2e} max {max:.2e}",
+            rayon::current_num_threads(),
+            tree.num_nodes(),
+            n as f64 / eval,
+            m as f64 / direct
+        );
+    }
+}

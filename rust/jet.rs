@@ -1,0 +1,187 @@
+//! Unoriented normals from k nearest neighbours: PCA, or CGAL-style degree-2 jets.
+//!
+//! A jet fit works in the neighbourhood's PCA frame `(e0, e1, e2)` (e2 the PCA normal), centred
+//! on the query point and scaled by the neighbourhood radius, and fits the height function
+//! `z = a0 + a1 x + a2 y + a3 x^2 + a4 x y + a5 y^2` by least squares. The normal of that
+//! surface at the query is `(-a1, -a2, 1)` in the frame. Neighbourhoods too small or too
+//! degenerate for the six coefficients fall back to the PCA normal.
+
+use rayon::prelude::*;
+
+use crate::error::{DipoleError, Result};
+use crate::knn::PointIndex;
+use crate::linalg::{centroid_and_scatter, normalize_or, solve_dense, sym_eigen3, Vec3};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NormalMethod {
+    Jet,
+    Pca,
+}
+
+impl std::str::FromStr for NormalMethod {
+    type Err = DipoleError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "jet" => Ok(Self::Jet),
+            "pca" => Ok(Self::Pca),
+            other => Err(DipoleError::InvalidArgument(format!(
+                "unknown normal estimation method {other:?}; expected \"jet\" or \"pca\""
+            ))),
+        }
+    }
+}
+
+/// Unit normals (sign arbitrary) and, per point, the distance to its k-th nearest neighbour.
+pub struct LocalNormals {
+    pub normals: Vec<Vec3>,
+    pub radius: Vec<f64>,
+}
+
+pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: NormalMethod) -> Result<LocalNormals> {
+    if k < 3 {
+        return Err(DipoleError::InvalidArgument(format!("k must be at least 3 to fit a plane, got {k}")));
+    }
+    let (normals, radius) = points
+        .par_iter()
+        .map_init(
+            || (Vec::with_capacity(k), Vec::with_capacity(k)),
+            |(nbrs, local), p| {
+                index.nearest(p, k, nbrs);
+                local.clear();
+                local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
+                let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
+                (normal_at(*p, local, method), radius)
+            },
+        )
+        .unzip();
+    Ok(LocalNormals { normals, radius })
+}
+
+/// Normals from a precomputed kNN graph (`k` entries a row, the point itself first).
+pub fn normals_from_graph(points: &[Vec3], k: usize, graph: &[u32], method: NormalMethod) -> Vec<Vec3> {
+    points
+        .par_iter()
+        .zip(graph.par_chunks(k))
+        .map_init(
+            || Vec::with_capacity(k),
+            |local, (p, row)| {
+                local.clear();
+                local.extend(row.iter().map(|&j| points[j as usize]));
+                normal_at(*p, local, method)
+            },
+        )
+        .collect()
+}
+
+/// The normal at `p` of the surface through `neighbourhood` (which includes `p`).
+pub fn normal_at(p: Vec3, neighbourhood: &[Vec3], method: NormalMethod) -> Vec3 {
+    let (_, scatter) = centroid_and_scatter(neighbourhood.iter().copied());
+    let (_, frame) = sym_eigen3(scatter);
+    let pca = normalize_or(frame[0], [0.0, 0.0, 1.0]);
+    match method {
+        NormalMethod::Pca => pca,
+        NormalMethod::Jet => jet_normal(p, neighbourhood, frame).unwrap_or(pca),
+    }
+}
+
+fn jet_normal(p: Vec3, neighbourhood: &[Vec3], frame: [Vec3; 3]) -> Option<Vec3> {
+    if neighbourhood.len() < 6 {
+        return None;
+    }
+    let [e2, e1, e0] = [frame[0], frame[1], frame[2]];
+    let local: Vec<Vec3> = neighbourhood
+        .iter()
+        .map(|q| {
+            let d = [q[0] - p[0], q[1] - p[1], q[2] - p[2]];
+            let proj = |e: Vec3| d[0] * e[0] + d[1] * e[1] + d[2] * e[2];
+            [proj(e0), proj(e1), proj(e2)]
+        })
+        .collect();
+    let r = local.iter().map(|d| (d[0] * d[0] + d[1] * d[1]).sqrt()).fold(0.0, f64::max);
+    if !(r > 0.0) {
+        return None;
+    }
+    let mut ata = [[0.0; 6]; 6];
+    let mut atb = [0.0; 6];
+    for d in &local {
+        let (x, y, z) = (d[0] / r, d[1] / r, d[2] / r);
+        let row = [1.0, x, y, x * x, x * y, y * y];
+        for i in 0..6 {
+            for j in 0..6 {
+                ata[i][j] += row[i] * row[j];
+            }
+            atb[i] += row[i] * z;
+        }
+    }
+    let a = solve_dense(ata, atb)?;
+    // Back in world coordinates; the scale r cancels in the slope.
+    let n = [
+        -a[1] * e0[0] - a[2] * e1[0] + e2[0],
+        -a[1] * e0[1] - a[2] * e1[1] + e2[1],
+        -a[1] * e0[2] - a[2] * e1[2] + e2[2],
+    ];
+    let n = normalize_or(n, e2);
+    n.iter().all(|v| v.is_finite()).then_some(n)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::linalg::dot;
+
+    fn fibonacci_sphere(n: usize, radius: f64) -> Vec<Vec3> {
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - z * z).sqrt();
+                let t = golden * i as f64;
+                [radius * r * t.cos(), radius * r * t.sin(), radius * z]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn jets_on_a_sphere_are_radial() {
+        let pts = fibonacci_sphere(4000, 0.4);
+        let index = PointIndex::new(&pts);
+        for method in [NormalMethod::Jet, NormalMethod::Pca] {
+            let est = estimate_normals(&pts, &index, 20, method).unwrap();
+            let worst = pts
+                .iter()
+                .zip(&est.normals)
+                .map(|(p, n)| dot(normalize_or(*p, [0.0; 3]), *n).abs())
+                .fold(1.0, f64::min);
+            assert!(worst > 0.999, "{method:?}: worst |cos| = {worst}");
+        }
+        // Jets see the curvature, PCA does not: on a coarse sphere jets are better on average.
+        let coarse = fibonacci_sphere(300, 0.4);
+        let index = PointIndex::new(&coarse);
+        let err = |m| {
+            let est = estimate_normals(&coarse, &index, 30, m).unwrap();
+            coarse.iter().zip(&est.normals).map(|(p, n)| 1.0 - dot(normalize_or(*p, [0.0; 3]), *n).abs()).sum::<f64>()
+        };
+        assert!(err(NormalMethod::Jet) < err(NormalMethod::Pca));
+    }
+
+    #[test]
+    fn plane_normals_are_exact() {
+        let pts: Vec<Vec3> = (0..400).map(|i| [(i % 20) as f64 * 0.05, (i / 20) as f64 * 0.05, 0.3]).collect();
+        let index = PointIndex::new(&pts);
+        let est = estimate_normals(&pts, &index, 16, NormalMethod::Jet).unwrap();
+        assert!(est.normals.iter().all(|n| (n[2].abs() - 1.0).abs() < 1e-9));
+    }
+
+    #[test]
+    fn degenerate_neighbourhoods_give_unit_normals() {
+        let line: Vec<Vec3> = (0..50).map(|i| [i as f64, 0.0, 0.0]).collect();
+        let mut dup = vec![[0.2; 3]; 40];
+        dup.push([0.3, 0.2, 0.2]);
+        for pts in [line, dup] {
+            let index = PointIndex::new(&pts);
+            let est = estimate_normals(&pts, &index, 10, NormalMethod::Jet).unwrap();
+            assert!(est.normals.iter().all(|n| ((dot(*n, *n)) - 1.0).abs() < 1e-9));
+        }
+        assert!(estimate_normals(&[[0.0; 3]], &PointIndex::new(&[[0.0; 3]]), 2, NormalMethod::Jet).is_err());
+    }
+}

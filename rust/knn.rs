@@ -1,0 +1,108 @@
+//! k-nearest neighbours over a static cloud (kiddo's immutable kd-tree, which copes with any
+//! number of duplicate points).
+
+use std::num::NonZero;
+
+use kiddo::immutable::float::kdtree::ImmutableKdTree;
+use kiddo::SquaredEuclidean;
+use rayon::prelude::*;
+
+pub struct PointIndex {
+    tree: ImmutableKdTree<f64, u32, 3, 32>,
+    len: usize,
+}
+
+impl PointIndex {
+    /// # Panics
+    /// On more than `u32::MAX` points (callers validate sizes first).
+    pub fn new(points: &[[f64; 3]]) -> Self {
+        assert!(points.len() < u32::MAX as usize, "too many points for u32 indices");
+        Self { tree: ImmutableKdTree::new_from_slice(points), len: points.len() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The `k` nearest points to `query` as `(squared distance, index)`, nearest first, ties
+    /// broken by index so that the answer never depends on traversal order.
+    pub fn nearest(&self, query: &[f64; 3], k: usize, out: &mut Vec<(f64, u32)>) {
+        out.clear();
+        let k = k.min(self.len);
+        let Some(k) = NonZero::new(k) else { return };
+        out.extend(self.tree.nearest_n::<SquaredEuclidean>(query, k).into_iter().map(|nb| (nb.distance, nb.item)));
+        out.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    }
+}
+
+/// The kNN graph of a cloud: row `i` of the returned `(n * k)` array holds `i` itself first,
+/// then its `k - 1` nearest other points. `k` is clamped to the number of points.
+pub fn knn_graph(points: &[[f64; 3]], index: &PointIndex, k: usize) -> (usize, Vec<u32>) {
+    let k = k.clamp(1, points.len().max(1));
+    let mut graph = vec![0u32; points.len() * k];
+    graph.par_chunks_mut(k).zip(points.par_iter()).enumerate().for_each_init(Vec::new, |buf, (i, (row, p))| {
+        index.nearest(p, k, buf);
+        row[0] = i as u32;
+        let mut filled = 1;
+        for &(_, j) in buf.iter() {
+            if j as usize != i && filled < k {
+                row[filled] = j;
+                filled += 1;
+            }
+        }
+        // Only when more than k points coincide with i can self be missing from buf.
+        while filled < k {
+            row[filled] = buf[filled - 1].1;
+            filled += 1;
+        }
+    });
+    (k, graph)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn lcg_cloud(n: usize) -> Vec<[f64; 3]> {
+        let mut s = 12345u64;
+        let mut next = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        (0..n).map(|_| [next(), next(), next()]).collect()
+    }
+
+    #[test]
+    fn matches_brute_force() {
+        let pts = lcg_cloud(800);
+        let index = PointIndex::new(&pts);
+        let (k, graph) = knn_graph(&pts, &index, 8);
+        for i in (0..pts.len()).step_by(7) {
+            let mut d: Vec<(f64, usize)> = pts
+                .iter()
+                .enumerate()
+                .map(|(j, q)| ((0..3).map(|a| (q[a] - pts[i][a]).powi(2)).sum(), j))
+                .collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let brute: Vec<u32> = d.iter().take(k).map(|x| x.1 as u32).collect();
+            assert_eq!(&graph[i * k..(i + 1) * k], &brute[..]);
+        }
+    }
+
+    #[test]
+    fn copes_with_many_duplicates_and_tiny_clouds() {
+        let mut pts = vec![[0.5, 0.5, 0.5]; 500];
+        pts.extend(lcg_cloud(50));
+        let index = PointIndex::new(&pts);
+        let (k, graph) = knn_graph(&pts, &index, 10);
+        assert_eq!(k, 10);
+        assert!(graph.chunks(k).enumerate().all(|(i, row)| row[0] as usize == i));
+        let two = [[0.0; 3], [1.0, 0.0, 0.0]];
+        let (k, graph) = knn_graph(&two, &PointIndex::new(&two), 30);
+        assert_eq!((k, graph), (2, vec![0, 1, 1, 0]));
+    }
+}

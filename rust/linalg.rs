@@ -1,0 +1,181 @@
+//! Tiny dense linear algebra: 3-vectors, symmetric 3x3 eigen-decomposition, small solves.
+
+pub type Vec3 = [f64; 3];
+
+#[inline(always)]
+pub fn dot(a: Vec3, b: Vec3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+#[inline(always)]
+pub fn sub(a: Vec3, b: Vec3) -> Vec3 {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+#[inline(always)]
+pub fn scale(a: Vec3, s: f64) -> Vec3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+
+#[inline(always)]
+pub fn cross(a: Vec3, b: Vec3) -> Vec3 {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+#[inline(always)]
+pub fn norm(a: Vec3) -> f64 {
+    dot(a, a).sqrt()
+}
+
+/// `a / |a|`, or `fallback` when `a` is (numerically) zero.
+#[inline]
+pub fn normalize_or(a: Vec3, fallback: Vec3) -> Vec3 {
+    let n = norm(a);
+    if n > 1e-300 && n.is_finite() {
+        scale(a, 1.0 / n)
+    } else {
+        fallback
+    }
+}
+
+/// Mean and covariance (not divided by the count) of a set of points.
+pub fn centroid_and_scatter(points: impl Iterator<Item = Vec3> + Clone) -> (Vec3, [[f64; 3]; 3]) {
+    let mut c = [0.0; 3];
+    let mut count = 0usize;
+    for p in points.clone() {
+        c = [c[0] + p[0], c[1] + p[1], c[2] + p[2]];
+        count += 1;
+    }
+    if count == 0 {
+        return ([0.0; 3], [[0.0; 3]; 3]);
+    }
+    c = scale(c, 1.0 / count as f64);
+    let mut m = [[0.0; 3]; 3];
+    for p in points {
+        let d = sub(p, c);
+        for i in 0..3 {
+            for j in 0..3 {
+                m[i][j] += d[i] * d[j];
+            }
+        }
+    }
+    (c, m)
+}
+
+/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.
+///
+/// Returns eigenvalues in ascending order and the matching unit eigenvectors (`vectors[i]`).
+/// Jacobi is slower than a closed form but accurate for nearly degenerate spectra (flat
+/// neighbourhoods), which is exactly where normals come from.
+pub fn sym_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [Vec3; 3]) {
+    let mut a = m;
+    let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..32 {
+        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
+        let diag = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
+        if off <= 1e-15 * diag || off == 0.0 {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            if a[p][q] == 0.0 {
+                continue;
+            }
+            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
+            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let t = if theta == 0.0 { 1.0 } else { t };
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            // A <- J^T A J
+            for k in 0..3 {
+                let akp = a[k][p];
+                let akq = a[k][q];
+                a[k][p] = c * akp - s * akq;
+                a[k][q] = s * akp + c * akq;
+            }
+            for k in 0..3 {
+                let apk = a[p][k];
+                let aqk = a[q][k];
+                a[p][k] = c * apk - s * aqk;
+                a[q][k] = s * apk + c * aqk;
+            }
+            // V <- V J (columns are eigenvectors)
+            for row in v.iter_mut() {
+                let vp = row[p];
+                let vq = row[q];
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
+    let values = [a[order[0]][order[0]], a[order[1]][order[1]], a[order[2]][order[2]]];
+    let vectors = order.map(|i| [v[0][i], v[1][i], v[2][i]]);
+    (values, vectors)
+}
+
+/// Solves `A x = b` for a small dense symmetric positive semi-definite `A` (row-major, n x n)
+/// by Gaussian elimination with partial pivoting. `None` when `A` is singular to working
+/// precision relative to its largest pivot.
+pub fn solve_dense<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+    let scale_ref = a.iter().flat_map(|r| r.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
+    if scale_ref == 0.0 || !scale_ref.is_finite() {
+        return None;
+    }
+    for col in 0..N {
+        let pivot = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[pivot][col].abs() <= 1e-12 * scale_ref {
+            return None;
+        }
+        a.swap(col, pivot);
+        b.swap(col, pivot);
+        for row in col + 1..N {
+            let f = a[row][col] / a[col][col];
+            if f != 0.0 {
+                for k in col..N {
+                    a[row][k] -= f * a[col][k];
+                }
+                b[row] -= f * b[col];
+            }
+        }
+    }
+    let mut x = [0.0; N];
+    for row in (0..N).rev() {
+        let mut s = b[row];
+        for k in row + 1..N {
+            s -= a[row][k] * x[k];
+        }
+        x[row] = s / a[row][row];
+    }
+    x.iter().all(|v| v.is_finite()).then_some(x)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eigen_of_diagonal_and_rotated_matrices() {
+        let (vals, vecs) = sym_eigen3([[3.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 2.0]]);
+        assert_eq!(vals, [1.0, 2.0, 3.0]);
+        assert!((vecs[0][1].abs() - 1.0).abs() < 1e-12);
+        // A = R diag(0.5, 2, 7) R^T for a rotation about (1,1,1).
+        let m = [[3.0, 1.0, -0.5], [1.0, 4.0, 2.0], [-0.5, 2.0, 2.5]];
+        let (vals, vecs) = sym_eigen3(m);
+        for (lambda, v) in vals.iter().zip(vecs) {
+            for i in 0..3 {
+                let av = m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2];
+                assert!((av - lambda * v[i]).abs() < 1e-10);
+            }
+            assert!((norm(v) - 1.0).abs() < 1e-12);
+        }
+        assert!(vals[0] <= vals[1] && vals[1] <= vals[2]);
+    }
+
+    #[test]
+    fn dense_solve_and_singular_detection() {
+        let x = solve_dense([[4.0, 1.0], [1.0, 3.0]], [1.0, 2.0]).unwrap();
+        assert!((4.0 * x[0] + x[1] - 1.0).abs() < 1e-12 && (x[0] + 3.0 * x[1] - 2.0).abs() < 1e-12);
+        assert!(solve_dense([[1.0, 2.0], [2.0, 4.0]], [1.0, 2.0]).is_none());
+    }
+}

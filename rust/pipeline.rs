@@ -1,0 +1,163 @@
+//! The stages glued together: normalise, kNN, normals, patches, a coherent start,
+//! propagation. The Python layer calls the stages one by one so that the network can replace
+//! the coherent start; [`orient`] runs the whole network-free pipeline.
+
+use rayon::prelude::*;
+
+use crate::coherence;
+use crate::error::{Cancel, DipoleError, Result};
+use crate::field::{Dipoles, DirectEvaluator, FieldEvaluator};
+use crate::jet::{self, NormalMethod};
+use crate::knn::{knn_graph, PointIndex};
+use crate::linalg::{dot, Vec3};
+use crate::normalize::{check_finite, UnitCube};
+use crate::patches::{voxel_patches, PatchParams, Patches};
+use crate::propagate::{self, MakeEvaluator, Propagated, PropagationParams};
+
+#[derive(Clone, Copy, Debug)]
+pub struct Options {
+    /// Neighbours for normals, patch connectivity and areas.
+    pub k: usize,
+    pub method: NormalMethod,
+    pub patch: PatchParams,
+    /// Dipole softening in units of the mean point spacing.
+    pub softening: f64,
+    pub diffusion_passes: usize,
+    pub near_factor: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Self {
+            k: 20,
+            method: NormalMethod::Jet,
+            patch: PatchParams::default(),
+            softening: 1.0,
+            diffusion_passes: 1,
+            near_factor: 2.0,
+        }
+    }
+}
+
+impl Options {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(DipoleError::InvalidArgument(m));
+        if self.k < 3 {
+            return bad(format!("k must be at least 3, got {}", self.k));
+        }
+        if self.patch.min_size == 0 {
+            return bad("min_patch_size must be at least 1".into());
+        }
+        if !(self.softening >= 0.0 && self.softening.is_finite()) {
+            return bad(format!("softening must be a finite number >= 0, got {}", self.softening));
+        }
+        if !(self.near_factor >= 0.0 && self.near_factor.is_finite()) {
+            return bad(format!("near_factor must be a finite number >= 0, got {}", self.near_factor));
+        }
+        Ok(())
+    }
+}
+
+/// Everything the coherent start and the propagation need, in unit-cube coordinates.
+pub struct Prepared {
+    pub cube: UnitCube,
+    pub points: Vec<Vec3>,
+    /// Unoriented normals flipped by the reference rule (see `coherence`).
+    pub normals: Vec<Vec3>,
+    /// Per-point area `pi r_k^2 / k`, `r_k` the distance to the k-th neighbour.
+    pub areas: Vec<f64>,
+    /// Mean point spacing, `sqrt(mean area)`.
+    pub spacing: f64,
+    pub k: usize,
+    pub knn: Vec<u32>,
+    pub patches: Patches,
+}
+
+/// Unit normals from user input: finite and non-zero, or an error naming the first bad one.
+pub fn unit_normals(normals: &[Vec3]) -> Result<Vec<Vec3>> {
+    check_finite(normals).map_err(|e| match e {
+        DipoleError::NonFinite { count, first } => DipoleError::InvalidArgument(format!(
+            "{count} normal(s) have non-finite components; the first is index {first}"
+        )),
+        other => other,
+    })?;
+    if let Some(i) = normals.iter().position(|n| !(dot(*n, *n) > 1e-300)) {
+        return Err(DipoleError::InvalidArgument(format!("normal {i} has zero length")));
+    }
+    Ok(normals.par_iter().map(|n| crate::linalg::scale(*n, 1.0 / dot(*n, *n).sqrt())).collect())
+}
+
+pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel: &dyn Cancel) -> Result<Prepared> {
+    opts.validate()?;
+    if let Some(n) = normals {
+        if n.len() != points.len() {
+            return Err(DipoleError::InvalidArgument(format!(
+                "normals has {} rows but points has {}",
+                n.len(),
+                points.len()
+            )));
+        }
+    }
+    let cube = UnitCube::fit(points)?;
+    if points.len() < 3 {
+        return Err(DipoleError::Degenerate(format!("at least 3 points are needed, got {}", points.len())));
+    }
+    let unit = cube.apply(points);
+    cancel.check()?;
+    let index = PointIndex::new(&unit);
+    let (k, knn) = knn_graph(&unit, &index, opts.k);
+    drop(index);
+    cancel.check()?;
+    let raw_normals = match normals {
+        Some(n) => unit_normals(n)?,
+        None => jet::normals_from_graph(&unit, k, &knn, opts.method),
+    };
+    cancel.check()?;
+    let areas: Vec<f64> = knn
+        .par_chunks(k)
+        .zip(&unit)
+        .map(|(row, p)| {
+            let far = unit[*row.last().expect("k >= 1") as usize];
+            let d = crate::linalg::sub(far, *p);
+            std::f64::consts::PI * dot(d, d) / k as f64
+        })
+        .collect();
+    let spacing = (areas.iter().sum::<f64>() / areas.len() as f64).sqrt();
+    let patches = voxel_patches(&unit, &raw_normals, k, &knn, opts.patch)?;
+    let reference = coherence::orient_from_reference(&unit, &raw_normals, &patches);
+    Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches })
+}
+
+/// The direct evaluator below this many sources, the tree above.
+pub const DIRECT_LIMIT: usize = 4096;
+
+/// Evaluators for propagation: exact for small clouds.
+pub fn default_evaluator(softening: f64) -> impl Fn(Dipoles<'_>) -> Box<dyn FieldEvaluator + '_> + Sync {
+    move |sources| Box::new(DirectEvaluator::new(sources, softening))
+}
+
+pub fn propagate_prepared(
+    prep: &Prepared,
+    normals: &[Vec3],
+    confidence: Option<&[f64]>,
+    opts: &Options,
+    cancel: &dyn Cancel,
+) -> Result<Propagated> {
+    let weights: Vec<f64> = match confidence {
+        Some(c) => prep.areas.iter().zip(c).map(|(a, c)| a * c).collect(),
+        None => prep.areas.clone(),
+    };
+    let softening = opts.softening * prep.spacing;
+    let params = PropagationParams { softening, near_factor: opts.near_factor, diffusion_passes: opts.diffusion_passes };
+    let make = default_evaluator(softening);
+    let make: &MakeEvaluator<'_> = &make;
+    propagate::propagate(&prep.points, normals, &weights, &prep.patches, params, make, cancel)
+}
+
+/// The network-free pipeline end to end: unit normals in input order, pointing outward.
+pub fn orient(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel: &dyn Cancel) -> Result<Vec<Vec3>> {
+    let prep = prepare(points, normals, opts, cancel)?;
+    let coherent = coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
+    cancel.check()?;
+    Ok(propagate_prepared(&prep, &coherent, None, opts, cancel)?.normals)
+}

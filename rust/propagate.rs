@@ -1,0 +1,296 @@
+//! Dipole propagation (paper Algorithm 1), diffusion and the global sign.
+//!
+//! Flipping a patch only changes its sign, so the greedy loop works on patch-to-patch
+//! interaction energies `W_km = sum_{i in m} w_i n_i . E_k(x_i)`, where `E_k` is the field of
+//! patch `k`. The dipole-dipole interaction is symmetric, so `W_km = W_mk`. Near pairs (centres
+//! closer than `near_factor * (r_k + r_m)`) are summed exactly over their points; far pairs use
+//! each patch's total moment at its weighted centre. The loop then keeps one scalar `V_m` per
+//! unvisited patch: memory O(P + near pairs), time O(P^2) cheap updates plus the near sums.
+
+use rayon::prelude::*;
+
+use crate::error::{Cancel, Result};
+use crate::field::{kernel, Dipoles, FieldEvaluator};
+use crate::linalg::{dot, Vec3};
+use crate::patches::Patches;
+
+#[derive(Clone, Copy, Debug)]
+pub struct PropagationParams {
+    /// Plummer softening length, in the coordinates of the points.
+    pub softening: f64,
+    /// Patch pairs closer than `near_factor * (r_k + r_m)` interact exactly.
+    pub near_factor: f64,
+    /// Diffusion passes after propagation (0 turns diffusion off).
+    pub diffusion_passes: usize,
+}
+
+impl Default for PropagationParams {
+    fn default() -> Self {
+        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1 }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct Propagated {
+    pub normals: Vec<Vec3>,
+    /// +1 or -1 for each patch (before diffusion and the global sign).
+    pub patch_sign: Vec<i8>,
+    /// Patches in the order they were oriented.
+    pub order: Vec<u32>,
+    pub diffusion_flips: usize,
+    /// Whether the global-sign step flipped everything.
+    pub global_flip: bool,
+    /// Area-weighted mean winding number at the points after the global sign (about 0.5 on a
+    /// closed surface).
+    pub mean_winding: f64,
+}
+
+/// Builds the evaluator for a set of sources: lets callers choose direct or tree evaluation.
+pub type MakeEvaluator<'e> = dyn Fn(Dipoles<'_>) -> Box<dyn FieldEvaluator + '_> + Sync + 'e;
+
+fn moment(w: f64, n: Vec3) -> Vec3 {
+    [w * n[0], w * n[1], w * n[2]]
+}
+
+/// Exact interaction energy of two point sets: `sum_{i in a} sum_{j in b} m_i . E_j(x_i)`.
+fn exact_interaction(points: &[Vec3], moments: &[Vec3], a: &[u32], b: &[u32], eps2: f64) -> f64 {
+    let mut total = 0.0;
+    for &i in a {
+        let (xi, mi) = (points[i as usize], moments[i as usize]);
+        let mut e = [0.0; 3];
+        for &j in b {
+            let f = kernel::field(xi, points[j as usize], moments[j as usize], eps2);
+            e = [e[0] + f[0], e[1] + f[1], e[2] + f[2]];
+        }
+        total += dot(mi, e);
+    }
+    total
+}
+
+struct PatchInteractions {
+    centre: Vec<Vec3>,
+    moment: Vec<Vec3>,
+    /// CSR near lists: `near[near_offsets[k]..near_offsets[k+1]]` = (m, W_km).
+    near_offsets: Vec<usize>,
+    near: Vec<(u32, f64)>,
+    eps2: f64,
+}
+
+impl PatchInteractions {
+    fn new(points: &[Vec3], moments: &[Vec3], weights: &[f64], patches: &Patches, params: &PropagationParams, cancel: &dyn Cancel) -> Result<Self> {
+        let count = patches.len();
+        let eps2 = params.softening * params.softening;
+        let (centre, moment): (Vec<Vec3>, Vec<Vec3>) = (0..count)
+            .into_par_iter()
+            .map(|p| {
+                let mut c = [0.0; 3];
+                let mut m = [0.0; 3];
+                let mut wsum = 0.0;
+                for &i in patches.members(p) {
+                    let (x, mi, w) = (points[i as usize], moments[i as usize], weights[i as usize]);
+                    c = [c[0] + w * x[0], c[1] + w * x[1], c[2] + w * x[2]];
+                    m = [m[0] + mi[0], m[1] + mi[1], m[2] + mi[2]];
+                    wsum += w;
+                }
+                let c = if wsum > 0.0 { [c[0] / wsum, c[1] / wsum, c[2] / wsum] } else { patches.centroid[p] };
+                (c, m)
+            })
+            .unzip();
+        // Radii about the weighted centres (which can sit off the plain centroid).
+        let radius: Vec<f64> = (0..count)
+            .into_par_iter()
+            .map(|p| {
+                patches
+                    .members(p)
+                    .iter()
+                    .map(|&i| {
+                        let d = crate::linalg::sub(points[i as usize], centre[p]);
+                        dot(d, d)
+                    })
+                    .fold(0.0, f64::max)
+                    .sqrt()
+            })
+            .collect();
+        let pairs: Vec<(u32, u32)> = (0..count)
+            .into_par_iter()
+            .flat_map_iter(|a| {
+                let (centre, radius) = (&centre, &radius);
+                (a + 1..count).filter_map(move |b| {
+                    let d = crate::linalg::sub(centre[a], centre[b]);
+                    let reach = params.near_factor * (radius[a] + radius[b]);
+                    (dot(d, d) < reach * reach).then_some((a as u32, b as u32))
+                })
+            })
+            .collect();
+        cancel.check()?;
+        let energies: Vec<f64> = pairs
+            .par_iter()
+            .map(|&(a, b)| exact_interaction(points, moments, patches.members(b as usize), patches.members(a as usize), eps2))
+            .collect();
+        cancel.check()?;
+        let mut near_offsets = vec![0usize; count + 1];
+        for &(a, b) in &pairs {
+            near_offsets[a as usize + 1] += 1;
+            near_offsets[b as usize + 1] += 1;
+        }
+        for p in 0..count {
+            near_offsets[p + 1] += near_offsets[p];
+        }
+        let mut cursor = near_offsets.clone();
+        let mut near = vec![(0u32, 0.0); pairs.len() * 2];
+        for (&(a, b), &w) in pairs.iter().zip(&energies) {
+            near[cursor[a as usize]] = (b, w);
+            cursor[a as usize] += 1;
+            near[cursor[b as usize]] = (a, w);
+            cursor[b as usize] += 1;
+        }
+        Ok(Self { centre, moment, near_offsets, near, eps2 })
+    }
+
+    fn far(&self, k: usize, m: usize) -> f64 {
+        dot(self.moment[m], kernel::field(self.centre[m], self.centre[k], self.moment[k], self.eps2))
+    }
+}
+
+/// The greedy loop: returns each patch's sign and the visiting order.
+fn greedy_signs(inter: &PatchInteractions, start: usize, cancel: &dyn Cancel) -> Result<(Vec<i8>, Vec<u32>)> {
+    let count = inter.centre.len();
+    let mut energy = vec![0.0f64; count];
+    let mut sign = vec![0i8; count];
+    let mut is_near = vec![false; count];
+    let mut unvisited: Vec<u32> = (0..count as u32).filter(|&p| p as usize != start).collect();
+    let mut order = Vec::with_capacity(count);
+    let mut visit = |k: usize, s: i8, unvisited: &[u32], energy: &mut [f64], sign: &mut [i8]| {
+        sign[k] = s;
+        order.push(k as u32);
+        let sf = s as f64;
+        let near = &inter.near[inter.near_offsets[k]..inter.near_offsets[k + 1]];
+        for &(m, w) in near {
+            energy[m as usize] += sf * w;
+            is_near[m as usize] = true;
+        }
+        for &m in unvisited {
+            if !is_near[m as usize] {
+                energy[m as usize] += sf * inter.far(k, m as usize);
+            }
+        }
+        for &(m, _) in near {
+            is_near[m as usize] = false;
+        }
+    };
+    if count == 0 {
+        return Ok((sign, vec![]));
+    }
+    visit(start, 1, &unvisited, &mut energy, &mut sign);
+    let mut step = 0usize;
+    while !unvisited.is_empty() {
+        step += 1;
+        if step % 256 == 0 {
+            cancel.check()?;
+        }
+        let (pos, _) = unvisited
+            .iter()
+            .enumerate()
+            .max_by(|(_, &a), (_, &b)| {
+                energy[a as usize].abs().total_cmp(&energy[b as usize].abs()).then(b.cmp(&a))
+            })
+            .expect("non-empty");
+        let m = unvisited.remove(pos) as usize;
+        let s = if energy[m] < 0.0 { -1 } else { 1 };
+        visit(m, s, &unvisited, &mut energy, &mut sign);
+    }
+    Ok((sign, order))
+}
+
+/// Field at every point from all sources outside the point's own patch.
+fn field_of_other_patches(
+    points: &[Vec3],
+    moments: &[Vec3],
+    weights: &[f64],
+    normals: &[Vec3],
+    patches: &Patches,
+    eps2: f64,
+    make: &MakeEvaluator<'_>,
+) -> Vec<Vec3> {
+    let evaluator = make(Dipoles::new(points, normals, weights));
+    let mut e = evaluator.field(points);
+    let own: Vec<(u32, Vec3)> = (0..patches.len())
+        .into_par_iter()
+        .flat_map_iter(|p| {
+            let members = patches.members(p);
+            members.iter().map(move |&i| {
+                let xi = points[i as usize];
+                let mut s = [0.0; 3];
+                for &j in members {
+                    let f = kernel::field(xi, points[j as usize], moments[j as usize], eps2);
+                    s = [s[0] + f[0], s[1] + f[1], s[2] + f[2]];
+                }
+                (i, s)
+            })
+        })
+        .collect();
+    for (i, s) in own {
+        let t = &mut e[i as usize];
+        *t = [t[0] - s[0], t[1] - s[1], t[2] - s[2]];
+    }
+    e
+}
+
+/// Orients coherent patches globally. `weights` are per-point dipole strengths
+/// (area times confidence); `normals` must be coherent within each patch.
+pub fn propagate(
+    points: &[Vec3],
+    normals: &[Vec3],
+    weights: &[f64],
+    patches: &Patches,
+    params: PropagationParams,
+    make: &MakeEvaluator<'_>,
+    cancel: &dyn Cancel,
+) -> Result<Propagated> {
+    let eps2 = params.softening * params.softening;
+    let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
+    let inter = PatchInteractions::new(points, &moments, weights, patches, &params, cancel)?;
+    let (patch_sign, order) = greedy_signs(&inter, patches.flattest(), cancel)?;
+    drop(inter);
+
+    let mut normals: Vec<Vec3> = normals
+        .par_iter()
+        .zip(&patches.labels)
+        .map(|(n, &l)| if patch_sign[l as usize] < 0 { [-n[0], -n[1], -n[2]] } else { *n })
+        .collect();
+
+    let mut diffusion_flips = 0;
+    for _ in 0..params.diffusion_passes {
+        cancel.check()?;
+        let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
+        let e = field_of_other_patches(points, &moments, weights, &normals, patches, eps2, make);
+        let mut flips = 0;
+        for (n, e) in normals.iter_mut().zip(&e) {
+            if dot(*n, *e) < 0.0 {
+                *n = [-n[0], -n[1], -n[2]];
+                flips += 1;
+            }
+        }
+        diffusion_flips += flips;
+        if flips == 0 {
+            break;
+        }
+    }
+
+    cancel.check()?;
+    let evaluator = make(Dipoles::new(points, &normals, weights));
+    let winding = evaluator.potential(points);
+    drop(evaluator);
+    let total: f64 = weights.iter().sum();
+    let mut mean_winding = if total > 0.0 {
+        winding.iter().zip(weights).map(|(u, w)| u * w).sum::<f64>() / total
+    } else {
+        0.0
+    };
+    let global_flip = mean_winding < 0.0;
+    if global_flip {
+        normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
+        mean_winding = -mean_winding;
+    }
+    Ok(Propagated { normals, patch_sign, order, diffusion_flips, global_flip, mean_winding })
+}

@@ -1,0 +1,50 @@
+//! Bindings for the local stages: kNN and unoriented normals.
+
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray2};
+use pyo3::prelude::*;
+
+use super::{rows, rows_to_py, run_detached};
+use crate::error::DipoleError;
+use crate::jet::{self, NormalMethod};
+use crate::knn::{knn_graph, PointIndex};
+use crate::normalize::UnitCube;
+
+/// Unoriented unit normals by jet fitting or PCA over k nearest neighbours.
+#[pyfunction]
+#[pyo3(signature = (points, k, method))]
+fn estimate_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k: usize, method: &str) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let points = rows(&points, "points")?;
+    let method: NormalMethod = method.parse().map_err(super::to_pyerr)?;
+    let normals = run_detached(py, |cancel| {
+        let unit = UnitCube::fit(points)?.apply(points);
+        cancel.check()?;
+        let index = PointIndex::new(&unit);
+        Ok(jet::estimate_normals(&unit, &index, k.min(unit.len()).max(3), method)?.normals)
+    })?;
+    Ok(rows_to_py(py, normals))
+}
+
+/// Indices of the k nearest points of every point, itself first: (n, k) int64.
+#[pyfunction]
+#[pyo3(signature = (points, k))]
+fn knn<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k: usize) -> PyResult<Bound<'py, PyArray2<i64>>> {
+    let points = rows(&points, "points")?;
+    if k == 0 {
+        return Err(super::to_pyerr(DipoleError::InvalidArgument("k must be at least 1".into())));
+    }
+    let (k, graph) = run_detached(py, |_| {
+        let unit = UnitCube::fit(points)?.apply(points);
+        let index = PointIndex::new(&unit);
+        Ok(knn_graph(&unit, &index, k))
+    })?;
+    let n = graph.len() / k;
+    let graph: Vec<i64> = graph.into_iter().map(i64::from).collect();
+    Ok(Array2::from_shape_vec((n, k), graph).expect("n * k").into_pyarray(py))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(estimate_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(knn, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,597 @@
+"""Training data for the patch-coherence ensemble (paper: Method / Input Patch Data).
+
+Clouds are sampled from watertight meshes (the closed test meshes minus the held-out benchmark
+set, plus procedural shapes made here with trimesh and manifold booleans), with Gaussian noise and
+non-uniform density. Each cloud goes through the same `prepare` stage as inference (normals and
+patches); every kept patch is put in the canonical PCA frame of `dipole_rs.network` and stored
+with its estimated (unoriented) and true normals. The orientation, the random flips and the
+labels are drawn per batch by `augment`, exactly as the paper describes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MESH_DIR = ROOT / "data" / "meshes"
+
+#: Closed meshes the ensemble trains on.
+TRAIN_MESHES = ["3holes.off", "arm.obj", "cheburashka.obj", "decimated-knight.off", "screwdriver.off", "spot.obj"]
+#: The benchmark evaluates on these: never trained on, only reported as a test set.
+HELD_OUT_MESHES = ["cow.obj", "fandisk.obj", "homer.obj", "bumpy-cube.obj"]
+
+PROCEDURAL_KINDS = [
+    "box",
+    "box_union",
+    "cup",
+    "slab",
+    "parallel_sheets",
+    "comb",
+    "tube",
+    "shell_cap",
+    "torus",
+    "capsule",
+    "dented_box",
+    "blobs",
+    "stairs",
+    "cylinder_union",
+]
+
+
+def _load_module(name, path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def import_package_modules():
+    """``dipole_rs.network`` and ``dipole_rs.sampling``, from the package or from the tree.
+
+    The installed package is used when it imports; otherwise the two pure-Python modules are
+    loaded straight from ``python/dipole_rs`` (so the training runs before the Rust build).
+    """
+    try:
+        from dipole_rs import network, sampling  # noqa: F401
+
+        return network, sampling
+    except Exception:  # noqa: BLE001 - the native part may be missing or mid-build
+        src = ROOT / "python" / "dipole_rs"
+        network = _load_module("_dipole_network", src / "network.py")
+        sampling = _load_module("_dipole_sampling", src / "sampling.py")
+        return network, sampling
+
+
+network, sampling = import_package_modules()
+
+
+# --------------------------------------------------------------------------------------------
+# prepare: the Rust stage when it is there, a numpy reference of the same contract otherwise
+# --------------------------------------------------------------------------------------------
+
+
+def core_prepare():
+    """``dipole_rs._core.prepare`` when the built package has it, else None."""
+    try:
+        from dipole_rs import _core
+
+        return getattr(_core, "prepare", None)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def prepare(points, *, k=20, grid=0, min_patch_size=100, backend="auto"):
+    """Normals and patches of a cloud, as the pipeline computes them.
+
+    ``backend="auto"`` uses ``dipole_rs._core.prepare`` when it exists (the function inference
+    uses) and the numpy reference `reference_prepare` otherwise. Returns the contract's dict plus
+    ``"backend"``.
+    """
+    fn = core_prepare() if backend in ("auto", "core") else None
+    if fn is not None:
+        out = dict(fn(np.ascontiguousarray(points, dtype=np.float64), k=k, method="jet", grid=grid, min_patch_size=min_patch_size))
+        out["backend"] = "dipole_rs._core.prepare"
+        return out
+    if backend == "core":
+        raise RuntimeError("dipole_rs._core.prepare is not available")
+    out = reference_prepare(points, k=k, grid=grid, min_patch_size=min_patch_size)
+    out["backend"] = "numpy-reference"
+    return out
+
+
+def jet_normals(p, nbr):
+    """Unit normals from a degree-2 jet (height-field) fit over each point's neighbours."""
+    q = p[nbr]  # (n, k, 3)
+    centred = q - q.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    _, vec = np.linalg.eigh(cov)  # ascending: vec[..., 0] is the PCA normal
+    local = np.einsum("nki,nij->nkj", q - p[:, None, :], vec[:, :, ::-1])  # (u, v, w)
+    scale = np.sqrt(np.mean(local[..., 0] ** 2 + local[..., 1] ** 2, axis=1)) + 1e-12
+    u = local[..., 0] / scale[:, None]
+    v = local[..., 1] / scale[:, None]
+    w = local[..., 2] / scale[:, None]
+    design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
+    ata = np.einsum("nki,nkj->nij", design, design) + 1e-6 * np.eye(6)
+    atb = np.einsum("nki,nk->ni", design, w)
+    coef = np.linalg.solve(ata, atb[..., None])[..., 0]
+    local_normal = np.stack([-coef[:, 1], -coef[:, 2], np.ones(len(p))], axis=-1)
+    world = np.einsum("nij,nj->ni", vec[:, :, ::-1], local_normal)
+    world /= np.linalg.norm(world, axis=1, keepdims=True)
+    return world
+
+
+def reference_prepare(points, *, k=20, grid=0, min_patch_size=100):
+    """A numpy stand-in for ``_core.prepare`` with the same contract (jet normals, voxel patches).
+
+    Used for training only when the Rust build is not available.
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    extent = float((hi - lo).max()) or 1.0
+    p = (points - (lo + hi) / 2) / extent + 0.5
+    n = len(p)
+    k = min(k, n)
+    _, nbr = cKDTree(p).query(p, k=k)
+    nbr = np.asarray(nbr, dtype=np.int64).reshape(n, k)
+    normals = jet_normals(p, nbr)
+
+    g = int(grid) if grid and grid > 0 else 8
+    cell = np.clip(np.floor(p * g).astype(np.int64), 0, g - 1)
+    key = (cell[:, 0] * g + cell[:, 1]) * g + cell[:, 2]
+    _, labels = np.unique(key, return_inverse=True)
+    labels = labels.astype(np.int64)
+    labels = _merge_small(p, labels, nbr, min_patch_size)
+
+    count = labels.max() + 1
+    centroids = np.zeros((count, 3))
+    np.add.at(centroids, labels, p)
+    sizes = np.bincount(labels, minlength=count)
+    centroids /= sizes[:, None]
+    outward = np.einsum("ij,ij->i", normals, p - centroids[labels]) < 0
+    normals[outward] *= -1
+    planar = np.zeros(count, dtype=bool)
+    for pid in range(count):
+        idx = np.flatnonzero(labels == pid)
+        x = p[idx] - centroids[pid]
+        _, vec = np.linalg.eigh(x.T @ x)
+        axis = vec[:, 0]
+        cos = np.abs(normals[idx] @ axis)
+        planar[pid] = np.quantile(cos, 0.02) > np.cos(np.radians(20.0))
+        if planar[pid]:
+            side = normals[idx] @ axis < 0
+            normals[idx[side]] *= -1
+    areas = np.full(n, 1.0 / n)
+    return {"points": p, "normals": normals, "labels": labels, "planar": planar, "areas": areas}
+
+
+def _merge_small(p, labels, nbr, min_size):
+    """Merge patches under ``min_size`` points into the neighbour they share most kNN edges with."""
+    labels = labels.copy()
+    while True:
+        sizes = np.bincount(labels)
+        alive = np.flatnonzero(sizes > 0)
+        small = alive[sizes[alive] < min_size]
+        if len(small) == 0 or len(alive) <= 1:
+            break
+        s = small[np.argmin(sizes[small])]
+        idx = np.flatnonzero(labels == s)
+        other = labels[nbr[idx]].ravel()
+        other = other[other != s]
+        if len(other):
+            target = int(np.argmax(np.bincount(other)))
+        else:
+            cent = np.array([p[labels == a].mean(axis=0) for a in alive if a != s])
+            cand = np.array([a for a in alive if a != s])
+            target = int(cand[np.argmin(np.linalg.norm(cent - p[idx].mean(axis=0), axis=1))])
+        labels[idx] = target
+    _, labels = np.unique(labels, return_inverse=True)
+    return labels.astype(np.int64)
+
+
+# --------------------------------------------------------------------------------------------
+# procedural watertight shapes
+# --------------------------------------------------------------------------------------------
+
+
+def _rotation(rng):
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    a, b, c, d = q
+    return np.array(
+        [
+            [a * a + b * b - c * c - d * d, 2 * (b * c - a * d), 2 * (b * d + a * c)],
+            [2 * (b * c + a * d), a * a - b * b + c * c - d * d, 2 * (c * d - a * b)],
+            [2 * (b * d - a * c), 2 * (c * d + a * b), a * a - b * b - c * c + d * d],
+        ]
+    )
+
+
+def _box(extents, center=(0, 0, 0), rotation=None):
+    import trimesh
+
+    m = trimesh.creation.box(extents=extents)
+    if rotation is not None:
+        t = np.eye(4)
+        t[:3, :3] = rotation
+        m.apply_transform(t)
+    m.apply_translation(center)
+    return m
+
+
+def _union(meshes):
+    import trimesh
+
+    return trimesh.boolean.union(meshes, engine="manifold")
+
+
+def _difference(a, b):
+    import trimesh
+
+    return trimesh.boolean.difference([a, b], engine="manifold")
+
+
+def procedural_shape(kind, rng):
+    """A random watertight mesh of the given kind, about unit size, randomly rotated."""
+    import trimesh
+
+    t = float(rng.uniform(0.025, 0.09))  # wall / slab thickness: down to 2-3 point spacings
+    if kind == "box":
+        mesh = _box(rng.uniform(0.3, 1.0, size=3))
+    elif kind == "box_union":
+        parts = [_box(rng.uniform(0.15, 0.7, size=3), rng.uniform(-0.25, 0.25, size=3), _rotation(rng) if rng.random() < 0.5 else None) for _ in range(rng.integers(2, 5))]
+        mesh = _union(parts)
+    elif kind == "cup":
+        outer = rng.uniform(0.4, 1.0, size=3)
+        inner = outer - 2 * t
+        shift = np.array([0, 0, t + outer[2] / 2])
+        mesh = _difference(_box(outer), _box([inner[0], inner[1], outer[2]], shift))
+    elif kind == "slab":
+        ext = np.array([rng.uniform(0.5, 1.0), rng.uniform(0.3, 1.0), t])
+        mesh = _box(ext)
+        if rng.random() < 0.5:  # a bent slab: two slabs meeting at an angle
+            angle = rng.uniform(0.3, 2.4)
+            rot = trimesh.transformations.rotation_matrix(angle, [0, 1, 0])[:3, :3]
+            other = _box(ext, rot @ np.array([ext[0] / 2, 0, 0]) + np.array([ext[0] / 2, 0, 0]), rot)
+            mesh = _union([mesh, other])
+    elif kind == "parallel_sheets":
+        gap = float(rng.uniform(0.02, 0.12))
+        ext = np.array([rng.uniform(0.5, 1.0), rng.uniform(0.4, 1.0), t])
+        sheets = [_box(ext, [0, 0, i * (t + gap)]) for i in range(rng.integers(2, 4))]
+        if rng.random() < 0.6:  # joined by a wall at one end, like a folded sheet
+            height = (len(sheets) - 1) * (t + gap) + t
+            sheets.append(_box([t, ext[1], height], [ext[0] / 2 - t / 2, 0, height / 2 - t / 2]))
+        mesh = _union(sheets)
+    elif kind == "comb":
+        base = np.array([rng.uniform(0.6, 1.0), rng.uniform(0.3, 0.8), rng.uniform(0.05, 0.2)])
+        fins = int(rng.integers(3, 7))
+        gap = float(rng.uniform(0.03, 0.12))
+        height = float(rng.uniform(0.2, 0.6))
+        parts = [_box(base)]
+        for i in range(fins):
+            x = -base[0] / 2 + t / 2 + i * (t + gap)
+            if x > base[0] / 2:
+                break
+            parts.append(_box([t, base[1], height], [x, 0, base[2] / 2 + height / 2 - 0.001]))
+        mesh = _union(parts)
+    elif kind == "tube":
+        r = float(rng.uniform(0.15, 0.45))
+        h = float(rng.uniform(0.4, 1.0))
+        outer = trimesh.creation.cylinder(radius=r, height=h, sections=48)
+        inner = trimesh.creation.cylinder(radius=r - t, height=h * (1.2 if rng.random() < 0.6 else 0.8), sections=48)
+        if rng.random() >= 0.6:
+            inner.apply_translation([0, 0, h * 0.15])
+        mesh = _difference(outer, inner)
+    elif kind == "shell_cap":
+        r = float(rng.uniform(0.3, 0.6))
+        outer = trimesh.creation.icosphere(subdivisions=3, radius=r)
+        inner = trimesh.creation.icosphere(subdivisions=3, radius=r - t)
+        shell = _difference(outer, inner)
+        cut = _box([3 * r, 3 * r, 2 * r], [0, 0, -r * rng.uniform(0.7, 1.4)])
+        mesh = _difference(shell, cut)
+    elif kind == "torus":
+        major = float(rng.uniform(0.25, 0.45))
+        minor = float(rng.uniform(0.04, 0.6 * major))
+        mesh = trimesh.creation.torus(major_radius=major, minor_radius=minor, major_sections=48, minor_sections=24)
+    elif kind == "capsule":
+        parts = [trimesh.creation.capsule(height=float(rng.uniform(0.2, 0.8)), radius=float(rng.uniform(0.05, 0.25)), count=[24, 24]) for _ in range(rng.integers(1, 4))]
+        for part in parts[1:]:
+            tr = np.eye(4)
+            tr[:3, :3] = _rotation(rng)
+            part.apply_transform(tr)
+            part.apply_translation(rng.uniform(-0.2, 0.2, size=3))
+        mesh = parts[0] if len(parts) == 1 else _union(parts)
+    elif kind == "dented_box":
+        ext = rng.uniform(0.4, 1.0, size=3)
+        mesh = _box(ext)
+        for _ in range(rng.integers(1, 5)):
+            r = float(rng.uniform(0.08, 0.3))
+            c = rng.uniform(-0.5, 0.5, size=3) * ext
+            c[rng.integers(3)] = ext[rng.integers(3)] / 2 * rng.choice([-1, 1])
+            sphere = trimesh.creation.icosphere(subdivisions=3, radius=r)
+            sphere.apply_translation(c)
+            mesh = _difference(mesh, sphere) if rng.random() < 0.7 else _union([mesh, sphere])
+    elif kind == "blobs":
+        spheres = []
+        for _ in range(rng.integers(2, 6)):
+            s = trimesh.creation.icosphere(subdivisions=3, radius=float(rng.uniform(0.1, 0.3)))
+            s.apply_scale(rng.uniform(0.6, 1.4, size=3))
+            s.apply_translation(rng.uniform(-0.25, 0.25, size=3))
+            spheres.append(s)
+        mesh = _union(spheres)
+    elif kind == "stairs":
+        steps = int(rng.integers(2, 6))
+        w, d, h = float(rng.uniform(0.3, 0.8)), float(rng.uniform(0.08, 0.2)), float(rng.uniform(0.05, 0.2))
+        mesh = _union([_box([d, w, h * (i + 1)], [i * d, 0, h * (i + 1) / 2]) for i in range(steps)])
+    elif kind == "cylinder_union":
+        parts = []
+        for _ in range(rng.integers(2, 4)):
+            c = trimesh.creation.cylinder(radius=float(rng.uniform(0.05, 0.25)), height=float(rng.uniform(0.3, 0.9)), sections=40)
+            tr = np.eye(4)
+            tr[:3, :3] = _rotation(rng)
+            c.apply_transform(tr)
+            c.apply_translation(rng.uniform(-0.15, 0.15, size=3))
+            parts.append(c)
+        mesh = _union(parts)
+    else:
+        raise ValueError(f"unknown procedural kind {kind!r}")
+    tr = np.eye(4)
+    tr[:3, :3] = _rotation(rng)
+    mesh.apply_transform(tr)
+    mesh.merge_vertices()
+    if not mesh.is_watertight:
+        raise RuntimeError(f"procedural {kind} is not watertight")
+    if mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+# --------------------------------------------------------------------------------------------
+# patches
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PatchSet:
+    """Canonical patches, concatenated: patch i is rows ``offsets[i]:offsets[i+1]``."""
+
+    xyz: np.ndarray  # (T, 3) float32
+    est: np.ndarray  # (T, 3) float32, estimated normals, arbitrary sign
+    true: np.ndarray  # (T, 3) float32, true outward normals
+    knn: np.ndarray  # (T, K) int16/int32, indices local to the patch
+    offsets: np.ndarray  # (P+1,) int64
+    source: np.ndarray  # (P,) int32, index into `sources`
+    planar: np.ndarray  # (P,) bool
+    sources: list = field(default_factory=list)
+
+    def __len__(self):
+        return len(self.offsets) - 1
+
+    def sizes(self):
+        return np.diff(self.offsets)
+
+    def patch(self, i):
+        s, e = self.offsets[i], self.offsets[i + 1]
+        return self.xyz[s:e], self.est[s:e], self.true[s:e], self.knn[s:e]
+
+    def subset(self, keep):
+        keep = np.asarray(keep, dtype=np.int64)
+        parts = [np.arange(self.offsets[i], self.offsets[i + 1]) for i in keep]
+        rows = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+        sizes = self.sizes()[keep]
+        return PatchSet(
+            self.xyz[rows], self.est[rows], self.true[rows], self.knn[rows],
+            np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64), self.source[keep], self.planar[keep], self.sources,
+        )
+
+    def save(self, path):
+        np.savez(path, xyz=self.xyz, est=self.est, true=self.true, knn=self.knn, offsets=self.offsets,
+                 source=self.source, planar=self.planar, sources=json.dumps(self.sources))
+
+    @classmethod
+    def load(cls, path):
+        z = np.load(path)
+        return cls(z["xyz"], z["est"], z["true"], z["knn"], z["offsets"], z["source"], z["planar"], json.loads(str(z["sources"])))
+
+
+def cloud_patches(points, true_normals, rng, *, max_points, knn_k, keep_planar, grid=0, backend="auto"):
+    """Run `prepare` on a cloud and cut it into canonical training patches."""
+    out = prepare(points, grid=grid, backend=backend)
+    p, est, labels, planar = out["points"], out["normals"], out["labels"], np.asarray(out["planar"], dtype=bool)
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(len(planar) + 1))
+    patches = []
+    for pid in range(len(planar)):
+        idx = order[bounds[pid] : bounds[pid + 1]]
+        if len(idx) < 16:
+            continue
+        if planar[pid] and rng.random() >= keep_planar:
+            continue
+        if len(idx) > max_points:
+            idx = np.sort(rng.choice(idx, size=max_points, replace=False))
+        c_est = network.canonical_patch(p[idx], est[idx])
+        c_true = network.canonical_patch(p[idx], true_normals[idx])
+        knn = network.patch_knn(c_est[:, :3], knn_k)
+        patches.append((c_est[:, :3], c_est[:, 3:], c_true[:, 3:], knn, bool(planar[pid])))
+    return patches, out["backend"], len(planar), int(np.sum(~planar))
+
+
+@dataclass
+class CloudSpec:
+    name: str  # mesh file name or "proc:<kind>"
+    seed: int
+    n: int
+    noise: float
+    density_ratio: float
+    grid: int
+
+
+def cloud_specs(kind_counts, meshes, mesh_clouds, rng, *, n_range, quick=False):
+    """The list of clouds to sample: every mesh ``mesh_clouds`` times plus procedural shapes."""
+    specs = []
+    names = [m for m in meshes for _ in range(mesh_clouds)] + [f"proc:{k}" for k, c in kind_counts.items() for _ in range(c)]
+    for name in names:
+        specs.append(CloudSpec(
+            name=name,
+            seed=int(rng.integers(2**31)),
+            n=int(rng.integers(n_range[0], n_range[1] + 1)),
+            noise=float(rng.uniform(0.0, 0.006)) if rng.random() < 0.85 else 0.0,
+            density_ratio=float(np.exp(rng.uniform(0.0, np.log(10.0)))),
+            grid=0,
+        ))
+    return specs
+
+
+def build_patchset(specs, *, max_points, knn_k, keep_planar, backend="auto", log=print):
+    """Sample, prepare and cut every cloud of ``specs``."""
+    xyz, est, true, knn, sizes, source, planar, sources = [], [], [], [], [], [], [], []
+    stats = {"clouds": 0, "points": 0, "patches_total": 0, "patches_nonplanar": 0, "backend": None, "failed": []}
+    t0 = time.time()
+    for si, spec in enumerate(specs):
+        rng = np.random.default_rng(spec.seed)
+        try:
+            if spec.name.startswith("proc:"):
+                mesh = procedural_shape(spec.name[5:], rng)
+            else:
+                mesh = sampling.load_mesh(MESH_DIR / spec.name)
+            pts, nrm = sampling.sample_cloud(mesh, spec.n, noise=spec.noise, density_ratio=spec.density_ratio, seed=spec.seed)
+            patches, used, total, nonplanar = cloud_patches(pts, nrm, rng, max_points=max_points, knn_k=knn_k, keep_planar=keep_planar, grid=spec.grid, backend=backend)
+        except Exception as exc:  # noqa: BLE001 - a failed boolean: skip the shape, record it
+            stats["failed"].append(f"{spec.name}#{spec.seed}: {exc}")
+            log(f"  skip {spec.name}: {exc}")
+            continue
+        stats["backend"] = used
+        stats["clouds"] += 1
+        stats["points"] += spec.n
+        stats["patches_total"] += total
+        stats["patches_nonplanar"] += nonplanar
+        sources.append({"name": spec.name, "seed": spec.seed, "n": spec.n, "noise": round(spec.noise, 5), "density_ratio": round(spec.density_ratio, 3)})
+        for x, e, t, kn, pl in patches:
+            xyz.append(x)
+            est.append(e)
+            true.append(t)
+            knn.append(kn.astype(np.int16 if max_points < 32767 else np.int32))
+            sizes.append(len(x))
+            source.append(len(sources) - 1)
+            planar.append(pl)
+        if (si + 1) % 10 == 0 or si + 1 == len(specs):
+            log(f"  clouds {si + 1}/{len(specs)}: {len(sizes)} patches, {time.time() - t0:.0f}s")
+    if not sizes:
+        raise RuntimeError("no training patches")
+    ps = PatchSet(
+        np.concatenate(xyz).astype(np.float32), np.concatenate(est).astype(np.float32), np.concatenate(true).astype(np.float32),
+        np.concatenate(knn), np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        np.asarray(source, dtype=np.int32), np.asarray(planar, dtype=bool), sources,
+    )
+    stats["kept_patches"] = len(ps)
+    stats["kept_points"] = int(ps.offsets[-1])
+    stats["seconds"] = round(time.time() - t0, 1)
+    return ps, stats
+
+
+def cached_patchset(cache_dir, key_obj, build):
+    """Build a PatchSet once per configuration and keep it under ``cache_dir``."""
+    key = hashlib.sha1(json.dumps(key_obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    cache_dir = Path(cache_dir)
+    path = cache_dir / f"patches-{key}.npz"
+    meta = cache_dir / f"patches-{key}.json"
+    if path.exists() and meta.exists():
+        return PatchSet.load(path), json.loads(meta.read_text())
+    ps, stats = build()
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    ps.save(path)
+    meta.write_text(json.dumps(stats))
+    return ps, stats
+
+
+# --------------------------------------------------------------------------------------------
+# augmentation and batches
+# --------------------------------------------------------------------------------------------
+
+
+def augment(xyz, est, true, rng, *, p_flip_max=0.1, centroid_prob=0.3, reflect_prob=0.25, train=True):
+    """One draw of the paper's augmentation for one canonical patch.
+
+    Normals are oriented away from a reference point (the centroid with probability
+    ``centroid_prob``, else uniform in the patch's bounding box), then each is flipped with
+    probability ``p ~ U[0, p_flip_max]``. The label of a point is 1 ("flip") when its oriented
+    normal is in the minority class of agreement with the true normal.
+
+    Returns feats (m, 6) float32 and labels (m,) int64.
+    """
+    xyz = xyz.astype(np.float32, copy=True)
+    est = est.astype(np.float32, copy=True)
+    true = true.astype(np.float32, copy=True)
+    if train and reflect_prob > 0:
+        signs = np.where(rng.random(3) < reflect_prob, -1.0, 1.0).astype(np.float32)
+        xyz *= signs
+        est *= signs
+        true *= signs
+    if rng.random() < centroid_prob:
+        ref = xyz.mean(axis=0)
+    else:
+        lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+        ref = lo + rng.random(3).astype(np.float32) * (hi - lo)
+    side = np.einsum("ij,ij->i", est, xyz - ref) < 0
+    est[side] *= -1
+    p = rng.uniform(0.0, p_flip_max)
+    est[rng.random(len(est)) < p] *= -1
+    if train and rng.random() < 0.5:
+        est = -est
+    agree = np.einsum("ij,ij->i", est, true) > 0
+    majority = agree.mean() >= 0.5
+    labels = (agree != majority).astype(np.int64)
+    return np.concatenate([xyz, est], axis=1), labels
+
+
+def make_batches(sizes, rng, points_per_batch, max_batch=64, shuffle=True):
+    """Batches of patch indices of similar sizes, at most ``points_per_batch`` padded points."""
+    order = rng.permutation(len(sizes)) if shuffle else np.arange(len(sizes))
+    batches = []
+    chunk = 256
+    for s in range(0, len(order), chunk):
+        part = order[s : s + chunk]
+        part = part[np.argsort(sizes[part], kind="stable")]
+        cur, width = [], 0
+        for i in part:
+            w = max(width, sizes[i])
+            if cur and (w * (len(cur) + 1) > points_per_batch or len(cur) >= max_batch):
+                batches.append(np.array(cur))
+                cur, w = [], sizes[i]
+            cur.append(i)
+            width = w
+        if cur:
+            batches.append(np.array(cur))
+    if shuffle:
+        batches = [batches[i] for i in rng.permutation(len(batches))]
+    return batches
+
+
+def collate(ps, batch, rng, k, **aug):
+    """Padded arrays (feats, knn, mask, labels) for a batch of patch indices."""
+    sizes = ps.sizes()[batch]
+    width = int(sizes.max())
+    b = len(batch)
+    feats = np.zeros((b, width, 6), dtype=np.float32)
+    knn = np.broadcast_to(np.arange(width, dtype=np.int64)[None, :, None], (b, width, k)).copy()
+    mask = np.zeros((b, width), dtype=np.float32)
+    labels = np.zeros((b, width), dtype=np.int64)
+    for row, i in enumerate(batch):
+        xyz, est, true, kn = ps.patch(i)
+        f, y = augment(xyz, est, true, rng, **aug)
+        m = len(f)
+        feats[row, :m] = f
+        knn[row, :m] = kn[:, :k]
+        mask[row, :m] = 1.0
+        labels[row, :m] = y
+    return feats, knn, mask, labels
