@@ -462,6 +462,11 @@ def test_xyz_blank_lines_comments_crlf(tmp_path):
     assert cloud.properties == {}
 
 
+def test_xyz_cr_line_endings(tmp_path):
+    cloud = read_point_cloud(write(tmp_path, b"1 2 3\r4 5 6\r", "a.xyz"))
+    assert np.array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
+
+
 def test_xyz_commas(tmp_path):
     cloud = read_point_cloud(write(tmp_path, b"1,2,3\n4, 5, 6\n7 ,8,9,\n", "a.csv"))
     assert np.array_equal(cloud.points, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])

@@ -55,20 +55,16 @@ def _load_module(name, path):
 
 
 def import_package_modules():
-    """``dipole_rs.network`` and ``dipole_rs.sampling``, from the package or from the tree.
+    """``network`` and ``sampling`` straight from ``python/dipole_rs`` in this tree.
 
-    The installed package is used when it imports; otherwise the two pure-Python modules are
-    loaded straight from ``python/dipole_rs`` (so the training runs before the Rust build).
+    Loaded from the source files (not the installed package, which may be an older copy) so
+    that training always uses the same `canonical_patch` and `patch_knn` as the runner that will
+    ship with the models. The native ``dipole_rs._core`` comes from the installed package.
     """
-    try:
-        from dipole_rs import network, sampling  # noqa: F401
-
-        return network, sampling
-    except Exception:  # noqa: BLE001 - the native part may be missing or mid-build
-        src = ROOT / "python" / "dipole_rs"
-        network = _load_module("_dipole_network", src / "network.py")
-        sampling = _load_module("_dipole_sampling", src / "sampling.py")
-        return network, sampling
+    src = ROOT / "python" / "dipole_rs"
+    network = _load_module("_dipole_network", src / "network.py")
+    sampling = _load_module("_dipole_sampling", src / "sampling.py")
+    return network, sampling
 
 
 network, sampling = import_package_modules()

@@ -65,9 +65,9 @@ def config_from(args):
         }
     else:
         cfg = {
-            "meshes": data.TRAIN_MESHES, "clouds_per_mesh": 4,
-            "kinds": {k: 5 for k in data.PROCEDURAL_KINDS}, "val_kinds": {k: 1 for k in data.PROCEDURAL_KINDS},
-            "test_meshes": data.HELD_OUT_MESHES, "n_range": [10000, 30000], "steps": 1800,
+            "meshes": data.TRAIN_MESHES, "clouds_per_mesh": 6,
+            "kinds": {k: 7 for k in data.PROCEDURAL_KINDS}, "val_kinds": {k: 1 for k in data.PROCEDURAL_KINDS},
+            "test_meshes": data.HELD_OUT_MESHES, "n_range": [10000, 30000], "steps": 1500,
             "points_per_batch": 8192, "warmup": 100, "variants": MEMBER_VARIANTS,
         }
     if args.clouds_per_mesh is not None:

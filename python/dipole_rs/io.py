@@ -608,6 +608,8 @@ def _strip_comments(chunk):
 
 def _read_xyz(data, path):
     """XYZ text: ``x y z [extra...]`` per line, whitespace or comma separated."""
+    if b"\r" in data and b"\n" not in data:  # classic Mac OS line endings
+        data = data.replace(b"\r", b"\n")
     xyz_parts, normal_parts = [], []
     six = True  # every data line has exactly six numeric columns so far
     line_base = 1
@@ -851,8 +853,11 @@ def _atomic_write(path, write):
     """Run `write(file)` on a temporary file beside `path`, then rename it over `path`."""
     directory = path.parent
     mode = _new_file_mode(path)
-    tmp = tempfile.NamedTemporaryFile(dir=directory, prefix=f".{path.name}.", suffix=".tmp",
-                                      delete=False)
+    try:
+        tmp = tempfile.NamedTemporaryFile(dir=directory, prefix=f".{path.name}.", suffix=".tmp",
+                                          delete=False)
+    except OSError as error:  # name the target, not the temporary file
+        raise type(error)(error.errno, error.strerror, os.fspath(path)) from error
     try:
         with tmp:
             write(tmp)

@@ -27,6 +27,7 @@ def orient(
     min_patch_size=100,
     softening=1.0,
     diffusion_passes=1,
+    max_points=200_000,
     progress=None,
 ):
     """Consistent, outward-facing unit normals for an unoriented point cloud.
@@ -53,6 +54,10 @@ def orient(
         Dipole softening length in units of the mean point spacing (>= 0).
     diffusion_passes : int, optional
         Passes of the diffusion step after propagation (0 turns it off).
+    max_points : int, optional
+        Clouds larger than this are oriented through about `max_points` well-spread
+        representatives: their orientation is computed in full, then every other point takes
+        the orientation of its nearest representatives. 0 never subsamples.
     progress : callable, optional
         ``progress(stage: str, fraction: float)`` called as the stages advance.
 
@@ -85,8 +90,29 @@ def orient(
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     if not isinstance(network, bool):
         raise TypeError(f"network must be True or False, got {network!r}")
+    max_points = positive_int(max_points, "max_points", minimum=0)
     report = progress if progress is not None else (lambda stage, fraction: None)
+    options = dict(
+        network=network, k=k, method=method, grid=grid, min_patch_size=min_patch_size,
+        softening=softening, diffusion_passes=diffusion_passes,
+    )
+    if not max_points or len(points) <= max_points:
+        return _unit_float32(_orient_all(points, normals, report=report, **options))
 
+    report("normals", 0.0)
+    if normals is None:
+        normals = _core.estimate_normals(points, k, method)
+    report("normals", 1.0)
+    reps = _core.representatives(points, max_points)
+    oriented = _orient_all(points[reps], normals[reps], report=report, **options)
+    report("transfer", 0.0)
+    out = _core.transfer_orientation(points, normals, reps, oriented)
+    report("transfer", 1.0)
+    return _unit_float32(out)
+
+
+def _orient_all(points, normals, *, network, k, method, grid, min_patch_size, softening, diffusion_passes, report):
+    """Every stage on every point: (n, 3) float64 oriented normals."""
     report("prepare", 0.0)
     prep = _core.prepare(points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size)
     report("prepare", 1.0)
@@ -109,7 +135,7 @@ def orient(
         diffusion_passes=diffusion_passes,
     )
     report("propagation", 1.0)
-    return _unit_float32(result["normals"])
+    return result["normals"]
 
 
 def estimate_normals(points, *, k=20, method="jet"):

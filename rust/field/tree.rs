@@ -55,8 +55,6 @@ const MORTON_BITS: u32 = 21;
 const PAR_CHUNK: usize = 1 << 15;
 /// Leaves this small are always summed directly: cheaper than applying an expansion.
 const SMALL_LEAF: usize = 2;
-/// Queries handed to one rayon task.
-const QUERY_CHUNK: usize = 256;
 /// Expansion order used by [`DipoleTree::new`]: 0 = dipole only, 1 = + quadrupole, 2 = + octupole.
 const DEFAULT_ORDER: u8 = 2;
 
@@ -90,8 +88,10 @@ impl Default for TreeParams {
 struct Node {
     /// Expansion centre.
     c: [f64; 3],
-    /// `(radius / theta)^2`: the node is accepted when `|q - c|^2 > crit2`.
-    crit2: f64,
+    /// `radius / theta`: the node is accepted for a group of queries within `rg` of `g` when
+    /// `|g - c| > rot + rg` (then `radius / |q - c| < theta` for each of them). Infinite for
+    /// leaves too small to be worth an expansion.
+    rot: f64,
     /// Index of the first node after this subtree; `skip == index + 1` for leaves.
     skip: u32,
     /// Source range `start..end` in tree order.
@@ -192,7 +192,6 @@ impl DipoleTree {
         let topo = if n == 0 { Vec::new() } else { build_par(&codes, 0, n, leaf_size) };
         drop(codes);
 
-        let inv_theta2 = if params.theta > 0.0 { 1.0 / (params.theta * params.theta) } else { f64::INFINITY };
         let (nodes, exps): (Vec<Node>, Vec<Expansion>) = topo
             .par_iter()
             .enumerate()
@@ -200,14 +199,15 @@ impl DipoleTree {
                 let (s, e) = (t.start as usize, t.end as usize);
                 let (c, r2, exp) = node_expansion(&src, s, e, order);
                 let is_leaf = t.skip as usize == i + 1;
-                let crit2 = if is_leaf && e - s <= SMALL_LEAF {
+                let rot = if is_leaf && e - s <= SMALL_LEAF {
                     f64::INFINITY
                 } else if r2 == 0.0 {
+                    // All sources at the centre: the expansion is exact wherever it is finite.
                     0.0
                 } else {
-                    r2 * inv_theta2
+                    r2.sqrt() / params.theta
                 };
-                (Node { c, crit2, skip: t.skip, start: t.start, end: t.end }, exp)
+                (Node { c, rot, skip: t.skip, start: t.start, end: t.end }, exp)
             })
             .unzip();
 
@@ -232,14 +232,17 @@ impl DipoleTree {
         self.params
     }
 
-    /// Evaluates `f` at every query, in Morton order of the queries for locality, in parallel,
-    /// and returns the results in input order.
-    fn map_queries<T, F>(&self, queries: &[[f64; 3]], f: F) -> Vec<T>
+    /// Evaluates at every query: the queries are sorted in Morton order and cut into compact
+    /// groups (octree cells of at most [`GROUP_SIZE`] queries); each group walks the tree once,
+    /// accepting a node only when it is well separated from the whole group, and then every
+    /// query of the group sums the resulting lists in lane-parallel (vectorised) loops.
+    /// Groups are independent, so the thread count does not change any result.
+    fn eval_groups<T, G>(&self, queries: &[[f64; 3]], group_fn: G) -> Vec<T>
     where
         T: Copy + Default + Send + Sync,
-        F: Fn(&Self, [f64; 3]) -> T + Sync,
+        G: Fn(&[[f64; 3]], &Lists, &mut Vec<T>) + Sync,
     {
-        if self.nodes.is_empty() {
+        if self.nodes.is_empty() || queries.is_empty() {
             return vec![T::default(); queries.len()];
         }
         let mut keys: Vec<(u64, u32)> = queries
@@ -248,93 +251,370 @@ impl DipoleTree {
             .map(|(i, q)| (morton(q, self.lo, self.scale), i as u32))
             .collect();
         keys.par_sort_unstable();
-        let sorted: Vec<T> =
-            keys.par_iter().with_min_len(QUERY_CHUNK).map(|&(_, i)| f(self, queries[i as usize])).collect();
+        let codes: Vec<u64> = keys.iter().map(|k| k.0).collect();
+        let sorted_q: Vec<[f64; 3]> = keys.iter().map(|k| queries[k.1 as usize]).collect();
+        let mut groups = Vec::with_capacity(2 * queries.len() / GROUP_SIZE + 1);
+        query_groups(&codes, 0, codes.len(), &mut groups);
+        drop(codes);
+
+        let parts: Vec<Vec<T>> = groups
+            .par_iter()
+            .map_init(Lists::default, |lists, &(a, b)| {
+                let qs = &sorted_q[a..b];
+                self.walk_group(qs, lists);
+                let mut out = Vec::with_capacity(b - a);
+                group_fn(qs, lists, &mut out);
+                out
+            })
+            .collect();
         let mut out = vec![T::default(); queries.len()];
-        for (&(_, i), v) in keys.iter().zip(sorted) {
+        for (&(_, i), v) in keys.iter().zip(parts.into_iter().flatten()) {
             out[i as usize] = v;
         }
         out
     }
 
-    fn field_one<const P: u8>(&self, q: [f64; 3]) -> [f64; 3] {
+    /// Fills `lists` with the nodes accepted for every query in `qs` and the sources to sum
+    /// directly.
+    fn walk_group(&self, qs: &[[f64; 3]], lists: &mut Lists) {
+        lists.clear();
+        // Bounding sphere of the group about its box centre.
+        let mut lo = qs[0];
+        let mut hi = qs[0];
+        for q in qs {
+            for k in 0..3 {
+                lo[k] = lo[k].min(q[k]);
+                hi[k] = hi[k].max(q[k]);
+            }
+        }
+        let g = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
+        let rg = qs.iter().map(|q| dist2(*q, g)).fold(0.0f64, f64::max).sqrt();
+
         let nodes = &self.nodes[..];
-        let mut acc = [0.0f64; 3];
         let mut i = 0usize;
         while i < nodes.len() {
             let nd = &nodes[i];
-            let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
-            let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-            if r2 > nd.crit2 {
-                let e = apply_field::<P>(r, r2 + self.eps2, &self.exps[i]);
-                acc[0] += e[0];
-                acc[1] += e[1];
-                acc[2] += e[2];
+            let d2 = dist2(nd.c, g);
+            let reach = nd.rot + rg;
+            if d2 > reach * reach {
+                lists.push_node(nd.c, &self.exps[i]);
                 i = nd.skip as usize;
-            } else if nd.skip as usize == i + 1 {
-                for j in nd.start as usize..nd.end as usize {
-                    let e = kernel::field(q, self.src.point(j), self.src.moment(j), self.eps2);
-                    acc[0] += e[0];
-                    acc[1] += e[1];
-                    acc[2] += e[2];
-                }
-                i += 1;
             } else {
+                if nd.skip as usize == i + 1 {
+                    for j in nd.start as usize..nd.end as usize {
+                        lists.push_source(self.src.point(j), self.src.moment(j));
+                    }
+                }
                 i += 1;
             }
         }
-        acc
+    }
+}
+
+/// Queries per group.
+const GROUP_SIZE: usize = 32;
+
+/// Cuts sorted `codes[s..e]` into octree cells of at most [`GROUP_SIZE`] codes.
+fn query_groups(codes: &[u64], s: usize, e: usize, out: &mut Vec<(usize, usize)>) {
+    match split(codes, s, e, GROUP_SIZE) {
+        None => {
+            // Identical codes beyond GROUP_SIZE: cut into runs (same cell, so still compact).
+            let mut a = s;
+            while a < e {
+                let b = (a + GROUP_SIZE).min(e);
+                out.push((a, b));
+                a = b;
+            }
+        }
+        Some(children) => {
+            for (a, b) in children {
+                query_groups(codes, a, b, out);
+            }
+        }
+    }
+}
+
+#[inline(always)]
+fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+}
+
+// ---------------------------------------------------------------------------------------------
+// Interaction lists and their lane-parallel evaluation
+
+/// Lanes per block: the inner loops run over the lanes of one block, which the compiler
+/// vectorises. Each lane keeps its own accumulator and lanes are added in a fixed order, so the
+/// result does not depend on the instruction set (Rust never contracts to FMA).
+const LANES: usize = 8;
+
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct NodeBlock {
+    c: [[f64; LANES]; 3],
+    e: [[f64; LANES]; EXP_LEN],
+}
+
+#[derive(Clone, Copy)]
+#[repr(C, align(64))]
+struct SourceBlock {
+    p: [[f64; LANES]; 3],
+    m: [[f64; LANES]; 3],
+}
+
+/// Padding lanes: zero moment (and, for nodes, a zero expansion), so they add exactly zero.
+const EMPTY_NODES: NodeBlock = NodeBlock { c: [[0.0; LANES]; 3], e: [[0.0; LANES]; EXP_LEN] };
+const EMPTY_SOURCES: SourceBlock = SourceBlock { p: [[0.0; LANES]; 3], m: [[0.0; LANES]; 3] };
+
+/// The interaction lists of one query group, in blocks of [`LANES`].
+#[derive(Default)]
+struct Lists {
+    nodes: Vec<NodeBlock>,
+    n_nodes: usize,
+    sources: Vec<SourceBlock>,
+    n_sources: usize,
+}
+
+impl Lists {
+    fn clear(&mut self) {
+        self.nodes.clear();
+        self.sources.clear();
+        self.n_nodes = 0;
+        self.n_sources = 0;
     }
 
-    fn potential_one<const P: u8>(&self, q: [f64; 3]) -> f64 {
-        let nodes = &self.nodes[..];
-        let mut acc = 0.0f64;
-        let mut i = 0usize;
-        while i < nodes.len() {
-            let nd = &nodes[i];
-            let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
-            let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-            if r2 > nd.crit2 {
-                acc += apply_potential::<P>(r, r2 + self.eps2, &self.exps[i]);
-                i = nd.skip as usize;
-            } else if nd.skip as usize == i + 1 {
-                for j in nd.start as usize..nd.end as usize {
-                    acc += kernel::potential(q, self.src.point(j), self.src.moment(j), self.eps2);
+    #[inline]
+    fn push_node(&mut self, c: [f64; 3], e: &Expansion) {
+        let (b, l) = (self.n_nodes / LANES, self.n_nodes % LANES);
+        if l == 0 {
+            self.nodes.push(EMPTY_NODES);
+        }
+        let blk = &mut self.nodes[b];
+        for k in 0..3 {
+            blk.c[k][l] = c[k];
+        }
+        for k in 0..EXP_LEN {
+            blk.e[k][l] = e[k];
+        }
+        self.n_nodes += 1;
+    }
+
+    #[inline]
+    fn push_source(&mut self, p: [f64; 3], m: [f64; 3]) {
+        let (b, l) = (self.n_sources / LANES, self.n_sources % LANES);
+        if l == 0 {
+            self.sources.push(EMPTY_SOURCES);
+        }
+        let blk = &mut self.sources[b];
+        for k in 0..3 {
+            blk.p[k][l] = p[k];
+            blk.m[k][l] = m[k];
+        }
+        self.n_sources += 1;
+    }
+}
+
+/// `1 / s`, or 0 where `s == 0` (a query on a source, or a padding lane at the query).
+#[inline(always)]
+fn safe_inv(s: f64) -> f64 {
+    if s > 0.0 {
+        1.0 / s
+    } else {
+        0.0
+    }
+}
+
+/// Field at each query of the group: lists summed lane by lane, lanes added in order.
+#[inline(always)]
+fn field_group_body<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, out: &mut Vec<[f64; 3]>) {
+    for q in qs {
+        let mut acc = [[0.0f64; LANES]; 3];
+        for blk in &lists.nodes {
+            let mut r = [[0.0f64; LANES]; 3];
+            let mut e = [0.0f64; EXP_LEN];
+            for l in 0..LANES {
+                for k in 0..3 {
+                    r[k][l] = q[k] - blk.c[k][l];
                 }
-                i += 1;
-            } else {
-                i += 1;
+            }
+            for l in 0..LANES {
+                let rl = [r[0][l], r[1][l], r[2][l]];
+                let s = rl[0] * rl[0] + rl[1] * rl[1] + rl[2] * rl[2] + eps2;
+                for k in 0..EXP_LEN {
+                    e[k] = blk.e[k][l];
+                }
+                let f = apply_field::<P>(rl, safe_inv(s), &e);
+                for k in 0..3 {
+                    acc[k][l] += f[k];
+                }
             }
         }
-        acc
+        for blk in &lists.sources {
+            for l in 0..LANES {
+                // Same operations, in the same order, as `kernel::field`.
+                let d = [q[0] - blk.p[0][l], q[1] - blk.p[1][l], q[2] - blk.p[2][l]];
+                let m = [blk.m[0][l], blk.m[1][l], blk.m[2][l]];
+                let s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + eps2;
+                let inv_s = safe_inv(s);
+                let inv_s32 = inv_s * inv_s.sqrt();
+                let a = INV_4PI * inv_s32;
+                let b = 3.0 * (m[0] * d[0] + m[1] * d[1] + m[2] * d[2]) * inv_s * a;
+                acc[0][l] += a * m[0] - b * d[0];
+                acc[1][l] += a * m[1] - b * d[1];
+                acc[2][l] += a * m[2] - b * d[2];
+            }
+        }
+        out.push([lane_sum(&acc[0]), lane_sum(&acc[1]), lane_sum(&acc[2])]);
+    }
+}
+
+/// Potential at each query of the group.
+#[inline(always)]
+fn potential_group_body<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, out: &mut Vec<f64>) {
+    for q in qs {
+        let mut acc = [0.0f64; LANES];
+        for blk in &lists.nodes {
+            let mut e = [0.0f64; EXP_LEN];
+            for l in 0..LANES {
+                let rl = [q[0] - blk.c[0][l], q[1] - blk.c[1][l], q[2] - blk.c[2][l]];
+                let s = rl[0] * rl[0] + rl[1] * rl[1] + rl[2] * rl[2] + eps2;
+                for k in 0..EXP_LEN {
+                    e[k] = blk.e[k][l];
+                }
+                acc[l] += apply_potential::<P>(rl, safe_inv(s), &e);
+            }
+        }
+        for blk in &lists.sources {
+            for l in 0..LANES {
+                // Same operations, in the same order, as `kernel::potential`.
+                let d = [q[0] - blk.p[0][l], q[1] - blk.p[1][l], q[2] - blk.p[2][l]];
+                let s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + eps2;
+                let md = blk.m[0][l] * d[0] + blk.m[1][l] * d[1] + blk.m[2][l] * d[2];
+                let v = -INV_4PI * md / (s * s.sqrt());
+                acc[l] += if s > 0.0 { v } else { 0.0 };
+            }
+        }
+        out.push(lane_sum(&acc));
+    }
+}
+
+#[inline(always)]
+fn lane_sum(a: &[f64; LANES]) -> f64 {
+    // Pairwise, fixed order.
+    let mut v = *a;
+    let mut w = LANES / 2;
+    while w > 0 {
+        for l in 0..w {
+            v[l] += v[l + w];
+        }
+        w /= 2;
+    }
+    v[0]
+}
+
+/// The instruction sets the group loops are compiled for; picked once per call at run time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Isa {
+    Baseline,
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+    #[cfg(target_arch = "x86_64")]
+    Avx512,
+}
+
+impl Isa {
+    fn detect() -> Self {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Isa::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                return Isa::Avx2;
+            }
+        }
+        Isa::Baseline
+    }
+}
+
+macro_rules! isa_variants {
+    ($body:ident, $plain:ident, $avx2:ident, $avx512:ident, $out:ty) => {
+        fn $plain<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, out: &mut Vec<$out>) {
+            $body::<P>(qs, lists, eps2, out)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        fn $avx2<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, out: &mut Vec<$out>) {
+            $body::<P>(qs, lists, eps2, out)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        fn $avx512<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, out: &mut Vec<$out>) {
+            $body::<P>(qs, lists, eps2, out)
+        }
+    };
+}
+isa_variants!(field_group_body, field_group_plain, field_group_avx2, field_group_avx512, [f64; 3]);
+isa_variants!(potential_group_body, potential_group_plain, potential_group_avx2, potential_group_avx512, f64);
+
+impl DipoleTree {
+    fn field_with<const P: u8>(&self, queries: &[[f64; 3]], isa: Isa) -> Vec<[f64; 3]> {
+        let eps2 = self.eps2;
+        self.eval_groups(queries, |qs, lists, out| match isa {
+            Isa::Baseline => field_group_plain::<P>(qs, lists, eps2, out),
+            // SAFETY: the features were detected at run time.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { field_group_avx2::<P>(qs, lists, eps2, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { field_group_avx512::<P>(qs, lists, eps2, out) },
+        })
+    }
+
+    fn potential_with<const P: u8>(&self, queries: &[[f64; 3]], isa: Isa) -> Vec<f64> {
+        let eps2 = self.eps2;
+        self.eval_groups(queries, |qs, lists, out| match isa {
+            Isa::Baseline => potential_group_plain::<P>(qs, lists, eps2, out),
+            // SAFETY: the features were detected at run time.
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => unsafe { potential_group_avx2::<P>(qs, lists, eps2, out) },
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => unsafe { potential_group_avx512::<P>(qs, lists, eps2, out) },
+        })
+    }
+
+    fn field_isa(&self, queries: &[[f64; 3]], isa: Isa) -> Vec<[f64; 3]> {
+        match self.order {
+            0 => self.field_with::<0>(queries, isa),
+            1 => self.field_with::<1>(queries, isa),
+            _ => self.field_with::<2>(queries, isa),
+        }
+    }
+
+    fn potential_isa(&self, queries: &[[f64; 3]], isa: Isa) -> Vec<f64> {
+        match self.order {
+            0 => self.potential_with::<0>(queries, isa),
+            1 => self.potential_with::<1>(queries, isa),
+            _ => self.potential_with::<2>(queries, isa),
+        }
     }
 }
 
 impl FieldEvaluator for DipoleTree {
     fn potential(&self, queries: &[[f64; 3]]) -> Vec<f64> {
-        match self.order {
-            0 => self.map_queries(queries, Self::potential_one::<0>),
-            1 => self.map_queries(queries, Self::potential_one::<1>),
-            _ => self.map_queries(queries, Self::potential_one::<2>),
-        }
+        self.potential_isa(queries, Isa::detect())
     }
 
     fn field(&self, queries: &[[f64; 3]]) -> Vec<[f64; 3]> {
-        match self.order {
-            0 => self.map_queries(queries, Self::field_one::<0>),
-            1 => self.map_queries(queries, Self::field_one::<1>),
-            _ => self.map_queries(queries, Self::field_one::<2>),
-        }
+        self.field_isa(queries, Isa::detect())
     }
 }
 
 // ---------------------------------------------------------------------------------------------
 // Expansions
 
-/// Field of an expansion at offset `r = q - c`, with `s = |r|^2 + eps^2 > 0`.
+/// Field of an expansion at offset `r = q - c`, with `a = 1 / (|r|^2 + eps^2)`.
 #[inline(always)]
-fn apply_field<const P: u8>(r: [f64; 3], s: f64, e: &Expansion) -> [f64; 3] {
-    let a = 1.0 / s;
+fn apply_field<const P: u8>(r: [f64; 3], a: f64, e: &Expansion) -> [f64; 3] {
     let a32 = a * a.sqrt();
     let a52 = a32 * a;
     let mr = e[0] * r[0] + e[1] * r[1] + e[2] * r[2];
@@ -367,10 +647,9 @@ fn apply_field<const P: u8>(r: [f64; 3], s: f64, e: &Expansion) -> [f64; 3] {
     [v[0] + coef * r[0], v[1] + coef * r[1], v[2] + coef * r[2]]
 }
 
-/// Potential of an expansion at offset `r = q - c`, with `s = |r|^2 + eps^2 > 0`.
+/// Potential of an expansion at offset `r = q - c`, with `a = 1 / (|r|^2 + eps^2)`.
 #[inline(always)]
-fn apply_potential<const P: u8>(r: [f64; 3], s: f64, e: &Expansion) -> f64 {
-    let a = 1.0 / s;
+fn apply_potential<const P: u8>(r: [f64; 3], a: f64, e: &Expansion) -> f64 {
     let a32 = a * a.sqrt();
     let mut u = (e[0] * r[0] + e[1] * r[1] + e[2] * r[2]) * a32;
     if P >= 1 {
@@ -1011,6 +1290,37 @@ mod tests {
         c.w.iter_mut().for_each(|w| *w = 0.0);
         let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
         assert!(tree.field(&c.p).iter().all(|v| *v == [0.0; 3]));
+    }
+
+    #[test]
+    #[ignore]
+    fn walk_stats() {
+        let n: usize = std::env::var("TREE_SPEED_N").ok().and_then(|s| s.parse().ok()).unwrap_or(100_000);
+        let theta: f64 = std::env::var("TREE_SPEED_THETA").ok().and_then(|s| s.parse().ok()).unwrap_or(0.5);
+        let leaf: usize = std::env::var("TREE_SPEED_LEAF").ok().and_then(|s| s.parse().ok()).unwrap_or(16);
+        let c = torus(n, 21);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams { theta, leaf_size: leaf, ..Default::default() });
+        let (mut acc, mut tested, mut pairs) = (0usize, 0usize, 0usize);
+        for q in c.p.iter().step_by(97) {
+            let mut i = 0;
+            while i < tree.nodes.len() {
+                let nd = &tree.nodes[i];
+                tested += 1;
+                let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
+                let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+                if r2 > nd.crit2 {
+                    acc += 1;
+                    i = nd.skip as usize;
+                } else {
+                    if nd.skip as usize == i + 1 {
+                        pairs += (nd.end - nd.start) as usize;
+                    }
+                    i += 1;
+                }
+            }
+        }
+        let m = c.p.iter().step_by(97).count() as f64;
+        eprintln!("n {n} theta {theta} leaf {leaf}: per query {:.0} tested, {:.0} accepted, {:.0} pairs", tested as f64 / m, acc as f64 / m, pairs as f64 / m);
     }
 
     /// `cargo test --release --lib field::tree -- --ignored --nocapture speed`

@@ -5,7 +5,7 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 
 use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray2, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyKeyboardInterrupt, PyValueError};
 use pyo3::prelude::*;
 
@@ -14,6 +14,7 @@ use crate::error::{Cancel, DipoleError, Result};
 mod field;
 mod normals;
 mod pipeline;
+mod scale;
 
 pyo3::create_exception!(_core, DipoleRsError, PyValueError, "A point cloud that cannot be oriented as given.");
 
@@ -84,5 +85,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     normals::register(m)?;
     pipeline::register(m)?;
     field::register(m)?;
+    scale::register(m)?;
     Ok(())
 }

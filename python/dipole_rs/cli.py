@@ -1,0 +1,275 @@
+"""``dipole-rs-cli``: orient the normals of a point-cloud file.
+
+    dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--no-network] [--k K]
+                  [--normals {jet,pca,keep}] [--seed N] [--threads N] [--quiet]
+
+Reads a PLY (ascii or binary) or XYZ cloud, orients its normals with `dipole_rs.orient` and
+writes a binary PLY (``<input stem>.oriented.ply`` beside the input unless ``-o`` says
+otherwise; an ``.xyz`` OUTPUT is written as text) with every original vertex property kept and
+``nx ny nz`` replaced. Stage timings go to stderr. Exit status: 0 on success, 2 on any error
+(one line on stderr), 130 when interrupted; no partial output file is ever left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+PROG = "dipole-rs-cli"
+_TAG = "[dipole-rs]"
+
+
+class CliError(Exception):
+    """A user error the CLI reports as one line (exit status 2)."""
+
+
+def _parser():
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Orient point-cloud normals consistently outward (dipole propagation).",
+    )
+    parser.add_argument("input", metavar="INPUT",
+                        help="point cloud: PLY (ascii/binary) or XYZ text (x y z [nx ny nz])")
+    parser.add_argument("-o", "--output", metavar="OUTPUT",
+                        help="output file (default: <input stem>.oriented.ply beside INPUT); "
+                             "a name ending in .xyz is written as text")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="allow OUTPUT to be INPUT itself (replaced atomically)")
+    parser.add_argument("--no-network", action="store_true",
+                        help="make patches coherent with the network-free rule instead of the "
+                             "learned ensemble")
+    parser.add_argument("--k", type=int, default=None, metavar="K",
+                        help="neighbours for normals, patches and areas (default: library's)")
+    parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
+                        help="estimate unoriented normals with jets (default) or PCA, or keep "
+                             "the file's nx ny nz and orient those")
+    parser.add_argument("--seed", type=int, default=None, metavar="N",
+                        help="seed for randomised steps, passed on where the library takes one "
+                             "(the current pipeline is deterministic)")
+    parser.add_argument("--threads", type=int, default=None, metavar="N",
+                        help="worker threads (sets RAYON_NUM_THREADS)")
+    parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+    return parser
+
+
+class Progress:
+    """Stage timings on a stream: one line per stage; a single-line bar on a terminal.
+
+    Called as ``progress(stage, fraction)``; a stage starts at its first call and ends when
+    its fraction reaches 1 or another stage starts.
+
+    Parameters
+    ----------
+    stream : file-like
+        Where to print (stderr).
+    enabled : bool
+        False prints nothing.
+    bar_after : float
+        Seconds into the run after which a terminal gets a progress bar.
+    clock : callable
+        Monotonic time in seconds.
+    """
+
+    def __init__(self, stream, enabled=True, *, bar_after=2.0, width=30, clock=time.perf_counter):
+        self.stream = stream
+        self.enabled = enabled
+        self.bar_after = bar_after
+        self.width = width
+        self.clock = clock
+        try:
+            self.tty = bool(stream.isatty())
+        except (AttributeError, ValueError, OSError):
+            self.tty = False
+        self.start = clock()
+        self.stage = None
+        self.stage_start = None
+        self.bar_len = 0
+        self.last_draw = -1.0
+        self.timings = []
+
+    def __call__(self, stage, fraction):
+        now = self.clock()
+        if stage != self.stage:
+            self._finish(now)
+            self.stage, self.stage_start = stage, now
+        try:
+            fraction = min(max(float(fraction), 0.0), 1.0)
+        except (TypeError, ValueError):
+            fraction = 0.0
+        if fraction >= 1.0:
+            self._finish(now)
+            return
+        if (self.enabled and self.tty and now - self.start > self.bar_after
+                and now - self.last_draw >= 0.1):
+            self._draw(fraction, now)
+
+    def _draw(self, fraction, now):
+        filled = int(round(fraction * self.width))
+        bar = "#" * filled + "." * (self.width - filled)
+        text = (f"\r{_TAG} {self.stage:<12} [{bar}] {fraction * 100:3.0f}% "
+                f"{now - self.stage_start:7.1f} s")
+        self.stream.write(text + " " * max(self.bar_len - len(text), 0))
+        self.stream.flush()
+        self.bar_len = len(text)
+        self.last_draw = now
+
+    def _clear_bar(self):
+        if self.bar_len:
+            self.stream.write("\r" + " " * self.bar_len + "\r")
+            self.bar_len = 0
+
+    def _finish(self, now):
+        if self.stage is None:
+            return
+        elapsed = now - self.stage_start
+        self.timings.append((self.stage, elapsed))
+        if self.enabled:
+            self._clear_bar()
+            self.stream.write(f"{_TAG} {self.stage:<12} {elapsed:7.2f} s\n")
+            self.stream.flush()
+        self.stage = None
+
+    def close(self):
+        """End the current stage (if any)."""
+        self._finish(self.clock())
+
+    def abort(self):
+        """Drop the current stage and any bar (before printing an error)."""
+        if self.enabled:
+            self._clear_bar()
+            self.stream.flush()
+        self.stage = None
+
+    def message(self, text):
+        if self.enabled:
+            self._clear_bar()
+            self.stream.write(f"{_TAG} {text}\n")
+            self.stream.flush()
+
+
+def _same_file(a, b):
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return Path(os.path.abspath(a)) == Path(os.path.abspath(b))
+
+
+def _one_line(error):
+    if isinstance(error, OSError) and error.strerror:
+        text = error.strerror
+        if error.filename is not None:
+            text += f": {os.fsdecode(error.filename)}"
+        if getattr(error, "filename2", None) is not None:
+            text += f" -> {os.fsdecode(error.filename2)}"
+    else:
+        text = str(error) or type(error).__name__
+    return " ".join(text.split())
+
+
+def main(argv=None):
+    """Run the CLI.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 2 on error, 130 when interrupted.
+    """
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exit_:  # --help, or a usage error argparse already reported
+        return exit_.code if isinstance(exit_.code, int) else (0 if exit_.code is None else 2)
+    if args.threads is not None:
+        if args.threads < 1:
+            print(f"{PROG}: error: --threads must be at least 1, got {args.threads}",
+                  file=sys.stderr)
+            return 2
+        # Must happen before the Rust thread pool first starts (it starts lazily).
+        os.environ["RAYON_NUM_THREADS"] = str(args.threads)
+    progress = Progress(sys.stderr, enabled=not args.quiet)
+    try:
+        return _run(args, progress)
+    except KeyboardInterrupt:
+        progress.abort()
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+    except (CliError, ValueError, TypeError, OSError, RuntimeError, ImportError,
+            MemoryError) as error:
+        progress.abort()
+        print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
+        return 2
+
+
+def _run(args, progress):
+    import inspect
+
+    import numpy as np
+
+    import dipole_rs
+    from dipole_rs.io import read_point_cloud, write_point_cloud
+
+    source = Path(args.input)
+    if not source.exists():
+        raise CliError(f"input file not found: {source}")
+    if source.is_dir():
+        raise CliError(f"input is a directory: {source}")
+    target = Path(args.output) if args.output else source.with_name(source.stem + ".oriented.ply")
+    if _same_file(source, target) and not args.overwrite:
+        raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
+    if not target.parent.is_dir():  # fail now rather than after a long orientation
+        raise CliError(f"output directory does not exist: {target.parent}")
+    if args.k is not None and args.k < 3:
+        raise CliError(f"--k must be at least 3, got {args.k}")
+
+    progress("read", 0.0)
+    cloud = read_point_cloud(source)
+    progress("read", 1.0)
+    n = len(cloud.points)
+    if n == 0:
+        raise CliError(f"{source} contains no points")
+
+    normals = None
+    kwargs = {"network": not args.no_network, "progress": progress}
+    if args.normals == "keep":
+        normals = cloud.normals
+        if normals is None:
+            raise CliError(f"--normals keep: {source} has no nx, ny, nz properties")
+    else:
+        kwargs["method"] = args.normals
+    if args.k is not None:
+        kwargs["k"] = args.k
+    if args.seed is not None:
+        try:
+            accepts_seed = "seed" in inspect.signature(dipole_rs.orient).parameters
+        except (TypeError, ValueError):
+            accepts_seed = False
+        if accepts_seed:
+            kwargs["seed"] = args.seed
+    try:
+        oriented = dipole_rs.orient(cloud.points, normals, **kwargs)
+    except FileNotFoundError as error:
+        if kwargs["network"]:
+            raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
+                           "--no-network to orient without it)") from error
+        raise
+    progress.close()
+
+    properties = {name: values for name, values in cloud.properties.items()
+                  if name not in ("nx", "ny", "nz")}
+    coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
+    progress("write", 0.0)
+    write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype)
+    progress("write", 1.0)
+    progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

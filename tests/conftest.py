@@ -1,0 +1,27 @@
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+MESHES = ROOT / "data" / "meshes"
+
+
+def fibonacci_sphere(n, radius=1.0, centre=(0.0, 0.0, 0.0)):
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    r = np.sqrt(1 - z * z)
+    t = np.pi * (3 - np.sqrt(5)) * i
+    unit = np.stack([r * np.cos(t), r * np.sin(t), z], axis=1)
+    return np.asarray(centre) + radius * unit, unit
+
+
+@pytest.fixture
+def sphere():
+    return fibonacci_sphere(4000)
+
+
+def mesh_path(name):
+    matches = sorted(MESHES.glob(name + ".*"))
+    assert matches, f"no mesh {name} in {MESHES}"
+    return matches[0]

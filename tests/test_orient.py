@@ -1,0 +1,92 @@
+"""End-to-end orientation on analytic shapes and on clouds sampled from real meshes."""
+
+import numpy as np
+import pytest
+import trimesh
+
+import dipole_rs
+from dipole_rs.sampling import load_mesh, outward_score, sample_cloud
+
+from conftest import fibonacci_sphere, mesh_path
+
+
+def scrambled(normals, seed=0):
+    """Unoriented input: every normal gets a random sign."""
+    signs = np.random.default_rng(seed).choice([-1.0, 1.0], size=len(normals))
+    return normals * signs[:, None]
+
+
+def test_sphere_is_fully_outward(sphere):
+    points, truth = sphere
+    normals = dipole_rs.orient(points, network=False)
+    assert normals.shape == points.shape and normals.dtype == np.float32
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-5)
+    assert outward_score(normals, truth) == 1.0
+
+
+def test_given_unoriented_normals_are_oriented_not_replaced(sphere):
+    points, truth = sphere
+    normals = dipole_rs.orient(points, scrambled(truth), network=False)
+    assert outward_score(normals, truth) == 1.0
+    assert np.allclose(np.abs(np.einsum("ij,ij->i", normals, truth)), 1, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "make",
+    [
+        lambda: trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=96, minor_sections=48),
+        lambda: trimesh.creation.box(extents=(1.0, 0.6, 0.3)),
+        lambda: trimesh.creation.capsule(height=1.0, radius=0.3),
+    ],
+    ids=["torus", "box", "capsule"],
+)
+def test_closed_primitives_are_fully_outward(make):
+    mesh = make()
+    points, truth = sample_cloud(mesh, 8000, seed=3)
+    assert outward_score(dipole_rs.orient(points, network=False), truth) == 1.0
+
+
+def test_far_from_origin_and_float32_input(sphere):
+    points, truth = sphere
+    shifted = (points * 0.01 + 1e6).astype(np.float64)
+    assert outward_score(dipole_rs.orient(shifted, network=False), truth) > 0.99
+    assert outward_score(dipole_rs.orient(points.astype(np.float32), network=False), truth) == 1.0
+
+
+@pytest.mark.parametrize("name", ["cow", "fandisk", "spot", "3holes"])
+@pytest.mark.parametrize("noise,density", [(0.0, 1.0), (0.003, 10.0)], ids=["clean", "noisy"])
+def test_mesh_clouds_score_well(name, noise, density):
+    points, truth = sample_cloud(load_mesh(mesh_path(name)), 10_000, noise=noise, density_ratio=density, seed=7)
+    score = outward_score(dipole_rs.orient(points, network=False), truth)
+    assert score > 0.9, f"{name}: outward {score:.3f}"
+
+
+def test_pca_and_jet_both_work(sphere):
+    points, truth = sphere
+    for method in ("jet", "pca"):
+        assert outward_score(dipole_rs.orient(points, method=method, network=False), truth) == 1.0
+
+
+def test_estimate_normals_are_unit_and_radial(sphere):
+    points, truth = sphere
+    normals = dipole_rs.estimate_normals(points, k=20)
+    assert normals.dtype == np.float32
+    assert np.abs(np.einsum("ij,ij->i", normals, truth)).min() > 0.999
+
+
+def test_progress_reports_each_stage(sphere):
+    seen = []
+    dipole_rs.orient(sphere[0], network=False, progress=lambda stage, f: seen.append((stage, f)))
+    stages = [s for s, f in seen if f == 1.0]
+    assert stages == ["prepare", "coherence", "propagation"]
+    assert all(0.0 <= f <= 1.0 for _, f in seen)
+
+
+def test_outward_is_decided_by_the_winding_number_not_by_chance():
+    # Two shapes with inverted inputs must still come out outward.
+    for seed in range(3):
+        points, truth = fibonacci_sphere(3000, radius=2.0, centre=(5.0, -3.0, 1.0))
+        normals = dipole_rs.orient(points, -truth, network=False)
+        assert outward_score(normals, truth) == 1.0
+        points, truth = sample_cloud(trimesh.creation.icosphere(3), 3000, seed=seed)
+        assert outward_score(dipole_rs.orient(points, network=False), truth) == 1.0
