@@ -147,17 +147,54 @@ def dipole_orient(points, *, network=False, **kwargs):
 
 
 def network_unavailable_reason():
-    """None when ``orient(network=True)`` works, else a one-line reason (e.g. no models)."""
+    """None when ``orient(network=True)`` works, else a one-line reason (e.g. no models).
+
+    A cloud whose patches are all planar never loads the models, so the ensemble is also
+    loaded directly, and the probe cloud is a noisy, curved one."""
     import dipole_rs
 
-    rng = np.random.default_rng(0)
-    p = rng.normal(size=(2000, 3))
-    p /= np.linalg.norm(p, axis=1, keepdims=True)
     try:
+        from dipole_rs.network import PatchEnsemble
+    except ImportError:
+        PatchEnsemble = None
+    try:
+        if PatchEnsemble is not None:
+            PatchEnsemble()
+        p, _ = cloud(load_mesh("decimated-knight" if "decimated-knight" in mesh_names() else mesh_names()[0]),
+                     3000, 0.003, 1.0, 0)
         dipole_rs.orient(p, network=True)
     except Exception as exc:  # noqa: BLE001 - any failure means "column unavailable"
         return f"{type(exc).__name__}: {exc}"
     return None
+
+
+def component_labels(mesh, points):
+    """Connected component (of the mesh's faces) of the face nearest to each point, via
+    Open3D's raycasting scene; with ``counts`` of points per component."""
+    import open3d as o3d
+    import trimesh
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, dtype=np.uint32)))
+    hit = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    face = hit["primitive_ids"].numpy().astype(np.int64)
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    return np.asarray(labels)[face]
+
+
+def component_scores(mesh, points, normals, true_normals, min_share=0.02):
+    """Outward share per mesh component holding at least ``min_share`` of the points, largest
+    first: list of ``{"component", "share", "outward"}``."""
+    labels = component_labels(mesh, points)
+    good = np.einsum("ij,ij->i", np.asarray(normals, float), np.asarray(true_normals, float)) > 0
+    out = []
+    ids, counts = np.unique(labels, return_counts=True)
+    for c, count in sorted(zip(ids, counts), key=lambda t: -t[1]):
+        if count / len(points) >= min_share:
+            out.append({"component": int(c), "share": float(count / len(points)),
+                        "outward": float(good[labels == c].mean())})
+    return out
 
 
 def open3d_orient(points, k=20, knn=20):
@@ -191,6 +228,18 @@ def _rss_now_kib():
 
 
 def _peak_rss_kib():
+    """Peak resident set of this process in KiB.
+
+    ``VmHWM`` of /proc/self/status belongs to the address space, so it starts afresh at exec.
+    ``ru_maxrss`` does not: Linux carries it over from the forking parent (a child of a 300 MiB
+    parent reports at least 300 MiB), so it is only the fallback off Linux."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1])
+    except OSError:  # pragma: no cover - not Linux
+        pass
     import resource
 
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
@@ -199,8 +248,6 @@ def _peak_rss_kib():
 
 def _child_orient(method, points_path, normals_path, kwargs):
     """Run in a fresh interpreter: load the cloud, orient it, report time, peak RSS, scores."""
-    points = np.load(points_path)
-    base_kib = _rss_now_kib()
     if method == "dipole":
         import dipole_rs  # noqa: F401 - imported before the clock starts
 
@@ -211,6 +258,8 @@ def _child_orient(method, points_path, normals_path, kwargs):
         fn = lambda: open3d_orient(points, **kwargs)  # noqa: E731
     else:
         raise ValueError(method)
+    points = np.load(points_path)
+    base_kib = _rss_now_kib()  # interpreter + library + input cloud
     normals, seconds = timed(fn)
     peak_kib = _peak_rss_kib()  # before the truth is loaded, so it is the method's peak
     del points
@@ -243,9 +292,9 @@ def run_isolated(method, points_path, normals_path, *, timeout=None, **kwargs):
     """Orient a cached cloud in a fresh Python process (``method`` is "dipole" or "open3d").
 
     Returns a dict with ``seconds`` (the method's wall time inside the child, excluding imports
-    and loading), ``peak_rss_mib`` (the child's peak resident set: interpreter, libraries, the
-    input cloud and everything the method allocated), ``base_rss_mib`` (resident set after
-    loading, before the method), ``outward``, ``sign_free``; or ``error`` when the child fails,
+    and loading), ``peak_rss_mib`` (the child's peak resident set, ``VmHWM``: interpreter,
+    libraries, the input cloud and everything the method allocated), ``base_rss_mib`` (resident set after
+    importing the library and loading the cloud, before the method), ``outward``, ``sign_free``; or ``error`` when the child fails,
     crashes, is killed (e.g. out of memory) or times out.
     """
     args = json.dumps({"method": method, "points_path": str(points_path),
@@ -284,6 +333,11 @@ def environment():
         import dipole_rs
 
         info["dipole_rs"] = f"{getattr(dipole_rs, '__version__', '?')} ({Path(dipole_rs.__file__).parent})"
+        import hashlib
+
+        core = Path(dipole_rs._core.__file__)
+        info["core_build"] = (f"{hashlib.sha1(core.read_bytes()).hexdigest()[:10]} "
+                              f"built {time.strftime('%Y-%m-%d %H:%M', time.localtime(core.stat().st_mtime))}")
     except Exception as exc:  # noqa: BLE001
         info["dipole_rs"] = f"import failed: {exc}"
     try:
@@ -305,6 +359,7 @@ def environment():
 
 def environment_line(info):
     parts = [f"{info['date']}", f"commit {info.get('commit')}", f"dipole_rs {info.get('dipole_rs')}",
+             f"core {info.get('core_build')}",
              f"Open3D {info.get('open3d')}", f"Python {info['python']}", f"{info['cpus']} CPUs",
              f"load average {info.get('load_average')}"]
     return "; ".join(str(p) for p in parts)

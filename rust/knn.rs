@@ -54,9 +54,11 @@ pub fn knn_graph(points: &[[f64; 3]], index: &PointIndex, k: usize) -> (usize, V
                 filled += 1;
             }
         }
-        // Only when more than k points coincide with i can self be missing from buf.
+        // Only reached when buf holds fewer than k points, which the kd-tree does only for
+        // non-finite coordinates (NaN distances): the old `buf[filled - 1]` then indexed an
+        // empty buffer and panicked. Callers reject such clouds; pad with `i` to stay total.
         while filled < k {
-            row[filled] = buf[filled - 1].1;
+            row[filled] = buf.get(filled - 1).map_or(i as u32, |nb| nb.1);
             filled += 1;
         }
     });
@@ -104,5 +106,13 @@ mod tests {
         let two = [[0.0; 3], [1.0, 0.0, 0.0]];
         let (k, graph) = knn_graph(&two, &PointIndex::new(&two), 30);
         assert_eq!((k, graph), (2, vec![0, 1, 1, 0]));
+    }
+
+    #[test]
+    fn non_finite_points_do_not_panic() {
+        let pts = [[0.0; 3], [f64::NAN, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, f64::INFINITY, 0.0]];
+        let (k, graph) = knn_graph(&pts, &PointIndex::new(&pts), 3);
+        assert_eq!(graph.len(), pts.len() * k);
+        assert!(graph.iter().all(|&j| (j as usize) < pts.len()));
     }
 }

@@ -29,7 +29,18 @@ impl UnitCube {
             }
         }
         let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
-        let centre = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
+        if extent.is_infinite() {
+            // Finite coordinates whose span overflows f64 (e.g. -1e308 and 1e308): there is
+            // no similarity into the unit cube; say so instead of "all points coincide".
+            return Err(DipoleError::InvalidArgument(format!(
+                "the coordinates of the {} points span more than the largest float ({:e}); \
+                 rescale the cloud",
+                points.len(),
+                f64::MAX
+            )));
+        }
+        // Halve before adding: `lo + hi` overflows for coordinates near f64::MAX.
+        let centre = [0.5 * lo[0] + 0.5 * hi[0], 0.5 * lo[1] + 0.5 * hi[1], 0.5 * lo[2] + 0.5 * hi[2]];
         let largest = centre.iter().fold(0.0f64, |m, c| m.max(c.abs()));
         // Detail below ~1e-12 of the coordinates' magnitude is rounding noise, not geometry.
         if !(extent > 1e-12 * largest.max(f64::MIN_POSITIVE)) || !extent.is_finite() {
@@ -43,6 +54,16 @@ impl UnitCube {
 
     pub fn apply(&self, points: &[[f64; 3]]) -> Vec<[f64; 3]> {
         let s = 1.0 / self.extent;
+        if !s.is_finite() {
+            // A subnormal extent (< ~5.6e-309, e.g. a cloud scaled by 1e-310) has an infinite
+            // reciprocal; multiplying by it gave inf/NaN coordinates and a panic downstream
+            // in the kNN. Dividing stays finite.
+            let e = self.extent;
+            return points
+                .iter()
+                .map(|p| [(p[0] - self.centre[0]) / e, (p[1] - self.centre[1]) / e, (p[2] - self.centre[2]) / e])
+                .collect();
+        }
         points
             .iter()
             .map(|p| [(p[0] - self.centre[0]) * s, (p[1] - self.centre[1]) * s, (p[2] - self.centre[2]) * s])
@@ -86,5 +107,18 @@ mod tests {
         assert!(matches!(UnitCube::fit(&[[1.0; 3]; 5]), Err(DipoleError::Degenerate(_))));
         let bad = [[0.0; 3], [f64::NAN, 0.0, 0.0], [1.0, f64::INFINITY, 0.0]];
         assert_eq!(UnitCube::fit(&bad), Err(DipoleError::NonFinite { count: 2, first: 1 }));
+        // A span that overflows f64 is an argument error, not "all points coincide".
+        assert!(matches!(UnitCube::fit(&[[-1e308, 0.0, 0.0], [1e308, 0.0, 0.0]]), Err(DipoleError::InvalidArgument(_))));
+    }
+
+    #[test]
+    fn subnormal_and_huge_clouds_map_to_finite_unit_coordinates() {
+        for scale in [1e-310, 3e-309, 1e300, 8e307] {
+            let pts = [[0.0, 0.0, 0.0], [scale, 0.0, 0.0], [0.0, scale, 0.5 * scale], [-scale, 0.0, 0.0]];
+            let cube = UnitCube::fit(&pts).unwrap();
+            let q = cube.apply(&pts);
+            assert!(q.iter().flatten().all(|v| v.is_finite() && v.abs() <= 0.5 + 1e-9), "{scale:e}: {q:?}");
+            assert!((q[1][0] - q[3][0] - 1.0).abs() < 1e-6, "{scale:e}: {q:?}");
+        }
     }
 }

@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use crate::coherence;
 use crate::error::{Cancel, DipoleError, Result};
-use crate::field::{Dipoles, DirectEvaluator, FieldEvaluator};
+use crate::field::{DipoleTree, Dipoles, DirectEvaluator, FieldEvaluator, TreeParams};
 use crate::jet::{self, NormalMethod};
 use crate::knn::{knn_graph, PointIndex};
 use crate::linalg::{dot, Vec3};
@@ -131,9 +131,16 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
 /// The direct evaluator below this many sources, the tree above.
 pub const DIRECT_LIMIT: usize = 4096;
 
-/// Evaluators for propagation: exact for small clouds.
+/// Evaluators for propagation: exact sums for small clouds, the Barnes-Hut tree (default
+/// opening angle) above [`DIRECT_LIMIT`] sources.
 pub fn default_evaluator(softening: f64) -> impl Fn(Dipoles<'_>) -> Box<dyn FieldEvaluator + '_> + Sync {
-    move |sources| Box::new(DirectEvaluator::new(sources, softening))
+    move |sources| {
+        if sources.len() <= DIRECT_LIMIT {
+            Box::new(DirectEvaluator::new(sources, softening))
+        } else {
+            Box::new(DipoleTree::new(sources, TreeParams { softening, ..TreeParams::default() }))
+        }
+    }
 }
 
 pub fn propagate_prepared(

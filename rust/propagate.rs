@@ -10,7 +10,7 @@
 use rayon::prelude::*;
 
 use crate::error::{Cancel, Result};
-use crate::field::{kernel, Dipoles, FieldEvaluator};
+use crate::field::{kernel, DipoleTree, Dipoles, FieldEvaluator, TreeParams};
 use crate::linalg::{dot, Vec3};
 use crate::patches::Patches;
 
@@ -66,6 +66,64 @@ fn exact_interaction(points: &[Vec3], moments: &[Vec3], a: &[u32], b: &[u32], ep
     }
     total
 }
+
+/// Unit directions of the moments (the tree wants normals and weights apart).
+fn normals_of(moments: &[Vec3], weights: &[f64]) -> Vec<Vec3> {
+    moments
+        .par_iter()
+        .zip(weights)
+        .map(|(m, &w)| if w != 0.0 { [m[0] / w, m[1] / w, m[2] / w] } else { [0.0; 3] })
+        .collect()
+}
+
+/// Exact-to-tree-accuracy `W_ab` for each near pair `(a, b)`, `a < b`: the field of patch `a`
+/// (a small Barnes-Hut tree over its points when it is large) at the points of each `b`.
+#[allow(clippy::too_many_arguments)]
+fn near_energies(
+    points: &[Vec3],
+    moments: &[Vec3],
+    weights: &[f64],
+    normals: Vec<Vec3>,
+    patches: &Patches,
+    pairs: &[(u32, u32)],
+    eps2: f64,
+    softening: f64,
+) -> Vec<f64> {
+    // Pairs come grouped by `a` (generated in order of a).
+    let groups: Vec<&[(u32, u32)]> = pairs.chunk_by(|x, y| x.0 == y.0).collect();
+    groups
+        .par_iter()
+        .flat_map_iter(|group| {
+            let a = group[0].0 as usize;
+            let members = patches.members(a);
+            if members.len() <= TREE_MIN_PATCH {
+                return group
+                    .iter()
+                    .map(|&(a, b)| exact_interaction(points, moments, patches.members(b as usize), patches.members(a as usize), eps2))
+                    .collect::<Vec<_>>();
+            }
+            let src_points: Vec<Vec3> = members.iter().map(|&i| points[i as usize]).collect();
+            let src_normals: Vec<Vec3> = members.iter().map(|&i| normals[i as usize]).collect();
+            let src_weights: Vec<f64> = members.iter().map(|&i| weights[i as usize]).collect();
+            let tree = DipoleTree::new(
+                Dipoles::new(&src_points, &src_normals, &src_weights),
+                TreeParams { softening, ..TreeParams::default() },
+            );
+            group
+                .iter()
+                .map(|&(_, b)| {
+                    let targets = patches.members(b as usize);
+                    let queries: Vec<Vec3> = targets.iter().map(|&i| points[i as usize]).collect();
+                    let e = tree.field(&queries);
+                    targets.iter().zip(&e).map(|(&i, e)| dot(moments[i as usize], *e)).sum()
+                })
+                .collect::<Vec<_>>()
+        })
+        .collect()
+}
+
+/// Patches up to this size interact by plain pair sums; larger ones get a tree.
+const TREE_MIN_PATCH: usize = 64;
 
 struct PatchInteractions {
     centre: Vec<Vec3>,
@@ -123,10 +181,7 @@ impl PatchInteractions {
             })
             .collect();
         cancel.check()?;
-        let energies: Vec<f64> = pairs
-            .par_iter()
-            .map(|&(a, b)| exact_interaction(points, moments, patches.members(b as usize), patches.members(a as usize), eps2))
-            .collect();
+        let energies = near_energies(points, moments, weights, normals_of(moments, weights), patches, &pairs, eps2, params.softening);
         cancel.check()?;
         let mut near_offsets = vec![0usize; count + 1];
         for &(a, b) in &pairs {

@@ -6,6 +6,7 @@ import io as stdio
 import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -281,7 +282,7 @@ class FakeTTY(stdio.StringIO):
 def test_progress_lines_and_bar():
     now = [0.0]
     stream = FakeTTY()
-    progress = cli.Progress(stream, clock=lambda: now[0])
+    progress = cli.Progress(stream, interval=None, clock=lambda: now[0])
     progress("read", 0.0)
     now[0] = 0.5
     progress("read", 1.0)
@@ -302,16 +303,30 @@ def test_progress_lines_and_bar():
 def test_progress_quiet_and_not_a_tty():
     now = [0.0]
     quiet = stdio.StringIO()
-    progress = cli.Progress(quiet, enabled=False, clock=lambda: now[0])
+    progress = cli.Progress(quiet, enabled=False, interval=None, clock=lambda: now[0])
     progress("prepare", 0.0)
     now[0] = 5.0
     progress("prepare", 1.0)
     assert quiet.getvalue() == ""
     plain = stdio.StringIO()
-    progress = cli.Progress(plain, clock=lambda: now[0])
+    progress = cli.Progress(plain, interval=None, clock=lambda: now[0])
     progress("prepare", 0.0)
     now[0] = 10.0
     progress("prepare", 0.7)
     assert plain.getvalue() == ""  # no bar on a pipe
     progress("prepare", 1.0)
     assert plain.getvalue() == "[dipole-rs] prepare         5.00 s\n"
+
+
+def test_progress_bar_ticks_during_a_silent_stage():
+    stream = FakeTTY()
+    progress = cli.Progress(stream, bar_after=0.0, interval=0.01)
+    progress("propagation", 0.0)
+    deadline = time.monotonic() + 5
+    while stream.getvalue().count("\r[dipole-rs] propagation") < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    progress.close()
+    text = stream.getvalue()
+    assert text.count("\r[dipole-rs] propagation") >= 3  # redrawn without being called
+    assert text.endswith(" s\n") and "[dipole-rs] propagation " in text.splitlines()[-1]
+    assert progress._thread is None

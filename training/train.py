@@ -28,11 +28,11 @@ sys.path.insert(0, str(HERE))
 import data  # noqa: E402
 
 MEMBER_VARIANTS = [
-    {"k": 16, "width": 64, "depth": 3, "subset": 1.0},
-    {"k": 24, "width": 48, "depth": 3, "subset": 0.85},
-    {"k": 10, "width": 56, "depth": 4, "subset": 0.85},
-    {"k": 20, "width": 48, "depth": 4, "subset": 0.85},
-    {"k": 12, "width": 64, "depth": 3, "subset": 0.85},
+    {"k": 16, "width": 48, "depth": 3, "subset": 1.0},
+    {"k": 24, "width": 40, "depth": 3, "subset": 0.85},
+    {"k": 10, "width": 48, "depth": 4, "subset": 0.85},
+    {"k": 20, "width": 40, "depth": 4, "subset": 0.85},
+    {"k": 12, "width": 48, "depth": 3, "subset": 0.85},
 ]
 
 
@@ -43,7 +43,8 @@ def parse_args(argv=None):
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--steps", type=int, default=None, help="optimizer steps per member")
     ap.add_argument("--seed", type=int, default=20210713)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--jobs", type=int, default=None, help="members trained at once, one process each (default: all)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per member process")
     ap.add_argument("--lr", type=float, default=2e-3)
     ap.add_argument("--points-per-batch", type=int, default=None)
     ap.add_argument("--clouds-per-mesh", type=int, default=None)
@@ -68,7 +69,7 @@ def config_from(args):
             "meshes": data.TRAIN_MESHES, "clouds_per_mesh": 6,
             "kinds": {k: 7 for k in data.PROCEDURAL_KINDS}, "val_kinds": {k: 1 for k in data.PROCEDURAL_KINDS},
             "test_meshes": data.HELD_OUT_MESHES, "n_range": [10000, 30000], "steps": 1500,
-            "points_per_batch": 8192, "warmup": 100, "variants": MEMBER_VARIANTS,
+            "points_per_batch": 6144, "warmup": 100, "variants": MEMBER_VARIANTS,
         }
     if args.clouds_per_mesh is not None:
         cfg["clouds_per_mesh"] = args.clouds_per_mesh
@@ -199,7 +200,7 @@ def train_member(index, variant, cfg, train_ps, args):
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         sched.step()
-        running.append(float(loss))
+        running.append(loss.item())
         if (step + 1) % max(1, steps // 20) == 0 or step + 1 == steps:
             log(f"  member {index} step {step + 1}/{steps} epoch {epoch} loss {np.mean(running):.4f} {time.time() - t0:.0f}s")
             running = []
@@ -209,15 +210,27 @@ def train_member(index, variant, cfg, train_ps, args):
                    "train_seconds": round(seconds, 1), **variant}
 
 
-def main(argv=None):
-    args = parse_args(argv)
+_SHARED = {}
+
+
+def _member_job(job):
+    """Train and evaluate one member (in a forked worker): returns its info, probs, weights."""
     import torch
 
-    import export
-    from export import export_member, save_parity
-
+    index, variant, cfg, args = job
     torch.set_num_threads(args.threads)
     torch.use_deterministic_algorithms(True, warn_only=True)
+    model, info = train_member(index, variant, cfg, _SHARED["train"], args)
+    info["validation"], probs = {}, {}
+    for name, inputs in _SHARED["evals"].items():
+        probs[name] = predict_probs(model, inputs)
+        info["validation"][name] = metrics(probs[name], inputs)
+    log(f"member {index}: " + json.dumps(info["validation"]))
+    return info, probs, {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def main(argv=None):
+    args = parse_args(argv)
     t_start = time.time()
     cfg = config_from(args)
     log(f"config: {json.dumps({k: v for k, v in cfg.items() if k not in ('kinds', 'val_kinds', 'variants')})}")
@@ -236,18 +249,37 @@ def main(argv=None):
     for old in args.out.glob("member_*.onnx"):
         old.unlink()
     variants = [cfg["variants"][i % len(cfg["variants"])] for i in range(args.members)]
+    jobs = [(i, v, cfg, args) for i, v in enumerate(variants)]
+    n_jobs = max(1, min(args.jobs or len(jobs), len(jobs)))
+    _SHARED.update(train=train_ps, evals=evals)
+    t_train = time.time()
+    if n_jobs == 1:
+        results = [_member_job(job) for job in jobs]
+    else:
+        # Fork before torch runs anything in this process, so the workers start clean.
+        import multiprocessing as mp
+
+        with mp.get_context("fork").Pool(n_jobs) as pool:
+            results = pool.map(_member_job, jobs, chunksize=1)
+    train_seconds = time.time() - t_train
+
+    import torch
+
+    import export
+    from export import export_member, save_parity
+    from model import PatchNet
+
+    torch.set_num_threads(max(1, args.threads))
     models, members, probs_all = [], [], {name: [] for name in evals}
-    for i, variant in enumerate(variants):
-        model, info = train_member(i, variant, cfg, train_ps, args)
-        info["validation"] = {}
-        for name, inputs in evals.items():
-            probs = predict_probs(model, inputs)
-            probs_all[name].append(probs)
-            info["validation"][name] = metrics(probs, inputs)
-        log(f"member {i}: " + json.dumps(info["validation"]))
-        path = export_member(model, args.out / f"member_{i}.onnx", max_points=cfg["max_points"],
-                             metadata={"member": i, "seed": info["seed"], "producer": "training/train.py"})
+    for (info, probs, state), variant in zip(results, variants):
+        model = PatchNet(k=variant["k"], width=variant["width"], depth=variant["depth"])
+        model.load_state_dict(state)
+        model.eval()
+        path = export_member(model, args.out / f"member_{info['index']}.onnx", max_points=cfg["max_points"],
+                             metadata={"member": info["index"], "seed": info["seed"], "producer": "training/train.py"})
         info["file"] = path.name
+        for name in evals:
+            probs_all[name].append(probs[name])
         models.append(model)
         members.append(info)
 
@@ -297,8 +329,9 @@ def main(argv=None):
         "hyper_parameters": {k: cfg[k] for k in ("steps", "warmup", "points_per_batch", "lr", "weight_decay", "max_points", "keep_planar",
                                                  "p_flip_max", "centroid_prob", "reflect_prob", "seed", "quick")},
         "optimizer": "AdamW, linear warm-up then cosine to 2% of lr, grad-norm clip 1.0, masked cross-entropy",
-        "seconds": {"data": round(data_seconds, 1), "total": round(time.time() - t_start, 1)},
-        "torch_threads": args.threads,
+        "seconds": {"data": round(data_seconds, 1), "training": round(train_seconds, 1), "total": round(time.time() - t_start, 1)},
+        "torch_threads_per_member": args.threads,
+        "parallel_members": n_jobs,
         "versions": _versions(),
     }
     (args.out / "card.json").write_text(json.dumps(card, indent=1) + "\n")

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -56,28 +57,37 @@ def _parser():
 
 
 class Progress:
-    """Stage timings on a stream: one line per stage; a single-line bar on a terminal.
+    """Stage timings on a stream: one line per stage; a live single-line bar on a terminal.
 
     Called as ``progress(stage, fraction)``; a stage starts at its first call and ends when
-    its fraction reaches 1 or another stage starts.
+    its fraction reaches 1 or another stage starts. On a terminal, once the run has lasted
+    `bar_after` seconds, a bar with the stage's fraction and elapsed time is redrawn with
+    ``\\r`` at each call and, from a background thread, every `interval` seconds (so stages
+    that report only their start and end still show time passing).
 
     Parameters
     ----------
     stream : file-like
         Where to print (stderr).
-    enabled : bool
+    enabled : bool, optional
         False prints nothing.
-    bar_after : float
-        Seconds into the run after which a terminal gets a progress bar.
-    clock : callable
+    bar_after : float, optional
+        Seconds into the run before a terminal gets a bar.
+    width : int, optional
+        Bar width in characters.
+    interval : float or None, optional
+        Redraw period of the background thread; None draws only when called.
+    clock : callable, optional
         Monotonic time in seconds.
     """
 
-    def __init__(self, stream, enabled=True, *, bar_after=2.0, width=30, clock=time.perf_counter):
+    def __init__(self, stream, enabled=True, *, bar_after=2.0, width=30, interval=0.25,
+                 clock=time.perf_counter):
         self.stream = stream
         self.enabled = enabled
         self.bar_after = bar_after
         self.width = width
+        self.interval = interval
         self.clock = clock
         try:
             self.tty = bool(stream.isatty())
@@ -86,30 +96,53 @@ class Progress:
         self.start = clock()
         self.stage = None
         self.stage_start = None
+        self.fraction = 0.0
         self.bar_len = 0
-        self.last_draw = -1.0
+        self.last_draw = float("-inf")
         self.timings = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = None
+
+    @property
+    def live(self):
+        """Whether a bar may be drawn (enabled, on a terminal)."""
+        return self.enabled and self.tty
 
     def __call__(self, stage, fraction):
-        now = self.clock()
-        if stage != self.stage:
-            self._finish(now)
-            self.stage, self.stage_start = stage, now
         try:
             fraction = min(max(float(fraction), 0.0), 1.0)
         except (TypeError, ValueError):
             fraction = 0.0
-        if fraction >= 1.0:
-            self._finish(now)
-            return
-        if (self.enabled and self.tty and now - self.start > self.bar_after
-                and now - self.last_draw >= 0.1):
-            self._draw(fraction, now)
+        with self._lock:
+            now = self.clock()
+            if stage != self.stage:
+                self._finish(now)
+                self.stage, self.stage_start = stage, now
+            self.fraction = fraction
+            if fraction >= 1.0:
+                self._finish(now)
+            elif self.live and now - self.start > self.bar_after and now - self.last_draw >= 0.1:
+                self._draw(now)
+        if self.live and self.interval and self._thread is None and not self._stop.is_set():
+            self._thread = threading.Thread(target=self._tick, name="dipole-rs-progress",
+                                            daemon=True)
+            self._thread.start()
 
-    def _draw(self, fraction, now):
-        filled = int(round(fraction * self.width))
+    def _tick(self):
+        while not self._stop.wait(self.interval):
+            with self._lock:
+                now = self.clock()
+                if self.stage is not None and now - self.start > self.bar_after:
+                    try:
+                        self._draw(now)
+                    except (OSError, ValueError):  # stream closed under us
+                        return
+
+    def _draw(self, now):
+        filled = int(round(self.fraction * self.width))
         bar = "#" * filled + "." * (self.width - filled)
-        text = (f"\r{_TAG} {self.stage:<12} [{bar}] {fraction * 100:3.0f}% "
+        text = (f"\r{_TAG} {self.stage:<12} [{bar}] {self.fraction * 100:3.0f}% "
                 f"{now - self.stage_start:7.1f} s")
         self.stream.write(text + " " * max(self.bar_len - len(text), 0))
         self.stream.flush()
@@ -132,22 +165,34 @@ class Progress:
             self.stream.flush()
         self.stage = None
 
+    def _halt(self):
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout=1.0)
+
     def close(self):
-        """End the current stage (if any)."""
-        self._finish(self.clock())
+        """End the current stage (if any) and stop redrawing."""
+        self._halt()
+        with self._lock:
+            self._finish(self.clock())
 
     def abort(self):
         """Drop the current stage and any bar (before printing an error)."""
-        if self.enabled:
-            self._clear_bar()
-            self.stream.flush()
-        self.stage = None
+        self._halt()
+        with self._lock:
+            if self.enabled:
+                self._clear_bar()
+                self.stream.flush()
+            self.stage = None
 
     def message(self, text):
-        if self.enabled:
-            self._clear_bar()
-            self.stream.write(f"{_TAG} {text}\n")
-            self.stream.flush()
+        """Print one line (unless disabled)."""
+        with self._lock:
+            if self.enabled:
+                self._clear_bar()
+                self.stream.write(f"{_TAG} {text}\n")
+                self.stream.flush()
 
 
 def _same_file(a, b):
@@ -205,6 +250,8 @@ def main(argv=None):
         progress.abort()
         print(f"{PROG}: error: {_one_line(error)}", file=sys.stderr)
         return 2
+    finally:
+        progress._halt()  # no redrawing thread survives main, whatever happened
 
 
 def _run(args, progress):
@@ -259,14 +306,13 @@ def _run(args, progress):
             raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
                            "--no-network to orient without it)") from error
         raise
-    progress.close()
-
     properties = {name: values for name, values in cloud.properties.items()
                   if name not in ("nx", "ny", "nz")}
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     progress("write", 0.0)
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype)
     progress("write", 1.0)
+    progress.close()
     progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
     return 0
 

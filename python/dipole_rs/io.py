@@ -385,6 +385,8 @@ def _skip_list_element(buffer, pos, element, order, path, base):
             p += count_size + c * np.dtype(prop.code).itemsize
         else:
             p += np.dtype(prop.code).itemsize
+        if p > len(buffer):
+            break
     else:
         fields, it = [], iter(lengths)
         for j, prop in enumerate(element.properties):
@@ -426,8 +428,8 @@ def _skip_list_element(buffer, pos, element, order, path, base):
                     byte=base + pos)
             pos += size + c * item
         if pos > end:
-            raise _truncated(path, f"row {i} of element {element.name!r}", pos - end, end,
-                             0)
+            raise _truncated(path, f"row {i} of element {element.name!r}", pos - end,
+                             base + end, 0)
     return pos
 
 
@@ -593,7 +595,7 @@ def _cast_column(column, prop, path, numbers):
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         raise PointCloudFormatError(
-            path, f"value {column[i]!r} of property {prop.name!r} is not a valid "
+            path, f"value {float(column[i])!r} of property {prop.name!r} is not a valid "
                   f"{_PLY_NAMES[prop.code]}", line=int(numbers[i]), vertex=i)
     return column.astype(dtype)
 

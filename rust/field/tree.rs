@@ -141,6 +141,8 @@ pub struct DipoleTree {
     params: TreeParams,
     eps2: f64,
     order: u8,
+    /// Most queries per group (see `eval_groups`).
+    group_size: usize,
     /// Cube used for the Morton codes (also used to order the queries).
     lo: [f64; 3],
     scale: f64,
@@ -211,7 +213,8 @@ impl DipoleTree {
             })
             .unzip();
 
-        Self { src, nodes, exps, params, eps2: params.softening * params.softening, order, lo, scale }
+        let eps2 = params.softening * params.softening;
+        Self { src, nodes, exps, params, eps2, order, group_size: GROUP_SIZE, lo, scale }
     }
 
     /// Number of sources.
@@ -254,7 +257,7 @@ impl DipoleTree {
         let codes: Vec<u64> = keys.iter().map(|k| k.0).collect();
         let sorted_q: Vec<[f64; 3]> = keys.iter().map(|k| queries[k.1 as usize]).collect();
         let mut groups = Vec::with_capacity(2 * queries.len() / GROUP_SIZE + 1);
-        query_groups(&codes, 0, codes.len(), &mut groups);
+        query_groups(&codes, 0, codes.len(), self.group_size, &mut groups);
         drop(codes);
 
         let parts: Vec<Vec<T>> = groups
@@ -315,21 +318,37 @@ impl DipoleTree {
 const GROUP_SIZE: usize = 32;
 
 /// Cuts sorted `codes[s..e]` into octree cells of at most [`GROUP_SIZE`] codes.
-fn query_groups(codes: &[u64], s: usize, e: usize, out: &mut Vec<(usize, usize)>) {
-    match split(codes, s, e, GROUP_SIZE) {
+fn query_groups(codes: &[u64], s: usize, e: usize, group_size: usize, out: &mut Vec<(usize, usize)>) {
+    match split(codes, s, e, group_size) {
         None => {
             // Identical codes beyond GROUP_SIZE: cut into runs (same cell, so still compact).
             let mut a = s;
             while a < e {
-                let b = (a + GROUP_SIZE).min(e);
+                let b = (a + group_size).min(e);
                 out.push((a, b));
                 a = b;
             }
         }
         Some(children) => {
+            // Siblings share the parent cell: merge runs of small ones up to GROUP_SIZE.
+            let mut run: Option<(usize, usize)> = None;
             for (a, b) in children {
-                query_groups(codes, a, b, out);
+                if b - a > group_size {
+                    out.extend(run.take());
+                    query_groups(codes, a, b, group_size, out);
+                } else {
+                    run = match run {
+                        Some((ra, _)) if b - ra <= group_size => Some((ra, b)),
+                        Some(r) => {
+                            out.push(r);
+                            debug_assert_eq!(r.1, a);
+                            Some((a, b))
+                        }
+                        None => Some((a, b)),
+                    };
+                }
             }
+            out.extend(run);
         }
     }
 }
@@ -1071,7 +1090,7 @@ mod tests {
             let (mut ferr, mut uerr) = (0.0f64, 0.0f64);
             for (k, q) in qs.iter().enumerate() {
                 let r = [q[0] - cen[0], q[1] - cen[1], q[2] - cen[2]];
-                let s = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
+                let s = 1.0 / (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]);
                 let (f, u) = match order {
                     0 => (apply_field::<0>(r, s, &ex), apply_potential::<0>(r, s, &ex)),
                     1 => (apply_field::<1>(r, s, &ex), apply_potential::<1>(r, s, &ex)),
@@ -1300,27 +1319,50 @@ mod tests {
         let leaf: usize = std::env::var("TREE_SPEED_LEAF").ok().and_then(|s| s.parse().ok()).unwrap_or(16);
         let c = torus(n, 21);
         let tree = DipoleTree::new(c.dipoles(), TreeParams { theta, leaf_size: leaf, ..Default::default() });
-        let (mut acc, mut tested, mut pairs) = (0usize, 0usize, 0usize);
-        for q in c.p.iter().step_by(97) {
-            let mut i = 0;
-            while i < tree.nodes.len() {
-                let nd = &tree.nodes[i];
-                tested += 1;
-                let r = [q[0] - nd.c[0], q[1] - nd.c[1], q[2] - nd.c[2]];
-                let r2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2];
-                if r2 > nd.crit2 {
-                    acc += 1;
-                    i = nd.skip as usize;
-                } else {
-                    if nd.skip as usize == i + 1 {
-                        pairs += (nd.end - nd.start) as usize;
-                    }
-                    i += 1;
-                }
-            }
+        let stats = std::sync::Mutex::new((0usize, 0usize, 0usize, 0usize));
+        let _: Vec<u8> = tree.eval_groups(&c.p, |qs, l, out| {
+            let mut st = stats.lock().unwrap();
+            st.0 += 1;
+            st.1 += qs.len();
+            st.2 += l.n_nodes;
+            st.3 += l.n_sources;
+            out.extend(qs.iter().map(|_| 0u8));
+        });
+        let (g, q, nodes, pairs) = stats.into_inner().unwrap();
+        eprintln!(
+            "n {n} theta {theta} leaf {leaf} group {GROUP_SIZE}: {:.1} queries per group, per group {:.0} nodes, {:.0} sources",
+            q as f64 / g as f64,
+            nodes as f64 / g as f64,
+            pairs as f64 / g as f64
+        );
+    }
+
+    #[test]
+    fn instruction_sets_agree_bitwise() {
+        let c = torus(3000, 31);
+        let mut q = c.p.clone();
+        q.push([0.0; 3]);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams { softening: 1e-3, ..Default::default() });
+        let f0 = tree.field_isa(&q, Isa::Baseline);
+        let u0 = tree.potential_isa(&q, Isa::Baseline);
+        let isa = Isa::detect();
+        eprintln!("detected {isa:?}");
+        assert_eq!(f0, tree.field_isa(&q, isa));
+        assert_eq!(u0, tree.potential_isa(&q, isa));
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            assert_eq!(f0, tree.field_isa(&q, Isa::Avx2));
+            assert_eq!(u0, tree.potential_isa(&q, Isa::Avx2));
         }
-        let m = c.p.iter().step_by(97).count() as f64;
-        eprintln!("n {n} theta {theta} leaf {leaf}: per query {:.0} tested, {:.0} accepted, {:.0} pairs", tested as f64 / m, acc as f64 / m, pairs as f64 / m);
+    }
+
+    /// Process CPU seconds (user + system) from /proc, or 0 where unavailable.
+    fn cpu_seconds() -> f64 {
+        let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return 0.0 };
+        let Some(after) = stat.rsplit_once(')').map(|x| x.1) else { return 0.0 };
+        let f: Vec<&str> = after.split_whitespace().collect();
+        let ticks = |k: usize| f.get(k).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+        (ticks(11) + ticks(12)) / 100.0
     }
 
     /// `cargo test --release --lib field::tree -- --ignored --nocapture speed`
@@ -1340,21 +1382,49 @@ mod tests {
         let theta: f64 = std::env::var("TREE_SPEED_THETA").ok().and_then(|s| s.parse().ok()).unwrap_or(0.5);
         let leaf: usize = std::env::var("TREE_SPEED_LEAF").ok().and_then(|s| s.parse().ok()).unwrap_or(16);
         let params = TreeParams { theta, leaf_size: leaf, ..Default::default() };
-        let t = Instant::now();
-        let tree = DipoleTree::new(c.dipoles(), params);
-        let build = t.elapsed().as_secs_f64();
-        let t = Instant::now();
+        let (t, cpu) = (Instant::now(), cpu_seconds());
+        let mut tree = DipoleTree::new(c.dipoles(), params);
+        let (build, build_cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+        if let Some(g) = std::env::var("TREE_SPEED_GROUP").ok().and_then(|s| s.parse().ok()) {
+            tree.group_size = g;
+        }
+        if std::env::var("TREE_SPEED_ISAS").is_ok() {
+            let sub: Vec<[f64; 3]> = c.p.iter().step_by(5).copied().collect();
+            let mut isas = vec![Isa::Baseline];
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    isas.push(Isa::Avx2);
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    isas.push(Isa::Avx512);
+                }
+            }
+            for isa in isas {
+                let cpu = cpu_seconds();
+                let _ = tree.field_isa(&sub, isa);
+                let t_cpu = cpu_seconds() - cpu;
+                eprintln!("{isa:?}: {:.3e} queries per cpu-second", sub.len() as f64 / t_cpu);
+            }
+        }
+        let (t, cpu) = (Instant::now(), cpu_seconds());
         let f = tree.field(&c.p);
-        let eval = t.elapsed().as_secs_f64();
-        let m = 2000.min(n);
+        let (eval, eval_cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+        let m: usize = std::env::var("TREE_SPEED_DIRECT").ok().and_then(|s| s.parse().ok()).unwrap_or(1000).min(n);
         let sub: Vec<[f64; 3]> = c.p.iter().step_by(n / m).take(m).copied().collect();
-        let t = Instant::now();
+        let (t, cpu) = (Instant::now(), cpu_seconds());
         let fd = DirectEvaluator::new(c.dipoles(), 0.0).field(&sub);
-        let direct = t.elapsed().as_secs_f64();
+        let (direct, direct_cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+        eprintln!(
+            "cpu seconds: build {build_cpu:.2}, tree field {eval_cpu:.2} ({:.3e} queries per cpu-second), direct {direct_cpu:.2} ({:.3e} queries per cpu-second)",
+            n as f64 / eval_cpu,
+            m as f64 / direct_cpu
+        );
         let ft: Vec<[f64; 3]> = (0..m).map(|k| f[k * (n / m)]).collect();
         let (med, p99, max) = field_errors(&ft, &fd);
         eprintln!(
-            "n = {n}, theta = {theta}, leaf = {leaf}, threads = {}: build {build:.3} s ({} nodes), field at all sources {eval:.3} s = {:.3e} queries/s; direct {:.3e} queries/s; errors median {med:.2e} p99 {p99:.2e} max {max:.2e}",
+            "n = {n}, theta = {theta}, leaf = {leaf}, group = {}, threads = {}: build {build:.3} s ({} nodes), field at all sources {eval:.3} s = {:.3e} queries/s; direct {:.3e} queries/s; errors median {med:.2e} p99 {p99:.2e} max {max:.2e}",
+            tree.group_size,
             rayon::current_num_threads(),
             tree.num_nodes(),
             n as f64 / eval,

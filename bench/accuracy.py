@@ -1,0 +1,273 @@
+"""Orientation accuracy of dipole-rs against Open3D on the test meshes and thin shapes.
+
+For every mesh of data/meshes under each condition (and every thin shape of `shapes.py` under
+the thin conditions), a seeded cloud is sampled with its true normals, then oriented by
+
+* dipole-rs, network off (non-learned patch coherence),
+* dipole-rs, network on (the shipped ensemble; the column reads "unavailable" without models),
+* Open3D: PCA normals (20 neighbours) + Hoppe MST orientation (k = 20), scored sign-free as
+  ``max(outward, 1 - outward)`` because it cannot tell inside from outside.
+
+dipole-rs is scored by its outward share (dot with the true normal > 0). A cloud whose
+dipole-rs outward share is below 0.5 is flagged "flipped as a whole".
+
+    python bench/accuracy.py                       # everything, 10k points
+    python bench/accuracy.py --quick               # 3 meshes, 2 conditions, 2 thin shapes, 5k
+    python bench/accuracy.py --meshes cow,homer --conditions clean,thin --n 20000
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402  (puts the working tree's python/ first on sys.path)
+from common import fmt, fmt_seconds  # noqa: E402
+
+QUICK_MESHES = ("cow", "fandisk", "teapot")
+QUICK_CONDITIONS = ("clean", "noisy-0.3", "thin")
+QUICK_SHAPES = ("two-plates", "hollow-box")
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    all_conditions = list(common.CONDITIONS) + list(common.THIN_CONDITIONS)
+    ap.add_argument("--meshes", help="comma-separated mesh stems (default: all of data/meshes)")
+    ap.add_argument("--conditions", help=f"comma-separated, from {','.join(all_conditions)} (default: all)")
+    ap.add_argument("--shapes", help="comma-separated thin shapes (default: all of shapes.py)")
+    ap.add_argument("--n", type=int, default=10_000, help="points per cloud (default 10000)")
+    ap.add_argument("--k", type=int, default=20, help="neighbours for every method (default 20)")
+    ap.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"meshes {','.join(QUICK_MESHES)}, conditions clean,noisy-0.3 and thin shapes "
+                         f"{','.join(QUICK_SHAPES)}, 5000 points; writes accuracy-quick.md, not the README")
+    ap.add_argument("--no-network", action="store_true", help="skip the network column")
+    ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D column")
+    ap.add_argument("--name", help="result file stem (default accuracy, or accuracy-quick with --quick)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.meshes = args.meshes or ",".join(QUICK_MESHES)
+        args.conditions = args.conditions or ",".join(QUICK_CONDITIONS)
+        args.shapes = args.shapes or ",".join(QUICK_SHAPES)
+        if args.n == 10_000:
+            args.n = 5_000
+    args.meshes = args.meshes.split(",") if args.meshes else common.mesh_names()
+    args.conditions = args.conditions.split(",") if args.conditions else all_conditions
+    bad = [c for c in args.conditions if c not in all_conditions]
+    if bad:
+        ap.error(f"unknown conditions {bad}; choose from {all_conditions}")
+    from shapes import SHAPES
+
+    args.shapes = args.shapes.split(",") if args.shapes else list(SHAPES)
+    bad = [s for s in args.shapes if s not in SHAPES]
+    if bad:
+        ap.error(f"unknown shapes {bad}; choose from {list(SHAPES)}")
+    args.name = args.name or ("accuracy-quick" if args.quick else "accuracy")
+    return args
+
+
+def clouds(args):
+    """Yield ``(kind, name, condition, closed, points, true_normals, extra)`` for every case."""
+    mesh_conditions = [c for c in args.conditions if c in common.CONDITIONS]
+    thin_conditions = [c for c in args.conditions if c in common.THIN_CONDITIONS]
+    for name in args.meshes:
+        mesh = common.load_mesh(name) if mesh_conditions else None
+        for cond in mesh_conditions:
+            noise, density = common.CONDITIONS[cond]
+            seed = common.stable_seed(name, cond, args.n, base=args.seed)
+            p, q = common.cloud(mesh, args.n, noise, density, seed)
+            yield "mesh", name, cond, mesh, p, q, {}
+    if thin_conditions:
+        from shapes import thin_shapes
+
+        for name, shape in thin_shapes(args.n, args.shapes).items():
+            for cond in thin_conditions:
+                noise, density = common.THIN_CONDITIONS[cond]
+                seed = common.stable_seed(name, cond, args.n, base=args.seed)
+                p, q = common.cloud(shape.mesh, args.n, noise, density, seed)
+                extra = {"thickness": shape.thickness, "spacings": shape.spacings, "description": shape.description}
+                yield "shape", name, cond, shape.mesh, p, q, extra
+
+
+def run_method(fn, points, truth, mesh=None):
+    """Time one method; with a multi-component ``mesh``, also score each component."""
+    try:
+        normals, seconds = common.timed(fn, points)
+    except Exception as exc:  # noqa: BLE001 - a crash is a result
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    score = common.outward(normals, truth)
+    out = {"outward": score, "sign_free": common.sign_free(score), "seconds": seconds}
+    if mesh is not None and mesh.body_count > 1:
+        out["components"] = common.component_scores(mesh, points, normals, truth)
+    return out
+
+
+def flipped_components(result):
+    """Components (>= 2% of the points) whose outward share is below 0.5, for a result that
+    is not flipped as a whole."""
+    if "components" not in result or result.get("outward", 1.0) < 0.5:
+        return []
+    return [c for c in result["components"] if c["outward"] < 0.5]
+
+
+def evaluate(args):
+    network_reason = None if args.no_network else common.network_unavailable_reason()
+    use_network = not args.no_network and network_reason is None
+    if args.no_network:
+        network_reason = "skipped (--no-network)"
+    if network_reason:
+        print(f"network column unavailable: {network_reason}")
+    rows = []
+    for kind, name, cond, mesh, p, q, extra in clouds(args):
+        row = {"kind": kind, "name": name, "condition": cond, "closed": bool(mesh.is_watertight), "n": len(p),
+               "held_out": name in common.HELD_OUT, "components": int(mesh.body_count), **extra}
+        row["dipole"] = run_method(lambda x: common.dipole_orient(x, k=args.k), p, q, mesh)
+        if use_network:
+            row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh)
+        if not args.no_open3d:
+            row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=args.k), p, q)
+        row["flipped"] = row["dipole"].get("outward", 1.0) < 0.5
+        row["flipped_components"] = flipped_components(row["dipole"])
+        rows.append(row)
+        print(_progress_line(row), flush=True)
+    return rows, use_network, network_reason
+
+
+def _progress_line(row):
+    parts = [f"{row['name']:>16s} {row['condition']:<10s}"]
+    for key in ("dipole", "network", "open3d"):
+        r = row.get(key)
+        if r is None:
+            continue
+        if "error" in r:
+            parts.append(f"{key}: ERROR {r['error']}")
+        else:
+            score = r["sign_free"] if key == "open3d" else r["outward"]
+            parts.append(f"{key}: {score:.4f} in {r['seconds']:.2f}s")
+    if row["flipped"]:
+        parts.append("FLIPPED AS A WHOLE")
+    for c in row["flipped_components"]:
+        parts.append(f"component flipped ({c['share']:.0%} of points, outward {c['outward']:.3f})")
+    return "  ".join(parts)
+
+
+def _cell(result, key):
+    if result is None:
+        return "—", "—"
+    if "error" in result:
+        return "error", "—"
+    return fmt(result[key], 4), fmt_seconds(result["seconds"])
+
+
+def _mean(rows, method, key):
+    vals = [r[method][key] for r in rows if method in r and key in r[method]]
+    return float(np.mean(vals)) if vals else None
+
+
+def _label(row):
+    name = row["name"] + (" †" if row["held_out"] else "")
+    if row["kind"] == "shape":
+        name += f" ({row['spacings']:g} sp.)"
+    return name
+
+
+def report(args, rows, use_network, network_reason, env):
+    net_head = "dipole-rs network on" if use_network else "dipole-rs network on (unavailable)"
+    headers = ["cloud", "condition", "closed", "dipole-rs (network off)", "time", net_head, "time",
+               "Open3D sign-free", "time", "note"]
+    table = []
+    for r in rows:
+        d, dt = _cell(r.get("dipole"), "outward")
+        nn, nt = _cell(r.get("network"), "outward")
+        o, ot = _cell(r.get("open3d"), "sign_free")
+        note = []
+        if r["flipped"]:
+            note.append(f"**flipped as a whole** (sign-free {r['dipole']['sign_free']:.4f})"
+                        + ("" if r["closed"] else "; open surface: outward is a convention"))
+        for c in r["flipped_components"]:
+            note.append(f"a component with {c['share']:.0%} of the points flipped (outward {c['outward']:.3f})")
+        if "network" in r and r["network"].get("outward", 1.0) < 0.5:
+            note.append("network run flipped as a whole")
+        for c in flipped_components(r.get("network", {})):
+            note.append(f"network: a component with {c['share']:.0%} of the points flipped")
+        for key in ("dipole", "network", "open3d"):
+            if key in r and "error" in r[key]:
+                note.append(f"{key}: {r[key]['error']}")
+        table.append([_label(r), r["condition"], "yes" if r["closed"] else "no", d, dt, nn, nt, o, ot,
+                      "; ".join(note)])
+
+    def mean_row(label, subset):
+        mt = lambda m: fmt_seconds(_mean(subset, m, "seconds"))  # noqa: E731
+        return [f"**{label}**", "", "", fmt(_mean(subset, "dipole", "outward"), 4), mt("dipole"),
+                fmt(_mean(subset, "network", "outward"), 4), mt("network"),
+                fmt(_mean(subset, "open3d", "sign_free"), 4), mt("open3d"),
+                f"{sum(r['flipped'] for r in subset)} of {len(subset)} flipped as a whole, "
+                f"{sum(bool(r['flipped_components']) for r in subset)} with a flipped component"]
+
+    conds = list(dict.fromkeys(r["condition"] for r in rows))
+    summary = [mean_row(f"mean {c}", [r for r in rows if r["condition"] == c]) for c in conds]
+    held = [r for r in rows if r["held_out"]]
+    if held:
+        summary.append(mean_row("mean held-out meshes †", held))
+    summary.append(mean_row("mean all", rows))
+    full = md_full = common.md_table(headers, table + summary)
+    summary_table = common.md_table(["", "", "", *headers[3:]], summary)
+    flipped = [r for r in rows if r["flipped"]]
+
+    legend = (f"{rows[0]['n'] if rows else args.n} points per cloud, k = {args.k}; seeded (base seed {args.seed}). "
+              "dipole-rs columns: share of points whose normal points outward (dot with the true face "
+              "normal > 0). Open3D (PCA normals + Hoppe MST, `orient_normals_consistent_tangent_plane`) "
+              "cannot tell inside from outside, so it is scored sign-free, `max(outward, 1 - outward)`; its "
+              "time covers normal estimation and orientation. Times are wall clock, single run each. "
+              "Conditions: clean (no noise, uniform density); noisy-0.3 / noisy-0.6 (Gaussian noise of "
+              "0.3% / 0.6% of the bounding-box diagonal, tenfold non-uniform density); thin / thin-noisy "
+              "(the thin shapes of `bench/shapes.py`, walls and gaps of the listed number of point spacings, "
+              "uniform density, no noise / 0.3% noise). † held-out mesh (never used in training).")
+    if not use_network:
+        legend += f" Network column unavailable: {network_reason}."
+    flip_text = ("Clouds flipped as a whole by dipole-rs (network off): "
+                 + ", ".join(f"{r['name']} ({r['condition']}, outward {r['dipole']['outward']:.4f})" for r in flipped)
+                 if flipped else "No cloud was flipped as a whole by dipole-rs (network off).")
+    comp = [r for r in rows if r["flipped_components"]]
+    if comp:
+        flip_text += (" Clouds with a whole connected component (of the source mesh, >= 2% of the points) "
+                      "flipped while the rest is right: "
+                      + ", ".join(f"{r['name']} ({r['condition']}, "
+                                  + "/".join(f"{c['share']:.0%}" for c in r["flipped_components"]) + ")"
+                                  for r in comp) + ".")
+    md = "\n\n".join([
+        "# Orientation accuracy",
+        f"_{common.environment_line(env)}_",
+        legend,
+        md_full,
+        flip_text,
+    ])
+    readme_md = "\n\n".join([summary_table, legend + " Full table: `bench/results/accuracy.md`.", flip_text])
+    raw = {"environment": env, "args": {k: v for k, v in vars(args).items()}, "network_unavailable": network_reason,
+           "rows": rows}
+    if args.quick or args.name != "accuracy":
+        path = common.write_result(args.name, md, raw)
+        print(f"wrote {path.relative_to(common.REPO)} and {args.name}.json (README not updated for this run)")
+    else:
+        common.publish("accuracy", md, readme_md, raw)
+    print()
+    print(full)
+    print()
+    print(flip_text)
+    return md
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    env = common.environment()
+    print(common.environment_line(env))
+    rows, use_network, reason = evaluate(args)
+    report(args, rows, use_network, reason, env)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""Type stubs for the Rust extension (see rust/py/). Arrays are C-contiguous float64 unless
+noted; the public, validating wrappers live in dipole_rs.pipeline and dipole_rs.field."""
+
+from typing import Any, Optional
+
+import numpy as np
+import numpy.typing as npt
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+
+class DipoleRsError(ValueError): ...
+
+def estimate_normals(points: F64, k: int, method: str) -> F64: ...
+def knn(points: F64, k: int) -> I64: ...
+def prepare(
+    points: F64,
+    normals: Optional[F64] = None,
+    *,
+    k: int = 20,
+    method: str = "jet",
+    grid: int = 0,
+    min_patch_size: int = 100,
+) -> dict[str, Any]:
+    """Keys: points (n,3) unit cube, normals (n,3) reference-oriented, labels (n,) int64,
+    planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int."""
+
+def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20) -> F64: ...
+def propagate(
+    points: F64,
+    normals: F64,
+    labels: I64,
+    weights: F64,
+    *,
+    softening: float,
+    near_factor: float = 2.0,
+    diffusion_passes: int = 1,
+) -> dict[str, Any]:
+    """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int,
+    global_flip bool, mean_winding float."""
+
+def orient_no_net(
+    points: F64,
+    normals: Optional[F64] = None,
+    *,
+    k: int = 20,
+    method: str = "jet",
+    grid: int = 0,
+    min_patch_size: int = 100,
+    softening: float = 1.0,
+    diffusion_passes: int = 1,
+) -> F64: ...
+def winding_number(queries: F64, points: F64, normals: F64, weights: F64, *, theta: float, softening: float) -> F64: ...
+def dipole_field(queries: F64, points: F64, normals: F64, weights: F64, *, theta: float, softening: float) -> F64: ...
+def representatives(points: F64, target: int) -> I64: ...
+def transfer_orientation(points: F64, normals: F64, rep_index: I64, rep_normals: F64, *, k: int = 4) -> F64: ...
