@@ -12,20 +12,22 @@ use crate::linalg::{centroid_and_scatter, dot, normalize_or, sym_eigen3, Vec3};
 /// patch's PCA normal: it is then a height field over its plane, coherent by the plane normal.
 const PLANAR_OUTLIER_SHARE: f64 = 0.02;
 const PLANAR_MIN_COS: f64 = 0.5;
-/// Mean patch size that the automatic grid aims for.
-const AUTO_TARGET_PATCH: f64 = 200.0;
 
 #[derive(Clone, Copy, Debug)]
 pub struct PatchParams {
-    /// Cells along each axis of the unit cube; 0 picks one for about 200 points a patch.
+    /// Cells along each axis of the unit cube; 0 picks one for about `target_size` points a
+    /// cell.
     pub grid: usize,
     /// Patches smaller than this are merged into a neighbour.
     pub min_size: usize,
+    /// Mean cell population the automatic grid aims for.
+    pub target_size: usize,
 }
 
 impl Default for PatchParams {
+    /// The paper's scale: about 200 points a cell, at least 100 a patch.
     fn default() -> Self {
-        Self { grid: 0, min_size: 100 }
+        Self { grid: 0, min_size: 100, target_size: 200 }
     }
 }
 
@@ -195,11 +197,11 @@ fn occupied_cells(points: &[Vec3], grid: usize) -> usize {
 }
 
 /// The grid for [`PatchParams::grid`] = 0: occupied cells grow like `grid^2` on a surface,
-/// so one trial grid tells the size that gives about `AUTO_TARGET_PATCH` points per cell.
-pub fn auto_grid(points: &[Vec3]) -> usize {
+/// so one trial grid tells the size that gives about `target_size` points per cell.
+pub fn auto_grid(points: &[Vec3], target_size: usize) -> usize {
     let trial = 8;
     let occupied = occupied_cells(points, trial).max(1) as f64;
-    let wanted = (points.len() as f64 / AUTO_TARGET_PATCH).max(1.0);
+    let wanted = (points.len() as f64 / target_size.max(1) as f64).max(1.0);
     ((trial as f64 * (wanted / occupied).sqrt()).round() as usize).clamp(2, 256)
 }
 
@@ -210,7 +212,7 @@ pub fn voxel_patches(points: &[Vec3], normals: &[Vec3], k: usize, knn: &[u32], p
         return Err(DipoleError::InvalidArgument("min_patch_size must be at least 1".into()));
     }
     let n = points.len();
-    let grid = if params.grid == 0 { auto_grid(points) } else { params.grid };
+    let grid = if params.grid == 0 { auto_grid(points, params.target_size) } else { params.grid };
     let cells: Vec<[u32; 3]> = points.par_iter().map(|p| cell_of(*p, grid)).collect();
 
     // 1. kNN-connected pieces of each cell.

@@ -291,6 +291,46 @@ fn field_of_other_patches(
     e
 }
 
+/// Below this mean winding number the cloud encloses too little to tell inside from outside.
+const ENCLOSING_WINDING: f64 = 0.1;
+/// Below this normalised flux the cloud has no convex side either: it is flat.
+const CURVED_FLUX: f64 = 0.02;
+
+/// Positive when `normals` already point outward, negative when all should flip.
+///
+/// 1. A closed (or nearly closed) surface: its winding number is about +1/2 at its own points
+///    with outward normals and -1/2 with inward ones.
+/// 2. An open surface that encloses little (a bowl, a terrain): the flux of the position field,
+///    `sum a_i n_i . (x_i - c)`, is positive when normals point to the convex side (for a closed
+///    surface it is three times the volume, so this agrees with 1).
+/// 3. A flat cloud: normals point to the positive side of the axis they are closest to.
+fn outward_sign(points: &[Vec3], normals: &[Vec3], weights: &[f64], mean_winding: f64) -> f64 {
+    if mean_winding.abs() > ENCLOSING_WINDING {
+        return mean_winding;
+    }
+    let total: f64 = weights.iter().sum();
+    if !(total > 0.0) {
+        return 1.0;
+    }
+    let mut centre = [0.0; 3];
+    let mut mean_normal = [0.0; 3];
+    for ((p, n), &w) in points.iter().zip(normals).zip(weights) {
+        for a in 0..3 {
+            centre[a] += w * p[a] / total;
+            mean_normal[a] += w * n[a] / total;
+        }
+    }
+    let (flux, radius) = points.iter().zip(normals).zip(weights).fold((0.0, 0.0f64), |(f, r), ((p, n), &w)| {
+        let d = crate::linalg::sub(*p, centre);
+        (f + w * dot(*n, d), r.max(dot(d, d).sqrt()))
+    });
+    if radius > 0.0 && (flux / (total * radius)).abs() > CURVED_FLUX {
+        return flux;
+    }
+    let axis = (0..3).max_by(|&a, &b| mean_normal[a].abs().total_cmp(&mean_normal[b].abs())).unwrap_or(2);
+    if mean_normal[axis] < 0.0 { -1.0 } else { 1.0 }
+}
+
 /// Orients coherent patches globally. `weights` are per-point dipole strengths
 /// (area times confidence); `normals` must be coherent within each patch.
 pub fn propagate(
@@ -342,7 +382,7 @@ pub fn propagate(
     } else {
         0.0
     };
-    let global_flip = mean_winding < 0.0;
+    let global_flip = outward_sign(points, &normals, weights, mean_winding) < 0.0;
     if global_flip {
         normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
         mean_winding = -mean_winding;

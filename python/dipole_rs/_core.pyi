@@ -21,6 +21,7 @@ def prepare(
     method: str = "jet",
     grid: int = 0,
     min_patch_size: int = 100,
+    patch_size: int = 200,
 ) -> dict[str, Any]:
     """Keys: points (n,3) unit cube, normals (n,3) reference-oriented, labels (n,) int64,
     planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int."""
@@ -46,7 +47,8 @@ def orient_no_net(
     k: int = 20,
     method: str = "jet",
     grid: int = 0,
-    min_patch_size: int = 100,
+    min_patch_size: int = 30,
+    patch_size: int = 60,
     softening: float = 1.0,
     diffusion_passes: int = 1,
 ) -> F64: ...

@@ -8,6 +8,8 @@ from . import _core
 from ._validate import as_rows, choice, non_negative_float, positive_int
 
 METHODS = ("jet", "pca")
+# (patch_size, min_patch_size) by `network`: see `orient`.
+PATCH_DEFAULTS = {True: (200, 100), False: (60, 30)}
 
 
 def _unit_float32(normals):
@@ -24,7 +26,8 @@ def orient(
     k=20,
     method="jet",
     grid=0,
-    min_patch_size=100,
+    patch_size=None,
+    min_patch_size=None,
     softening=1.0,
     diffusion_passes=1,
     max_points=200_000,
@@ -47,9 +50,15 @@ def orient(
     method : {"jet", "pca"}, optional
         Normal estimator when `normals` is not given: degree-2 jets (default) or PCA.
     grid : int, optional
-        Voxel cells along each axis of the unit cube; 0 picks about 200 points a patch.
+        Voxel cells along each axis of the unit cube; 0 (default) picks the grid that gives
+        about `patch_size` points a cell.
+    patch_size : int, optional
+        Mean cell population the automatic grid aims for. Default: 200 with the network (the
+        paper's scale, the network's training data), 60 without (finer patches make the
+        network-free coherence more reliable).
     min_patch_size : int, optional
-        Patches with fewer points are merged into a neighbour.
+        Patches with fewer points are merged into a neighbour. Default: 100 with the network,
+        30 without.
     softening : float, optional
         Dipole softening length in units of the mean point spacing (>= 0).
     diffusion_passes : int, optional
@@ -85,15 +94,17 @@ def orient(
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    min_patch_size = positive_int(min_patch_size, "min_patch_size")
-    softening = non_negative_float(softening, "softening")
-    diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     if not isinstance(network, bool):
         raise TypeError(f"network must be True or False, got {network!r}")
+    default_size, default_min = PATCH_DEFAULTS[network]
+    patch_size = positive_int(default_size if patch_size is None else patch_size, "patch_size")
+    min_patch_size = positive_int(default_min if min_patch_size is None else min_patch_size, "min_patch_size")
+    softening = non_negative_float(softening, "softening")
+    diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     max_points = positive_int(max_points, "max_points", minimum=0)
     report = progress if progress is not None else (lambda stage, fraction: None)
     options = dict(
-        network=network, k=k, method=method, grid=grid, min_patch_size=min_patch_size,
+        network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes,
     )
     if not max_points or len(points) <= max_points:
@@ -111,10 +122,12 @@ def orient(
     return _unit_float32(out)
 
 
-def _orient_all(points, normals, *, network, k, method, grid, min_patch_size, softening, diffusion_passes, report):
+def _orient_all(points, normals, *, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, report):
     """Every stage on every point: (n, 3) float64 oriented normals."""
     report("prepare", 0.0)
-    prep = _core.prepare(points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size)
+    prep = _core.prepare(
+        points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
+    )
     report("prepare", 1.0)
     report("coherence", 0.0)
     if network:

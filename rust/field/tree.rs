@@ -141,7 +141,10 @@ pub struct DipoleTree {
     params: TreeParams,
     eps2: f64,
     order: u8,
-    /// Most queries per group (see `eval_groups`).
+    /// Morton cell `(prefix, level)` of each node: the smallest cell holding its codes, i.e. the
+    /// codes `c` with `c >> 3 level == prefix`.
+    cells: Vec<(u64, u32)>,
+    /// Most sources in a group node (see `eval_groups`).
     group_size: usize,
     /// Cube used for the Morton codes (also used to order the queries).
     lo: [f64; 3],
@@ -192,6 +195,14 @@ impl DipoleTree {
         let codes: Vec<u64> = keys.into_iter().map(|(c, _)| c).collect();
 
         let topo = if n == 0 { Vec::new() } else { build_par(&codes, 0, n, leaf_size) };
+        let cells: Vec<(u64, u32)> = topo
+            .par_iter()
+            .map(|t| {
+                let (first, last) = (codes[t.start as usize], codes[t.end as usize - 1]);
+                let level = if first == last { 0 } else { (63 - (first ^ last).leading_zeros()) / 3 + 1 };
+                (if level >= 21 { 0 } else { first >> (3 * level) }, level)
+            })
+            .collect();
         drop(codes);
 
         let (nodes, exps): (Vec<Node>, Vec<Expansion>) = topo
@@ -214,7 +225,7 @@ impl DipoleTree {
             .unzip();
 
         let eps2 = params.softening * params.softening;
-        Self { src, nodes, exps, params, eps2, order, group_size: GROUP_SIZE, lo, scale }
+        Self { src, nodes, exps, params, eps2, order, cells, group_size: GROUP_SIZE, lo, scale }
     }
 
     /// Number of sources.
@@ -235,11 +246,14 @@ impl DipoleTree {
         self.params
     }
 
-    /// Evaluates at every query: the queries are sorted in Morton order and cut into compact
-    /// groups (octree cells of at most [`GROUP_SIZE`] queries); each group walks the tree once,
-    /// accepting a node only when it is well separated from the whole group, and then every
-    /// query of the group sums the resulting lists in lane-parallel (vectorised) loops.
-    /// Groups are independent, so the thread count does not change any result.
+    /// Evaluates at every query. Queries are grouped by tree cell: a query inside the Morton
+    /// cell of the highest node on its path with at most [`GROUP_SIZE`] sources belongs to that
+    /// node's group; any other query (outside the cube, or in empty space between the cells of
+    /// a large node) is a group of its own. A group walks the tree once, accepting a node only
+    /// when it is well separated from the group's whole cell (its circumscribed sphere), and
+    /// every query of the group then sums the resulting lists in lane-parallel (vectorised)
+    /// loops. What a query gets thus depends only on the query and the tree: not on the other
+    /// queries of the call, their order, or the number of threads.
     fn eval_groups<T, G>(&self, queries: &[[f64; 3]], group_fn: G) -> Vec<T>
     where
         T: Copy + Default + Send + Sync,
@@ -248,51 +262,95 @@ impl DipoleTree {
         if self.nodes.is_empty() || queries.is_empty() {
             return vec![T::default(); queries.len()];
         }
-        let mut keys: Vec<(u64, u32)> = queries
+        // (code, index, group) sorted by code for locality.
+        let mut keys: Vec<(u64, u32, u32)> = queries
             .par_iter()
             .enumerate()
-            .map(|(i, q)| (morton(q, self.lo, self.scale), i as u32))
+            .map(|(i, q)| {
+                let (code, inside) = morton_checked(q, self.lo, self.scale);
+                (code, i as u32, if inside { self.group_of(code) } else { NO_GROUP })
+            })
             .collect();
         keys.par_sort_unstable();
-        let codes: Vec<u64> = keys.iter().map(|k| k.0).collect();
         let sorted_q: Vec<[f64; 3]> = keys.iter().map(|k| queries[k.1 as usize]).collect();
-        let mut groups = Vec::with_capacity(2 * queries.len() / GROUP_SIZE + 1);
-        query_groups(&codes, 0, codes.len(), self.group_size, &mut groups);
-        drop(codes);
+        // Runs of consecutive queries of one group, at most RUN_MAX long; singletons otherwise.
+        let mut runs: Vec<(usize, usize, u32)> = Vec::with_capacity(queries.len() / 8 + 1);
+        let mut a = 0;
+        while a < keys.len() {
+            let g = keys[a].2;
+            let mut b = a + 1;
+            if g != NO_GROUP {
+                while b < keys.len() && b - a < RUN_MAX && keys[b].2 == g {
+                    b += 1;
+                }
+            }
+            runs.push((a, b, g));
+            a = b;
+        }
 
-        let parts: Vec<Vec<T>> = groups
+        let parts: Vec<Vec<T>> = runs
             .par_iter()
-            .map_init(Lists::default, |lists, &(a, b)| {
+            .map_init(Lists::default, |lists, &(a, b, g)| {
                 let qs = &sorted_q[a..b];
-                self.walk_group(qs, lists);
+                let (centre, radius) = if g == NO_GROUP { (qs[0], 0.0) } else { self.cell_sphere(g as usize) };
+                self.walk_group(centre, radius, lists);
                 let mut out = Vec::with_capacity(b - a);
                 group_fn(qs, lists, &mut out);
                 out
             })
             .collect();
         let mut out = vec![T::default(); queries.len()];
-        for (&(_, i), v) in keys.iter().zip(parts.into_iter().flatten()) {
-            out[i as usize] = v;
+        for (k, v) in keys.iter().zip(parts.into_iter().flatten()) {
+            out[k.1 as usize] = v;
         }
         out
     }
 
-    /// Fills `lists` with the nodes accepted for every query in `qs` and the sources to sum
-    /// directly.
-    fn walk_group(&self, qs: &[[f64; 3]], lists: &mut Lists) {
-        lists.clear();
-        // Bounding sphere of the group about its box centre.
-        let mut lo = qs[0];
-        let mut hi = qs[0];
-        for q in qs {
-            for k in 0..3 {
-                lo[k] = lo[k].min(q[k]);
-                hi[k] = hi[k].max(q[k]);
-            }
+    /// The group node of a query with Morton code `code` (inside the cube), or [`NO_GROUP`].
+    fn group_of(&self, code: u64) -> u32 {
+        let in_cell = |i: usize| {
+            let (prefix, level) = self.cells[i];
+            code >> (3 * level) == prefix
+        };
+        if !in_cell(0) {
+            return NO_GROUP;
         }
-        let g = [0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), 0.5 * (lo[2] + hi[2])];
-        let rg = qs.iter().map(|q| dist2(*q, g)).fold(0.0f64, f64::max).sqrt();
+        let mut i = 0usize;
+        loop {
+            let nd = &self.nodes[i];
+            if nd.skip as usize == i + 1 || (nd.end - nd.start) as usize <= self.group_size {
+                return i as u32;
+            }
+            // The child whose cell holds the query, if any (children's cells are disjoint).
+            let mut j = i + 1;
+            loop {
+                if j >= nd.skip as usize {
+                    return NO_GROUP;
+                }
+                if in_cell(j) {
+                    break;
+                }
+                j = self.nodes[j].skip as usize;
+            }
+            i = j;
+        }
+    }
 
+    /// Centre and radius of the sphere circumscribing node `i`'s Morton cell, slightly
+    /// enlarged to cover the rounding of the quantisation.
+    fn cell_sphere(&self, i: usize) -> ([f64; 3], f64) {
+        let (prefix, level) = self.cells[i];
+        let corner = if level >= 21 { 0 } else { prefix << (3 * level) };
+        let ic = [compact3(corner >> 2), compact3(corner >> 1), compact3(corner)];
+        let side = (1u64 << level) as f64;
+        let c = [0, 1, 2].map(|k| self.lo[k] + (ic[k] as f64 + 0.5 * side) / self.scale);
+        (c, 0.5 * 3f64.sqrt() * side / self.scale * (1.0 + 1e-9))
+    }
+
+    /// Fills `lists` with the nodes accepted for every query within `rg` of `g` and the sources
+    /// to sum directly.
+    fn walk_group(&self, g: [f64; 3], rg: f64, lists: &mut Lists) {
+        lists.clear();
         let nodes = &self.nodes[..];
         let mut i = 0usize;
         while i < nodes.len() {
@@ -314,44 +372,12 @@ impl DipoleTree {
     }
 }
 
-/// Queries per group.
+/// Most sources in a group node.
 const GROUP_SIZE: usize = 32;
-
-/// Cuts sorted `codes[s..e]` into octree cells of at most [`GROUP_SIZE`] codes.
-fn query_groups(codes: &[u64], s: usize, e: usize, group_size: usize, out: &mut Vec<(usize, usize)>) {
-    match split(codes, s, e, group_size) {
-        None => {
-            // Identical codes beyond GROUP_SIZE: cut into runs (same cell, so still compact).
-            let mut a = s;
-            while a < e {
-                let b = (a + group_size).min(e);
-                out.push((a, b));
-                a = b;
-            }
-        }
-        Some(children) => {
-            // Siblings share the parent cell: merge runs of small ones up to GROUP_SIZE.
-            let mut run: Option<(usize, usize)> = None;
-            for (a, b) in children {
-                if b - a > group_size {
-                    out.extend(run.take());
-                    query_groups(codes, a, b, group_size, out);
-                } else {
-                    run = match run {
-                        Some((ra, _)) if b - ra <= group_size => Some((ra, b)),
-                        Some(r) => {
-                            out.push(r);
-                            debug_assert_eq!(r.1, a);
-                            Some((a, b))
-                        }
-                        None => Some((a, b)),
-                    };
-                }
-            }
-            out.extend(run);
-        }
-    }
-}
+/// Most queries evaluated from one walk (a larger group is cut, each part walks again).
+const RUN_MAX: usize = 64;
+/// Group id of a query evaluated on its own.
+const NO_GROUP: u32 = u32::MAX;
 
 #[inline(always)]
 fn dist2(a: [f64; 3], b: [f64; 3]) -> f64 {
@@ -885,6 +911,29 @@ fn morton(p: &[f64; 3], lo: [f64; 3], scale: f64) -> u64 {
     (spread3(q(0)) << 2) | (spread3(q(1)) << 1) | spread3(q(2))
 }
 
+/// Morton code of `p`, and whether `p` lies inside the cube (else the code is clamped).
+#[inline]
+fn morton_checked(p: &[f64; 3], lo: [f64; 3], scale: f64) -> (u64, bool) {
+    let max = (1u64 << MORTON_BITS) as f64;
+    let inside = (0..3).all(|k| {
+        let t = (p[k] - lo[k]) * scale;
+        (0.0..max).contains(&t)
+    });
+    (morton(p, lo, scale), inside)
+}
+
+/// Inverse of [`spread3`]: gathers every third bit into the low 21 bits.
+#[inline]
+fn compact3(v: u64) -> u64 {
+    let mut x = v & 0x1249_2492_4924_9249;
+    x = (x | (x >> 2)) & 0x10c3_0c30_c30c_30c3;
+    x = (x | (x >> 4)) & 0x100f_00f0_0f00_f00f;
+    x = (x | (x >> 8)) & 0x001f_0000_ff00_00ff;
+    x = (x | (x >> 16)) & 0x001f_0000_0000_ffff;
+    x = (x | (x >> 32)) & 0x1f_ffff;
+    x
+}
+
 /// Child ranges of the node over sorted `codes[s..e]`, or `None` for a leaf.
 fn split(codes: &[u64], s: usize, e: usize, leaf_size: usize) -> Option<Vec<(usize, usize)>> {
     let (first, last) = (codes[s], codes[e - 1]);
@@ -1330,11 +1379,49 @@ mod tests {
         });
         let (g, q, nodes, pairs) = stats.into_inner().unwrap();
         eprintln!(
-            "n {n} theta {theta} leaf {leaf} group {GROUP_SIZE}: {:.1} queries per group, per group {:.0} nodes, {:.0} sources",
+            "n {n} theta {theta} leaf {leaf} group {GROUP_SIZE}: {:.1} queries per walk, per group {:.0} nodes, {:.0} sources",
             q as f64 / g as f64,
             nodes as f64 / g as f64,
             pairs as f64 / g as f64
         );
+    }
+
+    #[test]
+    fn morton_round_trip() {
+        for v in [0u64, 1, 2, 0x1f_ffff, 0x15_5555, 123_456] {
+            assert_eq!(compact3(spread3(v)), v);
+            assert_eq!(compact3(spread3(v) << 1 >> 1), v);
+        }
+        let (lo, scale) = ([0.0; 3], (1u64 << MORTON_BITS) as f64);
+        let code = morton(&[0.25, 0.5, 0.75], lo, scale);
+        assert_eq!([compact3(code >> 2), compact3(code >> 1), compact3(code)], [1 << 19, 1 << 20, 3 << 19]);
+        assert!(!morton_checked(&[1.0, 0.5, 0.5], lo, scale).1);
+        assert!(morton_checked(&[0.999, 0.0, 0.5], lo, scale).1);
+    }
+
+    #[test]
+    fn results_do_not_depend_on_the_other_queries() {
+        let c = torus(5000, 41);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
+        let mut rng = Rng(42);
+        // Sources, points near the surface, points in empty space and outside the cube.
+        let mut q: Vec<[f64; 3]> = c.p.iter().step_by(7).copied().collect();
+        q.extend(c.p.iter().step_by(11).map(|p| [p[0] * 1.02, p[1] * 1.02, p[2] + 0.01]));
+        q.extend((0..200).map(|_| [3.0 * rng.next() - 1.5, 3.0 * rng.next() - 1.5, rng.next() - 0.5]));
+        q.extend((0..20).map(|_| [5.0 * rng.next() + 2.0, rng.next(), rng.next()]));
+        let all_f = tree.field(&q);
+        let all_u = tree.potential(&q);
+        for k in (0..q.len()).step_by(13) {
+            assert_eq!(tree.field(&q[k..k + 1])[0], all_f[k], "query {k}");
+            assert_eq!(tree.potential(&q[k..k + 1])[0], all_u[k], "query {k}");
+        }
+        let rev: Vec<[f64; 3]> = q.iter().rev().copied().collect();
+        let rev_f = tree.field(&rev);
+        assert!(rev_f.iter().rev().eq(all_f.iter()));
+        let direct = DirectEvaluator::new(c.dipoles(), 0.0).field(&q);
+        let (med, p99, _) = field_errors(&all_f, &direct);
+        eprintln!("mixed queries: median {med:.2e}, p99 {p99:.2e}");
+        assert!(med < 1e-3 && p99 < 3e-2);
     }
 
     #[test]

@@ -12,12 +12,13 @@ use crate::patches::{PatchParams, Patches};
 use crate::pipeline::{self, Options};
 use crate::propagate::{MakeEvaluator, PropagationParams};
 
-fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, softening: f64, diffusion_passes: usize) -> PyResult<Options> {
+#[allow(clippy::too_many_arguments)]
+fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, patch_size: usize, softening: f64, diffusion_passes: usize) -> PyResult<Options> {
     let method: NormalMethod = method.parse().map_err(super::to_pyerr)?;
     let opts = Options {
         k,
         method,
-        patch: PatchParams { grid, min_size: min_patch_size },
+        patch: PatchParams { grid, min_size: min_patch_size, target_size: patch_size },
         softening,
         diffusion_passes,
         ..Options::default()
@@ -28,7 +29,8 @@ fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, softening
 
 /// Normalise, kNN, normals, voxel patches and the reference orientation.
 #[pyfunction]
-#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100))]
+#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100, patch_size=200))]
+#[allow(clippy::too_many_arguments)]
 fn prepare<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
@@ -37,8 +39,9 @@ fn prepare<'py>(
     method: &str,
     grid: usize,
     min_patch_size: usize,
+    patch_size: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let opts = options(k, method, grid, min_patch_size, 1.0, 1)?;
+    let opts = options(k, method, grid, min_patch_size, patch_size, 1.0, 1)?;
     let points = rows(&points, "points")?;
     let normals = normals.as_ref().map(|n| rows(n, "normals")).transpose()?;
     let prep = run_detached(py, |cancel| pipeline::prepare(points, normals, &opts, cancel))?;
@@ -118,7 +121,7 @@ fn propagate<'py>(
 
 /// The whole network-free pipeline in one call.
 #[pyfunction]
-#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100, softening=1.0, diffusion_passes=1))]
+#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=30, patch_size=60, softening=1.0, diffusion_passes=1))]
 #[allow(clippy::too_many_arguments)]
 fn orient_no_net<'py>(
     py: Python<'py>,
@@ -128,10 +131,11 @@ fn orient_no_net<'py>(
     method: &str,
     grid: usize,
     min_patch_size: usize,
+    patch_size: usize,
     softening: f64,
     diffusion_passes: usize,
 ) -> PyResult<Bound<'py, numpy::PyArray2<f64>>> {
-    let opts = options(k, method, grid, min_patch_size, softening, diffusion_passes)?;
+    let opts = options(k, method, grid, min_patch_size, patch_size, softening, diffusion_passes)?;
     let points = rows(&points, "points")?;
     let normals = normals.as_ref().map(|n| rows(n, "normals")).transpose()?;
     let out = run_detached(py, |cancel| pipeline::orient(points, normals, &opts, cancel))?;
