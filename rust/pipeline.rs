@@ -150,15 +150,11 @@ pub fn propagate_prepared(
     opts: &Options,
     cancel: &dyn Cancel,
 ) -> Result<Propagated> {
-    let weights: Vec<f64> = match confidence {
-        Some(c) => prep.areas.iter().zip(c).map(|(a, c)| a * c).collect(),
-        None => prep.areas.clone(),
-    };
     let softening = opts.softening * prep.spacing;
     let params = PropagationParams { softening, near_factor: opts.near_factor, diffusion_passes: opts.diffusion_passes };
     let make = default_evaluator(softening);
     let make: &MakeEvaluator<'_> = &make;
-    propagate::propagate(&prep.points, normals, &weights, &prep.patches, params, make, cancel)
+    propagate::propagate(&prep.points, normals, &prep.areas, confidence, &prep.patches, (prep.k, &prep.knn), params, make, cancel)
 }
 
 /// The network-free pipeline end to end: unit normals in input order, pointing outward.

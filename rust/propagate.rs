@@ -38,6 +38,8 @@ pub struct Propagated {
     /// Patches in the order they were oriented.
     pub order: Vec<u32>,
     pub diffusion_flips: usize,
+    /// Points flipped by the nesting pass (cavity walls, objects turned inside out).
+    pub nesting_flips: usize,
     /// Whether the global-sign step flipped everything.
     pub global_flip: bool,
     /// Area-weighted mean winding number at the points after the global sign (about 0.5 on a
@@ -331,17 +333,61 @@ fn outward_sign(points: &[Vec3], normals: &[Vec3], weights: &[f64], mean_winding
     if mean_normal[axis] < 0.0 { -1.0 } else { 1.0 }
 }
 
-/// Orients coherent patches globally. `weights` are per-point dipole strengths
-/// (area times confidence); `normals` must be coherent within each patch.
+/// A point whose winding number (from the whole oriented cloud) leaves this band sits on a
+/// sheet oriented against its surroundings: about 1/2 is right, 3/2 is the wall of a cavity
+/// facing into the material, -1/2 a separate object turned inside out.
+/// The band is wide because the winding number is noisy right on a sampled surface.
+const WINDING_BAND: (f64, f64) = (-0.25, 1.25);
+/// The nesting pass runs only on clouds that enclose something (mean winding above this):
+/// on open and flat clouds the winding number at the points says little.
+const NESTING_MIN_WINDING: f64 = 0.3;
+/// Neighbours within this |cos| of the tangent plane count as the same sheet.
+const SAME_SHEET_COS: f64 = 0.5;
+/// Rounds of the nesting pass.
+const NESTING_PASSES: usize = 4;
+
+/// Mean of `values` over each point and its kNN neighbours on the same sheet (displaced
+/// along the tangent plane rather than across a thin wall).
+fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], (k, knn): (usize, &[u32])) -> Vec<f64> {
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let (p, n) = (points[i], normals[i]);
+            let (mut sum, mut count) = (values[i], 1.0);
+            for &j in &knn[i * k + 1..(i + 1) * k] {
+                let d = crate::linalg::sub(points[j as usize], p);
+                let len = dot(d, d).sqrt();
+                if len > 0.0 && dot(d, n).abs() < SAME_SHEET_COS * len {
+                    sum += values[j as usize];
+                    count += 1.0;
+                }
+            }
+            sum / count
+        })
+        .collect()
+}
+
+/// Orients coherent patches globally.
+///
+/// `areas` are per-point areas, `confidence` optional per-point confidences in [0, 1]; the
+/// dipole strengths are their product. `normals` must be coherent within each patch.
+#[allow(clippy::too_many_arguments)]
 pub fn propagate(
     points: &[Vec3],
     normals: &[Vec3],
-    weights: &[f64],
+    areas: &[f64],
+    confidence: Option<&[f64]>,
     patches: &Patches,
+    knn: (usize, &[u32]),
     params: PropagationParams,
     make: &MakeEvaluator<'_>,
     cancel: &dyn Cancel,
 ) -> Result<Propagated> {
+    let weights: Vec<f64> = match confidence {
+        Some(c) => areas.iter().zip(c).map(|(a, c)| a * c).collect(),
+        None => areas.to_vec(),
+    };
+    let weights = &weights[..];
     let eps2 = params.softening * params.softening;
     let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
     let inter = PatchInteractions::new(points, &moments, weights, patches, &params, cancel)?;
@@ -372,20 +418,36 @@ pub fn propagate(
         }
     }
 
+    // Global sign, then nesting: the winding number (area weights only) at every point.
     cancel.check()?;
-    let evaluator = make(Dipoles::new(points, &normals, weights));
-    let winding = evaluator.potential(points);
-    drop(evaluator);
-    let total: f64 = weights.iter().sum();
-    let mut mean_winding = if total > 0.0 {
-        winding.iter().zip(weights).map(|(u, w)| u * w).sum::<f64>() / total
-    } else {
-        0.0
-    };
-    let global_flip = outward_sign(points, &normals, weights, mean_winding) < 0.0;
+    let winding_at_points = |normals: &[Vec3]| make(Dipoles::new(points, normals, areas)).potential(points);
+    let mut winding = winding_at_points(&normals);
+    let total: f64 = areas.iter().sum();
+    let mean = |w: &[f64]| if total > 0.0 { w.iter().zip(areas).map(|(u, a)| u * a).sum::<f64>() / total } else { 0.0 };
+    let global_flip = outward_sign(points, &normals, areas, mean(&winding)) < 0.0;
     if global_flip {
         normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
-        mean_winding = -mean_winding;
+        winding.par_iter_mut().for_each(|w| *w = -*w);
     }
-    Ok(Propagated { normals, patch_sign, order, diffusion_flips, global_flip, mean_winding })
+    let mut nesting_flips = 0;
+    if mean(&winding) > NESTING_MIN_WINDING {
+        for _ in 0..NESTING_PASSES {
+            cancel.check()?;
+            let smoothed = same_sheet_mean(points, &normals, &winding, knn);
+            let mut flips = 0;
+            for (n, &w) in normals.iter_mut().zip(&smoothed) {
+                if !(WINDING_BAND.0..=WINDING_BAND.1).contains(&w) {
+                    *n = [-n[0], -n[1], -n[2]];
+                    flips += 1;
+                }
+            }
+            if flips == 0 {
+                break;
+            }
+            nesting_flips += flips;
+            winding = winding_at_points(&normals);
+        }
+    }
+    let mean_winding = mean(&winding);
+    Ok(Propagated { normals, patch_sign, order, diffusion_flips, nesting_flips, global_flip, mean_winding })
 }

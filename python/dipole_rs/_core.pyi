@@ -31,13 +31,15 @@ def propagate(
     points: F64,
     normals: F64,
     labels: I64,
-    weights: F64,
+    areas: F64,
+    confidence: Optional[F64] = None,
     *,
     softening: float,
+    k: int = 20,
     near_factor: float = 2.0,
     diffusion_passes: int = 1,
 ) -> dict[str, Any]:
-    """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int,
+    """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
     global_flip bool, mean_winding float."""
 
 def orient_no_net(

@@ -89,6 +89,8 @@ def as_rows(value, name, *, width=3):
     number of bad rows and the first one's index).
     """
     array = _numeric_array(value, name, f"of shape (n, {width})")
+    if array.shape == (0,):  # `[]`: no rows at all
+        array = array.reshape(0, width)
     if array.ndim != 2 or array.shape[1] != width:
         raise ValueError(f"{name} must have shape (n, {width}), got shape {array.shape}")
     with np.errstate(over="ignore"):  # float128 or huge ints -> inf is reported just below

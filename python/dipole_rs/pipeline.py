@@ -136,15 +136,17 @@ def _orient_all(points, normals, *, network, k, method, grid, patch_size, min_pa
         coherent, confidence = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"])
     else:
         coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
-        confidence = np.ones(len(points))
+        confidence = None
     report("coherence", 1.0)
     report("propagation", 0.0)
     result = _core.propagate(
         prep["points"],
         coherent,
         prep["labels"],
-        prep["areas"] * confidence,
+        prep["areas"],
+        confidence,
         softening=softening * prep["spacing"],
+        k=prep["k"],
         diffusion_passes=diffusion_passes,
     )
     report("propagation", 1.0)

@@ -83,15 +83,17 @@ fn coherent_patches<'py>(
 
 /// Dipole propagation, diffusion and the global sign over coherent patches.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, weights, *, softening, near_factor=2.0, diffusion_passes=1))]
+#[pyo3(signature = (points, normals, labels, areas, confidence=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1))]
 #[allow(clippy::too_many_arguments)]
 fn propagate<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
     normals: PyReadonlyArray2<'py, f64>,
     labels: PyReadonlyArray1<'py, i64>,
-    weights: PyReadonlyArray1<'py, f64>,
+    areas: PyReadonlyArray1<'py, f64>,
+    confidence: Option<PyReadonlyArray1<'py, f64>>,
     softening: f64,
+    k: usize,
     near_factor: f64,
     diffusion_passes: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
@@ -99,13 +101,17 @@ fn propagate<'py>(
     let normals = rows(&normals, "normals")?;
     let n = points.len();
     let labels = vector(&labels, "labels", n)?;
-    let weights = vector(&weights, "weights", n)?;
+    let areas = vector(&areas, "areas", n)?;
+    let confidence = confidence.as_ref().map(|c| vector(c, "confidence", n)).transpose()?;
     let params = PropagationParams { softening, near_factor, diffusion_passes };
     let result = run_detached(py, |cancel| {
         let patches = Patches::from_labels(points, normals, labels)?;
+        let index = PointIndex::new(points);
+        let (k, knn) = knn_graph(points, &index, k.max(1));
+        drop(index);
         let make = pipeline::default_evaluator(softening);
         let make: &MakeEvaluator<'_> = &make;
-        crate::propagate::propagate(points, normals, weights, &patches, params, make, cancel)
+        crate::propagate::propagate(points, normals, areas, confidence, &patches, (k, &knn), params, make, cancel)
     })?;
     let out = PyDict::new(py);
     let signs: Vec<i8> = result.patch_sign;
@@ -114,6 +120,7 @@ fn propagate<'py>(
     out.set_item("patch_sign", PyArray1::from_vec(py, signs))?;
     out.set_item("order", order.into_pyarray(py))?;
     out.set_item("diffusion_flips", result.diffusion_flips)?;
+    out.set_item("nesting_flips", result.nesting_flips)?;
     out.set_item("global_flip", result.global_flip)?;
     out.set_item("mean_winding", result.mean_winding)?;
     Ok(out)
