@@ -13,7 +13,7 @@ use std::collections::BinaryHeap;
 
 use rayon::prelude::*;
 
-use crate::linalg::{dot, sub, Vec3};
+use crate::linalg::{crosses_sheet, dot, sub, Vec3};
 use crate::patches::Patches;
 
 fn flip(n: Vec3) -> Vec3 {
@@ -91,7 +91,8 @@ fn mst_patch(
     for (l, &i) in members.iter().enumerate() {
         let i = i as usize;
         for &j in &knn[i * k + 1..(i + 1) * k] {
-            if patches.labels[j as usize] == label {
+            let ju = j as usize;
+            if patches.labels[ju] == label && !crosses_sheet(points[i], normals[i], points[ju], normals[ju]) {
                 if let Ok(lj) = members.binary_search(&j) {
                     adjacency[l].push(lj as u32);
                     adjacency[lj].push(l as u32);

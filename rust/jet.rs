@@ -41,19 +41,19 @@ pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: N
     if k < 3 {
         return Err(DipoleError::InvalidArgument(format!("k must be at least 3 to fit a plane, got {k}")));
     }
-    let (normals, radius) = points
-        .par_iter()
-        .map_init(
-            || (Vec::with_capacity(k), Vec::with_capacity(k)),
-            |(nbrs, local), p| {
-                index.nearest(p, k, nbrs);
-                local.clear();
-                local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
-                let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
-                (normal_at(*p, local, method), radius)
-            },
-        )
-        .unzip();
+    let both = crate::knn::map_in_spatial_order(
+        points,
+        || (Vec::with_capacity(k), Vec::with_capacity(k)),
+        |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
+            let p = points[i];
+            index.nearest(&p, k, nbrs);
+            local.clear();
+            local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
+            let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
+            (normal_at(p, local, method), radius)
+        },
+    );
+    let (normals, radius) = both.into_iter().unzip();
     Ok(LocalNormals { normals, radius })
 }
 

@@ -39,12 +39,71 @@ impl PointIndex {
     }
 }
 
+/// Point indices in Morton (Z-curve) order: neighbouring queries then walk the same tree
+/// nodes, which keeps them in cache. Ties are broken by index, so the order is deterministic.
+pub fn spatial_order(points: &[[f64; 3]]) -> Vec<u32> {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let extent = (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
+    let scale = if extent > 0.0 { ((1u64 << 21) - 1) as f64 / extent } else { 0.0 };
+    let spread = |v: u64| {
+        // Interleave 21 bits with two zero bits between each.
+        let mut x = v & 0x1f_ffff;
+        x = (x | x << 32) & 0x1f00000000ffff;
+        x = (x | x << 16) & 0x1f0000ff0000ff;
+        x = (x | x << 8) & 0x100f00f00f00f00f;
+        x = (x | x << 4) & 0x10c30c30c30c30c3;
+        (x | x << 2) & 0x1249249249249249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .par_iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let q = |a: usize| ((p[a] - lo[a]) * scale) as u64;
+            (spread(q(0)) | spread(q(1)) << 1 | spread(q(2)) << 2, i as u32)
+        })
+        .collect();
+    keyed.par_sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+/// Runs `f` on every point in Morton order (for cache locality) and returns the results in
+/// input order.
+pub fn map_in_spatial_order<T: Send + Sync + Clone + Default, S: Send>(
+    points: &[[f64; 3]],
+    init: impl Fn() -> S + Send + Sync,
+    f: impl Fn(&mut S, usize) -> T + Send + Sync,
+) -> Vec<T> {
+    let order = spatial_order(points);
+    let computed: Vec<T> = order.par_iter().map_init(&init, |s, &i| f(s, i as usize)).collect();
+    let mut out = vec![T::default(); points.len()];
+    for (&i, v) in order.iter().zip(computed) {
+        out[i as usize] = v;
+    }
+    out
+}
+
 /// The kNN graph of a cloud: row `i` of the returned `(n * k)` array holds `i` itself first,
 /// then its `k - 1` nearest other points. `k` is clamped to the number of points.
 pub fn knn_graph(points: &[[f64; 3]], index: &PointIndex, k: usize) -> (usize, Vec<u32>) {
     let k = k.clamp(1, points.len().max(1));
     let mut graph = vec![0u32; points.len() * k];
-    graph.par_chunks_mut(k).zip(points.par_iter()).enumerate().for_each_init(Vec::new, |buf, (i, (row, p))| {
+    let order = spatial_order(points);
+    let mut rows: Vec<&mut [u32]> = graph.chunks_mut(k).collect();
+    let mut ordered_rows: Vec<(u32, &mut [u32])> = Vec::with_capacity(points.len());
+    // Pair each row with its point, in Morton order.
+    let mut slots: Vec<Option<&mut [u32]>> = rows.drain(..).map(Some).collect();
+    for &i in &order {
+        ordered_rows.push((i, slots[i as usize].take().expect("each index once")));
+    }
+    ordered_rows.par_iter_mut().for_each_init(Vec::new, |buf, (i, row)| {
+        let i = *i as usize;
+        let p = &points[i];
         index.nearest(p, k, buf);
         row[0] = i as u32;
         let mut filled = 1;

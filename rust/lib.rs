@@ -19,3 +19,6 @@ pub mod subsample;
 mod py;
 
 pub use error::{DipoleError, Result};
+
+#[cfg(test)]
+mod proptests;

@@ -38,6 +38,18 @@ pub fn normalize_or(a: Vec3, fallback: Vec3) -> Vec3 {
     }
 }
 
+/// Whether the edge from `a` (normal `na`) to `b` (normal `nb`) crosses between two sheets
+/// (the two faces of a thin wall) rather than running along one: the displacement is close
+/// to both normals. Such edges carry no orientation information, or the wrong one.
+#[inline]
+pub fn crosses_sheet(a: Vec3, na: Vec3, b: Vec3, nb: Vec3) -> bool {
+    const ACROSS_COS: f64 = 0.5;
+    let d = sub(b, a);
+    let len2 = dot(d, d);
+    let limit = ACROSS_COS * ACROSS_COS * len2;
+    len2 > 0.0 && dot(d, na).powi(2) > limit && dot(d, nb).powi(2) > limit
+}
+
 /// Mean and covariance (not divided by the count) of a set of points.
 pub fn centroid_and_scatter(points: impl Iterator<Item = Vec3> + Clone) -> (Vec3, [[f64; 3]; 3]) {
     let mut c = [0.0; 3];

@@ -6,7 +6,7 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
-use crate::linalg::{centroid_and_scatter, dot, normalize_or, sym_eigen3, Vec3};
+use crate::linalg::{centroid_and_scatter, crosses_sheet, dot, normalize_or, sym_eigen3, Vec3};
 
 /// A patch is planar when at most this share of its normals is more than 60 degrees off the
 /// patch's PCA normal: it is then a height field over its plane, coherent by the plane normal.
@@ -206,7 +206,8 @@ pub fn auto_grid(points: &[Vec3], target_size: usize) -> usize {
 }
 
 /// Cuts `points` (unit cube) into patches. `knn` is the kNN graph, `k` entries a row with
-/// the point itself first; `normals` only feed the per-patch statistics.
+/// the point itself first. kNN edges that cross between the two faces of a thin wall (see
+/// [`crosses_sheet`]) neither connect pieces nor merge them, so each face gets its own patches.
 pub fn voxel_patches(points: &[Vec3], normals: &[Vec3], k: usize, knn: &[u32], params: PatchParams) -> Result<Patches> {
     if params.min_size == 0 {
         return Err(DipoleError::InvalidArgument("min_patch_size must be at least 1".into()));
@@ -219,7 +220,8 @@ pub fn voxel_patches(points: &[Vec3], normals: &[Vec3], k: usize, knn: &[u32], p
     let mut uf = UnionFind::new(n);
     for i in 0..n {
         for &j in &knn[i * k + 1..(i + 1) * k] {
-            if cells[i] == cells[j as usize] {
+            let ju = j as usize;
+            if cells[i] == cells[ju] && !crosses_sheet(points[i], normals[i], points[ju], normals[ju]) {
                 uf.union(i as u32, j);
             }
         }
@@ -245,7 +247,13 @@ pub fn voxel_patches(points: &[Vec3], normals: &[Vec3], k: usize, knn: &[u32], p
             }
             let mut votes: Vec<u32> = members[r as usize]
                 .iter()
-                .flat_map(|&i| knn[i as usize * k + 1..(i as usize + 1) * k].iter().map(|&j| owner[j as usize]))
+                .flat_map(|&i| {
+                    let i = i as usize;
+                    knn[i * k + 1..(i + 1) * k]
+                        .iter()
+                        .filter(move |&&j| !crosses_sheet(points[i], normals[i], points[j as usize], normals[j as usize]))
+                        .map(|&j| owner[j as usize])
+                })
                 .filter(|&o| o != r)
                 .collect();
             if votes.is_empty() {

@@ -55,18 +55,12 @@ pub fn representatives(points: &[Vec3], target: usize) -> Vec<u32> {
 /// representatives' oriented normals.
 pub fn transfer(points: &[Vec3], normals: &[Vec3], rep_points: &[Vec3], rep_normals: &[Vec3], k: usize) -> Vec<Vec3> {
     let index = PointIndex::new(rep_points);
-    points
-        .par_iter()
-        .zip(normals.par_iter())
-        .map_init(Vec::new, |buf, (p, n)| {
-            index.nearest(p, k.max(1), buf);
-            let vote: f64 = buf
-                .iter()
-                .map(|&(d2, r)| dot(*n, rep_normals[r as usize]) / (d2.sqrt() + 1e-12))
-                .sum();
-            if vote < 0.0 { [-n[0], -n[1], -n[2]] } else { *n }
-        })
-        .collect()
+    crate::knn::map_in_spatial_order(points, Vec::new, |buf, i| {
+        let (p, n) = (points[i], normals[i]);
+        index.nearest(&p, k.max(1), buf);
+        let vote: f64 = buf.iter().map(|&(d2, r)| dot(n, rep_normals[r as usize]) / (d2.sqrt() + 1e-12)).sum();
+        if vote < 0.0 { [-n[0], -n[1], -n[2]] } else { n }
+    })
 }
 
 #[cfg(test)]

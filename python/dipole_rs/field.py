@@ -30,6 +30,13 @@ def point_areas(points, *, k=20):
     return np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
 
 
+def _theta(theta):
+    theta = non_negative_float(theta, "theta")
+    if theta >= 1:
+        raise ValueError(f"theta (the opening angle) must be in [0, 1), got {theta}")
+    return theta
+
+
 def _sources(queries, points, normals, weights):
     queries = as_rows(queries, "queries")
     points = as_rows(points, "points")
@@ -54,8 +61,9 @@ def winding_number(queries, points, normals, *, areas=None, theta=DEFAULT_THETA,
     areas : (n,) array_like of float, optional
         Area per point; estimated from 20 nearest neighbours when omitted (see `point_areas`).
     theta : float, optional
-        Opening angle of the tree (node size / distance below which a node's multipole
-        expansion replaces its points); 0 sums all pairs exactly.
+        Opening angle of the tree, in [0, 1): a node whose radius / distance is below it is
+        replaced by its multipole expansion (dipole, quadrupole and octupole terms; median
+        relative field error about 1e-4 at 0.5); 0 sums all pairs exactly.
     softening : float, optional
         Plummer softening length in the points' units (0: exact kernel).
 
@@ -68,7 +76,7 @@ def winding_number(queries, points, normals, *, areas=None, theta=DEFAULT_THETA,
         areas = point_areas(points) if len(points) > 1 else np.zeros(len(points))
     areas = as_vector(areas, "areas", len(points))
     return _core.winding_number(
-        queries, points, normals, areas, theta=non_negative_float(theta, "theta"),
+        queries, points, normals, areas, theta=_theta(theta),
         softening=non_negative_float(softening, "softening"),
     )
 
@@ -95,6 +103,6 @@ def dipole_field(queries, points, normals, weights=None, *, theta=DEFAULT_THETA,
     queries, points, normals, _ = _sources(queries, points, normals, None)
     weights = np.ones(len(points)) if weights is None else as_vector(weights, "weights", len(points))
     return _core.dipole_field(
-        queries, points, normals, weights, theta=non_negative_float(theta, "theta"),
+        queries, points, normals, weights, theta=_theta(theta),
         softening=non_negative_float(softening, "softening"),
     )

@@ -40,7 +40,7 @@
 //! Queries are grouped by tree cell (see `DipoleTree::eval_groups`): a group walks the tree once
 //! and accepts a node of bounding radius `rho` only when `rho / R < theta` for *every* point of
 //! the group's cell, `R` being the distance to the node's centre; nodes not accepted are opened,
-//! leaves summed exactly (the same operations as [`kernel`]). A query outside every small cell
+//! leaves summed exactly (the same operations as [`super::kernel`]). A query outside every small cell
 //! walks alone, with the stricter `rho / (R - rho) < theta`. The walk yields two lists (nodes,
 //! sources) that every query of the group then sums in lane-parallel loops which the compiler
 //! vectorises (AVX2 / AVX-512 chosen at run time, same results bit for bit).
@@ -52,9 +52,13 @@
 //! query and the tree, and sums run in a fixed order. Results are therefore bitwise identical for
 //! any number of threads, and a query gets the same value whichever other queries come with it.
 
+// Index loops over lanes and tensor components are the clearest way to write the kernels,
+// and the form the vectoriser handles best.
+#![allow(clippy::needless_range_loop)]
+
 use rayon::prelude::*;
 
-use super::{kernel, Dipoles, FieldEvaluator};
+use super::{Dipoles, FieldEvaluator};
 
 const INV_4PI: f64 = 1.0 / (4.0 * std::f64::consts::PI);
 
@@ -184,17 +188,12 @@ impl DipoleTree {
         let leaf_size = params.leaf_size.max(1);
 
         let (lo, scale) = bounding_cube(sources.points);
-        let mut keys: Vec<(u64, u32)> = sources
-            .points
-            .par_iter()
-            .enumerate()
-            .map(|(i, p)| (morton(p, lo, scale), i as u32))
-            .collect();
+        let mut keys: Vec<(u64, u32)> =
+            sources.points.par_iter().enumerate().map(|(i, p)| (morton(p, lo, scale), i as u32)).collect();
         keys.par_sort_unstable();
 
-        let gather = |f: &(dyn Fn(usize) -> f64 + Sync)| -> Vec<f64> {
-            keys.par_iter().map(|&(_, i)| f(i as usize)).collect()
-        };
+        let gather =
+            |f: &(dyn Fn(usize) -> f64 + Sync)| -> Vec<f64> { keys.par_iter().map(|&(_, i)| f(i as usize)).collect() };
         let (p, nn, w) = (sources.points, sources.normals, sources.weights);
         let src = Sources {
             x: gather(&|i| p[i][0]),
@@ -245,6 +244,7 @@ impl DipoleTree {
         self.src.x.len()
     }
 
+    /// Whether there are no sources (every field and potential is then 0).
     pub fn is_empty(&self) -> bool {
         self.src.x.is_empty()
     }
@@ -254,6 +254,7 @@ impl DipoleTree {
         self.nodes.len()
     }
 
+    /// The parameters the tree was built with.
     pub fn params(&self) -> TreeParams {
         self.params
     }
@@ -274,6 +275,7 @@ impl DipoleTree {
         if self.nodes.is_empty() || queries.is_empty() {
             return vec![T::default(); queries.len()];
         }
+        assert!(queries.len() < u32::MAX as usize, "too many queries for one call");
         // (code, index, group) sorted by code for locality.
         let mut keys: Vec<(u64, u32, u32)> = queries
             .par_iter()
@@ -429,6 +431,9 @@ struct SourceBlock {
 }
 
 /// Padding lanes: zero moment (and, for nodes, a zero expansion), so they add exactly zero.
+/// Their position is that of the block's first entry, so that their powers of the distance are
+/// finite whenever the first entry's are (a fixed padding position could sit next to a query
+/// and overflow, and `inf * 0` is NaN).
 const EMPTY_NODES: NodeBlock = NodeBlock { c: [[0.0; LANES]; 3], e: [[0.0; LANES]; EXP_LEN] };
 const EMPTY_SOURCES: SourceBlock = SourceBlock { p: [[0.0; LANES]; 3], m: [[0.0; LANES]; 3] };
 
@@ -453,7 +458,7 @@ impl Lists {
     fn push_node(&mut self, c: [f64; 3], e: &Expansion) {
         let (b, l) = (self.n_nodes / LANES, self.n_nodes % LANES);
         if l == 0 {
-            self.nodes.push(EMPTY_NODES);
+            self.nodes.push(NodeBlock { c: c.map(|x| [x; LANES]), ..EMPTY_NODES });
         }
         let blk = &mut self.nodes[b];
         for k in 0..3 {
@@ -469,7 +474,7 @@ impl Lists {
     fn push_source(&mut self, p: [f64; 3], m: [f64; 3]) {
         let (b, l) = (self.n_sources / LANES, self.n_sources % LANES);
         if l == 0 {
-            self.sources.push(EMPTY_SOURCES);
+            self.sources.push(SourceBlock { p: p.map(|x| [x; LANES]), ..EMPTY_SOURCES });
         }
         let blk = &mut self.sources[b];
         for k in 0..3 {
@@ -480,7 +485,7 @@ impl Lists {
     }
 }
 
-/// `1 / s`, or 0 where `s == 0` (a query on a source, or a padding lane at the query).
+/// `1 / s`, or 0 where `s == 0` (a query on a source).
 #[inline(always)]
 fn safe_inv(s: f64) -> f64 {
     if s > 0.0 {
@@ -758,7 +763,8 @@ where
     if e - s <= PAR_CHUNK {
         return f(s, e);
     }
-    let parts: Vec<T> = (s..e).step_by(PAR_CHUNK).collect::<Vec<_>>().into_par_iter().map(|a| f(a, (a + PAR_CHUNK).min(e))).collect();
+    let parts: Vec<T> =
+        (s..e).step_by(PAR_CHUNK).collect::<Vec<_>>().into_par_iter().map(|a| f(a, (a + PAR_CHUNK).min(e))).collect();
     let mut it = parts.into_iter();
     let first = it.next().expect("non-empty range");
     it.fold(first, combine)
@@ -1009,7 +1015,7 @@ fn build_par(codes: &[u64], s: usize, e: usize, leaf_size: usize) -> Vec<Topo> {
 
 #[cfg(test)]
 mod tests {
-    use super::super::DirectEvaluator;
+    use super::super::{kernel, DirectEvaluator};
     use super::*;
     use std::f64::consts::PI;
 
@@ -1168,7 +1174,8 @@ mod tests {
                 };
                 let d = [f[0] - ef[k][0], f[1] - ef[k][1], f[2] - ef[k][2]];
                 ferr = ferr.max(norm(d) / norm(ef[k]));
-                uerr = uerr.max((u - eu[k]).abs() / eu[k].abs().max(1e-3 * eu.iter().map(|v| v.abs()).fold(0.0, f64::max)));
+                uerr = uerr
+                    .max((u - eu[k]).abs() / eu[k].abs().max(1e-3 * eu.iter().map(|v| v.abs()).fold(0.0, f64::max)));
             }
             eprintln!("order {order}: max rel field err {ferr:.2e}, potential err {uerr:.2e}");
             assert!(ferr < prev.0 / 4.0 && uerr < prev.1 / 4.0, "order {order} does not improve");
@@ -1280,8 +1287,14 @@ mod tests {
         let bits = |f: &[[f64; 3]]| f.iter().flat_map(|v| v.map(f64::to_bits)).collect::<Vec<_>>();
         assert_eq!(bits(&f1), bits(&f2));
         assert_eq!(bits(&f1), bits(&f3));
-        assert_eq!(u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), u2.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
-        assert_eq!(u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), u3.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        assert_eq!(
+            u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            u2.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        assert_eq!(
+            u1.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            u3.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
     }
 
     #[test]
@@ -1384,6 +1397,38 @@ mod tests {
     }
 
     #[test]
+    fn queries_near_the_origin_stay_finite() {
+        // Padding lanes must not overflow for a query next to where a padding entry might sit.
+        let c = sphere(1000, 1.0, 51);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
+        let q = [[0.0; 3], [1e-40, 0.0, 0.0], [0.0, -1e-200, 1e-160]];
+        let (f, u) = (tree.field(&q), tree.potential(&q));
+        let (fd, ud) =
+            (DirectEvaluator::new(c.dipoles(), 0.0).field(&q), DirectEvaluator::new(c.dipoles(), 0.0).potential(&q));
+        for k in 0..q.len() {
+            assert!(f[k].iter().all(|v| v.is_finite()) && u[k].is_finite(), "query {k}: {:?} {}", f[k], u[k]);
+            assert!((u[k] - ud[k]).abs() < 1e-3, "query {k}: {} vs {}", u[k], ud[k]);
+            assert!(norm([0, 1, 2].map(|i| f[k][i] - fd[k][i])) < 1e-2 * (1.0 + norm(fd[k])));
+        }
+    }
+
+    #[test]
+    fn a_tree_that_is_one_leaf_matches_direct() {
+        let c = random_cloud(11, 52);
+        let tree = DipoleTree::new(c.dipoles(), TreeParams::default());
+        assert_eq!(tree.num_nodes(), 1);
+        let mut rng = Rng(53);
+        let q: Vec<[f64; 3]> =
+            (0..50).map(|_| [rng.next(), rng.next(), rng.next()]).chain(c.p.iter().copied()).collect();
+        let d = DirectEvaluator::new(c.dipoles(), 0.0);
+        let (med, _, max) = field_errors(&tree.field(&q), &d.field(&q));
+        assert!(med < 1e-14 && max < 1e-12, "{med} {max}");
+        for (a, b) in tree.potential(&q).iter().zip(d.potential(&q)) {
+            assert!((a - b).abs() < 1e-12 * (1.0 + b.abs()));
+        }
+    }
+
+    #[test]
     fn zero_weights_are_harmless() {
         let mut c = sphere(500, 1.0, 15);
         c.w.iter_mut().for_each(|w| *w = 0.0);
@@ -1461,10 +1506,15 @@ mod tests {
         let n2 = n1 + c.p.iter().step_by(11).count();
         let n3 = n2 + 200;
         let surface_scale = direct[..n1].iter().map(|v| norm(*v)).sum::<f64>() / n1 as f64;
-        for (name, a, b) in [("sources", 0, n1), ("near surface", n1, n2), ("empty space", n2, n3), ("outside", n3, q.len())] {
+        for (name, a, b) in
+            [("sources", 0, n1), ("near surface", n1, n2), ("empty space", n2, n3), ("outside", n3, q.len())]
+        {
             let (med, p99, max) = field_errors(&all_f[a..b], &direct[a..b]);
             let abs = (a..b).map(|k| norm([0, 1, 2].map(|i| all_f[k][i] - direct[k][i]))).fold(0.0, f64::max);
-            eprintln!("{name}: relative median {med:.2e}, p99 {p99:.2e}, max {max:.2e}; max abs / surface |E| {:.2e}", abs / surface_scale);
+            eprintln!(
+                "{name}: relative median {med:.2e}, p99 {p99:.2e}, max {max:.2e}; max abs / surface |E| {:.2e}",
+                abs / surface_scale
+            );
             // Off the surface the field of a closed double layer nearly cancels, so there only
             // the absolute error is meaningful.
             if b <= n2 {
@@ -1502,13 +1552,20 @@ mod tests {
         (ticks(11) + ticks(12)) / 100.0
     }
 
-    /// `cargo test --release --lib field::tree -- --ignored --nocapture speed`
+    /// `cargo test --release --lib field::tree::tests::speed -- --ignored --nocapture`; knobs:
+    /// `TREE_SPEED_N` (1e6), `TREE_SPEED_SHAPE` (torus, or sphere), `TREE_SPEED_THETA`,
+    /// `TREE_SPEED_LEAF`, `TREE_SPEED_GROUP`, `TREE_SPEED_DIRECT` (queries checked against direct),
+    /// `TREE_SPEED_ISAS` (time each instruction set), `TREE_SPEED_BUILD_ONLY`.
     #[test]
     #[ignore]
     fn speed() {
         use std::time::Instant;
         let n: usize = std::env::var("TREE_SPEED_N").ok().and_then(|s| s.parse().ok()).unwrap_or(1_000_000);
-        let mut c = torus(n, 21);
+        let mut c = if std::env::var("TREE_SPEED_SHAPE").as_deref() == Ok("sphere") {
+            sphere(n, 1.0, 21)
+        } else {
+            torus(n, 21)
+        };
         // A lumpy surface rather than a perfect one: perturb radially and flip 10 % of normals.
         let mut rng = Rng(22);
         for p in &mut c.p {
@@ -1522,6 +1579,10 @@ mod tests {
         let (t, cpu) = (Instant::now(), cpu_seconds());
         let mut tree = DipoleTree::new(c.dipoles(), params);
         let (build, build_cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+        eprintln!("build: {build:.3} s wall, {build_cpu:.2} cpu-s, {} nodes", tree.num_nodes());
+        if std::env::var("TREE_SPEED_BUILD_ONLY").is_ok() {
+            return;
+        }
         if let Some(g) = std::env::var("TREE_SPEED_GROUP").ok().and_then(|s| s.parse().ok()) {
             tree.group_size = g;
         }
@@ -1549,7 +1610,11 @@ mod tests {
         let (eval, eval_cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
         let (t, cpu) = (Instant::now(), cpu_seconds());
         let _u = tree.potential(&c.p);
-        eprintln!("potential at all sources: {:.3} s wall, {:.2} cpu-s", t.elapsed().as_secs_f64(), cpu_seconds() - cpu);
+        eprintln!(
+            "potential at all sources: {:.3} s wall, {:.2} cpu-s",
+            t.elapsed().as_secs_f64(),
+            cpu_seconds() - cpu
+        );
         let m: usize = std::env::var("TREE_SPEED_DIRECT").ok().and_then(|s| s.parse().ok()).unwrap_or(1000).min(n);
         let sub: Vec<[f64; 3]> = c.p.iter().step_by(n / m).take(m).copied().collect();
         let (t, cpu) = (Instant::now(), cpu_seconds());

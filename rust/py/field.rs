@@ -17,8 +17,10 @@ fn evaluate<T: Send>(
     softening: f64,
     run: impl Fn(&dyn FieldEvaluator, &[[f64; 3]]) -> T + Send + Sync,
 ) -> PyResult<T> {
-    if !(theta >= 0.0 && theta.is_finite()) {
-        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!("theta must be finite and >= 0, got {theta}"))));
+    if !(0.0..1.0).contains(&theta) {
+        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
+            "theta (the opening angle) must be in [0, 1), got {theta}"
+        ))));
     }
     if !(softening >= 0.0 && softening.is_finite()) {
         return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
