@@ -98,7 +98,8 @@ def run_method(fn, points, truth, mesh=None):
     try:
         normals, seconds = common.timed(fn, points)
     except Exception as exc:  # noqa: BLE001 - a crash is a result
-        return {"error": f"{type(exc).__name__}: {exc}"}
+        first = (str(exc).strip().splitlines() or [""])[0]
+        return {"error": f"{type(exc).__name__}: {first[:160]}"}
     score = common.outward(normals, truth)
     out = {"outward": score, "sign_free": common.sign_free(score), "seconds": seconds}
     if mesh is not None and mesh.body_count > 1:
@@ -214,8 +215,9 @@ def report(args, rows, use_network, network_reason, env):
     if held:
         summary.append(mean_row("mean held-out meshes †", held))
     summary.append(mean_row("mean all", rows))
-    full = md_full = common.md_table(headers, table + summary)
-    summary_table = common.md_table(["", "", "", *headers[3:]], summary)
+    align = ["l", "l", "l"] + ["r"] * 6 + ["l"]
+    full = md_full = common.md_table(headers, table + summary, align)
+    summary_table = common.md_table(["", "", "", *headers[3:]], summary, align)
     flipped = [r for r in rows if r["flipped"]]
 
     legend = (f"{rows[0]['n'] if rows else args.n} points per cloud, k = {args.k}; seeded (base seed {args.seed}). "
@@ -230,7 +232,7 @@ def report(args, rows, use_network, network_reason, env):
     if not use_network:
         legend += f" Network column unavailable: {network_reason}."
     flip_text = ("Clouds flipped as a whole by dipole-rs (network off): "
-                 + ", ".join(f"{r['name']} ({r['condition']}, outward {r['dipole']['outward']:.4f})" for r in flipped)
+                 + ", ".join(f"{r['name']} ({r['condition']}, outward {r['dipole']['outward']:.4f})" for r in flipped) + "."
                  if flipped else "No cloud was flipped as a whole by dipole-rs (network off).")
     comp = [r for r in rows if r["flipped_components"]]
     if comp:

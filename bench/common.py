@@ -401,7 +401,7 @@ def md_table(headers, rows, align=None):
     lines = ["| " + " | ".join(str(h) for h in headers) + " |",
              "| " + " | ".join(rule[a] for a in align) + " |"]
     for row in rows:
-        lines.append("| " + " | ".join(str(c).replace("|", "\\|") for c in row) + " |")
+        lines.append("| " + " | ".join(str(c).replace("|", "\\|").replace("\n", " ") for c in row) + " |")
     return "\n".join(lines)
 
 

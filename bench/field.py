@@ -14,7 +14,9 @@ summation). Query counts grow until a call takes about ``--tree-target`` seconds
 would exceed ``--direct-budget`` seconds (direct); only measured numbers are reported, nothing
 is extrapolated. The tree's error is measured against the direct result on the queries of the
 largest direct call: relative error ``|E_tree - E_direct| / |E_direct|`` of the field and
-absolute error of the winding number (median, 95th percentile, max), per query set.
+absolute error of the winding number (median, 95th percentile, max), per query set, for the
+true normals and for the same normals with random signs (the outward field cancels away from a
+closed surface, so relative errors there are against a tiny |E|).
 
     python bench/field.py                 # sources 10k, 100k, 1M
     python bench/field.py --quick         # sources 10k, 50k, short budgets
@@ -109,6 +111,28 @@ def stats(x):
     return {"median": float(np.median(x)), "p95": float(np.percentile(x, 95)), "max": float(np.max(x)), "count": len(x)}
 
 
+def error_stats(name, tree, direct, kind):
+    """Per query set (volume, near, all): statistics of the tree's error against direct. The
+    field's error is relative, ``|E_tree - E_direct| / |E_direct|``, with ``scaled_max`` the
+    largest ``|E_tree - E_direct|`` over the RMS of ``|E_direct|`` in the set; the winding
+    number's error is absolute."""
+    if name == "dipole_field":
+        diff = np.linalg.norm(tree - direct, axis=1)
+        mag = np.linalg.norm(direct, axis=1)
+        err = diff / np.maximum(mag, 1e-300)
+    else:
+        diff = err = np.abs(tree - direct)
+        mag = np.abs(direct)
+    out = {}
+    for k in ("volume", "near", "all"):
+        sel = np.ones(len(kind), bool) if k == "all" else kind == k
+        if not np.any(sel):
+            continue
+        out[k] = stats(err[sel])
+        out[k]["scaled_max"] = float(diff[sel].max() / max(np.sqrt(np.mean(mag[sel] ** 2)), 1e-300))
+    return out
+
+
 def run_size(args, n, theta):
     import dipole_rs
     from dipole_rs.field import point_areas
@@ -119,29 +143,26 @@ def run_size(args, n, theta):
     areas, t_areas = common.timed(point_areas, points)
     queries, kind = make_queries(points, normals, args.max_queries, common.stable_seed("queries", n, base=args.seed))
     result = {"sources": n, "areas_seconds": t_areas, "functions": {}}
+    signs = np.random.default_rng(common.stable_seed("signs", n, base=args.seed)).choice([-1.0, 1.0], size=n)
+    flipped = normals * signs[:, None]
     for name in ("dipole_field", "winding_number"):
         fn = calls(name, points, normals, areas)
         _, t_one = common.timed(fn, queries[:1], theta)  # one query: setup (tree build, conversions)
         m_t, s_t, _ = throughput(fn, queries, theta, args.tree_target)
         m_d, s_d, direct = throughput(fn, queries, 0.0, args.direct_budget, budget=args.direct_budget)
         e = min(m_d, args.error_queries)
-        tree = fn(queries[:e], theta)
-        direct = direct[:e]
-        if name == "dipole_field":
-            err = np.linalg.norm(tree - direct, axis=1) / np.maximum(np.linalg.norm(direct, axis=1), 1e-300)
-        else:
-            err = np.abs(tree - direct)
-        per_kind = {k: stats(err[kind[:e] == k]) for k in ("volume", "near") if np.any(kind[:e] == k)}
-        per_kind["all"] = stats(err)
+        errors = {"oriented": error_stats(name, fn(queries[:e], theta), direct[:e], kind[:e])}
+        fn_random = calls(name, points, flipped, areas)
+        errors["random-sign"] = error_stats(name, fn_random(queries[:e], theta), fn_random(queries[:e], 0.0), kind[:e])
         result["functions"][name] = {
             "tree": {"theta": theta, "queries": m_t, "seconds": s_t, "qps": m_t / s_t, "one_query_seconds": t_one},
             "direct": {"theta": 0.0, "queries": m_d, "seconds": s_d, "qps": m_d / s_d},
-            "error": per_kind,
+            "error": errors,
         }
+        a = errors["oriented"]["all"]
         print(f"{fmt_count(n):>5s} {name:14s} tree {m_t / s_t:12,.0f} q/s ({m_t} q in {s_t:.2f}s, 1 query "
               f"{t_one * 1000:.0f} ms) | direct {m_d / s_d:10,.0f} q/s ({m_d} q in {s_d:.2f}s) | "
-              f"err median {per_kind['all']['median']:.2e} p95 {per_kind['all']['p95']:.2e} max {per_kind['all']['max']:.2e}",
-              flush=True)
+              f"err median {a['median']:.2e} p95 {a['p95']:.2e} max {a['max']:.2e}", flush=True)
     del dipole_rs
     return result
 
@@ -161,17 +182,18 @@ def tables(results):
                          f"{t['qps'] / d['qps']:.0f}×", fmt_seconds(t["one_query_seconds"]),
                          f"{t['queries']:,} q in {fmt_seconds(t['seconds'])} / {d['queries']:,} q in {fmt_seconds(d['seconds'])}"])
     speed = common.md_table(head, rows)
-    head = ["sources", "query set", "queries", "field rel. error median", "p95", "max",
-            "winding abs. error median", "p95", "max"]
+    head = ["sources", "normals", "query set", "queries", "field rel. error median", "p95", "max",
+            "field max error / RMS", "winding abs. error median", "p95", "max"]
     rows = []
     for r in results:
         ef, ew = r["functions"]["dipole_field"]["error"], r["functions"]["winding_number"]["error"]
-        for k in ("volume", "near", "all"):
-            if k not in ef:
-                continue
-            a, b = ef[k], ew.get(k, {})
-            rows.append([fmt_count(r["sources"]), k, a["count"], _e(a["median"]), _e(a["p95"]), _e(a["max"]),
-                         _e(b["median"]), _e(b["p95"]), _e(b["max"])])
+        for mode in ("oriented", "random-sign"):
+            for k in ("volume", "near"):
+                if k not in ef[mode]:
+                    continue
+                a, b = ef[mode][k], ew[mode].get(k, {})
+                rows.append([fmt_count(r["sources"]), mode, k, a["count"], _e(a["median"]), _e(a["p95"]),
+                             _e(a["max"]), _e(a["scaled_max"]), _e(b["median"]), _e(b["p95"]), _e(b["max"])])
     error = common.md_table(head, rows)
     return speed, error
 
@@ -191,7 +213,10 @@ def main(argv=None):
               f"0.2-1% of the diagonal off the surface (`near`). Query counts grow until a tree call takes about "
               f"{args.tree_target:g} s or a direct call would pass {args.direct_budget:g} s; throughput is that last "
               f"measured call (tree build included), nothing extrapolated. Errors: tree against direct on the "
-              f"queries of the last direct call (at most {args.error_queries}).")
+              f"queries of the last direct call (at most {args.error_queries}), with the true (outward) normals and with "
+              f"random signs. With outward normals on a closed surface the exact field nearly cancels away from the "
+              f"surface (E is proportional to the gradient of a winding number that is constant there), so `volume` relative errors are "
+              f"relative to a tiny |E|; the column 'field max error / RMS' divides by the set's RMS |E| instead.")
     md = "\n\n".join(["# Field evaluation: tree against direct", f"_{common.environment_line(env)}_", legend,
                       "## Throughput", speed, "## Tree error", error])
     raw = {"environment": env, "args": vars(args), "theta": theta, "results": results}

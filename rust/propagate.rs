@@ -338,9 +338,6 @@ fn outward_sign(points: &[Vec3], normals: &[Vec3], weights: &[f64], mean_winding
 /// facing into the material, -1/2 a separate object turned inside out.
 /// The band is wide because the winding number is noisy right on a sampled surface.
 const WINDING_BAND: (f64, f64) = (-0.25, 1.25);
-/// The nesting pass runs only on clouds that enclose something (mean winding above this):
-/// on open and flat clouds the winding number at the points says little.
-const NESTING_MIN_WINDING: f64 = 0.3;
 /// Neighbours within this |cos| of the tangent plane count as the same sheet.
 const SAME_SHEET_COS: f64 = 0.5;
 /// Rounds of the nesting pass.
@@ -430,7 +427,7 @@ pub fn propagate(
         winding.par_iter_mut().for_each(|w| *w = -*w);
     }
     let mut nesting_flips = 0;
-    if mean(&winding) > NESTING_MIN_WINDING {
+    {
         for _ in 0..NESTING_PASSES {
             cancel.check()?;
             let smoothed = same_sheet_mean(points, &normals, &winding, knn);

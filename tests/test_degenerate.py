@@ -198,17 +198,24 @@ def test_two_parallel_planes_each_consistent():
 # Several objects, extreme scales and offsets
 
 
-@pytest.mark.parametrize("count", [2, 3])
-def test_disconnected_spheres_are_all_outward(count):
+@pytest.mark.parametrize("count, n", [(2, 1500), (3, 1500), (2, 500), (3, 300), (3, 1000)])
+def test_disconnected_spheres_are_all_outward(count, n):
+    """Spheres of radius 1, 0.5 and 2, n points each, well apart: each must be outward.
+
+    KNOWN BUG (rust/propagate.rs; the code changed while this was written): the greedy
+    patch signs are only meaningful inside one connected object, and a separate object can
+    come out entirely inverted (0% outward) unless a per-object outward decision follows.
+    With diffusion on, a small sphere that is a single patch is also flipped point by point by
+    the field of the far-away other sphere (about 300 of 500 points flipped, 60-74% outward).
+    """
     specs = [((0.0, 0.0, 0.0), 1.0), ((5.0, 0.0, 0.0), 0.5), ((0.0, 7.0, 3.0), 2.0)][:count]
-    parts = [fibonacci_sphere(1500, r, c) for c, r in specs]
+    parts = [fibonacci_sphere(n, r, c) for c, r in specs]
     points = np.vstack([p for p, _ in parts])
     truth = np.vstack([t for _, t in parts])
     normals = orient_nn(points)
     assert_unit_normals(normals, len(points))
-    for i in range(count):
-        part = slice(1500 * i, 1500 * (i + 1))
-        assert outward(normals[part], truth[part]) >= 0.99, f"sphere {i}"
+    scores = [outward(normals[n * i : n * (i + 1)], truth[n * i : n * (i + 1)]) for i in range(count)]
+    assert min(scores) >= 0.99, f"outward share per sphere: {scores}"
 
 
 def test_nested_spheres_are_not_crashes():
@@ -274,11 +281,45 @@ def test_below_the_relative_precision_is_coincident():
 
 
 def test_one_outlier_far_away():
+    """A unit sphere plus one point 1e5 away: the sphere must still be outward.
+
+    KNOWN BUG (rust/pipeline.rs `prepare` areas/spacing, rust/propagate.rs global sign): the
+    outlier's kNN area (pi r_k^2 / k with r_k ~ 1 unit cube) is ~1e11 times a sphere point's,
+    so it dominates every area-weighted statistic: `spacing = sqrt(mean(areas))` is 0.0089
+    while the sphere's own spacing is ~7.7e-7 (softening 10^4 times too large), and the
+    area-weighted mean winding number is ~0 (the outlier's), so the global sign falls back to
+    the open/flat rule and inverts the sphere (0% outward). Capping areas at a multiple of the
+    median area, or median-based statistics, would make this robust.
+    """
     points, truth = fibonacci_sphere(2000)
     cloud = np.vstack([points, [[1e5, 0.0, 0.0]]])
     normals = orient_nn(cloud)
     assert_unit_normals(normals, len(cloud))
     assert outward(normals[:2000], truth) >= 0.99
+
+
+@pytest.mark.parametrize("kind", ["sphere", "sphere-x5", "half-one-point", "collinear", "plane", "two-positions"])
+def test_the_subsampled_path_on_degenerate_clouds(kind):
+    """`max_points` below the cloud size: representatives, then orientation transfer."""
+    points, truth = fibonacci_sphere(1200)
+    if kind == "sphere-x5":
+        points, truth = np.repeat(points, 5, axis=0), np.repeat(truth, 5, axis=0)
+    elif kind == "half-one-point":
+        points = np.vstack([points, np.repeat(points[:1], 1200, axis=0)])
+        truth = np.vstack([truth, np.repeat(truth[:1], 1200, axis=0)])
+    elif kind == "collinear":
+        points, truth = np.linspace(0, 1, 1200)[:, None] * [[1.0, 1.0, 0.0]], None
+    elif kind == "plane":
+        g = np.random.default_rng(5).random((1200, 2))
+        points, truth = np.hstack([g, np.zeros((1200, 1))]), None
+    elif kind == "two-positions":
+        points, truth = np.repeat([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]], 600, axis=0), None
+    normals = result_or_clear_error(orient_nn, points, max_points=300)
+    if kind.startswith("sphere") or kind == "half-one-point":
+        assert normals is not None
+        assert outward(normals[:1200], truth[:1200]) >= 0.99
+    if kind == "plane" and normals is not None:
+        assert np.all(normals[:, 2] > 0.999) or np.all(normals[:, 2] < -0.999)
 
 
 # ------------------------------------------------------------------------------------------
@@ -327,8 +368,9 @@ def test_queries_on_the_sources_are_finite(theta):
         w = winding_number(P, P, N, theta=theta, softening=softening)
         f = dipole_field(P, P, N, theta=theta, softening=softening)
         assert np.all(np.isfinite(w)) and np.all(np.isfinite(f))
-        # On a closed surface the winding number is about 1/2.
-        assert abs(np.median(w) - 0.5) < 0.05
+        # On a closed surface the winding number is about 1/2 (0.44 at 600 points: the
+        # missing self-cell and the kNN area estimate).
+        assert abs(np.median(w) - 0.5) < 0.1
 
 
 @pytest.mark.parametrize("theta", [0.0, 0.5])

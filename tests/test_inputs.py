@@ -79,7 +79,7 @@ def assert_clean(excinfo):
 @pytest.mark.parametrize("role", ROLE_IDS)
 @pytest.mark.parametrize(
     "shape",
-    [(12,), (12, 2), (12, 4), (12, 3, 1), (1, 12, 3), (), (3, 12), (0,), (0, 2)],
+    [(12,), (12, 2), (12, 4), (12, 3, 1), (1, 12, 3), (), (3, 12), (0, 2), (0, 3, 1)],
     ids=str,
 )
 def test_wrong_shape_is_a_value_error(role, shape):
@@ -103,6 +103,19 @@ def test_mismatched_areas_and_weights():
     with pytest.raises(ValueError, match="weights") as e:
         dipole_field(Q, P, N, np.ones((len(P), 1)))
     assert_clean(e)
+
+
+def test_an_empty_list_is_an_empty_cloud():
+    empty = np.zeros((0, 3))
+    assert winding_number([], P, N).shape == (0,)
+    assert dipole_field([], P, N).shape == (0, 3)
+    assert np.array_equal(winding_number(Q, [], [], areas=[]), np.zeros(len(Q)))
+    assert np.array_equal(dipole_field(Q, [], []), np.zeros((len(Q), 3)))
+    for fn in (lambda a: orient(a, network=False), estimate_normals):
+        with pytest.raises(DipoleRsError, match="empty"):
+            fn([])
+        with pytest.raises(DipoleRsError, match="empty"):
+            fn(empty)
 
 
 def test_ragged_lists_are_value_errors():
@@ -301,6 +314,12 @@ BAD_OPTIONS = [
     ("orient", dict(grid=-1), ValueError),
     ("orient", dict(grid=1.5), TypeError),
     ("orient", dict(grid=10**30), ValueError),
+    ("orient", dict(patch_size=0), ValueError),
+    ("orient", dict(patch_size=-10), ValueError),
+    ("orient", dict(patch_size=60.0), TypeError),
+    ("orient", dict(max_points=-1), ValueError),
+    ("orient", dict(max_points="all"), TypeError),
+    ("orient", dict(max_points=1e6), TypeError),
     ("orient", dict(min_patch_size=0), ValueError),
     ("orient", dict(min_patch_size=-5), ValueError),
     ("orient", dict(min_patch_size="big"), TypeError),
@@ -370,6 +389,9 @@ def _option_id(case):
 
 @pytest.mark.parametrize("case", BAD_OPTIONS, ids=[_option_id(c) for c in BAD_OPTIONS])
 def test_bad_options_raise_before_any_work(case, monkeypatch):
+    """KNOWN BUG (python/dipole_rs/field.py): `winding_number` computes the default areas
+    (`point_areas`: a kNN over all points) before it checks `theta` and `softening`, so a
+    bad option on a big cloud costs a full kNN first. Suggested: validate both first."""
     fn, kwargs, exc = case
     # With the native module replaced by a tripwire, the error can only come from validation.
     monkeypatch.setattr(dipole_rs.pipeline, "_core", Tripwire())
