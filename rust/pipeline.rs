@@ -113,19 +113,40 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
         None => jet::normals_from_graph(&unit, k, &knn, opts.method),
     };
     cancel.check()?;
-    let areas: Vec<f64> = knn
-        .par_chunks(k)
-        .zip(&unit)
-        .map(|(row, p)| {
-            let far = unit[*row.last().expect("k >= 1") as usize];
-            let d = crate::linalg::sub(far, *p);
-            std::f64::consts::PI * dot(d, d) / k as f64
-        })
-        .collect();
+    let areas = point_areas(&unit, k, &knn);
     let spacing = (areas.iter().sum::<f64>() / areas.len() as f64).sqrt();
     let patches = voxel_patches(&unit, &raw_normals, k, &knn, opts.patch)?;
     let reference = coherence::orient_from_reference(&unit, &raw_normals, &patches);
     Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches })
+}
+
+/// Areas bigger than this many times the median are capped: an isolated outlier would
+/// otherwise outweigh the whole surface (a tenfold density change is a tenfold area change).
+const AREA_CAP: f64 = 100.0;
+
+/// Per-point areas `pi r_k^2 / k` (`r_k`: distance to the k-th neighbour in `knn`), capped at
+/// `AREA_CAP` times the median.
+pub fn point_areas(points: &[Vec3], k: usize, knn: &[u32]) -> Vec<f64> {
+    let mut areas: Vec<f64> = knn
+        .par_chunks(k)
+        .zip(points)
+        .map(|(row, p)| {
+            let far = points[*row.last().expect("k >= 1") as usize];
+            let d = crate::linalg::sub(far, *p);
+            std::f64::consts::PI * dot(d, d) / k as f64
+        })
+        .collect();
+    if areas.is_empty() {
+        return areas;
+    }
+    let mut sorted = areas.clone();
+    let mid = sorted.len() / 2;
+    let median = *sorted.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let cap = AREA_CAP * median;
+    if cap > 0.0 {
+        areas.par_iter_mut().for_each(|a| *a = a.min(cap));
+    }
+    areas
 }
 
 /// The direct evaluator below this many sources, the tree above.

@@ -389,6 +389,9 @@ pub fn propagate(
     let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
     let inter = PatchInteractions::new(points, &moments, weights, patches, &params, cancel)?;
     let (patch_sign, order) = greedy_signs(&inter, patches.flattest(), cancel)?;
+    // A patch with no near patch (a small separate object) only sees far fields, too weak to
+    // second-guess its coherent orientation point by point: diffusion leaves it alone.
+    let isolated: Vec<bool> = (0..patches.len()).map(|p| inter.near_offsets[p] == inter.near_offsets[p + 1]).collect();
     drop(inter);
 
     let mut normals: Vec<Vec3> = normals
@@ -403,8 +406,8 @@ pub fn propagate(
         let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
         let e = field_of_other_patches(points, &moments, weights, &normals, patches, eps2, make);
         let mut flips = 0;
-        for (n, e) in normals.iter_mut().zip(&e) {
-            if dot(*n, *e) < 0.0 {
+        for ((n, e), &l) in normals.iter_mut().zip(&e).zip(&patches.labels) {
+            if dot(*n, *e) < 0.0 && !isolated[l as usize] {
                 *n = [-n[0], -n[1], -n[2]];
                 flips += 1;
             }

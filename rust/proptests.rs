@@ -328,11 +328,17 @@ proptest! {
                 seen[i as usize] += 1;
                 prop_assert_eq!(patches.labels[i as usize] as usize, p);
             }
-            // A patch under the minimum size has no kNN edge to another patch left.
+            // A patch under the minimum size has no kNN edge to another patch left, except
+            // edges across the faces of a thin wall, which never merge patches.
             if patches.members(p).len() < min_size {
                 for &i in patches.members(p) {
-                    let row = &knn[i as usize * k + 1..(i as usize + 1) * k];
-                    prop_assert!(row.iter().all(|&j| patches.labels[j as usize] as usize == p), "small patch {p} has outside edges");
+                    let i = i as usize;
+                    let row = &knn[i * k + 1..(i + 1) * k];
+                    prop_assert!(
+                        row.iter().all(|&j| patches.labels[j as usize] as usize == p
+                            || crate::linalg::crosses_sheet(unit[i], normals[i], unit[j as usize], normals[j as usize])),
+                        "small patch {p} has outside edges"
+                    );
                 }
             }
             let a = patches.axis[p];

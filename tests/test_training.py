@@ -14,8 +14,14 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
-pytest.importorskip("scipy")  # the numpy reference `prepare` when the Rust one is absent
-pytest.importorskip("manifold3d")  # procedural shapes use manifold booleans
+try:
+    from dipole_rs import _core
+
+    _HAS_PREPARE = hasattr(_core, "prepare")
+except ImportError:  # pragma: no cover
+    _HAS_PREPARE = False
+if not _HAS_PREPARE:  # the training falls back on a numpy `prepare` that needs scipy
+    pytest.importorskip("scipy")
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -502,7 +502,7 @@ def cached_patchset(cache_dir, key_obj, build):
     path = cache_dir / f"patches-{key}.npz"
     meta = cache_dir / f"patches-{key}.json"
     if path.exists() and meta.exists():
-        return PatchSet.load(path), json.loads(meta.read_text())
+        return PatchSet.load(path), {**json.loads(meta.read_text()), "cached": True}
     ps, stats = build()
     cache_dir.mkdir(parents=True, exist_ok=True)
     ps.save(path)

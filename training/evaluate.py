@@ -69,8 +69,8 @@ def main(argv=None):
             "coherence_after": round(float(np.average(after[:, 1], weights=w)), 4) if len(after) else None,
             "patches_99_before": round(float(np.mean(before[:, 1] >= 0.99)), 4) if len(before) else None,
             "patches_99_after": round(float(np.mean(after[:, 1] >= 0.99)), 4) if len(after) else None,
-            "seconds": round(seconds, 3), "patches_per_second": round((~planar).sum() / seconds, 1),
-            "mean_confidence": round(float(conf[np.isin(labels, np.flatnonzero(~planar))].mean()), 4),
+            "seconds": round(seconds, 3), "patches_per_second": round((~planar).sum() / max(seconds, 1e-9), 1),
+            "mean_confidence": round(float(conf[np.isin(labels, np.flatnonzero(~planar))].mean()), 4) if (~planar).any() else None,
         }
         print(name, json.dumps(report["meshes"][name]), flush=True)
     print(json.dumps(report, indent=1))

@@ -8,6 +8,11 @@ Every member is a `model.PatchNet` trained with cross-entropy on the paper's lab
 orienting the patch away from a random reference point and flipping normals at random). Members
 differ in neighbourhood size, width/depth, seed and training subset. Output: ``member_<i>.onnx``,
 ``card.json`` and, for the shipped ensemble, ``tests/data/network_parity.npz``.
+
+The members train at once, one forked process each with ``--threads`` torch threads (default 1;
+``--jobs`` caps the processes), so a 3-member run keeps the 2 cores busy. Data go through
+``dipole_rs._core.prepare`` when the package is built (the numpy reference otherwise) and are
+cached under ``training/runs/cache``.
 """
 
 from __future__ import annotations
@@ -60,7 +65,7 @@ def config_from(args):
     if args.quick:
         cfg = {
             "meshes": ["decimated-knight.off"], "clouds_per_mesh": 1,
-            "kinds": {"cup": 1, "torus": 1}, "val_kinds": {"box_union": 1}, "test_meshes": [],
+            "kinds": {"torus": 1, "box": 1}, "val_kinds": {"torus": 1}, "test_meshes": [],
             "n_range": [3000, 4000], "steps": 25, "points_per_batch": 4096, "warmup": 5,
             "variants": [{"k": 8, "width": 16, "depth": 1, "subset": 1.0}],
         }
@@ -329,7 +334,8 @@ def main(argv=None):
         "hyper_parameters": {k: cfg[k] for k in ("steps", "warmup", "points_per_batch", "lr", "weight_decay", "max_points", "keep_planar",
                                                  "p_flip_max", "centroid_prob", "reflect_prob", "seed", "quick")},
         "optimizer": "AdamW, linear warm-up then cosine to 2% of lr, grad-norm clip 1.0, masked cross-entropy",
-        "seconds": {"data": round(data_seconds, 1), "training": round(train_seconds, 1), "total": round(time.time() - t_start, 1)},
+        "seconds": {"data": round(data_seconds, 1), "data_from_cache": bool(train_stats.get("cached", False)),
+                    "data_build_when_built": train_stats.get("seconds"), "training": round(train_seconds, 1), "total": round(time.time() - t_start, 1)},
         "torch_threads_per_member": args.threads,
         "parallel_members": n_jobs,
         "versions": _versions(),

@@ -59,7 +59,8 @@ def winding_number(queries, points, normals, *, areas=None, theta=DEFAULT_THETA,
     normals : (n, 3) array_like of float
         Oriented normals (normalised here).
     areas : (n,) array_like of float, optional
-        Area per point; estimated from 20 nearest neighbours when omitted (see `point_areas`).
+        Area per point; estimated from 20 nearest neighbours when omitted (as `point_areas`
+        does, with isolated outliers capped at 100 times the median area).
     theta : float, optional
         Opening angle of the tree, in [0, 1): a node whose radius / distance is below it is
         replaced by its multipole expansion (dipole, quadrupole and octupole terms; median
@@ -71,14 +72,13 @@ def winding_number(queries, points, normals, *, areas=None, theta=DEFAULT_THETA,
     -------
     (m,) float64
     """
+    theta, softening = _theta(theta), non_negative_float(softening, "softening")
     queries, points, normals, _ = _sources(queries, points, normals, None)
-    if areas is None:
-        areas = point_areas(points) if len(points) > 1 else np.zeros(len(points))
-    areas = as_vector(areas, "areas", len(points))
-    return _core.winding_number(
-        queries, points, normals, areas, theta=_theta(theta),
-        softening=non_negative_float(softening, "softening"),
-    )
+    if areas is not None:
+        areas = as_vector(areas, "areas", len(points))
+        if (areas < 0).any():
+            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
+    return _core.winding_number(queries, points, normals, areas, theta=theta, softening=softening)
 
 
 def dipole_field(queries, points, normals, weights=None, *, theta=DEFAULT_THETA, softening=0.0):
@@ -100,9 +100,7 @@ def dipole_field(queries, points, normals, weights=None, *, theta=DEFAULT_THETA,
     -------
     (m, 3) float64
     """
+    theta, softening = _theta(theta), non_negative_float(softening, "softening")
     queries, points, normals, _ = _sources(queries, points, normals, None)
     weights = np.ones(len(points)) if weights is None else as_vector(weights, "weights", len(points))
-    return _core.dipole_field(
-        queries, points, normals, weights, theta=_theta(theta),
-        softening=non_negative_float(softening, "softening"),
-    )
+    return _core.dipole_field(queries, points, normals, weights, theta=theta, softening=softening)

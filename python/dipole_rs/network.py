@@ -97,7 +97,7 @@ def _pca_frame(x):
     cov = x.T @ x / max(len(x), 1)
     _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues
     axes = vectors[:, ::-1].copy()  # largest variance first
-    # Make each eigenvector's representation deterministic before choosing its sign.
+    # eigh's signs are arbitrary: fix each of the first two axes by the third moment.
     for j in range(2):
         t = x @ axes[:, j]
         skew = float(np.sum(t**3))

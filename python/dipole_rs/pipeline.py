@@ -94,8 +94,11 @@ def orient(
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    if not isinstance(network, bool):
+    if not isinstance(network, (bool, np.bool_)):
         raise TypeError(f"network must be True or False, got {network!r}")
+    network = bool(network)
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     default_size, default_min = PATCH_DEFAULTS[network]
     patch_size = positive_int(default_size if patch_size is None else patch_size, "patch_size")
     min_patch_size = positive_int(default_min if min_patch_size is None else min_patch_size, "min_patch_size")

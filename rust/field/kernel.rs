@@ -4,6 +4,11 @@ use std::f64::consts::PI;
 
 const INV_4PI: f64 = 1.0 / (4.0 * PI);
 
+/// Squared distances (softening included) at or below this count as a query on top of its
+/// source, which contributes nothing: below it `s^(3/2)` underflows and the kernel would give
+/// inf or NaN. The bindings evaluate in unit-cube coordinates, so this is 1e-100 of the cloud.
+pub const COINCIDENT: f64 = 1e-200;
+
 #[inline(always)]
 fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -14,7 +19,7 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
 pub fn potential(query: [f64; 3], source: [f64; 3], moment: [f64; 3], eps2: f64) -> f64 {
     let d = [query[0] - source[0], query[1] - source[1], query[2] - source[2]];
     let s = dot(d, d) + eps2;
-    if s == 0.0 {
+    if s <= COINCIDENT {
         return 0.0;
     }
     -INV_4PI * dot(moment, d) / (s * s.sqrt())
@@ -25,7 +30,7 @@ pub fn potential(query: [f64; 3], source: [f64; 3], moment: [f64; 3], eps2: f64)
 pub fn field(query: [f64; 3], source: [f64; 3], moment: [f64; 3], eps2: f64) -> [f64; 3] {
     let d = [query[0] - source[0], query[1] - source[1], query[2] - source[2]];
     let s = dot(d, d) + eps2;
-    if s == 0.0 {
+    if s <= COINCIDENT {
         return [0.0; 3];
     }
     let inv_s = 1.0 / s;

@@ -58,6 +58,7 @@
 
 use rayon::prelude::*;
 
+use super::kernel::COINCIDENT;
 use super::{Dipoles, FieldEvaluator};
 
 const INV_4PI: f64 = 1.0 / (4.0 * std::f64::consts::PI);
@@ -488,7 +489,7 @@ impl Lists {
 /// `1 / s`, or 0 where `s == 0` (a query on a source).
 #[inline(always)]
 fn safe_inv(s: f64) -> f64 {
-    if s > 0.0 {
+    if s > COINCIDENT {
         1.0 / s
     } else {
         0.0
@@ -562,7 +563,7 @@ fn potential_group_body<const P: u8>(qs: &[[f64; 3]], lists: &Lists, eps2: f64, 
                 let s = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + eps2;
                 let md = blk.m[0][l] * d[0] + blk.m[1][l] * d[1] + blk.m[2][l] * d[2];
                 let v = -INV_4PI * md / (s * s.sqrt());
-                acc[l] += if s > 0.0 { v } else { 0.0 };
+                acc[l] += if s > COINCIDENT { v } else { 0.0 };
             }
         }
         out.push(lane_sum(&acc));
@@ -687,6 +688,10 @@ impl FieldEvaluator for DipoleTree {
 #[inline(always)]
 fn apply_field<const P: u8>(r: [f64; 3], a: f64, e: &Expansion) -> [f64; 3] {
     let a32 = a * a.sqrt();
+    if a32 == 0.0 {
+        // So far away that |r|^3 overflows: the higher terms would be inf * 0.
+        return [0.0; 3];
+    }
     let a52 = a32 * a;
     let mr = e[0] * r[0] + e[1] * r[1] + e[2] * r[2];
     let mut v = [e[0] * a32, e[1] * a32, e[2] * a32];
@@ -722,6 +727,9 @@ fn apply_field<const P: u8>(r: [f64; 3], a: f64, e: &Expansion) -> [f64; 3] {
 #[inline(always)]
 fn apply_potential<const P: u8>(r: [f64; 3], a: f64, e: &Expansion) -> f64 {
     let a32 = a * a.sqrt();
+    if a32 == 0.0 {
+        return 0.0;
+    }
     let mut u = (e[0] * r[0] + e[1] * r[1] + e[2] * r[2]) * a32;
     if P >= 1 {
         let a52 = a32 * a;
