@@ -115,7 +115,7 @@ def test_main_xyz_output_and_options(ply_sphere, tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("RAYON_NUM_THREADS", "unset-by-test")
     output = tmp_path / "out.xyz"
     code = cli.main([str(ply_sphere), "-o", str(output), "--no-network", "--normals", "pca",
-                     "--k", "12", "--seed", "3", "--threads", "2", "--quiet"])
+                     "--k", "12", "--threads", "2", "--quiet"])
     assert code == 0
     assert os.environ["RAYON_NUM_THREADS"] == "2"
     assert capsys.readouterr().err == ""
@@ -151,8 +151,8 @@ def test_overwrites_a_distinct_existing_output(ply_sphere, capsys):
 
 
 @pytest.mark.skipif(not models_available(), reason="no network ensemble shipped in this build")
-def test_default_uses_the_network(ply_sphere):
-    result = run_cli(ply_sphere, "-q")
+def test_network_flag_uses_the_ensemble(ply_sphere):
+    result = run_cli(ply_sphere, "-q", "--network")
     assert result.returncode == 0, result.stderr
     assert outward_fraction(read_point_cloud(ply_sphere.with_name("ball.oriented.ply"))) >= 0.99
 

@@ -1,7 +1,7 @@
 """``dipole-rs-cli``: orient the normals of a point-cloud file.
 
-    dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--no-network] [--k K]
-                  [--normals {jet,pca,keep}] [--seed N] [--threads N] [--quiet]
+    dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
+                  [--normals {jet,pca,keep}] [--threads N] [--quiet]
 
 Reads a PLY (ascii or binary) or XYZ cloud, orients its normals with `dipole_rs.orient` and
 writes a binary PLY (``<input stem>.oriented.ply`` beside the input unless ``-o`` says
@@ -39,17 +39,17 @@ def _parser():
                              "a name ending in .xyz is written as text")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
-    parser.add_argument("--no-network", action="store_true",
-                        help="make patches coherent with the network-free rule instead of the "
-                             "learned ensemble")
+    network = parser.add_mutually_exclusive_group()
+    network.add_argument("--network", action="store_true",
+                         help="make patches coherent with the learned ensemble (the paper's "
+                              "method) instead of the network-free rule")
+    network.add_argument("--no-network", action="store_true",
+                         help="the network-free rule (default)")
     parser.add_argument("--k", type=int, default=None, metavar="K",
                         help="neighbours for normals, patches and areas (default: library's)")
     parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
                         help="estimate unoriented normals with jets (default) or PCA, or keep "
                              "the file's nx ny nz and orient those")
-    parser.add_argument("--seed", type=int, default=None, metavar="N",
-                        help="seed for randomised steps, passed on where the library takes one "
-                             "(the current pipeline is deterministic)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
@@ -255,7 +255,6 @@ def main(argv=None):
 
 
 def _run(args, progress):
-    import inspect
 
     import numpy as np
 
@@ -283,7 +282,7 @@ def _run(args, progress):
         raise CliError(f"{source} contains no points")
 
     normals = None
-    kwargs = {"network": not args.no_network, "progress": progress}
+    kwargs = {"network": args.network, "progress": progress}
     if args.normals == "keep":
         normals = cloud.normals
         if normals is None:
@@ -292,19 +291,12 @@ def _run(args, progress):
         kwargs["method"] = args.normals
     if args.k is not None:
         kwargs["k"] = args.k
-    if args.seed is not None:
-        try:
-            accepts_seed = "seed" in inspect.signature(dipole_rs.orient).parameters
-        except (TypeError, ValueError):
-            accepts_seed = False
-        if accepts_seed:
-            kwargs["seed"] = args.seed
     try:
         oriented = dipole_rs.orient(cloud.points, normals, **kwargs)
     except FileNotFoundError as error:
         if kwargs["network"]:
-            raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
-                           "--no-network to orient without it)") from error
+            raise CliError(f"{_one_line(error)} (the network ensemble is missing; drop "
+                           "--network to orient without it)") from error
         raise
     properties = {name: values for name, values in cloud.properties.items()
                   if name not in ("nx", "ny", "nz")}
