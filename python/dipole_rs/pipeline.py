@@ -30,7 +30,7 @@ def orient(
     min_patch_size=None,
     softening=1.0,
     diffusion_passes=1,
-    max_points=200_000,
+    max_points=100_000,
     progress=None,
 ):
     """Consistent, outward-facing unit normals for an unoriented point cloud.
