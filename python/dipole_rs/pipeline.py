@@ -8,8 +8,7 @@ from . import _core
 from ._validate import as_rows, choice, non_negative_float, positive_int
 
 METHODS = ("jet", "pca")
-# (patch_size, min_patch_size) by `network`: see `orient`.
-PATCH_DEFAULTS = {True: (200, 100), False: (60, 30)}
+
 
 
 def _unit_float32(normals):
@@ -26,8 +25,8 @@ def orient(
     k=20,
     method="jet",
     grid=0,
-    patch_size=None,
-    min_patch_size=None,
+    patch_size=60,
+    min_patch_size=30,
     softening=1.0,
     diffusion_passes=1,
     max_points=100_000,
@@ -53,12 +52,11 @@ def orient(
         Voxel cells along each axis of the unit cube; 0 (default) picks the grid that gives
         about `patch_size` points a cell.
     patch_size : int, optional
-        Mean cell population the automatic grid aims for. Default: 200 with the network (the
-        paper's scale, the network's training data), 60 without (finer patches make the
-        network-free coherence more reliable).
+        Mean cell population the automatic grid aims for. The paper uses about 200 points a
+        patch (100 at least); finer patches measured better here, with and without the
+        network (bench/accuracy.py), so the default is 60.
     min_patch_size : int, optional
-        Patches with fewer points are merged into a neighbour. Default: 100 with the network,
-        30 without.
+        Patches with fewer points are merged into a neighbour.
     softening : float, optional
         Dipole softening length in units of the mean point spacing (>= 0).
     diffusion_passes : int, optional
@@ -99,9 +97,8 @@ def orient(
     network = bool(network)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
-    default_size, default_min = PATCH_DEFAULTS[network]
-    patch_size = positive_int(default_size if patch_size is None else patch_size, "patch_size")
-    min_patch_size = positive_int(default_min if min_patch_size is None else min_patch_size, "min_patch_size")
+    patch_size = positive_int(patch_size, "patch_size")
+    min_patch_size = positive_int(min_patch_size, "min_patch_size")
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     max_points = positive_int(max_points, "max_points", minimum=0)
