@@ -11,6 +11,35 @@ METHODS = ("jet", "pca")
 
 
 
+# Peak memory of `orient` per input point (measured: about 340 B at 10M points, 480 B at 1M
+# with the interpreter's baseline), with margin.
+BYTES_PER_POINT = 450
+BASE_BYTES = 200 * 2**20
+
+
+def available_memory():
+    """Bytes the system can still give this process (MemAvailable), or None if unknown."""
+    try:
+        with open("/proc/meminfo") as meminfo:
+            for line in meminfo:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
+
+
+def check_memory(n_points):
+    """Raise `MemoryError` before any work when orienting `n_points` cannot fit in memory."""
+    needed = BASE_BYTES + BYTES_PER_POINT * n_points
+    available = available_memory()
+    if available is not None and needed > available:
+        raise MemoryError(
+            f"orienting {n_points} points needs about {needed / 2**30:.1f} GiB of memory, but only "
+            f"{available / 2**30:.1f} GiB is available"
+        )
+
+
 def _unit_float32(normals):
     out = np.asarray(normals, dtype=np.float32)
     length = np.linalg.norm(out, axis=1, keepdims=True)
@@ -76,6 +105,8 @@ def orient(
 
     Raises
     ------
+    MemoryError
+        The cloud cannot fit in the memory available (checked before any work).
     TypeError
         `points` or `normals` is not a real numeric array, or an option has the wrong type.
     ValueError
@@ -102,6 +133,7 @@ def orient(
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     max_points = positive_int(max_points, "max_points", minimum=0)
+    check_memory(len(points))
     report = progress if progress is not None else (lambda stage, fraction: None)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
