@@ -13,7 +13,7 @@ def fibonacci_sphere(n, radius=1.0, centre=(0.0, 0.0, 0.0)):
     r = np.sqrt(1 - z * z)
     t = np.pi * (3 - np.sqrt(5)) * i
     unit = np.stack([r * np.cos(t), r * np.sin(t), z], axis=1)
-    return np.asarray(centre) + radius * unit, unit
+    return np.asarray(centre, dtype=np.float64) + radius * unit, unit
 
 
 @pytest.fixture

@@ -10,14 +10,7 @@ import pytest
 
 from dipole_rs import DipoleRsError, dipole_field, estimate_normals, orient, winding_number
 
-
-def fibonacci_sphere(n, radius=1.0, centre=(0.0, 0.0, 0.0)):
-    i = np.arange(n) + 0.5
-    z = 1 - 2 * i / n
-    r = np.sqrt(1 - z * z)
-    t = np.pi * (3 - np.sqrt(5)) * i
-    unit = np.stack([r * np.cos(t), r * np.sin(t), z], axis=1)
-    return np.asarray(centre, dtype=np.float64) + radius * unit, unit
+from conftest import fibonacci_sphere
 
 
 def outward(normals, truth):
