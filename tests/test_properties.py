@@ -142,7 +142,7 @@ def is_finite_cloud(points):
     st.sampled_from([3, 5, 20]),
     st.sampled_from(["jet", "pca"]),
     st.sampled_from([0, 0, 1, 3]),
-    st.sampled_from([None, 5, 60]),
+    st.sampled_from([5, 60, 200]),
     st.sampled_from([0, 40, 200_000]),
 )
 def test_orient_never_crashes(cloud, k, method, grid, patch_size, max_points):

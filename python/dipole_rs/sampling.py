@@ -16,6 +16,9 @@ __all__ = ["load_mesh", "sample_cloud", "outward_score"]
 def load_mesh(path):
     """Load a triangle mesh whose face normals point outward where it is closed.
 
+    Textured OBJ files need Pillow (``pip install "dipole-rs[test]"`` brings it), because
+    trimesh loads their materials.
+
     Parameters
     ----------
     path : str or Path
