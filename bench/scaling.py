@@ -1,6 +1,6 @@
 """Scaling of dipole-rs with the cloud size, against Open3D's Hoppe MST orientation.
 
-For each size a uniform cloud with light noise (0.1% of the bounding-box diagonal) is sampled
+For each size a uniform cloud with light noise (`--noise`, default 0.1% of the bounding-box diagonal) is sampled
 on the chosen mesh(es), in chunks, and cached under ``bench/.cache/``. Each method then runs in
 a fresh Python process, which reports its wall time (the orientation call only: no imports, no
 loading), its peak resident set size (``VmHWM`` of the child, read by itself: interpreter, library, input
@@ -135,7 +135,7 @@ def plot(rows, path):
 
 def publish(args, rows, env, final):
     tbl = table(rows)
-    legend = (f"Uniform clouds sampled on {', '.join(args.meshes)} with {args.noise:.1%} noise, k = {args.k}, "
+    legend = (f"Uniform clouds sampled on {', '.join(args.meshes)} with {args.noise * 100:.2g}% noise (of the bounding-box diagonal), k = {args.k}, "
               f"dipole-rs network {'on' if args.network else 'off'}. Each entry is a fresh Python process "
               f"({args.repeats} run(s), fastest kept); time is the orientation call only, peak RSS is the "
               "child's own high-water mark `VmHWM` (interpreter, library and input cloud included; in brackets the growth "
