@@ -1,6 +1,6 @@
 """Scaling of dipole-rs with the cloud size, against Open3D's Hoppe MST orientation.
 
-For each size a uniform cloud with light noise (`--noise`, default 0.1% of the bounding-box diagonal) is sampled
+For each size a uniform cloud with light noise (`--noise`, default 0.03% of the bounding-box diagonal) is sampled
 on the chosen mesh(es), in chunks, and cached under ``bench/.cache/``. Each method then runs in
 a fresh Python process, which reports its wall time (the orientation call only: no imports, no
 loading), its peak resident set size (``VmHWM`` of the child, read by itself: interpreter, library, input
@@ -34,7 +34,7 @@ def parse_args(argv=None):
     ap.add_argument("--sizes", default=DEFAULT_SIZES, help=f"comma-separated point counts (default {DEFAULT_SIZES})")
     ap.add_argument("--o3d-max", type=int, default=1_000_000, help="largest size Open3D runs at (default 1000000)")
     ap.add_argument("--meshes", default="bumpy-cube", help="comma-separated mesh stems (default bumpy-cube)")
-    ap.add_argument("--noise", type=float, default=0.001, help="noise, fraction of the bbox diagonal (default 0.001)")
+    ap.add_argument("--noise", type=float, default=0.0003, help="noise, fraction of the bbox diagonal (default 0.0003: at 10M points 0.1%% is over twice the point spacing, and 20-neighbour normals are then noise whatever the orientation)")
     ap.add_argument("--k", type=int, default=20, help="neighbours for both methods (default 20)")
     ap.add_argument("--network", action="store_true", help="run dipole-rs with network=True")
     ap.add_argument("--repeats", type=int, default=1, help="fresh-process runs per point; the fastest is kept")
