@@ -11,9 +11,9 @@ METHODS = ("jet", "pca")
 
 
 
-# Peak memory of `orient` per input point (measured: about 340 B at 10M points, 480 B at 1M
-# with the interpreter's baseline), with margin.
-BYTES_PER_POINT = 450
+# Peak memory of `orient` per input point, with margin: bench/scaling.py measured a peak RSS of
+# 1.4 GiB at 10M points (about 150 B a point, input included).
+BYTES_PER_POINT = 250
 BASE_BYTES = 200 * 2**20
 
 
