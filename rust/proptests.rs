@@ -2,8 +2,7 @@
 //! duplicates, NaN coordinates, lines, planes, tiny, huge and subnormal scales.
 //!
 //! Each entry point must return `Ok` with well-formed output (right length, finite, unit
-//! normals, a partition, ...) or an `Err`, and never panic. Known bugs that are not fixed yet
-//! are `#[ignore]`d tests at the end (run them with `cargo test --release -- --ignored`).
+//! normals, a partition, ...) or an `Err`, and never panic. Regression tests for fixed bugs are at the end.
 
 use proptest::prelude::*;
 use proptest::test_runner::Config;
@@ -455,11 +454,10 @@ fn subnormal_cloud_orients() {
     assert!(normals.iter().all(|n| (dot(*n, *n) - 1.0).abs() < 1e-9));
 }
 
-/// Known bug (field/kernel.rs): a query 1e-110 from a source, with no softening, gets
-/// `s * s.sqrt()` = 0 (underflow) and `1 / s` = inf, so -inf / NaN instead of the finite
-/// values (|u| ~ 1/d^2 = 1e220 radially, the other sources' sum tangentially).
+/// Regression (field/kernel.rs): a query 1e-110 from a source, with no softening, once got
+/// `s * s.sqrt()` = 0 (underflow) and `1 / s` = inf, so -inf / NaN. Such a source now counts
+/// as coincident (`kernel::COINCIDENT`) and contributes nothing.
 #[test]
-#[ignore = "known bug in field/kernel.rs: near-coincident queries give inf/NaN"]
 fn kernel_is_finite_for_near_coincident_queries() {
     let pts = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
     let normals = [[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
@@ -472,10 +470,10 @@ fn kernel_is_finite_for_near_coincident_queries() {
     assert!(e.iter().flatten().all(|v| v.is_finite()), "{e:?}");
 }
 
-/// Known bug (field/tree.rs `apply_field` / `apply_potential`): far from the sources (here
-/// 1e120) the octupole term computes `inf * 0` (`O(r, r, r)` overflows, `a^(9/2)` underflows).
+/// Regression (field/tree.rs `apply_field` / `apply_potential`): far from the sources (here
+/// 1e120) the octupole term once computed `inf * 0`; an expansion whose `a^(3/2)` underflows
+/// now contributes 0.
 #[test]
-#[ignore = "known bug in field/tree.rs: far queries give NaN"]
 fn tree_is_finite_far_away() {
     let pts: Vec<Vec3> = (0..200).map(|i| [(i % 7) as f64 * 0.1, (i % 11) as f64 * 0.1, (i % 13) as f64 * 0.1]).collect();
     let normals: Vec<Vec3> = (0..200).map(|i| [1.0, (i % 3) as f64, 0.5]).collect();
