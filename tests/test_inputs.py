@@ -149,11 +149,12 @@ NON_NUMERIC = {
 }
 
 
-@pytest.mark.parametrize("role", ROLE_IDS)
-@pytest.mark.parametrize("kind", list(NON_NUMERIC))
+@pytest.mark.parametrize(
+    "role,kind",
+    # normals=None is not bad input: it means "estimate them".
+    [(r, k) for k in NON_NUMERIC for r in ROLE_IDS if not (k == "None" and r == "orient.normals")],
+)
 def test_non_numeric_input_is_a_type_error(role, kind):
-    if kind == "None" and role == "orient.normals":
-        pytest.skip("normals=None means: estimate them")
     value = NON_NUMERIC[kind](good(role))
     with pytest.raises(TypeError) as e:
         call(role, value)
