@@ -73,7 +73,7 @@ def config_from(args):
         cfg = {
             "meshes": data.TRAIN_MESHES, "clouds_per_mesh": 6,
             "kinds": {k: 7 for k in data.PROCEDURAL_KINDS}, "val_kinds": {k: 1 for k in data.PROCEDURAL_KINDS},
-            "test_meshes": data.HELD_OUT_MESHES, "n_range": [10000, 30000], "steps": 1500,
+            "test_meshes": data.HELD_OUT_MESHES, "n_range": [10000, 30000], "steps": 2400,
             "points_per_batch": 6144, "warmup": 100, "variants": MEMBER_VARIANTS,
         }
     if args.clouds_per_mesh is not None:

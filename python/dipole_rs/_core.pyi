@@ -42,18 +42,6 @@ def propagate(
     """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
     global_flip bool, mean_winding float."""
 
-def orient_no_net(
-    points: F64,
-    normals: Optional[F64] = None,
-    *,
-    k: int = 20,
-    method: str = "jet",
-    grid: int = 0,
-    min_patch_size: int = 30,
-    patch_size: int = 60,
-    softening: float = 1.0,
-    diffusion_passes: int = 1,
-) -> F64: ...
 def winding_number(queries: F64, points: F64, normals: F64, areas: Optional[F64] = None, *, theta: float, softening: float) -> F64: ...
 def dipole_field(queries: F64, points: F64, normals: F64, weights: F64, *, theta: float, softening: float) -> F64: ...
 def representatives(points: F64, target: int) -> I64: ...

@@ -191,6 +191,8 @@ class PatchEnsemble:
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.log_severity_level = 3
+        # No busy-waiting between ops: on a shared or busy CPU spinning threads slow it down.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         self.paths = paths
         self.sessions = []
         self.k = []

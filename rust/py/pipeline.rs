@@ -126,33 +126,9 @@ fn propagate<'py>(
     Ok(out)
 }
 
-/// The whole network-free pipeline in one call.
-#[pyfunction]
-#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=30, patch_size=60, softening=1.0, diffusion_passes=1))]
-#[allow(clippy::too_many_arguments)]
-fn orient_no_net<'py>(
-    py: Python<'py>,
-    points: PyReadonlyArray2<'py, f64>,
-    normals: Option<PyReadonlyArray2<'py, f64>>,
-    k: usize,
-    method: &str,
-    grid: usize,
-    min_patch_size: usize,
-    patch_size: usize,
-    softening: f64,
-    diffusion_passes: usize,
-) -> PyResult<Bound<'py, numpy::PyArray2<f64>>> {
-    let opts = options(k, method, grid, min_patch_size, patch_size, softening, diffusion_passes)?;
-    let points = rows(&points, "points")?;
-    let normals = normals.as_ref().map(|n| rows(n, "normals")).transpose()?;
-    let out = run_detached(py, |cancel| pipeline::orient(points, normals, &opts, cancel))?;
-    Ok(rows_to_py(py, out))
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(prepare, m)?)?;
     m.add_function(wrap_pyfunction!(coherent_patches, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
-    m.add_function(wrap_pyfunction!(orient_no_net, m)?)?;
     Ok(())
 }
