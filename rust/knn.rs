@@ -92,17 +92,11 @@ pub fn map_in_spatial_order<T: Send + Sync + Clone + Default, S: Send>(
 /// then its `k - 1` nearest other points. `k` is clamped to the number of points.
 pub fn knn_graph(points: &[[f64; 3]], index: &PointIndex, k: usize) -> (usize, Vec<u32>) {
     let k = k.clamp(1, points.len().max(1));
-    let mut graph = vec![0u32; points.len() * k];
+    // Rows are filled in Morton order (cache-friendly queries), then put back in input order.
     let order = spatial_order(points);
-    let mut rows: Vec<&mut [u32]> = graph.chunks_mut(k).collect();
-    let mut ordered_rows: Vec<(u32, &mut [u32])> = Vec::with_capacity(points.len());
-    // Pair each row with its point, in Morton order.
-    let mut slots: Vec<Option<&mut [u32]>> = rows.drain(..).map(Some).collect();
-    for &i in &order {
-        ordered_rows.push((i, slots[i as usize].take().expect("each index once")));
-    }
-    ordered_rows.par_iter_mut().for_each_init(Vec::new, |buf, (i, row)| {
-        let i = *i as usize;
+    let mut ordered = vec![0u32; points.len() * k];
+    ordered.par_chunks_mut(k).zip(order.par_iter()).for_each_init(Vec::new, |buf, (row, &i)| {
+        let i = i as usize;
         let p = &points[i];
         index.nearest(p, k, buf);
         row[0] = i as u32;
@@ -121,6 +115,10 @@ pub fn knn_graph(points: &[[f64; 3]], index: &PointIndex, k: usize) -> (usize, V
             filled += 1;
         }
     });
+    let mut graph = vec![0u32; points.len() * k];
+    for (row, &i) in ordered.chunks(k).zip(&order) {
+        graph[i as usize * k..(i as usize + 1) * k].copy_from_slice(row);
+    }
     (k, graph)
 }
 

@@ -69,23 +69,14 @@ fn exact_interaction(points: &[Vec3], moments: &[Vec3], a: &[u32], b: &[u32], ep
     total
 }
 
-/// Unit directions of the moments (the tree wants normals and weights apart).
-fn normals_of(moments: &[Vec3], weights: &[f64]) -> Vec<Vec3> {
-    moments
-        .par_iter()
-        .zip(weights)
-        .map(|(m, &w)| if w != 0.0 { [m[0] / w, m[1] / w, m[2] / w] } else { [0.0; 3] })
-        .collect()
-}
-
 /// Exact-to-tree-accuracy `W_ab` for each near pair `(a, b)`, `a < b`: the field of patch `a`
 /// (a small Barnes-Hut tree over its points when it is large) at the points of each `b`.
 #[allow(clippy::too_many_arguments)]
 fn near_energies(
     points: &[Vec3],
+    normals: &[Vec3],
     moments: &[Vec3],
     weights: &[f64],
-    normals: Vec<Vec3>,
     patches: &Patches,
     pairs: &[(u32, u32)],
     eps2: f64,
@@ -137,7 +128,15 @@ struct PatchInteractions {
 }
 
 impl PatchInteractions {
-    fn new(points: &[Vec3], moments: &[Vec3], weights: &[f64], patches: &Patches, params: &PropagationParams, cancel: &dyn Cancel) -> Result<Self> {
+    fn new(
+        points: &[Vec3],
+        normals: &[Vec3],
+        moments: &[Vec3],
+        weights: &[f64],
+        patches: &Patches,
+        params: &PropagationParams,
+        cancel: &dyn Cancel,
+    ) -> Result<Self> {
         let count = patches.len();
         let eps2 = params.softening * params.softening;
         let (centre, moment): (Vec<Vec3>, Vec<Vec3>) = (0..count)
@@ -183,7 +182,7 @@ impl PatchInteractions {
             })
             .collect();
         cancel.check()?;
-        let energies = near_energies(points, moments, weights, normals_of(moments, weights), patches, &pairs, eps2, params.softening);
+        let energies = near_energies(points, normals, moments, weights, patches, &pairs, eps2, params.softening);
         cancel.check()?;
         let mut near_offsets = vec![0usize; count + 1];
         for &(a, b) in &pairs {
@@ -387,7 +386,7 @@ pub fn propagate(
     let weights = &weights[..];
     let eps2 = params.softening * params.softening;
     let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
-    let inter = PatchInteractions::new(points, &moments, weights, patches, &params, cancel)?;
+    let inter = PatchInteractions::new(points, normals, &moments, weights, patches, &params, cancel)?;
     let (patch_sign, order) = greedy_signs(&inter, patches.flattest(), cancel)?;
     // A patch with no near patch (a small separate object) only sees far fields, too weak to
     // second-guess its coherent orientation point by point: diffusion leaves it alone.
