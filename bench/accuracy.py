@@ -3,13 +3,14 @@
 For every mesh of data/meshes under each condition (and every thin shape of `shapes.py` under
 the thin conditions), a seeded cloud is sampled with its true normals, then oriented by
 
-* dipole-rs, network off (non-learned patch coherence),
-* dipole-rs, network on (the shipped ensemble; the column reads "unavailable" without models),
+* dipole-rs with its defaults, network on (the shipped ensemble; the column reads
+  "unavailable" without models),
+* dipole-rs, network off (the network-free patch coherence alone),
 * Open3D: PCA normals (20 neighbours) + Hoppe MST orientation (k = 20), scored sign-free as
   ``max(outward, 1 - outward)`` because it cannot tell inside from outside.
 
 dipole-rs is scored by its outward share (dot with the true normal > 0). A cloud whose
-dipole-rs outward share is below 0.5 is flagged "flipped as a whole".
+default dipole-rs outward share is below 0.5 is flagged "flipped as a whole".
 
     python bench/accuracy.py                       # everything, 10k points
     python bench/accuracy.py --quick               # 3 meshes, 2 conditions, 2 thin shapes, 5k
@@ -131,8 +132,9 @@ def evaluate(args):
             row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh)
         if not args.no_open3d:
             row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=args.k), p, q)
-        row["flipped"] = row["dipole"].get("outward", 1.0) < 0.5
-        row["flipped_components"] = flipped_components(row["dipole"])
+        primary = row["network" if use_network else "dipole"]
+        row["flipped"] = primary.get("outward", 1.0) < 0.5
+        row["flipped_components"] = flipped_components(primary)
         rows.append(row)
         print(_progress_line(row), flush=True)
     return rows, use_network, network_reason
@@ -140,7 +142,7 @@ def evaluate(args):
 
 def _progress_line(row):
     parts = [f"{row['name']:>16s} {row['condition']:<10s}"]
-    for key in ("dipole", "network", "open3d"):
+    for key in ("network", "dipole", "open3d"):
         r = row.get(key)
         if r is None:
             continue
@@ -177,34 +179,37 @@ def _label(row):
 
 
 def report(args, rows, use_network, network_reason, env):
-    net_head = "dipole-rs network on" if use_network else "dipole-rs network on (unavailable)"
-    headers = ["cloud", "condition", "closed", "dipole-rs (network off)", "time", net_head, "time",
+    net_head = "dipole-rs (default: network on)" if use_network else "dipole-rs network on (unavailable)"
+    headers = ["cloud", "condition", "closed", net_head, "time", "dipole-rs network off", "time",
                "Open3D sign-free", "time", "note"]
+    primary, other, primary_name, other_name = ("network", "dipole", "default run", "network-off run")
+    if not use_network:
+        primary, other, primary_name, other_name = ("dipole", "network", "network-off run", "network run")
     table = []
     for r in rows:
-        d, dt = _cell(r.get("dipole"), "outward")
         nn, nt = _cell(r.get("network"), "outward")
+        d, dt = _cell(r.get("dipole"), "outward")
         o, ot = _cell(r.get("open3d"), "sign_free")
         note = []
         if r["flipped"]:
-            note.append(f"**flipped as a whole** (sign-free {r['dipole']['sign_free']:.4f})"
+            note.append(f"**flipped as a whole** (sign-free {r[primary]['sign_free']:.4f})"
                         + ("" if r["closed"] else "; open surface: outward is a convention"))
         for c in r["flipped_components"]:
             note.append(f"a component with {c['share']:.0%} of the points flipped (outward {c['outward']:.3f})")
-        if "network" in r and r["network"].get("outward", 1.0) < 0.5:
-            note.append("network run flipped as a whole")
-        for c in flipped_components(r.get("network", {})):
-            note.append(f"network: a component with {c['share']:.0%} of the points flipped")
-        for key in ("dipole", "network", "open3d"):
+        if other in r and r[other].get("outward", 1.0) < 0.5:
+            note.append(f"{other_name} flipped as a whole")
+        for c in flipped_components(r.get(other, {})):
+            note.append(f"{other_name}: a component with {c['share']:.0%} of the points flipped")
+        for key in ("network", "dipole", "open3d"):
             if key in r and "error" in r[key]:
                 note.append(f"{key}: {r[key]['error']}")
-        table.append([_label(r), r["condition"], "yes" if r["closed"] else "no", d, dt, nn, nt, o, ot,
+        table.append([_label(r), r["condition"], "yes" if r["closed"] else "no", nn, nt, d, dt, o, ot,
                       "; ".join(note)])
 
     def mean_row(label, subset):
         mt = lambda m: fmt_seconds(_mean(subset, m, "seconds"))  # noqa: E731
-        return [f"**{label}**", "", "", fmt(_mean(subset, "dipole", "outward"), 4), mt("dipole"),
-                fmt(_mean(subset, "network", "outward"), 4), mt("network"),
+        return [f"**{label}**", "", "", fmt(_mean(subset, "network", "outward"), 4), mt("network"),
+                fmt(_mean(subset, "dipole", "outward"), 4), mt("dipole"),
                 fmt(_mean(subset, "open3d", "sign_free"), 4), mt("open3d"),
                 f"{sum(r['flipped'] for r in subset)} of {len(subset)} flipped as a whole, "
                 f"{sum(bool(r['flipped_components']) for r in subset)} with a flipped component"]
@@ -231,9 +236,9 @@ def report(args, rows, use_network, network_reason, env):
               "uniform density, no noise / 0.3% noise). † held-out mesh (never used in training).")
     if not use_network:
         legend += f" Network column unavailable: {network_reason}."
-    flip_text = ("Clouds flipped as a whole by dipole-rs (network off): "
-                 + ", ".join(f"{r['name']} ({r['condition']}, outward {r['dipole']['outward']:.4f})" for r in flipped) + "."
-                 if flipped else "No cloud was flipped as a whole by dipole-rs (network off).")
+    flip_text = (f"Clouds flipped as a whole by the dipole-rs {primary_name}: "
+                 + ", ".join(f"{r['name']} ({r['condition']}, outward {r[primary]['outward']:.4f})" for r in flipped) + "."
+                 if flipped else f"No cloud was flipped as a whole by the dipole-rs {primary_name}.")
     comp = [r for r in rows if r["flipped_components"]]
     if comp:
         flip_text += (" Clouds with a whole connected component (of the source mesh, >= 2% of the points) "

@@ -172,7 +172,12 @@ pub fn propagate_prepared(
     cancel: &dyn Cancel,
 ) -> Result<Propagated> {
     let softening = opts.softening * prep.spacing;
-    let params = PropagationParams { softening, near_factor: opts.near_factor, diffusion_passes: opts.diffusion_passes };
+    let params = PropagationParams {
+        softening,
+        near_factor: opts.near_factor,
+        diffusion_passes: opts.diffusion_passes,
+        ..PropagationParams::default()
+    };
     let make = default_evaluator(softening);
     let make: &MakeEvaluator<'_> = &make;
     propagate::propagate(&prep.points, normals, &prep.areas, confidence, &prep.patches, (prep.k, &prep.knn), params, make, cancel)

@@ -22,11 +22,14 @@ pub struct PropagationParams {
     pub near_factor: f64,
     /// Diffusion passes after propagation (0 turns diffusion off).
     pub diffusion_passes: usize,
+    /// Winding numbers (smoothed over the sheet) outside this band flip a point in the
+    /// nesting pass; see [`WINDING_BAND`].
+    pub nesting_band: (f64, f64),
 }
 
 impl Default for PropagationParams {
     fn default() -> Self {
-        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1 }
+        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1, nesting_band: WINDING_BAND }
     }
 }
 
@@ -334,9 +337,11 @@ fn outward_sign(points: &[Vec3], normals: &[Vec3], weights: &[f64], mean_winding
 
 /// A point whose winding number (from the whole oriented cloud) leaves this band sits on a
 /// sheet oriented against its surroundings: about 1/2 is right, 3/2 is the wall of a cavity
-/// facing into the material, -1/2 a separate object turned inside out.
-/// The band is wide because the winding number is noisy right on a sampled surface.
-const WINDING_BAND: (f64, f64) = (-0.25, 1.25);
+/// facing into the material (or the inside of a cup turned outward: about 1.3, as the
+/// opening lets some of the winding out), -1/2 a separate object turned inside out. The upper
+/// edge is halfway between right and wrong; the lower edge is wider, as open surfaces dip
+/// below 0 near their borders (bench/accuracy.py: 0.0 cost 3% on the noisy open meshes).
+pub const WINDING_BAND: (f64, f64) = (-0.25, 1.0);
 /// Neighbours within this |cos| of the tangent plane count as the same sheet.
 const SAME_SHEET_COS: f64 = 0.5;
 /// Rounds of the nesting pass.
@@ -435,7 +440,7 @@ pub fn propagate(
             let smoothed = same_sheet_mean(points, &normals, &winding, knn);
             let mut flips = 0;
             for (n, &w) in normals.iter_mut().zip(&smoothed) {
-                if !(WINDING_BAND.0..=WINDING_BAND.1).contains(&w) {
+                if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) {
                     *n = [-n[0], -n[1], -n[2]];
                     flips += 1;
                 }

@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("onnxruntime")
 
 from dipole_rs import network  # noqa: E402
-from dipole_rs.network import PatchEnsemble, canonical_patch, coherent_patches, patch_knn  # noqa: E402
+from dipole_rs.network import PatchEnsemble, canonical_patch, coherent_patches, mst_hints, patch_features, patch_knn  # noqa: E402
 
 PARITY = Path(__file__).parent / "data" / "network_parity.npz"
 
@@ -171,7 +171,8 @@ def test_deterministic_and_planar_untouched():
     np.testing.assert_array_equal(n1[-150:], normals[-150:])
     assert np.all(c1[-150:] == 1.0)
     # A patch's prediction does not depend on what else is in the batch.
-    alone = fresh.predict([canonical_patch(pts[:300], normals[:300])])[0]
+    hints = mst_hints(pts, normals, labels)
+    alone = fresh.predict([patch_features(pts[:300], normals[:300], hints[:300])])[0]
     np.testing.assert_allclose(np.maximum(alone, 1 - alone), c1[:300], atol=1e-5)
 
 
@@ -180,7 +181,7 @@ def test_large_patch_is_subsampled_and_transferred(ensemble):
     m = ensemble.patch_limit + 700
     pts, true = _bent_sheet(rng, count=m)
     normals = _centroid_oriented_with_flips(pts, true, rng, 0.05)
-    patch = canonical_patch(pts, normals)
+    patch = patch_features(pts, normals, mst_hints(pts, normals, np.zeros(m, dtype=np.int64)))
     p1 = ensemble.predict([patch])[0]
     p2 = ensemble.predict([patch])[0]
     assert p1.shape == (m,)
@@ -199,3 +200,31 @@ def test_empty_and_all_planar():
     out, conf = coherent_patches(pts, nrm, np.zeros(50, dtype=np.int64), np.array([True]))
     np.testing.assert_array_equal(out, nrm)
     assert np.all(conf == 1.0)
+
+
+def test_mst_hints_undo_random_flips_on_a_smooth_patch():
+    rng = np.random.default_rng(21)
+    pts, true = _bent_sheet(rng, count=400)
+    normals = _centroid_oriented_with_flips(pts, true, rng, share=0.2)
+    hints = mst_hints(pts, normals, np.zeros(len(pts), dtype=np.int64))
+    assert hints.shape == (400,) and hints.dtype == np.float32
+    assert set(np.unique(hints)) <= {-1.0, 1.0}
+    assert _coherence(normals, true) < 0.85
+    assert _coherence(normals * hints[:, None], true) == 1.0
+
+
+def test_patch_features_appends_the_hint_column():
+    rng = np.random.default_rng(22)
+    pts, nrm = _bent_sheet(rng, count=50)
+    hints = rng.choice([-1.0, 1.0], size=50)
+    f = patch_features(pts, nrm, hints)
+    assert f.shape == (50, 7) and f.dtype == np.float32
+    np.testing.assert_array_equal(f[:, :6], canonical_patch(pts, nrm))
+    np.testing.assert_array_equal(f[:, 6], hints.astype(np.float32))
+    with pytest.raises(ValueError, match="hints has 49 entries"):
+        patch_features(pts, nrm, hints[:49])
+
+
+def test_members_take_seven_feature_columns(ensemble):
+    for session in ensemble.sessions:
+        assert session.get_inputs()[0].shape[-1] == network.N_FEATURES == 7

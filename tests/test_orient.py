@@ -90,3 +90,30 @@ def test_outward_is_decided_by_the_winding_number_not_by_chance():
         assert outward_score(normals, truth) == 1.0
         points, truth = sample_cloud(trimesh.creation.icosphere(3), 3000, seed=seed)
         assert outward_score(dipole_rs.orient(points, network=False), truth) == 1.0
+
+
+def _thin_cup(n, spacings=2.5):
+    """A cup (radius 0.5, height 1) whose wall and bottom are `spacings` point spacings thick."""
+    t = 0.05
+    for _ in range(10):
+        profile = np.array([[0, 0], [0.5, 0], [0.5, 1], [0.5 - t, 1], [0.5 - t, t], [0, t]], dtype=float)
+        mesh = trimesh.creation.revolve(profile, sections=128)
+        t = spacings * np.sqrt(mesh.area / n)
+    return mesh
+
+
+def test_thin_cup_inside_faces_the_cavity():
+    # The inner wall sees almost no field through the 2.5-spacing wall; only the nesting pass
+    # (winding number ~1.3 on an inside turned outward) sets it right.
+    mesh = _thin_cup(10_000)
+    points, truth = sample_cloud(mesh, 10_000, seed=5)
+    score = outward_score(dipole_rs.orient(points), truth)
+    assert score > 0.9, f"thin cup: outward {score:.3f}"
+
+
+def test_thin_slab_both_faces_outward():
+    n, spacings = 10_000, 2.5
+    t = spacings * np.sqrt(2.0 / n)
+    points, truth = sample_cloud(trimesh.creation.box(extents=[1.0, 1.0, t]), n, seed=6)
+    score = outward_score(dipole_rs.orient(points), truth)
+    assert score > 0.97, f"thin slab: outward {score:.3f}"

@@ -14,14 +14,6 @@ import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("onnx")
-try:
-    from dipole_rs import _core
-
-    _HAS_PREPARE = hasattr(_core, "prepare")
-except ImportError:  # pragma: no cover
-    _HAS_PREPARE = False
-if not _HAS_PREPARE:  # the training falls back on a numpy `prepare` that needs scipy
-    pytest.importorskip("scipy")
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -49,12 +41,12 @@ def test_quick_training_writes_a_runnable_ensemble(tmp_path):
     assert all("accuracy" in m["validation"]["val_centroid"] for m in card["members"])
     assert card["versions"]["torch"] and card["hyper_parameters"]["quick"] is True
 
-    from dipole_rs.network import PatchEnsemble, canonical_patch
+    from dipole_rs.network import PatchEnsemble, patch_features
 
     ensemble = PatchEnsemble(models_dir=out)
     assert len(ensemble) == len(members)
     rng = np.random.default_rng(0)
-    patches = [canonical_patch(rng.random((m, 3)), rng.normal(size=(m, 3))) for m in (120, 333, 57)]
+    patches = [patch_features(rng.random((m, 3)), rng.normal(size=(m, 3)), rng.choice([-1.0, 1.0], size=m)) for m in (120, 333, 57)]
     probs = ensemble.predict(patches)
     assert [p.shape for p in probs] == [(120,), (333,), (57,)]
     assert all(np.all((p >= 0) & (p <= 1)) for p in probs)

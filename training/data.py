@@ -2,9 +2,9 @@
 
 Clouds are sampled from watertight meshes (the closed test meshes minus the held-out benchmark
 set, plus procedural shapes made here with trimesh and manifold booleans), with Gaussian noise and
-non-uniform density. Each cloud goes through the same `prepare` stage as inference (normals and
-patches); every kept patch is put in the canonical PCA frame of `dipole_rs.network` and stored
-with its estimated (unoriented) and true normals. The orientation, the random flips and the
+non-uniform density. Each cloud goes through the same Rust stages as inference (normals, patches
+and the MST hints); every kept patch is put in the canonical PCA frame of `dipole_rs.network`
+and stored with its estimated (unoriented) normals, hints and true normals. The orientation, the random flips and the
 labels are drawn per batch by `augment`, exactly as the paper describes.
 """
 
@@ -71,133 +71,36 @@ network, sampling = import_package_modules()
 
 
 # --------------------------------------------------------------------------------------------
-# prepare: the Rust stage when it is there, a numpy reference of the same contract otherwise
+# prepare: the Rust stages inference uses
 # --------------------------------------------------------------------------------------------
 
+#: Patch sizes of the data: `dipole_rs.orient`'s defaults, so that the network trains on the
+#: patches it will see (tests/test_training.py checks they agree).
+PATCH_SIZE = 60
+MIN_PATCH_SIZE = 30
+#: Neighbours of normal estimation and of the MST hints (`orient`'s default k).
+K = 20
 
-def core_prepare():
-    """``dipole_rs._core.prepare`` when the built package has it, else None."""
+
+def core():
+    """The native ``dipole_rs._core``, with a clear error when the package is not built."""
     try:
         from dipole_rs import _core
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        raise RuntimeError("training needs the built package: pip install -e . (or maturin develop)") from exc
+    return _core
 
-        return getattr(_core, "prepare", None)
-    except Exception:  # noqa: BLE001
-        return None
 
+def prepare(points, *, k=K, grid=0, patch_size=PATCH_SIZE, min_patch_size=MIN_PATCH_SIZE):
+    """Normals, patches and MST hints of a cloud, by the functions `orient(network=True)` runs.
 
-def prepare(points, *, k=20, grid=0, min_patch_size=100, backend="auto"):
-    """Normals and patches of a cloud, as the pipeline computes them.
-
-    ``backend="auto"`` uses ``dipole_rs._core.prepare`` when it exists (the function inference
-    uses) and the numpy reference `reference_prepare` otherwise. Returns the contract's dict plus
-    ``"backend"``.
+    Returns ``_core.prepare``'s dict plus ``"hints"`` ((n,) float32, `network.mst_hints`).
     """
-    fn = core_prepare() if backend in ("auto", "core") else None
-    if fn is not None:
-        out = dict(fn(np.ascontiguousarray(points, dtype=np.float64), k=k, method="jet", grid=grid, min_patch_size=min_patch_size))
-        out["backend"] = "dipole_rs._core.prepare"
-        return out
-    if backend == "core":
-        raise RuntimeError("dipole_rs._core.prepare is not available")
-    out = reference_prepare(points, k=k, grid=grid, min_patch_size=min_patch_size)
-    out["backend"] = "numpy-reference"
+    _core = core()
+    out = dict(_core.prepare(np.ascontiguousarray(points, dtype=np.float64), k=k, method="jet", grid=grid,
+                             min_patch_size=min_patch_size, patch_size=patch_size))
+    out["hints"] = network.mst_hints(out["points"], out["normals"], out["labels"], out["k"])
     return out
-
-
-def jet_normals(p, nbr):
-    """Unit normals from a degree-2 jet (height-field) fit over each point's neighbours."""
-    q = p[nbr]  # (n, k, 3)
-    centred = q - q.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred)
-    _, vec = np.linalg.eigh(cov)  # ascending: vec[..., 0] is the PCA normal
-    local = np.einsum("nki,nij->nkj", q - p[:, None, :], vec[:, :, ::-1])  # (u, v, w)
-    scale = np.sqrt(np.mean(local[..., 0] ** 2 + local[..., 1] ** 2, axis=1)) + 1e-12
-    u = local[..., 0] / scale[:, None]
-    v = local[..., 1] / scale[:, None]
-    w = local[..., 2] / scale[:, None]
-    design = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], axis=-1)
-    ata = np.einsum("nki,nkj->nij", design, design) + 1e-6 * np.eye(6)
-    atb = np.einsum("nki,nk->ni", design, w)
-    coef = np.linalg.solve(ata, atb[..., None])[..., 0]
-    local_normal = np.stack([-coef[:, 1], -coef[:, 2], np.ones(len(p))], axis=-1)
-    world = np.einsum("nij,nj->ni", vec[:, :, ::-1], local_normal)
-    world /= np.linalg.norm(world, axis=1, keepdims=True)
-    return world
-
-
-def reference_prepare(points, *, k=20, grid=0, min_patch_size=100):
-    """A numpy stand-in for ``_core.prepare`` with the same contract (jet normals, voxel patches).
-
-    Used for training only when the Rust build is not available.
-    """
-    from scipy.spatial import cKDTree
-
-    points = np.asarray(points, dtype=np.float64)
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    extent = float((hi - lo).max()) or 1.0
-    p = (points - (lo + hi) / 2) / extent + 0.5
-    n = len(p)
-    k = min(k, n)
-    _, nbr = cKDTree(p).query(p, k=k)
-    nbr = np.asarray(nbr, dtype=np.int64).reshape(n, k)
-    normals = jet_normals(p, nbr)
-
-    g = int(grid) if grid and grid > 0 else 8
-    cell = np.clip(np.floor(p * g).astype(np.int64), 0, g - 1)
-    key = (cell[:, 0] * g + cell[:, 1]) * g + cell[:, 2]
-    _, labels = np.unique(key, return_inverse=True)
-    labels = labels.astype(np.int64)
-    labels = _merge_small(p, labels, nbr, min_patch_size)
-
-    count = labels.max() + 1
-    centroids = np.zeros((count, 3))
-    np.add.at(centroids, labels, p)
-    sizes = np.bincount(labels, minlength=count)
-    centroids /= sizes[:, None]
-    outward = np.einsum("ij,ij->i", normals, p - centroids[labels]) < 0
-    normals[outward] *= -1
-    planar = np.zeros(count, dtype=bool)
-    for pid in range(count):
-        idx = np.flatnonzero(labels == pid)
-        x = p[idx] - centroids[pid]
-        _, vec = np.linalg.eigh(x.T @ x)
-        axis = vec[:, 0]
-        cos = np.abs(normals[idx] @ axis)
-        planar[pid] = np.quantile(cos, 0.02) > np.cos(np.radians(20.0))
-        if planar[pid]:
-            side = normals[idx] @ axis < 0
-            normals[idx[side]] *= -1
-    areas = np.full(n, 1.0 / n)
-    return {"points": p, "normals": normals, "labels": labels, "planar": planar, "areas": areas}
-
-
-def _merge_small(p, labels, nbr, min_size):
-    """Merge patches under ``min_size`` points into the neighbour they share most kNN edges with."""
-    labels = labels.copy()
-    while True:
-        sizes = np.bincount(labels)
-        alive = np.flatnonzero(sizes > 0)
-        small = alive[sizes[alive] < min_size]
-        if len(small) == 0 or len(alive) <= 1:
-            break
-        s = small[np.argmin(sizes[small])]
-        idx = np.flatnonzero(labels == s)
-        other = labels[nbr[idx]].ravel()
-        other = other[other != s]
-        if len(other):
-            target = int(np.argmax(np.bincount(other)))
-        else:
-            cent = np.array([p[labels == a].mean(axis=0) for a in alive if a != s])
-            cand = np.array([a for a in alive if a != s])
-            target = int(cand[np.argmin(np.linalg.norm(cent - p[idx].mean(axis=0), axis=1))])
-        labels[idx] = target
-    _, labels = np.unique(labels, return_inverse=True)
-    return labels.astype(np.int64)
-
-
-# --------------------------------------------------------------------------------------------
-# procedural watertight shapes
-# --------------------------------------------------------------------------------------------
 
 
 def _rotation(rng):
@@ -363,6 +266,7 @@ class PatchSet:
 
     xyz: np.ndarray  # (T, 3) float32
     est: np.ndarray  # (T, 3) float32, estimated normals, arbitrary sign
+    hint: np.ndarray  # (T,) int8, +1 / -1: the MST rule keeps / flips `est`
     true: np.ndarray  # (T, 3) float32, true outward normals
     knn: np.ndarray  # (T, K) int16/int32, indices local to the patch
     offsets: np.ndarray  # (P+1,) int64
@@ -378,7 +282,7 @@ class PatchSet:
 
     def patch(self, i):
         s, e = self.offsets[i], self.offsets[i + 1]
-        return self.xyz[s:e], self.est[s:e], self.true[s:e], self.knn[s:e]
+        return self.xyz[s:e], self.est[s:e], self.hint[s:e], self.true[s:e], self.knn[s:e]
 
     def subset(self, keep):
         keep = np.asarray(keep, dtype=np.int64)
@@ -386,24 +290,25 @@ class PatchSet:
         rows = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
         sizes = self.sizes()[keep]
         return PatchSet(
-            self.xyz[rows], self.est[rows], self.true[rows], self.knn[rows],
+            self.xyz[rows], self.est[rows], self.hint[rows], self.true[rows], self.knn[rows],
             np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64), self.source[keep], self.planar[keep], self.sources,
         )
 
     def save(self, path):
-        np.savez(path, xyz=self.xyz, est=self.est, true=self.true, knn=self.knn, offsets=self.offsets,
+        np.savez(path, xyz=self.xyz, est=self.est, hint=self.hint, true=self.true, knn=self.knn, offsets=self.offsets,
                  source=self.source, planar=self.planar, sources=json.dumps(self.sources))
 
     @classmethod
     def load(cls, path):
         z = np.load(path)
-        return cls(z["xyz"], z["est"], z["true"], z["knn"], z["offsets"], z["source"], z["planar"], json.loads(str(z["sources"])))
+        return cls(z["xyz"], z["est"], z["hint"], z["true"], z["knn"], z["offsets"], z["source"], z["planar"], json.loads(str(z["sources"])))
 
 
-def cloud_patches(points, true_normals, rng, *, max_points, knn_k, keep_planar, grid=0, backend="auto"):
+def cloud_patches(points, true_normals, rng, *, max_points, knn_k, keep_planar, grid=0):
     """Run `prepare` on a cloud and cut it into canonical training patches."""
-    out = prepare(points, grid=grid, backend=backend)
+    out = prepare(points, grid=grid)
     p, est, labels, planar = out["points"], out["normals"], out["labels"], np.asarray(out["planar"], dtype=bool)
+    hints = out["hints"]
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(len(planar) + 1))
     patches = []
@@ -418,8 +323,8 @@ def cloud_patches(points, true_normals, rng, *, max_points, knn_k, keep_planar, 
         c_est = network.canonical_patch(p[idx], est[idx])
         c_true = network.canonical_patch(p[idx], true_normals[idx])
         knn = network.patch_knn(c_est[:, :3], knn_k)
-        patches.append((c_est[:, :3], c_est[:, 3:], c_true[:, 3:], knn, bool(planar[pid])))
-    return patches, out["backend"], len(planar), int(np.sum(~planar))
+        patches.append((c_est[:, :3], c_est[:, 3:], hints[idx].astype(np.int8), c_true[:, 3:], knn, bool(planar[pid])))
+    return patches, len(planar), int(np.sum(~planar))
 
 
 @dataclass
@@ -448,10 +353,10 @@ def cloud_specs(kind_counts, meshes, mesh_clouds, rng, *, n_range, quick=False):
     return specs
 
 
-def build_patchset(specs, *, max_points, knn_k, keep_planar, backend="auto", log=print):
+def build_patchset(specs, *, max_points, knn_k, keep_planar, log=print):
     """Sample, prepare and cut every cloud of ``specs``."""
-    xyz, est, true, knn, sizes, source, planar, sources = [], [], [], [], [], [], [], []
-    stats = {"clouds": 0, "points": 0, "patches_total": 0, "patches_nonplanar": 0, "backend": None, "failed": []}
+    xyz, est, hint, true, knn, sizes, source, planar, sources = [], [], [], [], [], [], [], [], []
+    stats = {"clouds": 0, "points": 0, "patches_total": 0, "patches_nonplanar": 0, "failed": []}
     t0 = time.time()
     for si, spec in enumerate(specs):
         rng = np.random.default_rng(spec.seed)
@@ -461,20 +366,20 @@ def build_patchset(specs, *, max_points, knn_k, keep_planar, backend="auto", log
             else:
                 mesh = sampling.load_mesh(MESH_DIR / spec.name)
             pts, nrm = sampling.sample_cloud(mesh, spec.n, noise=spec.noise, density_ratio=spec.density_ratio, seed=spec.seed)
-            patches, used, total, nonplanar = cloud_patches(pts, nrm, rng, max_points=max_points, knn_k=knn_k, keep_planar=keep_planar, grid=spec.grid, backend=backend)
+            patches, total, nonplanar = cloud_patches(pts, nrm, rng, max_points=max_points, knn_k=knn_k, keep_planar=keep_planar, grid=spec.grid)
         except Exception as exc:  # noqa: BLE001 - a failed boolean: skip the shape, record it
             stats["failed"].append(f"{spec.name}#{spec.seed}: {exc}")
             log(f"  skip {spec.name}: {exc}")
             continue
-        stats["backend"] = used
         stats["clouds"] += 1
         stats["points"] += spec.n
         stats["patches_total"] += total
         stats["patches_nonplanar"] += nonplanar
         sources.append({"name": spec.name, "seed": spec.seed, "n": spec.n, "noise": round(spec.noise, 5), "density_ratio": round(spec.density_ratio, 3)})
-        for x, e, t, kn, pl in patches:
+        for x, e, h, t, kn, pl in patches:
             xyz.append(x)
             est.append(e)
+            hint.append(h)
             true.append(t)
             knn.append(kn.astype(np.int16 if max_points < 32767 else np.int32))
             sizes.append(len(x))
@@ -485,7 +390,8 @@ def build_patchset(specs, *, max_points, knn_k, keep_planar, backend="auto", log
     if not sizes:
         raise RuntimeError("no training patches")
     ps = PatchSet(
-        np.concatenate(xyz).astype(np.float32), np.concatenate(est).astype(np.float32), np.concatenate(true).astype(np.float32),
+        np.concatenate(xyz).astype(np.float32), np.concatenate(est).astype(np.float32), np.concatenate(hint).astype(np.int8),
+        np.concatenate(true).astype(np.float32),
         np.concatenate(knn), np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
         np.asarray(source, dtype=np.int32), np.asarray(planar, dtype=bool), sources,
     )
@@ -515,15 +421,16 @@ def cached_patchset(cache_dir, key_obj, build):
 # --------------------------------------------------------------------------------------------
 
 
-def augment(xyz, est, true, rng, *, p_flip_max=0.1, centroid_prob=0.3, reflect_prob=0.25, train=True):
+def augment(xyz, est, hint, true, rng, *, p_flip_max=0.1, centroid_prob=0.3, reflect_prob=0.25, train=True):
     """One draw of the paper's augmentation for one canonical patch.
 
     Normals are oriented away from a reference point (the centroid with probability
     ``centroid_prob``, else uniform in the patch's bounding box), then each is flipped with
     probability ``p ~ U[0, p_flip_max]``. The label of a point is 1 ("flip") when its oriented
-    normal is in the minority class of agreement with the true normal.
+    normal is in the minority class of agreement with the true normal. The hint column follows
+    the normals: it says whether the MST rule's orientation agrees with the normal as given.
 
-    Returns feats (m, 6) float32 and labels (m,) int64.
+    Returns feats (m, 7) float32 and labels (m,) int64.
     """
     xyz = xyz.astype(np.float32, copy=True)
     est = est.astype(np.float32, copy=True)
@@ -533,21 +440,23 @@ def augment(xyz, est, true, rng, *, p_flip_max=0.1, centroid_prob=0.3, reflect_p
         xyz *= signs
         est *= signs
         true *= signs
+    sign = np.ones(len(est), dtype=np.float32)  # input normal = sign * est
     if rng.random() < centroid_prob:
         ref = xyz.mean(axis=0)
     else:
         lo, hi = xyz.min(axis=0), xyz.max(axis=0)
         ref = lo + rng.random(3).astype(np.float32) * (hi - lo)
-    side = np.einsum("ij,ij->i", est, xyz - ref) < 0
-    est[side] *= -1
+    sign[np.einsum("ij,ij->i", est, xyz - ref) < 0] *= -1
     p = rng.uniform(0.0, p_flip_max)
-    est[rng.random(len(est)) < p] *= -1
+    sign[rng.random(len(est)) < p] *= -1
     if train and rng.random() < 0.5:
-        est = -est
+        sign = -sign
+    est *= sign[:, None]
     agree = np.einsum("ij,ij->i", est, true) > 0
     majority = agree.mean() >= 0.5
     labels = (agree != majority).astype(np.int64)
-    return np.concatenate([xyz, est], axis=1), labels
+    hints = (sign * hint.astype(np.float32))[:, None]
+    return np.concatenate([xyz, est, hints], axis=1), labels
 
 
 def make_batches(sizes, rng, points_per_batch, max_batch=64, shuffle=True):
@@ -578,13 +487,13 @@ def collate(ps, batch, rng, k, **aug):
     sizes = ps.sizes()[batch]
     width = int(sizes.max())
     b = len(batch)
-    feats = np.zeros((b, width, 6), dtype=np.float32)
+    feats = np.zeros((b, width, network.N_FEATURES), dtype=np.float32)
     knn = np.broadcast_to(np.arange(width, dtype=np.int64)[None, :, None], (b, width, k)).copy()
     mask = np.zeros((b, width), dtype=np.float32)
     labels = np.zeros((b, width), dtype=np.int64)
     for row, i in enumerate(batch):
-        xyz, est, true, kn = ps.patch(i)
-        f, y = augment(xyz, est, true, rng, **aug)
+        xyz, est, hint, true, kn = ps.patch(i)
+        f, y = augment(xyz, est, hint, true, rng, **aug)
         m = len(f)
         feats[row, :m] = f
         knn[row, :m] = kn[:, :k]

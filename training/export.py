@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model import POINT_FEATURES
+
 INPUT_NAMES = ["feats", "knn", "mask"]
 OUTPUT_NAMES = ["logits"]
 OPSET = 17
@@ -20,7 +22,7 @@ def export_member(model, path, *, max_points, metadata=None):
     path = Path(path)
     model = model.eval()
     b, n = 2, 64
-    feats = torch.randn(b, n, 6)
+    feats = torch.randn(b, n, POINT_FEATURES)
     knn = torch.randint(0, n, (b, n, model.k), dtype=torch.int64)
     mask = torch.ones(b, n)
     dynamic = {name: {0: "batch", 1: "points"} for name in INPUT_NAMES + OUTPUT_NAMES}

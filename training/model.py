@@ -3,7 +3,8 @@
 A graph network on the patch's static kNN graph (indices are an input, computed in numpy) with
 global context at every stage, so that the receptive field is the whole patch:
 
-* an edge layer on explicit edge features (relative position, both normals, their dot products),
+* an edge layer on explicit edge features (relative position, both normals, their dot products,
+  both points' hints from the network-free rule and whether they agree),
 * ``depth`` light edge-convolution layers ``h_i' = max_j act(A h_i + B h_j)`` (the edge MLP is
   split into per-point matmuls, then one gather), each followed by a masked global max+mean pool
   of the patch mixed back into every point,
@@ -18,6 +19,12 @@ from __future__ import annotations
 
 import torch
 from torch import nn
+
+
+#: Inputs per point: xyz, normal, hint (see dipole_rs.network.patch_features).
+POINT_FEATURES = 7
+#: Features per edge in the first layer.
+EDGE_FEATURES = 19
 
 
 def gather_neighbors(h, idx):
@@ -69,7 +76,7 @@ class PatchNet(nn.Module):
         self.k = k
         self.width = width
         self.depth = depth
-        self.edge0 = nn.Sequential(nn.Linear(16, width), nn.ReLU(), nn.Linear(width, width))
+        self.edge0 = nn.Sequential(nn.Linear(EDGE_FEATURES, width), nn.ReLU(), nn.Linear(width, width))
         self.norm0 = nn.LayerNorm(width)
         self.stages = nn.ModuleList([EdgeStage(width, width) for _ in range(depth)])
         cat = width * (depth + 1)
@@ -78,16 +85,18 @@ class PatchNet(nn.Module):
 
     def forward(self, feats, knn, mask):
         idx = knn[:, :, : self.k]
-        x, n = feats[..., :3], feats[..., 3:]
+        x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
         xj = gather_neighbors(x, idx)
         nj = gather_neighbors(n, idx)
+        hj = gather_neighbors(hint, idx)
+        hi = hint.unsqueeze(2).expand_as(hj)
         d = xj - x.unsqueeze(2)
         ni = n.unsqueeze(2).expand_as(nj)
         edge = torch.cat(
             [
                 x.unsqueeze(2).expand_as(xj), ni, d, nj,
                 (ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
-                d.norm(dim=-1, keepdim=True),
+                d.norm(dim=-1, keepdim=True), hi, hj, hi * hj,
             ],
             dim=-1,
         )

@@ -10,9 +10,9 @@ differ in neighbourhood size, width/depth, seed and training subset. Output: ``m
 ``card.json`` and, for the shipped ensemble, ``tests/data/network_parity.npz``.
 
 The members train at once, one forked process each with ``--threads`` torch threads (default 1;
-``--jobs`` caps the processes), so a 3-member run keeps the 2 cores busy. Data go through
-``dipole_rs._core.prepare`` when the package is built (the numpy reference otherwise) and are
-cached under ``training/runs/cache``.
+``--jobs`` caps the processes), so a 3-member run keeps the 2 cores busy. Data go through the
+built package's ``dipole_rs._core`` (``prepare`` with `orient`'s patch sizes, then the MST hints)
+and are cached under ``training/runs/cache``.
 """
 
 from __future__ import annotations
@@ -57,7 +57,6 @@ def parse_args(argv=None):
     ap.add_argument("--max-points", type=int, default=1536)
     ap.add_argument("--cache", type=Path, default=HERE / "runs" / "cache")
     ap.add_argument("--parity", type=Path, default=None, help="where to save the parity batch (default: tests/data for the shipped run, none with --quick)")
-    ap.add_argument("--backend", choices=["auto", "core", "numpy"], default="auto", help="prepare: dipole_rs._core (auto when built) or the numpy reference")
     return ap.parse_args(argv)
 
 
@@ -96,19 +95,18 @@ def log(*a):
 
 def build_data(cfg, args):
     rng = np.random.default_rng(cfg["seed"])
-    backend = {"auto": "auto", "core": "core", "numpy": "numpy"}[args.backend]
-    common = dict(max_points=cfg["max_points"], knn_k=cfg["knn_store"], keep_planar=cfg["keep_planar"], backend=backend, log=log)
+    common = dict(max_points=cfg["max_points"], knn_k=cfg["knn_store"], keep_planar=cfg["keep_planar"], log=log)
     train_specs = data.cloud_specs(cfg["kinds"], cfg["meshes"], cfg["clouds_per_mesh"], rng, n_range=cfg["n_range"])
     val_specs = data.cloud_specs(cfg["val_kinds"], [], 0, rng, n_range=cfg["n_range"])
     test_specs = data.cloud_specs({}, cfg["test_meshes"], 2, rng, n_range=cfg["n_range"])
-    used_backend = "numpy-reference" if backend == "numpy" or data.core_prepare() is None else "dipole_rs._core.prepare"
     sets = {}
     for name, specs in (("train", train_specs), ("val", val_specs), ("test", test_specs)):
         if not specs:
             sets[name] = (None, {"clouds": 0})
             continue
         key = {"specs": [s.__dict__ for s in specs], "max_points": cfg["max_points"], "knn": cfg["knn_store"],
-               "keep_planar": cfg["keep_planar"], "backend": used_backend, "version": 3}
+               "keep_planar": cfg["keep_planar"], "patch_size": data.PATCH_SIZE,
+               "min_patch_size": data.MIN_PATCH_SIZE, "k": data.K, "version": 4}
         log(f"data: {name}: {len(specs)} clouds")
         sets[name] = data.cached_patchset(args.cache, key, lambda specs=specs: data.build_patchset(specs, **common))
         log(f"data: {name}: {len(sets[name][0])} patches, {sets[name][0].offsets[-1]} points")
@@ -139,21 +137,27 @@ def predict_probs(model, inputs):
 
 
 def metrics(probs, inputs):
-    """Point accuracy, the no-flip baseline, and mean patch coherence after the flips."""
-    correct = total = base = 0
+    """Point accuracy, the no-flip and MST-rule baselines, and mean patch coherence after the flips."""
+    correct = total = base = mst = 0
     coherence = []
-    for p, (_, _, mask, labels) in zip(probs, inputs):
+    for p, (feats, _, mask, labels) in zip(probs, inputs):
         valid = mask > 0
         pred = p > 0.5
         correct += int(np.sum((pred == (labels == 1)) & valid))
         base += int(np.sum((labels == 0) & valid))
         total += int(valid.sum())
+        # The network-free rule alone: flip the points whose hint is in the patch's minority.
+        hint = feats[..., 6] > 0
+        share = (hint * valid).sum(axis=1, keepdims=True) / np.maximum(valid.sum(axis=1, keepdims=True), 1)
+        mst_pred = hint != (share >= 0.5)
+        mst += int(np.sum((mst_pred == (labels == 1)) & valid))
         for row in range(len(mask)):
             v = valid[row]
             wrong = pred[row][v] != (labels[row][v] == 1)  # disagrees with the majority after flips
             coherence.append(max(wrong.mean(), 1 - wrong.mean()))
     coherence = np.asarray(coherence)
     return {"accuracy": round(correct / max(total, 1), 5), "no_flip_baseline": round(base / max(total, 1), 5),
+            "mst_baseline": round(mst / max(total, 1), 5),
             "mean_patch_coherence": round(float(coherence.mean()), 5), "patches_coherent_99": round(float(np.mean(coherence >= 0.99)), 5),
             "patches": int(len(coherence)), "points": int(total)}
 
@@ -309,7 +313,7 @@ def main(argv=None):
         "name": "dipole-rs patch coherence ensemble",
         "paper": "Metzer et al. 2021, Orienting Point Clouds with Dipole Propagation (Ensemble Training)",
         "task": "per-point probability that the normal disagrees with the patch's majority orientation",
-        "inputs": {"feats": "(B,N,6) float32 canonical_patch: PCA-frame xyz (unit RMS) + normals",
+        "inputs": {"feats": "(B,N,7) float32 patch_features: PCA-frame xyz (unit RMS) + normals + MST hint (+1 keep, -1 flip)",
                    "knn": "(B,N,k) int64 patch_knn, self first, k per member", "mask": "(B,N) float32"},
         "outputs": {"logits": "(B,N,2) float32, index 1 = flip"},
         "max_points": cfg["max_points"],
@@ -322,7 +326,7 @@ def main(argv=None):
             "_random_ref": "normals oriented away from a random point of the patch's bounding box + random flips",
         },
         "data": {
-            "prepare_backend": train_stats.get("backend"),
+            "prepare": f"dipole_rs._core.prepare(k={data.K}, patch_size={data.PATCH_SIZE}, min_patch_size={data.MIN_PATCH_SIZE}) + network.mst_hints",
             "train_meshes": cfg["meshes"], "clouds_per_mesh": cfg["clouds_per_mesh"],
             "procedural_kinds": cfg["kinds"], "held_out_meshes": data.HELD_OUT_MESHES,
             "points_per_cloud": cfg["n_range"], "noise_fraction_of_diagonal": [0.0, 0.006], "density_ratio": [1.0, 10.0],
@@ -357,7 +361,7 @@ def _parity_batch(inputs, count=4):
     rows.append((feats[-1], knn[-1], mask[-1]))
     width = max(len(r[0]) for r in rows)
     K = rows[0][1].shape[1]
-    f = np.zeros((len(rows), width, 6), np.float32)
+    f = np.zeros((len(rows), width, rows[0][0].shape[-1]), np.float32)
     kk = np.broadcast_to(np.arange(width)[None, :, None], (len(rows), width, K)).copy()
     m = np.zeros((len(rows), width), np.float32)
     for i, (a, b, c) in enumerate(rows):

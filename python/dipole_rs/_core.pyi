@@ -38,9 +38,11 @@ def propagate(
     k: int = 20,
     near_factor: float = 2.0,
     diffusion_passes: int = 1,
+    nesting_band: tuple[float, float] = (-0.25, 1.0),
 ) -> dict[str, Any]:
     """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
-    global_flip bool, mean_winding float."""
+    global_flip bool, mean_winding float. A point whose winding number (smoothed along its sheet)
+    leaves `nesting_band` is flipped by the nesting pass."""
 
 def winding_number(queries: F64, points: F64, normals: F64, areas: Optional[F64] = None, *, theta: float, softening: float) -> F64: ...
 def dipole_field(queries: F64, points: F64, normals: F64, weights: F64, *, theta: float, softening: float) -> F64: ...

@@ -42,9 +42,9 @@ def _parser():
     network = parser.add_mutually_exclusive_group()
     network.add_argument("--network", action="store_true",
                          help="make patches coherent with the learned ensemble (the paper's "
-                              "method) instead of the network-free rule")
+                              "method; default)")
     network.add_argument("--no-network", action="store_true",
-                         help="the network-free rule (default)")
+                         help="the network-free rule only (faster, no model)")
     parser.add_argument("--k", type=int, default=None, metavar="K",
                         help="neighbours for normals, patches and areas (default: library's)")
     parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
@@ -282,7 +282,7 @@ def _run(args, progress):
         raise CliError(f"{source} contains no points")
 
     normals = None
-    kwargs = {"network": args.network, "progress": progress}
+    kwargs = {"network": not args.no_network, "progress": progress}
     if args.normals == "keep":
         normals = cloud.normals
         if normals is None:
@@ -295,8 +295,8 @@ def _run(args, progress):
         oriented = dipole_rs.orient(cloud.points, normals, **kwargs)
     except FileNotFoundError as error:
         if kwargs["network"]:
-            raise CliError(f"{_one_line(error)} (the network ensemble is missing; drop "
-                           "--network to orient without it)") from error
+            raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
+                           "--no-network to orient without it)") from error
         raise
     properties = {name: values for name, values in cloud.properties.items()
                   if name not in ("nx", "ny", "nz")}

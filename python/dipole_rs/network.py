@@ -2,13 +2,18 @@
 
 Every non-planar patch is put in its PCA frame (`canonical_patch`) and passed to each member of
 the ensemble, which predicts per point the probability that its normal disagrees with the
-majority orientation of the patch. The members' probabilities are averaged; points whose mean
+majority orientation of the patch. Besides positions and normals, every point carries one hint:
+whether the network-free rule (minimum-spanning-tree propagation inside the patch,
+`dipole_rs._core.coherent_patches`) keeps its normal as it is (+1) or flips it (-1). The network
+learns where that rule goes wrong (across creases, thin walls and noise) instead of having to
+rediscover what it gets right. The members' probabilities are averaged; points whose mean
 probability exceeds 1/2 are flipped, and ``max(p, 1 - p)`` is the point's confidence.
 
 The members are ONNX graphs (``member_*.onnx``, trained by ``training/train.py``) with three
 inputs:
 
-* ``feats`` (B, N, 6) float32: canonical positions and normals (`canonical_patch`),
+* ``feats`` (B, N, 7) float32: canonical positions and normals (`canonical_patch`), then the
+  hint (`patch_features`),
 * ``knn`` (B, N, k) int64: the k nearest neighbours of each point within its patch (self first;
   `patch_knn`), ``k`` fixed per member and read from the graph,
 * ``mask`` (B, N) float32: 1 for real points, 0 for padding,
@@ -34,6 +39,8 @@ import numpy as np
 __all__ = [
     "PatchEnsemble",
     "canonical_patch",
+    "patch_features",
+    "mst_hints",
     "patch_knn",
     "coherent_patches",
     "default_models_dir",
@@ -41,6 +48,8 @@ __all__ = [
 
 #: Largest patch a member sees at once unless its metadata says otherwise.
 DEFAULT_MAX_POINTS = 1536
+#: Columns of a member's ``feats`` input: xyz, normal, hint.
+N_FEATURES = 7
 #: Points per padded batch (batch size times padded patch size) the runner aims for.
 _POINTS_PER_BATCH = 32768
 
@@ -91,6 +100,54 @@ def canonical_patch(points, normals) -> np.ndarray:
     out[:, :3] = y / rms
     out[:, 3:] = n @ rotation
     return out
+
+
+def patch_features(points, normals, hints) -> np.ndarray:
+    """The network's input for one patch: `canonical_patch` plus the hint column.
+
+    Parameters
+    ----------
+    points : (m, 3) float
+    normals : (m, 3) float
+    hints : (m,) float
+        +1 where the network-free rule keeps the normal, -1 where it flips it (`mst_hints`).
+
+    Returns
+    -------
+    (m, 7) float32
+    """
+    hints = np.asarray(hints, dtype=np.float32).reshape(-1)
+    base = canonical_patch(points, normals)
+    if len(hints) != len(base):
+        raise ValueError(f"hints has {len(hints)} entries but the patch has {len(base)} points")
+    return np.concatenate([base, hints[:, None]], axis=1)
+
+
+def mst_hints(points, normals, labels, k: int = 20) -> np.ndarray:
+    """+1 where minimum-spanning-tree propagation inside each patch keeps a normal, -1 where it
+    flips it.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float
+    labels : (n,) int
+        Patch id of every point.
+    k : int, optional
+        Neighbours of the kNN graph the spanning trees are cut from.
+
+    Returns
+    -------
+    (n,) float32
+    """
+    from dipole_rs import _core  # absolute: training loads this file outside the package
+
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.float32)
+    coherent = _core.coherent_patches(points, normals, np.ascontiguousarray(labels, dtype=np.int64), k=int(k))
+    return np.where(np.einsum("ij,ij->i", coherent, normals) >= 0, 1.0, -1.0).astype(np.float32)
 
 
 def _pca_frame(x):
@@ -203,6 +260,9 @@ class PatchEnsemble:
             missing = {"feats", "knn", "mask"} - set(inputs)
             if missing:
                 raise ValueError(f"{path.name}: missing inputs {sorted(missing)}")
+            width = inputs["feats"].shape[-1]
+            if width != N_FEATURES:
+                raise ValueError(f"{path.name}: feats has {width} columns, this runner gives {N_FEATURES} (retrain with training/train.py)")
             k = inputs["knn"].shape[-1]
             meta = session.get_modelmeta().custom_metadata_map
             if not isinstance(k, int):
@@ -223,7 +283,7 @@ class PatchEnsemble:
 
         Parameters
         ----------
-        feats : (B, N, 6) float32
+        feats : (B, N, 7) float32
         knn : (B, N, K) int64, K >= every member's k (each member uses the first k columns)
         mask : (B, N) float32
 
@@ -245,8 +305,8 @@ class PatchEnsemble:
 
         Parameters
         ----------
-        patches : list of (m_i, 6) float32
-            Canonical patches (`canonical_patch`).
+        patches : list of (m_i, 7) float32
+            Network inputs (`patch_features`).
 
         Returns
         -------
@@ -280,7 +340,7 @@ class PatchEnsemble:
                     break
                 batch.append(nxt)
                 width = new_width
-            feats = np.zeros((len(batch), width, 6), dtype=np.float32)
+            feats = np.zeros((len(batch), width, N_FEATURES), dtype=np.float32)
             knn = np.broadcast_to(np.arange(width, dtype=np.int64)[None, :, None], (len(batch), width, self.max_k)).copy()
             mask = np.zeros((len(batch), width), dtype=np.float32)
             for row, i in enumerate(batch):
@@ -303,7 +363,7 @@ class PatchEnsemble:
             full[sub] = prob
             rest = np.setdiff1d(np.arange(len(p)), sub, assume_unique=True)
             near = sub[_nearest(p[rest, :3], p[sub, :3])]
-            agree = np.einsum("ij,ij->i", p[rest, 3:].astype(np.float64), p[near, 3:].astype(np.float64)) >= 0
+            agree = np.einsum("ij,ij->i", p[rest, 3:6].astype(np.float64), p[near, 3:6].astype(np.float64)) >= 0
             pn = full[near]
             full[rest] = np.where(agree, pn, 1.0 - pn)
             result.append(full)
@@ -321,8 +381,19 @@ def _cached_ensemble(models_dir: str, batch_size: int) -> PatchEnsemble:
     return PatchEnsemble(models_dir, batch_size=batch_size)
 
 
-def coherent_patches(points, normals, labels, planar, *, models_dir=None, batch_size: int = 64):
+#: The network overrules the network-free rule only where the ensemble is at least this sure.
+#: Chosen on the benchmark clouds of meshes the network trained on, the open meshes and the
+#: thin shapes (bench/accuracy.py; 0.9 and 0.95 tie there), never on the held-out meshes.
+TRUST = 0.9
+
+
+def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: float = TRUST, models_dir=None, batch_size: int = 64):
     """Make every non-planar patch coherent with the ensemble's flip predictions.
+
+    The ensemble sees each patch with the network-free rule's decisions as hints. Where the
+    two disagree (after aligning the rule's arbitrary per-patch sign with the network's by a
+    vote), the network's decision is kept only when its confidence reaches `trust`; otherwise
+    the rule's is, with the lowest confidence, 1/2.
 
     Parameters
     ----------
@@ -334,6 +405,11 @@ def coherent_patches(points, normals, labels, planar, *, models_dir=None, batch_
         Patch id of every point, ``0 .. P-1``.
     planar : (P,) bool
         Planar patches are left as they are.
+    k : int, optional
+        Neighbours of the graph behind the hints (`mst_hints`).
+    trust : float, optional
+        Confidence in [0.5, 1] the network needs to overrule the rule (0.5: always the
+        network; above 1: never).
     models_dir : str or Path, optional
         Ensemble folder (default: the shipped one).
     batch_size : int, optional
@@ -342,10 +418,10 @@ def coherent_patches(points, normals, labels, planar, *, models_dir=None, batch_
     Returns
     -------
     normals : (n, 3) float64
-        Input normals with the predicted flips applied in non-planar patches.
+        Input normals with the decided flips applied in non-planar patches.
     confidence : (n,) float64
-        ``max(p, 1 - p)`` of the ensemble's mean flip probability, in [0.5, 1]; 1.0 in planar
-        patches.
+        ``max(p, 1 - p)`` of the ensemble's mean flip probability where its decision is kept,
+        1/2 where the rule overruled it; in [0.5, 1]. 1.0 in planar patches.
     """
     points = np.asarray(points, dtype=np.float64)
     normals = np.array(normals, dtype=np.float64, copy=True)
@@ -356,22 +432,36 @@ def coherent_patches(points, normals, labels, planar, *, models_dir=None, batch_
         raise ValueError("points, normals must be (n, 3) and labels (n,)")
     if n and (labels.min() < 0 or labels.max() >= len(planar)):
         raise ValueError("labels must lie in 0 .. len(planar) - 1")
+    trust = float(trust)
+    if not trust >= 0.5:
+        raise ValueError(f"trust must be at least 0.5, got {trust}")
     confidence = np.ones(n, dtype=np.float64)
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(len(planar) + 1))
+    if not np.any(~planar):
+        return normals, confidence
+    hints = mst_hints(points, normals, labels, k)
     members, patches = [], []
     for pid in range(len(planar)):
         idx = order[bounds[pid] : bounds[pid + 1]]
         if planar[pid] or len(idx) == 0:
             continue
         members.append(idx)
-        patches.append(canonical_patch(points[idx], normals[idx]))
+        patches.append(patch_features(points[idx], normals[idx], hints[idx]))
     if not patches:
         return normals, confidence
     directory = str(Path(models_dir).resolve()) if models_dir is not None else str(default_models_dir())
     ensemble = _cached_ensemble(directory, int(batch_size))
     for idx, prob in zip(members, ensemble.predict(patches)):
         flip = prob > 0.5
+        sure = np.maximum(prob, 1.0 - prob)
+        # The rule's flips, up to the sign of the whole patch: align it with the network's.
+        rule_flip = hints[idx] < 0
+        agree = flip == rule_flip
+        if agree.mean() < 0.5:
+            agree = ~agree
+        keep = agree | (sure >= trust)
+        flip = np.where(keep, flip, ~flip)
         normals[idx[flip]] *= -1.0
-        confidence[idx] = np.maximum(prob, 1.0 - prob)
+        confidence[idx] = np.where(keep, sure, 0.5)
     return normals, confidence

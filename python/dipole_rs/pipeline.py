@@ -50,7 +50,7 @@ def orient(
     points,
     normals=None,
     *,
-    network=False,
+    network=True,
     k=20,
     method="jet",
     grid=0,
@@ -70,9 +70,11 @@ def orient(
     normals : (n, 3) array_like of float, optional
         Unoriented normals to orient instead of estimating them (their sign is ignored).
     network : bool, optional
-        Make patches coherent with the shipped network ensemble (the paper's method). When
-        False, the non-learned rule is used: minimum-spanning-tree propagation inside each
-        patch, which needs no model.
+        Make patches coherent with the shipped network ensemble (the paper's method, default).
+        The ensemble refines the network-free rule (minimum-spanning-tree propagation inside
+        each patch), overruling it where it is at least 90% sure, and gives every point a
+        confidence that weights its dipole. False uses the rule alone: about twice as fast,
+        and it needs no model.
     k : int, optional
         Neighbours for normal estimation, patch connectivity and point areas (>= 3).
     method : {"jet", "pca"}, optional
@@ -165,7 +167,7 @@ def _orient_all(points, normals, *, network, k, method, grid, patch_size, min_pa
     if network:
         from .network import coherent_patches
 
-        coherent, confidence = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"])
+        coherent, confidence = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"])
     else:
         coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
         confidence = None

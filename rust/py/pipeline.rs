@@ -2,6 +2,7 @@
 
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
+use pyo3::exceptions::PyValueError;
 use pyo3::types::PyDict;
 
 use super::{rows, rows_to_py, run_detached, vector};
@@ -83,7 +84,7 @@ fn coherent_patches<'py>(
 
 /// Dipole propagation, diffusion and the global sign over coherent patches.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, areas, confidence=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1))]
+#[pyo3(signature = (points, normals, labels, areas, confidence=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND))]
 #[allow(clippy::too_many_arguments)]
 fn propagate<'py>(
     py: Python<'py>,
@@ -96,14 +97,18 @@ fn propagate<'py>(
     k: usize,
     near_factor: f64,
     diffusion_passes: usize,
+    nesting_band: (f64, f64),
 ) -> PyResult<Bound<'py, PyDict>> {
+    if !(nesting_band.0.is_finite() && nesting_band.1.is_finite() && nesting_band.0 < nesting_band.1) {
+        return Err(PyValueError::new_err(format!("nesting_band must be finite (low, high) with low < high, got {nesting_band:?}")));
+    }
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
     let n = points.len();
     let labels = vector(&labels, "labels", n)?;
     let areas = vector(&areas, "areas", n)?;
     let confidence = confidence.as_ref().map(|c| vector(c, "confidence", n)).transpose()?;
-    let params = PropagationParams { softening, near_factor, diffusion_passes };
+    let params = PropagationParams { softening, near_factor, diffusion_passes, nesting_band };
     let result = run_detached(py, |cancel| {
         let patches = Patches::from_labels(points, normals, labels)?;
         let index = PointIndex::new(points);
