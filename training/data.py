@@ -43,6 +43,7 @@ PROCEDURAL_KINDS = [
     "blobs",
     "stairs",
     "cylinder_union",
+    "terrain",
 ]
 
 
@@ -144,7 +145,7 @@ def procedural_shape(kind, rng):
     """A random watertight mesh of the given kind, about unit size, randomly rotated."""
     import trimesh
 
-    t = float(rng.uniform(0.025, 0.09))  # wall / slab thickness: down to 2-3 point spacings
+    t = float(rng.uniform(0.015, 0.08))  # wall / slab thickness: down to 1.5-2 point spacings
     if kind == "box":
         mesh = _box(rng.uniform(0.3, 1.0, size=3))
     elif kind == "box_union":
@@ -242,6 +243,22 @@ def procedural_shape(kind, rng):
             c.apply_translation(rng.uniform(-0.15, 0.15, size=3))
             parts.append(c)
         mesh = _union(parts)
+    elif kind == "terrain":
+        # A slab whose top is a bumpy height field: the open reliefs of scans, closed.
+        ext = np.array([rng.uniform(0.6, 1.0), rng.uniform(0.6, 1.0), rng.uniform(0.15, 0.4)])
+        box = _box(ext)
+        vertices, faces = trimesh.remesh.subdivide_to_size(box.vertices, box.faces, max_edge=0.03)
+        mesh = trimesh.Trimesh(vertices, faces)
+        mesh.merge_vertices()
+        top = mesh.vertices[:, 2] > ext[2] / 2 - 1e-9
+        x, y = mesh.vertices[top, 0], mesh.vertices[top, 1]
+        height = np.zeros(int(top.sum()))
+        for _ in range(rng.integers(3, 9)):
+            c = rng.uniform(-0.5, 0.5, size=2) * ext[:2]
+            r = rng.uniform(0.04, 0.25)
+            height += rng.uniform(-0.08, 0.12) * np.exp(-((x - c[0]) ** 2 + (y - c[1]) ** 2) / (2 * r * r))
+        border = np.minimum(ext[0] / 2 - np.abs(x), ext[1] / 2 - np.abs(y))
+        mesh.vertices[top, 2] += height * np.clip(border / 0.05, 0.0, 1.0)  # flat rim: clean side walls
     else:
         raise ValueError(f"unknown procedural kind {kind!r}")
     tr = np.eye(4)
@@ -346,7 +363,7 @@ def cloud_specs(kind_counts, meshes, mesh_clouds, rng, *, n_range, quick=False):
             name=name,
             seed=int(rng.integers(2**31)),
             n=int(rng.integers(n_range[0], n_range[1] + 1)),
-            noise=float(rng.uniform(0.0, 0.006)) if rng.random() < 0.85 else 0.0,
+            noise=float(rng.uniform(0.0, 0.008)) if rng.random() < 0.85 else 0.0,
             density_ratio=float(np.exp(rng.uniform(0.0, np.log(10.0)))),
             grid=0,
         ))

@@ -329,7 +329,7 @@ def main(argv=None):
             "prepare": f"dipole_rs._core.prepare(k={data.K}, patch_size={data.PATCH_SIZE}, min_patch_size={data.MIN_PATCH_SIZE}) + network.mst_hints",
             "train_meshes": cfg["meshes"], "clouds_per_mesh": cfg["clouds_per_mesh"],
             "procedural_kinds": cfg["kinds"], "held_out_meshes": data.HELD_OUT_MESHES,
-            "points_per_cloud": cfg["n_range"], "noise_fraction_of_diagonal": [0.0, 0.006], "density_ratio": [1.0, 10.0],
+            "points_per_cloud": cfg["n_range"], "noise_fraction_of_diagonal": [0.0, 0.008], "density_ratio": [1.0, 10.0],
             "train": {k: train_stats.get(k) for k in ("clouds", "points", "patches_total", "patches_nonplanar", "kept_patches", "kept_points")},
             "val": {k: val_stats.get(k) for k in ("clouds", "points", "patches_total", "patches_nonplanar", "kept_patches", "kept_points")},
             "test": {k: test_stats.get(k) for k in ("clouds", "points", "patches_total", "patches_nonplanar", "kept_patches", "kept_points")},
