@@ -36,7 +36,8 @@ def parse_args(argv=None):
     ap.add_argument("--meshes", default="bumpy-cube", help="comma-separated mesh stems (default bumpy-cube)")
     ap.add_argument("--noise", type=float, default=0.0003, help="noise, fraction of the bbox diagonal (default 0.0003: at 10M points 0.1%% is over twice the point spacing, and 20-neighbour normals are then noise whatever the orientation)")
     ap.add_argument("--k", type=int, default=20, help="neighbours for both methods (default 20)")
-    ap.add_argument("--network", action="store_true", help="run dipole-rs with network=True")
+    ap.add_argument("--no-network", dest="network", action="store_false",
+                    help="run dipole-rs with network=False (default: the library's default, network on)")
     ap.add_argument("--repeats", type=int, default=1, help="fresh-process runs per point; the fastest is kept")
     ap.add_argument("--timeout", type=float, default=3600, help="seconds before a run is killed (default 3600)")
     ap.add_argument("--seed", type=int, default=0)

@@ -173,7 +173,8 @@ def test_deterministic_and_planar_untouched():
     # A patch's prediction does not depend on what else is in the batch.
     hints = mst_hints(pts, normals, labels)
     alone = fresh.predict([patch_features(pts[:300], normals[:300], hints[:300])])[0]
-    np.testing.assert_allclose(np.maximum(alone, 1 - alone), c1[:300], atol=1e-5)
+    _, pure = coherent_patches(pts, normals, labels, planar, trust=0.5)
+    np.testing.assert_allclose(np.maximum(alone, 1 - alone), pure[:300], atol=1e-5)
 
 
 def test_large_patch_is_subsampled_and_transferred(ensemble):
@@ -228,3 +229,27 @@ def test_patch_features_appends_the_hint_column():
 def test_members_take_seven_feature_columns(ensemble):
     for session in ensemble.sessions:
         assert session.get_inputs()[0].shape[-1] == network.N_FEATURES == 7
+
+
+def test_the_network_counts_only_where_it_is_sure():
+    rng = np.random.default_rng(23)
+    pts, true = _corner_patch(rng, count=400, noise=0.004)
+    normals = _centroid_oriented_with_flips(pts, true, rng, share=0.1)
+    labels = np.zeros(len(pts), dtype=np.int64)
+    planar = np.array([False])
+    pure_n, pure_c = coherent_patches(pts, normals, labels, planar, trust=0.5)
+    gated_n, gated_c = coherent_patches(pts, normals, labels, planar, trust=network.TRUST)
+    rule_n, rule_c = coherent_patches(pts, normals, labels, planar, trust=1.01)
+    sure = pure_c >= network.TRUST
+    assert 0 < sure.sum() < len(pts)
+    np.testing.assert_array_equal(gated_c[sure], pure_c[sure])
+    assert np.all(gated_c[~sure] == 0.5) and np.all(rule_c == 0.5)
+    np.testing.assert_array_equal(gated_n[sure], pure_n[sure])
+    # Elsewhere the rule decides: up to the patch's sign, the rule alone's normals.
+    rule = normals * mst_hints(pts, normals, labels)[:, None]
+    sign = 1.0 if np.mean(np.einsum("ij,ij->i", rule_n, rule) > 0) >= 0.5 else -1.0
+    np.testing.assert_array_equal(rule_n, sign * rule)
+    rest = np.einsum("ij,ij->i", gated_n[~sure], rule[~sure])
+    assert np.all(rest > 0) or np.all(rest < 0)
+    with pytest.raises(ValueError, match="trust"):
+        coherent_patches(pts, normals, labels, planar, trust=0.2)

@@ -381,19 +381,20 @@ def _cached_ensemble(models_dir: str, batch_size: int) -> PatchEnsemble:
     return PatchEnsemble(models_dir, batch_size=batch_size)
 
 
-#: The network overrules the network-free rule only where the ensemble is at least this sure.
-#: Chosen on the benchmark clouds of meshes the network trained on, the open meshes and the
-#: thin shapes (bench/accuracy.py; 0.9 and 0.95 tie there), never on the held-out meshes.
+#: The network counts only where the ensemble is at least this sure. Chosen on the benchmark
+#: clouds of the meshes the network trained on, the open meshes and the thin shapes, never on
+#: the held-out meshes (bench/accuracy.py, mean outward there: 0.9530 for the network alone,
+#: 0.9557 at 0.7, 0.9591 at 0.8, 0.9604 at 0.9, 0.9594 at 0.95; the rule alone 0.9557).
 TRUST = 0.9
 
 
 def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: float = TRUST, models_dir=None, batch_size: int = 64):
     """Make every non-planar patch coherent with the ensemble's flip predictions.
 
-    The ensemble sees each patch with the network-free rule's decisions as hints. Where the
-    two disagree (after aligning the rule's arbitrary per-patch sign with the network's by a
-    vote), the network's decision is kept only when its confidence reaches `trust`; otherwise
-    the rule's is, with the lowest confidence, 1/2.
+    The ensemble sees each patch with the network-free rule's decisions as hints. Its decision
+    and confidence count only where its confidence reaches `trust`; elsewhere the rule decides
+    (its arbitrary per-patch sign aligned with the network's by a vote) and the point gets the
+    lowest confidence, 1/2.
 
     Parameters
     ----------
@@ -408,8 +409,8 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: flo
     k : int, optional
         Neighbours of the graph behind the hints (`mst_hints`).
     trust : float, optional
-        Confidence in [0.5, 1] the network needs to overrule the rule (0.5: always the
-        network; above 1: never).
+        Confidence in [0.5, 1] the network needs to count (0.5: always the network; above 1:
+        never).
     models_dir : str or Path, optional
         Ensemble folder (default: the shipped one).
     batch_size : int, optional
@@ -420,8 +421,8 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: flo
     normals : (n, 3) float64
         Input normals with the decided flips applied in non-planar patches.
     confidence : (n,) float64
-        ``max(p, 1 - p)`` of the ensemble's mean flip probability where its decision is kept,
-        1/2 where the rule overruled it; in [0.5, 1]. 1.0 in planar patches.
+        ``max(p, 1 - p)`` of the ensemble's mean flip probability where it reaches `trust`,
+        else 1/2; in [0.5, 1]. 1.0 in planar patches.
     """
     points = np.asarray(points, dtype=np.float64)
     normals = np.array(normals, dtype=np.float64, copy=True)
@@ -460,8 +461,8 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: flo
         agree = flip == rule_flip
         if agree.mean() < 0.5:
             agree = ~agree
-        keep = agree | (sure >= trust)
-        flip = np.where(keep, flip, ~flip)
+        counts = sure >= trust
+        flip = np.where(counts | agree, flip, ~flip)
         normals[idx[flip]] *= -1.0
-        confidence[idx] = np.where(keep, sure, 0.5)
+        confidence[idx] = np.where(counts, sure, 0.5)
     return normals, confidence

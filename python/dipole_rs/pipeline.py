@@ -72,8 +72,8 @@ def orient(
     network : bool, optional
         Make patches coherent with the shipped network ensemble (the paper's method, default).
         The ensemble refines the network-free rule (minimum-spanning-tree propagation inside
-        each patch), overruling it where it is at least 90% sure, and gives every point a
-        confidence that weights its dipole. False uses the rule alone: about twice as fast,
+        each patch): where it is at least 90% sure it decides, and its confidence weights the
+        point's dipole. False uses the rule alone: about twice as fast,
         and it needs no model.
     k : int, optional
         Neighbours for normal estimation, patch connectivity and point areas (>= 3).
