@@ -41,7 +41,7 @@ def parse_args(argv=None):
     ap.add_argument("--conditions", help=f"comma-separated, from {','.join(all_conditions)} (default: all)")
     ap.add_argument("--shapes", help="comma-separated thin shapes (default: all of shapes.py)")
     ap.add_argument("--n", type=int, default=10_000, help="points per cloud (default 10000)")
-    ap.add_argument("--k", type=int, default=20, help="neighbours for every method (default 20)")
+    ap.add_argument("--k", type=int, default=None, help="neighbours for every method (default: dipole_rs.auto_k of each cloud, 20 unless it is noisy)")
     ap.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     ap.add_argument("--quick", action="store_true",
                     help=f"meshes {','.join(QUICK_MESHES)}, conditions clean,noisy-0.3 and thin shapes "
@@ -127,11 +127,15 @@ def evaluate(args):
     for kind, name, cond, mesh, p, q, extra in clouds(args):
         row = {"kind": kind, "name": name, "condition": cond, "closed": bool(mesh.is_watertight), "n": len(p),
                "held_out": name in common.HELD_OUT, "components": int(mesh.body_count), **extra}
+        import dipole_rs
+
+        k = args.k if args.k is not None else dipole_rs.auto_k(p)
+        row["k"] = k
         row["dipole"] = run_method(lambda x: common.dipole_orient(x, k=args.k), p, q, mesh)
         if use_network:
             row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh)
         if not args.no_open3d:
-            row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=args.k), p, q)
+            row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=k, knn=k), p, q)
         primary = row["network" if use_network else "dipole"]
         row["flipped"] = primary.get("outward", 1.0) < 0.5
         row["flipped_components"] = flipped_components(primary)
@@ -169,6 +173,13 @@ def _cell(result, key):
 def _mean(rows, method, key):
     vals = [r[method][key] for r in rows if method in r and key in r[method]]
     return float(np.mean(vals)) if vals else None
+
+
+def _k_ranges(rows):
+    out = {}
+    for r in rows:
+        out.setdefault(r["condition"], []).append(r["k"])
+    return out
 
 
 def _label(row):
@@ -225,7 +236,10 @@ def report(args, rows, use_network, network_reason, env):
     summary_table = common.md_table(["", "", "", *headers[3:]], summary, align)
     flipped = [r for r in rows if r["flipped"]]
 
-    legend = (f"{rows[0]['n'] if rows else args.n} points per cloud, k = {args.k}; seeded (base seed {args.seed}). "
+    k_text = (f"k = {args.k} for every method" if args.k is not None else
+              "k = `dipole_rs.auto_k` of each cloud (the library's default) for every method, Open3D's normals and MST included: "
+              + ", ".join(f"{c} {min(ks)}-{max(ks)}" for c, ks in _k_ranges(rows).items()))
+    legend = (f"{rows[0]['n'] if rows else args.n} points per cloud, {k_text}; seeded (base seed {args.seed}). "
               "dipole-rs columns: share of points whose normal points outward (dot with the true face "
               "normal > 0). Open3D (PCA normals + Hoppe MST, `orient_normals_consistent_tangent_plane`) "
               "cannot tell inside from outside, so it is scored sign-free, `max(outward, 1 - outward)`; its "

@@ -197,13 +197,13 @@ def component_scores(mesh, points, normals, true_normals, min_share=0.02):
     return out
 
 
-def open3d_orient(points, k=20, knn=20):
-    """Open3D's peer: PCA normals of ``knn`` neighbours, then Hoppe's MST orientation with ``k``
-    neighbours. Returns the (n, 3) float64 normals. Open3D's own threading applies."""
+def open3d_orient(points, k=20, knn=None):
+    """Open3D's peer: PCA normals of ``knn`` neighbours (default ``k``), then Hoppe's MST
+    orientation with ``k`` neighbours. Returns the (n, 3) float64 normals. Open3D's own threading applies."""
     import open3d as o3d
 
     pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
-    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(k if knn is None else knn))
     pc.orient_normals_consistent_tangent_plane(k)
     return np.asarray(pc.normals)
 

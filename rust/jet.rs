@@ -157,6 +157,65 @@ fn jet_normal(p: Vec3, neighbourhood: &[Vec3], frame: [Vec3; 3]) -> Option<Vec3>
     n.iter().all(|v| v.is_finite()).then_some(n)
 }
 
+/// Neighbourhood size `auto_k` starts from (the default `k`).
+pub const BASE_K: usize = 20;
+/// ... and the most it picks.
+pub const MAX_AUTO_K: usize = 60;
+/// Points of the noise estimate (an even stride through the cloud).
+const NOISE_SAMPLE: usize = 20_000;
+/// Neighbours of the noise estimate: few enough to stay on one sheet of a thin wall.
+const NOISE_K: usize = 10;
+/// Wanted ratio of the noise (standard deviation off the surface) to the radius of a normal's
+/// neighbourhood. The default k = 20 meets it up to a noise of about 0.27 spacings; heavier
+/// noise gets more neighbours (bench/accuracy.py: 0.6% noise, 0.968 -> 0.979 outward).
+const NOISE_TO_RADIUS: f64 = 0.107;
+
+/// The median noise of the cloud in point spacings: the RMS distance of each sample point's
+/// `NOISE_K` nearest neighbours from their best-fit plane, over the spacing implied by their
+/// radius (`r / sqrt(NOISE_K / pi)`). Scale-free; about 0.02-0.09 on clean scans.
+pub fn noise_in_spacings(points: &[Vec3], index: &PointIndex) -> f64 {
+    let n = points.len();
+    if n < NOISE_K {
+        return 0.0;
+    }
+    let stride = n.div_ceil(NOISE_SAMPLE).max(1);
+    let mut ratios: Vec<f64> = (0..n)
+        .into_par_iter()
+        .step_by(stride)
+        .map_init(
+            || (Vec::with_capacity(NOISE_K), Vec::with_capacity(NOISE_K)),
+            |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
+                index.nearest(&points[i], NOISE_K, nbrs);
+                local.clear();
+                local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
+                let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
+                let (_, scatter) = centroid_and_scatter(local.iter().copied());
+                let (values, _) = sym_eigen3(scatter);
+                let spacing = radius / (NOISE_K as f64 / std::f64::consts::PI).sqrt();
+                let off_plane = (values[0].max(0.0) / NOISE_K as f64).sqrt();
+                if spacing > 0.0 { off_plane / spacing } else { 0.0 }
+            },
+        )
+        .filter(|r| r.is_finite())
+        .collect();
+    if ratios.is_empty() {
+        return 0.0;
+    }
+    let mid = ratios.len() / 2;
+    *ratios.select_nth_unstable_by(mid, f64::total_cmp).1
+}
+
+/// Neighbours for normal estimation (and the graphs built on it) that keep the noise a small
+/// share of the neighbourhood's radius: `BASE_K` on clean and mildly noisy clouds, up to
+/// `MAX_AUTO_K` under heavy noise. A neighbourhood of k points has radius about
+/// `sqrt(k / pi)` spacings.
+pub fn auto_k(points: &[Vec3], index: &PointIndex) -> usize {
+    let noise = noise_in_spacings(points, index);
+    let wanted = std::f64::consts::PI * (noise / NOISE_TO_RADIUS).powi(2);
+    let k = if wanted.is_finite() { wanted.round() as usize } else { MAX_AUTO_K };
+    k.clamp(BASE_K, MAX_AUTO_K).min(points.len().max(3))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -195,6 +254,28 @@ mod tests {
             coarse.iter().zip(&est.normals).map(|(p, n)| 1.0 - dot(normalize_or(*p, [0.0; 3]), *n).abs()).sum::<f64>()
         };
         assert!(err(NormalMethod::Jet) < err(NormalMethod::Pca));
+    }
+
+    #[test]
+    fn auto_k_grows_with_noise_and_ignores_scale() {
+        let clean = fibonacci_sphere(6000, 0.4);
+        let noisy: Vec<Vec3> = clean
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                // Deterministic radial noise of about half a spacing (spacing ~0.0092 here).
+                let u = ((i as f64 * 12.9898).sin() * 43758.5453).fract() - 0.5;
+                let s = 1.0 + 0.025 * u * 2.0;
+                [p[0] * s, p[1] * s, p[2] * s]
+            })
+            .collect();
+        let k_of = |pts: &[Vec3]| auto_k(pts, &PointIndex::new(pts));
+        assert_eq!(k_of(&clean), BASE_K);
+        let k_noisy = k_of(&noisy);
+        assert!(k_noisy > BASE_K && k_noisy <= MAX_AUTO_K, "k = {k_noisy}");
+        let scaled: Vec<Vec3> = noisy.iter().map(|p| [p[0] * 1e3 + 5.0, p[1] * 1e3, p[2] * 1e3]).collect();
+        assert_eq!(k_of(&scaled), k_noisy);
+        assert_eq!(k_of(&clean[..5]), 5.min(BASE_K).max(3));
     }
 
     #[test]

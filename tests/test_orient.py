@@ -117,3 +117,18 @@ def test_thin_slab_both_faces_outward():
     points, truth = sample_cloud(trimesh.creation.box(extents=[1.0, 1.0, t]), n, seed=6)
     score = outward_score(dipole_rs.orient(points), truth)
     assert score > 0.97, f"thin slab: outward {score:.3f}"
+
+
+def test_auto_k_follows_the_noise_not_the_scale():
+    mesh = trimesh.creation.icosphere(subdivisions=4)
+    clean, _ = sample_cloud(mesh, 10_000, seed=8)
+    noisy, truth = sample_cloud(mesh, 10_000, noise=0.006, density_ratio=10.0, seed=8)
+    assert dipole_rs.auto_k(clean) == 20
+    k = dipole_rs.auto_k(noisy)
+    assert 20 < k <= 60
+    assert dipole_rs.auto_k(noisy * 250.0 - 7.0) == k
+    # orient uses it unless k is given: explicit k=20 is a different (worse) run here.
+    auto = dipole_rs.orient(noisy, network=False)
+    np.testing.assert_array_equal(auto, dipole_rs.orient(noisy, network=False, k=k))
+    assert outward_score(auto, truth) >= outward_score(dipole_rs.orient(noisy, network=False, k=20), truth) - 0.002
+    assert dipole_rs.auto_k(clean[:3]) == 3

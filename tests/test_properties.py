@@ -291,7 +291,7 @@ def test_random_options_are_accepted_or_refused_cleanly(k, method, softening):
     points = 0.5 * _unit(rng.normal(size=(60, 3)))
     out = answer_or_clean_error(orient, points, network=False, k=k, method=method, softening=softening)
     valid = (
-        isinstance(k, int) and not isinstance(k, bool) and k >= 3
+        (k is None or (isinstance(k, int) and not isinstance(k, bool) and k >= 3))  # None: auto_k
         and method in ("jet", "pca")
         and isinstance(softening, (int, float)) and not isinstance(softening, bool)
         and np.isfinite(softening) and softening >= 0

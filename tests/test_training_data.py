@@ -22,7 +22,10 @@ def test_patch_sizes_and_k_are_orients_defaults():
     params = inspect.signature(dipole_rs.orient).parameters
     assert data.PATCH_SIZE == params["patch_size"].default
     assert data.MIN_PATCH_SIZE == params["min_patch_size"].default
-    assert data.K == params["k"].default
+    # orient picks k from the noise; on clean and mildly noisy clouds that is the training k.
+    assert params["k"].default is None
+    sphere = np.random.default_rng(0).normal(size=(4000, 3))
+    assert dipole_rs.auto_k(sphere / np.linalg.norm(sphere, axis=1, keepdims=True)) == data.K
 
 
 def test_prepare_returns_the_mst_hints_of_the_pipeline():

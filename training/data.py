@@ -79,7 +79,8 @@ network, sampling = import_package_modules()
 #: patches it will see (tests/test_training.py checks they agree).
 PATCH_SIZE = 60
 MIN_PATCH_SIZE = 30
-#: Neighbours of normal estimation and of the MST hints (`orient`'s default k).
+#: Neighbours of normal estimation and of the MST hints: what `orient` picks on clean and
+#: mildly noisy clouds (`dipole_rs.auto_k`; heavier noise gets more at inference).
 K = 20
 
 

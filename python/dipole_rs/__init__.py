@@ -10,7 +10,7 @@ and a winding-number global sign.
 
 from ._core import DipoleRsError
 from .field import dipole_field, winding_number
-from .pipeline import estimate_normals, orient
+from .pipeline import auto_k, estimate_normals, orient
 
-__all__ = ["orient", "estimate_normals", "winding_number", "dipole_field", "DipoleRsError"]
+__all__ = ["orient", "estimate_normals", "auto_k", "winding_number", "dipole_field", "DipoleRsError"]
 __version__ = "0.1.0"

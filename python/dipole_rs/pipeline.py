@@ -51,7 +51,7 @@ def orient(
     normals=None,
     *,
     network=True,
-    k=20,
+    k=None,
     method="jet",
     grid=0,
     patch_size=60,
@@ -76,7 +76,9 @@ def orient(
         point's dipole. False uses the rule alone: about twice as fast,
         and it needs no model.
     k : int, optional
-        Neighbours for normal estimation, patch connectivity and point areas (>= 3).
+        Neighbours for normal estimation, patch connectivity and point areas (>= 3). None
+        (default) picks it from the cloud's noise: 20 on clean and mildly noisy clouds, more
+        (up to 60) when the noise is a large share of the point spacing (`auto_k`).
     method : {"jet", "pca"}, optional
         Normal estimator when `normals` is not given: degree-2 jets (default) or PCA.
     grid : int, optional
@@ -122,7 +124,7 @@ def orient(
         normals = as_rows(normals, "normals")
         if len(normals) != len(points):
             raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
-    k = positive_int(k, "k", minimum=3)
+    k = None if k is None else positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
     if not isinstance(network, (bool, np.bool_)):
@@ -137,6 +139,8 @@ def orient(
     max_points = positive_int(max_points, "max_points", minimum=0)
     check_memory(len(points))
     report = progress if progress is not None else (lambda stage, fraction: None)
+    if k is None:
+        k = _core.auto_k(points) if len(points) >= 3 else 20
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes,
@@ -185,6 +189,25 @@ def _orient_all(points, normals, *, network, k, method, grid, patch_size, min_pa
     )
     report("propagation", 1.0)
     return result["normals"]
+
+
+def auto_k(points):
+    """Neighbours for normal estimation that suit the cloud's noise.
+
+    The noise is measured as the median distance of points from the plane of their 10 nearest
+    neighbours, in point spacings; k grows with its square so that the noise stays about a
+    tenth of a neighbourhood's radius: 20 up to about 0.27 spacings of noise, at most 60.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    int
+    """
+    points = as_rows(points, "points")
+    return int(_core.auto_k(points)) if len(points) >= 3 else 20
 
 
 def estimate_normals(points, *, k=20, method="jet"):

@@ -25,6 +25,19 @@ fn estimate_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k:
     Ok(rows_to_py(py, normals))
 }
 
+/// Neighbours for normal estimation that suit the cloud's noise (`jet::auto_k`): 20 on clean
+/// and mildly noisy clouds, up to 60 under heavy noise.
+#[pyfunction]
+#[pyo3(signature = (points,))]
+fn auto_k(py: Python<'_>, points: PyReadonlyArray2<'_, f64>) -> PyResult<usize> {
+    let points = rows(&points, "points")?;
+    run_detached(py, |_| {
+        let unit = UnitCube::fit(points)?.apply(points);
+        let index = PointIndex::new(&unit);
+        Ok(jet::auto_k(&unit, &index))
+    })
+}
+
 /// Indices of the k nearest points of every point, itself first: (n, k) int64.
 #[pyfunction]
 #[pyo3(signature = (points, k))]
@@ -46,5 +59,6 @@ fn knn<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k: usize) -> Py
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(estimate_normals, m)?)?;
     m.add_function(wrap_pyfunction!(knn, m)?)?;
+    m.add_function(wrap_pyfunction!(auto_k, m)?)?;
     Ok(())
 }
