@@ -35,7 +35,7 @@ def parse_args(argv=None):
     ap.add_argument("--o3d-max", type=int, default=1_000_000, help="largest size Open3D runs at (default 1000000)")
     ap.add_argument("--meshes", default="bumpy-cube", help="comma-separated mesh stems (default bumpy-cube)")
     ap.add_argument("--noise", type=float, default=0.0003, help="noise, fraction of the bbox diagonal (default 0.0003: at 10M points 0.1%% is over twice the point spacing, and 20-neighbour normals are then noise whatever the orientation)")
-    ap.add_argument("--k", type=int, default=20, help="neighbours for both methods (default 20)")
+    ap.add_argument("--k", type=int, default=None, help="neighbours for both methods (default: the k dipole-rs picks itself, dipole_rs.auto_k)")
     ap.add_argument("--no-network", dest="network", action="store_false",
                     help="run dipole-rs with network=False (default: the library's default, network on)")
     ap.add_argument("--repeats", type=int, default=1, help="fresh-process runs per point; the fastest is kept")
@@ -63,12 +63,16 @@ def best(runs):
 
 def measure(args, mesh, n):
     pts, nrm = common.cached_cloud("scaling", mesh, n, noise=args.noise, seed=args.seed)
-    row = {"mesh": mesh, "n": n}
+    import dipole_rs
+
+    # dipole-rs picks its own k when --k is not given (its time includes that); Open3D gets the same.
+    k = args.k if args.k is not None else dipole_rs.auto_k(np.load(pts, mmap_mode="r"))
+    row = {"mesh": mesh, "n": n, "k": k}
     kwargs = {"k": args.k, "network": args.network}
     row["dipole"] = best([common.run_isolated("dipole", pts, nrm, timeout=args.timeout, **kwargs)
                           for _ in range(args.repeats)])
     if n <= args.o3d_max:
-        row["open3d"] = best([common.run_isolated("open3d", pts, nrm, timeout=args.timeout, k=args.k)
+        row["open3d"] = best([common.run_isolated("open3d", pts, nrm, timeout=args.timeout, k=k)
                               for _ in range(args.repeats)])
     d, o = row["dipole"], row.get("open3d")
     if o and "error" not in d and "error" not in o:
@@ -91,12 +95,12 @@ def _time(r):
 
 
 def table(rows):
-    headers = ["points", "mesh", "dipole-rs time", "dipole-rs peak RSS", "dipole-rs outward",
+    headers = ["points", "mesh", "k", "dipole-rs time", "dipole-rs peak RSS", "dipole-rs outward",
                "Open3D time", "Open3D peak RSS", "Open3D sign-free", "time dipole-rs / Open3D"]
     body = []
     for r in rows:
         d, o = r["dipole"], r.get("open3d")
-        body.append([fmt_count(r["n"]), r["mesh"], _time(d), _rss(d),
+        body.append([fmt_count(r["n"]), r["mesh"], str(r.get("k", "—")), _time(d), _rss(d),
                      fmt(d.get("outward"), 4) if "error" not in d else "—",
                      _time(o) if o is not None else "not run", _rss(o),
                      fmt(o.get("sign_free"), 4) if o and "error" not in o else "—",
@@ -136,7 +140,8 @@ def plot(rows, path):
 
 def publish(args, rows, env, final):
     tbl = table(rows)
-    legend = (f"Uniform clouds sampled on {', '.join(args.meshes)} with {args.noise * 100:.2g}% noise (of the bounding-box diagonal), k = {args.k}, "
+    legend = (f"Uniform clouds sampled on {', '.join(args.meshes)} with {args.noise * 100:.2g}% noise (of the bounding-box diagonal), "
+              f"{'k = ' + str(args.k) if args.k else 'k as dipole-rs picks it (dipole_rs.auto_k, which grows once the noise is a large share of the spacing), the same for Open3D'}, "
               f"dipole-rs network {'on' if args.network else 'off'}. Each entry is a fresh Python process "
               f"({args.repeats} run(s), fastest kept); time is the orientation call only, peak RSS is the "
               "child's own high-water mark `VmHWM` (interpreter, library and input cloud included; in brackets the growth "
