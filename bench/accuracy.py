@@ -29,6 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402  (puts the working tree's python/ first on sys.path)
 from common import fmt, fmt_seconds  # noqa: E402
 
+import dipole_rs  # noqa: E402  (the working tree's, after common)
+
 QUICK_MESHES = ("cow", "fandisk", "teapot")
 QUICK_CONDITIONS = ("clean", "noisy-0.3", "thin")
 QUICK_SHAPES = ("two-plates", "hollow-box")
@@ -127,8 +129,6 @@ def evaluate(args):
     for kind, name, cond, mesh, p, q, extra in clouds(args):
         row = {"kind": kind, "name": name, "condition": cond, "closed": bool(mesh.is_watertight), "n": len(p),
                "held_out": name in common.HELD_OUT, "components": int(mesh.body_count), **extra}
-        import dipole_rs
-
         k = args.k if args.k is not None else dipole_rs.auto_k(p)
         row["k"] = k
         row["dipole"] = run_method(lambda x: common.dipole_orient(x, k=args.k), p, q, mesh)

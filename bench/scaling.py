@@ -24,6 +24,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
+
+import dipole_rs  # noqa: E402  (the working tree's, after common)
 from common import fmt, fmt_count, fmt_seconds  # noqa: E402
 
 DEFAULT_SIZES = "10000,100000,1000000,10000000"
@@ -63,8 +65,6 @@ def best(runs):
 
 def measure(args, mesh, n):
     pts, nrm = common.cached_cloud("scaling", mesh, n, noise=args.noise, seed=args.seed)
-    import dipole_rs
-
     # dipole-rs picks its own k when --k is not given (its time includes that); Open3D gets the same.
     k = args.k if args.k is not None else dipole_rs.auto_k(np.load(pts, mmap_mode="r"))
     row = {"mesh": mesh, "n": n, "k": k}

@@ -140,7 +140,7 @@ def orient(
     check_memory(len(points))
     report = progress if progress is not None else (lambda stage, fraction: None)
     if k is None:
-        k = _core.auto_k(points) if len(points) >= 3 else 20
+        k = _auto_k(points)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes,
@@ -206,7 +206,12 @@ def auto_k(points):
     -------
     int
     """
-    points = as_rows(points, "points")
+    return _auto_k(as_rows(points, "points"))
+
+
+def _auto_k(points):
+    """`auto_k` of validated (n, 3) float64 points; 20 when there are too few to measure
+    (orienting them then fails with a clear error)."""
     return int(_core.auto_k(points)) if len(points) >= 3 else 20
 
 

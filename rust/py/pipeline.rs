@@ -2,11 +2,11 @@
 
 use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
-use pyo3::exceptions::PyValueError;
 use pyo3::types::PyDict;
 
 use super::{rows, rows_to_py, run_detached, vector};
 use crate::coherence;
+use crate::error::DipoleError;
 use crate::jet::NormalMethod;
 use crate::knn::{knn_graph, PointIndex};
 use crate::patches::{PatchParams, Patches};
@@ -100,7 +100,9 @@ fn propagate<'py>(
     nesting_band: (f64, f64),
 ) -> PyResult<Bound<'py, PyDict>> {
     if !(nesting_band.0.is_finite() && nesting_band.1.is_finite() && nesting_band.0 < nesting_band.1) {
-        return Err(PyValueError::new_err(format!("nesting_band must be finite (low, high) with low < high, got {nesting_band:?}")));
+        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
+            "nesting_band must be finite (low, high) with low < high, got {nesting_band:?}"
+        ))));
     }
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
