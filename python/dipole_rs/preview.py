@@ -1,0 +1,338 @@
+"""A picture of an oriented cloud that a person can judge at a glance (headless, matplotlib).
+
+Each panel looks at the cloud from one direction (orthographic, painter's order: far points
+first, so the near side covers the far one). A point that faces the camera is drawn in a
+colour that encodes its normal direction (``0.55 + 0.45 n``: +x reddish, +y greenish, +z
+bluish), darkened by Lambert shading from a light at the camera; a point that faces away
+from the camera is drawn dark red. On a correctly oriented closed surface every panel is
+therefore bright and colourful, and an inward-facing region shows up as a dark red patch.
+Points whose confidence is below a threshold are drawn larger, in magenta.
+
+Needs matplotlib (``pip install "dipole-rs[preview]"``); it uses the Agg canvas directly, so no
+display and no pyplot state are involved.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._interop import as_points_and_normals
+from ._validate import as_vector, non_negative_float, positive_int
+
+__all__ = ["render_preview", "Preview", "VIEWS"]
+
+#: View name -> (direction from the cloud towards the camera, screen-up direction), in the
+#: cloud's own axes (many meshes and scans are y-up).
+VIEWS = {
+    "front": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+    "back": ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
+    "side": ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    "left": ((-1.0, 0.0, 0.0), (0.0, 1.0, 0.0)),
+    "top": ((0.0, 1.0, 0.0), (0.0, 0.0, -1.0)),
+    "bottom": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    "oblique": ((1.0, 0.8, 1.0), (0.0, 1.0, 0.0)),
+    "oblique-back": ((-1.0, -0.6, -1.0), (0.0, 1.0, 0.0)),
+}
+DEFAULT_VIEWS = ("front", "side", "top", "oblique")
+
+#: Colours (RGB in [0, 1]).
+FACING_AWAY = (0.50, 0.04, 0.10)
+LOW_CONFIDENCE = (1.0, 0.0, 1.0)
+NO_NORMAL = (0.55, 0.55, 0.55)
+BACKGROUND = (1.0, 1.0, 1.0)
+
+_INSTALL_HINT = 'pip install "dipole-rs[preview]"'
+
+
+@dataclass
+class Preview:
+    """What `render_preview` drew.
+
+    Attributes
+    ----------
+    path : Path
+        The PNG written.
+    size : (int, int)
+        Width and height in pixels.
+    panels : list of (str, (int, int, int, int))
+        Each view's name and its drawing area in pixels ``(left, top, right, bottom)``, image
+        coordinates (origin at the top left).
+    drawn : int
+        Points drawn in each panel (the cloud, subsampled to `max_points`).
+    low_confidence : int
+        Points of the whole cloud below the confidence threshold (0 without confidences).
+    """
+
+    path: Path
+    size: tuple
+    panels: list = field(default_factory=list)
+    drawn: int = 0
+    low_confidence: int = 0
+
+
+def _matplotlib():
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+        from matplotlib.patches import Patch
+    except ImportError as exc:
+        raise ImportError(f"dipole_rs.render_preview needs matplotlib: {_INSTALL_HINT} ({exc})") from exc
+    return Figure, FigureCanvasAgg, Patch
+
+
+def _view(name_or_direction):
+    """``(label, unit direction to the camera, unit screen right, unit screen up)``."""
+    if isinstance(name_or_direction, str):
+        if name_or_direction not in VIEWS:
+            raise ValueError(f"unknown view {name_or_direction!r}; choose from {', '.join(VIEWS)} "
+                             "or give a direction (3 numbers)")
+        direction, up = VIEWS[name_or_direction]
+        label = name_or_direction
+    else:
+        direction = as_vector(name_or_direction, "view direction", 3)
+        up = (0.0, 1.0, 0.0) if abs(direction[1]) < 0.9 * np.linalg.norm(direction) else (0.0, 0.0, -1.0)
+        label = "(" + ", ".join(f"{c:g}" for c in direction) + ")"
+    direction = np.asarray(direction, dtype=np.float64)
+    length = np.linalg.norm(direction)
+    if not length > 0:
+        raise ValueError("a view direction must not be zero")
+    direction = direction / length
+    right = np.cross(np.asarray(up, dtype=np.float64), direction)
+    right /= np.linalg.norm(right)
+    screen_up = np.cross(direction, right)
+    return label, direction, right, screen_up
+
+
+def _subsample(n, max_points, low):
+    """Sorted indices of at most `max_points` points, the same on every call: low-confidence
+    points are kept first (up to a quarter of the budget), the rest drawn evenly at random."""
+    if n <= max_points:
+        return np.arange(n)
+    rng = np.random.default_rng(0)
+    low_index = np.flatnonzero(low)
+    if len(low_index) > max_points // 4:
+        low_index = np.sort(rng.choice(low_index, max_points // 4, replace=False))
+    rest = np.setdiff1d(np.arange(n), low_index, assume_unique=True)
+    chosen = rng.choice(rest, max_points - len(low_index), replace=False)
+    return np.sort(np.concatenate([low_index, chosen]))
+
+
+def _local_spacing(xyz):
+    """Per-point spacing (mean distance to the 7 nearest other points), (m,) float64."""
+    from . import _core
+
+    k = min(8, len(xyz))
+    if k < 2:
+        return np.ones(len(xyz))
+    neighbours = _core.knn(np.ascontiguousarray(xyz, dtype=np.float64), k)[:, 1:]
+    spacing = np.linalg.norm(xyz[neighbours] - xyz[:, None, :], axis=2).mean(axis=1)
+    positive = spacing[spacing > 0]
+    return np.where(spacing > 0, spacing, positive.min() if len(positive) else 1.0)
+
+
+def _visible(xy, depth, radius):
+    """Points not hidden behind nearer ones: each point's splat (a disc of `radius`) writes its
+    depth into a coarse depth buffer, and a point is kept when it lies within about two splat
+    radii of the nearest depth in its own cell. Without this, the far side of a sparse region
+    shows through the gaps of the near side and reads as inward-facing normals."""
+    cell = float(np.median(radius))
+    if not cell > 0:
+        return np.ones(len(xy), dtype=bool)
+    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
+    reach = np.minimum(np.ceil(radius / cell).astype(np.int64), 4)
+    span = int(ij.max()) + 10
+    zbuffer = np.full((span + 10) ** 2, -np.inf)
+    for di in range(-4, 5):
+        for dj in range(-4, 5):
+            covers = (di * di + dj * dj) <= reach**2
+            if not covers.any():
+                continue
+            ids = (ij[covers, 0] + di + 5) * (span + 10) + (ij[covers, 1] + dj + 5)
+            np.maximum.at(zbuffer, ids, depth[covers])
+    nearest = zbuffer[(ij[:, 0] + 5) * (span + 10) + (ij[:, 1] + 5)]
+    return depth >= nearest - 4.0 * radius
+
+
+def render_preview(
+    points,
+    normals,
+    path,
+    *,
+    confidence=None,
+    threshold=0.5,
+    views=DEFAULT_VIEWS,
+    size=(1200, 1000),
+    max_points=60_000,
+    title=None,
+):
+    """Write a PNG with several views of an oriented cloud, shaded by its normals.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float, Open3D PointCloud, trimesh PointCloud or Trimesh
+        The cloud (an Open3D cloud may carry its normals).
+    normals : (n, 3) array_like of float or None
+        Oriented normals; None takes them from an Open3D `points` (an error otherwise).
+    path : str or Path
+        Output file, ending in ``.png``; written atomically (temporary file + rename).
+    confidence : (n,) array_like of float in [0, 1], optional
+        Per-point orientation confidence (``orient(..., return_confidence=True)``); points
+        below `threshold` are drawn in magenta.
+    threshold : float, optional
+        Confidence below which a point is marked (0.5).
+    views : sequence of str or of (3,) float, optional
+        Names from `VIEWS` (``"front"`` +z, ``"side"`` +x, ``"top"`` +y, ``"oblique"``, ``"back"``,
+        ...) or directions from the cloud towards the camera. Default: front, side, top,
+        oblique, in a 2 x 2 grid.
+    size : (int, int), optional
+        Image width and height in pixels (200-8000 each).
+    max_points : int, optional
+        Draw at most this many points (a deterministic subsample; low-confidence points are
+        kept first).
+    title : str, optional
+        First title line (default: ``"dipole-rs orientation preview"``); counts follow.
+
+    Returns
+    -------
+    Preview
+        The path, size, each panel's pixel box and the counts drawn.
+
+    Raises
+    ------
+    ImportError
+        matplotlib is not installed (``pip install "dipole-rs[preview]"``).
+    TypeError, ValueError
+        Bad points, normals, confidence or options (the message names the argument).
+    OSError
+        The file cannot be written (no partial file is left behind).
+
+    Examples
+    --------
+    >>> import numpy as np, tempfile, os, dipole_rs
+    >>> i = np.arange(3000) + 0.5
+    >>> z = 1 - 2 * i / 3000
+    >>> t = np.pi * (3 - 5 ** 0.5) * i
+    >>> sphere = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
+    >>> confidence = np.where(sphere[:, 0] > 0.9, 0.2, 1.0)   # a cap the pipeline doubts
+    >>> out = os.path.join(tempfile.mkdtemp(), "sphere.png")
+    >>> info = dipole_rs.render_preview(sphere, sphere, out, confidence=confidence)
+    >>> info.size, len(info.panels), info.low_confidence
+    ((1200, 1000), 4, 150)
+    """
+    points, normals = as_points_and_normals(points, normals)
+    if normals is None:
+        raise ValueError("render_preview needs normals: pass the oriented normals (e.g. from dipole_rs.orient)")
+    n = len(points)
+    if n == 0:
+        raise ValueError("render_preview needs at least one point, got an empty cloud")
+    path = Path(os.fspath(path))
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"preview path must end in .png, got {str(path)!r}")
+    if not path.parent.is_dir():
+        raise FileNotFoundError(f"preview directory does not exist: {path.parent}")
+    threshold = non_negative_float(threshold, "threshold")
+    if threshold > 1:
+        raise ValueError(f"threshold must be in [0, 1], got {threshold}")
+    if confidence is not None:
+        confidence = as_vector(confidence, "confidence", n)
+        outside = (confidence < 0) | (confidence > 1)
+        if outside.any():
+            raise ValueError(f"confidence must lie in [0, 1]: {int(outside.sum())} value(s) do not, "
+                             f"the first is index {int(np.argmax(outside))} ({confidence[np.argmax(outside)]:g})")
+        low = confidence < threshold
+    else:
+        low = np.zeros(n, dtype=bool)
+    if isinstance(views, (str, bytes)) or not hasattr(views, "__len__") or len(views) == 0:
+        raise TypeError(f"views must be a non-empty sequence of view names or directions, got {views!r:.60}")
+    if len(views) > 12:
+        raise ValueError(f"views: at most 12 panels, got {len(views)}")
+    parsed_views = [_view(v) for v in views]
+    try:
+        width, height = (positive_int(s, "size", minimum=200, maximum=8000) for s in size)
+    except TypeError:
+        raise TypeError(f"size must be (width, height) in pixels, got {size!r:.40}") from None
+    except ValueError as exc:
+        raise ValueError(f"size must be (width, height), each 200-8000 pixels: {exc}") from None
+    max_points = positive_int(max_points, "max_points")
+    if title is not None and not isinstance(title, str):
+        raise TypeError(f"title must be a string, got {type(title).__name__}")
+    Figure, FigureCanvasAgg, Patch = _matplotlib()
+
+    chosen = _subsample(n, max_points, low)
+    xyz = points[chosen] - (points.min(axis=0) + points.max(axis=0)) / 2  # float64: large offsets are fine
+    nrm = normals[chosen]
+    length = np.linalg.norm(nrm, axis=1)
+    has_normal = length > 0
+    nrm = nrm / np.where(has_normal, length, 1)[:, None]
+    marked = low[chosen]
+    base_colour = 0.55 + 0.45 * nrm
+    spacing = _local_spacing(xyz)
+
+    columns = 1 if len(parsed_views) == 1 else (2 if len(parsed_views) <= 4 else 3)
+    rows = -(-len(parsed_views) // columns)
+    dpi = 100
+    figure = Figure(figsize=(width / dpi, height / dpi), dpi=dpi, facecolor=BACKGROUND)
+    canvas = FigureCanvasAgg(figure)
+    # Room for two title lines at the top and a legend row at the bottom.
+    top_margin, bottom_margin = min(0.12, 70 / height), min(0.1, 50 / height)
+    grid = figure.add_gridspec(rows, columns, left=0.02, right=0.98, top=1 - top_margin, bottom=bottom_margin,
+                               wspace=0.04, hspace=0.08)
+    panel_px = min((width * 0.96) / columns, (height * (1 - top_margin - bottom_margin)) / rows)
+    axes_list = []
+    for index, (label, direction, right, screen_up) in enumerate(parsed_views):
+        axes = figure.add_subplot(grid[index // columns, index % columns])
+        xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
+        depth = xyz @ direction
+        lambert = nrm @ direction
+        colours = np.where((lambert > 0)[:, None], base_colour * (0.25 + 0.75 * lambert)[:, None],
+                           np.asarray(FACING_AWAY))
+        colours[~has_normal] = NO_NORMAL
+        pad = 0.04 * max(float(np.ptp(xy[:, 0])), float(np.ptp(xy[:, 1])), 1e-12)
+        span = max(float(np.ptp(xy[:, 0])), float(np.ptp(xy[:, 1]))) + 2 * pad
+        points_per_unit = panel_px / max(span, 1e-12) * 72 / dpi
+        # A splat 1.2 local spacings wide (mean distance to 7 neighbours) closes the gaps.
+        radius = 0.6 * spacing
+        sizes = (np.clip(2 * radius * points_per_unit, 0.8, 40.0)) ** 2
+        colours[marked] = LOW_CONFIDENCE
+        sizes[marked] *= 2.5
+        shown = _visible(xy, depth, radius)
+        order = np.flatnonzero(shown)[np.argsort(depth[shown], kind="stable")]  # far first
+        axes.scatter(xy[order, 0], xy[order, 1], s=sizes[order], c=colours[order], marker="o",
+                     linewidths=0, rasterized=True)
+        axes.set_aspect("equal")
+        axes.set_xticks([])
+        axes.set_yticks([])
+        for spine in axes.spines.values():
+            spine.set_color((0.85, 0.85, 0.85))
+        axes.set_title(label, fontsize=11, pad=3)
+        axes.set_xlim(xy[:, 0].min() - pad, xy[:, 0].max() + pad)
+        axes.set_ylim(xy[:, 1].min() - pad, xy[:, 1].max() + pad)
+        axes_list.append((label, axes))
+
+    heading = title if title is not None else "dipole-rs orientation preview"
+    counts = f"{n:,} points" + (f" ({len(chosen):,} drawn)" if len(chosen) < n else "")
+    if confidence is not None:
+        counts += f", {int(low.sum()):,} with confidence < {threshold:g} ({100 * low.mean():.1f}%)"
+    figure.suptitle(f"{heading}\n{counts}", fontsize=13, y=1 - 0.1 * top_margin, va="top")
+    legend = [Patch(color=(0.55, 0.85, 0.95), label="faces the camera (colour: normal direction; brightness: Lambert)"),
+              Patch(color=FACING_AWAY, label="faces away from the camera (inward if seen from outside)")]
+    if confidence is not None:
+        legend.append(Patch(color=LOW_CONFIDENCE, label=f"confidence < {threshold:g}"))
+    figure.legend(handles=legend, loc="lower center", ncol=len(legend), fontsize=9, frameon=False,
+                  bbox_to_anchor=(0.5, 0.0))
+
+    canvas.draw()
+    panels = []
+    for label, axes in axes_list:
+        box = axes.get_window_extent()  # display pixels, origin at the bottom left
+        panels.append((label, (int(round(box.x0)), int(round(height - box.y1)),
+                               int(round(box.x1)), int(round(height - box.y0)))))
+    from .io import _atomic_write
+
+    _atomic_write(path, lambda f: figure.savefig(f, format="png", dpi=dpi, facecolor=BACKGROUND))
+    return Preview(path=path, size=(width, height), panels=panels, drawn=int(len(chosen)),
+                   low_confidence=int(low.sum()))
