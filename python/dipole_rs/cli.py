@@ -2,6 +2,7 @@
 
     dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
                   [--normals {jet,pca,keep}] [--threads N] [--quiet]
+    dipole-rs-cli --version
 
 Reads a PLY (ascii or binary) or XYZ cloud, orients its normals with `dipole_rs.orient` and
 writes a binary PLY (``<input stem>.oriented.ply`` beside the input unless ``-o`` says
@@ -25,6 +26,22 @@ _TAG = "[dipole-rs]"
 
 class CliError(Exception):
     """A user error the CLI reports as one line (exit status 2)."""
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: the package and model versions, read only when asked for."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS,
+                 help="print the package and model versions and exit"):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        try:
+            from dipole_rs._version import version_text
+        except ImportError as error:  # a broken install: one line, not a traceback
+            parser.exit(2, f"{PROG}: error: {_one_line(error)}\n")
+        sys.stdout.write(version_text() + "\n")  # stdout, as argparse's own version action
+        parser.exit(0)
 
 
 def _parser():
@@ -53,6 +70,7 @@ def _parser():
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
+    parser.add_argument("--version", action=_VersionAction)
     return parser
 
 
