@@ -17,4 +17,4 @@ from .reconstruct import reconstruct
 
 __all__ = ["orient", "estimate_normals", "auto_k", "winding_number", "dipole_field", "DipoleRsError",
            "reconstruct", "orient_open3d", "render_preview"]
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402  (Cargo.toml's, via the installed metadata)
