@@ -1,0 +1,103 @@
+"""Text tokenising and writing shared by the PLY and XYZ modules (vectorised with NumPy)."""
+
+from __future__ import annotations
+
+import sys
+import warnings
+
+import numpy as np
+
+
+def tunable(name):
+    """A chunk-size constant of the `dipole_rs.io` package, read when used.
+
+    They live on the package (``_CHUNK_BYTES``, ``_CHUNK_ROWS``) so that one setting governs
+    every format module, and tests can shrink them there.
+    """
+    return getattr(sys.modules[__package__], name)
+
+
+def _line_token_counts(chunk):
+    """Whitespace-separated tokens per line of `chunk` (bytes) and the byte where each starts."""
+    buf = np.frombuffer(chunk, dtype=np.uint8)
+    if buf.size == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    ws = buf <= 32  # ASCII whitespace, as bytes.split() and C isspace() see it
+    ws &= (buf == 32) | ((buf >= 9) & (buf <= 13))
+    starts = ~ws
+    starts[1:] &= ws[:-1]
+    token_starts = np.flatnonzero(starts)
+    newlines = np.flatnonzero(buf == 10)
+    n_lines = len(newlines) + (0 if buf[-1] == 10 else 1)
+    bounds = np.empty(n_lines + 1, dtype=np.int64)
+    bounds[0] = 0
+    bounds[1:len(newlines) + 1] = newlines + 1
+    bounds[n_lines] = len(buf)
+    counts = np.diff(np.searchsorted(token_starts, bounds))
+    return counts, bounds[:n_lines]
+
+
+def _chunks(data, start=0):
+    """Yield (offset, piece) of `data` from `start`, cut just after newlines."""
+    pos, n, size = start, len(data), max(int(tunable("_CHUNK_BYTES")), 1)
+    while pos < n:
+        end = pos + size
+        if end < n:
+            cut = data.rfind(b"\n", pos, end)
+            if cut == -1:
+                cut = data.find(b"\n", end)
+            end = n if cut == -1 else cut + 1
+        else:
+            end = n
+        yield pos, data[pos:end]
+        pos = end
+
+
+def _parse_floats(text, expected):
+    """All whitespace-separated numbers in `text`, or None unless there are exactly `expected`."""
+    if expected == 0:
+        return np.zeros(0, dtype=np.float64)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            values = np.fromstring(text, dtype=np.float64, sep=" ")
+    except ValueError:
+        return None
+    return values if values.size == expected else None
+
+
+def _token_float(token):
+    """float(token) or None, accepting what `numpy.fromstring` accepts."""
+    if b"_" in token:
+        return None
+    try:
+        return float(token)
+    except ValueError:
+        return None
+
+
+def _show(token):
+    text = token.decode("utf-8", "replace")
+    return repr(text if len(text) <= 40 else text[:40] + "...")
+
+
+def _text_formats(columns):
+    formats = []
+    for _, c in columns:
+        if c.dtype.kind in "iu":
+            formats.append("%d")
+        elif c.dtype == np.float64:
+            formats.append("%.17g")
+        else:
+            formats.append("%.9g")
+    return " ".join(formats)
+
+
+def _write_text_rows(f, columns, n):
+    template = _text_formats(columns)
+    chunk_rows = max(int(tunable("_CHUNK_ROWS")), 1)
+    for start in range(0, n, chunk_rows):
+        stop = min(start + chunk_rows, n)
+        block = [c[start:stop].tolist() for _, c in columns]
+        text = "".join(template % row + "\n" for row in zip(*block))
+        f.write(text.encode("ascii"))

@@ -1,0 +1,233 @@
+"""LAS and LAZ through laspy (LAZ through its lazrs backend): the ``las`` extra.
+
+Reading keeps every dimension: x, y, z become float64 from the scaled integers (full precision),
+every other dimension (standard and extra bytes) is a property in its own dtype, and the header,
+its VLRs (CRS included) and the packed point record are kept in ``meta["las"]`` so that writing
+back with ``like=`` reproduces the file exactly, plus the normals as extra dimensions ``NormalX
+NormalY NormalZ`` (float32, as PDAL names them) and any new property as an extra dimension.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import struct
+
+import numpy as np
+
+from ._common import PointCloud, PointCloudFormatError, first_line, require
+
+NORMAL_NAMES = ("NormalX", "NormalY", "NormalZ")
+_COORDINATES = ("X", "Y", "Z")
+_HEADER_MIN = 227  # bytes of a LAS 1.0-1.2 public header block
+_EXTRA_TYPES = {"u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"}
+# A LAZ file shrinks point records about 5-10x; far beyond this the point count is corrupt.
+_MAX_LAZ_RATIO = 200
+
+
+def _laspy(what):
+    return require("laspy", "las", what)
+
+
+def _check_laz_backend(laspy, what):
+    if not laspy.LazBackend.detect_available():
+        raise ImportError(f'{what} LAZ needs the \'lazrs\' package: pip install "dipole-rs[las]"')
+
+
+def _check_header_bytes(path, data_size, head):
+    """Reject headers laspy would misread or over-allocate for, before laspy sees them."""
+    if len(head) < _HEADER_MIN:
+        raise PointCloudFormatError(path, f"file is truncated: a LAS header needs {_HEADER_MIN} "
+                                          f"bytes, the file has {len(head)}")
+    major, minor = head[24], head[25]
+    if major != 1 or minor > 4:
+        raise PointCloudFormatError(path, f"unsupported LAS version {major}.{minor}")
+    header_size, offset = struct.unpack_from("<HI", head, 94)
+    format_byte, record_length, legacy_count = struct.unpack_from("<BHI", head, 104)
+    compressed = bool(format_byte & 0xC0)
+    count = legacy_count
+    if minor >= 4 and len(head) >= 255:
+        count = struct.unpack_from("<Q", head, 247)[0] or legacy_count
+    if offset < header_size or offset > data_size:
+        raise PointCloudFormatError(path, f"offset to point data {offset} lies outside the "
+                                          f"file ({data_size} bytes) or inside its header")
+    needed = count * record_length
+    if not compressed and offset + needed > data_size:
+        raise PointCloudFormatError(
+            path, f"file is truncated: {count} points of {record_length} bytes need "
+                  f"{needed} bytes from byte {offset} but only {data_size - offset} remain",
+            byte=offset)
+    if compressed and needed > _MAX_LAZ_RATIO * max(data_size - offset, 1):
+        raise PointCloudFormatError(
+            path, f"point count {count} is implausible for {data_size - offset} bytes of LAZ "
+                  "data (corrupt header?)")
+    return compressed
+
+
+def read(path):
+    """Read a LAS or LAZ file.
+
+    Parameters
+    ----------
+    path : Path
+
+    Returns
+    -------
+    PointCloud
+        ``points`` (n, 3) float64 (scale and offset applied), ``properties`` every other
+        dimension by laspy's name (``intensity``, ``classification``, ``gps_time``, extra bytes
+        ...), ``up`` = (0, 0, 1), ``format`` ``"las"`` or ``"laz"``.
+
+    Raises
+    ------
+    PointCloudFormatError
+        Malformed or truncated file.
+    ImportError
+        laspy (or, for LAZ, lazrs) is missing: ``pip install "dipole-rs[las]"``.
+    """
+    laspy = _laspy("reading LAS")
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(375)  # the LAS 1.4 header size
+    compressed = _check_header_bytes(path, size, head)
+    if compressed:
+        _check_laz_backend(laspy, "reading")
+    try:
+        las = laspy.read(os.fspath(path))
+        n = int(las.header.point_count)
+        if len(las.points) != n:
+            raise PointCloudFormatError(path, f"header declares {n} points but "
+                                              f"{len(las.points)} could be read")
+        points = np.empty((n, 3), dtype=np.float64)
+        points[:, 0], points[:, 1], points[:, 2] = las.x, las.y, las.z
+        properties = {}
+        for name in las.point_format.dimension_names:
+            if name in _COORDINATES:
+                continue
+            properties[name] = np.array(las[name])
+    except PointCloudFormatError:
+        raise
+    except (OSError, MemoryError):
+        raise
+    except Exception as error:  # laspy / lazrs / numpy errors on a corrupt file
+        raise PointCloudFormatError(path, f"not a readable {'LAZ' if compressed else 'LAS'} "
+                                          f"file: {first_line(error)}") from error
+    if not np.all(np.isfinite(points)):
+        raise PointCloudFormatError(path, "non-finite coordinates (corrupt scale or offset "
+                                          "in the header)")
+    return PointCloud(points, properties, "laz" if compressed else "las",
+                      np.dtype(np.float64), up=np.array([0.0, 0.0, 1.0]),
+                      meta={"las": {"header": las.header, "points": las.points}},
+                      normal_names=NORMAL_NAMES)
+
+
+def _extra_dtype(name, values):
+    if values.dtype == bool:
+        return np.dtype(np.uint8)
+    if values.dtype == np.float16:
+        return np.dtype(np.float32)
+    code = values.dtype.newbyteorder("=").str[1:] if values.dtype.kind in "iuf" else None
+    if code not in _EXTRA_TYPES:
+        raise TypeError(f"property {name!r} has dtype {values.dtype}, which LAS extra bytes "
+                        "cannot store")
+    return np.dtype(code)
+
+
+def _new_header(laspy, points, properties):
+    """A LAS 1.4 header for a cloud that did not come from LAS: format 7 with colour, else 6."""
+    rgb = all(name in properties for name in ("red", "green", "blue"))
+    header = laspy.LasHeader(point_format=7 if rgb else 6, version="1.4")
+    if len(points):
+        low, high = points.min(axis=0), points.max(axis=0)
+    else:
+        low = high = np.zeros(3)
+    offsets = np.floor((low + high) / 2)
+    half_span = np.maximum(np.maximum(np.abs(high - offsets), np.abs(low - offsets)), 1e-300)
+    # The finest power-of-ten scale whose 32-bit integers still span the cloud.
+    scales = np.array([10.0 ** math.ceil(math.log10(max(s / 2.0e9, 1e-12))) for s in half_span])
+    header.offsets = offsets
+    header.scales = scales
+    return header
+
+
+def writer(points, normals, properties, like, compress):
+    """A ``write(file)`` function for LAS (or LAZ when `compress`).
+
+    Parameters
+    ----------
+    points : (n, 3) ndarray of float
+    normals : (n, 3) ndarray of float or None
+        Written as float32 extra dimensions NormalX, NormalY, NormalZ.
+    properties : dict of str to (n,) ndarray
+        A name that is a dimension of the point format sets it; any other becomes an extra
+        dimension of its own dtype.
+    like : PointCloud or None
+        A cloud read from LAS/LAZ with as many points: its header (VLRs, CRS, point format,
+        scale and offset) and point record (every dimension) are written back.
+    compress : bool
+        LAZ (needs lazrs) rather than LAS.
+
+    Raises
+    ------
+    ValueError, TypeError
+        Non-finite coordinates, coordinates outside the header's integer range, property
+        dtypes LAS cannot store.
+    ImportError
+        laspy or lazrs is missing.
+    """
+    laspy = _laspy("writing LAS")
+    if compress:
+        _check_laz_backend(laspy, "writing")
+    n = len(points)
+    points = np.asarray(points, dtype=np.float64)
+    if not np.all(np.isfinite(points)):
+        raise ValueError("LAS cannot store non-finite coordinates")
+    source = like.meta.get("las") if like is not None else None
+    if source is not None and len(source["points"]) == n:
+        header = copy.deepcopy(source["header"])
+        las = laspy.LasData(header=header, points=source["points"].copy())
+    else:
+        las = laspy.LasData(header=_new_header(laspy, points, properties))
+        las.points = laspy.ScaleAwarePointRecord.zeros(n, header=las.header)
+    scales, offsets = las.header.scales, las.header.offsets
+    quantised = np.round((points - offsets) / scales)
+    if n and (quantised.min() < -2**31 or quantised.max() > 2**31 - 1):
+        raise ValueError("coordinates do not fit the LAS header's scale and offset (32-bit "
+                         "integers)")
+    for axis, name in enumerate(_COORDINATES):
+        las[name] = quantised[:, axis].astype(np.int32)
+
+    columns = dict(properties)
+    if normals is not None:
+        with np.errstate(over="ignore"):
+            for axis, name in enumerate(NORMAL_NAMES):
+                columns[name] = np.asarray(normals[:, axis], dtype=np.float32)
+    existing = set(las.point_format.dimension_names)
+    new = []
+    for name, values in columns.items():
+        if name in _COORDINATES or name in ("x", "y", "z"):
+            continue
+        if name not in existing:
+            if len(name.encode()) > 32:
+                raise ValueError(f"property name {name!r} is longer than the 32 bytes a LAS "
+                                 "extra dimension name can hold")
+            new.append(laspy.ExtraBytesParams(name=name, type=_extra_dtype(name, values)))
+    if new:
+        las.add_extra_dims(new)
+    for name, values in columns.items():
+        if name in _COORDINATES or name in ("x", "y", "z"):
+            continue
+        target = np.asarray(las[name]).dtype
+        values = np.asarray(values)
+        if values.dtype.kind in "iub" and target.kind in "iu":
+            info = np.iinfo(target)
+            if n and (values.min() < info.min or values.max() > info.max):
+                raise ValueError(f"property {name!r} has values outside the range of LAS "
+                                 f"dimension {name!r} ({target})")
+        las[name] = values.astype(target)
+    las.update_header()
+
+    def write(f):
+        las.write(f, do_compress=compress)
+    return write
