@@ -1,13 +1,17 @@
 """``dipole-rs-cli``: orient the normals of a point-cloud file.
 
     dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
-                  [--normals {jet,pca,keep}] [--threads N] [--quiet]
+                  [--normals {jet,pca,keep}] [--viewpoint X Y Z] [--up X Y Z] [--no-hints]
+                  [--threads N] [--quiet]
     dipole-rs-cli --version
 
-Reads a PLY (ascii or binary) or XYZ cloud, orients its normals with `dipole_rs.orient` and
-writes a binary PLY (``<input stem>.oriented.ply`` beside the input unless ``-o`` says
-otherwise; an ``.xyz`` OUTPUT is written as text) with every original vertex property kept and
-``nx ny nz`` replaced. Stage timings go to stderr. Exit status: 0 on success, 2 on any error
+Reads a PLY, XYZ, LAS/LAZ, PCD, E57, NPY or NPZ cloud, orients its normals with
+`dipole_rs.orient` and writes ``<input stem>.oriented.<ext>`` beside the input in the input's
+format (binary PLY for PLY, XYZ and E57 input) unless ``-o`` names another file, whose
+extension picks the format; every original attribute (LAS: every dimension and the header) is
+kept and the normals replaced. The file's own sensor context is used as a hint by default (PCD
+VIEWPOINT and E57 scan poses as ``viewpoint``, ``up = +z`` for LAS/LAZ); ``--viewpoint`` and
+``--up`` give hints, ``--no-hints`` ignores the file's. Stage timings go to stderr. Exit status: 0 on success, 2 on any error
 (one line on stderr), 130 when interrupted; no partial output file is ever left behind.
 """
 
@@ -50,10 +54,12 @@ def _parser():
         description="Orient point-cloud normals consistently outward (dipole propagation).",
     )
     parser.add_argument("input", metavar="INPUT",
-                        help="point cloud: PLY (ascii/binary) or XYZ text (x y z [nx ny nz])")
+                        help="point cloud: PLY, XYZ text (x y z [nx ny nz]), LAS/LAZ, PCD, E57, "
+                             "NPY or NPZ (the content decides, then the extension)")
     parser.add_argument("-o", "--output", metavar="OUTPUT",
-                        help="output file (default: <input stem>.oriented.ply beside INPUT); "
-                             "a name ending in .xyz is written as text")
+                        help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
+                             "in INPUT's format; PLY for PLY/XYZ/E57 input); its extension "
+                             "(.ply .xyz .las .laz .pcd .npy .npz) picks the format")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
     network = parser.add_mutually_exclusive_group()
@@ -67,6 +73,14 @@ def _parser():
     parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
                         help="estimate unoriented normals with jets (default) or PCA, or keep "
                              "the file's nx ny nz and orient those")
+    parser.add_argument("--viewpoint", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                        help="sensor position the points were seen from (replaces the file's)")
+    parser.add_argument("--up", type=float, nargs=3, metavar=("X", "Y", "Z"),
+                        help="direction the captured surfaces face from far away (aerial: "
+                             "0 0 1; replaces the file's)")
+    parser.add_argument("--no-hints", action="store_true",
+                        help="ignore the file's sensor context (PCD VIEWPOINT, E57 poses, "
+                             "+z up for LAS/LAZ)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
@@ -272,6 +286,67 @@ def main(argv=None):
         progress._halt()  # no redrawing thread survives main, whatever happened
 
 
+def _default_output(source):
+    """``<stem>.oriented.<ext>`` beside `source`, in the format its content has.
+
+    PLY, XYZ and E57 input (E57 cannot be written) gives binary PLY, as before formats grew.
+    """
+    from dipole_rs.io import FORMATS, detect_format
+
+    found = detect_format(source)
+    if found in ("ply", "xyz", "e57"):
+        suffix = ".ply"
+    elif found == "las" and source.suffix.lower() in (".las", ".laz"):
+        suffix = source.suffix
+    elif source.suffix.lower() in FORMATS[found]:
+        suffix = source.suffix
+    else:
+        suffix = FORMATS[found][0]
+    return source.with_name(source.stem + ".oriented" + suffix)
+
+
+def _vector_text(values):
+    return "(" + ", ".join(f"{float(v):.6g}" for v in values) + ")"
+
+
+def _hints(args, cloud):
+    """The viewpoint/up keyword arguments for `orient` and a line saying where they came from."""
+    import numpy as np
+
+    kwargs, said, from_file = {}, [], False
+    if args.viewpoint is not None:
+        kwargs["viewpoint"] = np.array(args.viewpoint, dtype=np.float64)
+        said.append(f"viewpoint {_vector_text(args.viewpoint)} from --viewpoint")
+    elif not args.no_hints and cloud.viewpoints is not None:
+        kwargs["viewpoint"], from_file = cloud.viewpoints, True
+        scans = len(np.unique(cloud.viewpoints, axis=0))
+        said.append(f"per-point viewpoints from the file's {scans} scan origins")
+    elif not args.no_hints and cloud.viewpoint is not None:
+        kwargs["viewpoint"], from_file = cloud.viewpoint, True
+        origin = "VIEWPOINT" if cloud.format.startswith("pcd") else "scan origin"
+        said.append(f"viewpoint {_vector_text(cloud.viewpoint)} from the file's {origin}")
+    if args.up is not None:
+        if not np.any(args.up):
+            raise CliError("--up must not be the zero vector")
+        kwargs["up"] = np.array(args.up, dtype=np.float64)
+        said.append(f"up {_vector_text(args.up)} from --up")
+    elif not args.no_hints and cloud.up is not None:
+        kwargs["up"], from_file = cloud.up, True
+        said.append(f"up {_vector_text(cloud.up)} for {cloud.format.upper()} (aerial data is "
+                    "seen from above)")
+    if not all(np.all(np.isfinite(v)) for v in kwargs.values()):
+        raise CliError("--viewpoint and --up must be finite numbers")
+    if said:
+        line = "hint: " + "; ".join(said)
+        if from_file:
+            line += " (--no-hints ignores the file's)"
+    elif args.no_hints:
+        line = "hint: none (--no-hints)"
+    else:
+        line = None
+    return kwargs, line
+
+
 def _run(args, progress):
 
     import numpy as np
@@ -284,7 +359,7 @@ def _run(args, progress):
         raise CliError(f"input file not found: {source}")
     if source.is_dir():
         raise CliError(f"input is a directory: {source}")
-    target = Path(args.output) if args.output else source.with_name(source.stem + ".oriented.ply")
+    target = Path(args.output) if args.output else _default_output(source)
     if _same_file(source, target) and not args.overwrite:
         raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
     if not target.parent.is_dir():  # fail now rather than after a long orientation
@@ -304,11 +379,16 @@ def _run(args, progress):
     if args.normals == "keep":
         normals = cloud.normals
         if normals is None:
-            raise CliError(f"--normals keep: {source} has no nx, ny, nz properties")
+            raise CliError(f"--normals keep: {source} has no "
+                           f"{', '.join(cloud.normal_names)} properties")
     else:
         kwargs["method"] = args.normals
     if args.k is not None:
         kwargs["k"] = args.k
+    hints, hint_line = _hints(args, cloud)
+    kwargs.update(hints)
+    if hint_line:
+        progress.message(hint_line)
     try:
         oriented = dipole_rs.orient(cloud.points, normals, **kwargs)
     except FileNotFoundError as error:
@@ -316,11 +396,13 @@ def _run(args, progress):
             raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
                            "--no-network to orient without it)") from error
         raise
+    stale = {"nx", "ny", "nz", *cloud.normal_names}
     properties = {name: values for name, values in cloud.properties.items()
-                  if name not in ("nx", "ny", "nz")}
+                  if name not in stale}
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     progress("write", 0.0)
-    write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype)
+    write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
+                      like=cloud)
     progress("write", 1.0)
     progress.close()
     progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
