@@ -1,0 +1,120 @@
+"""Simulated captures: the artefacts they promise are there, and the scores score."""
+
+import numpy as np
+import pytest
+
+from dipole_rs import captures as C
+
+
+@pytest.fixture(scope="module")
+def frame():
+    scene = C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3)
+    camera = scene.camera(width=96, height=72, focal=80.0)
+    return C.depth_frame(scene, camera, seed=3, mixed_pixel_rate=0.5), camera
+
+
+@pytest.fixture(scope="module")
+def strip():
+    scene = C.airborne_scene(seed=2, size=(40.0, 30.0), n_buildings=2, n_trees=4)
+    return C.airborne_scan(scene, seed=2, altitude=60.0, line_spacing=1.0, anisotropy=4.0)
+
+
+def test_frame_points_lie_in_front_of_the_camera_and_face_it(frame):
+    cap, camera = frame
+    assert 2000 < len(cap) <= 96 * 72
+    forward = camera.rotation()[2]
+    depth = (cap.points - cap.sensor) @ forward
+    assert depth.min() > 0
+    to_camera = cap.sensor - cap.points
+    assert np.mean(np.einsum("ij,ij->i", cap.normals, to_camera) > 0) > 0.999
+    assert np.allclose(np.linalg.norm(cap.normals, axis=1), 1)
+    assert set(np.unique(cap.labels)) <= set(range(5))
+
+
+def test_frame_depth_is_quantised_in_inverse_depth():
+    scene = C.tabletop_scene(objects=("spot",), seed=0)
+    camera = scene.camera(width=64, height=48, focal=55.0)
+    cap = C.depth_frame(scene, camera, quantization=0.01, noise=(0.0, 0.0), mixed_pixel_rate=0.0)
+    depth = (cap.points - cap.sensor) @ camera.rotation()[2]
+    steps = 1.0 / (depth * 0.01)
+    assert np.allclose(steps, np.round(steps), atol=1e-6)
+    plain = C.depth_frame(scene, camera, quantization=0.0, noise=(0.0, 0.0), mixed_pixel_rate=0.0)
+    plain_steps = 1.0 / (((plain.points - plain.sensor) @ camera.rotation()[2]) * 0.01)
+    assert not np.allclose(plain_steps, np.round(plain_steps), atol=1e-3)
+
+
+def test_frame_has_jump_edge_outliers_between_the_surfaces(frame):
+    cap, _ = frame
+    assert 0 < cap.outlier.sum() < 0.2 * len(cap)
+    clean = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3),
+                          frame[1], seed=3, mixed_pixel_rate=0.0)
+    assert clean.outlier.sum() == 0
+    # an outlier sits off its surface along the ray: farther from its clean position than the noise
+    same = {tuple(p): i for i, p in enumerate(clean.pixel)}
+    idx = [same[tuple(p)] for p in cap.pixel[cap.outlier] if tuple(p) in same]
+    moved = np.linalg.norm(cap.points[cap.outlier][: len(idx)] - clean.points[idx], axis=1)
+    assert np.median(moved) > 0.02
+
+
+def test_frame_is_deterministic(frame):
+    cap, camera = frame
+    again = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3), camera, seed=3)
+    assert np.array_equal(cap.points, again.points)
+
+
+def test_strip_scanlines_are_denser_along_than_across(strip):
+    cap = strip
+    lines = np.unique(cap.line)
+    assert len(lines) > 20
+    along = []
+    for line in lines:
+        q = cap.points[cap.line == line]
+        along.append(np.median(np.linalg.norm(np.diff(q[:, :2], axis=0), axis=1)))
+    along = float(np.median(along))
+    # mean spacing between sweeps is the line spacing (1 m); along a sweep about a quarter of it
+    assert 0.15 < along < 0.4
+    assert 1.0 / along > 3.0
+
+
+def test_strip_records_and_labels(strip):
+    cap = strip
+    assert cap.kind == "aerial" and cap.sensor.shape == cap.points.shape
+    assert np.all(np.diff(cap.gps_time) >= 0)
+    assert np.abs(cap.scan_angle).max() <= 20.0 + 1e-9
+    assert set(np.unique(cap.scan_direction)) == {0, 1}
+    assert set(np.unique(cap.labels)) == {C.LAS_GROUND, C.LAS_BUILDING, C.LAS_VEGETATION}
+    ground = cap.labels == C.LAS_GROUND
+    assert np.all(cap.normals[ground, 2] > 0.5)
+    walls = (cap.labels == C.LAS_BUILDING) & (np.abs(cap.normals[:, 2]) < 0.1)
+    assert walls.any()
+    # a wall is seen from the side it faces
+    to_sensor = cap.sensor[walls] - cap.points[walls]
+    assert np.all(np.einsum("ij,ij->i", cap.normals[walls], to_sensor) > 0)
+
+
+def test_judged_score_follows_the_readme(strip, frame):
+    cap = strip
+    solid = cap.labels != C.LAS_VEGETATION  # crown returns can face down (the underside of a crown)
+    s = C.judged_score(cap.normals[solid], cap.normals[solid], None, cap.points[solid], "aerial")
+    assert s["outward"] == 1.0 and s["judged"] < solid.sum()
+    s = C.judged_score(-cap.normals[solid], cap.normals[solid], None, cap.points[solid], "aerial")
+    assert s["outward"] == 0.0 and s["sign_free"] == 1.0
+    fcap, _ = frame
+    s = C.judged_score(fcap.normals, fcap.normals, fcap.sensor, fcap.points, "rgbd")
+    assert s["outward"] == 1.0
+    assert C.truth_score(-fcap.normals, fcap)["outward"] == 0.0
+    with pytest.raises(ValueError, match="kind"):
+        C.judged_score(cap.normals, cap.normals, None, cap.points, "lidar")
+    with pytest.raises(ValueError, match="sensor"):
+        C.judged_score(fcap.normals, fcap.normals, None, fcap.points, "rgbd")
+
+
+def test_bad_arguments_are_named():
+    with pytest.raises(TypeError, match="mesh_or_scene"):
+        C.depth_frame("spot")
+    with pytest.raises(TypeError, match="AirborneScene"):
+        C.airborne_scan(None)
+    with pytest.raises(ValueError, match="max_scan_angle"):
+        C.airborne_scan(C.airborne_scene(seed=0, n_buildings=0, n_trees=0), max_scan_angle=90)
+    with pytest.raises(ValueError, match="no mesh named"):
+        C.tabletop_scene(objects=("no-such-mesh",))
