@@ -345,10 +345,15 @@ def writer(points, normals, properties, like, encoding, coord_dtype):
         raise ValueError(f"PCD encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
     if encoding != "ascii":
         _pypcd4("writing PCD")
-    columns = dict(properties)
+    # New fields in PCL's PointNormal order: normals, curvature, then the rest.
+    columns = {}
     if normals is not None:
         for axis, name in enumerate(NORMAL_NAMES):
             columns[name] = np.asarray(normals[:, axis], dtype=np.float32)
+    if "curvature" in properties:
+        columns["curvature"] = properties["curvature"]
+    columns.update((k, v) for k, v in properties.items() if k not in NORMAL_NAMES or
+                   normals is None)
     if source is not None:
         fields = list(source["fields"])
         base, kept = source["rows"], source["kept"]
