@@ -2,7 +2,7 @@
 
     dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
                   [--normals {jet,pca,keep}] [--viewpoint X Y Z] [--up X Y Z] [--no-hints]
-                  [--threads N] [--quiet]
+                  [--mesh MESH [--mesh-depth D]] [--preview PNG] [--threads N] [--quiet]
     dipole-rs-cli --version
 
 Reads a PLY, XYZ, LAS/LAZ, PCD, E57, NPY or NPZ cloud, orients its normals with
@@ -11,7 +11,9 @@ format (binary PLY for PLY, XYZ and E57 input) unless ``-o`` names another file,
 extension picks the format; every original attribute (LAS: every dimension and the header) is
 kept and the normals replaced. The file's own sensor context is used as a hint by default (PCD
 VIEWPOINT and E57 scan poses as ``viewpoint``, ``up = +z`` for LAS/LAZ); ``--viewpoint`` and
-``--up`` give hints, ``--no-hints`` ignores the file's. Stage timings go to stderr. Exit status: 0 on success, 2 on any error
+``--up`` give hints, ``--no-hints`` ignores the file's. ``--mesh`` also writes a screened Poisson
+surface of the oriented cloud (`dipole_rs.reconstruct`), ``--preview`` a PNG with several views
+(`dipole_rs.render_preview`). Stage timings go to stderr. Exit status: 0 on success, 2 on any error
 (one line on stderr), 130 when interrupted; no partial output file is ever left behind.
 """
 
@@ -26,6 +28,11 @@ from pathlib import Path
 
 PROG = "dipole-rs-cli"
 _TAG = "[dipole-rs]"
+
+
+#: Mesh formats `--mesh` writes (trimesh exporters) and the `--mesh-depth` range.
+MESH_FORMATS = (".ply", ".obj", ".off", ".stl")
+MESH_DEPTHS = (2, 14)
 
 
 class CliError(Exception):
@@ -81,6 +88,15 @@ def _parser():
     parser.add_argument("--no-hints", action="store_true",
                         help="ignore the file's sensor context (PCD VIEWPOINT, E57 poses, "
                              "+z up for LAS/LAZ)")
+    parser.add_argument("--mesh", metavar="MESH",
+                        help="also reconstruct a surface (screened Poisson, needs "
+                             "dipole-rs[mesh]) and write it here (.ply, .obj, .off, .stl)")
+    parser.add_argument("--mesh-depth", type=int, default=None, metavar="D",
+                        help=f"Poisson octree depth for --mesh ({MESH_DEPTHS[0]}-{MESH_DEPTHS[1]}; "
+                             "default: from the point count)")
+    parser.add_argument("--preview", metavar="PNG",
+                        help="also write a picture of the oriented cloud from several views "
+                             "(needs dipole-rs[preview])")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
@@ -366,6 +382,7 @@ def _run(args, progress):
         raise CliError(f"output directory does not exist: {target.parent}")
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
+    _check_extras(args, source, target)
 
     progress("read", 0.0)
     cloud = read_point_cloud(source)
@@ -404,9 +421,59 @@ def _run(args, progress):
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
+    _write_extras(args, cloud.points, oriented, progress)
     progress.close()
     progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
     return 0
+
+
+def _check_extras(args, source, target):
+    """Fail before any work when --mesh/--preview cannot be written or their extra is missing."""
+    for flag, value, suffixes in (("--mesh", args.mesh, MESH_FORMATS), ("--preview", args.preview, (".png",))):
+        if value is None:
+            continue
+        path = Path(value)
+        if path.suffix.lower() not in suffixes:
+            raise CliError(f"{flag} {path}: the name must end in {', '.join(suffixes)}")
+        if not path.parent.is_dir():
+            raise CliError(f"{flag} directory does not exist: {path.parent}")
+        if _same_file(path, source) or _same_file(path, target):
+            raise CliError(f"{flag} {path} is the input or the output file")
+    if args.mesh_depth is not None:
+        if args.mesh is None:
+            raise CliError("--mesh-depth needs --mesh")
+        if not MESH_DEPTHS[0] <= args.mesh_depth <= MESH_DEPTHS[1]:
+            raise CliError(f"--mesh-depth must be in {MESH_DEPTHS[0]}-{MESH_DEPTHS[1]}, got {args.mesh_depth}")
+    if args.mesh is not None:
+        from dipole_rs.reconstruct import _pymeshlab
+
+        _pymeshlab()
+    if args.preview is not None:
+        from dipole_rs.preview import _matplotlib
+
+        _matplotlib()
+
+
+def _write_extras(args, points, normals, progress, confidence=None):
+    """The --mesh and --preview outputs of an oriented cloud (each written atomically)."""
+    if args.mesh is not None:
+        import dipole_rs
+        from dipole_rs.io import _atomic_write
+
+        progress("mesh", 0.0)
+        mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads)
+        path = Path(args.mesh)
+        _atomic_write(path, lambda f: mesh.export(file_obj=f, file_type=path.suffix.lower()[1:]))
+        progress("mesh", 1.0)
+        progress.message(f"wrote a mesh of {len(mesh.faces)} faces (Poisson depth "
+                         f"{mesh.metadata['poisson_depth']}) to {path}")
+    if args.preview is not None:
+        from dipole_rs.preview import render_preview
+
+        progress("preview", 0.0)
+        render_preview(points, normals, args.preview, confidence=confidence)
+        progress("preview", 1.0)
+        progress.message(f"wrote a preview to {args.preview}")
 
 
 if __name__ == "__main__":

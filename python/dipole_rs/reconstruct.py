@@ -19,7 +19,6 @@ the shells of the open clouds and left the closed ones nearly whole.
 from __future__ import annotations
 
 import math
-import os
 
 import numpy as np
 
@@ -102,8 +101,10 @@ def reconstruct(
         Minimum samples per octree leaf (``--samplesPerNode``); raise it (5-20) for noisy
         clouds to smooth more.
     threads : int, optional
-        Worker threads for PoissonRecon; None uses ``RAYON_NUM_THREADS`` if set, else the
-        CPU count.
+        Worker threads for PoissonRecon (OpenMP). None (default) uses one: its workers
+        spin-wait, and on a machine whose CPUs are busy with other work two threads were
+        measured ten times slower than one (73 s against 7.5 s for 15k points); pass more on
+        a machine of your own.
     orient_options : dict, optional
         Keyword arguments for `dipole_rs.orient` when `normals` is None (``k``, ``network``).
 
@@ -156,12 +157,7 @@ def reconstruct(
     samples_per_node = non_negative_float(samples_per_node, "samples_per_node")
     if samples_per_node < 1:
         raise ValueError(f"samples_per_node must be >= 1, got {samples_per_node}")
-    if threads is None:
-        try:
-            threads = int(os.environ.get("RAYON_NUM_THREADS", "")) or os.cpu_count() or 1
-        except ValueError:
-            threads = os.cpu_count() or 1
-    threads = positive_int(threads, "threads", maximum=1024)
+    threads = 1 if threads is None else positive_int(threads, "threads", maximum=1024)
     if orient_options is not None and not isinstance(orient_options, dict):
         raise TypeError(f"orient_options must be a dict of dipole_rs.orient arguments, got {orient_options!r:.60}")
     if orient_options and normals is not None:

@@ -1,0 +1,280 @@
+"""Surface reconstruction from oriented normals: how close the Poisson mesh comes to the truth.
+
+For every mesh and condition a seeded cloud is sampled (as in `accuracy.py`: clean; 0.3% and
+0.6% Gaussian noise of the bounding-box diagonal with a tenfold density change), and the same
+reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth and
+density trim), is run with three sets of normals:
+
+* (a) dipole-rs: `dipole_rs.orient` with its defaults (network on),
+* (a') dipole-rs's normals with every sign set by the truth: what (a) would reach with a
+  perfect orientation, so (a) - (a') is the orientation's share of the gap and (a') - (b) is
+  the share of normal estimation (jets on noisy points against exact face normals),
+* (b) the true normals (the mesh's face normals at the samples): the best any orientation
+  can do with this reconstruction,
+* (c) Open3D: PCA normals + Hoppe MST (`orient_normals_consistent_tangent_plane`), with the
+  k that dipole-rs picks for the cloud (`auto_k`) for both, as in `accuracy.py`. The MST
+  cannot tell inside from outside (its global sign is arbitrary), so Open3D's normals are
+  reconstructed with both signs and the better mesh is kept.
+
+The score is the symmetric Chamfer distance between the reconstruction and the true mesh:
+50k points sampled uniformly on each surface, the mean exact point-to-triangle distance to the
+other surface in each direction (Open3D's raycasting scene), averaged, relative to the true
+mesh's bounding-box diagonal.
+
+    python bench/reconstruct.py              # 8 meshes x 3 conditions, 15k points
+    python bench/reconstruct.py --quick      # 3 meshes x 2 conditions, 5k points
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402  (puts the working tree's python/ first on sys.path)
+from common import fmt, fmt_seconds  # noqa: E402
+
+import dipole_rs  # noqa: E402  (the working tree's, after common)
+
+MESHES = ("bumpy-cube", "cow", "fandisk", "homer", "spot", "cheburashka", "face", "lilium")
+QUICK_MESHES = ("cow", "face", "fandisk")
+CONDITIONS = ("clean", "noisy-0.3", "noisy-0.6")
+QUICK_CONDITIONS = ("clean", "noisy-0.6")
+CHAMFER_SAMPLES = 50_000
+TARGET_RATIO = 1.10
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--meshes", help=f"comma-separated mesh stems (default: {','.join(MESHES)})")
+    ap.add_argument("--conditions", help=f"comma-separated, from {','.join(CONDITIONS)} (default: all)")
+    ap.add_argument("--n", type=int, default=15_000, help="points per cloud (default 15000)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="PoissonRecon threads (default 1: steadier times on a shared machine)")
+    ap.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"meshes {','.join(QUICK_MESHES)}, conditions {','.join(QUICK_CONDITIONS)}, 5000 points; "
+                         "writes reconstruct-quick.md, not the README")
+    ap.add_argument("--name", help="result file stem (default reconstruct, or reconstruct-quick with --quick)")
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.meshes = args.meshes or ",".join(QUICK_MESHES)
+        args.conditions = args.conditions or ",".join(QUICK_CONDITIONS)
+        if args.n == 15_000:
+            args.n = 5_000
+    args.meshes = args.meshes.split(",") if args.meshes else list(MESHES)
+    args.conditions = args.conditions.split(",") if args.conditions else list(CONDITIONS)
+    bad = [c for c in args.conditions if c not in common.CONDITIONS]
+    if bad:
+        ap.error(f"unknown conditions {bad}; choose from {list(common.CONDITIONS)}")
+    args.name = args.name or ("reconstruct-quick" if args.quick else "reconstruct")
+    return args
+
+
+def _scene(vertices, faces):
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.asarray(faces, dtype=np.uint32)))
+    return scene
+
+
+def _distances(scene, queries):
+    import open3d as o3d
+
+    return scene.compute_distance(o3d.core.Tensor(np.asarray(queries, dtype=np.float32))).numpy().astype(np.float64)
+
+
+def _surface_samples(mesh, count, seed):
+    import trimesh
+
+    samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return samples
+
+
+class TrueSurface:
+    """The true mesh, its diagonal, its raycasting scene and its surface samples (built once)."""
+
+    def __init__(self, mesh, seed):
+        self.mesh = mesh
+        self.diagonal = float(np.linalg.norm(np.ptp(np.asarray(mesh.vertices), axis=0)))
+        self.scene = _scene(mesh.vertices, mesh.faces)
+        self.samples = _surface_samples(mesh, CHAMFER_SAMPLES, seed)
+
+    def chamfer(self, reconstruction, seed):
+        """``(symmetric, reconstruction -> truth, truth -> reconstruction)``, each a mean
+        distance relative to the true bounding-box diagonal."""
+        to_truth = _distances(self.scene, _surface_samples(reconstruction, CHAMFER_SAMPLES, seed)).mean()
+        to_reconstruction = _distances(_scene(reconstruction.vertices, reconstruction.faces), self.samples).mean()
+        return ((to_truth + to_reconstruction) / 2 / self.diagonal, to_truth / self.diagonal,
+                to_reconstruction / self.diagonal)
+
+
+def run_case(points, normals, truth, seed, threads=1):
+    t0 = time.perf_counter()
+    try:
+        mesh = dipole_rs.reconstruct(points, normals, threads=threads)
+    except Exception as exc:  # noqa: BLE001 - a failure is a result
+        return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
+    seconds = time.perf_counter() - t0
+    chamfer, to_truth, to_reconstruction = truth.chamfer(mesh, seed)
+    return {"chamfer": chamfer, "to_truth": to_truth, "to_reconstruction": to_reconstruction,
+            "poisson_seconds": seconds, "faces": int(len(mesh.faces)), "depth": int(mesh.metadata["poisson_depth"]),
+            "watertight": bool(mesh.is_watertight)}
+
+
+def evaluate(args):
+    rows = []
+    for name in args.meshes:
+        mesh = common.load_mesh(name)
+        truth = TrueSurface(mesh, common.stable_seed(name, "truth-samples", base=args.seed))
+        for cond in args.conditions:
+            noise, density = common.CONDITIONS[cond]
+            seed = common.stable_seed(name, cond, args.n, base=args.seed)
+            points, true_normals = common.cloud(mesh, args.n, noise, density, seed)
+            k = dipole_rs.auto_k(points)
+            row = {"name": name, "condition": cond, "n": len(points), "k": k, "closed": bool(mesh.is_watertight),
+                   "held_out": name in common.HELD_OUT}
+            chamfer_seed = common.stable_seed(name, cond, "chamfer", base=args.seed)
+
+            oriented, seconds = common.timed(dipole_rs.orient, points)
+            row["dipole"] = run_case(points, oriented, truth, chamfer_seed, args.threads)
+            row["dipole"]["orient_seconds"] = seconds
+            row["dipole"]["outward"] = common.outward(oriented, true_normals)
+            signs = np.where(np.einsum("ij,ij->i", oriented, true_normals) < 0, -1.0, 1.0)
+            row["dipole_signs_fixed"] = run_case(points, oriented * signs[:, None], truth, chamfer_seed, args.threads)
+            row["truth"] = run_case(points, true_normals, truth, chamfer_seed, args.threads)
+
+            open3d_normals, seconds = common.timed(common.open3d_orient, points, k=k, knn=k)
+            plus = run_case(points, open3d_normals, truth, chamfer_seed, args.threads)
+            minus = run_case(points, -open3d_normals, truth, chamfer_seed, args.threads)
+            candidates = [(r, s) for r, s in ((plus, 1), (minus, -1)) if "chamfer" in r]
+            if candidates:
+                best, sign = min(candidates, key=lambda t: t[0]["chamfer"])
+                best = dict(best, sign=sign, other_sign_chamfer=(minus if sign == 1 else plus).get("chamfer"))
+            else:
+                best = plus
+            best["orient_seconds"] = seconds
+            best["outward"] = common.outward(open3d_normals * best.get("sign", 1), true_normals)
+            row["open3d"] = best
+            if "chamfer" in row["dipole"] and "chamfer" in row["truth"]:
+                row["ratio_truth"] = row["dipole"]["chamfer"] / row["truth"]["chamfer"]
+            if "chamfer" in row["dipole_signs_fixed"] and "chamfer" in row["truth"]:
+                row["ratio_signs_fixed_truth"] = row["dipole_signs_fixed"]["chamfer"] / row["truth"]["chamfer"]
+            if "chamfer" in row["dipole"] and "chamfer" in row["open3d"]:
+                row["ratio_open3d"] = row["dipole"]["chamfer"] / row["open3d"]["chamfer"]
+            rows.append(row)
+            print(_progress_line(row), flush=True)
+    return rows
+
+
+def _c(result):
+    return fmt(result["chamfer"] * 1e3, 3) if "chamfer" in result else result.get("error", "—")
+
+
+def _progress_line(row):
+    return (f"{row['name']:>12s} {row['condition']:<10s} k={row['k']:<3d} dipole {_c(row['dipole'])} "
+            f"signs-fixed {_c(row['dipole_signs_fixed'])} truth {_c(row['truth'])} open3d {_c(row['open3d'])} (x1e-3 of the diagonal) "
+            f"ratio {fmt(row.get('ratio_truth'), 3)}")
+
+
+def summarise(rows):
+    ratios = [r["ratio_truth"] for r in rows if "ratio_truth" in r]
+    fixed_ratios = [r["ratio_signs_fixed_truth"] for r in rows if "ratio_signs_fixed_truth" in r]
+    noisy = [r for r in rows if r["condition"] != "clean"]
+    noisy_better = [r for r in noisy if r.get("ratio_open3d", np.inf) < 1]
+    by_condition = {}
+    for cond in CONDITIONS:
+        sub = [r for r in rows if r["condition"] == cond and "ratio_truth" in r]
+        if sub:
+            by_condition[cond] = {
+                "dipole": float(np.mean([r["dipole"]["chamfer"] for r in sub])),
+                "truth": float(np.mean([r["truth"]["chamfer"] for r in sub])),
+                "signs_fixed": float(np.mean([r["dipole_signs_fixed"]["chamfer"] for r in sub
+                                              if "chamfer" in r["dipole_signs_fixed"]])),
+                "open3d": float(np.mean([r["open3d"]["chamfer"] for r in sub if "chamfer" in r["open3d"]])),
+                "ratio_truth": float(np.mean([r["ratio_truth"] for r in sub])),
+            }
+    return {
+        "mean_ratio_truth": float(np.mean(ratios)) if ratios else None,
+        "max_ratio_truth": float(np.max(ratios)) if ratios else None,
+        "mean_ratio_signs_fixed_truth": float(np.mean(fixed_ratios)) if fixed_ratios else None,
+        "clouds": len(rows),
+        "noisy_clouds": len(noisy),
+        "noisy_better_than_open3d": len(noisy_better),
+        "noisy_not_better": [f"{r['name']} {r['condition']}" for r in noisy if r not in noisy_better],
+        "target_ratio_met": bool(ratios) and float(np.mean(ratios)) <= TARGET_RATIO,
+        "target_open3d_met": len(noisy) > 0 and len(noisy_better) == len(noisy),
+        "by_condition": by_condition,
+    }
+
+
+def markdown(rows, summary, args, env):
+    headers = ["mesh", "condition", "k", "(a) dipole-rs normals", "(a') signs fixed", "(b) true normals", "(c) Open3D normals + MST",
+               "(a)/(b)", "(a)/(c)", "dipole-rs outward", "Poisson time (a)"]
+    table = []
+    for r in rows:
+        name = r["name"] + (" †" if r["held_out"] else "") + ("" if r["closed"] else " (open)")
+        table.append([name, r["condition"], r["k"], _c(r["dipole"]), _c(r["dipole_signs_fixed"]), _c(r["truth"]),
+                      _c(r["open3d"]),
+                      fmt(r.get("ratio_truth"), 3), fmt(r.get("ratio_open3d"), 3),
+                      fmt(r["dipole"].get("outward"), 4), fmt_seconds(r["dipole"].get("poisson_seconds"))])
+    cond_table = []
+    for cond, s in summary["by_condition"].items():
+        cond_table.append([f"**mean {cond}**", fmt(s["dipole"] * 1e3, 3), fmt(s["signs_fixed"] * 1e3, 3),
+                           fmt(s["truth"] * 1e3, 3),
+                           fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3)])
+    ratio_line = (f"Mean (a)/(b) over the {summary['clouds']} clouds: **{fmt(summary['mean_ratio_truth'], 3)}** "
+                  f"(target at most {TARGET_RATIO:.2f}: {'met' if summary['target_ratio_met'] else 'missed'}; "
+                  f"worst cloud {fmt(summary['max_ratio_truth'], 3)}); with dipole-rs's normals but every sign "
+                  f"set from the truth (a') it is {fmt(summary['mean_ratio_signs_fixed_truth'], 3)}: that much of the "
+                  "gap is normal estimation (smooth jets on noisy points against exact face normals), not "
+                  "orientation. dipole-rs beats Open3D's pipeline on "
+                  f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
+                  f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}).")
+    notes = (f"{args.n} points per cloud, seeded (base seed {args.seed}); conditions as in `bench/accuracy.py` "
+             "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
+             "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
+             "Poisson, depth from the point count, density trim 1.25 levels below the median). Chamfer distance: "
+             f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
+             "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
+             "(a) `dipole_rs.orient` defaults (network on); (a') the same normals, each sign set to agree with the "
+             "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
+             "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
+             "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "
+             "† held-out mesh (never used in training); (open): the true mesh is not closed.")
+    lines = [ratio_line, "", common.md_table(["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)"], cond_table),
+             "", notes]
+    readme = "\n".join(lines) + "\nPer cloud: `bench/results/reconstruct.md`."
+    full = "\n".join([f"# Surface reconstruction (`python bench/{Path(__file__).name}`)", "",
+                      common.environment_line(env), "", ratio_line, "",
+                      common.md_table(["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)"], cond_table), "",
+                      common.md_table(headers, table, ["l", "l"] + ["r"] * (len(headers) - 2)), "", notes])
+    return full, readme
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    env = common.environment()
+    print(common.environment_line(env))
+    t0 = time.perf_counter()
+    rows = evaluate(args)
+    summary = summarise(rows)
+    full, readme = markdown(rows, summary, args, env)
+    raw = {"environment": env, "args": vars(args), "summary": summary, "rows": rows,
+           "seconds": time.perf_counter() - t0}
+    if args.quick or args.name != "reconstruct":
+        path = common.write_result(args.name, full, raw)
+        print(f"wrote {path.relative_to(common.REPO)}")
+    else:
+        common.publish(args.name, full, readme, raw)
+    print(summary)
+
+
+if __name__ == "__main__":
+    main()
