@@ -1,0 +1,230 @@
+"""dipole_rs.reconstruct: screened Poisson (PyMeshLab) with density trimming, and CLI --mesh."""
+
+import builtins
+import importlib
+import os
+import re
+
+import numpy as np
+import pytest
+import trimesh
+
+import dipole_rs
+from dipole_rs import DipoleRsError
+from dipole_rs.cli import main
+
+from conftest import fibonacci_sphere
+
+reconstruct_module = importlib.import_module("dipole_rs.reconstruct")  # the attribute is the function
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return fibonacci_sphere(3000)
+
+
+@pytest.fixture(scope="module")
+def hemisphere():
+    points, normals = fibonacci_sphere(4000)
+    upper = points[:, 2] > 0
+    return points[upper], normals[upper]
+
+
+@pytest.fixture(scope="module")
+def sphere_mesh(sphere):
+    points, normals = sphere
+    return dipole_rs.reconstruct(points, normals, depth=6)
+
+
+def test_sphere_is_closed_outward_and_on_the_surface(sphere_mesh):
+    mesh = sphere_mesh
+    assert isinstance(mesh, trimesh.Trimesh)
+    assert mesh.is_watertight
+    assert mesh.volume > 0  # faces wound outward, like the normals
+    assert mesh.volume == pytest.approx(4 / 3 * np.pi, rel=0.05)
+    radius = np.linalg.norm(mesh.vertices, axis=1)
+    assert np.abs(radius - 1).max() < 0.03
+    assert mesh.vertices.dtype == np.float64 and mesh.faces.shape[1] == 3
+    density = mesh.vertex_attributes["poisson_density"]
+    assert density.shape == (len(mesh.vertices),) and np.all(np.isfinite(density))
+    assert mesh.metadata["poisson_depth"] == 6
+
+
+def test_normals_decide_the_side(sphere):
+    points, normals = sphere
+    inward = dipole_rs.reconstruct(points, -normals, depth=6)
+    assert inward.volume < 0  # the same surface, wound the other way
+
+
+def test_without_normals_orients_first(sphere):
+    points, _ = sphere
+    mesh = dipole_rs.reconstruct(points, orient_options={"network": False}, depth=6)
+    assert mesh.is_watertight and mesh.volume > 0
+
+
+def test_trim_removes_the_unsupported_shell(hemisphere):
+    points, normals = hemisphere
+    closed = dipole_rs.reconstruct(points, normals, depth=6, trim=0)
+    trimmed = dipole_rs.reconstruct(points, normals, depth=6)  # default trim
+    # Poisson closes the open hemisphere with a shell far below the points ...
+    assert (closed.vertices[:, 2] < -0.1).sum() > 100
+    # ... which the density trim removes, keeping the supported part whole.
+    assert (trimmed.vertices[:, 2] < -0.1).sum() == 0
+    assert np.abs(np.linalg.norm(trimmed.vertices, axis=1) - 1).max() < 0.06
+    assert trimmed.area == pytest.approx(2 * np.pi, rel=0.08)
+    assert not trimmed.is_watertight
+    assert len(trimmed.vertex_attributes["poisson_density"]) == len(trimmed.vertices)
+    assert trimmed.faces.max() < len(trimmed.vertices)  # renumbered, nothing dangling
+    untrimmed = dipole_rs.reconstruct(points, normals, depth=6, trim=None)
+    np.testing.assert_array_equal(untrimmed.faces, closed.faces)  # None is the same as 0
+
+
+def test_far_from_origin_keeps_detail(hemisphere):
+    points, normals = hemisphere
+    near = dipole_rs.reconstruct(points, normals, depth=6)
+    far = dipole_rs.reconstruct(points + 1e6, normals, depth=6)  # MeshLab works in float32
+    np.testing.assert_allclose(far.vertices - 1e6, near.vertices, atol=1e-6)
+    np.testing.assert_array_equal(far.faces, near.faces)
+
+
+def test_deterministic_and_accepts_objects(sphere, sphere_mesh):
+    points, normals = sphere
+
+    class FakeOpen3DCloud:
+        def __init__(self):
+            self.points, self.normals = points.tolist(), normals.tolist()
+
+        def has_normals(self):
+            return True
+
+    again = dipole_rs.reconstruct(FakeOpen3DCloud(), depth=6)  # its own (oriented) normals
+    np.testing.assert_array_equal(again.vertices, sphere_mesh.vertices)
+    np.testing.assert_array_equal(again.faces, sphere_mesh.faces)
+
+
+def test_default_depth():
+    depth = reconstruct_module.default_depth
+    assert [depth(n) for n in (10, 1000, 10_000, 20_000, 100_000, 1_000_000, 10**8)] == [6, 6, 8, 8, 9, 10, 10]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"depth": 1}, ValueError, "depth must be >= 2"),
+        ({"depth": 15}, ValueError, "depth must be <= 14"),
+        ({"depth": 7.5}, TypeError, "depth must be an integer"),
+        ({"trim": -1}, ValueError, "trim must be a finite number >= 0"),
+        ({"trim": "high"}, TypeError, "trim must be a number"),
+        ({"samples_per_node": 0.5}, ValueError, "samples_per_node must be >= 1"),
+        ({"threads": 0}, ValueError, "threads must be >= 1"),
+        ({"orient_options": {"k": 10}}, ValueError, "orient_options is only used when normals is None"),
+    ],
+)
+def test_bad_options(sphere, kwargs, error, message):
+    points, normals = sphere
+    with pytest.raises(error, match=message):
+        dipole_rs.reconstruct(points, normals, **kwargs)
+
+
+def test_bad_inputs(sphere):
+    points, normals = sphere
+    with pytest.raises(ValueError, match=r"normals has 10 rows but points has 3000"):
+        dipole_rs.reconstruct(points, normals[:10])
+    zero = normals.copy()
+    zero[[5, 9]] = 0
+    with pytest.raises(ValueError, match="2 row.*zero length; the first is index 5"):
+        dipole_rs.reconstruct(points, zero)
+    bad = points.copy()
+    bad[3, 1] = np.inf
+    with pytest.raises(ValueError, match="the first is index 3"):
+        dipole_rs.reconstruct(bad, normals)
+    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
+        dipole_rs.reconstruct(points[:, :2], normals)
+    with pytest.raises(TypeError, match="complex"):
+        dipole_rs.reconstruct(points.astype(complex), normals)
+    with pytest.raises(DipoleRsError, match="at least 3 points"):
+        dipole_rs.reconstruct(points[:2], normals[:2])
+    with pytest.raises(DipoleRsError, match="coincide"):
+        dipole_rs.reconstruct(np.ones((10, 3)), normals[:10])
+    with pytest.raises(TypeError, match="orient_options must be a dict"):
+        dipole_rs.reconstruct(points, orient_options=[("k", 10)])
+
+
+@pytest.fixture
+def no_pymeshlab(monkeypatch):
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kwargs):
+        if name == "pymeshlab" or name.startswith("pymeshlab."):
+            raise ImportError("No module named 'pymeshlab'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+
+
+def test_missing_pymeshlab_names_the_extra(sphere, no_pymeshlab, monkeypatch):
+    points, _ = sphere
+    monkeypatch.setattr(dipole_rs.pipeline, "orient", lambda *a, **k: pytest.fail("oriented before the check"))
+    with pytest.raises(ImportError, match=r'pip install "dipole-rs\[mesh\]"'):
+        dipole_rs.reconstruct(points)
+
+
+def _write_cloud(path, points):
+    from dipole_rs.io import write_point_cloud
+
+    write_point_cloud(path, points, None)
+    return path
+
+
+def test_cli_mesh(tmp_path, sphere, capsys):
+    points, _ = sphere
+    source = _write_cloud(tmp_path / "sphere.ply", points)
+    out = tmp_path / "sphere.mesh.ply"
+    assert main([str(source), "--no-network", "--mesh", str(out), "--mesh-depth", "6", "-q"]) == 0
+    mesh = trimesh.load(out, process=False)
+    assert mesh.is_watertight and mesh.volume > 0
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.03
+    assert (tmp_path / "sphere.oriented.ply").exists()
+    assert sorted(os.listdir(tmp_path)) == ["sphere.mesh.ply", "sphere.oriented.ply", "sphere.ply"]
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--mesh", "{tmp}/out.txt"], "--mesh .*out.txt: the name must end in .ply, .obj, .off, .stl"),
+        (["--mesh", "{tmp}/missing/out.ply"], "--mesh directory does not exist"),
+        (["--mesh", "{tmp}/sphere.ply"], "is the input or the output file"),
+        (["--mesh-depth", "6"], "--mesh-depth needs --mesh"),
+        (["--mesh", "{tmp}/out.ply", "--mesh-depth", "20"], "--mesh-depth must be in 2-14, got 20"),
+    ],
+)
+def test_cli_mesh_errors(tmp_path, sphere, capsys, extra, message):
+    source = _write_cloud(tmp_path / "sphere.ply", sphere[0][:500])
+    args = [str(source), "--no-network", "-q"] + [a.format(tmp=tmp_path) for a in extra]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(message, err), err
+    assert sorted(os.listdir(tmp_path)) == ["sphere.ply"]  # nothing written
+
+
+def test_cli_mesh_without_pymeshlab_fails_before_work(tmp_path, sphere, capsys, no_pymeshlab):
+    source = _write_cloud(tmp_path / "sphere.ply", sphere[0][:500])
+    assert main([str(source), "--no-network", "--mesh", str(tmp_path / "out.ply"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert 'pip install "dipole-rs[mesh]"' in err and err.count("\n") == 1
+    assert sorted(os.listdir(tmp_path)) == ["sphere.ply"]  # not even the oriented cloud
+
+
+def test_cli_mesh_write_failure_leaves_no_file(tmp_path, sphere, capsys, monkeypatch):
+    source = _write_cloud(tmp_path / "sphere.ply", sphere[0][:800])
+
+    def failing_export(self, file_obj=None, file_type=None, **kwargs):
+        file_obj.write(b"ply\nformat binary_little_endian 1.0\n")  # a partial file ...
+        raise OSError(28, "No space left on device")  # ... then the disk fills up
+
+    monkeypatch.setattr(trimesh.Trimesh, "export", failing_export)
+    out = tmp_path / "out.ply"
+    assert main([str(source), "--no-network", "--mesh", str(out), "--mesh-depth", "5", "-q"]) == 2
+    assert "No space left on device" in capsys.readouterr().err
+    assert not out.exists()
+    assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
