@@ -151,7 +151,11 @@ def toolchain_free_env(base=None):
             continue
         parts = {p.lower() for p in Path(entry).parts}
         has_tool = any(os.path.isfile(os.path.join(entry, tool + exe)) for tool in RUST_TOOLS)
-        (removed if has_tool or {".cargo", ".rustup"} & parts else kept).append(entry)
+        if has_tool or {".cargo", ".rustup"} & parts:
+            if entry not in removed:
+                removed.append(entry)
+        else:
+            kept.append(entry)
     env["PATH"] = os.pathsep.join(kept)
     for name in list(env):
         if name.upper().startswith(RUST_ENV_PREFIXES) or name.upper().startswith("PIP_"):
@@ -234,6 +238,8 @@ def inspect_wheel(wheel, *, audit=True):
         Run ``auditwheel show`` on Linux wheels (when auditwheel is installed).
     """
     wheel = Path(wheel)
+    if not wheel.is_file() or not zipfile.is_zipfile(wheel):
+        raise BenchError(f"{wheel}: not a wheel (no such file, or not a zip archive)")
     problems = []
     size = wheel.stat().st_size
     if size > MAX_WHEEL_BYTES:
@@ -340,9 +346,13 @@ def time_fresh_install(wheel, work):
                     what="verify the installed package")
     verify = json.loads(facts.strip().splitlines()[-1])
     version_line, _ = _run([cli, "--version"], env=env, cwd=run_dir, what="dipole-rs-cli --version")
+    listing, _ = _run([venv_python(venv), "-m", "pip", "list", "--format=json"], env=env,
+                      what="pip list")
+    installed = {p["name"]: p["version"] for p in json.loads(listing.strip().splitlines()[-1])}
     return {"download_s": download_s, "venv_s": venv_s, "install_s": install_s, "run_s": run_s,
             "total_s": total_s, "path_removed": removed, "verify": verify,
-            "version_line": version_line.strip(), "cli_log": run_log.strip().splitlines()}
+            "version_line": version_line.strip(), "cli_log": run_log.strip().splitlines(),
+            "installed": installed}
 
 
 def verify_problems(result, expected_version):
@@ -366,7 +376,8 @@ def verify_problems(result, expected_version):
 # Report
 
 
-def report(facts, build_s, result, problems, target_s):
+def report(facts, build_s, result, problems, target_s, fresh_target=None):
+    build_kind = {True: ", fresh cargo target", False: ", incremental", None: ""}[fresh_target]
     lines = ["# Wheel: build and fresh install",
              "",
              f"{time.strftime('%Y-%m-%d %H:%M:%S')}; {platform.platform()}; Python "
@@ -374,7 +385,8 @@ def report(facts, build_s, result, problems, target_s):
              f"{[round(x, 2) for x in os.getloadavg()] if hasattr(os, 'getloadavg') else '—'}",
              "",
              "| step | time |", "| :--- | ---: |",
-             f"| build (`maturin build --release --zig --compatibility manylinux_2_28`) | "
+             "| build (`maturin build --release --locked --strip --zig --compatibility "
+             f"manylinux_2_28`{build_kind}) | "
              f"{_fmt_s(build_s) if build_s is not None else 'given wheel'} |",
              f"| download runtime deps into a wheelhouse (not counted) | {_fmt_s(result['download_s'])} |",
              f"| fresh venv | {_fmt_s(result['venv_s'])} |",
@@ -391,7 +403,8 @@ def report(facts, build_s, result, problems, target_s):
              "",
              f"`--version`: `{result['version_line']}`. PATH entries removed for the install: "
              f"{', '.join(f'`{p}`' for p in result['path_removed']) or 'none'}; CARGO*/RUSTUP* "
-             f"variables and pip's configuration dropped; install with `--only-binary :all:`.",
+             f"variables and pip's configuration dropped; install with `--only-binary :all:`. "
+             f"Installed: {', '.join(f'{n} {v}' for n, v in sorted(result['installed'].items()))}.",
              "",
              "Result: " + ("all checks passed." if not problems else
                            "FAILED: " + "; ".join(problems))]
@@ -426,7 +439,7 @@ def main(argv=None):
             raise BenchError(f"sample cloud missing: {SAMPLE}")
         with tempfile.TemporaryDirectory(prefix="dipole-wheel-") as tmp:
             tmp = Path(tmp)
-            build_s = None
+            build_s = fresh_target = None
             if args.wheel is not None:
                 if not args.wheel.is_file():
                     raise BenchError(f"--wheel {args.wheel}: no such file")
@@ -434,6 +447,7 @@ def main(argv=None):
             else:
                 out_dir = args.out_dir.resolve() if args.out_dir else tmp / "dist"
                 out_dir.mkdir(parents=True, exist_ok=True)
+                fresh_target = not args.target_dir.exists()
                 print(f"building the wheel (cargo target {args.target_dir}) ...", flush=True)
                 wheel, build_s = build_wheel(out_dir, target_dir=args.target_dir.resolve(),
                                              compatibility=args.compatibility)
@@ -448,10 +462,11 @@ def main(argv=None):
     except BenchError as error:
         print(f"bench/wheel.py: {error}", file=sys.stderr)
         return 1
-    markdown = report(facts, build_s, result, problems, args.target)
+    markdown = report(facts, build_s, result, problems, args.target, fresh_target)
     print(markdown)
     if not args.no_write:
-        raw = {"wheel": facts, "build_s": build_s, "install": result, "target_s": args.target,
+        raw = {"wheel": facts, "build_s": build_s, "build_fresh_target": fresh_target,
+               "install": result, "target_s": args.target,
                "problems": problems, "date": time.strftime("%Y-%m-%d %H:%M:%S"),
                "platform": platform.platform(), "python": platform.python_version(),
                "cpus": os.cpu_count()}
