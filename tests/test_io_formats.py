@@ -116,6 +116,22 @@ def test_las_rewrite_replaces_existing_normals(tmp_path):
     np.testing.assert_array_equal(back.NormalX, np.ones(50, np.float32))
 
 
+def test_las_array_extra_dimension_round_trip(tmp_path):
+    header = laspy.LasHeader(point_format=1, version="1.4")
+    header.add_extra_dim(laspy.ExtraBytesParams(name="triple", type="3f8"))
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = np.arange(5.0), np.arange(5.0), np.arange(5.0)
+    las.triple = np.arange(15.0).reshape(5, 3)
+    las.write(tmp_path / "in.las")
+    cloud = read_point_cloud(tmp_path / "in.las")
+    np.testing.assert_array_equal(cloud.properties["triple_2"], [2, 5, 8, 11, 14])
+    write_point_cloud(tmp_path / "out.las", cloud.points, np.ones((5, 3)), cloud.properties,
+                      like=cloud)
+    back = laspy.read(tmp_path / "out.las")
+    np.testing.assert_array_equal(back.triple, np.arange(15.0).reshape(5, 3))
+    assert "triple_0" not in back.point_format.dimension_names
+
+
 def test_las_written_from_a_cloud_of_another_format(tmp_path):
     rng = np.random.default_rng(2)
     points = rng.uniform(-50, 50, (100, 3)) + [1e5, 2e5, 30]

@@ -105,7 +105,12 @@ def read(path):
         for name in las.point_format.dimension_names:
             if name in _COORDINATES:
                 continue
-            properties[name] = np.array(las[name])
+            values = np.array(las[name])
+            if values.ndim == 1:
+                properties[name] = values
+            else:  # an extra-bytes array dimension: one property per element
+                for k in range(values.shape[1]):
+                    properties[f"{name}_{k}"] = np.ascontiguousarray(values[:, k])
     except PointCloudFormatError:
         raise
     except (OSError, MemoryError):
@@ -204,11 +209,17 @@ def writer(points, normals, properties, like, compress):
             for axis, name in enumerate(NORMAL_NAMES):
                 columns[name] = np.asarray(normals[:, axis], dtype=np.float32)
     existing = set(las.point_format.dimension_names)
+    # Array extra dimensions come back as name_0, name_1 ...; those set the array's elements.
+    split = {}
+    for dimension in las.point_format.extra_dimension_names:
+        width = np.asarray(las[dimension]).shape[1:]
+        for k in range(width[0] if width else 0):
+            split[f"{dimension}_{k}"] = (dimension, k)
     new = []
     for name, values in columns.items():
         if name in _COORDINATES or name in ("x", "y", "z"):
             continue
-        if name not in existing:
+        if name not in existing and name not in split:
             if len(name.encode()) > 32:
                 raise ValueError(f"property name {name!r} is longer than the 32 bytes a LAS "
                                  "extra dimension name can hold")
@@ -217,6 +228,12 @@ def writer(points, normals, properties, like, compress):
         las.add_extra_dims(new)
     for name, values in columns.items():
         if name in _COORDINATES or name in ("x", "y", "z"):
+            continue
+        if name in split:
+            dimension, k = split[name]
+            array = np.array(las[dimension])
+            array[:, k] = values
+            las[dimension] = array
             continue
         target = np.asarray(las[name]).dtype
         values = np.asarray(values)

@@ -46,7 +46,8 @@ def read_npy(path):
         ``points`` (n, 3) float64; columns 3-5, when present, as properties nx, ny, nz.
     """
     try:
-        array = np.load(path, allow_pickle=False)
+        with open(path, "rb") as f:  # numpy leaves its own handle open when a load fails
+            array = np.load(f, allow_pickle=False)
     except (OSError, MemoryError) as error:
         if isinstance(error, OSError) and error.errno is None:  # numpy's "failed to interpret"
             raise PointCloudFormatError(path, f"not a readable NPY file: {first_line(error)}") \
@@ -76,7 +77,7 @@ def read_npz(path):
         of length n as a property; other arrays in ``meta["npz"]["extra"]``.
     """
     try:
-        with np.load(path, allow_pickle=False) as archive:
+        with open(path, "rb") as f, np.load(f, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
     except (MemoryError, PermissionError, FileNotFoundError, IsADirectoryError):
         raise

@@ -110,6 +110,9 @@ def _fields(header, path):
                                               f"with SIZE {size}", line=type_line)
         if name == "_":  # padding, kept as bytes but never a property
             name = f"_{len(fields)}"
+        elif not (name.isascii() and name.replace("_", "a").isalnum()) or name[0] == "_":
+            raise PointCloudFormatError(path, f"field name {name!r} is not an identifier",
+                                        line=line)
         elif name in seen:
             raise PointCloudFormatError(path, f"duplicate field {name!r}", line=line)
         seen.add(name)
@@ -151,22 +154,22 @@ def _read_ascii(body, path, fields, n, first_line):
         for k in range(count):
             text = tokens[:, column]
             target = rows[name] if count == 1 else rows[name][:, k]
+            # PCL writes packed colour as the integer of its bits.
+            packed = name in _PACKED_COLOUR and code == "f4" and n and \
+                all(t.isdigit() for t in text)
+            parse = np.dtype(np.uint32 if packed else code)
             try:
-                if name in _PACKED_COLOUR and code == "f4" and n and \
-                        all(t.isdigit() for t in text):
-                    # PCL writes packed colour as the integer of its bits.
-                    target[...] = text.astype(np.uint32).view(np.float32)
-                else:
-                    target[...] = text.astype(np.dtype(code))
+                values = text.astype(parse)
             except (ValueError, OverflowError):
                 for i, token in enumerate(text):
                     try:
-                        np.array([token]).astype(np.dtype(code))
+                        np.array([token]).astype(parse)
                     except (ValueError, OverflowError):
                         raise PointCloudFormatError(
                             path, f"bad value {token.decode('ascii', 'replace')!r} for field "
                                   f"{name!r} ({code})", line=first_line + i, vertex=i) from None
-                raise
+                raise PointCloudFormatError(path, f"bad values for field {name!r}") from None
+            target[...] = values.view(np.float32) if packed else values
             column += 1
     return rows
 
@@ -194,8 +197,10 @@ def _read_binary(body, path, fields, n, encoding, data_offset):
             raise PointCloudFormatError(
                 path, f"file is truncated: {packed} bytes of compressed data declared but "
                       f"only {len(body) - 8} remain", byte=data_offset + 8)
+    # pypcd4 gets names of its own (f0, f1 ...): its header regex and its name__0000 naming of
+    # COUNT > 1 fields could otherwise mangle or collide with the file's names.
     meta = pypcd4.MetaData(
-        fields=tuple(name for name, _, _ in fields),
+        fields=tuple(f"f{i}" for i in range(len(fields))),
         size=tuple(np.dtype(code).itemsize for _, code, _ in fields),
         type=tuple(_CODES[code][0] for _, code, _ in fields),
         count=tuple(count for _, _, count in fields),
