@@ -1,0 +1,236 @@
+"""dipole_rs.render_preview: the picture itself is opened and checked, and CLI --preview."""
+
+import builtins
+import os
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import dipole_rs
+from dipole_rs.cli import main
+from dipole_rs.preview import FACING_AWAY, LOW_CONFIDENCE
+
+from conftest import fibonacci_sphere
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return fibonacci_sphere(4000)
+
+
+def _pixels(path):
+    with Image.open(path) as image:
+        return np.asarray(image.convert("RGB"), dtype=np.float64) / 255
+
+
+def _centre(pixels, box, share=0.3):
+    """The middle `share` of a panel box (left, top, right, bottom): well inside the sphere."""
+    left, top, right, bottom = box
+    cx, cy, hw, hh = (left + right) / 2, (top + bottom) / 2, (right - left) * share / 2, (bottom - top) * share / 2
+    return pixels[int(cy - hh):int(cy + hh), int(cx - hw):int(cx + hw)]
+
+
+def _near(pixels, colour, tolerance=0.12):
+    return np.all(np.abs(pixels - np.asarray(colour)) < tolerance, axis=-1)
+
+
+def test_outward_sphere_is_bright_inward_is_dark(tmp_path, sphere):
+    points, normals = sphere
+    good = dipole_rs.render_preview(points, normals, tmp_path / "outward.png")
+    bad = dipole_rs.render_preview(points, -normals, tmp_path / "inward.png")
+    outward, inward = _pixels(good.path), _pixels(bad.path)
+    assert outward.shape == inward.shape == (1000, 1200, 3)
+    assert len(good.panels) == 4
+    for (name, box), (_, box_inward) in zip(good.panels, bad.panels):
+        assert box == box_inward
+        lit, dark = _centre(outward, box), _centre(inward, box)
+        # Outward normals face every camera: lit, no facing-away colour in the middle.
+        assert lit.mean() > 0.55, name
+        assert _near(lit, FACING_AWAY).mean() < 0.01, name
+        # Inward normals face away from every camera: the middle is the facing-away colour.
+        assert _near(dark, FACING_AWAY).mean() > 0.9, name
+        assert dark.mean() < 0.3, name
+
+
+def test_half_flipped_sphere_shows_where(tmp_path, sphere):
+    points, normals = sphere
+    flipped = np.where((points[:, 0] > 0)[:, None], -normals, normals)
+    info = dipole_rs.render_preview(points, flipped, tmp_path / "half.png", views=("front",))
+    pixels = _pixels(info.path)
+    (_, (left, top, right, bottom)), = info.panels
+    middle_row = pixels[(top + bottom) // 2, left:right]
+    width = right - left
+    left_half, right_half = middle_row[int(width * 0.15):int(width * 0.45)], middle_row[int(width * 0.55):int(width * 0.85)]
+    # The front view looks along -z: +x is on the right, where the normals point inward.
+    assert _near(left_half, FACING_AWAY).mean() < 0.05
+    assert _near(right_half, FACING_AWAY).mean() > 0.9
+
+
+def test_low_confidence_points_are_marked(tmp_path, sphere):
+    points, normals = sphere
+    confidence = np.where(points[:, 2] > 0.8, 0.1, 0.95)  # a cap around +z
+    marked = dipole_rs.render_preview(points, normals, tmp_path / "marked.png", confidence=confidence)
+    plain = dipole_rs.render_preview(points, normals, tmp_path / "plain.png")
+    assert marked.low_confidence == int((points[:, 2] > 0.8).sum()) and plain.low_confidence == 0
+    marked_pixels, plain_pixels = _pixels(marked.path), _pixels(plain.path)
+    boxes = dict(marked.panels)
+    front = _centre(marked_pixels, boxes["front"], 0.2)  # the cap faces the front camera
+    assert _near(front, LOW_CONFIDENCE).mean() > 0.9
+    left, top, right, bottom = boxes["side"]  # seen from +x (y up), +z is on the left
+    columns = _near(marked_pixels[top:bottom, left:right], LOW_CONFIDENCE).any(axis=0)
+    third = (right - left) // 3
+    assert columns[:third].any() and not columns[-third:].any()
+    panels_only = [marked_pixels[t:b, l:r] for _, (l, t, r, b) in plain.panels]
+    assert sum(_near(p, LOW_CONFIDENCE).sum() for p in panels_only) > 1000
+    assert not _near(plain_pixels, LOW_CONFIDENCE).any()
+    # A higher threshold marks more points.
+    more = dipole_rs.render_preview(points, normals, tmp_path / "more.png", confidence=confidence, threshold=0.99)
+    assert more.low_confidence == len(points)
+
+
+def test_panels_are_laid_out_and_filled(tmp_path, sphere):
+    points, normals = sphere
+    views = ("front", "back", "side", "left", "top", "oblique")
+    info = dipole_rs.render_preview(points, normals, tmp_path / "six.png", views=views, size=(1500, 1000))
+    pixels = _pixels(info.path)
+    assert pixels.shape == (1000, 1500, 3)
+    assert [name for name, _ in info.panels] == list(views)
+    boxes = [box for _, box in info.panels]
+    assert len({(l, t) for l, t, _, _ in boxes}) == 6  # six distinct places (3 x 2)
+    background = np.all(pixels > 0.97, axis=-1)
+    for left, top, right, bottom in boxes:
+        assert not background[top:bottom, left:right].all()  # something is drawn in each
+        assert (~background[top:bottom, left:right]).mean() > 0.3
+    # Between the two rows of panels there is nothing but background.
+    first_row_bottom = max(b for _, t, _, b in boxes if t == min(t2 for _, t2, _, _ in boxes))
+    second_row_top = min(t for _, t, _, _ in boxes if t > first_row_bottom - 1)
+    assert second_row_top > first_row_bottom
+    gap = background[first_row_bottom + 2:second_row_top - 20]  # leave out the panel titles
+    if gap.size:
+        assert gap.all()
+    one = dipole_rs.render_preview(points, normals, tmp_path / "one.png", views=[(0, 0, 1)])
+    assert len(one.panels) == 1
+
+
+def test_subsampling_is_deterministic(tmp_path, sphere):
+    points, normals = sphere
+    confidence = np.where(np.arange(len(points)) % 100 == 0, 0.0, 1.0)
+    a = dipole_rs.render_preview(points, normals, tmp_path / "a.png", confidence=confidence, max_points=1000)
+    b = dipole_rs.render_preview(points, normals, tmp_path / "b.png", confidence=confidence, max_points=1000)
+    assert a.drawn == 1000 and a.low_confidence == 40
+    assert (tmp_path / "a.png").read_bytes() == (tmp_path / "b.png").read_bytes()
+
+
+def test_accepts_open3d_like_cloud(tmp_path, sphere):
+    points, normals = sphere
+
+    class FakeOpen3DCloud:
+        def __init__(self):
+            self.points, self.normals = points, normals
+
+        def has_normals(self):
+            return True
+
+    info = dipole_rs.render_preview(FakeOpen3DCloud(), None, tmp_path / "o3d.png")
+    assert info.drawn == len(points)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"normals": None}, ValueError, "needs normals"),
+        ({"path": "{tmp}/out.jpg"}, ValueError, "must end in .png"),
+        ({"path": "{tmp}/missing/out.png"}, FileNotFoundError, "directory does not exist"),
+        ({"confidence": np.ones(10)}, ValueError, r"confidence must have shape \(4000,\)"),
+        ({"confidence": np.full(4000, 1.5)}, ValueError, r"confidence must lie in \[0, 1\]: 4000"),
+        ({"threshold": 2}, ValueError, r"threshold must be in \[0, 1\]"),
+        ({"views": ("front", "under")}, ValueError, "unknown view 'under'"),
+        ({"views": "front"}, TypeError, "views must be a non-empty sequence"),
+        ({"views": ()}, TypeError, "views must be a non-empty sequence"),
+        ({"views": [(0, 0, 0)]}, ValueError, "must not be zero"),
+        ({"size": (100, 100)}, ValueError, "200-8000 pixels"),
+        ({"size": "big"}, TypeError, "size must be"),
+        ({"max_points": 0}, ValueError, "max_points must be >= 1"),
+        ({"title": 3}, TypeError, "title must be a string"),
+    ],
+)
+def test_bad_arguments(tmp_path, sphere, kwargs, error, message):
+    points, normals = sphere
+    arguments = {"normals": normals, "path": str(tmp_path / "out.png")}
+    arguments.update({key: value.format(tmp=tmp_path) if isinstance(value, str) and key == "path" else value
+                      for key, value in kwargs.items()})
+    with pytest.raises(error, match=message):
+        dipole_rs.render_preview(points, arguments.pop("normals"), arguments.pop("path"), **arguments)
+    assert not (tmp_path / "out.png").exists()
+
+
+def test_bad_points(tmp_path, sphere):
+    points, normals = sphere
+    bad = normals.copy()
+    bad[11] = np.nan
+    with pytest.raises(ValueError, match="the first is index 11"):
+        dipole_rs.render_preview(points, bad, tmp_path / "x.png")
+    with pytest.raises(ValueError, match="at least one point"):
+        dipole_rs.render_preview(np.zeros((0, 3)), np.zeros((0, 3)), tmp_path / "x.png")
+
+
+@pytest.fixture
+def no_matplotlib(monkeypatch):
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kwargs):
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ImportError("No module named 'matplotlib'")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+
+
+def test_missing_matplotlib_names_the_extra(tmp_path, sphere, no_matplotlib):
+    points, normals = sphere
+    with pytest.raises(ImportError, match=r'pip install "dipole-rs\[preview\]"'):
+        dipole_rs.render_preview(points, normals, tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_failed_write_leaves_no_file(tmp_path, sphere, monkeypatch):
+    from matplotlib.figure import Figure
+
+    def failing_savefig(self, file, **kwargs):
+        file.write(b"\x89PNG\r\n")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", failing_savefig)
+    target = tmp_path / "x.png"
+    target.write_bytes(b"old picture")
+    with pytest.raises(OSError, match="No space left"):
+        dipole_rs.render_preview(*sphere, target)
+    assert target.read_bytes() == b"old picture"  # the old file is untouched
+    assert os.listdir(tmp_path) == ["x.png"]
+
+
+def test_cli_preview(tmp_path, sphere, capsys):
+    from dipole_rs.io import write_point_cloud
+
+    points, _ = sphere
+    source = tmp_path / "sphere.ply"
+    write_point_cloud(source, points, None)
+    out = tmp_path / "sphere.png"
+    assert main([str(source), "--no-network", "--preview", str(out), "-q"]) == 0
+    pixels = _pixels(out)
+    assert pixels.shape == (1000, 1200, 3)
+    assert _near(pixels, FACING_AWAY).mean() < 0.01  # oriented outward: nothing faces away
+    assert (~np.all(pixels > 0.97, axis=-1)).mean() > 0.2
+    assert main([str(source), "--preview", str(tmp_path / "x.jpg"), "-q"]) == 2
+    assert "--preview" in capsys.readouterr().err and not (tmp_path / "x.jpg").exists()
+
+
+def test_cli_preview_without_matplotlib(tmp_path, sphere, capsys, no_matplotlib):
+    from dipole_rs.io import write_point_cloud
+
+    source = tmp_path / "sphere.ply"
+    write_point_cloud(source, sphere[0][:500], None)
+    assert main([str(source), "--preview", str(tmp_path / "p.png"), "-q"]) == 2
+    assert 'pip install "dipole-rs[preview]"' in capsys.readouterr().err
+    assert os.listdir(tmp_path) == ["sphere.ply"]
