@@ -180,7 +180,7 @@ pub fn propagate_prepared(
     };
     let make = default_evaluator(softening);
     let make: &MakeEvaluator<'_> = &make;
-    propagate::propagate(&prep.points, normals, &prep.areas, confidence, &prep.patches, (prep.k, &prep.knn), params, make, cancel)
+    propagate::propagate(&prep.points, normals, &prep.areas, confidence, None, &prep.patches, (prep.k, &prep.knn), params, make, cancel)
 }
 
 /// The network-free pipeline end to end: unit normals in input order, pointing outward.

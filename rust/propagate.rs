@@ -25,13 +25,23 @@ pub struct PropagationParams {
     /// Winding numbers (smoothed over the sheet) outside this band flip a point in the
     /// nesting pass; see [`WINDING_BAND`].
     pub nesting_band: (f64, f64),
+    /// Also measure, at the end, how well each point agrees with the field of the other
+    /// patches ([`Propagated::field_cos`], [`Propagated::field_strength`]); one more field
+    /// evaluation.
+    pub measure_agreement: bool,
 }
 
 impl Default for PropagationParams {
     fn default() -> Self {
-        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1, nesting_band: WINDING_BAND }
+        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1, nesting_band: WINDING_BAND, measure_agreement: false }
     }
 }
+
+/// A patch whose area-weighted mean prior reaches this is anchored: its sign is taken from the
+/// prior and it seeds the propagation.
+pub const ANCHOR_EVIDENCE: f64 = 0.2;
+/// A point whose prior reaches this in magnitude is certain: no later step flips it against it.
+pub const CERTAIN_PRIOR: f64 = 0.999;
 
 #[derive(Clone, Debug)]
 pub struct Propagated {
@@ -48,6 +58,19 @@ pub struct Propagated {
     /// Area-weighted mean winding number at the points after the global sign (about 0.5 on a
     /// closed surface).
     pub mean_winding: f64,
+    /// Patches whose sign came from the prior (0 without one).
+    pub anchored_patches: usize,
+    /// Winding number at each point after the last step (area weights only).
+    pub winding: Vec<f64>,
+    /// With `measure_agreement`: cosine between each final normal and the field of all other
+    /// patches at its point (1 = the field agrees fully), else empty.
+    pub field_cos: Vec<f64>,
+    /// With `measure_agreement`: |field of the other patches| at each point, divided by its
+    /// median over the cloud, else empty.
+    pub field_strength: Vec<f64>,
+    /// With `measure_agreement`: mean dot product of each final normal with its kNN
+    /// neighbours' (1 = all agree), else empty.
+    pub neighbour_agreement: Vec<f64>,
 }
 
 /// Builds the evaluator for a set of sources: lets callers choose direct or tree evaluation.
@@ -211,13 +234,18 @@ impl PatchInteractions {
     }
 }
 
-/// The greedy loop: returns each patch's sign and the visiting order.
-fn greedy_signs(inter: &PatchInteractions, start: usize, cancel: &dyn Cancel) -> Result<(Vec<i8>, Vec<u32>)> {
+/// The greedy loop: returns each patch's sign and the visiting order. `seeds` are visited
+/// first with the given signs (the flattest patch with +1 when there is no prior).
+fn greedy_signs(inter: &PatchInteractions, seeds: &[(usize, i8)], cancel: &dyn Cancel) -> Result<(Vec<i8>, Vec<u32>)> {
     let count = inter.centre.len();
     let mut energy = vec![0.0f64; count];
     let mut sign = vec![0i8; count];
     let mut is_near = vec![false; count];
-    let mut unvisited: Vec<u32> = (0..count as u32).filter(|&p| p as usize != start).collect();
+    let mut seeded = vec![false; count];
+    for &(p, _) in seeds {
+        seeded[p] = true;
+    }
+    let mut unvisited: Vec<u32> = (0..count as u32).filter(|&p| !seeded[p as usize]).collect();
     let mut order = Vec::with_capacity(count);
     let mut visit = |k: usize, s: i8, unvisited: &[u32], energy: &mut [f64], sign: &mut [i8]| {
         sign[k] = s;
@@ -240,7 +268,9 @@ fn greedy_signs(inter: &PatchInteractions, start: usize, cancel: &dyn Cancel) ->
     if count == 0 {
         return Ok((sign, vec![]));
     }
-    visit(start, 1, &unvisited, &mut energy, &mut sign);
+    for &(p, s) in seeds {
+        visit(p, s, &unvisited, &mut energy, &mut sign);
+    }
     let mut step = 0usize;
     while !unvisited.is_empty() {
         step += 1;
@@ -368,16 +398,59 @@ fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], (k, knn): 
         .collect()
 }
 
+/// Seeds of the greedy loop: the anchored patches (area-weighted mean prior at least
+/// [`ANCHOR_EVIDENCE`] in magnitude), strongest first, or the flattest patch with +1; and how
+/// many of them are anchors.
+fn seed_patches(areas: &[f64], prior: Option<&[f64]>, patches: &Patches) -> (Vec<(usize, i8)>, usize) {
+    let mut anchored: Vec<(usize, f64)> = match prior {
+        Some(prior) => (0..patches.len())
+            .filter_map(|p| {
+                let (mut sum, mut total) = (0.0, 0.0);
+                for &i in patches.members(p) {
+                    sum += areas[i as usize] * prior[i as usize];
+                    total += areas[i as usize];
+                }
+                let evidence = if total > 0.0 { sum / total } else { 0.0 };
+                (evidence.abs() >= ANCHOR_EVIDENCE).then_some((p, evidence))
+            })
+            .collect(),
+        None => Vec::new(),
+    };
+    if anchored.is_empty() {
+        return (if patches.is_empty() { vec![] } else { vec![(patches.flattest(), 1)] }, 0);
+    }
+    anchored.sort_by(|a, b| b.1.abs().total_cmp(&a.1.abs()).then(a.0.cmp(&b.0)));
+    let count = anchored.len();
+    (anchored.into_iter().map(|(p, e)| (p, if e < 0.0 { -1 } else { 1 })).collect(), count)
+}
+
+fn certain(prior: Option<&[f64]>, i: usize) -> Option<f64> {
+    prior.map(|p| p[i]).filter(|v| v.abs() >= CERTAIN_PRIOR)
+}
+
+/// Whether point `i` has prior evidence enough to anchor a patch: the nesting pass leaves it
+/// alone (a hint may well ask for inward normals, which have winding numbers about -1/2).
+fn hinted(prior: Option<&[f64]>, i: usize) -> bool {
+    prior.is_some_and(|p| p[i].abs() >= ANCHOR_EVIDENCE)
+}
+
 /// Orients coherent patches globally.
 ///
 /// `areas` are per-point areas, `confidence` optional per-point confidences in [0, 1]; the
 /// dipole strengths are their product. `normals` must be coherent within each patch.
+/// `prior`, optional, is evidence in [-1, 1] per point about the sign of its given normal
+/// (positive: it is right as given; from a sensor position, an up direction or known
+/// normals): patches with enough of it are anchored and seed the propagation, which then
+/// orients the rest by their field, and points with a prior of magnitude
+/// [`CERTAIN_PRIOR`] end with its sign whatever the later steps say. With anchors, the prior
+/// also fixes the global sign (the winding-number rule is skipped).
 #[allow(clippy::too_many_arguments)]
 pub fn propagate(
     points: &[Vec3],
     normals: &[Vec3],
     areas: &[f64],
     confidence: Option<&[f64]>,
+    prior: Option<&[f64]>,
     patches: &Patches,
     knn: (usize, &[u32]),
     params: PropagationParams,
@@ -392,7 +465,9 @@ pub fn propagate(
     let eps2 = params.softening * params.softening;
     let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
     let inter = PatchInteractions::new(points, normals, &moments, weights, patches, &params, cancel)?;
-    let (patch_sign, order) = greedy_signs(&inter, patches.flattest(), cancel)?;
+    let given = normals;
+    let (seeds, anchored_patches) = seed_patches(areas, prior, patches);
+    let (patch_sign, order) = greedy_signs(&inter, &seeds, cancel)?;
     // A patch with no near patch (a small separate object) only sees far fields, too weak to
     // second-guess its coherent orientation point by point: diffusion leaves it alone.
     let isolated: Vec<bool> = (0..patches.len()).map(|p| inter.near_offsets[p] == inter.near_offsets[p + 1]).collect();
@@ -410,8 +485,8 @@ pub fn propagate(
         let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
         let e = field_of_other_patches(points, &moments, weights, &normals, patches, eps2, make);
         let mut flips = 0;
-        for ((n, e), &l) in normals.iter_mut().zip(&e).zip(&patches.labels) {
-            if dot(*n, *e) < 0.0 && !isolated[l as usize] {
+        for (i, ((n, e), &l)) in normals.iter_mut().zip(&e).zip(&patches.labels).enumerate() {
+            if dot(*n, *e) < 0.0 && !isolated[l as usize] && certain(prior, i).is_none() {
                 *n = [-n[0], -n[1], -n[2]];
                 flips += 1;
             }
@@ -428,7 +503,7 @@ pub fn propagate(
     let mut winding = winding_at_points(&normals);
     let total: f64 = areas.iter().sum();
     let mean = |w: &[f64]| if total > 0.0 { w.iter().zip(areas).map(|(u, a)| u * a).sum::<f64>() / total } else { 0.0 };
-    let global_flip = outward_sign(points, &normals, areas, mean(&winding)) < 0.0;
+    let global_flip = anchored_patches == 0 && outward_sign(points, &normals, areas, mean(&winding)) < 0.0;
     if global_flip {
         normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
         winding.par_iter_mut().for_each(|w| *w = -*w);
@@ -439,8 +514,8 @@ pub fn propagate(
             cancel.check()?;
             let smoothed = same_sheet_mean(points, &normals, &winding, knn);
             let mut flips = 0;
-            for (n, &w) in normals.iter_mut().zip(&smoothed) {
-                if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) {
+            for (i, (n, &w)) in normals.iter_mut().zip(&smoothed).enumerate() {
+                if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) && !hinted(prior, i) {
                     *n = [-n[0], -n[1], -n[2]];
                     flips += 1;
                 }
@@ -452,6 +527,85 @@ pub fn propagate(
             winding = winding_at_points(&normals);
         }
     }
+    // Certain priors win over every step above (they were protected in diffusion and
+    // nesting; this covers a patch whose seed sign went against a few of its points).
+    if prior.is_some() {
+        let mut changed = false;
+        for (i, n) in normals.iter_mut().enumerate() {
+            if let Some(p) = certain(prior, i) {
+                if dot(*n, given[i]) * p < 0.0 {
+                    *n = [-n[0], -n[1], -n[2]];
+                    changed = true;
+                }
+            }
+        }
+        if changed {
+            winding = winding_at_points(&normals);
+        }
+    }
     let mean_winding = mean(&winding);
-    Ok(Propagated { normals, patch_sign, order, diffusion_flips, nesting_flips, global_flip, mean_winding })
+    let (field_cos, field_strength, neighbour_agreement) = if params.measure_agreement {
+        let (cos, strength) = field_agreement(points, &normals, weights, patches, eps2, make);
+        (cos, strength, neighbour_dots(&normals, knn))
+    } else {
+        (Vec::new(), Vec::new(), Vec::new())
+    };
+    Ok(Propagated {
+        normals,
+        patch_sign,
+        order,
+        diffusion_flips,
+        nesting_flips,
+        global_flip,
+        mean_winding,
+        anchored_patches,
+        winding,
+        field_cos,
+        field_strength,
+        neighbour_agreement,
+    })
+}
+
+/// Mean of `n_i . n_j` over each point's kNN neighbours (itself excluded).
+fn neighbour_dots(normals: &[Vec3], (k, knn): (usize, &[u32])) -> Vec<f64> {
+    (0..normals.len())
+        .into_par_iter()
+        .map(|i| {
+            let row = &knn[i * k + 1..(i + 1) * k];
+            if row.is_empty() {
+                return 1.0;
+            }
+            row.iter().map(|&j| dot(normals[i], normals[j as usize])).sum::<f64>() / row.len() as f64
+        })
+        .collect()
+}
+
+/// Cosine between each normal and the field of all other patches at its point, and that
+/// field's magnitude over its median: how firmly the rest of the cloud backs each sign.
+fn field_agreement(
+    points: &[Vec3],
+    normals: &[Vec3],
+    weights: &[f64],
+    patches: &Patches,
+    eps2: f64,
+    make: &MakeEvaluator<'_>,
+) -> (Vec<f64>, Vec<f64>) {
+    let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
+    let e = field_of_other_patches(points, &moments, weights, normals, patches, eps2, make);
+    let magnitude: Vec<f64> = e.par_iter().map(|e| dot(*e, *e).sqrt()).collect();
+    let cos: Vec<f64> = normals
+        .par_iter()
+        .zip(&e)
+        .zip(&magnitude)
+        .map(|((n, e), &m)| if m > 0.0 { (dot(*n, *e) / m).clamp(-1.0, 1.0) } else { 0.0 })
+        .collect();
+    let mut sorted = magnitude.clone();
+    let median = if sorted.is_empty() {
+        0.0
+    } else {
+        let mid = sorted.len() / 2;
+        *sorted.select_nth_unstable_by(mid, f64::total_cmp).1
+    };
+    let strength = magnitude.iter().map(|&m| if median > 0.0 { m / median } else { 0.0 }).collect();
+    (cos, strength)
 }

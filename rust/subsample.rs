@@ -54,12 +54,77 @@ pub fn representatives(points: &[Vec3], target: usize) -> Vec<u32> {
 /// Orients every point's unoriented `normals` by a distance-weighted vote of its `k` nearest
 /// representatives' oriented normals.
 pub fn transfer(points: &[Vec3], normals: &[Vec3], rep_points: &[Vec3], rep_normals: &[Vec3], k: usize) -> Vec<Vec3> {
+    transfer_with_confidence(points, normals, rep_points, rep_normals, None, k).0
+}
+
+/// [`transfer`], plus a confidence per point: the vote-weighted mean confidence of the
+/// representatives that agree with the chosen sign (0 for those that disagree), so a point
+/// whose neighbours are split, or unsure themselves, gets a low one. `rep_confidence` None
+/// counts every representative as sure.
+pub fn transfer_with_confidence(
+    points: &[Vec3],
+    normals: &[Vec3],
+    rep_points: &[Vec3],
+    rep_normals: &[Vec3],
+    rep_confidence: Option<&[f64]>,
+    k: usize,
+) -> (Vec<Vec3>, Vec<f64>) {
     let index = PointIndex::new(rep_points);
+    let both: Vec<(Vec3, f64)> = crate::knn::map_in_spatial_order(points, Vec::new, |buf, i| {
+        let (p, n) = (points[i], normals[i]);
+        index.nearest(&p, k.max(1), buf);
+        let terms = buf.iter().map(|&(d2, r)| (dot(n, rep_normals[r as usize]) / (d2.sqrt() + 1e-12), r as usize));
+        let vote: f64 = terms.clone().map(|(t, _)| t).sum();
+        let sign = if vote < 0.0 { -1.0 } else { 1.0 };
+        let (mut agree, mut total) = (0.0, 0.0);
+        for (t, r) in terms {
+            total += t.abs();
+            if t * sign > 0.0 {
+                agree += t.abs() * rep_confidence.map_or(1.0, |c| c[r]);
+            }
+        }
+        let confidence = if total > 0.0 { agree / total } else { 0.0 };
+        ([sign * n[0], sign * n[1], sign * n[2]], confidence)
+    });
+    both.into_iter().unzip()
+}
+
+/// Evidence in [-1, 1] about each point's given normal sign from an oriented reference cloud.
+/// The distance-weighted agreement `a = sum w_j (n . m_j) / sum w_j` of its `k` nearest
+/// reference points within `max_distance` (`w_j = 1 / (d_j + max_distance / 10)`) counts
+/// fully from `|a| >= 0.8` (certain), not at all below 0.2 (a normal across the reference's),
+/// and fades as the nearest reference point gets farther than half `max_distance` (0 beyond
+/// it: parts the reference does not cover get no evidence).
+pub fn reference_evidence(
+    points: &[Vec3],
+    normals: &[Vec3],
+    ref_points: &[Vec3],
+    ref_normals: &[Vec3],
+    k: usize,
+    max_distance: f64,
+) -> Vec<f64> {
+    let index = PointIndex::new(ref_points);
     crate::knn::map_in_spatial_order(points, Vec::new, |buf, i| {
         let (p, n) = (points[i], normals[i]);
         index.nearest(&p, k.max(1), buf);
-        let vote: f64 = buf.iter().map(|&(d2, r)| dot(n, rep_normals[r as usize]) / (d2.sqrt() + 1e-12)).sum();
-        if vote < 0.0 { [-n[0], -n[1], -n[2]] } else { n }
+        let (mut vote, mut total, mut nearest) = (0.0, 0.0, f64::INFINITY);
+        for &(d2, r) in buf.iter() {
+            let d = d2.sqrt();
+            nearest = nearest.min(d);
+            if d <= max_distance {
+                let w = 1.0 / (d + 0.1 * max_distance);
+                vote += w * dot(n, ref_normals[r as usize]);
+                total += w;
+            }
+        }
+        if total > 0.0 && max_distance > 0.0 {
+            let coverage = (2.0 * (1.0 - nearest / max_distance)).clamp(0.0, 1.0);
+            let agreement = vote / total;
+            let strength = ((agreement.abs() - 0.2) / 0.6).clamp(0.0, 1.0);
+            agreement.signum() * strength * coverage
+        } else {
+            0.0
+        }
     })
 }
 
@@ -90,5 +155,25 @@ mod tests {
         let pts = [[0.1, 0.0, 0.0], [0.9, 0.0, 0.0]];
         let out = transfer(&pts, &[[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]], &reps, &rep_normals, 1);
         assert_eq!(out, vec![[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]);
+    }
+
+    #[test]
+    fn transfer_confidence_drops_where_representatives_disagree() {
+        let reps = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let rep_normals = [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]];
+        let pts = [[0.0, 0.0, 0.0], [0.5, 0.0, 0.0]];
+        let (_, conf) = transfer_with_confidence(&pts, &[[0.0, 0.0, 1.0]; 2], &reps, &rep_normals, Some(&[0.8, 0.8]), 2);
+        assert!(conf[0] > 0.79, "{conf:?}");
+        assert!(conf[1] < 0.5, "{conf:?}");
+    }
+
+    #[test]
+    fn reference_evidence_is_signed_and_fades_outside_the_reference() {
+        let refs = [[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]];
+        let ref_normals = [[0.0, 0.0, 1.0]; 2];
+        let pts = [[0.05, 0.0, 0.0], [0.05, 0.0, 0.0], [5.0, 0.0, 0.0]];
+        let normals = [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0], [0.0, 0.0, 1.0]];
+        let e = reference_evidence(&pts, &normals, &refs, &ref_normals, 2, 0.2);
+        assert!(e[0] > 0.9 && e[1] < -0.9 && e[2] == 0.0, "{e:?}");
     }
 }

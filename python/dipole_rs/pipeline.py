@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
 import numpy as np
 
-from . import _core
+from . import _core, hints
 from ._validate import as_rows, choice, non_negative_float, positive_int
 
 METHODS = ("jet", "pca")
@@ -46,10 +50,45 @@ def _unit_float32(normals):
     return np.ascontiguousarray(out / np.where(length > 0, length, 1), dtype=np.float32)
 
 
+@dataclass
+class Orientation:
+    """What `orient_detailed` found, beside the normals.
+
+    Attributes
+    ----------
+    normals : (n, 3) float32
+        Unit normals in input order, outward (see `orient`).
+    confidence : (n,) float32 or None
+        How sure the pipeline is of each point's sign, in [0, 1] (None unless asked for).
+    k : int
+        Neighbours used (chosen by `auto_k` unless given).
+    hints : dict
+        The hints in use (``viewpoint``, ``up``, ``known``, ``reference``), empty without any.
+    stats : dict
+        Counts from the stages: ``points``, ``oriented_points`` (representatives on large
+        clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
+        ``global_flip``, ``mean_winding``.
+    timings : dict
+        Seconds per stage (``normals``, ``prepare``, ``coherence``, ``propagation``,
+        ``transfer``, ``confidence``), in the order they ran.
+    """
+
+    normals: np.ndarray
+    confidence: np.ndarray | None
+    k: int
+    hints: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+
+
 def orient(
     points,
     normals=None,
     *,
+    viewpoint=None,
+    up=None,
+    known=None,
+    return_confidence=False,
     network=True,
     k=None,
     method="jet",
@@ -66,9 +105,106 @@ def orient(
     Parameters
     ----------
     points : (n, 3) array_like of float
-        The cloud, any real dtype (float32/float64/ints); converted to float64.
+        The cloud, any real dtype (float32/float64/ints); converted to float64. Open3D point
+        clouds and trimesh ``PointCloud``/``Trimesh`` objects are accepted too (their
+        points, and their normals when `normals` is not given).
     normals : (n, 3) array_like of float, optional
-        Unoriented normals to orient instead of estimating them (their sign is ignored).
+        Unoriented normals to orient instead of estimating them (their sign is ignored, except
+        where `known` trusts it).
+    viewpoint : (3,) or (n, 3) array_like of float, optional
+        Where the sensor was: one position, or one per point (merged scans). Every surface a
+        sensor sees faces it, so this is evidence for the propagation: points whose normal is
+        at most 70 degrees off the view ray get the sign facing the sensor; the rest (grazing,
+        occluded or noisy parts) get theirs from the dipole field, seeded by the former.
+    up : (3,) array_like of float, optional
+        A direction the captured surfaces face from far away (aerial LiDAR: ``(0, 0, 1)``).
+        Surfaces within 60 degrees of it face it; walls get their sign from propagation.
+    known : (n,) array_like of bool, optional
+        Points whose given `normals` sign is trusted: they keep it and anchor the rest.
+    return_confidence : bool, optional
+        Also return each point's confidence in its sign.
+    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, max_points, progress
+        See `orient_detailed`: the network ensemble (default on), neighbours (None: `auto_k`),
+        the normal estimator ("jet" or "pca"), the patch grid and sizes, dipole softening,
+        diffusion passes, the representative count for large clouds (100 000) and a
+        ``progress(stage, fraction)`` callback.
+
+    Returns
+    -------
+    normals : (n, 3) float32
+        Unit normals in input order. Without hints, on a closed surface they point outward;
+        on an open one, towards the side where the cloud's winding number is lower (the
+        convex side; a height field such as terrain: up, +z); with hints, as the hints say.
+    confidence : (n,) float32
+        Only with ``return_confidence=True``: how sure the pipeline is of each point's sign,
+        in [0, 1] (see `orient_detailed`).
+
+    Raises
+    ------
+    MemoryError
+        The cloud cannot fit in the memory available (checked before any work).
+    TypeError
+        `points` or `normals` is not a real numeric array, or an option has the wrong type.
+    ValueError
+        Wrong shape, NaN/inf coordinates (the message gives their count and first index),
+        or a bad option value.
+    DipoleRsError
+        A cloud that cannot be oriented: fewer than 3 points, or all points coincide.
+
+    Examples
+    --------
+    >>> import numpy as np, dipole_rs
+    >>> rng = np.random.default_rng(0)
+    >>> points = rng.normal(size=(2000, 3))
+    >>> points /= np.linalg.norm(points, axis=1, keepdims=True)     # a unit sphere
+    >>> normals, confidence = dipole_rs.orient(points, network=False, return_confidence=True)
+    >>> bool(np.mean(np.einsum("ij,ij->i", normals, points) > 0) > 0.99)   # outward
+    True
+    >>> normals.shape, confidence.dtype.name
+    ((2000, 3), 'float32')
+    """
+    if not isinstance(return_confidence, (bool, np.bool_)):
+        raise TypeError(f"return_confidence must be True or False, got {return_confidence!r}")
+    result = orient_detailed(
+        points, normals, viewpoint=viewpoint, up=up, known=known, confidence=bool(return_confidence),
+        network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
+        softening=softening, diffusion_passes=diffusion_passes, max_points=max_points, progress=progress,
+    )
+    return (result.normals, result.confidence) if return_confidence else result.normals
+
+
+def orient_detailed(
+    points,
+    normals=None,
+    *,
+    viewpoint=None,
+    up=None,
+    known=None,
+    confidence=True,
+    network=True,
+    k=None,
+    method="jet",
+    grid=0,
+    patch_size=60,
+    min_patch_size=30,
+    softening=1.0,
+    diffusion_passes=1,
+    max_points=100_000,
+    progress=None,
+    _reference=None,
+):
+    """`orient`, returning an `Orientation` with confidences, counts and stage timings.
+
+    Parameters
+    ----------
+    points, normals, viewpoint, up, known
+        As in `orient`.
+    confidence : bool, optional
+        Compute `Orientation.confidence` (default True; about one more field evaluation).
+        A point's confidence combines how firmly the dipole field of all other patches backs
+        its sign (the cosine between normal and field, scaled down where the field is weak),
+        the network ensemble's certainty for its patch, and the hints (1 where a hint is
+        certain and agrees).
     network : bool, optional
         Make patches coherent with the shipped network ensemble (the paper's method, default).
         The ensemble refines the network-free rule (minimum-spanning-tree propagation inside
@@ -103,33 +239,27 @@ def orient(
 
     Returns
     -------
-    (n, 3) float32
-        Unit normals in input order. On a closed surface they point outward; on an open one,
-        towards the side where the cloud's winding number is lower (the convex side).
-
-    Raises
-    ------
-    MemoryError
-        The cloud cannot fit in the memory available (checked before any work).
-    TypeError
-        `points` or `normals` is not a real numeric array, or an option has the wrong type.
-    ValueError
-        Wrong shape, NaN/inf coordinates (the message gives their count and first index),
-        or a bad option value.
-    DipoleRsError
-        A cloud that cannot be oriented: fewer than 3 points, or all points coincide.
+    Orientation
     """
+    from ._interop import as_points_and_normals
+
+    points, normals = as_points_and_normals(points, normals)
     points = as_rows(points, "points")
+    n = len(points)
     if normals is not None:
         normals = as_rows(normals, "normals")
-        if len(normals) != len(points):
-            raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+        if len(normals) != n:
+            raise ValueError(f"normals has {len(normals)} rows but points has {n}")
+    viewpoint = hints.check_viewpoint(viewpoint, n)
+    up = hints.check_direction(up, "up")
+    known = hints.check_known(known, normals, n)
     k = None if k is None else positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    if not isinstance(network, (bool, np.bool_)):
-        raise TypeError(f"network must be True or False, got {network!r}")
-    network = bool(network)
+    for flag, name in ((network, "network"), (confidence, "confidence")):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise TypeError(f"{name} must be True or False, got {flag!r}")
+    network, confidence = bool(network), bool(confidence)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     patch_size = positive_int(patch_size, "patch_size")
@@ -137,58 +267,254 @@ def orient(
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     max_points = positive_int(max_points, "max_points", minimum=0)
-    check_memory(len(points))
+    check_memory(n)
     report = progress if progress is not None else (lambda stage, fraction: None)
+    timings = {}
+    clock = _Stages(report, timings)
     if k is None:
         k = _auto_k(points)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
-        softening=softening, diffusion_passes=diffusion_passes,
+        softening=softening, diffusion_passes=diffusion_passes, confidence=confidence,
     )
-    if not max_points or len(points) <= max_points:
-        return _unit_float32(_orient_all(points, normals, report=report, **options))
+    # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
+    def evidence(rows, subset=slice(None)):
+        return hints.prior(
+            points[subset], rows, viewpoint=viewpoint if np.ndim(viewpoint) != 2 else viewpoint[subset], up=up,
+            known=None if known is None else known[subset], known_normals=None if normals is None else normals[subset],
+            reference=None if _reference is None else np.einsum("ij,ij->i", _unit(rows), _reference[subset]),
+        )
 
-    report("normals", 0.0)
-    if normals is None:
-        normals = _core.estimate_normals(points, k, method)
-    report("normals", 1.0)
-    reps = _core.representatives(points, max_points)
-    oriented = _orient_all(points[reps], normals[reps], report=report, **options)
-    report("transfer", 0.0)
-    out = _core.transfer_orientation(points, normals, reps, oriented)
-    report("transfer", 1.0)
-    return _unit_float32(out)
-
-
-def _orient_all(points, normals, *, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, report):
-    """Every stage on every point: (n, 3) float64 oriented normals."""
-    report("prepare", 0.0)
-    prep = _core.prepare(
-        points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
-    )
-    report("prepare", 1.0)
-    report("coherence", 0.0)
-    if network:
-        from .network import coherent_patches
-
-        coherent, confidence = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"])
+    if not max_points or n <= max_points:
+        out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
     else:
-        coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
-        confidence = None
-    report("coherence", 1.0)
-    report("propagation", 0.0)
-    result = _core.propagate(
-        prep["points"],
-        coherent,
-        prep["labels"],
-        prep["areas"],
-        confidence,
-        softening=softening * prep["spacing"],
-        k=prep["k"],
-        diffusion_passes=diffusion_passes,
+        with clock("normals"):
+            all_normals = normals if normals is not None else _core.estimate_normals(points, k, method)
+        reps = _core.representatives(points, max_points)
+        rep_normals, rep_conf, stats = _orient_all(
+            points[reps], all_normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock, **options
+        )
+        with clock("transfer"):
+            out, conf = _core.transfer_orientation(
+                points, all_normals, reps, rep_normals, None if rep_conf is None else rep_conf.astype(np.float64)
+            )
+            stats["oriented_points"] = len(reps)
+            final = evidence(out)
+            hints.enforce_certain(out, final)
+            if confidence:
+                conf = _with_hints(conf, final)
+    stats["points"] = n
+    return Orientation(
+        normals=_unit_float32(out),
+        confidence=np.ascontiguousarray(conf, dtype=np.float32) if confidence else None,
+        k=int(k),
+        hints=hints.describe(viewpoint, up, known, _reference),
+        stats=stats,
+        timings=timings,
     )
-    report("propagation", 1.0)
-    return result["normals"]
+
+
+class _Stages:
+    """Times stages and reports their progress: ``with clock("stage"): ...``."""
+
+    def __init__(self, report, timings):
+        self.report, self.timings = report, timings
+
+    @contextmanager
+    def __call__(self, stage):
+        self.report(stage, 0.0)
+        start = time.perf_counter()
+        yield
+        self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
+        self.report(stage, 1.0)
+
+
+def _unit(rows):
+    rows = np.asarray(rows, dtype=np.float64)
+    length = np.linalg.norm(rows, axis=1, keepdims=True)
+    return rows / np.where(length > 0, length, 1.0)
+
+
+#: The field of the other patches backs a sign fully once it is this share of its median
+#: magnitude over the cloud; weaker fields (far from everything, or cancelling) count less.
+FIELD_STRENGTH_FULL = 0.5
+
+
+def _confidence(field_cos, field_strength, neighbour_agreement, net_confidence):
+    """Per-point confidence in [0, 1]: ``1/2 + 1/2 * min(field, neighbours) * network``.
+
+    ``field`` is the cosine between the normal and the field of all other patches, scaled
+    down where that field is weak; ``neighbours`` the mean dot product with the kNN
+    neighbours' normals; ``network`` the ensemble's certainty (1/2 to 1; 1 without it). Chosen
+    on the bench clouds (training and open meshes, thin shapes): each signal alone ranked the
+    wrong points lower less well (rank AUC 0.89 field, 0.88 neighbours, 0.83 network).
+    """
+    field_agreement = field_cos * np.minimum(1.0, field_strength / FIELD_STRENGTH_FULL)
+    agreement = np.minimum(field_agreement, neighbour_agreement)
+    if net_confidence is not None:
+        agreement = agreement * net_confidence
+    return np.clip(0.5 + 0.5 * agreement, 0.0, 1.0)
+
+
+def _with_hints(conf, evidence):
+    """`conf` moved by the hint evidence about the final signs: towards 1 as far as the
+    evidence backs a sign (1 where it is certain), down by up to half where it goes against it."""
+    if evidence is None:
+        return conf
+    backing = np.clip(evidence, 0.0, 1.0)
+    against = np.clip(-evidence, 0.0, 1.0)
+    conf = conf + (1.0 - conf) * backing
+    return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
+
+
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, confidence):
+    """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
+    and the stage counts."""
+    with clock("prepare"):
+        prep = _core.prepare(
+            points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
+        )
+    with clock("coherence"):
+        if network:
+            from .network import coherent_patches
+
+            coherent, net_conf = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"])
+        else:
+            coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
+            net_conf = None
+    prior = evidence(coherent)
+    with clock("propagation"):
+        result = _core.propagate(
+            prep["points"],
+            coherent,
+            prep["labels"],
+            prep["areas"],
+            net_conf,
+            prior,
+            softening=softening * prep["spacing"],
+            k=prep["k"],
+            diffusion_passes=diffusion_passes,
+            measure_agreement=confidence,
+        )
+    out = result["normals"]
+    conf = None
+    if confidence:
+        with clock("confidence"):
+            conf = _confidence(result["field_cos"], result["field_strength"], result["neighbour_agreement"], net_conf)
+            if prior is not None:
+                conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
+    stats = {
+        "oriented_points": len(points),
+        "patches": int(result["patches"]),
+        "anchored_patches": int(result["anchored_patches"]),
+        "diffusion_flips": int(result["diffusion_flips"]),
+        "nesting_flips": int(result["nesting_flips"]),
+        "global_flip": bool(result["global_flip"]),
+        "mean_winding": float(result["mean_winding"]),
+    }
+    return out, conf, stats
+
+
+def _median_spacing(points):
+    """Median distance from a point to its nearest other point (0 for a single point)."""
+    if len(points) < 2:
+        return 0.0
+    nearest = _core.knn(points, 2)[:, 1]
+    return float(np.median(np.linalg.norm(points[nearest] - points, axis=1)))
+
+
+#: Reference points count for a point up to this many spacings away (the larger of the two
+#: clouds' median spacings), fading linearly to nothing there.
+REFERENCE_REACH = 4.0
+#: Nearest reference points that vote.
+REFERENCE_VOTERS = 8
+
+
+def transfer_orientation(points, normals, reference_points, reference_normals, *, max_distance=None, return_confidence=False, **options):
+    """Orient a cloud consistently with an oriented reference cloud (an earlier or a denser scan).
+
+    Where the reference covers the cloud, each point takes the sign its nearest reference
+    normals agree on (a distance-weighted vote; certain where they agree fully and are close),
+    and those points anchor the dipole propagation, which orients the parts the reference does
+    not cover.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud to orient.
+    normals : (n, 3) array_like of float or None
+        Its unoriented normals; None estimates them (as `orient` does).
+    reference_points : (m, 3) array_like of float
+        The reference cloud, in the same coordinates.
+    reference_normals : (m, 3) array_like of float
+        Its oriented normals.
+    max_distance : float, optional
+        Reference points farther than this from a point do not vote (default: 4 point
+        spacings, the larger of the two clouds' median nearest-neighbour distances).
+    return_confidence : bool, optional
+        Also return per-point confidences, as `orient`.
+    **options
+        Any option of `orient_detailed` (`network`, `k`, `method`, `max_points`, ...).
+
+    Returns
+    -------
+    normals : (n, 3) float32
+        Unit normals in input order.
+    confidence : (n,) float32
+        Only with ``return_confidence=True``.
+
+    Examples
+    --------
+    >>> import numpy as np, dipole_rs
+    >>> rng = np.random.default_rng(0)
+    >>> sphere = rng.normal(size=(3000, 3)); sphere /= np.linalg.norm(sphere, axis=1, keepdims=True)
+    >>> inward = -sphere                           # a reference oriented inward, on purpose
+    >>> scan = rng.normal(size=(2000, 3)); scan /= np.linalg.norm(scan, axis=1, keepdims=True)
+    >>> normals = dipole_rs.transfer_orientation(scan, None, sphere, inward, network=False)
+    >>> bool(np.mean(np.einsum("ij,ij->i", normals, scan) < 0) > 0.99)   # follows the reference
+    True
+    """
+    from ._interop import as_points_and_normals
+
+    points, normals = as_points_and_normals(points, normals)
+    points = as_rows(points, "points")
+    reference_points, given_reference_normals = as_points_and_normals(reference_points, reference_normals)
+    reference_points = as_rows(reference_points, "reference_points")
+    if given_reference_normals is None:
+        raise ValueError("reference_normals is required: the oriented normals of the reference cloud")
+    reference_normals = as_rows(given_reference_normals, "reference_normals")
+    if len(reference_normals) != len(reference_points):
+        raise ValueError(
+            f"reference_normals has {len(reference_normals)} rows but reference_points has {len(reference_points)}"
+        )
+    if len(reference_points) == 0:
+        raise ValueError("reference_points is empty")
+    if np.any(np.linalg.norm(reference_normals, axis=1) == 0):
+        raise ValueError(f"reference_normals row {int(np.argmin(np.linalg.norm(reference_normals, axis=1)))} has zero length")
+    k = options.get("k")
+    if normals is None:
+        k_fit = positive_int(k, "k", minimum=3) if k is not None else _auto_k(points)
+        method = choice(options.get("method", "jet"), "method", METHODS)
+        check_memory(len(points))
+        normals = _core.estimate_normals(points, k_fit, method)
+    else:
+        normals = as_rows(normals, "normals")
+        if len(normals) != len(points):
+            raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    if max_distance is None:
+        max_distance = REFERENCE_REACH * max(_median_spacing(points), _median_spacing(reference_points))
+        if not max_distance > 0:
+            max_distance = 1.0
+    else:
+        max_distance = non_negative_float(max_distance, "max_distance")
+        if max_distance == 0:
+            raise ValueError("max_distance must be > 0")
+    unit = _unit(normals)
+    evidence = _core.reference_evidence(
+        points, unit, reference_points, _unit(reference_normals), k=REFERENCE_VOTERS, max_distance=max_distance
+    )
+    result = orient_detailed(points, unit, confidence=bool(return_confidence), _reference=evidence[:, None] * unit, **options)
+    return (result.normals, result.confidence) if return_confidence else result.normals
 
 
 def auto_k(points):

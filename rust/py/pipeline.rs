@@ -84,7 +84,7 @@ fn coherent_patches<'py>(
 
 /// Dipole propagation, diffusion and the global sign over coherent patches.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, areas, confidence=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND))]
+#[pyo3(signature = (points, normals, labels, areas, confidence=None, prior=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND, measure_agreement=false))]
 #[allow(clippy::too_many_arguments)]
 fn propagate<'py>(
     py: Python<'py>,
@@ -93,11 +93,13 @@ fn propagate<'py>(
     labels: PyReadonlyArray1<'py, i64>,
     areas: PyReadonlyArray1<'py, f64>,
     confidence: Option<PyReadonlyArray1<'py, f64>>,
+    prior: Option<PyReadonlyArray1<'py, f64>>,
     softening: f64,
     k: usize,
     near_factor: f64,
     diffusion_passes: usize,
     nesting_band: (f64, f64),
+    measure_agreement: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     if !(nesting_band.0.is_finite() && nesting_band.1.is_finite() && nesting_band.0 < nesting_band.1) {
         return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
@@ -110,7 +112,11 @@ fn propagate<'py>(
     let labels = vector(&labels, "labels", n)?;
     let areas = vector(&areas, "areas", n)?;
     let confidence = confidence.as_ref().map(|c| vector(c, "confidence", n)).transpose()?;
-    let params = PropagationParams { softening, near_factor, diffusion_passes, nesting_band };
+    let prior = prior.as_ref().map(|c| vector(c, "prior", n)).transpose()?;
+    if let Some(bad) = prior.and_then(|p| p.iter().position(|v| !(-1.0..=1.0).contains(v))) {
+        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!("prior {bad} is outside [-1, 1] (or NaN)"))));
+    }
+    let params = PropagationParams { softening, near_factor, diffusion_passes, nesting_band, measure_agreement };
     let result = run_detached(py, |cancel| {
         let patches = Patches::from_labels(points, normals, labels)?;
         let index = PointIndex::new(points);
@@ -118,10 +124,11 @@ fn propagate<'py>(
         drop(index);
         let make = pipeline::default_evaluator(softening);
         let make: &MakeEvaluator<'_> = &make;
-        crate::propagate::propagate(points, normals, areas, confidence, &patches, (k, &knn), params, make, cancel)
+        crate::propagate::propagate(points, normals, areas, confidence, prior, &patches, (k, &knn), params, make, cancel)
     })?;
     let out = PyDict::new(py);
     let signs: Vec<i8> = result.patch_sign;
+    let signs_len = signs.len();
     let order: Vec<i64> = result.order.iter().map(|&p| p as i64).collect();
     out.set_item("normals", rows_to_py(py, result.normals))?;
     out.set_item("patch_sign", PyArray1::from_vec(py, signs))?;
@@ -130,6 +137,14 @@ fn propagate<'py>(
     out.set_item("nesting_flips", result.nesting_flips)?;
     out.set_item("global_flip", result.global_flip)?;
     out.set_item("mean_winding", result.mean_winding)?;
+    out.set_item("anchored_patches", result.anchored_patches)?;
+    out.set_item("patches", signs_len)?;
+    out.set_item("winding", result.winding.into_pyarray(py))?;
+    if measure_agreement {
+        out.set_item("field_cos", result.field_cos.into_pyarray(py))?;
+        out.set_item("field_strength", result.field_strength.into_pyarray(py))?;
+        out.set_item("neighbour_agreement", result.neighbour_agreement.into_pyarray(py))?;
+    }
     Ok(out)
 }
 

@@ -1,0 +1,145 @@
+"""The capture's context as evidence about normal signs: sensor positions, an up direction,
+trusted normals and oriented reference clouds.
+
+Each hint becomes a *prior* per point, a number in [-1, 1] saying how sure the hint is that a
+point's current normal has the right sign (negative: it should flip). Propagation anchors the
+patches with enough prior and orients the rest by their dipole field; points with a prior of
+magnitude 1 (*certain*) end with its sign, whatever the field says. A hint is certain only where
+it is unambiguous:
+
+- ``viewpoint``: a surface seen from a sensor faces it. Certain where the view ray is at most
+  70 degrees off the normal (``|cos| >= 0.34``), fading to nothing at 84 degrees (``|cos| = 0.1``):
+  at grazing angles noisy normals can fall on either side of the ray.
+- ``up``: surfaces seen from far away along ``up`` (aerial LiDAR: ``(0, 0, 1)``) face it.
+  Certain within 60 degrees of ``up`` (``|cos| >= 0.5``), nothing beyond 78 degrees: walls get
+  their sign from propagation.
+- ``known``: the given normal's sign is trusted: certain.
+- a reference cloud (`transfer_orientation`): the distance-weighted agreement with the nearest
+  reference normals, fading where the reference does not reach.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._validate import as_rows
+
+#: ``(start, full)`` |cos| between normal and hint direction: no evidence below ``start``,
+#: certain from ``full`` on, linear between.
+VIEW_RAMP = (0.1, 0.34)
+UP_RAMP = (0.2, 0.5)
+#: A prior at least this large in magnitude is certain (as `_core.propagate` reads it).
+CERTAIN = 0.999
+
+
+def check_viewpoint(viewpoint, n):
+    """`viewpoint` as (3,) or (n, 3) float64 (None passes through)."""
+    if viewpoint is None:
+        return None
+    if np.shape(viewpoint) == (3,):
+        return as_rows(np.reshape(viewpoint, (1, 3)), "viewpoint")[0]
+    rows = as_rows(viewpoint, "viewpoint")
+    if len(rows) != n:
+        raise ValueError(f"viewpoint must be one position (3,) or one per point ({n}, 3), got shape {rows.shape}")
+    return rows
+
+
+def check_direction(direction, name):
+    """`direction` as a (3,) unit float64 vector (None passes through)."""
+    if direction is None:
+        return None
+    array = np.asarray(direction)
+    if array.shape != (3,):
+        raise ValueError(f"{name} must be a direction of shape (3,), got shape {array.shape}")
+    vector = as_rows(array.reshape(1, 3), name)[0]
+    length = float(np.linalg.norm(vector))
+    if not length > 0:
+        raise ValueError(f"{name} must be a non-zero direction, got {vector.tolist()}")
+    return vector / length
+
+
+def check_known(known, normals, n):
+    """`known` as an (n,) bool mask; it needs the `normals` whose signs it trusts."""
+    if known is None:
+        return None
+    mask = np.asarray(known)
+    if mask.dtype != np.bool_:
+        raise TypeError(f"known must be a boolean mask of shape ({n},), got dtype {mask.dtype}")
+    if mask.shape != (n,):
+        raise ValueError(f"known must have shape ({n},), got shape {mask.shape}")
+    if normals is None and mask.any():
+        raise ValueError("known marks trusted normal signs, so it needs normals= (the normals to keep)")
+    return mask
+
+
+def _ramp(cos, ramp):
+    start, full = ramp
+    strength = np.clip((np.abs(cos) - start) / (full - start), 0.0, 1.0)
+    return np.sign(cos) * strength
+
+
+def prior(points, normals, *, viewpoint=None, up=None, known=None, known_normals=None, reference=None):
+    """Evidence in [-1, 1] per point that its normal in `normals` has the right sign.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float
+        The normals whose signs are judged (unit length not needed).
+    viewpoint : (3,) or (n, 3) float, optional
+        Sensor position(s) (checked by `check_viewpoint`).
+    up : (3,) float, optional
+        Unit direction the surfaces face from far away.
+    known : (n,) bool, optional
+        Points whose sign in `known_normals` is trusted.
+    known_normals : (n, 3) float, optional
+        The trusted normals (required with `known`).
+    reference : (n,) float, optional
+        Evidence from a reference cloud, relative to `normals`.
+
+    Returns
+    -------
+    (n,) float64 or None
+        None when no hint applies.
+    """
+    if viewpoint is None and up is None and reference is None and (known is None or not known.any()):
+        return None
+    normals = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(normals, axis=1)
+    unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    evidence = np.zeros(len(points))
+    if viewpoint is not None:
+        ray = np.asarray(viewpoint, dtype=np.float64) - points
+        distance = np.linalg.norm(ray, axis=1)
+        cos = np.einsum("ij,ij->i", unit, ray) / np.where(distance > 0, distance, np.inf)
+        evidence += _ramp(cos, VIEW_RAMP)
+    if up is not None:
+        evidence += _ramp(unit @ up, UP_RAMP)
+    if reference is not None:
+        evidence += reference
+    evidence = np.clip(evidence, -1.0, 1.0)
+    if known is not None and known.any():
+        agree = np.einsum("ij,ij->i", unit[known], known_normals[known])
+        evidence[known] = np.where(agree < 0, -1.0, 1.0)
+    return evidence
+
+
+def enforce_certain(normals, evidence):
+    """Flip the rows of `normals` (in place) whose evidence is certainly against them."""
+    if evidence is not None:
+        normals[evidence <= -CERTAIN] *= -1
+    return normals
+
+
+def describe(viewpoint, up, known, reference):
+    """The hints in use, for reports: a dict of short strings and counts."""
+    used = {}
+    if viewpoint is not None:
+        used["viewpoint"] = "per point" if np.ndim(viewpoint) == 2 else [float(v) for v in viewpoint]
+    if up is not None:
+        used["up"] = [float(v) for v in up]
+    if known is not None and known.any():
+        used["known"] = int(known.sum())
+    if reference is not None:
+        used["reference"] = int(np.count_nonzero(reference))
+    return used
