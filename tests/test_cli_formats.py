@@ -148,8 +148,10 @@ def test_output_extension_chooses_the_format(tmp_path, fake_orient):
     # LAS coordinates survive a PCD detour at float64
     np.testing.assert_array_equal(read_point_cloud(tmp_path / "o.pcd").points,
                                   read_point_cloud(source).points)
+    calls = len(fake_orient)
     with_e57 = cli.main([str(source), "--no-network", "-q", "-o", str(tmp_path / "o.e57")])
     assert with_e57 == 2 and not (tmp_path / "o.e57").exists()
+    assert len(fake_orient) == calls  # refused before orienting
 
 
 def test_las_named_xyz_and_ply_input_unchanged(tmp_path, fake_orient, capsys):

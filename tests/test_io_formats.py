@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import struct
 import sys
+from io import BytesIO
 from pathlib import Path
 
 import laspy
@@ -468,7 +469,7 @@ def make_e57(path, scans, seed=0):
                             "colorRed": np.full(len(xyz), 10 + index, np.uint8),
                             "colorGreen": np.full(len(xyz), 20, np.uint8),
                             "colorBlue": np.full(len(xyz), 30, np.uint8)},
-                           name=f"scan {index}", rotation=np.asarray(rotation, float),
+                           name=f"station {index}", rotation=np.asarray(rotation, float),
                            translation=np.asarray(translation, float))
     e57.close()
     return local
@@ -490,7 +491,7 @@ def test_e57_every_scan_with_its_pose(tmp_path):
                                atol=1e-5)
     rotated = local[1].astype(np.float32) @ np.array([[0, 1, 0], [-1, 0, 0], [0, 0, 1]])
     np.testing.assert_allclose(cloud.points[40:], rotated + [-5, 0, 2], atol=1e-5)
-    assert [s["name"] for s in cloud.meta["e57"]["scans"]] == ["scan 0", "scan 1"]
+    assert [s["name"] for s in cloud.meta["e57"]["scans"]] == ["station 0", "station 1"]
 
 
 def test_e57_single_scan_viewpoint_and_no_writer(tmp_path):
@@ -562,7 +563,7 @@ def test_npz_keeps_properties_and_other_arrays(tmp_path):
 @pytest.mark.parametrize("make,message", [
     (lambda p: np.save(p.with_suffix(".npy"), np.zeros((5, 4))), r"shape \(n, 3\) or \(n, 6\)"),
     (lambda p: np.save(p.with_suffix(".npy"), np.array([[1, 2, 3]], dtype=object),
-                       allow_pickle=True), "not a readable NPY file"),
+                       allow_pickle=True), "holds Python objects"),
     (lambda p: np.save(p.with_suffix(".npy"), np.full((2, 3), np.nan)), "non-finite"),
     (lambda p: np.savez(p.with_suffix(".npz"), xyz=np.zeros((3, 3))), "no 'points' array"),
     (lambda p: np.savez(p.with_suffix(".npz"), points=np.zeros((3, 3)), normals=np.zeros(3)),
@@ -581,10 +582,18 @@ def test_npy_npz_errors(tmp_path, make, message):
 def test_npy_truncated(tmp_path):
     np.save(tmp_path / "a.npy", np.zeros((100, 3)))
     data = (tmp_path / "a.npy").read_bytes()
-    for cut in (5, 60, len(data) - 8):
+    for cut, message in ((5, "not an NPY file"), (60, "not a readable NPY file"),
+                         (len(data) - 8, "truncated: an array of shape \\(100, 3\\)")):
         (tmp_path / "a.npy").write_bytes(data[:cut])
-        with pytest.raises(PointCloudFormatError, match="NPY file"):
+        with pytest.raises(PointCloudFormatError, match=message):
             read_point_cloud(tmp_path / "a.npy")
+    # a header claiming a huge array is refused before numpy allocates it
+    header = BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10**12, 3)})
+    (tmp_path / "a.npy").write_bytes(header.getvalue() + bytes(64))
+    with pytest.raises(PointCloudFormatError, match=r"needs 24000000000000 bytes"):
+        read_point_cloud(tmp_path / "a.npy")
 
 
 # --------------------------------------------------------------------------- write plumbing

@@ -380,6 +380,9 @@ def _run(args, progress):
         raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
     if not target.parent.is_dir():  # fail now rather than after a long orientation
         raise CliError(f"output directory does not exist: {target.parent}")
+    if target.suffix.lower() == ".e57":
+        raise CliError("writing E57 is not supported (pye57 cannot store normals); choose a "
+                       ".ply, .las/.laz, .pcd or .npz OUTPUT")
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
     _check_extras(args, source, target)

@@ -115,7 +115,10 @@ def read(path):
         raise
     except (OSError, MemoryError):
         raise
-    except Exception as error:  # laspy / lazrs / numpy errors on a corrupt file
+    except BaseException as error:  # laspy / lazrs / numpy errors on a corrupt file
+        # lazrs is Rust: a panic reaches Python as pyo3's PanicException, a BaseException.
+        if not isinstance(error, Exception) and type(error).__name__ != "PanicException":
+            raise
         raise PointCloudFormatError(path, f"not a readable {'LAZ' if compressed else 'LAS'} "
                                           f"file: {first_line(error)}") from error
     if not np.all(np.isfinite(points)):

@@ -7,6 +7,8 @@ written back with ``like=``. Pickled object arrays are refused (``allow_pickle=F
 
 from __future__ import annotations
 
+import math
+import os
 import zipfile
 import zlib
 
@@ -45,6 +47,7 @@ def read_npy(path):
     PointCloud
         ``points`` (n, 3) float64; columns 3-5, when present, as properties nx, ny, nz.
     """
+    _check_npy_size(path)
     try:
         with open(path, "rb") as f:  # numpy leaves its own handle open when a load fails
             array = np.load(f, allow_pickle=False)
@@ -59,6 +62,32 @@ def read_npy(path):
     points, properties, dtype = _cloud(path, array, "npy", "the array")
     _check_finite(path, points)
     return PointCloud(points, properties, "npy", np.dtype(dtype))
+
+
+def _check_npy_size(path):
+    """Reject a header whose shape needs more bytes than the file has (before numpy allocates)."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            if version == (1, 0):
+                shape, _, dtype = np.lib.format.read_array_header_1_0(f)
+            elif version == (2, 0):
+                shape, _, dtype = np.lib.format.read_array_header_2_0(f)
+            else:
+                return  # a newer header: numpy checks it itself
+        except Exception as error:  # ValueError: bad magic, unparsable header dictionary
+            raise PointCloudFormatError(path, f"not a readable NPY file: {first_line(error)}") \
+                from error
+        offset = f.tell()
+    if dtype.hasobject:
+        raise PointCloudFormatError(path, "NPY array holds Python objects (pickled), not "
+                                          "numbers")
+    needed = math.prod(shape) * dtype.itemsize
+    if offset + needed > size:
+        raise PointCloudFormatError(path, f"file is truncated: an array of shape {shape} "
+                                          f"({dtype}) needs {needed} bytes from byte {offset} "
+                                          f"but only {size - offset} remain", byte=offset)
 
 
 def _check_finite(path, points):

@@ -28,6 +28,7 @@ _CODES = {code: key for key, code in _TYPES.items()}
 _KEYWORDS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT",
              "POINTS", "DATA")
 _MAX_HEADER = 1 << 20  # bytes; no real PCD header comes close
+_MAX_LZF_RATIO = 100  # LZF expands at most about 90x (a 3-byte back-reference of 264 bytes)
 _PACKED_COLOUR = ("rgb", "rgba")  # float32 fields that hold packed 8-bit colour bits
 DEFAULT_VIEWPOINT = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
 
@@ -193,6 +194,10 @@ def _read_binary(body, path, fields, n, encoding, data_offset):
             raise PointCloudFormatError(
                 path, f"compressed data unpacks to {unpacked} bytes, but {n} points of "
                       f"{dtype.itemsize} bytes need {needed}", byte=data_offset + 4)
+        if unpacked > _MAX_LZF_RATIO * packed + 1024:
+            raise PointCloudFormatError(
+                path, f"{packed} bytes of LZF data cannot unpack to {unpacked} bytes (corrupt "
+                      "sizes?)", byte=data_offset)
         if len(body) - 8 < packed:
             raise PointCloudFormatError(
                 path, f"file is truncated: {packed} bytes of compressed data declared but "
