@@ -398,17 +398,21 @@ fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], (k, knn): 
         .collect()
 }
 
-/// Seeds of the greedy loop: the anchored patches (area-weighted mean prior at least
-/// [`ANCHOR_EVIDENCE`] in magnitude), strongest first, or the flattest patch with +1; and how
+/// Seeds of the greedy loop: the anchored patches (area-weighted mean prior over the points
+/// that have one, at least [`ANCHOR_EVIDENCE`] in magnitude), strongest first, or the flattest patch with +1; and how
 /// many of them are anchors.
 fn seed_patches(areas: &[f64], prior: Option<&[f64]>, patches: &Patches) -> (Vec<(usize, i8)>, usize) {
     let mut anchored: Vec<(usize, f64)> = match prior {
         Some(prior) => (0..patches.len())
             .filter_map(|p| {
+                // Mean over the points with any evidence: a few trusted normals in a patch
+                // anchor it as surely as a sensor seeing all of it.
                 let (mut sum, mut total) = (0.0, 0.0);
                 for &i in patches.members(p) {
-                    sum += areas[i as usize] * prior[i as usize];
-                    total += areas[i as usize];
+                    if prior[i as usize] != 0.0 {
+                        sum += areas[i as usize] * prior[i as usize];
+                        total += areas[i as usize];
+                    }
                 }
                 let evidence = if total > 0.0 { sum / total } else { 0.0 };
                 (evidence.abs() >= ANCHOR_EVIDENCE).then_some((p, evidence))
@@ -508,11 +512,15 @@ pub fn propagate(
         normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
         winding.par_iter_mut().for_each(|w| *w = -*w);
     }
+    // Anchors may ask for inward normals (a room scanned from inside): then the winding
+    // numbers of a right orientation are about -1/2 and the band is mirrored.
+    let nesting_sign = if anchored_patches > 0 && mean(&winding) < 0.0 { -1.0 } else { 1.0 };
     let mut nesting_flips = 0;
     {
         for _ in 0..NESTING_PASSES {
             cancel.check()?;
-            let smoothed = same_sheet_mean(points, &normals, &winding, knn);
+            let signed: Vec<f64> = winding.iter().map(|w| nesting_sign * w).collect();
+            let smoothed = same_sheet_mean(points, &normals, &signed, knn);
             let mut flips = 0;
             for (i, (n, &w)) in normals.iter_mut().zip(&smoothed).enumerate() {
                 if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) && !hinted(prior, i) {
@@ -608,4 +616,58 @@ fn field_agreement(
     };
     let strength = magnitude.iter().map(|&m| if median > 0.0 { m / median } else { 0.0 }).collect();
     (cos, strength)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::NeverCancel;
+    use crate::pipeline::{prepare, Options};
+
+    fn sphere(n: usize) -> Vec<Vec3> {
+        (0..n)
+            .map(|i| {
+                let z = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - z * z).sqrt();
+                let t = std::f64::consts::PI * (3.0 - 5f64.sqrt()) * i as f64;
+                [r * t.cos(), r * t.sin(), z]
+            })
+            .collect()
+    }
+
+    fn run(points: &[Vec3], prior: Option<&dyn Fn(usize, Vec3) -> f64>) -> Propagated {
+        let opts = Options::default();
+        let prep = prepare(points, None, &opts, &NeverCancel).unwrap();
+        let coherent = crate::coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
+        let prior: Option<Vec<f64>> = prior.map(|f| (0..points.len()).map(|i| f(i, coherent[i])).collect());
+        let make = crate::pipeline::default_evaluator(prep.spacing);
+        let params = PropagationParams { softening: prep.spacing, measure_agreement: true, ..Default::default() };
+        propagate(&prep.points, &coherent, &prep.areas, None, prior.as_deref(), &prep.patches, (prep.k, &prep.knn), params, &make, &NeverCancel)
+            .unwrap()
+    }
+
+    fn inward_share(points: &[Vec3], normals: &[Vec3]) -> f64 {
+        points.iter().zip(normals).filter(|(p, n)| dot(**p, **n) < 0.0).count() as f64 / points.len() as f64
+    }
+
+    #[test]
+    fn without_prior_a_sphere_faces_outward_and_agreement_is_high() {
+        let points = sphere(3000);
+        let out = run(&points, None);
+        assert_eq!(out.anchored_patches, 0);
+        assert!(inward_share(&points, &out.normals) < 0.01);
+        let agreeing = out.field_cos.iter().zip(&out.neighbour_agreement).filter(|(c, a)| **c > 0.5 && **a > 0.5).count();
+        assert!(agreeing as f64 > 0.95 * points.len() as f64, "{agreeing}");
+    }
+
+    #[test]
+    fn sparse_certain_inward_prior_anchors_the_whole_sphere_inward() {
+        let points = sphere(3000);
+        // Every 25th point is known to face inward: certain evidence against outward normals.
+        let prior = |i: usize, n: Vec3| if i % 25 == 0 { -dot(n, points[i]).signum() } else { 0.0 };
+        let out = run(&points, Some(&prior));
+        assert!(out.anchored_patches > 0);
+        assert!(!out.global_flip);
+        assert!(inward_share(&points, &out.normals) > 0.99, "{}", inward_share(&points, &out.normals));
+    }
 }

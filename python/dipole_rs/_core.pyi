@@ -33,19 +33,33 @@ def propagate(
     labels: I64,
     areas: F64,
     confidence: Optional[F64] = None,
+    prior: Optional[F64] = None,
     *,
     softening: float,
     k: int = 20,
     near_factor: float = 2.0,
     diffusion_passes: int = 1,
     nesting_band: tuple[float, float] = (-0.25, 1.0),
+    measure_agreement: bool = False,
 ) -> dict[str, Any]:
     """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
-    global_flip bool, mean_winding float. A point whose winding number (smoothed along its sheet)
-    leaves `nesting_band` is flipped by the nesting pass."""
+    global_flip bool, mean_winding float, anchored_patches int, patches int, winding (n,); with
+    `measure_agreement` also field_cos (n,), field_strength (n,), neighbour_agreement (n,).
+    A point whose winding number (smoothed along its sheet) leaves `nesting_band` is flipped by
+    the nesting pass. `prior` (n,) in [-1, 1]: evidence that each given normal's sign is right;
+    patches with an area-weighted mean of at least 0.2 in magnitude are anchored (they seed the
+    propagation and fix the global sign), points at 1 in magnitude keep the prior's sign."""
 
 def auto_k(points: F64) -> int: ...
 def winding_number(queries: F64, points: F64, normals: F64, areas: Optional[F64] = None, *, theta: float, softening: float) -> F64: ...
 def dipole_field(queries: F64, points: F64, normals: F64, weights: F64, *, theta: float, softening: float) -> F64: ...
 def representatives(points: F64, target: int) -> I64: ...
-def transfer_orientation(points: F64, normals: F64, rep_index: I64, rep_normals: F64, *, k: int = 4) -> F64: ...
+def transfer_orientation(
+    points: F64, normals: F64, rep_index: I64, rep_normals: F64, rep_confidence: Optional[F64] = None, *, k: int = 4
+) -> tuple[F64, F64]:
+    """Oriented normals (n,3) and per-point confidence (n,) from the k nearest representatives."""
+
+def reference_evidence(
+    points: F64, normals: F64, reference_points: F64, reference_normals: F64, *, k: int, max_distance: float
+) -> F64:
+    """(n,) evidence in [-1, 1] that each normal's sign agrees with the nearby reference normals."""
