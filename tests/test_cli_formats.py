@@ -119,7 +119,7 @@ def test_bad_hint_flags(tmp_path, fake_orient, capsys, args, message):
     assert os.listdir(tmp_path) == ["c.xyz"]
 
 
-def test_e57_scan_origins_per_point_and_ply_output(tmp_path, fake_orient, capsys):
+def test_e57_scan_origins_per_point_and_e57_output(tmp_path, fake_orient, capsys):
     source = tmp_path / "site.e57"
     make_e57(source, [((1, 2, 3), (1, 0, 0, 0)), ((-5, 0, 2), (1, 0, 0, 0))])
     assert cli.main([str(source), "--no-network"]) == 0
@@ -128,8 +128,10 @@ def test_e57_scan_origins_per_point_and_ply_output(tmp_path, fake_orient, capsys
     np.testing.assert_array_equal(viewpoints[0], [1, 2, 3])
     np.testing.assert_array_equal(viewpoints[-1], [-5, 0, 2])
     assert "per-point viewpoints from the file's 2 scan origins" in capsys.readouterr().err
-    back = read_point_cloud(tmp_path / "site.oriented.ply")  # E57 cannot be written
+    back = read_point_cloud(tmp_path / "site.oriented.e57")
     assert len(back) == 81 and {"intensity", "red", "scan_index"} <= set(back.properties)
+    np.testing.assert_array_equal(back.viewpoints, viewpoints)
+    np.testing.assert_allclose(back.normals, np.tile([0, 0, 1], (81, 1)), atol=1e-7)
 
 
 def test_output_extension_chooses_the_format(tmp_path, fake_orient):
@@ -137,21 +139,17 @@ def test_output_extension_chooses_the_format(tmp_path, fake_orient):
     make_las(source, n=50)
     for name, fmt in (("o.pcd", "pcd-binary"), ("o.npz", "npz"), ("o.ply",
                                                                   "ply-binary_little_endian"),
-                      ("o.laz", "laz")):
+                      ("o.laz", "laz"), ("o.e57", "e57")):
         assert cli.main([str(source), "--no-network", "-q", "-o", str(tmp_path / name)]) == 0
         back = read_point_cloud(tmp_path / name)
         assert back.format == fmt and len(back) == 50
         np.testing.assert_array_equal(back.normals, np.tile([0, 0, 1], (50, 1)))
-        assert "gps_time" in back.properties
+        assert ("gps_time" in back.properties) == (fmt != "e57")  # E57 has no such field
         # the normals are written once, under the target format's names
         assert ("NormalX" in back.properties) == (fmt == "laz")
     # LAS coordinates survive a PCD detour at float64
     np.testing.assert_array_equal(read_point_cloud(tmp_path / "o.pcd").points,
                                   read_point_cloud(source).points)
-    calls = len(fake_orient)
-    with_e57 = cli.main([str(source), "--no-network", "-q", "-o", str(tmp_path / "o.e57")])
-    assert with_e57 == 2 and not (tmp_path / "o.e57").exists()
-    assert len(fake_orient) == calls  # refused before orienting
 
 
 def test_las_named_xyz_and_ply_input_unchanged(tmp_path, fake_orient, capsys):

@@ -494,15 +494,66 @@ def test_e57_every_scan_with_its_pose(tmp_path):
     assert [s["name"] for s in cloud.meta["e57"]["scans"]] == ["station 0", "station 1"]
 
 
-def test_e57_single_scan_viewpoint_and_no_writer(tmp_path):
+def test_e57_single_scan_viewpoint(tmp_path):
     path = tmp_path / "one.e57"
     make_e57(path, [((4, 5, 6), (1, 0, 0, 0))])
     cloud = read_point_cloud(path)
     np.testing.assert_array_equal(cloud.viewpoint, [4, 5, 6])
     assert cloud.viewpoints is None and "scan_index" not in cloud.properties
-    with pytest.raises(ValueError, match="writing E57 is not supported"):
-        write_point_cloud(tmp_path / "out.e57", cloud.points, None)
-    assert sorted(os.listdir(tmp_path)) == ["one.e57"]
+    assert cloud.normals is None
+
+
+def test_e57_round_trip_keeps_scans_poses_and_writes_normals(tmp_path):
+    source = tmp_path / "site.e57"
+    tilted = np.array([np.cos(0.3), 0.2, -0.4, np.sin(0.3)])
+    tilted /= np.linalg.norm(tilted)
+    make_e57(source, [((1, 2, 3), (1, 0, 0, 0)), ((-5, 0, 2), tilted)])
+    cloud = read_point_cloud(source)
+    rng = np.random.default_rng(6)
+    normals = rng.normal(size=(len(cloud), 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    props = {**cloud.properties, "row": np.arange(len(cloud)) * 700,
+             "column": np.arange(len(cloud)), "label": np.ones(len(cloud))}
+    target = tmp_path / "out.e57"
+    write_point_cloud(target, cloud.points, normals, props, like=cloud)
+    back = read_point_cloud(target)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-12)  # double precision
+    np.testing.assert_allclose(back.normals, normals, atol=1e-6)  # float32 nor:normal*
+    np.testing.assert_array_equal(back.viewpoints, cloud.viewpoints)
+    for name in ("intensity", "red", "green", "blue", "scan_index", "row", "column"):
+        np.testing.assert_array_equal(back.properties[name], props[name])
+    assert "label" not in back.properties  # E57 has no field for it
+    scans = back.meta["e57"]["scans"]
+    assert [s["name"] for s in scans] == ["station 0", "station 1"]
+    np.testing.assert_allclose(scans[1]["rotation"], tilted)
+    # the file holds each scan in its own frame, as other E57 readers expect
+    e57 = pye57.E57(str(target))
+    header = e57.get_header(1)
+    assert {"nor:normalX", "nor:normalY", "nor:normalZ"} <= set(header.point_fields)
+    raw = e57.read_scan_raw(1, ignore_unsupported_fields=True)
+    rotation = header.rotation_matrix
+    e57.close()
+    np.testing.assert_allclose(raw["cartesianX"], (
+        (cloud.points[40:] - [-5, 0, 2]) @ rotation)[:, 0], atol=1e-12)
+
+
+def test_e57_written_from_another_format_keeps_the_viewpoint(tmp_path):
+    source = tmp_path / "frame.pcd"
+    source.write_bytes(pcd_bytes(FIELDS, "binary"))
+    cloud = read_point_cloud(source)
+    write_point_cloud(tmp_path / "frame.e57", cloud.points, np.tile([0, 0, 1.0], (4, 1)),
+                      like=cloud)
+    back = read_point_cloud(tmp_path / "frame.e57")
+    np.testing.assert_array_equal(back.viewpoint, [1, 2, 3])
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-12)
+    # 16-bit colour (as LAS has it) keeps its high byte; beyond 16 bits is an error
+    write_point_cloud(tmp_path / "deep.e57", cloud.points, None,
+                      {"red": np.full(4, 0x1234), "green": np.zeros(4), "blue": np.zeros(4)})
+    assert read_point_cloud(tmp_path / "deep.e57").properties["red"].tolist() == [0x12] * 4
+    with pytest.raises(ValueError, match="'red' must lie in 0-65535"):
+        write_point_cloud(tmp_path / "bad.e57", cloud.points, None,
+                          {"red": np.full(4, 70000), "green": np.zeros(4), "blue": np.zeros(4)})
+    assert not (tmp_path / "bad.e57").exists()
 
 
 def test_e57_corrupt(tmp_path):
@@ -611,11 +662,11 @@ def test_every_writer_is_atomic(tmp_path, monkeypatch):
         real(path, write)
 
     monkeypatch.setattr(io, "_atomic_write", spying)
-    for suffix in (".las", ".laz", ".pcd", ".npy", ".npz", ".ply", ".xyz"):
+    for suffix in (".las", ".laz", ".pcd", ".e57", ".npy", ".npz", ".ply", ".xyz"):
         write_point_cloud(tmp_path / ("out" + suffix), cloud.points, None, cloud.properties,
                           like=cloud)
         assert len(read_point_cloud(tmp_path / ("out" + suffix))) == 20
-    assert seen == [".las", ".laz", ".pcd", ".npy", ".npz", ".ply", ".xyz"]
+    assert seen == [".las", ".laz", ".pcd", ".e57", ".npy", ".npz", ".ply", ".xyz"]
 
 
 def test_failed_las_write_leaves_previous_file(tmp_path, monkeypatch):

@@ -16,10 +16,10 @@ from hypothesis import strategies as st
 from test_io_formats import FIELDS, make_e57, make_las, organised_fields, pcd_bytes
 from test_io_fuzz import mutate, mutation
 
-from dipole_rs.io import PointCloud, PointCloudFormatError, read_point_cloud
+from dipole_rs.io import PointCloud, PointCloudFormatError, read_point_cloud, write_point_cloud
 
 BASE_NAMES = ["tile.las", "tile.laz", "ascii.pcd", "binary.pcd", "compressed.pcd",
-              "organised.pcd", "site.e57", "cloud.npy", "cloud.npz"]
+              "organised.pcd", "site.e57", "normals.e57", "cloud.npy", "cloud.npz"]
 HEADER_EDITS = [  # (base, old, new): header fields a corrupt writer might get wrong
     ("ascii.pcd", b"POINTS 4", b"POINTS 40"), ("binary.pcd", b"WIDTH 4", b"WIDTH 400000000"),
     ("compressed.pcd", b"SIZE 4 4 4 4 1 2", b"SIZE 4 4 4 4 1 8"),
@@ -35,6 +35,9 @@ def bases(tmp_path_factory):
     make_las(folder / "tile.las", n=30)
     make_las(folder / "tile.laz", n=30, compress=True)
     make_e57(folder / "site.e57", [((1, 2, 3), (1, 0, 0, 0)), ((0, 0, 1), (0, 1, 0, 0))])
+    site = read_point_cloud(folder / "site.e57")  # written back with normals, by our writer
+    write_point_cloud(folder / "normals.e57", site.points, np.tile([0.0, 0.6, 0.8], (len(site), 1)),
+                      site.properties, like=site)
     for name, encoding in (("ascii.pcd", "ascii"), ("binary.pcd", "binary"),
                            ("compressed.pcd", "binary_compressed")):
         (folder / name).write_bytes(pcd_bytes(FIELDS, encoding))

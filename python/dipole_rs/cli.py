@@ -7,7 +7,7 @@
 
 Reads a PLY, XYZ, LAS/LAZ, PCD, E57, NPY or NPZ cloud, orients its normals with
 `dipole_rs.orient` and writes ``<input stem>.oriented.<ext>`` beside the input in the input's
-format (binary PLY for PLY, XYZ and E57 input) unless ``-o`` names another file, whose
+format (binary PLY for PLY and XYZ input) unless ``-o`` names another file, whose
 extension picks the format; every original attribute (LAS: every dimension and the header) is
 kept and the normals replaced. The file's own sensor context is used as a hint by default (PCD
 VIEWPOINT and E57 scan poses as ``viewpoint``, ``up = +z`` for LAS/LAZ); ``--viewpoint`` and
@@ -65,8 +65,8 @@ def _parser():
                              "NPY or NPZ (the content decides, then the extension)")
     parser.add_argument("-o", "--output", metavar="OUTPUT",
                         help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
-                             "in INPUT's format; PLY for PLY/XYZ/E57 input); its extension "
-                             "(.ply .xyz .las .laz .pcd .npy .npz) picks the format")
+                             "in INPUT's format; PLY for PLY/XYZ input); its extension "
+                             "(.ply .xyz .las .laz .pcd .e57 .npy .npz) picks the format")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
     network = parser.add_mutually_exclusive_group()
@@ -305,12 +305,12 @@ def main(argv=None):
 def _default_output(source):
     """``<stem>.oriented.<ext>`` beside `source`, in the format its content has.
 
-    PLY, XYZ and E57 input (E57 cannot be written) gives binary PLY, as before formats grew.
+    PLY and XYZ input gives binary PLY, as before formats grew.
     """
     from dipole_rs.io import FORMATS, detect_format
 
     found = detect_format(source)
-    if found in ("ply", "xyz", "e57"):
+    if found in ("ply", "xyz"):
         suffix = ".ply"
     elif found == "las" and source.suffix.lower() in (".las", ".laz"):
         suffix = source.suffix
@@ -380,9 +380,6 @@ def _run(args, progress):
         raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
     if not target.parent.is_dir():  # fail now rather than after a long orientation
         raise CliError(f"output directory does not exist: {target.parent}")
-    if target.suffix.lower() == ".e57":
-        raise CliError("writing E57 is not supported (pye57 cannot store normals); choose a "
-                       ".ply, .las/.laz, .pcd or .npz OUTPUT")
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
     _check_extras(args, source, target)

@@ -156,7 +156,9 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     normal_y normal_z and new properties as fields.
     ``.npy``: one (n, 6) or (n, 3) array (properties are not written). ``.npz``: ``points``,
     ``normals`` and every property as named arrays.
-    ``.e57``: not supported (ValueError).
+    ``.e57``: `like`'s scans in their poses (else one scan, at `like`'s viewpoint if it has
+    one), double-precision coordinates, normals as the ``nor`` extension, intensity, colour and
+    row/column (other properties have no E57 field).
 
     Parameters
     ----------
@@ -208,12 +210,12 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     n = len(points)
     normals = check_normals(normals, n)
     properties = check_properties(properties, n)
-    if format == "e57":
-        e57.writer()
     if coord_dtype is not None and np.dtype(coord_dtype) not in (np.dtype(np.float32),
                                                                  np.dtype(np.float64)):
         raise ValueError(f"coord_dtype must be float32 or float64, got {coord_dtype}")
-    if format in ("las", "laz"):
+    if format == "e57":
+        writer = e57.writer(points, normals, properties, like)
+    elif format in ("las", "laz"):
         writer = las.writer(points, normals, properties, like, compress=format == "laz")
     elif format == "pcd":
         if encoding is None and not binary:

@@ -1,15 +1,18 @@
-"""E57 (ASTM E2807) reading through pye57 (libE57Format): the ``e57`` extra.
+"""E57 (ASTM E2807) through pye57 (libE57Format): the ``e57`` extra.
 
 Every scan is read in the file's order and put into the file's global frame by its pose; each
 point's viewpoint is the origin of its scan (the scanner position). Attributes kept: intensity,
-colour (``red green blue``) and the row/column grid index where the scan has them, plus
-``scan_index`` when there are several scans. Writing E57 is not supported: pye57 stores
-coordinates as float32 and has no normal fields, so an oriented E57 cloud would lose both.
+colour (``red green blue``), the row/column grid index and surface normals (the E57 ``nor``
+extension, CloudCompare's) where every scan has them, plus ``scan_index`` when there are several
+scans. Writing goes through libE57Format's node API (pye57's own writer stores float32
+coordinates and no normals): double-precision coordinates and ``nor:normalX/Y/Z`` per scan, each
+scan in its pose again when written ``like=`` the cloud it was read as.
 """
 
 from __future__ import annotations
 
 import os
+import uuid
 
 import numpy as np
 
@@ -17,6 +20,41 @@ from ._common import PointCloud, PointCloudFormatError, first_line, require
 
 _ATTRIBUTES = {"intensity": "intensity", "colorRed": "red", "colorGreen": "green",
                "colorBlue": "blue", "rowIndex": "row", "columnIndex": "column"}
+NORMAL_NAMES = ("normalX", "normalY", "normalZ")
+_NOR_FIELDS = ("nor:normalX", "nor:normalY", "nor:normalZ")
+_NOR_URI = "http://www.libe57.org/E57_NOR_surface_normals.txt"
+
+
+def _rotation_matrix(q):
+    """The rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _read_normals(pye57, e57, header, fields):
+    """The scan's nor:normal* values for its valid points (as read_scan keeps them), (m, 3)."""
+    libe57 = pye57.libe57
+    n = header.point_count
+    names = list(_NOR_FIELDS)
+    if "cartesianInvalidState" in fields:
+        names.append("cartesianInvalidState")
+    arrays, buffers = {}, libe57.VectorSourceDestBuffer()
+    for name in names:
+        arrays[name] = np.empty(n, np.int8 if name.endswith("InvalidState") else np.float64)
+        buffers.append(libe57.SourceDestBuffer(e57.image_file, name, arrays[name], n, True, True))
+    reader = header.points.reader(buffers)
+    try:
+        reader.read()
+    finally:
+        reader.close()
+    normals = np.column_stack([arrays[name] for name in _NOR_FIELDS])
+    if "cartesianInvalidState" in arrays:
+        normals = normals[arrays["cartesianInvalidState"] == 0]
+    if header.has_pose():
+        normals = normals @ _rotation_matrix(header.rotation).T
+    return normals
 
 
 def read(path):
@@ -64,6 +102,13 @@ def read(path):
             rotation = np.asarray(header.rotation, dtype=np.float64).reshape(4)
             attributes = {name: np.asarray(data[key]) for key, name in _ATTRIBUTES.items()
                           if key in data}
+            if set(_NOR_FIELDS) <= fields and "sphericalRange" not in fields:
+                normals = _read_normals(pye57, e57, header, fields)
+                if len(normals) != len(xyz):
+                    raise PointCloudFormatError(path, f"scan {index}: {len(normals)} normals "
+                                                      f"for {len(xyz)} points")
+                for axis, name in enumerate(NORMAL_NAMES):
+                    attributes[name] = normals[:, axis]
             parts.append((xyz, attributes))
             origins.append(translation)
             try:
@@ -86,7 +131,8 @@ def read(path):
     points = np.concatenate([xyz for xyz, _ in parts])
     if not np.all(np.isfinite(points)):
         raise PointCloudFormatError(path, "non-finite coordinates in a valid point")
-    names = [name for name in _ATTRIBUTES.values() if all(name in a for _, a in parts)]
+    names = [name for name in (*_ATTRIBUTES.values(), *NORMAL_NAMES)
+             if all(name in a for _, a in parts)]
     properties = {name: np.concatenate([a[name] for _, a in parts]) for name in names}
     counts = [len(xyz) for xyz, _ in parts]
     viewpoint = viewpoints = None
@@ -96,10 +142,149 @@ def read(path):
         properties["scan_index"] = np.repeat(np.arange(len(parts), dtype=np.uint32), counts)
         viewpoints = np.repeat(np.array(origins), counts, axis=0)
     return PointCloud(points, properties, "e57", np.dtype(np.float64), viewpoint=viewpoint,
-                      viewpoints=viewpoints, meta={"e57": {"scans": scans}})
+                      viewpoints=viewpoints, meta={"e57": {"scans": scans}},
+                      normal_names=NORMAL_NAMES)
 
 
-def writer(*_):
-    """Writing E57 is not supported (see the module docstring); always raises ValueError."""
-    raise ValueError("writing E57 is not supported: pye57 stores coordinates as float32 and "
-                     "cannot store normals; write .ply, .las/.laz, .pcd or .npz instead")
+def _scans_to_write(points, properties, like):
+    """[(rows, rotation (w, x, y, z), translation, name)]: `like`'s scans, else one scan."""
+    n = len(points)
+    scans = like.meta.get("e57", {}).get("scans") if like is not None else None
+    index = properties.get("scan_index")
+    if scans and sum(s["points"] for s in scans) == n and (len(scans) == 1 or (
+            index is not None and np.array_equal(
+                np.bincount(np.asarray(index, dtype=np.int64), minlength=len(scans)),
+                [s["points"] for s in scans]))):
+        if len(scans) == 1:
+            return [(np.arange(n), scans[0]["rotation"], scans[0]["translation"],
+                     scans[0]["name"])]
+        index = np.asarray(index)
+        return [(np.flatnonzero(index == i), s["rotation"], s["translation"], s["name"])
+                for i, s in enumerate(scans)]
+    # One scan; a cloud with a single sensor position keeps it as the scan's origin.
+    origin = np.zeros(3)
+    if like is not None and like.viewpoint is not None:
+        origin = np.asarray(like.viewpoint, dtype=np.float64)
+    return [(np.arange(n), np.array([1.0, 0.0, 0.0, 0.0]), origin, "scan 0")]
+
+
+def writer(points, normals, properties, like):
+    """A ``write(file)`` function for E57 (libE57Format writes to the file's path).
+
+    Parameters
+    ----------
+    points : (n, 3) ndarray of float
+        Global coordinates, written in double precision in each scan's local frame.
+    normals : (n, 3) ndarray of float or None
+        Written as the ``nor`` extension's normalX, normalY, normalZ (float32).
+    properties : dict of str to (n,) ndarray
+        ``intensity``, ``red green blue`` (0-255) and ``row column`` are written; other
+        properties have no E57 field and are left out.
+    like : PointCloud or None
+        A cloud read from E57 with as many points (and its ``scan_index``): each scan is
+        written back with its name and pose. Otherwise one scan, at `like`'s viewpoint if it
+        has one.
+    """
+    pye57 = require("pye57", "e57", "writing E57")
+    libe57 = pye57.libe57
+    points = np.asarray(points, dtype=np.float64)
+    if not np.all(np.isfinite(points)):
+        raise ValueError("E57 cannot store non-finite coordinates")
+    # Colour is 8-bit and row/column 16-bit, as pye57 reads them back; 16-bit colour (LAS)
+    # keeps its high byte.
+    properties = dict(properties)
+    colours = [c for c in ("red", "green", "blue") if c in properties]
+    if len(colours) == 3 and len(points) and max(
+            np.asarray(properties[c]).max() for c in colours) > 255:
+        for c in colours:
+            values = np.asarray(properties[c])
+            if values.min() < 0 or values.max() > 65535:
+                raise ValueError(f"property {c!r} must lie in 0-65535 for E57 colour")
+            properties[c] = values.astype(np.int64) >> 8
+    for name, high in (("red", 255), ("green", 255), ("blue", 255), ("row", 65535),
+                       ("column", 65535)):
+        if name in properties:
+            values = np.asarray(properties[name])
+            if len(values) and (values.min() < 0 or values.max() > high):
+                raise ValueError(f"property {name!r} must lie in 0-{high} for E57")
+    scans = _scans_to_write(points, properties, like)
+
+    def write(f):
+        e57 = pye57.E57(f.name, mode="w")
+        try:
+            imf = e57.image_file
+            if normals is not None:
+                imf.extensionsAdd("nor", _NOR_URI)
+            for rows, rotation, translation, name in scans:
+                _write_scan(libe57, e57, imf, points, normals, properties, rows, rotation,
+                            translation, name)
+        finally:
+            e57.close()
+    return write
+
+
+def _float_node(libe57, imf, values, precision):
+    low = float(values.min()) if len(values) else 0.0
+    high = float(values.max()) if len(values) else 0.0
+    return libe57.FloatNode(imf, low, precision, low, high)
+
+
+def _write_scan(libe57, e57, imf, points, normals, properties, rows, rotation, translation,
+                name):
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    rotation_matrix = _rotation_matrix(rotation)  # local -> global: R @ local + translation
+    local = (points[rows] - translation) @ rotation_matrix  # rows of R^T (p - t)
+    columns = {f"cartesian{a}": np.ascontiguousarray(local[:, j]) for j, a in enumerate("XYZ")}
+    scan = libe57.StructureNode(imf)
+    scan.set("guid", libe57.StringNode(imf, "{%s}" % uuid.uuid4()))
+    scan.set("name", libe57.StringNode(imf, str(name)))
+    scan.set("description", libe57.StringNode(imf, "written by dipole-rs"))
+    pose = libe57.StructureNode(imf)
+    quaternion = libe57.StructureNode(imf)
+    for key, value in zip("wxyz", rotation):
+        quaternion.set(key, libe57.FloatNode(imf, float(value)))
+    offset = libe57.StructureNode(imf)
+    for key, value in zip("xyz", translation):
+        offset.set(key, libe57.FloatNode(imf, float(value)))
+    pose.set("rotation", quaternion)
+    pose.set("translation", offset)
+    scan.set("pose", pose)
+    prototype = libe57.StructureNode(imf)
+    for key, values in columns.items():
+        prototype.set(key, _float_node(libe57, imf, values, libe57.E57_DOUBLE))
+    if "intensity" in properties:
+        values = np.asarray(properties["intensity"], dtype=np.float64)[rows]
+        columns["intensity"] = values
+        prototype.set("intensity", _float_node(libe57, imf, values, libe57.E57_SINGLE))
+    if all(c in properties for c in ("red", "green", "blue")):
+        for key, c in (("colorRed", "red"), ("colorGreen", "green"), ("colorBlue", "blue")):
+            columns[key] = np.asarray(properties[c], dtype=np.uint8)[rows]
+            prototype.set(key, libe57.IntegerNode(imf, 0, 0, 255))
+    if "row" in properties and "column" in properties:
+        for key, c in (("rowIndex", "row"), ("columnIndex", "column")):
+            values = np.asarray(properties[c], dtype=np.uint16)[rows]
+            low = int(values.min()) if len(values) else 0
+            high = int(values.max()) if len(values) else 0
+            columns[key] = values
+            prototype.set(key, libe57.IntegerNode(imf, low, low, high))
+    if normals is not None:
+        local_normals = np.asarray(normals, dtype=np.float64)[rows] @ rotation_matrix
+        for j, key in enumerate(_NOR_FIELDS):
+            columns[key] = np.ascontiguousarray(local_normals[:, j])
+            prototype.set(key, libe57.FloatNode(imf, 0.0, libe57.E57_SINGLE, -1.0, 1.0))
+    points_node = libe57.CompressedVectorNode(imf, prototype, libe57.VectorNode(imf, True))
+    scan.set("points", points_node)
+    e57.data3d.append(scan)
+    count = len(rows)
+    buffers = libe57.VectorSourceDestBuffer()
+    for key, values in columns.items():
+        columns[key] = np.ascontiguousarray(values)
+        buffers.append(libe57.SourceDestBuffer(imf, key, columns[key], max(count, 1), True,
+                                               True))
+    writer = points_node.writer(buffers)
+    try:
+        if count:
+            writer.write(count)
+    finally:
+        writer.close()
