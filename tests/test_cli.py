@@ -245,7 +245,7 @@ def test_interrupt_leaves_no_output(ply_sphere, monkeypatch, capsys):
         kwargs["progress"]("prepare", 0.5)
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(dipole_rs, "orient", interrupted)
+    monkeypatch.setattr(dipole_rs, "orient_detailed", interrupted)
     assert cli.main([str(ply_sphere)]) == 130
     assert capsys.readouterr().err.strip().splitlines()[-1] == "dipole-rs-cli: interrupted"
     assert os.listdir(ply_sphere.parent) == ["ball.ply"]
@@ -266,7 +266,7 @@ def test_library_error_is_one_line(ply_sphere, monkeypatch, capsys):
     def failing(points, normals=None, **kwargs):
         raise dipole_rs.DipoleRsError("cannot orient\nthis cloud")
 
-    monkeypatch.setattr(dipole_rs, "orient", failing)
+    monkeypatch.setattr(dipole_rs, "orient_detailed", failing)
     assert cli.main([str(ply_sphere)]) == 2
     assert one_line_error(capsys.readouterr().err).endswith("cannot orient this cloud")
 

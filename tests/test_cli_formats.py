@@ -20,16 +20,17 @@ REAL = Path(__file__).resolve().parents[1] / "data" / "real"
 
 @pytest.fixture
 def fake_orient(monkeypatch):
-    """Replace dipole_rs.orient; record its keyword arguments; every normal is (0, 0, 1)."""
+    """Replace dipole_rs.orient_detailed (what the CLI calls); record its keyword arguments;
+    every normal is (0, 0, 1)."""
     calls = []
 
-    def orient(points, normals=None, **kwargs):
-        calls.append(kwargs)
+    def orient_detailed(points, normals=None, **kwargs):
+        calls.append({key: value for key, value in kwargs.items() if key != "confidence"})
         normals = np.zeros((len(points), 3), dtype=np.float32)
         normals[:, 2] = 1
-        return normals
+        return dipole_rs.Orientation(normals, np.ones(len(points), dtype=np.float32), k=20)
 
-    monkeypatch.setattr(dipole_rs, "orient", orient)
+    monkeypatch.setattr(dipole_rs, "orient_detailed", orient_detailed)
     return calls
 
 

@@ -97,6 +97,16 @@ def _parser():
     parser.add_argument("--preview", metavar="PNG",
                         help="also write a picture of the oriented cloud from several views "
                              "(needs dipole-rs[preview])")
+    parser.add_argument("--reference", metavar="REF",
+                        help="an oriented cloud (with normals; any readable format) to be "
+                             "consistent with: where it covers INPUT its normals decide, the "
+                             "rest follows by propagation")
+    parser.add_argument("--confidence", action="store_true",
+                        help="also write each point's confidence in its sign (0-1) as the "
+                             "property orientation_confidence (PLY, LAS/LAZ, PCD, NPZ)")
+    parser.add_argument("--json", metavar="REPORT",
+                        help="write a JSON report: input, options, k, hints, stage timings, "
+                             "counts, confidence summary, versions")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")
@@ -383,6 +393,10 @@ def _run(args, progress):
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
     _check_extras(args, source, target)
+    if args.json is not None and not Path(args.json).parent.is_dir():
+        raise CliError(f"--json directory does not exist: {Path(args.json).parent}")
+    if args.reference is not None and not Path(args.reference).is_file():
+        raise CliError(f"--reference file not found: {args.reference}")
 
     progress("read", 0.0)
     cloud = read_point_cloud(source)
@@ -406,25 +420,89 @@ def _run(args, progress):
     kwargs.update(hints)
     if hint_line:
         progress.message(hint_line)
+    if args.reference is not None:
+        reference = read_point_cloud(Path(args.reference))
+        if reference.normals is None:
+            raise CliError(f"--reference {args.reference} has no normals "
+                           f"({', '.join(reference.normal_names)})")
+        kwargs["reference"] = (reference.points, reference.normals)
+        progress.message(f"reference: {len(reference.points)} oriented points from {args.reference}")
+    kwargs["confidence"] = args.confidence or args.json is not None or args.preview is not None
     try:
-        oriented = dipole_rs.orient(cloud.points, normals, **kwargs)
+        result = dipole_rs.orient_detailed(cloud.points, normals, **kwargs)
+        oriented = result.normals
     except FileNotFoundError as error:
         if kwargs["network"]:
             raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
                            "--no-network to orient without it)") from error
         raise
     stale = {"nx", "ny", "nz", *cloud.normal_names}
+    stale.add(CONFIDENCE_PROPERTY)
     properties = {name: values for name, values in cloud.properties.items()
                   if name not in stale}
+    if args.confidence:
+        properties[CONFIDENCE_PROPERTY] = result.confidence
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     progress("write", 0.0)
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
-    _write_extras(args, cloud.points, oriented, progress)
+    _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence)
     progress.close()
+    if args.json is not None:
+        _write_report(Path(args.json), args, source, target, cloud, result, progress)
     progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
     return 0
+
+
+#: The per-point property the CLI writes the confidence to (PLY/LAS/PCD/NPZ).
+CONFIDENCE_PROPERTY = "orientation_confidence"
+
+
+def _confidence_summary(confidence):
+    import numpy as np
+
+    if confidence is None or len(confidence) == 0:
+        return None
+    c = np.asarray(confidence, dtype=np.float64)
+    quantiles = np.quantile(c, [0.05, 0.25, 0.5, 0.75, 0.95])
+    return {
+        "mean": float(c.mean()),
+        "min": float(c.min()),
+        "quantiles": dict(zip(("p05", "p25", "p50", "p75", "p95"), map(float, quantiles))),
+        "share_at_least_0.9": float(np.mean(c >= 0.9)),
+        "share_below_0.5": float(np.mean(c < 0.5)),
+    }
+
+
+def _write_report(path, args, source, target, cloud, result, progress):
+    """The --json report, written atomically."""
+    import json
+
+    import dipole_rs
+    from dipole_rs._version import model_version
+    from dipole_rs.io import _atomic_write
+
+    report = {
+        "version": dipole_rs.__version__,
+        "model_version": model_version(),
+        "input": {"path": str(source), "format": cloud.format, "points": len(cloud.points)},
+        "output": {"path": str(target), "mesh": args.mesh, "preview": args.preview,
+                   "confidence_property": CONFIDENCE_PROPERTY if args.confidence else None},
+        "options": {"network": not args.no_network, "k": args.k, "normals": args.normals,
+                    "threads": args.threads, "reference": args.reference,
+                    "no_hints": args.no_hints},
+        "k": result.k,
+        "hints": result.hints,
+        "counts": result.stats,
+        "timings": {"stages": dict(result.timings),
+                    "cli": {name: seconds for name, seconds in progress.timings},
+                    "total": progress.clock() - progress.start},
+        "confidence": _confidence_summary(result.confidence),
+    }
+    text = json.dumps(report, indent=2, default=float) + "\n"
+    _atomic_write(path, lambda f: f.write(text.encode()))
+    progress.message(f"wrote a report to {path}")
 
 
 def _check_extras(args, source, target):

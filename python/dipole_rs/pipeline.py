@@ -191,7 +191,8 @@ def orient_detailed(
     diffusion_passes=1,
     max_points=100_000,
     progress=None,
-    _reference=None,
+    reference=None,
+    reference_distance=None,
 ):
     """`orient`, returning an `Orientation` with confidences, counts and stage timings.
 
@@ -199,6 +200,12 @@ def orient_detailed(
     ----------
     points, normals, viewpoint, up, known
         As in `orient`.
+    reference : (reference_points, reference_normals) or point cloud, optional
+        An oriented cloud (an earlier or denser scan, in the same coordinates) to be
+        consistent with: see `transfer_orientation`. Open3D clouds with normals are accepted.
+    reference_distance : float, optional
+        Reference points farther than this do not vote (default: 4 point spacings, the larger
+        of the two clouds' median nearest-neighbour distances).
     confidence : bool, optional
         Compute `Orientation.confidence` (default True; about one more field evaluation).
         A point's confidence combines how firmly the dipole field of all other patches backs
@@ -273,6 +280,12 @@ def orient_detailed(
     clock = _Stages(report, timings)
     if k is None:
         k = _auto_k(points)
+    reference_vectors = None
+    if reference is not None:
+        if normals is None:
+            with clock("normals"):
+                normals = _core.estimate_normals(points, k, method)
+        reference_vectors = _reference_vectors(points, normals, reference, reference_distance)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes, confidence=confidence,
@@ -282,14 +295,16 @@ def orient_detailed(
         return hints.prior(
             points[subset], rows, viewpoint=viewpoint if np.ndim(viewpoint) != 2 else viewpoint[subset], up=up,
             known=None if known is None else known[subset], known_normals=None if normals is None else normals[subset],
-            reference=None if _reference is None else np.einsum("ij,ij->i", _unit(rows), _reference[subset]),
+            reference=None if reference_vectors is None else np.einsum("ij,ij->i", _unit(rows), reference_vectors[subset]),
         )
 
     if not max_points or n <= max_points:
         out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
     else:
-        with clock("normals"):
-            all_normals = normals if normals is not None else _core.estimate_normals(points, k, method)
+        if normals is None:
+            with clock("normals"):
+                normals = _core.estimate_normals(points, k, method)
+        all_normals = normals
         reps = _core.representatives(points, max_points)
         rep_normals, rep_conf, stats = _orient_all(
             points[reps], all_normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock, **options
@@ -308,7 +323,7 @@ def orient_detailed(
         normals=_unit_float32(out),
         confidence=np.ascontiguousarray(conf, dtype=np.float32) if confidence else None,
         k=int(k),
-        hints=hints.describe(viewpoint, up, known, _reference),
+        hints=hints.describe(viewpoint, up, known, None if reference_vectors is None else np.linalg.norm(reference_vectors, axis=1)),
         stats=stats,
         timings=timings,
     )
@@ -474,33 +489,35 @@ def transfer_orientation(points, normals, reference_points, reference_normals, *
     >>> bool(np.mean(np.einsum("ij,ij->i", normals, scan) < 0) > 0.99)   # follows the reference
     True
     """
+    result = orient_detailed(
+        points, normals, reference=(reference_points, reference_normals), reference_distance=max_distance,
+        confidence=bool(return_confidence), **options,
+    )
+    return (result.normals, result.confidence) if return_confidence else result.normals
+
+
+def _reference_vectors(points, normals, reference, max_distance):
+    """Per-point evidence from an oriented reference, as evidence-scaled unit `normals` rows."""
     from ._interop import as_points_and_normals
 
-    points, normals = as_points_and_normals(points, normals)
-    points = as_rows(points, "points")
-    reference_points, given_reference_normals = as_points_and_normals(reference_points, reference_normals)
+    if isinstance(reference, (tuple, list)) and len(reference) == 2:
+        reference_points, reference_normals = reference
+    else:
+        reference_points, reference_normals = reference, None
+    reference_points, reference_normals = as_points_and_normals(reference_points, reference_normals)
     reference_points = as_rows(reference_points, "reference_points")
-    if given_reference_normals is None:
+    if reference_normals is None:
         raise ValueError("reference_normals is required: the oriented normals of the reference cloud")
-    reference_normals = as_rows(given_reference_normals, "reference_normals")
+    reference_normals = as_rows(reference_normals, "reference_normals")
     if len(reference_normals) != len(reference_points):
         raise ValueError(
             f"reference_normals has {len(reference_normals)} rows but reference_points has {len(reference_points)}"
         )
     if len(reference_points) == 0:
         raise ValueError("reference_points is empty")
-    if np.any(np.linalg.norm(reference_normals, axis=1) == 0):
-        raise ValueError(f"reference_normals row {int(np.argmin(np.linalg.norm(reference_normals, axis=1)))} has zero length")
-    k = options.get("k")
-    if normals is None:
-        k_fit = positive_int(k, "k", minimum=3) if k is not None else _auto_k(points)
-        method = choice(options.get("method", "jet"), "method", METHODS)
-        check_memory(len(points))
-        normals = _core.estimate_normals(points, k_fit, method)
-    else:
-        normals = as_rows(normals, "normals")
-        if len(normals) != len(points):
-            raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    lengths = np.linalg.norm(reference_normals, axis=1)
+    if np.any(lengths == 0):
+        raise ValueError(f"reference_normals row {int(np.argmin(lengths))} has zero length")
     if max_distance is None:
         max_distance = REFERENCE_REACH * max(_median_spacing(points), _median_spacing(reference_points))
         if not max_distance > 0:
@@ -513,8 +530,7 @@ def transfer_orientation(points, normals, reference_points, reference_normals, *
     evidence = _core.reference_evidence(
         points, unit, reference_points, _unit(reference_normals), k=REFERENCE_VOTERS, max_distance=max_distance
     )
-    result = orient_detailed(points, unit, confidence=bool(return_confidence), _reference=evidence[:, None] * unit, **options)
-    return (result.normals, result.confidence) if return_confidence else result.normals
+    return evidence[:, None] * unit
 
 
 def auto_k(points):

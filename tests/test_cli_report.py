@@ -1,0 +1,86 @@
+"""CLI: --json report, --confidence property, --reference."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+import dipole_rs
+from dipole_rs import cli
+from dipole_rs.io import read_point_cloud, write_point_cloud
+from conftest import fibonacci_sphere
+
+
+@pytest.fixture
+def ball(tmp_path):
+    points, _ = fibonacci_sphere(1500, radius=2.0)
+    path = tmp_path / "ball.ply"
+    write_point_cloud(path, points, None)
+    return path
+
+
+def test_json_report(ball, tmp_path):
+    report_path = tmp_path / "report.json"
+    assert cli.main([str(ball), "--no-network", "--json", str(report_path), "-q"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["version"] == dipole_rs.__version__
+    assert report["model_version"]
+    assert report["input"] == {"path": str(ball), "format": "ply-binary_little_endian", "points": 1500}
+    assert report["k"] == 20 and report["options"]["network"] is False
+    assert report["hints"] == {}
+    assert report["counts"]["points"] == 1500 and report["counts"]["patches"] > 1
+    assert {"prepare", "coherence", "propagation", "confidence"} <= set(report["timings"]["stages"])
+    assert {"read", "write"} <= set(report["timings"]["cli"])
+    summary = report["confidence"]
+    assert 0.5 < summary["mean"] <= 1 and summary["share_at_least_0.9"] > 0.9
+    assert report["output"]["confidence_property"] is None
+    # The file itself has no confidence column unless asked.
+    assert "orientation_confidence" not in read_point_cloud(ball.with_name("ball.oriented.ply")).properties
+
+
+def test_json_report_names_the_hints(tmp_path):
+    points, truth = fibonacci_sphere(1500)
+    path = tmp_path / "ball.ply"
+    write_point_cloud(path, points, None)
+    report_path = tmp_path / "r.json"
+    assert cli.main([str(path), "--no-network", "--viewpoint", "0", "0", "0", "--json", str(report_path), "-q"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["hints"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    assert report["counts"]["anchored_patches"] > 0
+    oriented = read_point_cloud(path.with_name("ball.oriented.ply"))
+    assert np.mean(np.einsum("ij,ij->i", oriented.normals, truth) < 0) > 0.99  # faces the inside scanner
+
+
+def test_confidence_property_is_written(ball, tmp_path):
+    out = tmp_path / "out.ply"
+    assert cli.main([str(ball), "-o", str(out), "--no-network", "--confidence", "-q"]) == 0
+    cloud = read_point_cloud(out)
+    confidence = cloud.properties["orientation_confidence"]
+    assert confidence.dtype == np.float32 and confidence.shape == (1500,)
+    assert np.all((confidence >= 0) & (confidence <= 1)) and confidence.mean() > 0.9
+
+
+def test_reference_orients_like_it(ball, tmp_path):
+    points, truth = fibonacci_sphere(3000, radius=2.0)
+    reference = tmp_path / "ref.ply"
+    write_point_cloud(reference, points, -truth)  # an inward reference
+    out = tmp_path / "out.ply"
+    assert cli.main([str(ball), "-o", str(out), "--no-network", "--reference", str(reference), "-q"]) == 0
+    cloud = read_point_cloud(out)
+    assert np.mean(np.einsum("ij,ij->i", cloud.normals, cloud.points) < 0) > 0.99
+
+
+def test_reference_errors(ball, tmp_path, capsys):
+    no_normals = tmp_path / "bare.ply"
+    write_point_cloud(no_normals, fibonacci_sphere(100)[0], None)
+    assert cli.main([str(ball), "--no-network", "--reference", str(no_normals)]) == 2
+    assert "has no normals" in capsys.readouterr().err
+    assert cli.main([str(ball), "--no-network", "--reference", str(tmp_path / "missing.ply")]) == 2
+    assert "--reference file not found" in capsys.readouterr().err
+    assert cli.main([str(ball), "--no-network", "--json", str(tmp_path / "no" / "r.json")]) == 2
+    err = capsys.readouterr().err
+    assert "--json directory does not exist" in err and "prepare" not in err
+    assert sorted(os.listdir(tmp_path)) == ["ball.ply", "bare.ply"]
