@@ -48,6 +48,7 @@ def parse_args(argv=None):
     ap.add_argument("--members", type=int, default=3)
     ap.add_argument("--steps", type=int, default=None, help="optimizer steps per member")
     ap.add_argument("--seed", type=int, default=20210713)
+    ap.add_argument("--model-version", default="v4", help="the version the card names (dipole-rs-cli --version shows it)")
     ap.add_argument("--jobs", type=int, default=None, help="members trained at once, one process each (default: all)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per member process")
     ap.add_argument("--lr", type=float, default=2e-3)
@@ -311,6 +312,7 @@ def main(argv=None):
     test_ps, test_stats = sets["test"]
     card = {
         "name": "dipole-rs patch coherence ensemble",
+        "model_version": args.model_version if not args.quick else f"{args.model_version}-quick",
         "paper": "Metzer et al. 2021, Orienting Point Clouds with Dipole Propagation (Ensemble Training)",
         "task": "per-point probability that the normal disagrees with the patch's majority orientation",
         "inputs": {"feats": "(B,N,7) float32 patch_features: PCA-frame xyz (unit RMS) + normals + MST hint (+1 keep, -1 flip)",
