@@ -176,3 +176,29 @@ def test_prior_ramps():
     view = hints.prior(points, normals, viewpoint=np.array([0, 0, 10.0]))
     np.testing.assert_allclose(view, [1.0, -1.0, 0.0, 1.0])
     assert hints.prior(points, normals) is None
+
+
+def test_a_frame_in_camera_coordinates_faces_its_camera_without_hints():
+    # The scene as an RGB-D frame stores it: camera at the origin, looking along +z.
+    points, truth, camera = single_view_scene(n_sphere=4000, n_ground=3000)
+    frame, frame_truth = points - camera, truth
+    result = dipole_rs.orient_detailed(frame, network=False)
+    assert result.stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    ray = -frame / np.linalg.norm(frame, axis=1, keepdims=True)
+    judged = np.abs(np.einsum("ij,ij->i", frame_truth, ray)) >= np.cos(np.radians(70))
+    assert facing(result.normals[judged], frame_truth[judged]).mean() >= 0.99
+
+
+def test_terrain_faces_up_without_hints():
+    points, truth, wall = terrain_with_building(seed=2)
+    result = dipole_rs.orient_detailed(points + [500.0, 300.0, 20.0], network=False)
+    assert result.stats["implied_hint"] == {"up": [0.0, 0.0, 1.0]}
+    judged = np.abs(truth[:, 2]) >= np.cos(np.radians(45))
+    assert facing(result.normals[judged], truth[judged]).mean() >= 0.99
+
+
+def test_closed_clouds_imply_no_hint(sphere):
+    points, truth = sphere
+    result = dipole_rs.orient_detailed(points + 5.0, network=False)  # the origin outside it
+    assert "implied_hint" not in result.stats
+    assert facing(result.normals, truth).mean() > 0.99

@@ -143,3 +143,58 @@ def describe(viewpoint, up, known, reference):
     if reference is not None:
         used["reference"] = int(np.count_nonzero(reference))
     return used
+
+
+#: An implied hint needs at least this share of the area seen clearly (not at a grazing
+#: angle) from it, and at least this patch-wise agreement there.
+IMPLIED_COVERAGE = 0.5
+IMPLIED_AGREEMENT = 0.9
+#: |cos| between normal and hint direction below which a point is grazing for that hint.
+GRAZING = 0.3
+
+
+def _patch_agreement(cos, labels, areas):
+    """How consistently each patch faces one side of the hint: ``sum_p |sum_i w_i sign(cos_i)|
+    / sum_i w_i`` over the clearly seen points (weights: areas), and their share of the area."""
+    seen = np.abs(cos) >= GRAZING
+    weights = np.where(seen, areas, 0.0)
+    total = weights.sum()
+    if not total > 0:
+        return 0.0, 0.0
+    per_patch = np.bincount(labels, weights=weights * np.sign(cos))
+    return float(np.abs(per_patch).sum() / total), float(total / areas.sum())
+
+
+def implied(points, normals, labels, areas):
+    """The sensor context a cloud without hints implies, if any: ``(name, value)`` or None.
+
+    Tried in order, on an open cloud (the caller checks): a cloud in its sensor's own
+    coordinates (an RGB-D frame, one terrestrial scan: the origin outside the cloud, every
+    coherent patch seen clearly from it faces it or away as a whole) -> ``("viewpoint",
+    origin)``; then a height field (terrain, a roof scan: most of the area faces along z, patch
+    by patch) -> ``("up", +z)``, the convention of GIS tools.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        In the caller's coordinates (the origin means something there).
+    normals : (n, 3) float
+        Unit normals, coherent within each patch.
+    labels : (n,) int
+        Patch of every point.
+    areas : (n,) float
+        Point areas (any common scale).
+    """
+    lower, upper = points.min(axis=0), points.max(axis=0)
+    margin = 0.05 * (upper - lower)
+    if np.any(0.0 < lower - margin) or np.any(0.0 > upper + margin):  # the origin is outside
+        ray = -points
+        distance = np.linalg.norm(ray, axis=1)
+        cos = np.einsum("ij,ij->i", normals, ray) / np.where(distance > 0, distance, np.inf)
+        agreement, coverage = _patch_agreement(cos, labels, areas)
+        if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
+            return "viewpoint", np.zeros(3)
+    agreement, coverage = _patch_agreement(normals[:, 2], labels, areas)
+    if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
+        return "up", np.array([0.0, 0.0, 1.0])
+    return None

@@ -67,7 +67,9 @@ class Orientation:
     stats : dict
         Counts from the stages: ``points``, ``oriented_points`` (representatives on large
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
-        ``global_flip``, ``mean_winding``.
+        ``global_flip``, ``mean_winding``; and ``implied_hint`` when an open cloud without
+        hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
+        ``{"up": [0, 0, 1]}``).
     timings : dict
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``propagation``,
         ``transfer``, ``confidence``), in the order they ran.
@@ -132,9 +134,12 @@ def orient(
     Returns
     -------
     normals : (n, 3) float32
-        Unit normals in input order. Without hints, on a closed surface they point outward;
-        on an open one, towards the side where the cloud's winding number is lower (the
-        convex side; a height field such as terrain: up, +z); with hints, as the hints say.
+        Unit normals in input order. With hints, as the hints say. Without hints, on a
+        closed surface they point outward; an open one that its geometry shows to be a
+        single view faces that view (a frame in its sensor's coordinates: the origin; a
+        height field such as terrain: up, +z, as GIS tools have it; see `hints.implied`);
+        any other open surface faces the side where its winding number is lower (the convex
+        side).
     confidence : (n,) float32
         Only with ``return_confidence=True``: how sure the pipeline is of each point's sign,
         in [0, 1] (see `orient_detailed`).
@@ -350,6 +355,11 @@ def _unit(rows):
     return rows / np.where(length > 0, length, 1.0)
 
 
+#: Below this |mean winding number| after propagation a cloud counts as open: only then may its
+#: geometry imply a sensor hint (`hints.implied`). Closed clouds sit near 1/2; a terrain tile
+#: whose ground came out facing down encloses a little (0.10 on autzen).
+OPEN_WINDING = 0.25
+
 #: The field of the other patches backs a sign fully once it is this share of its median
 #: magnitude over the cloud; weaker fields (far from everything, or cancelling) count less.
 FIELD_STRENGTH_FULL = 0.5
@@ -398,19 +408,24 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
             net_conf = None
     prior = evidence(coherent)
-    with clock("propagation"):
-        result = _core.propagate(
-            prep["points"],
-            coherent,
-            prep["labels"],
-            prep["areas"],
-            net_conf,
-            prior,
-            softening=softening * prep["spacing"],
-            k=prep["k"],
-            diffusion_passes=diffusion_passes,
+
+    def propagated(prior):
+        return _core.propagate(
+            prep["points"], coherent, prep["labels"], prep["areas"], net_conf, prior,
+            softening=softening * prep["spacing"], k=prep["k"], diffusion_passes=diffusion_passes,
             measure_agreement=confidence,
         )
+
+    implied = None
+    with clock("propagation"):
+        result = propagated(prior)
+        # An open cloud without hints may still carry its sensor in its geometry (a frame in
+        # camera coordinates, a terrain seen from above): then that is the hint.
+        if prior is None and abs(result["mean_winding"]) <= OPEN_WINDING:
+            implied = hints.implied(points, coherent, prep["labels"], prep["areas"])
+            if implied is not None:
+                prior = hints.prior(points, coherent, **{implied[0]: implied[1]})
+                result = propagated(prior)
     out = result["normals"]
     conf = None
     if confidence:
@@ -427,6 +442,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "global_flip": bool(result["global_flip"]),
         "mean_winding": float(result["mean_winding"]),
     }
+    if implied is not None:
+        stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}
     return out, conf, stats
 
 
