@@ -128,6 +128,24 @@ def run_case(points, normals, truth, seed, threads=1):
             "watertight": bool(mesh.is_watertight)}
 
 
+def open3d_interop_check(n=5000, seed=0):
+    """`dipole_rs.orient_open3d` on a real ``open3d.geometry.PointCloud`` (the unit tests use a
+    stand-in, since Open3D cannot be imported on a fresh machine): the normals it stores must be
+    exactly `orient`'s, in place."""
+    import open3d as o3d
+
+    points, truth = common.cloud(common.load_mesh("spot"), n, 0.0, 1.0, seed)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    returned = dipole_rs.orient_open3d(pcd)
+    stored = np.asarray(pcd.normals)
+    expected = dipole_rs.orient(points)
+    result = {"points": n, "in_place": returned is pcd, "has_normals": bool(pcd.has_normals()),
+              "max_abs_difference_to_orient": float(np.abs(stored - expected).max()),
+              "outward": common.outward(stored, truth)}
+    result["ok"] = result["in_place"] and result["has_normals"] and result["max_abs_difference_to_orient"] < 1e-6
+    return result
+
+
 def evaluate(args):
     rows = []
     for name in args.meshes:
@@ -263,10 +281,16 @@ def main(argv=None):
     env = common.environment()
     print(common.environment_line(env))
     t0 = time.perf_counter()
+    interop = open3d_interop_check()
+    print(f"orient_open3d on a real open3d.geometry.PointCloud: {interop}", flush=True)
     rows = evaluate(args)
     summary = summarise(rows)
     full, readme = markdown(rows, summary, args, env)
-    raw = {"environment": env, "args": vars(args), "summary": summary, "rows": rows,
+    full += (f"\n\n`dipole_rs.orient_open3d` on a real `open3d.geometry.PointCloud` ({interop['points']} points of spot): "
+             f"{'in place, ' if interop['in_place'] else 'NOT in place, '}largest difference to `orient` "
+             f"{interop['max_abs_difference_to_orient']:.1e}, outward {interop['outward']:.4f}: "
+             f"{'ok' if interop['ok'] else 'FAILED'}.")
+    raw = {"environment": env, "args": vars(args), "summary": summary, "open3d_interop": interop, "rows": rows,
            "seconds": time.perf_counter() - t0}
     if args.quick or args.name != "reconstruct":
         path = common.write_result(args.name, full, raw)
