@@ -234,3 +234,12 @@ def test_cli_preview_without_matplotlib(tmp_path, sphere, capsys, no_matplotlib)
     assert main([str(source), "--preview", str(tmp_path / "p.png"), "-q"]) == 2
     assert 'pip install "dipole-rs[preview]"' in capsys.readouterr().err
     assert os.listdir(tmp_path) == ["sphere.ply"]
+
+
+@pytest.mark.parametrize("points", [np.zeros((1, 3)), np.zeros((5, 3)), np.c_[np.linspace(0, 1, 50), np.zeros((50, 2))]])
+def test_degenerate_clouds_still_draw(tmp_path, points):
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    info = dipole_rs.render_preview(points, normals, tmp_path / "d.png")
+    assert info.drawn == len(points)
+    pixels = _pixels(info.path)
+    assert (~np.all(pixels > 0.97, axis=-1)).any()

@@ -125,10 +125,15 @@ def _local_spacing(xyz):
     """Per-point spacing (mean distance to the 7 nearest other points), (m,) float64."""
     from . import _core
 
+    extent = float(np.ptp(xyz, axis=0).max()) if len(xyz) else 0.0
+    fallback = np.full(len(xyz), extent / np.sqrt(len(xyz)) if extent > 0 else 1.0)
     k = min(8, len(xyz))
     if k < 2:
-        return np.ones(len(xyz))
-    neighbours = _core.knn(np.ascontiguousarray(xyz, dtype=np.float64), k)[:, 1:]
+        return fallback
+    try:
+        neighbours = _core.knn(np.ascontiguousarray(xyz, dtype=np.float64), k)[:, 1:]
+    except _core.DipoleRsError:  # e.g. coincident points: any splat size will do
+        return fallback
     spacing = np.linalg.norm(xyz[neighbours] - xyz[:, None, :], axis=2).mean(axis=1)
     positive = spacing[spacing > 0]
     return np.where(spacing > 0, spacing, positive.min() if len(positive) else 1.0)
