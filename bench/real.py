@@ -34,7 +34,7 @@ from common import REPO, environment, environment_line, fmt, fmt_seconds, md_tab
 import dipole_rs  # noqa: E402
 from dipole_rs import _core, captures  # noqa: E402
 from dipole_rs.io import read_point_cloud  # noqa: E402
-from dipole_rs.sensor import estimate_viewpoint, viewpoints_from_scanlines  # noqa: E402
+from dipole_rs.sensor import estimate_viewpoint, scanline_normals, viewpoints_from_scanlines  # noqa: E402
 
 REAL = REPO / "data" / "real"
 CC_MST_NEIGHBOURS = 12
@@ -198,19 +198,6 @@ def stage_diagnosis(entry, normals=None, tag="default"):
     return row
 
 
-def two_d_normals(points, k=20, k_wide=80, ratio=0.05):
-    """PCA normals of k neighbours, or of k_wide where the k neighbours are nearly collinear
-    (middle/largest eigenvalue under `ratio`: a neighbourhood on one scanline)."""
-    def pca(kk):
-        nb = _core.knn(points, kk)
-        q = points[nb] - points[nb].mean(axis=1, keepdims=True)
-        w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
-        return v[:, :, 0], w
-    n_small, w_small = pca(k)
-    n_wide, _ = pca(k_wide)
-    return np.where((w_small[:, 1] / np.maximum(w_small[:, 2], 1e-300) < ratio)[:, None], n_wide, n_small)
-
-
 # --------------------------------------------------------------------------------------------
 
 
@@ -273,7 +260,7 @@ def run(quick, open3d_k, skip_open3d, skip_cc, diagnose):
         for entry in entries:
             stages.append(stage_diagnosis(entry))
             if entry["kind"] == "aerial":
-                stages.append(stage_diagnosis(entry, normals=two_d_normals(entry["points"]), tag="2-D neighbourhood normals"))
+                stages.append(stage_diagnosis(entry, normals=scanline_normals(entry["points"]), tag="scanline_normals"))
             print(f"stages: {entry['name']} done", flush=True)
     return rows, stages, dict(hints=hints, cloudcompare=cc, open3d_k=open3d_k)
 
@@ -341,12 +328,11 @@ def render(rows, stages, setup, info, quick):
                   "errors, which no patch sign can fix); `propagation`: outward share after propagation and the global "
                   "sign, diffusion and nesting off; `wrong patches`: patches whose majority faces the wrong side "
                   "(propagation / global-sign errors); then diffusion on, then the nesting pass (the default pipeline). "
-                  "`2-D neighbourhood normals`: the same pipeline given PCA normals whose neighbourhood is widened "
-                  "(20 -> 80 neighbours) where the 20 nearest are nearly collinear, i.e. lie on one scanline.", ""]
+                  "`scanline_normals`: the same pipeline given `dipole_rs.sensor.scanline_normals` (PCA normals whose "
+                  "neighbourhood is widened from 20 to 80 neighbours where the 20 nearest are nearly collinear, i.e. lie "
+                  "on one scanline).", ""]
     full_md = "\n".join(parts)
-    readme = "\n".join([
-        "Real and simulated captures (`python bench/real.py`): judged outward share where the capture implies the side.",
-        "", main, "", note, f"Stage-by-stage diagnosis and the environment: `bench/results/real.md`."])
+    readme = "\n".join([main, "", note + " Stage-by-stage diagnosis and the environment: `bench/results/real.md`."])
     return full_md, readme
 
 
@@ -357,9 +343,18 @@ def main(argv=None):
     parser.add_argument("--no-open3d", action="store_true")
     parser.add_argument("--no-cloudcompare", action="store_true")
     parser.add_argument("--no-stages", action="store_true", help="skip the stage-by-stage diagnosis")
+    parser.add_argument("--render-only", action="store_true",
+                        help="re-render bench/results/real.json into real.md and the README (no measuring)")
     parser.add_argument("--output", default="real", help="result name (bench/results/NAME.*); README only for 'real'; "
                         "--quick writes nothing and prints the tables")
     args = parser.parse_args(argv)
+    if args.render_only:
+        import json
+
+        raw = json.loads((REPO / "bench" / "results" / "real.json").read_text())
+        full_md, readme_md = render(raw["rows"], raw["stages"], raw["setup"], raw["environment"], raw["quick"])
+        publish("real", full_md, readme_md, raw)
+        return
     info = environment()
     rows, stages, setup = run(args.quick, args.open3d_k, args.no_open3d, args.no_cloudcompare, not args.no_stages)
     full_md, readme_md = render(rows, stages, setup, info, args.quick)

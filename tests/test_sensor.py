@@ -64,3 +64,17 @@ def test_scanlines_need_records_of_a_strip():
         viewpoints_from_scanlines(points, np.arange(100.0), np.zeros(100), np.zeros(100))
     with pytest.raises(ValueError, match="gps_time"):
         viewpoints_from_scanlines(points, np.arange(99.0), np.zeros(100), np.zeros(100))
+
+
+def test_scanline_normals_survive_anisotropic_scanlines():
+    from dipole_rs.sensor import scanline_normals
+
+    scene = C.airborne_scene(seed=5, size=(50.0, 30.0), n_buildings=2, n_trees=0)
+    cap = C.airborne_scan(scene, seed=5, altitude=50.0, anisotropy=6.0)
+    off = lambda n: np.mean(np.abs(np.einsum("ij,ij->i", n, cap.normals)) < np.cos(np.radians(30)))  # noqa: E731
+    jets = estimate_normals(cap.points, k=20, method="jet")
+    fixed = scanline_normals(cap.points)
+    assert off(fixed) < 0.05
+    assert off(fixed) < off(jets) / 3  # the nearest neighbours lie on one scanline: jets break there
+    with pytest.raises(ValueError, match="k_wide"):
+        scanline_normals(cap.points, k=20, k_wide=10)

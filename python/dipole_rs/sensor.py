@@ -12,6 +12,8 @@
   ``scanline_orient_normals`` uses): each sweep's points lie in one plane across track with
   the sensor, and each point's scan angle is the angle of its ray from the vertical there.
 - `orient_towards`: the trivial rule, every normal facing its viewpoint.
+- `scanline_normals`: unoriented normals that stay right on scanline-sampled clouds, where the
+  nearest neighbours of a point all lie on its own scanline (pass them as ``normals=``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 
 from ._validate import as_rows
 
-__all__ = ["estimate_viewpoint", "viewpoints_from_scanlines", "orient_towards"]
+__all__ = ["estimate_viewpoint", "viewpoints_from_scanlines", "orient_towards", "scanline_normals"]
 
 
 def _unit(v):
@@ -283,3 +285,59 @@ def viewpoints_from_scanlines(points, gps_time, scan_angle, scan_direction, *, d
     out = np.empty((n, 3))
     out[order] = basis(t) @ coef
     return out
+
+
+def _pca_normals(points, neighbours, chunk=200_000):
+    """Smallest-eigenvalue eigenvectors and sorted eigenvalues of each point's neighbourhood."""
+    normals = np.empty((len(neighbours), 3))
+    eigenvalues = np.empty((len(neighbours), 3))
+    for start in range(0, len(neighbours), chunk):
+        nb = neighbours[start:start + chunk]
+        q = points[nb] - points[nb].mean(axis=1, keepdims=True)
+        w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", q, q))
+        normals[start:start + chunk] = v[:, :, 0]
+        eigenvalues[start:start + chunk] = w
+    return normals, eigenvalues
+
+
+def scanline_normals(points, *, k=20, k_wide=80, min_spread=0.05):
+    """PCA normals whose neighbourhood is widened where it is nearly one line.
+
+    Airborne (and mobile) LiDAR samples a surface far more densely along each scanline than
+    between scanlines, so a point's k nearest neighbours can all lie on its own scanline: a
+    line fixes only one direction of the tangent plane, and a fit to it (a jet or a plane)
+    returns an arbitrary normal around that line. Where the middle eigenvalue of the k
+    neighbours' covariance is under ``min_spread`` times the largest, the normal is taken from
+    ``k_wide`` neighbours instead, which reach the adjacent scanlines.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    k : int, optional
+        Neighbours of an ordinary fit (>= 3).
+    k_wide : int, optional
+        Neighbours where the ordinary neighbourhood is a line (>= k).
+    min_spread : float, optional
+        Middle / largest eigenvalue below which a neighbourhood counts as a line.
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals with arbitrary signs.
+    """
+    from . import _core
+
+    points = as_rows(points, "points")
+    if len(points) < 3:
+        raise ValueError(f"scanline_normals needs at least 3 points, got {len(points)}")
+    if not (isinstance(k, (int, np.integer)) and isinstance(k_wide, (int, np.integer))) or k < 3 or k_wide < k:
+        raise ValueError(f"need integers 3 <= k <= k_wide, got k={k!r}, k_wide={k_wide!r}")
+    if not 0 <= min_spread < 1:
+        raise ValueError(f"min_spread must be in [0, 1), got {min_spread}")
+    k, k_wide = min(int(k), len(points)), min(int(k_wide), len(points))
+    normals, eigenvalues = _pca_normals(points, _core.knn(points, k))
+    line = eigenvalues[:, 1] < min_spread * np.maximum(eigenvalues[:, 2], 1e-300)
+    if line.any():
+        wide = _core.knn(points, k_wide)[line]
+        normals[line] = _pca_normals(points, wide)[0]
+    return _unit(normals)
