@@ -78,3 +78,16 @@ def test_scanline_normals_survive_anisotropic_scanlines():
     assert off(fixed) < off(jets) / 3  # the nearest neighbours lie on one scanline: jets break there
     with pytest.raises(ValueError, match="k_wide"):
         scanline_normals(cap.points, k=20, k_wide=10)
+
+
+def test_viewpoint_residual_tells_a_frame_from_a_mesh_sample(frame):
+    from pathlib import Path
+
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    normals = estimate_normals(frame.points, k=20, method="pca")
+    _, frame_residual = estimate_viewpoint(frame.points, normals, return_residual=True)
+    mesh = load_mesh(Path(__file__).resolve().parents[1] / "data" / "meshes" / "spot.obj")
+    points, _ = sample_cloud(mesh, 5000, seed=0)
+    _, sample_residual = estimate_viewpoint(points, estimate_normals(points, k=20, method="pca"), return_residual=True)
+    assert frame_residual < 0.13 < sample_residual
