@@ -521,34 +521,34 @@ pub fn propagate(
             cancel.check()?;
             let signed: Vec<f64> = winding.iter().map(|w| nesting_sign * w).collect();
             let smoothed = same_sheet_mean(points, &normals, &signed, knn);
-            let mut flips = 0;
+            let mut flipped = Vec::new();
             for (i, (n, &w)) in normals.iter_mut().zip(&smoothed).enumerate() {
                 if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) && !hinted(prior, i) {
                     *n = [-n[0], -n[1], -n[2]];
-                    flips += 1;
+                    flipped.push(i);
                 }
             }
-            if flips == 0 {
+            if flipped.is_empty() {
                 break;
             }
-            nesting_flips += flips;
-            winding = winding_at_points(&normals);
+            nesting_flips += flipped.len();
+            add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening);
         }
     }
     // Certain priors win over every step above (they were protected in diffusion and
     // nesting; this covers a patch whose seed sign went against a few of its points).
     if prior.is_some() {
-        let mut changed = false;
+        let mut flipped = Vec::new();
         for (i, n) in normals.iter_mut().enumerate() {
             if let Some(p) = certain(prior, i) {
                 if dot(*n, given[i]) * p < 0.0 {
                     *n = [-n[0], -n[1], -n[2]];
-                    changed = true;
+                    flipped.push(i);
                 }
             }
         }
-        if changed {
-            winding = winding_at_points(&normals);
+        if !flipped.is_empty() {
+            add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening);
         }
     }
     let mean_winding = mean(&winding);
@@ -586,6 +586,19 @@ fn neighbour_dots(normals: &[Vec3], (k, knn): (usize, &[u32])) -> Vec<f64> {
             row.iter().map(|&j| dot(normals[i], normals[j as usize])).sum::<f64>() / row.len() as f64
         })
         .collect()
+}
+
+/// Updates `winding` (at every point) for the sign flips of the points in `flipped`, whose
+/// new normals are in `normals`: each flip changes its dipole's potential from `-u` to `u`,
+/// so the winding number gains twice the potential of the flipped dipoles. A tree over the
+/// flipped points alone is far cheaper than the whole cloud's again.
+fn add_flip_winding(winding: &mut [f64], points: &[Vec3], normals: &[Vec3], areas: &[f64], flipped: &[usize], softening: f64) {
+    let src_points: Vec<Vec3> = flipped.iter().map(|&i| points[i]).collect();
+    let src_normals: Vec<Vec3> = flipped.iter().map(|&i| normals[i]).collect();
+    let src_areas: Vec<f64> = flipped.iter().map(|&i| areas[i]).collect();
+    let tree = DipoleTree::new(Dipoles::new(&src_points, &src_normals, &src_areas), TreeParams { softening, ..TreeParams::default() });
+    let change = tree.potential(points);
+    winding.par_iter_mut().zip(&change).for_each(|(w, c)| *w += 2.0 * c);
 }
 
 /// Cosine between each normal and the field of all other patches at its point, and that
