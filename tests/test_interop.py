@@ -110,6 +110,18 @@ def test_orient_accepts_objects(cloud):
     assert np.all(np.einsum("ij,ij->i", from_array, truth) > 0)
 
 
+def test_orient_and_reconstruct_take_objects_directly(cloud):
+    points, truth = cloud
+    from_array = dipole_rs.orient(points, network=False)
+    for obj in (FakePointCloud(points), trimesh.PointCloud(points), FakeTensorPointCloud(points)):
+        np.testing.assert_array_equal(dipole_rs.orient(obj, network=False), from_array)
+    # An Open3D cloud's own normals are oriented (sign ignored), as with the normals argument.
+    flipped = FakePointCloud(points, -truth)
+    np.testing.assert_allclose(dipole_rs.orient(flipped, network=False), truth, atol=1e-5)
+    mesh = dipole_rs.reconstruct(trimesh.PointCloud(points), depth=5, orient_options={"network": False})
+    assert mesh.volume > 0  # oriented first, then reconstructed outward
+
+
 def test_orient_open3d_in_place(cloud):
     points, truth = cloud
     pcd = FakePointCloud(points)
