@@ -3,6 +3,7 @@
     dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
                   [--normals {jet,pca,keep}] [--viewpoint X Y Z] [--up X Y Z] [--no-hints]
                   [--mesh MESH [--mesh-depth D]] [--preview PNG] [--threads N] [--quiet]
+    dipole-rs-cli INPUT... --out-dir DIR [--dask [ADDRESS]]   (tiles of one cloud, on Dask)
     dipole-rs-cli --version
 
 Reads a PLY, XYZ, LAS/LAZ, PCD, E57, NPY or NPZ cloud, orients its normals with
@@ -60,9 +61,10 @@ def _parser():
         prog=PROG,
         description="Orient point-cloud normals consistently outward (dipole propagation).",
     )
-    parser.add_argument("input", metavar="INPUT",
+    parser.add_argument("input", metavar="INPUT", nargs="+",
                         help="point cloud: PLY, XYZ text (x y z [nx ny nz]), LAS/LAZ, PCD, E57, "
-                             "NPY or NPZ (the content decides, then the extension)")
+                             "NPY or NPZ (the content decides, then the extension); several "
+                             "(tiles of one capture) with --out-dir")
     parser.add_argument("-o", "--output", metavar="OUTPUT",
                         help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
                              "in INPUT's format; PLY for PLY/XYZ input); its extension "
@@ -104,6 +106,12 @@ def _parser():
     parser.add_argument("--confidence", action="store_true",
                         help="also write each point's confidence in its sign (0-1) as the "
                              "property orientation_confidence (PLY, LAS/LAZ, PCD, NPZ)")
+    parser.add_argument("--out-dir", metavar="DIR",
+                        help="orient all INPUTs as tiles of one cloud on Dask (needs "
+                             "dipole-rs[dask]) and write one oriented file per input into DIR")
+    parser.add_argument("--dask", metavar="ADDRESS", nargs="?", const="local",
+                        help="with --out-dir: the Dask scheduler to run on (default, or no "
+                             "ADDRESS: a local cluster on this machine)")
     parser.add_argument("--json", metavar="REPORT",
                         help="write a JSON report: input, options, k, hints, stage timings, "
                              "counts, confidence summary, versions")
@@ -298,6 +306,11 @@ def main(argv=None):
         os.environ["RAYON_NUM_THREADS"] = str(args.threads)
     progress = Progress(sys.stderr, enabled=not args.quiet)
     try:
+        if args.out_dir is not None or args.dask is not None or len(args.input) > 1:
+            from dipole_rs.distributed import run_cli
+
+            return run_cli(args, progress, CliError)
+        args.input = args.input[0]
         return _run(args, progress)
     except KeyboardInterrupt:
         progress.abort()

@@ -1,0 +1,1060 @@
+"""Tiled orientation on Dask: clouds larger than one machine, oriented tile by tile.
+
+The cloud is split into spatial tiles in xy (aerial and terrestrial captures spread in xy far
+more than in z) of about `tile_size` points each, and every tile is oriented on a Dask worker
+with `dipole_rs.orient_detailed`, together with a halo: the points of the other tiles within
+`halo` of its box, so that its normals and signs near its border see the surface beyond it.
+The tiles' signs are then reconciled globally:
+
+1. Halo agreement. Points near the border between two tiles are oriented by both; the sum of
+   the dot products of the two tiles' normals there is a signed edge weight between them
+   (positive: same sign). A maximum spanning tree of the tile graph fixes the relative signs,
+   then single-tile flips that raise the total agreement are applied until none does.
+2. One sign per connected group of tiles. Each tile summarises its oriented core in a few
+   hundred aggregate dipoles (area-weighted normal sums over a coarse grid). A group that is
+   closed (the winding number of its dipoles at their own positions averages beyond 1/4) is
+   made to face outward; an open one that is the largest group keeps the sign most of its
+   points had in their own tiles (so an implied hint such as terrain facing +z carries over);
+   any other open group (a tile that touches nothing) takes the sign the dipole field of the
+   groups already signed gives its dipoles, largest groups first.
+
+Each point keeps its own (core) tile's normal times that tile's sign. Sources are an (n, 3)
+array, a list of point-cloud files or a directory of them; for files every worker reads the
+points it needs itself (headers first, to plan), and the output is written file by file, so no
+process ever holds the whole cloud. The default cluster is a `dask.distributed.LocalCluster`;
+a scheduler address or a `Client` runs the same code on a real cluster (the files must then be
+at the same paths on every worker).
+
+Needs the ``dask`` extra: ``pip install "dipole-rs[dask]"``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ._validate import as_rows, non_negative_float, positive_int
+
+#: Core points per tile aimed for (a tile is split in xy at its median until it has at most
+#: this many). 1.5M points orient in about 10 s and peak near 0.5 GB (bench/tiled.py).
+DEFAULT_TILE_POINTS = 1_500_000
+#: Default halo width in point spacings (bench/tiled.py measures agreement against it).
+HALO_SPACINGS = 16
+#: Halo-agreement records (per tile) that are enough for a reliable edge weight; more are
+#: subsampled by a hash of the point id (the same points in every tile).
+RIM_RECORDS = 20_000
+#: Aggregate dipoles per tile: a grid of this many cells along each axis of the tile's box.
+MOMENT_GRID = 6
+#: |mean winding number| above which a group of tiles counts as closed (as `orient` does).
+CLOSED_WINDING = 0.25
+#: An isolated group takes the field's sign when sum(m . E) is beyond this share of sum |m| |E|.
+FIELD_DECISIVE = 0.1
+#: Points of the whole cloud oriented together first (as `orient` orients its representatives):
+#: every tile takes them as its `reference`, so that open tiles of a closed surface do not each
+#: imply a hint of their own (a side of a box is a height field) and all tiles start from one
+#: global orientation; the halos then reconcile what the tiles still disagree on.
+GLOBAL_SAMPLE = 100_000
+#: The reference points a tile gets: those within this many halos of its box.
+REFERENCE_MARGIN = 2.0
+#: Points sampled to measure the point spacing.
+SPACING_SAMPLE = 50_000
+#: Edges carried by fewer shared points are ignored (too little evidence).
+MIN_SHARED = 10
+#: Options of `orient_detailed` a tile may be given (the rest are per point or per cloud).
+TILE_OPTIONS = ("viewpoint", "up", "network", "k", "method", "grid", "patch_size", "min_patch_size",
+                "softening", "diffusion_passes", "max_points")
+
+_ID_BITS = 40  # a point's id: (part index << 40) | row in its part
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+def _dask():
+    """``dask.distributed``, or an ImportError naming the extra."""
+    try:
+        import dask.distributed as distributed  # noqa: F401
+    except ImportError as error:
+        raise ImportError(
+            'dipole_rs.distributed needs dask.distributed: pip install "dipole-rs[dask]"'
+        ) from error
+    return distributed
+
+
+# --------------------------------------------------------------------------------------------
+# Plan: parts (the input array or files), their tiles, halo boxes
+
+
+@dataclass
+class Part:
+    """One input: the whole array (index 0) or one file."""
+
+    index: int
+    path: str | None
+    count: int
+    lo: np.ndarray  # (3,) bounds
+    hi: np.ndarray
+    tree: object = None  # xy median-split tree of the part's tiles; None: the part is one tile
+
+
+@dataclass
+class Tile:
+    """A tile: the points of one part inside a leaf box of that part's split tree."""
+
+    index: int
+    part: int
+    leaf: int
+    lo: np.ndarray  # (2,) xy box, clipped to the part's bounds
+    hi: np.ndarray
+
+
+@dataclass
+class TiledProgress:
+    """What `orient_tiled` reports to its `progress` callback after each finished task.
+
+    Attributes
+    ----------
+    stage : str
+        ``"orient"`` (a tile was oriented) or ``"write"`` (an output file was written).
+    done, total : int
+        Tiles (or files) finished and in all.
+    points_done, points_total : int
+        Core points of the finished tiles (or files) and of all.
+    seconds : float
+        Since the job started.
+    points_per_second : float
+        ``points_done`` over the seconds the stage has run.
+    """
+
+    stage: str
+    done: int
+    total: int
+    points_done: int
+    points_total: int
+    seconds: float
+    points_per_second: float
+
+    def line(self):
+        """One line for a log: ``orient 12/96 tiles, 18.3M points, 210k points/s, 87 s``."""
+        unit = "files" if self.stage == "write" else "tiles"
+        return (f"{self.stage} {self.done}/{self.total} {unit}, {self.points_done / 1e6:.1f}M of "
+                f"{self.points_total / 1e6:.1f}M points, {self.points_per_second / 1e3:.0f}k points/s, "
+                f"{self.seconds:.0f} s")
+
+
+def _split_tree(xy, target):
+    """Median splits of (m, 2) `xy` along the longer axis until leaves hold <= `target`
+    points: a nested tuple ``(axis, threshold, left, right)`` or a leaf number (int)."""
+    counter = [0]
+
+    def build(idx, depth):
+        if len(idx) <= target or depth > 40:
+            counter[0] += 1
+            return counter[0] - 1
+        sub = xy[idx]
+        extent = sub.max(axis=0) - sub.min(axis=0)
+        axis = int(np.argmax(extent))
+        threshold = float(np.median(sub[:, axis]))
+        left = sub[:, axis] < threshold
+        if left.all() or not left.any():  # all on one coordinate: cannot split further
+            counter[0] += 1
+            return counter[0] - 1
+        return (axis, threshold, build(idx[left], depth + 1), build(idx[~left], depth + 1))
+
+    return build(np.arange(len(xy)), 0), counter[0]
+
+
+def _leaves(tree, xy):
+    """(m,) int32 leaf of each row of `xy` in `tree` (0 everywhere for no tree)."""
+    out = np.zeros(len(xy), dtype=np.int32)
+    if tree is None or isinstance(tree, int):
+        return out
+
+    def walk(node, idx):
+        if isinstance(node, int):
+            out[idx] = node
+            return
+        axis, threshold, left, right = node
+        go_left = xy[idx, axis] < threshold
+        walk(left, idx[go_left])
+        walk(right, idx[~go_left])
+
+    walk(tree, np.arange(len(xy)))
+    return out
+
+
+def _leaf_boxes(tree, lo, hi):
+    """{leaf: (lo (2,), hi (2,))} boxes of the tree's leaves inside the xy box lo..hi."""
+    boxes = {}
+
+    def walk(node, lo, hi):
+        if isinstance(node, int):
+            boxes[node] = (lo.copy(), hi.copy())
+            return
+        axis, threshold, left, right = node
+        mid_hi, mid_lo = hi.copy(), lo.copy()
+        mid_hi[axis] = threshold
+        mid_lo[axis] = threshold
+        walk(left, lo, mid_hi)
+        walk(right, mid_lo, hi)
+
+    walk(tree if tree is not None else 0, np.asarray(lo, float)[:2], np.asarray(hi, float)[:2])
+    return boxes
+
+
+def _tiles_of(parts):
+    tiles = []
+    for part in parts:
+        for leaf, (lo, hi) in sorted(_leaf_boxes(part.tree, part.lo, part.hi).items()):
+            tiles.append(Tile(len(tiles), part.index, leaf, lo, hi))
+    return tiles
+
+
+def _spacing(points):
+    """Point spacing of a surface sample: the median nearest-neighbour distance of a random
+    subset, scaled by sqrt(subset share) (on a surface, spacing goes as 1/sqrt(density))."""
+    from . import _core
+
+    n = len(points)
+    if n < 3:
+        return 0.0
+    m = min(n, SPACING_SAMPLE)
+    rows = np.sort(np.random.default_rng(0).choice(n, m, replace=False)) if m < n else np.arange(n)
+    sub = np.ascontiguousarray(points[rows], dtype=np.float64)
+    nearest = _core.knn(sub, 2)[:, 1]
+    return float(np.median(np.linalg.norm(sub[nearest] - sub, axis=1)) * np.sqrt(m / n))
+
+
+def _area_per_point(points, k=8):
+    """Surface area a point stands for, ``pi r_k^2 / k`` (r_k: distance to the k-th nearest
+    neighbour) on a random subset, times the subset share."""
+    from . import _core
+
+    n = len(points)
+    if n <= k:
+        return 0.0
+    m = min(n, SPACING_SAMPLE)
+    rows = np.sort(np.random.default_rng(0).choice(n, m, replace=False)) if m < n else np.arange(n)
+    sub = np.ascontiguousarray(points[rows], dtype=np.float64)
+    far = _core.knn(sub, k + 1)[:, -1]
+    return float(np.pi * np.median(np.sum((sub[far] - sub) ** 2, axis=1)) / k * (m / n))
+
+
+def _in_box(xy, lo, hi, pad):
+    return ((xy[:, 0] >= lo[0] - pad) & (xy[:, 0] <= hi[0] + pad)
+            & (xy[:, 1] >= lo[1] - pad) & (xy[:, 1] <= hi[1] + pad))
+
+
+def _box_distance(xy, lo, hi):
+    """Signed xy distance to the box boundary: > 0 outside, < 0 inside (minus the depth)."""
+    outside = np.maximum(np.maximum(lo[0] - xy[:, 0], xy[:, 0] - hi[0]), np.maximum(lo[1] - xy[:, 1], xy[:, 1] - hi[1]))
+    return outside
+
+
+def _boxes_touch(lo_a, hi_a, lo_b, hi_b, pad):
+    return bool(np.all(lo_a[:2] - pad <= hi_b[:2]) and np.all(lo_b[:2] - pad <= hi_a[:2]))
+
+
+# --------------------------------------------------------------------------------------------
+# Reading parts (on the workers)
+
+
+def _is_las(path):
+    with open(path, "rb") as f:
+        return f.read(4) == b"LASF"
+
+
+def _read_xyz(path):
+    """(n, 3) float64 coordinates of a point-cloud file (LAS/LAZ: only x, y, z are kept)."""
+    if _is_las(path):
+        from .io.las import _laspy
+
+        laspy = _laspy("reading LAS")
+        with laspy.open(path) as reader:
+            n = int(reader.header.point_count)
+            out = np.empty((n, 3), dtype=np.float64)
+            done = 0
+            for chunk in reader.chunk_iterator(1_000_000):
+                m = len(chunk)
+                out[done:done + m, 0], out[done:done + m, 1], out[done:done + m, 2] = chunk.x, chunk.y, chunk.z
+                done += m
+        if done != n:
+            from .io import PointCloudFormatError
+
+            raise PointCloudFormatError(path, f"header declares {n} points but {done} could be read")
+        return out
+    from .io import read_point_cloud
+
+    return read_point_cloud(path).points
+
+
+def _scan_file(path):
+    """(count, lo (3,), hi (3,)) of a file: from the header for LAS/LAZ, else by reading it."""
+    if _is_las(path):
+        from .io.las import _laspy
+
+        laspy = _laspy("reading LAS")
+        try:
+            with laspy.open(path) as reader:
+                header = reader.header
+                return int(header.point_count), np.array(header.mins, float), np.array(header.maxs, float)
+        except Exception as error:
+            from .io import PointCloudFormatError
+
+            raise PointCloudFormatError(path, f"unreadable LAS/LAZ header ({error})") from error
+    points = _read_xyz(path)
+    if len(points) == 0:
+        return 0, np.zeros(3), np.zeros(3)
+    return len(points), points.min(axis=0), points.max(axis=0)
+
+
+def _split_file(path, target):
+    """Split tree, leaf count and spacing of a file read in full."""
+    points = _read_xyz(path)
+    tree, count = _split_tree(points[:, :2], target)
+    return tree, count, _spacing(points)
+
+
+def _file_spacing(path):
+    return _spacing(_read_xyz(path))
+
+
+def _ids(part, rows):
+    return (np.int64(part) << _ID_BITS) | rows.astype(np.int64)
+
+
+def _strips(part, points, tiles, halo):
+    """{tile index: (ids, xyz)}: this part's points in the halo of every tile near it."""
+    xy = points[:, :2]
+    leaves = _leaves(part.tree, xy)
+    out = {}
+    for tile in tiles:
+        if not _boxes_touch(tile.lo, tile.hi, part.lo, part.hi, halo):
+            continue
+        mask = _in_box(xy, tile.lo, tile.hi, halo)
+        if tile.part == part.index:
+            mask &= leaves != tile.leaf
+        rows = np.flatnonzero(mask)
+        if len(rows):
+            out[tile.index] = (_ids(part.index, rows), points[rows])
+    return out
+
+
+def _file_strips(part, tiles, halo, rate):
+    """This part's halo strips (see `_strips`) and its share (ids, xyz) of the global sample."""
+    points = _read_xyz(part.path)
+    if len(points) != part.count:
+        raise ValueError(f"{part.path} has {len(points)} points but its header says {part.count}")
+    ids = _ids(part.index, np.arange(len(points)))
+    rows = _id_sample(ids, rate)
+    return _strips(part, points, tiles, halo), (ids[rows], points[rows])
+
+
+def _orient_sample(pieces, options):
+    """Orient the global sample (about GLOBAL_SAMPLE points of the whole cloud) in one go:
+    (points, normals), the coarse reference every tile is made consistent with."""
+    from . import orient_detailed
+
+    points = np.concatenate([p[1] for p in pieces])
+    if len(points) < 3:
+        return None
+    result = orient_detailed(points, confidence=False, **options)
+    return points, result.normals, result.stats
+
+
+# --------------------------------------------------------------------------------------------
+# Orienting one tile (on a worker)
+
+
+def _peak_rss_bytes():
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _id_sample(ids, rate):
+    """Rows of `ids` kept at `rate` by a hash of the id (the same ids in every tile)."""
+    if rate >= 1:
+        return np.arange(len(ids))
+    hashed = (ids.astype(np.uint64) * _GOLDEN) >> np.uint64(40)
+    return np.flatnonzero(hashed < np.uint64(int(rate * 2**24)))
+
+
+def _moments(points, normals, area):
+    """Aggregate dipoles of an oriented cloud: per cell of a MOMENT_GRID^3 grid over its box,
+    the centroid and the area-weighted normal sum. (c, 3) positions, (c, 3) moments."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    cells = np.clip(((points - lo) / np.maximum(hi - lo, 1e-12) * MOMENT_GRID).astype(np.int64), 0, MOMENT_GRID - 1)
+    key = (cells[:, 0] * MOMENT_GRID + cells[:, 1]) * MOMENT_GRID + cells[:, 2]
+    uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+    centroids = np.stack([np.bincount(inverse, points[:, d]) for d in range(3)], axis=1) / counts[:, None]
+    moments = np.stack([np.bincount(inverse, normals[:, d].astype(np.float64)) for d in range(3)], axis=1) * area
+    return centroids, moments
+
+
+def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, halo, rate, options, confidence, sample):
+    """Orient one tile (core + halo), consistently with the oriented global `sample`.
+    Returns (summary dict, payload dict)."""
+    from . import orient_detailed
+
+    start = time.perf_counter()
+    n_core = len(core_points)
+    if n_core == 0:
+        summary = {"tile": tile.index, "core": 0, "halo": len(halo_points), "records": None, "moments": None,
+                   "stats": {}, "seconds": 0.0, "peak_rss": _peak_rss_bytes()}
+        return summary, {"rows": core_rows, "normals": np.zeros((0, 3), np.float32), "confidence": None}
+    points = np.concatenate([core_points, halo_points]) if len(halo_points) else core_points
+    tile_options = dict(options)
+    if sample is not None:
+        near = _in_box(sample[0][:, :2], tile.lo, tile.hi, REFERENCE_MARGIN * halo)
+        if np.count_nonzero(near) >= 3:
+            tile_options["reference"] = (sample[0][near], sample[1][near])
+    result = orient_detailed(points, confidence=confidence, **tile_options)
+    normals = result.normals
+    core_normals = normals[:n_core]
+    # Halo-agreement records: core points within halo/2 of the box edge, and halo points within
+    # halo/2 of the box (there both tiles have full neighbourhoods on both sides).
+    core_near = np.flatnonzero(_box_distance(core_points[:, :2], tile.lo, tile.hi) >= -halo / 2)
+    halo_near = np.flatnonzero(_box_distance(halo_points[:, :2], tile.lo, tile.hi) <= halo / 2) if len(halo_points) else np.zeros(0, np.int64)
+    core_near = core_near[_id_sample(core_ids[core_near], rate)]
+    halo_near = halo_near[_id_sample(halo_ids[halo_near], rate)]
+    records = {
+        "ids": np.concatenate([core_ids[core_near], halo_ids[halo_near]]),
+        "normals": np.concatenate([core_normals[core_near], normals[n_core:][halo_near]]).astype(np.float32),
+        "core": np.concatenate([np.ones(len(core_near), bool), np.zeros(len(halo_near), bool)]),
+    }
+    spacing = _spacing(core_points)
+    centroids, moments = _moments(core_points, core_normals, _area_per_point(core_points))
+    summary = {
+        "tile": tile.index, "core": n_core, "halo": len(halo_points), "records": records,
+        "moments": (centroids, moments), "spacing": spacing, "k": result.k,
+        "stats": {key: value for key, value in result.stats.items() if key in ("implied_hint", "mean_winding", "global_flip")},
+        "seconds": time.perf_counter() - start, "peak_rss": _peak_rss_bytes(),
+    }
+    payload = {"rows": core_rows, "normals": core_normals,
+               "confidence": None if result.confidence is None else result.confidence[:n_core]}
+    return summary, payload
+
+
+def _orient_array_tile(tile, core_rows, core_points, halo_ids, halo_points, halo, rate, options, confidence, sample):
+    return _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, _ids(0, core_rows), halo, rate,
+                        options, confidence, sample)
+
+
+def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample):
+    points = _read_xyz(part.path)
+    if len(points) != part.count:
+        raise ValueError(f"{part.path} changed while being oriented: {len(points)} points, {part.count} planned")
+    rows = np.flatnonzero(_leaves(part.tree, points[:, :2]) == tile.leaf)
+    core = points[rows]
+    del points
+    pieces = [piece for piece in halo_pieces if piece is not None]
+    halo_ids = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, np.int64)
+    halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, 3))
+    return _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate, options,
+                        confidence, sample)
+
+
+def _pick(strips_and_sample, key):
+    return strips_and_sample[0].get(key)
+
+
+def _sample_of(strips_and_sample):
+    return strips_and_sample[1]
+
+
+def _first(pair):
+    return pair[0]
+
+
+def _second(pair):
+    return pair[1]
+
+
+# --------------------------------------------------------------------------------------------
+# Reconciliation (on the client: a few hundred numbers per tile)
+
+
+def _edges(summaries, n_tiles):
+    """Symmetric (n_tiles, n_tiles) agreement sums and shared-point counts from the records."""
+    ids, normals, core, tile = [], [], [], []
+    for s in summaries:
+        r = s["records"]
+        if r is None or len(r["ids"]) == 0:
+            continue
+        ids.append(r["ids"])
+        normals.append(r["normals"])
+        core.append(r["core"])
+        tile.append(np.full(len(r["ids"]), s["tile"], np.int64))
+    weight = np.zeros((n_tiles, n_tiles))
+    count = np.zeros((n_tiles, n_tiles))
+    if not ids:
+        return weight, count
+    ids, normals, core, tile = map(np.concatenate, (ids, normals, core, tile))
+    core_ids, core_rows = ids[core], np.flatnonzero(core)
+    order = np.argsort(core_ids, kind="stable")
+    core_ids, core_rows = core_ids[order], core_rows[order]
+    halo_rows = np.flatnonzero(~core)
+    if len(core_ids) == 0 or len(halo_rows) == 0:
+        return weight, count
+    at = np.clip(np.searchsorted(core_ids, ids[halo_rows]), 0, len(core_ids) - 1)
+    found = core_ids[at] == ids[halo_rows]
+    a = tile[core_rows[at[found]]]
+    b = tile[halo_rows[found]]
+    dots = np.einsum("ij,ij->i", normals[core_rows[at[found]]].astype(np.float64), normals[halo_rows[found]].astype(np.float64))
+    np.add.at(weight, (a, b), dots)
+    np.add.at(count, (a, b), 1)
+    return weight + weight.T, count + count.T
+
+
+def _solve_signs(weight, count):
+    """Tile signs (+1/-1) maximising sum w_ij s_i s_j, and the connected groups.
+
+    A maximum spanning tree (Kruskal on |w|) fixes the relative signs; then any tile whose
+    flip raises the total agreement flips, until none does."""
+    n = len(weight)
+    usable = (count >= MIN_SHARED) & (np.abs(weight) > 0)
+    np.fill_diagonal(usable, False)
+    a, b = np.nonzero(np.triu(usable))
+    order = np.argsort(-np.abs(weight[a, b]), kind="stable")
+    parent = list(range(n))
+    relative = np.ones(n)  # sign relative to the union-find parent
+
+    def find(i):
+        sign = 1.0
+        while parent[i] != i:
+            sign *= relative[i]
+            i = parent[i]
+        return i, sign
+
+    for e in order:
+        i, j = int(a[e]), int(b[e])
+        (ri, si), (rj, sj) = find(i), find(j)
+        if ri == rj:
+            continue
+        want = np.sign(weight[i, j])  # s_i s_j should be this
+        parent[rj] = ri
+        relative[rj] = want * si * sj
+    signs = np.array([find(i)[1] for i in range(n)])
+    roots = np.array([find(i)[0] for i in range(n)])
+    w = np.where(usable, weight, 0.0)
+    for _ in range(4 * n + 10):
+        gain = signs * (w @ signs)
+        worst = int(np.argmin(gain))
+        if gain[worst] >= 0:
+            break
+        signs[worst] = -signs[worst]
+    groups = [np.flatnonzero(roots == r) for r in np.unique(roots)]
+    return signs, groups
+
+
+def _group_signs(summaries, signs, groups):
+    """Flip whole groups: closed ones outward, the largest open one as its tiles had it, any
+    other open one as the field of the groups signed before it says. Returns the signs and
+    per-group decisions."""
+    from .field import dipole_field, winding_number
+
+    by_tile = {s["tile"]: s for s in summaries}
+
+    def dipoles(tiles):
+        pos, mom, cell = [], [], []
+        for t in tiles:
+            s = by_tile.get(int(t))
+            if s is None or s["moments"] is None:
+                continue
+            centroids, moments = s["moments"]
+            pos.append(centroids)
+            mom.append(moments * signs[t])
+            cell.append(np.full(len(centroids), s["spacing"] * np.sqrt(s["core"] / max(len(centroids), 1))))
+        if not pos:
+            return None
+        return np.concatenate(pos), np.concatenate(mom), np.concatenate(cell)
+
+    sizes = [sum(by_tile[int(t)]["core"] for t in g if int(t) in by_tile) for g in groups]
+    order = np.argsort(-np.asarray(sizes), kind="stable")
+    decided = []
+    decisions = []
+    for rank, gi in enumerate(order):
+        group = groups[gi]
+        d = dipoles(group)
+        if d is None:
+            decisions.append({"tiles": group.tolist(), "rule": "empty"})
+            continue
+        pos, mom, cell = d
+        strength = np.linalg.norm(mom, axis=1)
+        unit = mom / np.where(strength > 0, strength, 1)[:, None]
+        # Softened by the cell size: an aggregate dipole stands for a patch, not a point.
+        winding = winding_number(pos, pos, unit, areas=strength, softening=float(np.median(cell)))
+        mean_winding = float(np.sum(winding * strength) / max(np.sum(strength), 1e-300))
+        rule, flip = None, False
+        if abs(mean_winding) > CLOSED_WINDING:
+            rule, flip = "closed", mean_winding < 0
+        elif rank > 0 and decided:
+            other = np.concatenate([x[0] for x in decided]), np.concatenate([x[1] for x in decided])
+            other_strength = np.linalg.norm(other[1], axis=1)
+            field_ = dipole_field(pos, other[0], other[1] / np.where(other_strength > 0, other_strength, 1)[:, None],
+                                  other_strength, softening=float(np.median(cell)))
+            agreement = float(np.sum(np.einsum("ij,ij->i", field_, mom)))
+            scale = float(np.sum(np.linalg.norm(field_, axis=1) * strength))
+            # Only a field that clearly backs one sign decides (cosine-like share beyond 0.1).
+            if np.isfinite(agreement) and scale > 0 and abs(agreement) > FIELD_DECISIVE * scale:
+                rule, flip = "field", agreement < 0
+        if rule is None:
+            # Open and first (or no field): the sign most of its points had in their own tile.
+            own = sum(by_tile[int(t)]["core"] * signs[t] for t in group if int(t) in by_tile)
+            rule, flip = "majority", own < 0
+        if flip:
+            signs[group] = -signs[group]
+            mom = -mom
+        decided.append((pos, mom))
+        decisions.append({"tiles": group.tolist(), "rule": rule, "mean_winding": mean_winding, "flipped": bool(flip)})
+    return signs, decisions
+
+
+# --------------------------------------------------------------------------------------------
+# Writing (on the workers)
+
+
+def _write_file(part, out_path, payloads, signs, confidence_name):
+    from .io import read_point_cloud, write_point_cloud
+
+    cloud = read_point_cloud(part.path)
+    n = len(cloud.points)
+    normals = np.zeros((n, 3), np.float32)
+    conf = np.zeros(n, np.float32) if confidence_name else None
+    filled = np.zeros(n, bool)
+    for (tile_index, payload) in payloads:
+        normals[payload["rows"]] = payload["normals"] * np.float32(signs[tile_index])
+        filled[payload["rows"]] = True
+        if conf is not None and payload["confidence"] is not None:
+            conf[payload["rows"]] = payload["confidence"]
+    if not filled.all():
+        raise RuntimeError(f"{part.path}: {int((~filled).sum())} points were in no tile (the file changed?)")
+    stale = {"nx", "ny", "nz", *cloud.normal_names}
+    if confidence_name:
+        stale.add(confidence_name)
+    properties = {k: v for k, v in cloud.properties.items() if k not in stale}
+    if conf is not None:
+        properties[confidence_name] = conf
+    coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
+    write_point_cloud(out_path, cloud.points, normals, properties, coord_dtype=coord_dtype, like=cloud)
+    return n
+
+
+# --------------------------------------------------------------------------------------------
+# The job
+
+
+def _local_cluster(n_tiles):
+    distributed = _dask()
+    cpus = os.cpu_count() or 1
+    workers = max(1, min(cpus, n_tiles))
+    total = _total_memory()
+    memory_limit = int(0.9 * total / workers) if total else "auto"
+    # One thread per worker and the Rust/onnxruntime pools sized to the cores each worker has:
+    # tiles run side by side instead of fighting over the same cores.
+    threads = str(max(1, cpus // workers))
+    env = {"RAYON_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
+    cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                       memory_limit=memory_limit, env=env,
+                                       scheduler_kwargs={"dashboard": False})
+    return cluster, distributed.Client(cluster)
+
+
+def _total_memory():
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
+def _files_of(source):
+    """The list of files a file/directory source names (sorted for a directory)."""
+    if isinstance(source, (str, os.PathLike)):
+        path = Path(source)
+        if path.is_dir():
+            files = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
+            if not files:
+                raise ValueError(f"directory {path} contains no files")
+            return files
+        if not path.exists():
+            raise FileNotFoundError(f"no such file or directory: {path}")
+        return [path]
+    files = [Path(p) for p in source]
+    if not files:
+        raise ValueError("source is an empty list of files")
+    for p in files:
+        if not p.is_file():
+            raise FileNotFoundError(f"no such file: {p}")
+    if len({os.path.realpath(p) for p in files}) != len(files):
+        raise ValueError("source names the same file more than once")
+    return files
+
+
+def _is_file_source(source):
+    if isinstance(source, (str, os.PathLike)):
+        return True
+    if isinstance(source, (list, tuple)) and source and all(isinstance(p, (str, os.PathLike)) for p in source):
+        return True
+    if isinstance(source, (list, tuple)) and not source:
+        raise ValueError("source is an empty list of files")
+    return False
+
+
+def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None, progress=None,
+                 confidence=False, return_report=False, **orient_options):
+    """Orient a cloud tile by tile on Dask workers, with globally consistent signs.
+
+    Parameters
+    ----------
+    source : (n, 3) array_like of float, str, Path, or list of str/Path
+        The cloud: an array, a list of point-cloud files (anything `dipole_rs.io.read_point_cloud`
+        reads; LAS/LAZ are planned from their headers), or a directory whose files are the tiles.
+    tile_size : int, optional
+        Core points per tile aimed for (default 1 500 000): a file or array with more is split
+        in xy at its median until each tile has at most this many. A file with fewer is one tile.
+    halo : float, optional
+        Width of the halo around each tile, in the points' units (default 16 point spacings,
+        the spacing measured on a sample of the cloud, or of its median-sized file).
+    client : dask.distributed.Client or str, optional
+        Where to run: a client, or a scheduler address (``"tcp://host:8786"``). None starts a
+        `LocalCluster` with one process per core (never more than tiles) and one thread each,
+        the memory limit per worker 90% of the machine's memory over the workers, and closes it.
+    out_dir : str or Path, optional
+        File sources: write ``<out_dir>/<input name>`` per input file, in its format (`like=`
+        the input: every attribute kept, normals replaced; confidence as the property
+        ``orientation_confidence`` when asked). Files are written one at a time on the workers
+        (atomically). Not allowed for an array source.
+    progress : callable, optional
+        ``progress(TiledProgress)`` after each tile is oriented and each file written.
+    confidence : bool, optional
+        Also compute each point's confidence in its sign (see `orient_detailed`).
+    return_report : bool, optional
+        Also return a report dict: tiles, halo, spacing, signs and the rule that set them,
+        edges, worker peak RSS, seconds per phase.
+    **orient_options
+        Passed to `orient_detailed` for every tile: ``viewpoint`` (one position), ``up``,
+        ``network``, ``k``, ``method``, ``grid``, ``patch_size``, ``min_patch_size``,
+        ``softening``, ``diffusion_passes``, ``max_points``.
+
+    Returns
+    -------
+    normals : (n, 3) float32 or list of (n_i, 3) float32 or None
+        Array source: the unit normals in input order. File source without `out_dir`: one array
+        per file (gathered on this machine). With `out_dir`: None.
+    confidence : (n,) float32 or list, optional
+        Only with ``confidence=True`` and no `out_dir`.
+    report : dict, optional
+        Only with ``return_report=True``; always last.
+
+    Raises
+    ------
+    ImportError
+        dask.distributed is missing: ``pip install "dipole-rs[dask]"``.
+    ValueError, TypeError
+        Bad source, option or value (before any work starts on the workers).
+    FileNotFoundError
+        An input file does not exist.
+    """
+    _dask()
+    start = time.perf_counter()
+    unknown = sorted(set(orient_options) - set(TILE_OPTIONS))
+    if unknown:
+        raise TypeError(f"orient_tiled does not take {', '.join(unknown)} (per-tile options: {', '.join(TILE_OPTIONS)})")
+    if "viewpoint" in orient_options and orient_options["viewpoint"] is not None and np.ndim(orient_options["viewpoint"]) != 1:
+        raise ValueError("orient_tiled takes one viewpoint position (3,), not one per point")
+    tile_size = DEFAULT_TILE_POINTS if tile_size is None else positive_int(tile_size, "tile_size", minimum=1000)
+    if halo is not None:
+        halo = non_negative_float(halo, "halo")
+        if halo == 0:
+            raise ValueError("halo must be > 0 (tiles need overlap to agree on signs)")
+    if progress is not None and not callable(progress):
+        raise TypeError(f"progress must be a callable progress(TiledProgress) or None, got {progress!r}")
+    if not isinstance(confidence, (bool, np.bool_)):
+        raise TypeError(f"confidence must be True or False, got {confidence!r}")
+    files = None
+    array = None
+    if _is_file_source(source):
+        files = _files_of(source)
+        if out_dir is not None:
+            out_dir = Path(out_dir)
+            if not out_dir.is_dir():
+                raise FileNotFoundError(f"output directory does not exist: {out_dir}")
+            names = [p.name for p in files]
+            if len(set(names)) != len(names):
+                raise ValueError("two input files have the same name; their outputs would collide in out_dir")
+            for p in files:
+                if os.path.realpath(out_dir / p.name) == os.path.realpath(p):
+                    raise ValueError(f"out_dir {out_dir} holds the input {p.name}: the output would replace it")
+    else:
+        if out_dir is not None:
+            raise ValueError("out_dir is for file sources; an array source returns its normals")
+        array = as_rows(source, "points")
+        if len(array) < 3:
+            raise ValueError(f"points has {len(array)} rows; at least 3 are needed")
+
+    own_cluster = None
+    distributed = _dask()
+    if client is None:
+        n_guess = len(array) if array is not None else len(files)
+        own_cluster, client = _local_cluster(max(1, n_guess // tile_size + 1) if array is not None else len(files))
+    elif isinstance(client, str):
+        own_cluster, client = "address", distributed.Client(client)
+    elif not isinstance(client, distributed.Client):
+        raise TypeError(f"client must be a dask.distributed.Client, a scheduler address or None, got {type(client).__name__}")
+    try:
+        return _run(client, array, files, tile_size, halo, out_dir, progress, bool(confidence), return_report,
+                    orient_options, start)
+    finally:
+        if own_cluster is not None:
+            client.close()
+            if own_cluster != "address":
+                own_cluster.close()
+
+
+def _report_progress(progress, stage, done, total, points_done, points_total, start, stage_start):
+    if progress is None:
+        return
+    now = time.perf_counter()
+    progress(TiledProgress(stage, done, total, points_done, points_total, now - start,
+                           points_done / max(now - stage_start, 1e-9)))
+
+
+def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start):
+    distributed = _dask()
+    timings = {}
+    phase = time.perf_counter()
+    # --- plan
+    if array is not None:
+        lo, hi = array.min(axis=0), array.max(axis=0)
+        tree, _ = _split_tree(array[:, :2], tile_size)
+        parts = [Part(0, None, len(array), lo, hi, None if isinstance(tree, int) else tree)]
+        spacing = _spacing(array)
+    else:
+        scans = client.gather(client.map(_scan_file, [str(p) for p in files], pure=False))
+        parts = [Part(i, str(p), c, lo, hi) for i, (p, (c, lo, hi)) in enumerate(zip(files, scans))]
+        empty = [p.path for p in parts if p.count == 0]
+        if empty:
+            raise ValueError(f"{empty[0]} contains no points")
+        big = [p for p in parts if p.count > tile_size]
+        spacings = []
+        if big:
+            splits = client.gather(client.map(_split_file, [p.path for p in big], [tile_size] * len(big), pure=False))
+            for p, (tree, _, sp) in zip(big, splits):
+                p.tree = None if isinstance(tree, int) else tree
+                spacings.append(sp)
+        else:
+            median_part = sorted(parts, key=lambda p: p.count)[len(parts) // 2]
+            spacings.append(client.submit(_file_spacing, median_part.path, pure=False).result())
+        spacing = float(np.median(spacings))
+    if halo is None:
+        halo = HALO_SPACINGS * spacing
+        if not halo > 0:
+            raise ValueError("cannot measure the point spacing (all points coincide?); pass halo=")
+    tiles = _tiles_of(parts)
+    n_tiles = len(tiles)
+    # Rim records per tile: a strip of width halo (halo/2 on each side of every edge).
+    rim_share = max(1 - max(t.hi[0] - t.lo[0] - halo, 0) * max(t.hi[1] - t.lo[1] - halo, 0)
+                    / max((t.hi[0] - t.lo[0]) * (t.hi[1] - t.lo[1]), 1e-300) for t in tiles)
+    rate = min(1.0, RIM_RECORDS / max(rim_share * tile_size, 1.0))
+    timings["plan"] = time.perf_counter() - phase
+    phase = time.perf_counter()
+    points_total = sum(p.count for p in parts)
+
+    # --- orient the tiles
+    tile_futures = []
+    sample_rate = min(1.0, GLOBAL_SAMPLE / max(points_total, 1))
+    if array is not None:
+        part = parts[0]
+        leaves = _leaves(part.tree, array[:, :2])
+        sample_rows = _id_sample(_ids(0, np.arange(len(array))), sample_rate)
+        sample = client.submit(_orient_sample, [(None, array[sample_rows])], options, pure=False)
+        for tile in tiles:
+            core_rows = np.flatnonzero(leaves == tile.leaf)
+            halo_rows = np.flatnonzero(_in_box(array[:, :2], tile.lo, tile.hi, halo) & (leaves != tile.leaf))
+            core_f, halo_f = client.scatter([array[core_rows], array[halo_rows]])
+            tile_futures.append(client.submit(
+                _orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate, options,
+                confidence, sample, pure=False))
+    else:
+        strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, pure=False) for p in parts}
+        sample = client.submit(_orient_sample, [client.submit(_sample_of, f, pure=False) for f in strip_futures.values()],
+                               options, pure=False)
+        for tile in tiles:
+            pieces = [client.submit(_pick, strip_futures[p.index], tile.index, pure=False)
+                      for p in parts if _boxes_touch(tile.lo, tile.hi, p.lo, p.hi, halo)]
+            tile_futures.append(client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate,
+                                              options, confidence, sample, pure=False))
+    summary_futures = [client.submit(_first, f, pure=False) for f in tile_futures]
+    payload_futures = [client.submit(_second, f, pure=False) for f in tile_futures]
+    summaries = [None] * n_tiles
+    index_of = {f.key: i for i, f in enumerate(summary_futures)}
+    points_done = 0
+    for done, future in enumerate(distributed.as_completed(summary_futures), 1):
+        s = future.result()
+        summaries[index_of[future.key]] = s
+        points_done += s["core"]
+        _report_progress(progress, "orient", done, n_tiles, points_done, points_total, start, phase)
+    del tile_futures
+    timings["orient"] = time.perf_counter() - phase
+    phase = time.perf_counter()
+
+    # --- reconcile
+    weight, count = _edges(summaries, n_tiles)
+    signs, groups = _solve_signs(weight, count)
+    signs, decisions = _group_signs(summaries, signs, groups)
+    timings["reconcile"] = time.perf_counter() - phase
+    phase = time.perf_counter()
+
+    # --- output
+    result = []
+    if array is not None:
+        normals = np.empty((len(array), 3), np.float32)
+        conf = np.empty(len(array), np.float32) if confidence else None
+        for tile, future in zip(tiles, payload_futures):
+            payload = future.result()
+            normals[payload["rows"]] = payload["normals"] * np.float32(signs[tile.index])
+            if conf is not None:
+                conf[payload["rows"]] = payload["confidence"]
+        result = [normals] + ([conf] if confidence else [])
+    elif out_dir is not None:
+        from .cli import CONFIDENCE_PROPERTY
+
+        writes = []
+        for part in parts:
+            mine = [(t.index, payload_futures[t.index]) for t in tiles if t.part == part.index]
+            writes.append(client.submit(_write_file, part, str(out_dir / Path(part.path).name),
+                                        [(i, f) for i, f in mine], signs,
+                                        CONFIDENCE_PROPERTY if confidence else None, pure=False))
+        written = 0
+        for done, future in enumerate(distributed.as_completed(writes), 1):
+            written += future.result()
+            _report_progress(progress, "write", done, len(parts), written, points_total, start, phase)
+        result = [None]
+    else:
+        per_file_normals, per_file_conf = [], []
+        for part in parts:
+            normals = np.zeros((part.count, 3), np.float32)
+            conf = np.zeros(part.count, np.float32) if confidence else None
+            for t in tiles:
+                if t.part != part.index:
+                    continue
+                payload = payload_futures[t.index].result()
+                normals[payload["rows"]] = payload["normals"] * np.float32(signs[t.index])
+                if conf is not None:
+                    conf[payload["rows"]] = payload["confidence"]
+            per_file_normals.append(normals)
+            per_file_conf.append(conf)
+        result = [per_file_normals] + ([per_file_conf] if confidence else [])
+    timings["output"] = time.perf_counter() - phase
+    timings["total"] = time.perf_counter() - start
+    if return_report:
+        peaks = [s["peak_rss"] for s in summaries if s["peak_rss"] is not None]
+        report = {
+            "points": points_total, "tiles": n_tiles, "tile_size": tile_size, "halo": halo, "spacing": spacing,
+            "core_points": [s["core"] for s in summaries], "halo_points": [s["halo"] for s in summaries],
+            "tile_seconds": [s["seconds"] for s in summaries], "tile_stats": [s["stats"] for s in summaries],
+            "signs": signs.astype(int).tolist(), "groups": decisions,
+            "edges": int(np.count_nonzero(np.triu(count >= MIN_SHARED, 1))),
+            "edge_agreement": _edge_agreement(weight, count, signs),
+            "worker_peak_rss": max(peaks) if peaks else None, "timings": timings,
+            "sample": None if sample.result() is None else {"points": len(sample.result()[0]), "stats": sample.result()[2]},
+            "points_per_second": points_total / max(timings["total"], 1e-9),
+        }
+        result.append(report)
+    return result[0] if len(result) == 1 else tuple(result)
+
+
+def _edge_agreement(weight, count, signs):
+    """Share of shared halo points whose two tiles agree in sign after reconciliation
+    (weights are dot products, so this is the mean agreement mapped to [0, 1])."""
+    iu = np.triu_indices(len(weight), 1)
+    total = count[iu].sum()
+    if total == 0:
+        return None
+    signed = (weight * np.outer(signs, signs))[iu].sum()
+    return float(0.5 + 0.5 * signed / total)
+
+
+# --------------------------------------------------------------------------------------------
+# The CLI's tiled path: dipole-rs-cli tiles/*.laz --out-dir oriented/ [--dask [ADDRESS]]
+
+
+def run_cli(args, progress, error):
+    """``dipole-rs-cli INPUT... --out-dir DIR [--dask [ADDRESS]]``: `orient_tiled` on the inputs.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The CLI's arguments (``input`` is the list of inputs).
+    progress : dipole_rs.cli.Progress
+        Where the per-tile lines go (stderr).
+    error : type
+        The CLI's user-error exception (reported as one line, exit status 2).
+
+    Returns
+    -------
+    int
+        0 on success.
+    """
+    inputs = [Path(p) for p in args.input]
+    address = args.dask
+    if address not in (None, "local") and "://" not in address and Path(address).exists():
+        # `--dask a.laz b.laz` read the first input as the address: it is an input.
+        inputs.insert(0, Path(address))
+        address = "local"
+    if args.out_dir is None:
+        raise error("several inputs and --dask need --out-dir (one oriented file per input is written there)")
+    for flag, value in (("-o/--output", args.output), ("--mesh", args.mesh), ("--preview", args.preview),
+                        ("--json", args.json), ("--reference", args.reference)):
+        if value is not None:
+            raise error(f"{flag} is not available with --out-dir (tiled orientation)")
+    if args.normals == "keep":
+        raise error("--normals keep is not available with --out-dir (tiled orientation)")
+    if args.k is not None and args.k < 3:
+        raise error(f"--k must be at least 3, got {args.k}")
+    for p in inputs:
+        if not p.exists():
+            raise error(f"input file not found: {p}")
+        if p.is_dir():
+            raise error(f"input is a directory: {p}")
+    out_dir = Path(args.out_dir)
+    if not out_dir.is_dir():
+        raise error(f"--out-dir does not exist: {out_dir}")
+    options = {"network": not args.no_network, "method": args.normals}
+    if args.k is not None:
+        options["k"] = args.k
+    said = []
+    if args.viewpoint is not None:
+        options["viewpoint"] = np.array(args.viewpoint, dtype=np.float64)
+        said.append(f"viewpoint {tuple(args.viewpoint)} from --viewpoint")
+    if args.up is not None:
+        if not np.any(args.up):
+            raise error("--up must not be the zero vector")
+        options["up"] = np.array(args.up, dtype=np.float64)
+        said.append(f"up {tuple(args.up)} from --up")
+    elif not args.no_hints and all(_is_las(p) for p in inputs):
+        options["up"] = np.array([0.0, 0.0, 1.0])
+        said.append("up (0, 0, 1) for LAS/LAZ (aerial data is seen from above; --no-hints ignores it)")
+    if said:
+        progress.message("hint: " + "; ".join(said))
+    client = None if address in (None, "local") else address
+    progress.message(f"tiled orientation of {len(inputs)} file(s) on "
+                     f"{'a local Dask cluster' if client is None else client}")
+    _, report = orient_tiled(inputs, client=client, out_dir=out_dir, confidence=bool(args.confidence),
+                             progress=lambda info: progress.message(info.line()), return_report=True, **options)
+    progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
+                     f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
+    return 0

@@ -1,0 +1,217 @@
+"""dipole_rs.distributed: tiled orientation on Dask (an in-process cluster, small clouds)."""
+
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("dask.distributed")
+laspy = pytest.importorskip("laspy")
+
+import dipole_rs  # noqa: E402
+from dipole_rs import distributed as D  # noqa: E402
+from dipole_rs.io import read_point_cloud  # noqa: E402
+
+OPTIONS = {"network": False}  # the network-free rule: the same on both paths, twice as fast
+
+
+@pytest.fixture(scope="module")
+def client():
+    from dask.distributed import Client
+
+    with Client(processes=False, n_workers=2, threads_per_worker=1, dashboard_address=":0") as c:
+        yield c
+
+
+def bumpy_sphere(n, seed=0):
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    r = 1 + 0.05 * np.sin(5 * d[:, 0]) * np.sin(5 * d[:, 1])
+    return d * r[:, None], d  # the radial direction is outward on this mild bump
+
+
+def terrain(n, size=2.0, seed=0):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, size, size=(n, 2))
+    z = 0.1 * np.sin(5 * xy[:, 0]) * np.cos(3.5 * xy[:, 1])
+    gx = 0.5 * np.cos(5 * xy[:, 0]) * np.cos(3.5 * xy[:, 1])
+    gy = -0.35 * np.sin(5 * xy[:, 0]) * np.sin(3.5 * xy[:, 1])
+    up = np.c_[-gx, -gy, np.ones(n)]
+    return np.c_[xy, z], up / np.linalg.norm(up, axis=1, keepdims=True)
+
+
+def agreement(a, b):
+    return float(np.mean(np.einsum("ij,ij->i", a, b) > 0))
+
+
+def write_las(path, points):
+    header = laspy.LasHeader(point_format=3, version="1.2")
+    header.scales = [1e-5] * 3
+    header.offsets = [0.0, 0.0, 0.0]
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+    las.intensity = np.arange(len(points)) % 65535
+    las.write(str(path))
+
+
+@pytest.mark.parametrize("shape", ["closed", "terrain"])
+def test_tiled_agrees_with_single_machine(client, shape):
+    points, truth = bumpy_sphere(80_000) if shape == "closed" else terrain(80_000)
+    single = dipole_rs.orient(points, **OPTIONS)
+    seen = []
+    tiled, report = D.orient_tiled(points, tile_size=20_000, client=client, progress=seen.append,
+                                   return_report=True, **OPTIONS)
+    assert tiled.shape == points.shape and tiled.dtype == np.float32
+    assert np.allclose(np.linalg.norm(tiled, axis=1), 1, atol=1e-4)
+    assert 4 <= report["tiles"] <= 9
+    assert sum(report["core_points"]) == len(points)
+    assert min(report["halo_points"]) > 0
+    assert agreement(tiled, single) >= 0.999
+    assert agreement(tiled, truth) >= agreement(single, truth) - 0.001
+    assert seen[-1].done == seen[-1].total == report["tiles"]
+    assert seen[-1].points_done == len(points) and seen[-1].points_per_second > 0
+    assert "tiles" in seen[-1].line()
+
+
+def _flipping(monkeypatch, which):
+    """Make `_orient_tile` return tile `which` (a predicate on the Tile) with its sign flipped,
+    as a tile oriented the wrong way round would come back."""
+    original = D._orient_tile
+
+    def flipped(tile, *args, **kwargs):
+        summary, payload = original(tile, *args, **kwargs)
+        if which(tile):
+            payload = dict(payload, normals=-payload["normals"])
+            records = dict(summary["records"], normals=-summary["records"]["normals"])
+            centroids, moments = summary["moments"]
+            summary = dict(summary, records=records, moments=(centroids, -moments))
+        return summary, payload
+
+    monkeypatch.setattr(D, "_orient_tile", flipped)
+
+
+def test_flipped_tile_is_fixed_by_the_halos(client, monkeypatch):
+    points, truth = bumpy_sphere(80_000, seed=1)
+    _flipping(monkeypatch, lambda tile: tile.index == 1)
+    tiled, report = D.orient_tiled(points, tile_size=20_000, client=client, return_report=True, **OPTIONS)
+    assert report["signs"][1] == -1 and report["signs"].count(-1) == 1
+    assert agreement(tiled, truth) >= 0.999
+
+
+def _terrain_tiles(tmp_path, n=60_000):
+    """Three adjacent LAS tiles and an island tile that touches none of them (a gap of 0.3,
+    far more than the halo)."""
+    points, truth = terrain(n, size=2.0, seed=2)
+    boxes = {"a": (0, 1, 0, 1), "b": (1, 2, 0, 1), "c": (0, 1, 1, 2), "island": (1.3, 2, 1.3, 2)}
+    folder = tmp_path / "tiles"
+    folder.mkdir()
+    files, truths = [], []
+    for name, (x0, x1, y0, y1) in boxes.items():
+        inside = (points[:, 0] >= x0) & (points[:, 0] < x1) & (points[:, 1] >= y0) & (points[:, 1] < y1)
+        write_las(folder / f"{name}.las", points[inside])
+        files.append(folder / f"{name}.las")
+        truths.append(truth[inside])
+    return folder, files, truths
+
+
+def test_las_tiles_round_trip_and_isolated_tile_takes_the_field(client, tmp_path, monkeypatch):
+    folder, files, truths = _terrain_tiles(tmp_path)
+    island = files.index(folder / "island.las")
+    _flipping(monkeypatch, lambda tile: tile.part == island)
+    out = tmp_path / "out"
+    out.mkdir()
+    result, report = D.orient_tiled(folder, client=client, out_dir=out, confidence=True, return_report=True,
+                                    **OPTIONS)
+    assert result is None
+    assert report["tiles"] == 4
+    groups = {tuple(g["tiles"]): g for g in report["groups"]}
+    assert groups[(island,)]["rule"] == "field" and groups[(island,)]["flipped"]
+    for path, truth in zip(files, truths):
+        original = read_point_cloud(path)
+        written = read_point_cloud(out / path.name)
+        assert written.format == "las"
+        np.testing.assert_array_equal(written.points, original.points)
+        np.testing.assert_array_equal(written.properties["intensity"], original.properties["intensity"])
+        assert written.normals is not None
+        assert agreement(written.normals, truth) >= 0.999
+        conf = written.properties["orientation_confidence"]
+        assert conf.shape == (len(truth),) and np.all((conf >= 0) & (conf <= 1))
+    assert not any(p.name.startswith(".") or "tmp" in p.name for p in out.iterdir())
+
+
+def test_file_source_without_out_dir_returns_per_file_normals(client, tmp_path):
+    _, files, truths = _terrain_tiles(tmp_path, n=30_000)
+    normals = D.orient_tiled([str(f) for f in files], client=client, **OPTIONS)
+    assert [len(x) for x in normals] == [len(t) for t in truths]
+    for got, truth in zip(normals, truths):
+        assert agreement(got, truth) >= 0.999
+
+
+def test_big_file_is_split_into_tiles(client, tmp_path):
+    points, truth = terrain(40_000, seed=3)
+    write_las(tmp_path / "one.las", points)
+    normals, report = D.orient_tiled([tmp_path / "one.las"], tile_size=10_000, client=client, return_report=True,
+                                     **OPTIONS)
+    assert report["tiles"] >= 4 and sum(report["core_points"]) == len(points)
+    assert agreement(normals[0], truth) >= 0.999
+
+
+def test_cli_tiles_to_out_dir(tmp_path, capsys):
+    from dipole_rs.cli import main
+
+    _, files, truths = _terrain_tiles(tmp_path, n=20_000)
+    out = tmp_path / "oriented"
+    out.mkdir()
+    assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network"]) == 0
+    err = capsys.readouterr().err
+    assert "4/4 tiles" in err and "points/s" in err and "up (0, 0, 1)" in err
+    for path, truth in zip(files, truths):
+        assert agreement(read_point_cloud(out / path.name).normals, truth) >= 0.999
+
+
+def test_cli_several_inputs_need_out_dir(tmp_path, capsys):
+    from dipole_rs.cli import main
+
+    _, files, _ = _terrain_tiles(tmp_path, n=4_000)
+    assert main([str(f) for f in files]) == 2
+    assert "--out-dir" in capsys.readouterr().err
+    assert main([str(files[0]), "--out-dir", str(tmp_path / "missing")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main([str(files[0]), "--out-dir", str(tmp_path), "--mesh", "m.ply"]) == 2
+    assert "--mesh" in capsys.readouterr().err
+
+
+def test_bad_inputs(client, tmp_path):
+    points, _ = terrain(5_000)
+    with pytest.raises(ValueError, match="empty list"):
+        D.orient_tiled([], client=client)
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        D.orient_tiled([tmp_path / "nope.las"], client=client)
+    with pytest.raises(ValueError, match="no files"):
+        D.orient_tiled(tmp_path, client=client)
+    with pytest.raises(ValueError, match="out_dir is for file sources"):
+        D.orient_tiled(points, client=client, out_dir=tmp_path)
+    with pytest.raises(ValueError, match="points"):
+        D.orient_tiled(points[:, :2], client=client)
+    with pytest.raises(TypeError, match="known"):
+        D.orient_tiled(points, client=client, known=np.ones(len(points), bool))
+    with pytest.raises(ValueError, match="tile_size"):
+        D.orient_tiled(points, client=client, tile_size=10)
+    with pytest.raises(ValueError, match="halo"):
+        D.orient_tiled(points, client=client, halo=0)
+    with pytest.raises(TypeError, match="client"):
+        D.orient_tiled(points, client=42)
+    with pytest.raises(TypeError, match="progress"):
+        D.orient_tiled(points, client=client, progress="yes")
+    with pytest.raises(ValueError, match="one viewpoint"):
+        D.orient_tiled(points, client=client, viewpoint=points)
+    write_las(tmp_path / "a.las", points)
+    with pytest.raises(ValueError, match="would replace it"):
+        D.orient_tiled([tmp_path / "a.las"], client=client, out_dir=tmp_path)
+
+
+def test_missing_dask_names_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    with pytest.raises(ImportError, match=r'pip install "dipole-rs\[dask\]"'):
+        D.orient_tiled(np.zeros((10, 3)))
