@@ -72,7 +72,7 @@ def test_viewpoint_turns_a_single_view_scene_to_the_camera():
     points, truth, camera = single_view_scene()
     normals = dipole_rs.orient(points, viewpoint=camera, network=False)
     assert facing(normals, truth).mean() >= 0.995
-    # Certain points (view ray at most 70 degrees off the normal) always face the camera.
+    # Certain points (view ray at most 84 degrees off the normal) always face the camera.
     ray = camera - points
     ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     clear = np.abs(np.einsum("ij,ij->i", normals, ray)) >= hints.VIEW_RAMP[1]
@@ -143,7 +143,7 @@ def test_hints_on_large_clouds_go_through_representatives():
     assert result.stats["oriented_points"] < len(points)
     assert facing(result.normals, truth).mean() >= 0.99
     ray = camera - points
-    clear = np.abs(np.einsum("ij,ij->i", result.normals, ray / np.linalg.norm(ray, axis=1, keepdims=True))) >= 0.34
+    clear = np.abs(np.einsum("ij,ij->i", result.normals, ray / np.linalg.norm(ray, axis=1, keepdims=True))) >= hints.VIEW_RAMP[1]
     assert facing(result.normals[clear], ray[clear]).all()
 
 

@@ -116,11 +116,11 @@ def orient(
     viewpoint : (3,) or (n, 3) array_like of float, optional
         Where the sensor was: one position, or one per point (merged scans). Every surface a
         sensor sees faces it, so this is evidence for the propagation: points whose normal is
-        at most 70 degrees off the view ray get the sign facing the sensor; the rest (grazing,
+        at most 84 degrees off the view ray get the sign facing the sensor; the rest (grazing,
         occluded or noisy parts) get theirs from the dipole field, seeded by the former.
     up : (3,) array_like of float, optional
         A direction the captured surfaces face from far away (aerial LiDAR: ``(0, 0, 1)``).
-        Surfaces within 60 degrees of it face it; walls get their sign from propagation.
+        Surfaces within 72.5 degrees of it face it; walls get their sign from propagation.
     known : (n,) array_like of bool, optional
         Points whose given `normals` sign is trusted: they keep it and anchor the rest.
     return_confidence : bool, optional
