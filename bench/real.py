@@ -321,8 +321,10 @@ def render(rows, stages, setup, info, quick):
                 str(full["global_flip"]), f"{full['mean_winding']:.3f}"])
         parts += ["## Stage by stage (dipole-rs, no hint)\n",
                   md_table(s_headers, s_rows, align=["l", "l"] + ["r"] * (len(s_headers) - 2)), "",
-                  "Every stage as `pipeline._orient_all` runs it (`_core.prepare`, the network's `coherent_patches`, "
-                  "`_core.propagate`), on at most 100k representatives, scored on the judged points: "
+                  "The core's stages as `pipeline._orient_all` chains them (`_core.prepare`, the network's `coherent_patches`, "
+                  "`_core.propagate`), on at most 100k representatives, without the prior that `orient` now adds on "
+                  "open clouds (`hints.implied`: a frame in sensor coordinates faces the origin, a height field +z), "
+                  "scored on the judged points: "
                   "`normals > 30° off`: unoriented normals more than 30° from the truth (simulated only); "
                   "`inside patches`: judged points that disagree with their patch's majority (the coherence step's "
                   "errors, which no patch sign can fix); `propagation`: outward share after propagation and the global "
