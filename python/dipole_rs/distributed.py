@@ -4,6 +4,10 @@ The cloud is split into spatial tiles in xy (aerial and terrestrial captures spr
 more than in z) of about `tile_size` points each, and every tile is oriented on a Dask worker
 with `dipole_rs.orient_detailed`, together with a halo: the points of the other tiles within
 `halo` of its box, so that its normals and signs near its border see the surface beyond it.
+Every tile is also given, as its `reference`, the part near it of one global sample of the
+cloud (about 95 000 points, oriented first in one piece as `orient` orients its representatives):
+so all tiles start from one global orientation, and an open tile of a closed surface does not
+imply a hint of its own (a tile of a box's top and bottom looks like a height field facing up).
 The tiles' signs are then reconciled globally:
 
 1. Halo agreement. Points near the border between two tiles are oriented by both; the sum of
@@ -58,7 +62,7 @@ FIELD_DECISIVE = 0.1
 #: every tile takes them as its `reference`, so that open tiles of a closed surface do not each
 #: imply a hint of their own (a side of a box is a height field) and all tiles start from one
 #: global orientation; the halos then reconcile what the tiles still disagree on.
-GLOBAL_SAMPLE = 100_000
+GLOBAL_SAMPLE = 95_000  # under orient's default max_points, so it is oriented in full
 #: The reference points a tile gets: those within this many halos of its box.
 REFERENCE_MARGIN = 2.0
 #: Points sampled to measure the point spacing.
@@ -343,14 +347,23 @@ def _strips(part, points, tiles, halo):
     return out
 
 
-def _file_strips(part, tiles, halo, rate):
-    """This part's halo strips (see `_strips`) and its share (ids, xyz) of the global sample."""
+def _file_strips(part, tiles, halo, rate, scratch):
+    """This part's halo strips (see `_strips`) and its share (ids, xyz) of the global sample.
+    With a `scratch` folder, the part's coordinates are also left there (raw float64) for its
+    tiles, so that a compressed file is decoded once for the halos and once for the output
+    rather than once more per tile."""
     points = _read_xyz(part.path)
     if len(points) != part.count:
         raise ValueError(f"{part.path} has {len(points)} points but its header says {part.count}")
+    if scratch is not None:
+        np.save(_scratch_xyz(scratch, part), points)
     ids = _ids(part.index, np.arange(len(points)))
     rows = _id_sample(ids, rate)
     return _strips(part, points, tiles, halo), (ids[rows], points[rows])
+
+
+def _scratch_xyz(scratch, part):
+    return os.path.join(scratch, f"part-{part.index}.npy")
 
 
 def _orient_sample(pieces, options):
@@ -449,8 +462,9 @@ def _orient_array_tile(tile, core_rows, core_points, halo_ids, halo_points, halo
                         options, confidence, sample)
 
 
-def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample):
-    points = _read_xyz(part.path)
+def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample, scratch):
+    cached = None if scratch is None else _scratch_xyz(scratch, part)
+    points = np.load(cached) if cached is not None and os.path.exists(cached) else _read_xyz(part.path)
     if len(points) != part.count:
         raise ValueError(f"{part.path} changed while being oriented: {len(points)} points, {part.count} planned")
     rows = np.flatnonzero(_leaves(part.tree, points[:, :2]) == tile.leaf)
@@ -459,8 +473,24 @@ def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, 
     pieces = [piece for piece in halo_pieces if piece is not None]
     halo_ids = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, np.int64)
     halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, 3))
-    return _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate, options,
-                        confidence, sample)
+    summary, payload = _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate,
+                                    options, confidence, sample)
+    if scratch is not None:
+        # Spilled to the output folder until the file is written: a worker holds one tile at a time.
+        path = os.path.join(scratch, f"tile-{tile.index}.npz")
+        arrays = {"rows": payload["rows"], "normals": payload["normals"]}
+        if payload["confidence"] is not None:
+            arrays["confidence"] = payload["confidence"]
+        np.savez(path, **arrays)
+        payload = {"path": path}
+    return summary, payload
+
+
+def _load_payload(payload):
+    if "path" not in payload:
+        return payload
+    with np.load(payload["path"]) as f:
+        return {"rows": f["rows"], "normals": f["normals"], "confidence": f["confidence"] if "confidence" in f else None}
 
 
 def _pick(strips_and_sample, key):
@@ -469,14 +499,6 @@ def _pick(strips_and_sample, key):
 
 def _sample_of(strips_and_sample):
     return strips_and_sample[1]
-
-
-def _first(pair):
-    return pair[0]
-
-
-def _second(pair):
-    return pair[1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -623,7 +645,7 @@ def _group_signs(summaries, signs, groups):
 # Writing (on the workers)
 
 
-def _write_file(part, out_path, payloads, signs, confidence_name):
+def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None):
     from .io import read_point_cloud, write_point_cloud
 
     cloud = read_point_cloud(part.path)
@@ -632,6 +654,7 @@ def _write_file(part, out_path, payloads, signs, confidence_name):
     conf = np.zeros(n, np.float32) if confidence_name else None
     filled = np.zeros(n, bool)
     for (tile_index, payload) in payloads:
+        payload = _load_payload(payload)
         normals[payload["rows"]] = payload["normals"] * np.float32(signs[tile_index])
         filled[payload["rows"]] = True
         if conf is not None and payload["confidence"] is not None:
@@ -646,6 +669,10 @@ def _write_file(part, out_path, payloads, signs, confidence_name):
         properties[confidence_name] = conf
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     write_point_cloud(out_path, cloud.points, normals, properties, coord_dtype=coord_dtype, like=cloud)
+    if scratch is not None:  # this part's spilled tiles and coordinates are no longer needed
+        for path in [p["path"] for _, p in payloads if "path" in p] + [_scratch_xyz(scratch, part)]:
+            if os.path.exists(path):
+                os.remove(path)
     return n
 
 
@@ -833,6 +860,22 @@ def _report_progress(progress, stage, done, total, points_done, points_total, st
 
 
 def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start):
+    if out_dir is None:
+        return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
+                       options, start, None)
+    import shutil
+    import tempfile
+
+    scratch = tempfile.mkdtemp(prefix=".dipole-rs-tiles-", dir=out_dir)
+    try:
+        return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
+                       options, start, scratch)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
+            scratch):
     distributed = _dask()
     timings = {}
     phase = time.perf_counter()
@@ -889,23 +932,28 @@ def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, r
                 _orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate, options,
                 confidence, sample, pure=False))
     else:
-        strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, pure=False) for p in parts}
+        strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, pure=False)
+                         for p in parts}
         sample = client.submit(_orient_sample, [client.submit(_sample_of, f, pure=False) for f in strip_futures.values()],
                                options, pure=False)
         for tile in tiles:
             pieces = [client.submit(_pick, strip_futures[p.index], tile.index, pure=False)
                       for p in parts if _boxes_touch(tile.lo, tile.hi, p.lo, p.hi, halo)]
             tile_futures.append(client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate,
-                                              options, confidence, sample, pure=False))
-    summary_futures = [client.submit(_first, f, pure=False) for f in tile_futures]
-    payload_futures = [client.submit(_second, f, pure=False) for f in tile_futures]
+                                              options, confidence, sample, scratch, pure=False))
+        del strip_futures, pieces  # the tiles that need a strip keep it; nothing else does
     summaries = [None] * n_tiles
-    index_of = {f.key: i for i, f in enumerate(summary_futures)}
+    payloads = [None] * n_tiles
+    index_of = {f.key: i for i, f in enumerate(tile_futures)}
     points_done = 0
-    for done, future in enumerate(distributed.as_completed(summary_futures), 1):
-        s = future.result()
-        summaries[index_of[future.key]] = s
-        points_done += s["core"]
+    # Each tile's result is fetched as soon as it is done (and so freed on its worker): an
+    # array's normals are assembled here, files' are spilled under out_dir by the workers.
+    for done, future in enumerate(distributed.as_completed(tile_futures), 1):
+        summary, payload = future.result()
+        i = index_of[future.key]
+        summaries[i], payloads[i] = summary, payload
+        future.release()
+        points_done += summary["core"]
         _report_progress(progress, "orient", done, n_tiles, points_done, points_total, start, phase)
     del tile_futures
     timings["orient"] = time.perf_counter() - phase
@@ -919,45 +967,36 @@ def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, r
     phase = time.perf_counter()
 
     # --- output
-    result = []
-    if array is not None:
-        normals = np.empty((len(array), 3), np.float32)
-        conf = np.empty(len(array), np.float32) if confidence else None
-        for tile, future in zip(tiles, payload_futures):
-            payload = future.result()
-            normals[payload["rows"]] = payload["normals"] * np.float32(signs[tile.index])
+    def assemble(n, tile_indices):
+        normals = np.zeros((n, 3), np.float32)
+        conf = np.zeros(n, np.float32) if confidence else None
+        for t in tile_indices:
+            payload = payloads[t]
+            normals[payload["rows"]] = payload["normals"] * np.float32(signs[t])
             if conf is not None:
                 conf[payload["rows"]] = payload["confidence"]
+            payloads[t] = None
+        return normals, conf
+
+    if array is not None:
+        normals, conf = assemble(len(array), range(n_tiles))
         result = [normals] + ([conf] if confidence else [])
     elif out_dir is not None:
         from .cli import CONFIDENCE_PROPERTY
 
         writes = []
         for part in parts:
-            mine = [(t.index, payload_futures[t.index]) for t in tiles if t.part == part.index]
-            writes.append(client.submit(_write_file, part, str(out_dir / Path(part.path).name),
-                                        [(i, f) for i, f in mine], signs,
-                                        CONFIDENCE_PROPERTY if confidence else None, pure=False))
+            mine = [(t.index, payloads[t.index]) for t in tiles if t.part == part.index]
+            writes.append(client.submit(_write_file, part, str(out_dir / Path(part.path).name), mine, signs,
+                                        CONFIDENCE_PROPERTY if confidence else None, scratch, pure=False))
         written = 0
         for done, future in enumerate(distributed.as_completed(writes), 1):
             written += future.result()
             _report_progress(progress, "write", done, len(parts), written, points_total, start, phase)
         result = [None]
     else:
-        per_file_normals, per_file_conf = [], []
-        for part in parts:
-            normals = np.zeros((part.count, 3), np.float32)
-            conf = np.zeros(part.count, np.float32) if confidence else None
-            for t in tiles:
-                if t.part != part.index:
-                    continue
-                payload = payload_futures[t.index].result()
-                normals[payload["rows"]] = payload["normals"] * np.float32(signs[t.index])
-                if conf is not None:
-                    conf[payload["rows"]] = payload["confidence"]
-            per_file_normals.append(normals)
-            per_file_conf.append(conf)
-        result = [per_file_normals] + ([per_file_conf] if confidence else [])
+        per_file = [assemble(part.count, [t.index for t in tiles if t.part == part.index]) for part in parts]
+        result = [[n for n, _ in per_file]] + ([[c for _, c in per_file]] if confidence else [])
     timings["output"] = time.perf_counter() - phase
     timings["total"] = time.perf_counter() - start
     if return_report:
