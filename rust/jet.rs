@@ -113,9 +113,19 @@ pub fn normal_at(p: Vec3, neighbourhood: &[Vec3], method: NormalMethod) -> Vec3 
     let pca = normalize_or(frame[0], [0.0, 0.0, 1.0]);
     match method {
         NormalMethod::Pca => pca,
-        NormalMethod::Jet => jet_normal(p, used, frame).unwrap_or(pca),
+        NormalMethod::Jet => jet_normal(p, used, frame)
+            .filter(|n| (n[0] * pca[0] + n[1] * pca[1] + n[2] * pca[2]).abs() >= JET_MAX_TILT_COS)
+            .unwrap_or(pca),
     }
 }
+
+/// A jet normal more than this far (cos of 30 degrees) from its neighbourhood's PCA normal comes
+/// from an ill-posed fit, not from curvature, and the PCA normal is used: on airborne scan
+/// lines five times denser along track than across, a neighbourhood holds two or three lines,
+/// the quadratic across them is barely determined and the fitted slope is wild (simulated
+/// strip: 58% of the judged normals more than 45 degrees off with jets alone, 4% with PCA).
+/// On smooth surfaces sampled at any density jets stay within a few degrees of PCA.
+const JET_MAX_TILT_COS: f64 = 0.866;
 
 fn jet_normal(p: Vec3, neighbourhood: &[Vec3], frame: [Vec3; 3]) -> Option<Vec3> {
     if neighbourhood.len() < 6 {
@@ -174,12 +184,21 @@ const NOISE_TO_RADIUS: f64 = 0.107;
 /// `NOISE_K` nearest neighbours from their best-fit plane, over the spacing implied by their
 /// radius (`r / sqrt(NOISE_K / pi)`). Scale-free; about 0.02-0.09 on clean scans.
 pub fn noise_in_spacings(points: &[Vec3], index: &PointIndex) -> f64 {
+    local_shape(points, index).0
+}
+
+/// The medians over a sample of the cloud of two shapes of its `NOISE_K`-neighbourhoods: the
+/// noise in spacings (see [`noise_in_spacings`]) and the spread, the middle over the largest
+/// eigenvalue of the scatter (about 0.46-0.55 on surfaces sampled evenly, 0.6-0.7 on scanner
+/// grids, 0.24-0.35 on airborne scan lines two to five times denser along track than across,
+/// where the nearest points lie on one line).
+pub fn local_shape(points: &[Vec3], index: &PointIndex) -> (f64, f64) {
     let n = points.len();
     if n < NOISE_K {
-        return 0.0;
+        return (0.0, 1.0);
     }
     let stride = n.div_ceil(NOISE_SAMPLE).max(1);
-    let mut ratios: Vec<f64> = (0..n)
+    let (mut noise, mut spread): (Vec<f64>, Vec<f64>) = (0..n)
         .into_par_iter()
         .step_by(stride)
         .map_init(
@@ -193,26 +212,36 @@ pub fn noise_in_spacings(points: &[Vec3], index: &PointIndex) -> f64 {
                 let (values, _) = sym_eigen3(scatter);
                 let spacing = radius / (NOISE_K as f64 / std::f64::consts::PI).sqrt();
                 let off_plane = (values[0].max(0.0) / NOISE_K as f64).sqrt();
-                if spacing > 0.0 { off_plane / spacing } else { 0.0 }
+                let noise = if spacing > 0.0 { off_plane / spacing } else { 0.0 };
+                let spread = if values[2] > 0.0 { values[1].max(0.0) / values[2] } else { 1.0 };
+                (noise, spread)
             },
         )
-        .filter(|r| r.is_finite())
-        .collect();
-    if ratios.is_empty() {
-        return 0.0;
+        .filter(|(a, b)| a.is_finite() && b.is_finite())
+        .unzip();
+    if noise.is_empty() {
+        return (0.0, 1.0);
     }
-    let mid = ratios.len() / 2;
-    *ratios.select_nth_unstable_by(mid, f64::total_cmp).1
+    let mid = noise.len() / 2;
+    let noise = *noise.select_nth_unstable_by(mid, f64::total_cmp).1;
+    let spread = *spread.select_nth_unstable_by(mid, f64::total_cmp).1;
+    (noise, spread)
 }
 
-/// Neighbours for normal estimation (and the graphs built on it) that keep the noise a small
-/// share of the neighbourhood's radius: `BASE_K` on clean and mildly noisy clouds, up to
-/// `MAX_AUTO_K` under heavy noise. A neighbourhood of k points has radius about
-/// `sqrt(k / pi)` spacings.
+/// Below this median spread the sampling is anisotropic (scan lines): k grows so that a
+/// neighbourhood spans several lines, like `(ISOTROPIC_SPREAD / spread)^2` (simulated strip at
+/// five times: judged normals more than 45 degrees off 4.5% at k = 20, 2.3% at 40).
+const ANISOTROPIC_SPREAD: f64 = 0.4;
+const ISOTROPIC_SPREAD: f64 = 0.45;
+
 pub fn auto_k(points: &[Vec3], index: &PointIndex) -> usize {
-    let noise = noise_in_spacings(points, index);
+    let (noise, spread) = local_shape(points, index);
     let wanted = std::f64::consts::PI * (noise / NOISE_TO_RADIUS).powi(2);
-    let k = if wanted.is_finite() { wanted.round() as usize } else { MAX_AUTO_K };
+    let mut k = if wanted.is_finite() { wanted.round() as usize } else { MAX_AUTO_K };
+    if spread < ANISOTROPIC_SPREAD {
+        let scale = (ISOTROPIC_SPREAD / spread.max(1e-6)).powi(2);
+        k = k.max((BASE_K as f64 * scale).round().min(MAX_AUTO_K as f64) as usize);
+    }
     k.clamp(BASE_K, MAX_AUTO_K).min(points.len().max(3))
 }
 
@@ -276,6 +305,17 @@ mod tests {
         let scaled: Vec<Vec3> = noisy.iter().map(|p| [p[0] * 1e3 + 5.0, p[1] * 1e3, p[2] * 1e3]).collect();
         assert_eq!(k_of(&scaled), k_noisy);
         assert_eq!(k_of(&clean[..5]), 5.min(BASE_K).max(3));
+    }
+
+    #[test]
+    fn auto_k_grows_on_scan_lines() {
+        // Lines 6 spacings apart, points 1 spacing apart along them, slightly jittered.
+        let jitter = |i: usize| ((i as f64 * 78.233).sin() * 43758.5453).fract() * 0.2;
+        let lines: Vec<Vec3> = (0..8000).map(|i| [(i % 200) as f64 + jitter(i), (i / 200) as f64 * 6.0 + jitter(i + 7), 0.0]).collect();
+        let k = auto_k(&lines, &PointIndex::new(&lines));
+        assert!(k > BASE_K + 10 && k <= MAX_AUTO_K, "k = {k}, shape {:?}", local_shape(&lines, &PointIndex::new(&lines)));
+        let even: Vec<Vec3> = (0..8000).map(|i| [(i % 100) as f64 + jitter(i), (i / 100) as f64 + jitter(i + 7), 0.0]).collect();
+        assert_eq!(auto_k(&even, &PointIndex::new(&even)), BASE_K);
     }
 
     #[test]
