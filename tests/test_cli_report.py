@@ -84,3 +84,44 @@ def test_reference_errors(ball, tmp_path, capsys):
     err = capsys.readouterr().err
     assert "--json directory does not exist" in err and "prepare" not in err
     assert sorted(os.listdir(tmp_path)) == ["ball.ply", "bare.ply"]
+
+
+def write_strip_las(path, with_records=True):
+    import laspy
+
+    from dipole_rs import captures
+
+    scene = captures.airborne_scene(seed=5, size=(50.0, 30.0), n_buildings=2, n_trees=4)
+    cap = captures.airborne_scan(scene, seed=5, altitude=60.0, anisotropy=3.0)
+    header = laspy.LasHeader(point_format=1, version="1.2")
+    header.scales = [0.001, 0.001, 0.001]
+    header.offsets = cap.points.min(axis=0)
+    las = laspy.LasData(header)
+    las.x, las.y, las.z = cap.points.T
+    if with_records:
+        las.gps_time = cap.gps_time
+        las.scan_angle_rank = np.round(cap.scan_angle).astype(np.int8)
+        las.scan_direction_flag = cap.scan_direction.astype(np.uint8)
+    las.write(str(path))
+    return cap
+
+
+def test_las_scan_records_give_per_point_viewpoints(tmp_path, capsys):
+    from dipole_rs import captures
+
+    source = tmp_path / "strip.las"
+    cap = write_strip_las(source)
+    report = tmp_path / "r.json"
+    assert cli.main([str(source), "--no-network", "--json", str(report)]) == 0
+    err = capsys.readouterr().err
+    assert "sensor positions from the scan records of 1 flight line" in err
+    assert json.loads(report.read_text())["hints"] == {"viewpoint": "per point", "up": [0.0, 0.0, 1.0]}
+    oriented = read_point_cloud(tmp_path / "strip.oriented.las")
+    assert captures.judged_score(oriented.normals, cap.normals, None, oriented.points, "aerial")["outward"] > 0.99
+
+
+def test_las_without_scan_records_uses_up_only(tmp_path, capsys):
+    source = tmp_path / "strip.las"
+    write_strip_las(source, with_records=False)
+    assert cli.main([str(source), "--no-network", "-q", "--json", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["hints"] == {"up": [0.0, 0.0, 1.0]}

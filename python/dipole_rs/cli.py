@@ -373,6 +373,12 @@ def _hints(args, cloud):
         kwargs["up"], from_file = cloud.up, True
         said.append(f"up {_vector_text(cloud.up)} for {cloud.format.upper()} (aerial data is "
                     "seen from above)")
+    if "viewpoint" not in kwargs and not args.no_hints:
+        trajectory = _scanline_viewpoints(cloud)
+        if trajectory is not None:
+            kwargs["viewpoint"], lines, from_file = trajectory[0], trajectory[1], True
+            said.append(f"per-point sensor positions from the scan records of {lines} flight "
+                        "line(s)")
     if not all(np.all(np.isfinite(v)) for v in kwargs.values()):
         raise CliError("--viewpoint and --up must be finite numbers")
     if said:
@@ -384,6 +390,36 @@ def _hints(args, cloud):
     else:
         line = None
     return kwargs, line
+
+
+#: LAS dimensions that give the aircraft's position at each pulse (laspy's names).
+_SCAN_ANGLES = ("scan_angle", "scan_angle_rank")
+
+
+def _scanline_viewpoints(cloud):
+    """Per-point sensor positions from airborne LAS scan records, and the number of flight
+    lines; None when the records are missing or do not give a trajectory."""
+    import numpy as np
+
+    from dipole_rs.sensor import viewpoints_from_scanlines
+
+    props = cloud.properties
+    angle = next((props[name] for name in _SCAN_ANGLES if name in props), None)
+    if angle is None or "gps_time" not in props or "scan_direction_flag" not in props:
+        return None
+    strips = props.get("point_source_id", np.zeros(len(cloud.points), dtype=np.int64))
+    viewpoints = np.empty_like(cloud.points)
+    ids = np.unique(strips)
+    try:
+        for strip in ids:
+            rows = np.flatnonzero(strips == strip)
+            viewpoints[rows] = viewpoints_from_scanlines(
+                cloud.points[rows], props["gps_time"][rows], angle[rows], props["scan_direction_flag"][rows])
+    except ValueError:  # too few sweeps, constant angles...: no trajectory, `up` still holds
+        return None
+    if not np.all(np.isfinite(viewpoints)):
+        return None
+    return viewpoints, len(ids)
 
 
 def _run(args, progress):
