@@ -12,7 +12,7 @@ use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
 use crate::knn::PointIndex;
-use crate::linalg::{centroid_and_scatter, normalize_or, solve_dense, sym_eigen3, Vec3};
+use crate::linalg::{centroid_and_scatter, normalize_or, solve_dense_tol, sym_eigen3, Vec3};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NormalMethod {
@@ -113,19 +113,17 @@ pub fn normal_at(p: Vec3, neighbourhood: &[Vec3], method: NormalMethod) -> Vec3 
     let pca = normalize_or(frame[0], [0.0, 0.0, 1.0]);
     match method {
         NormalMethod::Pca => pca,
-        NormalMethod::Jet => jet_normal(p, used, frame)
-            .filter(|n| (n[0] * pca[0] + n[1] * pca[1] + n[2] * pca[2]).abs() >= JET_MAX_TILT_COS)
-            .unwrap_or(pca),
+        NormalMethod::Jet => jet_normal(p, used, frame).unwrap_or(pca),
     }
 }
 
-/// A jet normal more than this far (cos of 30 degrees) from its neighbourhood's PCA normal comes
-/// from an ill-posed fit, not from curvature, and the PCA normal is used: on airborne scan
-/// lines five times denser along track than across, a neighbourhood holds two or three lines,
-/// the quadratic across them is barely determined and the fitted slope is wild (simulated
-/// strip: 58% of the judged normals more than 45 degrees off with jets alone, 4% with PCA).
-/// On smooth surfaces sampled at any density jets stay within a few degrees of PCA.
-const JET_MAX_TILT_COS: f64 = 0.866;
+/// The jet's least-squares system is refused (and the PCA normal used) when a pivot falls to
+/// this share of its largest entry: on airborne scan lines five times denser along track than
+/// across, a neighbourhood holds two or three lines, the quadratic across them is barely
+/// determined and the fitted slope is wild (simulated strip: 58% of the judged normals more
+/// than 45 degrees off with unguarded jets, as few as with PCA with this test). Neighbourhoods
+/// of evenly sampled surfaces, thin walls and noisy scans included, stay far above it.
+const JET_MIN_PIVOT: f64 = 1e-4;
 
 fn jet_normal(p: Vec3, neighbourhood: &[Vec3], frame: [Vec3; 3]) -> Option<Vec3> {
     if neighbourhood.len() < 6 {
@@ -156,7 +154,7 @@ fn jet_normal(p: Vec3, neighbourhood: &[Vec3], frame: [Vec3; 3]) -> Option<Vec3>
             atb[i] += row[i] * z;
         }
     }
-    let a = solve_dense(ata, atb)?;
+    let a = solve_dense_tol(ata, atb, JET_MIN_PIVOT)?;
     // Back in world coordinates; the scale r cancels in the slope.
     let n = [
         -a[1] * e0[0] - a[2] * e1[0] + e2[0],

@@ -129,14 +129,20 @@ pub fn sym_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [Vec3; 3]) {
 /// Solves `A x = b` for a small dense symmetric positive semi-definite `A` (row-major, n x n)
 /// by Gaussian elimination with partial pivoting. `None` when `A` is singular to working
 /// precision relative to its largest pivot.
-pub fn solve_dense<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+pub fn solve_dense<const N: usize>(a: [[f64; N]; N], b: [f64; N]) -> Option<[f64; N]> {
+    solve_dense_tol(a, b, 1e-12)
+}
+
+/// [`solve_dense`], refusing (None) a system whose pivot falls to `min_pivot` times the largest
+/// entry of `a` or below: a cheap test that the system is well conditioned.
+pub fn solve_dense_tol<const N: usize>(mut a: [[f64; N]; N], mut b: [f64; N], min_pivot: f64) -> Option<[f64; N]> {
     let scale_ref = a.iter().flat_map(|r| r.iter()).fold(0.0f64, |m, v| m.max(v.abs()));
     if scale_ref == 0.0 || !scale_ref.is_finite() {
         return None;
     }
     for col in 0..N {
         let pivot = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
-        if a[pivot][col].abs() <= 1e-12 * scale_ref {
+        if a[pivot][col].abs() <= min_pivot * scale_ref {
             return None;
         }
         a.swap(col, pivot);
