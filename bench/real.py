@@ -301,7 +301,8 @@ def render(rows, stages, setup, info, quick):
         "`dipole_rs.sensor.estimate_viewpoint`, or the aircraft positions recovered from GPS time, scan angle and scan "
         "direction by `dipole_rs.sensor.viewpoints_from_scanlines` (time includes the estimate). "
         f"CloudCompare: `-OCTREE_NORMALS AUTO -ORIENT_NORMS_MST {CC_MST_NEIGHBOURS}` headless, its time is the whole "
-        "process (start-up and text I/O included). Open3D: `estimate_normals` + `orient_normals_consistent_tangent_plane`"
+        "process (start-up and text I/O included); its MST is not deterministic: the same input scored 0.54-0.96 "
+        "(sim frame A) and 0.93-0.99 (milk) over four runs of this bench. Open3D: `estimate_normals` + `orient_normals_consistent_tangent_plane`"
         f" with k = {setup['open3d_k']}. Both cannot know the side, so they are given their sign-free score. "
         "Wall clock, one run each, in one process."
     )
