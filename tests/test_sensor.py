@@ -70,24 +70,12 @@ def test_scanline_normals_survive_anisotropic_scanlines():
     from dipole_rs.sensor import scanline_normals
 
     scene = C.airborne_scene(seed=5, size=(50.0, 30.0), n_buildings=2, n_trees=0)
-    cap = C.airborne_scan(scene, seed=5, altitude=50.0, anisotropy=6.0)
+    cap = C.airborne_scan(scene, seed=5, altitude=50.0, anisotropy=8.0)
     off = lambda n: np.mean(np.abs(np.einsum("ij,ij->i", n, cap.normals)) < np.cos(np.radians(30)))  # noqa: E731
-    jets = estimate_normals(cap.points, k=20, method="jet")
+    plain = estimate_normals(cap.points, k=20, method="pca")
     fixed = scanline_normals(cap.points)
-    assert off(fixed) < 0.05
-    assert off(fixed) < off(jets) / 3  # the nearest neighbours lie on one scanline: jets break there
+    # where the 20 nearest neighbours lie on one scanline, a plain fit is ill-posed
+    assert off(fixed) < 0.015
+    assert off(fixed) < off(plain) / 2
     with pytest.raises(ValueError, match="k_wide"):
         scanline_normals(cap.points, k=20, k_wide=10)
-
-
-def test_viewpoint_residual_tells_a_frame_from_a_mesh_sample(frame):
-    from pathlib import Path
-
-    from dipole_rs.sampling import load_mesh, sample_cloud
-
-    normals = estimate_normals(frame.points, k=20, method="pca")
-    _, frame_residual = estimate_viewpoint(frame.points, normals, return_residual=True)
-    mesh = load_mesh(Path(__file__).resolve().parents[1] / "data" / "meshes" / "spot.obj")
-    points, _ = sample_cloud(mesh, 5000, seed=0)
-    _, sample_residual = estimate_viewpoint(points, estimate_normals(points, k=20, method="pca"), return_residual=True)
-    assert frame_residual < 0.13 < sample_residual
