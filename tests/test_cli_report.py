@@ -125,3 +125,17 @@ def test_las_without_scan_records_uses_up_only(tmp_path, capsys):
     write_strip_las(source, with_records=False)
     assert cli.main([str(source), "--no-network", "-q", "--json", str(tmp_path / "r.json")]) == 0
     assert json.loads((tmp_path / "r.json").read_text())["hints"] == {"up": [0.0, 0.0, 1.0]}
+
+
+def test_a_default_pcd_viewpoint_that_saw_nothing_is_ignored(tmp_path, capsys):
+    # PCL writes VIEWPOINT 0 0 0 into every cloud; a closed object away from the origin was not
+    # seen from there, and orienting it towards the origin would turn its far side inward.
+    points, truth = fibonacci_sphere(3000)
+    source = tmp_path / "ball.pcd"
+    write_point_cloud(source, points + [0.0, 0.0, 3.0], None)
+    assert read_point_cloud(source).viewpoint is not None
+    assert cli.main([str(source), "--no-network"]) == 0
+    err = capsys.readouterr().err
+    assert "hint: viewpoint" in err and "hint ignored: viewpoint" in err
+    oriented = read_point_cloud(tmp_path / "ball.oriented.pcd")
+    assert np.mean(np.einsum("ij,ij->i", oriented.normals, truth) > 0) > 0.99

@@ -202,3 +202,21 @@ def test_closed_clouds_imply_no_hint(sphere):
     result = dipole_rs.orient_detailed(points + 5.0, network=False)  # the origin outside it
     assert "implied_hint" not in result.stats
     assert facing(result.normals, truth).mean() > 0.99
+
+
+def test_a_viewpoint_that_cannot_be_the_sensor_is_ignored():
+    # A closed sphere seen from outside: its far side is hidden behind its near side, so no
+    # single sensor there saw all of it (PCL writes VIEWPOINT 0 0 0 into every cloud).
+    points, truth = fibonacci_sphere(6000)
+    with pytest.warns(UserWarning, match="viewpoint ignored: .* hidden behind others"):
+        result = dipole_rs.orient_detailed(points + [0.0, 0.0, 3.0], viewpoint=(0.0, 0.0, 0.0), network=False)
+    assert "viewpoint" in result.stats["ignored_hints"] and result.hints == {}
+    assert facing(result.normals, truth).mean() > 0.99  # outward, as without the hint
+
+
+def test_hidden_share_tells_single_views_from_closed_objects():
+    points, _, camera = single_view_scene(n_sphere=3000, n_ground=2000)
+    assert hints.hidden_share(points, camera) < hints.OCCLUDED_MAX
+    sphere_points, _ = fibonacci_sphere(6000)
+    assert hints.hidden_share(sphere_points, np.array([0.0, 0.0, 4.0])) > 2 * hints.OCCLUDED_MAX
+    assert hints.hidden_share(sphere_points, np.zeros(3)) == 0.0  # a room seen from inside

@@ -25,6 +25,7 @@ import os
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 PROG = "dipole-rs-cli"
@@ -478,13 +479,17 @@ def _run(args, progress):
         progress.message(f"reference: {len(reference.points)} oriented points from {args.reference}")
     kwargs["confidence"] = args.confidence or args.json is not None or args.preview is not None
     try:
-        result = dipole_rs.orient_detailed(cloud.points, normals, **kwargs)
+        with warnings.catch_warnings():  # an ignored hint is reported below, in one line
+            warnings.simplefilter("ignore", UserWarning)
+            result = dipole_rs.orient_detailed(cloud.points, normals, **kwargs)
         oriented = result.normals
     except FileNotFoundError as error:
         if kwargs["network"]:
             raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "
                            "--no-network to orient without it)") from error
         raise
+    for name, reason in result.stats.get("ignored_hints", {}).items():
+        progress.message(f"hint ignored: {name}: {reason}")
     stale = {"nx", "ny", "nz", *cloud.normal_names}
     stale.add(CONFIDENCE_PROPERTY)
     properties = {name: values for name, values in cloud.properties.items()

@@ -200,3 +200,58 @@ def implied(points, normals, labels, areas):
     if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
         return "up", np.array([0.0, 0.0, 1.0])
     return None
+
+
+#: Direction neighbours that decide whether a point is hidden from a viewpoint.
+OCCLUSION_K = 8
+#: A direction neighbour this much nearer the viewpoint (relative depth) hides a point.
+OCCLUSION_DEPTH = 0.2
+#: A viewpoint from which more than this share of the points is hidden cannot be their sensor.
+OCCLUDED_MAX = 0.15
+#: Per-point viewpoints with more distinct positions than this are not checked (a trajectory).
+CHECKED_VIEWPOINTS = 64
+
+
+def hidden_share(points, viewpoint):
+    """Share of `points` hidden behind others as seen from `viewpoint` (3,).
+
+    A sensor sees one surface along each ray, so in a real single view almost no point has a
+    neighbour in direction that is much nearer (a few per cent at depth jumps: mixed pixels and
+    silhouettes); a closed object seen from outside has its far side behind its near side
+    (measured: 0.03-0.07% of the PCL frames, 1% of the simulated ones; 30% of a sphere seen
+    from outside). Direction neighbours: the `OCCLUSION_K` nearest on the unit sphere around
+    the viewpoint; hidden: one of them is `OCCLUSION_DEPTH` nearer or more.
+    """
+    from . import _core
+
+    offset = points - viewpoint
+    depth = np.linalg.norm(offset, axis=1)
+    valid = depth > 0
+    if valid.sum() < OCCLUSION_K + 1:
+        return 0.0
+    direction = np.ascontiguousarray(offset[valid] / depth[valid, None])
+    depth = depth[valid]
+    neighbours = _core.knn(direction, OCCLUSION_K + 1)[:, 1:]
+    hidden = (depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * depth[:, None]).any(axis=1)
+    return float(hidden.mean())
+
+
+def check_visibility(points, viewpoint):
+    """None when `viewpoint` (3,) or (n, 3) could be the sensor of `points`, else the reason it
+    cannot (a sentence): too many points hidden behind others from it."""
+    if viewpoint is None:
+        return None
+    if np.ndim(viewpoint) == 1:
+        groups = [(viewpoint, slice(None))]
+    else:
+        unique, inverse = np.unique(viewpoint, axis=0, return_inverse=True)
+        if len(unique) > CHECKED_VIEWPOINTS:
+            return None
+        groups = [(unique[g], np.flatnonzero(inverse.reshape(-1) == g)) for g in range(len(unique))]
+    for position, rows in groups:
+        share = hidden_share(points[rows], position)
+        if share > OCCLUDED_MAX:
+            where = [round(float(v), 6) for v in position]
+            return (f"{share:.0%} of the points it would have seen are hidden behind others from the viewpoint "
+                    f"{where}, so it cannot be their sensor (a single view sees one surface along each ray)")
+    return None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -69,7 +70,9 @@ class Orientation:
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
         ``global_flip``, ``mean_winding``; and ``implied_hint`` when an open cloud without
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
-        ``{"up": [0, 0, 1]}``).
+        ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
+        sensor (`hints.check_visibility`: too many points hidden behind others from it), with
+        the reason.
     timings : dict
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``propagation``,
         ``transfer``, ``confidence``), in the order they ran.
@@ -117,7 +120,9 @@ def orient(
         Where the sensor was: one position, or one per point (merged scans). Every surface a
         sensor sees faces it, so this is evidence for the propagation: points whose normal is
         at most 84 degrees off the view ray get the sign facing the sensor; the rest (grazing,
-        occluded or noisy parts) get theirs from the dipole field, seeded by the former.
+        occluded or noisy parts) get theirs from the dipole field, seeded by the former. A
+        viewpoint from which many points are hidden behind others (a closed object seen from
+        outside: no single view) cannot be the sensor; it is ignored with a `UserWarning`.
     up : (3,) array_like of float, optional
         A direction the captured surfaces face from far away (aerial LiDAR: ``(0, 0, 1)``).
         Surfaces within 72.5 degrees of it face it; walls get their sign from propagation.
@@ -263,6 +268,12 @@ def orient_detailed(
         if len(normals) != n:
             raise ValueError(f"normals has {len(normals)} rows but points has {n}")
     viewpoint = hints.check_viewpoint(viewpoint, n)
+    ignored = {}
+    if viewpoint is not None:
+        reason = hints.check_visibility(points, viewpoint)
+        if reason is not None:
+            warnings.warn(f"viewpoint ignored: {reason}", UserWarning, stacklevel=2)
+            ignored["viewpoint"], viewpoint = reason, None
     up = hints.check_direction(up, "up")
     known = hints.check_known(known, normals, n)
     k = None if k is None else positive_int(k, "k", minimum=3)
@@ -324,6 +335,8 @@ def orient_detailed(
             if confidence:
                 conf = _with_hints(conf, final)
     stats["points"] = n
+    if ignored:
+        stats["ignored_hints"] = ignored
     return Orientation(
         normals=_unit_float32(out),
         confidence=np.ascontiguousarray(conf, dtype=np.float32) if confidence else None,
