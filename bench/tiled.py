@@ -151,7 +151,27 @@ def child(spec):
         else:
             if spec.get("halo_spacings"):
                 distributed.HALO_SPACINGS = spec["halo_spacings"]
-            normals, report = distributed.orient_tiled(points, tile_size=spec["tile_size"], return_report=True)
+            client = None
+            if spec.get("flip"):
+                # Every other tile comes back flipped, as a tile oriented the wrong way round
+                # would: the halos alone must put them right. In-process workers, so that the
+                # patched function is the one they run.
+                from dask.distributed import Client
+
+                client = Client(processes=False, n_workers=2, threads_per_worker=1, dashboard_address=":0")
+                original = distributed._orient_tile
+
+                def flipped(tile, *a, **k):
+                    summary, payload = original(tile, *a, **k)
+                    if tile.index % 2 == 1 and summary["records"] is not None:
+                        payload = dict(payload, normals=-payload["normals"])
+                        summary = dict(summary, records=dict(summary["records"], normals=-summary["records"]["normals"]),
+                                       moments=(summary["moments"][0], -summary["moments"][1]))
+                    return summary, payload
+
+                distributed._orient_tile = flipped
+            normals, report = distributed.orient_tiled(points, tile_size=spec["tile_size"], client=client,
+                                                       return_report=True)
             out = {"report": _slim(report)}
         out["seconds"] = time.perf_counter() - start
         out["peak_rss_mib"] = _peak_kib() / 1024
@@ -167,13 +187,19 @@ def child(spec):
         stop = threading.Event()
 
         def watch():
+            ticks = 0
             while not stop.wait(0.5):
                 try:
                     total = me.memory_info().rss + sum(c.memory_info().rss for c in me.children(recursive=True))
                 except psutil.Error:
                     continue
                 peak[0] = max(peak[0], total)
+                ticks += 1
+                if log is not None and ticks % 60 == 0:
+                    log.write(f"peak RSS of the process tree so far: {peak[0] / 2**20:.0f} MiB\n")
+                    log.flush()
 
+        log = open(spec["log"], "a") if spec.get("log") else None
         thread = threading.Thread(target=watch, daemon=True)
         thread.start()
         out_dir = Path(spec["out_dir"])
@@ -182,7 +208,9 @@ def child(spec):
 
         def progress(info):
             lines.append(info.line())
-            print(info.line(), file=sys.stderr, flush=True)
+            if log is not None:  # kept as it goes: a run cut short still shows its rate
+                log.write(info.line() + "\n")
+                log.flush()
 
         start = time.perf_counter()
         _, report = distributed.orient_tiled(spec["folder"], out_dir=out_dir, tile_size=spec["tile_size"],
@@ -249,11 +277,11 @@ def single(shape, n, timeout):
     return result, save
 
 
-def tiled(shape, n, tile_size, halo_spacings, timeout):
+def tiled(shape, n, tile_size, halo_spacings, timeout, flip=False):
     pts, nrm = cached(shape, n)
-    save = common.CACHE / f"tiled-tiled-{shape}-n{n}-t{tile_size}-h{halo_spacings}.npy"
+    save = common.CACHE / f"tiled-tiled-{shape}-n{n}-t{tile_size}-h{halo_spacings}{'-flip' if flip else ''}.npy"
     result = run_child({"mode": "tiled", "points": str(pts), "normals": str(nrm), "save": str(save),
-                        "tile_size": tile_size, "halo_spacings": halo_spacings}, timeout)
+                        "tile_size": tile_size, "halo_spacings": halo_spacings, "flip": flip}, timeout)
     return result, save
 
 
@@ -268,6 +296,14 @@ def merge(rows, row):
     key = {k: row.get(k) for k in ("kind", "shape", "n", "tile_size", "halo_spacings")}
     rows = [r for r in rows if {k: r.get(k) for k in key} != key]
     rows.append(row)
+    return rows
+
+
+def save_row(row, env):
+    """Merge `row` into the rows on disk (re-read, so that runs side by side keep each other's)."""
+    rows = merge(load_rows(), row)
+    common.write_result(NAME, "(partial: `python bench/tiled.py --publish-only` writes the tables)",
+                        {"environment": env, "rows": rows})
     return rows
 
 
@@ -309,13 +345,29 @@ def tables(rows):
                          mib(rep["worker_peak_rss"] / 2**20), mib(t["peak_rss_mib"])])
         out.append(common.md_table(["tile size", "points", "tiles", "largest tile with halo",
                                     "peak RSS, largest worker", "peak RSS, client (holds the array)"], body))
+    flips = [r for r in rows if r["kind"] == "flip"]
+    if flips:
+        body = []
+        for r in sorted(flips, key=lambda r: (r["shape"], r["n"], r["halo_spacings"])):
+            t = r["tiled"]
+            if "error" in t:
+                body.append([fmt_count(r["n"]), r["shape"], str(r["halo_spacings"]), t["error"], "—", "—", "—"])
+                continue
+            rep = t["report"]
+            body.append([fmt_count(r["n"]), r["shape"], str(r["halo_spacings"]), str(rep["tiles"]),
+                         f"{sum(1 for x in rep['signs'] if x < 0)} of {rep['tiles'] // 2}",
+                         fmt(rep["edge_agreement"], 4), fmt(r.get("agreement"), 5)])
+        out.append(common.md_table(["points", "shape", "halo (spacings)", "tiles", "flipped back (of flipped)",
+                                    "halo agreement after reconciliation", "agreement with one machine"], body))
     big = [r for r in rows if r["kind"] == "big"]
     if big:
         body = []
         for r in big:
             t = r["result"]
             if "error" in t:
-                body.append([fmt_count(r["n"]), str(r["files"]), t["error"]] + ["—"] * 5)
+                tail = "; ".join(t.get("progress_tail", []))
+                body.append([fmt_count(r["n"]), str(r["files"]), "—", t["error"] + (f" (last: {tail})" if tail else "")]
+                            + ["—"] * 4)
                 continue
             rep = t["report"]
             body.append([fmt_count(r["n"]), str(r["files"]), str(rep["tiles"]), fmt_seconds(t["seconds"]),
@@ -350,6 +402,10 @@ def parse_args(argv=None):
     ap.add_argument("--tile-size", type=int, default=1_500_000)
     ap.add_argument("--halos", default="", help="halo widths (spacings) to sweep at the smallest size")
     ap.add_argument("--memory-tiles", default="", help="tile sizes for the worker-memory runs (terrain, at --sizes)")
+    ap.add_argument("--flip-halos", default="", help="halo widths (spacings) of the flipped-tiles runs")
+    ap.add_argument("--flip-size", type=int, default=1_000_000, help="points of the flipped-tiles runs")
+    ap.add_argument("--flip-tile", type=int, default=125_000, help="tile size of the flipped-tiles runs")
+    ap.add_argument("--memory-sizes", default="", help="point counts of the worker-memory runs (default: --sizes)")
     ap.add_argument("--big", type=int, default=0, help="points of the LAZ-tile run (0: none)")
     ap.add_argument("--big-tiles", type=int, default=100, help="LAZ files of the big run")
     ap.add_argument("--generate-only", action="store_true", help="only write the big run's LAZ tiles")
@@ -360,6 +416,8 @@ def parse_args(argv=None):
     args.shapes = [s for s in args.shapes.split(",") if s]
     args.halos = [float(h) for h in args.halos.split(",") if h]
     args.memory_tiles = [int(float(s)) for s in args.memory_tiles.split(",") if s]
+    args.flip_halos = [float(h) for h in args.flip_halos.split(",") if h]
+    args.memory_sizes = [int(float(s)) for s in args.memory_sizes.split(",") if s]
     return args
 
 
@@ -385,21 +443,24 @@ def main(argv=None):
                     row["agreement"] = agreement_of(s_path, t_path)
                 print(f"{shape} {fmt_count(n)} halo {h}: agreement {row.get('agreement')} single {s.get('outward')} "
                       f"tiled {t.get('outward')} ({t.get('error', '')})", flush=True)
-                rows = merge(rows, row)
-                common.write_result(NAME, "(partial)", {"environment": env, "rows": rows})
+                rows = save_row(row, env)
     for tile_size in args.memory_tiles:
-        for n in args.sizes:
-            if tile_size == args.tile_size and any(r["kind"] == "agreement" and r["shape"] == "terrain" and r["n"] == n
-                                                   and r["tile_size"] == tile_size for r in rows):
-                t = next(r["tiled"] for r in rows if r["kind"] == "agreement" and r["shape"] == "terrain"
-                         and r["n"] == n and r["tile_size"] == tile_size and r["halo_spacings"] == default_halo)
-            else:
-                t, _ = tiled("terrain", n, tile_size, default_halo, args.timeout)
-            rows = merge(rows, {"kind": "memory", "shape": "terrain", "n": n, "tile_size": tile_size,
-                                "halo_spacings": default_halo, "tiled": t})
+        for n in args.memory_sizes or args.sizes:
+            t, _ = tiled("terrain", n, tile_size, default_halo, args.timeout)
+            rows = save_row({"kind": "memory", "shape": "terrain", "n": n, "tile_size": tile_size,
+                             "halo_spacings": default_halo, "tiled": t}, env)
             print(f"memory tile {tile_size} n {n}: worker peak "
                   f"{t.get('report', {}).get('worker_peak_rss', 0) / 2**20:.0f} MiB", flush=True)
-            common.write_result(NAME, "(partial)", {"environment": env, "rows": rows})
+    for shape in args.shapes if args.flip_halos else []:
+        s, s_path = single(shape, args.flip_size, args.timeout)
+        for h in args.flip_halos:
+            t, t_path = tiled(shape, args.flip_size, args.flip_tile, h, args.timeout, flip=True)
+            row = {"kind": "flip", "shape": shape, "n": args.flip_size, "tile_size": args.flip_tile, "halo_spacings": h,
+                   "single": s, "tiled": t}
+            if "error" not in s and "error" not in t:
+                row["agreement"] = agreement_of(s_path, t_path)
+            print(f"flip {shape} halo {h}: agreement {row.get('agreement')} {t.get('error', '')}", flush=True)
+            rows = save_row(row, env)
     if args.big:
         folder = laz_tiles(args.big, args.big_tiles)
         if args.generate_only:
@@ -409,13 +470,18 @@ def main(argv=None):
             import shutil
 
             shutil.rmtree(out_dir)
-        result = run_child({"mode": "big", "folder": str(folder), "out_dir": str(out_dir),
+        log = common.CACHE / f"tiled-big-n{args.big}.log"
+        log.unlink(missing_ok=True)
+        print(f"big run: progress in {log}", flush=True)
+        result = run_child({"mode": "big", "folder": str(folder), "out_dir": str(out_dir), "log": str(log),
                             "tile_size": distributed.DEFAULT_TILE_POINTS}, args.timeout)
+        if "error" in result and log.exists():
+            result["progress_tail"] = log.read_text().splitlines()[-3:]
         files = len(list(folder.glob("*.laz")))
-        rows = merge(rows, {"kind": "big", "shape": "terrain", "n": args.big, "tile_size": distributed.DEFAULT_TILE_POINTS,
-                            "halo_spacings": default_halo, "files": files, "result": result})
+        rows = save_row({"kind": "big", "shape": "terrain", "n": args.big, "tile_size": distributed.DEFAULT_TILE_POINTS,
+                         "halo_spacings": default_halo, "files": files, "result": result}, env)
         print(f"big {fmt_count(args.big)}: {result}", flush=True)
-    publish(rows, env)
+    publish(load_rows(), env)
 
 
 if __name__ == "__main__":

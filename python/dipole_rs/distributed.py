@@ -355,11 +355,17 @@ def _file_strips(part, tiles, halo, rate, scratch):
     points = _read_xyz(part.path)
     if len(points) != part.count:
         raise ValueError(f"{part.path} has {len(points)} points but its header says {part.count}")
-    if scratch is not None:
-        np.save(_scratch_xyz(scratch, part), points)
     ids = _ids(part.index, np.arange(len(points)))
     rows = _id_sample(ids, rate)
-    return _strips(part, points, tiles, halo), (ids[rows], points[rows])
+    strips = _strips(part, points, tiles, halo)
+    if scratch is not None:
+        # On disk rather than in worker memory: all strips together grow with the cloud.
+        np.save(_scratch_xyz(scratch, part), points)
+        for tile_index, (strip_ids, strip_points) in list(strips.items()):
+            path = os.path.join(scratch, f"strip-{part.index}-{tile_index}.npz")
+            np.savez(path, ids=strip_ids, points=strip_points)
+            strips[tile_index] = path
+    return strips, (ids[rows], points[rows])
 
 
 def _scratch_xyz(scratch, part):
@@ -470,7 +476,7 @@ def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, 
     rows = np.flatnonzero(_leaves(part.tree, points[:, :2]) == tile.leaf)
     core = points[rows]
     del points
-    pieces = [piece for piece in halo_pieces if piece is not None]
+    pieces = [_load_strip(piece) for piece in halo_pieces if piece is not None]
     halo_ids = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, np.int64)
     halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, 3))
     summary, payload = _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate,
@@ -484,6 +490,13 @@ def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, 
         np.savez(path, **arrays)
         payload = {"path": path}
     return summary, payload
+
+
+def _load_strip(piece):
+    if not isinstance(piece, str):
+        return piece
+    with np.load(piece) as f:
+        return f["ids"], f["points"]
 
 
 def _load_payload(payload):
@@ -763,7 +776,9 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         File sources: write ``<out_dir>/<input name>`` per input file, in its format (`like=`
         the input: every attribute kept, normals replaced; confidence as the property
         ``orientation_confidence`` when asked). Files are written one at a time on the workers
-        (atomically). Not allowed for an array source.
+        (atomically), and tile results are spilled to a hidden folder there until then (removed
+        at the end): on a cluster it must be at the same path on every worker, as the inputs.
+        Not allowed for an array source.
     progress : callable, optional
         ``progress(TiledProgress)`` after each tile is oriented and each file written.
     confidence : bool, optional
@@ -917,45 +932,65 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
     points_total = sum(p.count for p in parts)
 
     # --- orient the tiles
-    tile_futures = []
     sample_rate = min(1.0, GLOBAL_SAMPLE / max(points_total, 1))
     if array is not None:
         part = parts[0]
         leaves = _leaves(part.tree, array[:, :2])
         sample_rows = _id_sample(_ids(0, np.arange(len(array))), sample_rate)
         sample = client.submit(_orient_sample, [(None, array[sample_rows])], options, pure=False)
-        for tile in tiles:
+
+        def submit(tile):
             core_rows = np.flatnonzero(leaves == tile.leaf)
             halo_rows = np.flatnonzero(_in_box(array[:, :2], tile.lo, tile.hi, halo) & (leaves != tile.leaf))
             core_f, halo_f = client.scatter([array[core_rows], array[halo_rows]])
-            tile_futures.append(client.submit(
-                _orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate, options,
-                confidence, sample, pure=False))
+            return client.submit(_orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate,
+                                 options, confidence, sample, pure=False)
     else:
         strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, pure=False)
                          for p in parts}
         sample = client.submit(_orient_sample, [client.submit(_sample_of, f, pure=False) for f in strip_futures.values()],
                                options, pure=False)
-        for tile in tiles:
-            pieces = [client.submit(_pick, strip_futures[p.index], tile.index, pure=False)
-                      for p in parts if _boxes_touch(tile.lo, tile.hi, p.lo, p.hi, halo)]
-            tile_futures.append(client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate,
-                                              options, confidence, sample, scratch, pure=False))
-        del strip_futures, pieces  # the tiles that need a strip keep it; nothing else does
+        touching = {t.index: [p.index for p in parts if _boxes_touch(t.lo, t.hi, p.lo, p.hi, halo)] for t in tiles}
+
+        def submit(tile):
+            pieces = [client.submit(_pick, strip_futures[i], tile.index, pure=False) for i in touching[tile.index]]
+            future = client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate, options, confidence,
+                                   sample, scratch, pure=False)
+            # A part's strips are released once its last tile is submitted.
+            for i in touching[tile.index]:
+                waiting[i] -= 1
+                if waiting[i] == 0:
+                    del strip_futures[i]
+            return future
+
+        waiting = {p.index: sum(p.index in touching[t.index] for t in tiles) for p in parts}
     summaries = [None] * n_tiles
     payloads = [None] * n_tiles
-    index_of = {f.key: i for i, f in enumerate(tile_futures)}
     points_done = 0
-    # Each tile's result is fetched as soon as it is done (and so freed on its worker): an
-    # array's normals are assembled here, files' are spilled under out_dir by the workers.
-    for done, future in enumerate(distributed.as_completed(tile_futures), 1):
+    # Tiles go out a few per worker at a time, and each result is fetched as soon as it is
+    # done (so freed on its worker; files' normals are spilled under out_dir), so that a
+    # worker holds a bounded number of tiles whatever the cloud's size.
+    in_flight = max(1, 2 * len(client.scheduler_info().get("workers", {})))
+    queue = iter(tiles)
+    index_of = {}
+    running = distributed.as_completed()
+    for _ in range(min(in_flight, n_tiles)):
+        first = next(queue)
+        future = submit(first)
+        index_of[future.key] = first.index
+        running.add(future)
+    for done, future in enumerate(running, 1):
         summary, payload = future.result()
-        i = index_of[future.key]
+        i = index_of.pop(future.key)
         summaries[i], payloads[i] = summary, payload
         future.release()
+        following = next(queue, None)
+        if following is not None:
+            new = submit(following)
+            index_of[new.key] = following.index
+            running.add(new)
         points_done += summary["core"]
         _report_progress(progress, "orient", done, n_tiles, points_done, points_total, start, phase)
-    del tile_futures
     timings["orient"] = time.perf_counter() - phase
     phase = time.perf_counter()
 
