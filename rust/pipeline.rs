@@ -14,9 +14,13 @@ use crate::normalize::{check_finite, UnitCube};
 use crate::patches::{voxel_patches, PatchParams, Patches};
 use crate::propagate::{self, MakeEvaluator, Propagated, PropagationParams};
 
+/// `Options::k` that asks [`prepare`] to pick k from the cloud ([`jet::auto_k`]) on the
+/// kd-tree it builds anyway.
+pub const AUTO_K: usize = 0;
+
 #[derive(Clone, Copy, Debug)]
 pub struct Options {
-    /// Neighbours for normals, patch connectivity and areas.
+    /// Neighbours for normals, patch connectivity and areas; [`AUTO_K`] picks them.
     pub k: usize,
     pub method: NormalMethod,
     pub patch: PatchParams,
@@ -42,7 +46,7 @@ impl Default for Options {
 impl Options {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(DipoleError::InvalidArgument(m));
-        if self.k < 3 {
+        if self.k != AUTO_K && self.k < 3 {
             return bad(format!("k must be at least 3, got {}", self.k));
         }
         if self.patch.min_size == 0 {
@@ -105,7 +109,8 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     let unit = cube.apply(points);
     cancel.check()?;
     let index = PointIndex::new(&unit);
-    let (k, knn) = knn_graph(&unit, &index, opts.k);
+    let wanted = if opts.k == AUTO_K { jet::auto_k(&unit, &index) } else { opts.k };
+    let (k, knn) = knn_graph(&unit, &index, wanted);
     drop(index);
     cancel.check()?;
     let raw_normals = match normals {

@@ -12,6 +12,8 @@ I64 = npt.NDArray[np.int64]
 class DipoleRsError(ValueError): ...
 
 def estimate_normals(points: F64, k: int, method: str) -> F64: ...
+def estimate_normals_auto(points: F64, k: int, method: str) -> tuple[F64, int]:
+    """Normals and the k used; k = 0 picks it (auto_k) on the same kd-tree."""
 def knn(points: F64, k: int) -> I64: ...
 def prepare(
     points: F64,
@@ -24,7 +26,8 @@ def prepare(
     patch_size: int = 200,
 ) -> dict[str, Any]:
     """Keys: points (n,3) unit cube, normals (n,3) reference-oriented, labels (n,) int64,
-    planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int."""
+    planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int (k = 0 picks
+    it with auto_k on the kd-tree prepare builds)."""
 
 def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20) -> F64: ...
 def propagate(

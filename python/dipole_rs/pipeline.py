@@ -294,13 +294,16 @@ def orient_detailed(
     report = progress if progress is not None else (lambda stage, fraction: None)
     timings = {}
     clock = _Stages(report, timings)
-    if k is None:
-        k = _auto_k(points)
+    # k = 0 lets each Rust stage pick k (`auto_k`) on the kd-tree it builds anyway.
+    k = AUTO_K if k is None else k
+    large = bool(max_points) and n > max_points
     reference_vectors = None
+    if normals is None and (reference is not None or large):
+        with clock("normals"):
+            normals, k = _core.estimate_normals_auto(points, k, method)
+    elif k == AUTO_K and large:
+        k = _auto_k(points)  # given normals: k for the representatives' patches, from all points
     if reference is not None:
-        if normals is None:
-            with clock("normals"):
-                normals = _core.estimate_normals(points, k, method)
         reference_vectors = _reference_vectors(points, normals, reference, reference_distance)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
@@ -314,12 +317,9 @@ def orient_detailed(
             reference=None if reference_vectors is None else np.einsum("ij,ij->i", _unit(rows), reference_vectors[subset]),
         )
 
-    if not max_points or n <= max_points:
+    if not large:
         out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
     else:
-        if normals is None:
-            with clock("normals"):
-                normals = _core.estimate_normals(points, k, method)
         all_normals = normals
         reps = _core.representatives(points, max_points)
         rep_normals, rep_conf, stats = _orient_all(
@@ -334,6 +334,7 @@ def orient_detailed(
             hints.enforce_certain(out, final)
             if confidence:
                 conf = _with_hints(conf, final)
+    k = stats.pop("k")
     stats["points"] = n
     if ignored:
         stats["ignored_hints"] = ignored
@@ -367,6 +368,9 @@ def _unit(rows):
     length = np.linalg.norm(rows, axis=1, keepdims=True)
     return rows / np.where(length > 0, length, 1.0)
 
+
+#: `k` that asks the Rust stages to choose it (`auto_k`) on the kd-tree they build anyway.
+AUTO_K = 0
 
 #: Below this |mean winding number| after propagation a cloud counts as open: only then may its
 #: geometry imply a sensor hint (`hints.implied`). Closed clouds sit near 1/2; a terrain tile
@@ -447,6 +451,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
     stats = {
+        "k": int(prep["k"]),
         "oriented_points": len(points),
         "patches": int(result["patches"]),
         "anchored_patches": int(result["anchored_patches"]),

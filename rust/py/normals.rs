@@ -25,6 +25,28 @@ fn estimate_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k:
     Ok(rows_to_py(py, normals))
 }
 
+/// Unoriented normals and the k used: `k = 0` picks it with `jet::auto_k` on the same kd-tree
+/// (one tree for both, which matters on clouds of millions of points).
+#[pyfunction]
+#[pyo3(signature = (points, k, method))]
+fn estimate_normals_auto<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    k: usize,
+    method: &str,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, usize)> {
+    let points = rows(&points, "points")?;
+    let method: NormalMethod = method.parse().map_err(super::to_pyerr)?;
+    let (normals, k) = run_detached(py, |cancel| {
+        let unit = UnitCube::fit(points)?.apply(points);
+        cancel.check()?;
+        let index = PointIndex::new(&unit);
+        let k = if k == 0 { jet::auto_k(&unit, &index) } else { k.min(unit.len()).max(3) };
+        Ok((jet::estimate_normals(&unit, &index, k, method)?.normals, k))
+    })?;
+    Ok((rows_to_py(py, normals), k))
+}
+
 /// Neighbours for normal estimation that suit the cloud's noise (`jet::auto_k`): 20 on clean
 /// and mildly noisy clouds, up to 60 under heavy noise.
 #[pyfunction]
@@ -58,6 +80,7 @@ fn knn<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k: usize) -> Py
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(estimate_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(estimate_normals_auto, m)?)?;
     m.add_function(wrap_pyfunction!(knn, m)?)?;
     m.add_function(wrap_pyfunction!(auto_k, m)?)?;
     Ok(())
