@@ -118,3 +118,27 @@ def test_transfer_bad_input(change, error, match):
     kwargs.update(change)
     with pytest.raises(error, match=match):
         dipole_rs.transfer_orientation(**kwargs, network=False)
+
+
+# --- the shared kNN graph ------------------------------------------------------------------
+
+
+def test_prepare_graph_is_shared_by_the_stages(sphere):
+    from dipole_rs import _core
+
+    points, _ = sphere
+    prep = _core.prepare(points, None, k=0, min_patch_size=30, patch_size=60)
+    assert prep["k"] == 20 and prep["knn"].shape == (len(points), 20) and prep["knn"].dtype == np.uint32
+    np.testing.assert_array_equal(prep["knn"][:, 0], np.arange(len(points)))
+    args = (prep["points"], prep["normals"], prep["labels"])
+    built = _core.coherent_patches(*args, k=20)
+    shared = _core.coherent_patches(*args, k=20, knn=prep["knn"])
+    np.testing.assert_array_equal(built, shared)
+    run = lambda **kw: _core.propagate(*args[:1], shared, prep["labels"], prep["areas"], softening=prep["spacing"], k=20, **kw)  # noqa: E731
+    np.testing.assert_array_equal(run()["normals"], run(knn=prep["knn"])["normals"])
+    bad = prep["knn"].copy()
+    bad[5, 0] = 6
+    with pytest.raises(ValueError, match="knn row 5"):
+        _core.coherent_patches(*args, k=20, knn=bad)
+    with pytest.raises(ValueError, match="shape"):
+        run(knn=prep["knn"][:-1])

@@ -27,9 +27,11 @@ def prepare(
 ) -> dict[str, Any]:
     """Keys: points (n,3) unit cube, normals (n,3) reference-oriented, labels (n,) int64,
     planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int (k = 0 picks
-    it with auto_k on the kd-tree prepare builds)."""
+    it with auto_k on the kd-tree prepare builds), knn (n, k) uint32 (each row the point itself
+    first), which coherent_patches and propagate take instead of building it again."""
 
-def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20) -> F64: ...
+def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20, knn: Optional[npt.NDArray[np.uint32]] = None) -> F64:
+    """`knn`: the (n, k) graph `prepare` returned (built from `k` when not given)."""
 def propagate(
     points: F64,
     normals: F64,
@@ -44,6 +46,7 @@ def propagate(
     diffusion_passes: int = 1,
     nesting_band: tuple[float, float] = (-0.25, 1.0),
     measure_agreement: bool = False,
+    knn: Optional[npt.NDArray[np.uint32]] = None,
 ) -> dict[str, Any]:
     """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
     global_flip bool, mean_winding float, anchored_patches int, patches int, winding (n,); with

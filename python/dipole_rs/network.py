@@ -123,7 +123,7 @@ def patch_features(points, normals, hints) -> np.ndarray:
     return np.concatenate([base, hints[:, None]], axis=1)
 
 
-def mst_hints(points, normals, labels, k: int = 20) -> np.ndarray:
+def mst_hints(points, normals, labels, k: int = 20, knn=None) -> np.ndarray:
     """+1 where minimum-spanning-tree propagation inside each patch keeps a normal, -1 where it
     flips it.
 
@@ -135,6 +135,8 @@ def mst_hints(points, normals, labels, k: int = 20) -> np.ndarray:
         Patch id of every point.
     k : int, optional
         Neighbours of the kNN graph the spanning trees are cut from.
+    knn : (n, k) uint32, optional
+        That graph, as `_core.prepare` returns it (built here when not given).
 
     Returns
     -------
@@ -146,7 +148,7 @@ def mst_hints(points, normals, labels, k: int = 20) -> np.ndarray:
     normals = np.ascontiguousarray(normals, dtype=np.float64)
     if len(points) == 0:
         return np.zeros(0, dtype=np.float32)
-    coherent = _core.coherent_patches(points, normals, np.ascontiguousarray(labels, dtype=np.int64), k=int(k))
+    coherent = _core.coherent_patches(points, normals, np.ascontiguousarray(labels, dtype=np.int64), k=int(k), knn=knn)
     return np.where(np.einsum("ij,ij->i", coherent, normals) >= 0, 1.0, -1.0).astype(np.float32)
 
 
@@ -388,7 +390,7 @@ def _cached_ensemble(models_dir: str, batch_size: int) -> PatchEnsemble:
 TRUST = 0.9
 
 
-def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: float = TRUST, models_dir=None, batch_size: int = 64):
+def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, trust: float = TRUST, models_dir=None, batch_size: int = 64):
     """Make every non-planar patch coherent with the ensemble's flip predictions.
 
     The ensemble sees each patch with the network-free rule's decisions as hints. Its decision
@@ -408,6 +410,8 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: flo
         Planar patches are left as they are.
     k : int, optional
         Neighbours of the graph behind the hints (`mst_hints`).
+    knn : (n, k) uint32, optional
+        That graph, from `_core.prepare` (built when not given).
     trust : float, optional
         Confidence in [0.5, 1] the network needs to count (0.5: always the network; above 1:
         never).
@@ -441,7 +445,7 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, trust: flo
     bounds = np.searchsorted(labels[order], np.arange(len(planar) + 1))
     if not np.any(~planar):
         return normals, confidence
-    hints = mst_hints(points, normals, labels, k)
+    hints = mst_hints(points, normals, labels, k, knn)
     members, patches = [], []
     for pid in range(len(planar)):
         idx = order[bounds[pid] : bounds[pid + 1]]

@@ -420,9 +420,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         if network:
             from .network import coherent_patches
 
-            coherent, net_conf = coherent_patches(prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"])
+            coherent, net_conf = coherent_patches(
+                prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"], knn=prep["knn"]
+            )
         else:
-            coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"])
+            coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"], knn=prep["knn"])
             net_conf = None
     prior = evidence(coherent)
 
@@ -430,7 +432,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         return _core.propagate(
             prep["points"], coherent, prep["labels"], prep["areas"], net_conf, prior,
             softening=softening * prep["spacing"], k=prep["k"], diffusion_passes=diffusion_passes,
-            measure_agreement=confidence,
+            measure_agreement=confidence, knn=prep["knn"],
         )
 
     implied = None

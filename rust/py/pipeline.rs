@@ -1,6 +1,7 @@
 //! Bindings for the pipeline stages (see `crate::pipeline`).
 
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::ndarray::Array2;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
@@ -57,26 +58,30 @@ fn prepare<'py>(
     out.set_item("centre", prep.cube.centre.to_vec().into_pyarray(py))?;
     out.set_item("extent", prep.cube.extent)?;
     out.set_item("k", prep.k)?;
+    let n = prep.knn.len() / prep.k.max(1);
+    let knn = Array2::from_shape_vec((n, prep.k), prep.knn).expect("n * k").into_pyarray(py);
+    out.set_item("knn", knn)?;
     Ok(out)
 }
 
 /// The network-free coherent start: MST propagation inside each non-planar patch.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, *, k=20))]
+#[pyo3(signature = (points, normals, labels, *, k=20, knn=None))]
 fn coherent_patches<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
     normals: PyReadonlyArray2<'py, f64>,
     labels: PyReadonlyArray1<'py, i64>,
     k: usize,
+    knn: Option<PyReadonlyArray2<'py, u32>>,
 ) -> PyResult<Bound<'py, numpy::PyArray2<f64>>> {
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
     let labels = vector(&labels, "labels", points.len())?;
+    let given = knn.as_ref().map(|g| graph(g, points.len())).transpose()?;
     let out = run_detached(py, |_| {
         let patches = Patches::from_labels(points, normals, labels)?;
-        let index = PointIndex::new(points);
-        let (k, knn) = knn_graph(points, &index, k);
+        let (k, knn) = graph_or_build(points, k, given);
         Ok(coherence::coherent_by_mst(points, normals, &patches, k, &knn))
     })?;
     Ok(rows_to_py(py, out))
@@ -84,7 +89,7 @@ fn coherent_patches<'py>(
 
 /// Dipole propagation, diffusion and the global sign over coherent patches.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, areas, confidence=None, prior=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND, measure_agreement=false))]
+#[pyo3(signature = (points, normals, labels, areas, confidence=None, prior=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND, measure_agreement=false, knn=None))]
 #[allow(clippy::too_many_arguments)]
 fn propagate<'py>(
     py: Python<'py>,
@@ -100,6 +105,7 @@ fn propagate<'py>(
     diffusion_passes: usize,
     nesting_band: (f64, f64),
     measure_agreement: bool,
+    knn: Option<PyReadonlyArray2<'py, u32>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     if !(nesting_band.0.is_finite() && nesting_band.1.is_finite() && nesting_band.0 < nesting_band.1) {
         return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
@@ -113,15 +119,14 @@ fn propagate<'py>(
     let areas = vector(&areas, "areas", n)?;
     let confidence = confidence.as_ref().map(|c| vector(c, "confidence", n)).transpose()?;
     let prior = prior.as_ref().map(|c| vector(c, "prior", n)).transpose()?;
+    let given = knn.as_ref().map(|g| graph(g, n)).transpose()?;
     if let Some(bad) = prior.and_then(|p| p.iter().position(|v| !(-1.0..=1.0).contains(v))) {
         return Err(super::to_pyerr(DipoleError::InvalidArgument(format!("prior {bad} is outside [-1, 1] (or NaN)"))));
     }
     let params = PropagationParams { softening, near_factor, diffusion_passes, nesting_band, measure_agreement };
     let result = run_detached(py, |cancel| {
         let patches = Patches::from_labels(points, normals, labels)?;
-        let index = PointIndex::new(points);
-        let (k, knn) = knn_graph(points, &index, k.max(1));
-        drop(index);
+        let (k, knn) = graph_or_build(points, k.max(1), given);
         let make = pipeline::default_evaluator(softening);
         let make: &MakeEvaluator<'_> = &make;
         crate::propagate::propagate(points, normals, areas, confidence, prior, &patches, (k, &knn), params, make, cancel)
@@ -146,6 +151,29 @@ fn propagate<'py>(
         out.set_item("neighbour_agreement", result.neighbour_agreement.into_pyarray(py))?;
     }
     Ok(out)
+}
+
+/// A kNN graph from `prepare` ((n, k) uint32, each row the point itself first), checked.
+fn graph<'a>(array: &'a PyReadonlyArray2<'_, u32>, n: usize) -> PyResult<(usize, &'a [u32])> {
+    let shape = array.shape();
+    let flat = array.as_slice().map_err(|_| super::to_pyerr(DipoleError::InvalidArgument("knn must be C-contiguous".into())))?;
+    let bad = |m: String| Err(super::to_pyerr(DipoleError::InvalidArgument(m)));
+    if shape[0] != n || shape[1] == 0 {
+        return bad(format!("knn must have shape ({n}, k) with k >= 1, got {shape:?}"));
+    }
+    let k = shape[1];
+    if let Some(i) = (0..n).find(|&i| flat[i * k] as usize != i || flat[i * k..(i + 1) * k].iter().any(|&j| j as usize >= n)) {
+        return bad(format!("knn row {i} is not a neighbour list of point {i} (itself first, indices below {n})"));
+    }
+    Ok((k, flat))
+}
+
+/// The given graph (its k), or a new one over `points` with `k` neighbours.
+fn graph_or_build(points: &[[f64; 3]], k: usize, given: Option<(usize, &[u32])>) -> (usize, Vec<u32>) {
+    match given {
+        Some((k, flat)) => (k, flat.to_vec()),
+        None => knn_graph(points, &PointIndex::new(points), k),
+    }
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
