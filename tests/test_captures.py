@@ -4,11 +4,12 @@ import numpy as np
 import pytest
 
 from dipole_rs import captures as C
+from conftest import MESHES
 
 
 @pytest.fixture(scope="module")
 def frame():
-    scene = C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3)
+    scene = C.tabletop_scene(objects=("spot", "bumpy-cube"), mesh_dir=MESHES, seed=3)
     camera = scene.camera(width=96, height=72, focal=80.0)
     return C.depth_frame(scene, camera, seed=3, mixed_pixel_rate=0.5), camera
 
@@ -32,7 +33,7 @@ def test_frame_points_lie_in_front_of_the_camera_and_face_it(frame):
 
 
 def test_frame_depth_is_quantised_in_inverse_depth():
-    scene = C.tabletop_scene(objects=("spot",), seed=0)
+    scene = C.tabletop_scene(objects=("spot",), mesh_dir=MESHES, seed=0)
     camera = scene.camera(width=64, height=48, focal=55.0)
     cap = C.depth_frame(scene, camera, quantization=0.01, noise=(0.0, 0.0), mixed_pixel_rate=0.0)
     depth = (cap.points - cap.sensor) @ camera.rotation()[2]
@@ -46,7 +47,7 @@ def test_frame_depth_is_quantised_in_inverse_depth():
 def test_frame_has_jump_edge_outliers_between_the_surfaces(frame):
     cap, _ = frame
     assert 0 < cap.outlier.sum() < 0.2 * len(cap)
-    clean = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3),
+    clean = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), mesh_dir=MESHES, seed=3),
                           frame[1], seed=3, mixed_pixel_rate=0.0)
     assert clean.outlier.sum() == 0
     # an outlier sits off its surface along the ray: farther from its clean position than the noise
@@ -58,7 +59,7 @@ def test_frame_has_jump_edge_outliers_between_the_surfaces(frame):
 
 def test_frame_is_deterministic(frame):
     cap, camera = frame
-    again = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), seed=3), camera, seed=3)
+    again = C.depth_frame(C.tabletop_scene(objects=("spot", "bumpy-cube"), mesh_dir=MESHES, seed=3), camera, seed=3)
     assert np.array_equal(cap.points, again.points)
 
 
@@ -117,4 +118,4 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="max_scan_angle"):
         C.airborne_scan(C.airborne_scene(seed=0, n_buildings=0, n_trees=0), max_scan_angle=90)
     with pytest.raises(ValueError, match="no mesh named"):
-        C.tabletop_scene(objects=("no-such-mesh",))
+        C.tabletop_scene(objects=("no-such-mesh",), mesh_dir=MESHES)

@@ -6,11 +6,12 @@ import pytest
 from dipole_rs import captures as C
 from dipole_rs import estimate_normals
 from dipole_rs.sensor import estimate_viewpoint, orient_towards, viewpoints_from_scanlines
+from conftest import MESHES
 
 
 @pytest.fixture(scope="module")
 def frame():
-    scene = C.tabletop_scene(objects=("spot", "bumpy-cube", "fandisk"), seed=1)
+    scene = C.tabletop_scene(objects=("spot", "bumpy-cube", "fandisk"), mesh_dir=MESHES, seed=1)
     camera = scene.camera(width=120, height=90, focal=100.0)
     return C.depth_frame(scene, camera, seed=1)
 

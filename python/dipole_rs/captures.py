@@ -238,7 +238,8 @@ def tabletop_scene(objects=("spot", "bumpy-cube", "fandisk", "cow"), *, seed=0, 
     seed : int, optional
         Seed of sizes, rotations and positions.
     mesh_dir : str or Path, optional
-        Where the named meshes are (default: the repository's ``data/meshes``).
+        Where the named meshes are (default: the ``data/meshes`` of a source checkout, when the
+        package runs from one; an installed package has none, so give it).
     object_size : (2,) float, optional
         Range of each object's largest extent in metres.
     table_size : (2,) float, optional
