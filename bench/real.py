@@ -72,7 +72,7 @@ def simulated_captures(quick):
               ("sim frame B: homer, cheburashka, arm", ("homer", "cheburashka", "arm"), 1),
               ("sim frame C: 3holes, knight, screwdriver, spot, cow", ("3holes", "decimated-knight", "screwdriver", "spot", "cow"), 2)]
     for label, objects, seed in frames[:1] if quick else frames:
-        scene = captures.tabletop_scene(objects=objects, seed=seed, mesh_dir=common.MESH_DIR)
+        scene = captures.tabletop_scene(objects=objects, seed=seed, mesh_dir=REPO / "data" / "meshes")
         camera = scene.camera(width=160, height=120, focal=131.25) if quick else scene.camera(azimuth_deg=-90 + 25 * (seed - 1))
         cap = captures.depth_frame(scene, camera, seed=seed)
         out.append(dict(name=label, source="simulated", kind="rgbd", points=cap.points, sensor=cap.sensor,
