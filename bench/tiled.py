@@ -320,18 +320,17 @@ def tables(rows):
             s, t = r["single"], r["tiled"]
             if "error" in t or "error" in s:
                 body.append([fmt_count(r["n"]), r["shape"], fmt_count(r["tile_size"]), str(r["halo_spacings"]),
-                             s.get("error", "ok"), t.get("error", "ok")] + ["—"] * 7)
+                             s.get("error", "ok"), t.get("error", "ok")] + ["—"] * 6)
                 continue
             rep = t["report"]
             body.append([fmt_count(r["n"]), r["shape"], fmt_count(r["tile_size"]), str(r["halo_spacings"]),
                          str(rep["tiles"]), fmt(r["agreement"], 5), fmt(s["outward"], 5), fmt(t["outward"], 5),
                          fmt_seconds(s["seconds"]), fmt_seconds(t["seconds"]), mib(s["peak_rss_mib"]),
-                         mib(rep["worker_peak_rss"] / 2**20 if rep["worker_peak_rss"] else None),
                          fmt(rep["edge_agreement"], 4)])
         out.append(common.md_table(
             ["points", "shape", "tile size", "halo (spacings)", "tiles", "agreement with one machine",
              "outward, one machine", "outward, tiled", "time, one machine", "time, tiled",
-             "peak RSS, one machine", "peak RSS, largest worker", "halo agreement after reconciliation"], body))
+             "peak RSS, one machine", "halo agreement after reconciliation"], body))
     memory = [r for r in rows if r["kind"] == "memory"]
     if memory:
         body = []
@@ -342,9 +341,11 @@ def tables(rows):
                 continue
             rep = t["report"]
             body.append([fmt_count(r["tile_size"]), fmt_count(r["n"]), str(rep["tiles"]), fmt_count(rep["max_tile_points"]),
-                         mib(rep["worker_peak_rss"] / 2**20), mib(t["peak_rss_mib"])])
+                         mib(rep["worker_peak_rss"] / 2**20),
+                         f"{rep['worker_peak_rss'] / rep['max_tile_points']:.0f} B", mib(t["peak_rss_mib"])])
         out.append(common.md_table(["tile size", "points", "tiles", "largest tile with halo",
-                                    "peak RSS, largest worker", "peak RSS, client (holds the array)"], body))
+                                    "peak RSS, largest worker", "per point of the largest tile",
+                                    "peak RSS, client (holds the array)"], body))
     flips = [r for r in rows if r["kind"] == "flip"]
     if flips:
         body = []
@@ -387,7 +388,11 @@ def publish(rows, env):
               "the input array). Clouds: bumpy-cube samples with 0.03% noise (as bench/scaling.py) and a synthetic "
               "terrain (height field, 4 points/m², 2 cm noise). The big run reads LAZ tiles of terrain and writes "
               "oriented LAZ tiles (generation not timed); its peak RSS is the sum over the process tree, sampled "
-              "every 0.5 s.")
+              "every 0.5 s. Halo widths are in point spacings (the default is 16). The flipped-tiles table: every "
+              "other tile is made to come back with its sign flipped (in-process workers), so only the halo "
+              "reconciliation can put it right. The machine was shared with other jobs during these runs (load "
+              "average 2-8 on 2 cores), so times are inflated, the single-process ones included (bench/scaling.py "
+              "measured 74 s for the 10M bumpy cube on a quiet machine, 260 s here).")
     parts = tables(rows)
     md = "\n\n".join(["# Tiled orientation on Dask", f"_{common.environment_line(env)}_", legend] + parts)
     raw = {"environment": env, "rows": rows}

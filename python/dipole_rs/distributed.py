@@ -705,7 +705,7 @@ def _local_cluster(n_tiles):
     env = {"RAYON_NUM_THREADS": threads, "OMP_NUM_THREADS": threads}
     cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                        memory_limit=memory_limit, env=env,
-                                       scheduler_kwargs={"dashboard": False})
+                                       dashboard_address=":0")  # any free port: never a clash
     return cluster, distributed.Client(cluster)
 
 
