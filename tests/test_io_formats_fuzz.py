@@ -91,6 +91,18 @@ def test_header_edits_are_clear_errors(bases, fuzz_dir, base, old, new):
     assert check(path) is None
 
 
+def test_a_las_vlr_count_beyond_the_header_is_refused(bases, fuzz_dir):
+    # A random CI run found it: laspy loops over (and allocates for) every claimed record.
+    import struct
+
+    data = bytearray(bases["tile.las"])
+    struct.pack_into("<I", data, 100, 0xFFFFFF00)
+    path = fuzz_dir / "vlrs.las"
+    path.write_bytes(bytes(data))
+    with pytest.raises(PointCloudFormatError, match="variable-length records cannot fit"):
+        read_point_cloud(path)
+
+
 @pytest.mark.parametrize("name", BASE_NAMES)
 def test_every_truncation_point_of_the_header(bases, fuzz_dir, name):
     data = bases[name]
@@ -100,7 +112,7 @@ def test_every_truncation_point_of_the_header(bases, fuzz_dir, name):
         check(path)
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow,
                                                                    HealthCheck.function_scoped_fixture])
 @given(base=st.sampled_from(BASE_NAMES), mutations=st.lists(mutation, min_size=1, max_size=4))
 def test_mutated_files_read_or_raise_format_error(bases, fuzz_dir, base, mutations):

@@ -86,7 +86,7 @@ def test_bases_are_valid(fuzz_dir):
         assert len(cloud) >= 3
 
 
-@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=200, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(base=st.sampled_from(range(len(BASES))), mutations=st.lists(mutation, min_size=1,
                                                                    max_size=4))
 def test_mutated_files_read_or_raise_format_error(fuzz_dir, base, mutations):

@@ -35,6 +35,10 @@ def _check_laz_backend(laspy, what):
         raise ImportError(f'{what} LAZ needs the \'lazrs\' package: pip install "dipole-rs[las]"')
 
 
+#: Bytes of a variable-length record's own header (LAS 1.0-1.4), its smallest possible size.
+_VLR_HEADER = 54
+
+
 def _check_header_bytes(path, data_size, head):
     """Reject headers laspy would misread or over-allocate for, before laspy sees them."""
     if len(head) < _HEADER_MIN:
@@ -52,6 +56,12 @@ def _check_header_bytes(path, data_size, head):
     if offset < header_size or offset > data_size:
         raise PointCloudFormatError(path, f"offset to point data {offset} lies outside the "
                                           f"file ({data_size} bytes) or inside its header")
+    (vlr_count,) = struct.unpack_from("<I", head, 100)
+    if vlr_count * _VLR_HEADER > offset - header_size:
+        # laspy would loop over (and allocate for) every claimed record past the end
+        raise PointCloudFormatError(path, f"{vlr_count} variable-length records cannot fit in the "
+                                          f"{offset - header_size} bytes between the header and "
+                                          "the point data (corrupt header?)")
     needed = count * record_length
     if not compressed and offset + needed > data_size:
         raise PointCloudFormatError(
