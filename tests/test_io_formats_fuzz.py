@@ -103,6 +103,20 @@ def test_a_las_vlr_count_beyond_the_header_is_refused(bases, fuzz_dir):
         read_point_cloud(path)
 
 
+def test_a_laz_chunk_table_with_more_chunks_than_points_is_refused(bases, fuzz_dir):
+    # lazrs allocates for the claimed chunk count first and aborts the process when it cannot.
+    import struct
+
+    data = bytearray(bases["tile.laz"])
+    offset = struct.unpack_from("<I", data, 96)[0]
+    (table,) = struct.unpack_from("<q", data, offset)
+    struct.pack_into("<I", data, table + 4, 620756993)
+    path = fuzz_dir / "chunks.laz"
+    path.write_bytes(bytes(data))
+    with pytest.raises(PointCloudFormatError, match="chunk table claims 620756993 chunks"):
+        read_point_cloud(path)
+
+
 @pytest.mark.parametrize("name", BASE_NAMES)
 def test_every_truncation_point_of_the_header(bases, fuzz_dir, name):
     data = bases[name]

@@ -75,6 +75,28 @@ def _check_header_bytes(path, data_size, head):
     return compressed
 
 
+def _check_chunk_table(path, data_size, head):
+    """Reject a LAZ chunk table that claims more chunks than there are points: lazrs allocates
+    for the claimed count before reading it, and aborts the process when that fails."""
+    offset = struct.unpack_from("<I", head, 96)[0]
+    count = struct.unpack_from("<I", head, 107)[0]
+    if head[25] >= 4 and len(head) >= 255:
+        count = struct.unpack_from("<Q", head, 247)[0] or count
+    with open(path, "rb") as f:
+        f.seek(offset)
+        start = f.read(8)
+        if len(start) < 8:
+            return
+        (table,) = struct.unpack("<q", start)
+        if not offset + 8 <= table <= data_size - 8:
+            return  # no table (-1: an unfinished writer): lazrs handles that itself
+        f.seek(table)
+        _version, chunks = struct.unpack("<II", f.read(8))
+    if chunks > count + 1:
+        raise PointCloudFormatError(path, f"the LAZ chunk table claims {chunks} chunks for {count} "
+                                          "points (corrupt file?)", byte=table)
+
+
 def read(path):
     """Read a LAS or LAZ file.
 
@@ -103,6 +125,7 @@ def read(path):
     compressed = _check_header_bytes(path, size, head)
     if compressed:
         _check_laz_backend(laspy, "reading")
+        _check_chunk_table(path, size, head)
     try:
         las = laspy.read(os.fspath(path))
         n = int(las.header.point_count)
