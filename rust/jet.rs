@@ -178,15 +178,10 @@ const NOISE_K: usize = 10;
 /// noise gets more neighbours (bench/accuracy.py: 0.6% noise, 0.968 -> 0.979 outward).
 const NOISE_TO_RADIUS: f64 = 0.107;
 
-/// The median noise of the cloud in point spacings: the RMS distance of each sample point's
-/// `NOISE_K` nearest neighbours from their best-fit plane, over the spacing implied by their
-/// radius (`r / sqrt(NOISE_K / pi)`). Scale-free; about 0.02-0.09 on clean scans.
-pub fn noise_in_spacings(points: &[Vec3], index: &PointIndex) -> f64 {
-    local_shape(points, index).0
-}
-
 /// The medians over a sample of the cloud of two shapes of its `NOISE_K`-neighbourhoods: the
-/// noise in spacings (see [`noise_in_spacings`]) and the spread, the middle over the largest
+/// noise in point spacings (the RMS distance of the neighbours from their best-fit plane, over
+/// the spacing implied by their radius, `r / sqrt(NOISE_K / pi)`; scale-free, about 0.02-0.09 on
+/// clean scans) and the spread, the middle over the largest
 /// eigenvalue of the scatter (about 0.46-0.55 on surfaces sampled evenly, 0.6-0.7 on scanner
 /// grids, 0.24-0.35 on airborne scan lines two to five times denser along track than across,
 /// where the nearest points lie on one line).

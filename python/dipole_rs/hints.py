@@ -74,6 +74,13 @@ def check_known(known, normals, n):
     return mask
 
 
+def unit_rows(rows):
+    """`rows` (n, 3) as float64 unit vectors (zero rows stay zero)."""
+    rows = np.asarray(rows, dtype=np.float64)
+    length = np.linalg.norm(rows, axis=1, keepdims=True)
+    return rows / np.where(length > 0, length, 1.0)
+
+
 def _ramp(cos, ramp):
     start, full = ramp
     strength = np.clip((np.abs(cos) - start) / (full - start), 0.0, 1.0)
@@ -106,9 +113,7 @@ def prior(points, normals, *, viewpoint=None, up=None, known=None, known_normals
     """
     if viewpoint is None and up is None and reference is None and (known is None or not known.any()):
         return None
-    normals = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(normals, axis=1)
-    unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    unit = unit_rows(normals)
     evidence = np.zeros(len(points))
     if viewpoint is not None:
         ray = np.asarray(viewpoint, dtype=np.float64) - points
@@ -208,6 +213,8 @@ OCCLUSION_K = 8
 OCCLUSION_DEPTH = 0.2
 #: A viewpoint from which more than this share of the points is hidden cannot be their sensor.
 OCCLUDED_MAX = 0.15
+#: Points of each viewpoint's group the visibility check looks at (an even sample beyond).
+VISIBILITY_SAMPLE = 200_000
 #: Per-point viewpoints with more distinct positions than this are not checked (a trajectory).
 CHECKED_VIEWPOINTS = 64
 
@@ -249,7 +256,9 @@ def check_visibility(points, viewpoint):
             return None
         groups = [(unique[g], np.flatnonzero(inverse.reshape(-1) == g)) for g in range(len(unique))]
     for position, rows in groups:
-        share = hidden_share(points[rows], position)
+        group = points[rows]
+        # A share is measured as well on an even sample: bounds the kNN on huge clouds.
+        share = hidden_share(group[:: max(1, -(-len(group) // VISIBILITY_SAMPLE))], position)
         if share > OCCLUDED_MAX:
             where = [round(float(v), 6) for v in position]
             return (f"{share:.0%} of the points it would have seen are hidden behind others from the viewpoint "

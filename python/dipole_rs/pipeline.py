@@ -268,12 +268,6 @@ def orient_detailed(
         if len(normals) != n:
             raise ValueError(f"normals has {len(normals)} rows but points has {n}")
     viewpoint = hints.check_viewpoint(viewpoint, n)
-    ignored = {}
-    if viewpoint is not None:
-        reason = hints.check_visibility(points, viewpoint)
-        if reason is not None:
-            warnings.warn(f"viewpoint ignored: {reason}", UserWarning, stacklevel=2)
-            ignored["viewpoint"], viewpoint = reason, None
     up = hints.check_direction(up, "up")
     known = hints.check_known(known, normals, n)
     k = None if k is None else positive_int(k, "k", minimum=3)
@@ -291,6 +285,12 @@ def orient_detailed(
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     max_points = positive_int(max_points, "max_points", minimum=0)
     check_memory(n)
+    ignored = {}
+    if viewpoint is not None:  # work (a kNN over directions): only once the input is valid
+        reason = hints.check_visibility(points, viewpoint)
+        if reason is not None:
+            warnings.warn(f"viewpoint ignored: {reason}", UserWarning, stacklevel=2)
+            ignored["viewpoint"], viewpoint = reason, None
     report = progress if progress is not None else (lambda stage, fraction: None)
     timings = {}
     clock = _Stages(report, timings)
@@ -314,26 +314,27 @@ def orient_detailed(
         return hints.prior(
             points[subset], rows, viewpoint=viewpoint if np.ndim(viewpoint) != 2 else viewpoint[subset], up=up,
             known=None if known is None else known[subset], known_normals=None if normals is None else normals[subset],
-            reference=None if reference_vectors is None else np.einsum("ij,ij->i", _unit(rows), reference_vectors[subset]),
+            reference=None if reference_vectors is None else np.einsum("ij,ij->i", hints.unit_rows(rows), reference_vectors[subset]),
         )
 
     if not large:
         out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
     else:
-        all_normals = normals
         reps = _core.representatives(points, max_points)
         rep_normals, rep_conf, stats = _orient_all(
-            points[reps], all_normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock, **options
+            points[reps], normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock, **options
         )
         with clock("transfer"):
             out, conf = _core.transfer_orientation(
-                points, all_normals, reps, rep_normals, None if rep_conf is None else rep_conf.astype(np.float64)
+                points, normals, reps, rep_normals, None if rep_conf is None else rep_conf.astype(np.float64)
             )
             stats["oriented_points"] = len(reps)
             final = evidence(out)
             hints.enforce_certain(out, final)
-            if confidence:
-                conf = _with_hints(conf, final)
+            if confidence and final is not None:
+                # The representatives' confidences already carry the hints' backing; only the
+                # points a hint is certain about (now all agreeing with it) are certain.
+                conf = np.where(np.abs(final) >= hints.CERTAIN, 1.0, conf)
     k = stats.pop("k")
     stats["points"] = n
     if ignored:
@@ -361,12 +362,6 @@ class _Stages:
         yield
         self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - start
         self.report(stage, 1.0)
-
-
-def _unit(rows):
-    rows = np.asarray(rows, dtype=np.float64)
-    length = np.linalg.norm(rows, axis=1, keepdims=True)
-    return rows / np.where(length > 0, length, 1.0)
 
 
 #: `k` that asks the Rust stages to choose it (`auto_k`) on the kd-tree they build anyway.
@@ -563,9 +558,9 @@ def _reference_vectors(points, normals, reference, max_distance):
         max_distance = non_negative_float(max_distance, "max_distance")
         if max_distance == 0:
             raise ValueError("max_distance must be > 0")
-    unit = _unit(normals)
+    unit = hints.unit_rows(normals)
     evidence = _core.reference_evidence(
-        points, unit, reference_points, _unit(reference_normals), k=REFERENCE_VOTERS, max_distance=max_distance
+        points, unit, reference_points, hints.unit_rows(reference_normals), k=REFERENCE_VOTERS, max_distance=max_distance
     )
     return evidence[:, None] * unit
 
