@@ -1,7 +1,10 @@
 """Orientation accuracy of dipole-rs against Open3D on the test meshes and thin shapes.
 
-For every mesh of data/meshes under each condition (and every thin shape of `shapes.py` under
-the thin conditions), a seeded cloud is sampled with its true normals, then oriented by
+For every mesh of data/meshes under each mesh condition (clean, noisy-0.3, noisy-0.6 at ``--n``
+points; sparse-1k: clean at 1000 points), every shape of `shapes.SHAPES` under the thin
+conditions (thin, thin-noisy: walls of 2-3 spacings) and every shape of `shapes.WALL_SHAPES`
+under the wall conditions (walls, walls-noisy: walls and gaps of 1, 1.5 and 2 spacings), a
+seeded cloud is sampled with its true normals, then oriented by
 
 * dipole-rs with its defaults, network on (the shipped ensemble; the column reads
   "unavailable" without models),
@@ -13,8 +16,9 @@ dipole-rs is scored by its outward share (dot with the true normal > 0). A cloud
 default dipole-rs outward share is below 0.5 is flagged "flipped as a whole".
 
     python bench/accuracy.py                       # everything, 10k points
-    python bench/accuracy.py --quick               # 3 meshes, 2 conditions, 2 thin shapes, 5k
+    python bench/accuracy.py --quick               # 3 meshes, a few conditions and shapes, 5k
     python bench/accuracy.py --meshes cow,homer --conditions clean,thin --n 20000
+    python bench/accuracy.py --conditions walls,walls-noisy --shapes plate-1,slabs-1.5
 """
 
 from __future__ import annotations
@@ -32,22 +36,35 @@ from common import fmt, fmt_seconds  # noqa: E402
 import dipole_rs  # noqa: E402  (the working tree's, after common)
 
 QUICK_MESHES = ("cow", "fandisk", "teapot")
-QUICK_CONDITIONS = ("clean", "noisy-0.3", "thin")
-QUICK_SHAPES = ("two-plates", "hollow-box")
+QUICK_CONDITIONS = ("clean", "noisy-0.3", "thin", "walls", "sparse-1k")
+QUICK_SHAPES = ("two-plates", "hollow-box", "plate-1", "cup-1.5")
+
+#: The thin-wall set (issue #10) over `shapes.WALL_SHAPES`: ``(noise, density ratio)``.
+WALL_CONDITIONS = {
+    "walls": (0.0, 1.0),
+    "walls-noisy": (0.003, 1.0),
+}
+#: Mesh conditions at a fixed, small point count: ``name -> (noise, density ratio, points)``.
+SPARSE_CONDITIONS = {
+    "sparse-1k": (0.0, 1.0, 1000),
+}
+ALL_CONDITIONS = (list(common.CONDITIONS) + list(SPARSE_CONDITIONS) + list(common.THIN_CONDITIONS)
+                  + list(WALL_CONDITIONS))
 
 
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    all_conditions = list(common.CONDITIONS) + list(common.THIN_CONDITIONS)
+    all_conditions = ALL_CONDITIONS
     ap.add_argument("--meshes", help="comma-separated mesh stems (default: all of data/meshes)")
     ap.add_argument("--conditions", help=f"comma-separated, from {','.join(all_conditions)} (default: all)")
-    ap.add_argument("--shapes", help="comma-separated thin shapes (default: all of shapes.py)")
+    ap.add_argument("--shapes", help="comma-separated shapes of shapes.py, original thin set and wall set "
+                                     "(default: all; each condition uses those of its set)")
     ap.add_argument("--n", type=int, default=10_000, help="points per cloud (default 10000)")
     ap.add_argument("--k", type=int, default=None, help="neighbours for every method (default: dipole_rs.auto_k of each cloud, 20 unless it is noisy)")
     ap.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     ap.add_argument("--quick", action="store_true",
                     help=f"meshes {','.join(QUICK_MESHES)}, conditions clean,noisy-0.3 and thin shapes "
-                         f"{','.join(QUICK_SHAPES)}, 5000 points; writes accuracy-quick.md, not the README")
+                         f"{','.join(QUICK_SHAPES)}, 5000 points (sparse-1k: 1000); writes accuracy-quick.md, not the README")
     ap.add_argument("--no-network", action="store_true", help="skip the network column")
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D column")
     ap.add_argument("--name", help="result file stem (default accuracy, or accuracy-quick with --quick)")
@@ -63,33 +80,36 @@ def parse_args(argv=None):
     bad = [c for c in args.conditions if c not in all_conditions]
     if bad:
         ap.error(f"unknown conditions {bad}; choose from {all_conditions}")
-    from shapes import SHAPES
+    from shapes import ALL_SHAPES
 
-    args.shapes = args.shapes.split(",") if args.shapes else list(SHAPES)
-    bad = [s for s in args.shapes if s not in SHAPES]
+    args.shapes = args.shapes.split(",") if args.shapes else list(ALL_SHAPES)
+    bad = [s for s in args.shapes if s not in ALL_SHAPES]
     if bad:
-        ap.error(f"unknown shapes {bad}; choose from {list(SHAPES)}")
+        ap.error(f"unknown shapes {bad}; choose from {list(ALL_SHAPES)}")
     args.name = args.name or ("accuracy-quick" if args.quick else "accuracy")
     return args
 
 
 def clouds(args):
     """Yield ``(kind, name, condition, closed, points, true_normals, extra)`` for every case."""
-    mesh_conditions = [c for c in args.conditions if c in common.CONDITIONS]
-    thin_conditions = [c for c in args.conditions if c in common.THIN_CONDITIONS]
+    mesh_conditions = {c: (*common.CONDITIONS[c], args.n) for c in args.conditions if c in common.CONDITIONS}
+    mesh_conditions.update({c: SPARSE_CONDITIONS[c] for c in args.conditions if c in SPARSE_CONDITIONS})
     for name in args.meshes:
         mesh = common.load_mesh(name) if mesh_conditions else None
-        for cond in mesh_conditions:
-            noise, density = common.CONDITIONS[cond]
-            seed = common.stable_seed(name, cond, args.n, base=args.seed)
-            p, q = common.cloud(mesh, args.n, noise, density, seed)
+        for cond, (noise, density, n) in mesh_conditions.items():
+            seed = common.stable_seed(name, cond, n, base=args.seed)
+            p, q = common.cloud(mesh, n, noise, density, seed)
             yield "mesh", name, cond, mesh, p, q, {}
-    if thin_conditions:
-        from shapes import thin_shapes
+    from shapes import SHAPES, WALL_SHAPES, make_shape
 
-        for name, shape in thin_shapes(args.n, args.shapes).items():
-            for cond in thin_conditions:
-                noise, density = common.THIN_CONDITIONS[cond]
+    for shape_set, conditions in ((SHAPES, common.THIN_CONDITIONS), (WALL_SHAPES, WALL_CONDITIONS)):
+        chosen = [c for c in args.conditions if c in conditions]
+        if not chosen:
+            continue
+        for name in (s for s in args.shapes if s in shape_set):
+            shape = make_shape(name, args.n)
+            for cond in chosen:
+                noise, density = conditions[cond]
                 seed = common.stable_seed(name, cond, args.n, base=args.seed)
                 p, q = common.cloud(shape.mesh, args.n, noise, density, seed)
                 extra = {"thickness": shape.thickness, "spacings": shape.spacings, "description": shape.description}
@@ -239,14 +259,17 @@ def report(args, rows, use_network, network_reason, env):
     k_text = (f"k = {args.k} for every method" if args.k is not None else
               "k = `dipole_rs.auto_k` of each cloud (the library's default) for every method, Open3D's normals and MST included: "
               + ", ".join(f"{c} {min(ks)}-{max(ks)}" for c, ks in _k_ranges(rows).items()))
-    legend = (f"{rows[0]['n'] if rows else args.n} points per cloud, {k_text}; seeded (base seed {args.seed}). "
+    legend = (f"{args.n} points per cloud (sparse-1k: 1000), {k_text}; seeded (base seed {args.seed}). "
               "dipole-rs columns: share of points whose normal points outward (dot with the true face "
               "normal > 0). Open3D (PCA normals + Hoppe MST, `orient_normals_consistent_tangent_plane`) "
               "cannot tell inside from outside, so it is scored sign-free, `max(outward, 1 - outward)`; its "
               "time covers normal estimation and orientation. Times are wall clock, single run each. "
               "Conditions: clean (no noise, uniform density); noisy-0.3 / noisy-0.6 (Gaussian noise of "
-              "0.3% / 0.6% of the bounding-box diagonal, tenfold non-uniform density); thin / thin-noisy "
-              "(the thin shapes of `bench/shapes.py`, walls and gaps of the listed number of point spacings, "
+              "0.3% / 0.6% of the bounding-box diagonal, tenfold non-uniform density); sparse-1k (the meshes "
+              "clean at 1000 points); thin / thin-noisy (the thin shapes of `bench/shapes.py`, walls and gaps "
+              "of the listed number of point spacings, uniform density, no noise / 0.3% noise); walls / "
+              "walls-noisy (the thin-wall set of `bench/shapes.py`: plates, slabs, cups, open hemispherical "
+              "shells, combs, trays, fins and bent sheets with walls and gaps of 1, 1.5 and 2 spacings, "
               "uniform density, no noise / 0.3% noise). † held-out mesh (never used in training).")
     if not use_network:
         legend += f" Network column unavailable: {network_reason}."
