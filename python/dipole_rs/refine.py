@@ -1,0 +1,255 @@
+"""Winding-number refinement of oriented normals (a WNNC-style pass after propagation).
+
+On a closed surface with outward normals the generalised winding number ``w`` of the oriented
+cloud is 0 outside, 1 inside and 1/2 on the surface itself (Barill et al. 2018). A region
+whose normals are flipped leaves that level: an inside-out ear or leg sits near 0 (or below),
+a wrongly signed face of a thin part drags its neighbourhood off 1/2 too. `refine` starts from
+an orientation that is already nearly right (dipole propagation's) and flips the points that
+keep the level off, on the Barnes-Hut tree of the Rust core:
+
+1. ``w`` at every point (softened by about a point spacing), averaged over each point's ``k``
+   nearest neighbours so that noise across the surface cancels; ``m`` is its median over
+   the cloud (the discrete on-surface level sits a little under 1/2: about 0.45 at 10k
+   points, 0.40 at 1k).
+2. Points whose level is off, ``|w_i - m| > level_band``, are candidates.
+3. The energy ``sum_i a_i (w_i - m)^2`` is linear in each point's sign; its change when point
+   ``j`` alone flips is ``-4 a_j n_j . E(x_j)`` to first order, with ``E`` the Coulomb field
+   of the charges ``a_i (w_i - m)`` (WNNC's update, reduced to a sign). Candidates where
+   ``n_j . E(x_j) > threshold`` are flipped on trial.
+4. The trial flips are grouped into kNN-connected pieces. ``w`` is evaluated again, and a
+   piece is kept only where it brought its own points and their neighbours clearly nearer
+   to the level (the mean of ``|w - m|`` over them falls by ``acceptance`` at least); the
+   other pieces are flipped back. So a first-order estimate never lands a flip that the
+   actual field does not back.
+
+An open surface has no such level (its ``w`` falls towards its rims), so a cloud whose
+median level is under `closed_level` is returned unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _core
+from ._validate import as_rows, as_vector, non_negative_float, positive_int
+
+__all__ = ["refine"]
+
+#: A cloud whose median on-surface winding number is under this is treated as open and left
+#: alone: closed clouds measured 0.37-0.52 (1k to 10k points, noise up to 0.6%), open sheets
+#: 0.0-0.25.
+CLOSED_LEVEL = 0.3
+
+
+def refine(
+    points,
+    normals,
+    *,
+    areas=None,
+    confidence=None,
+    k=20,
+    iterations=8,
+    threshold=0.03,
+    level_band=(0.2, 0.35),
+    acceptance=0.1,
+    protect=1.0,
+    softening=1.0,
+    theta=0.5,
+    closed_level=CLOSED_LEVEL,
+):
+    """Flip the points whose sign keeps the winding number of a closed cloud off its level.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud.
+    normals : (n, 3) array_like of float
+        Oriented normals to refine (e.g. `orient`'s output); normalised here.
+    areas : (n,) array_like of float, optional
+        Area each point stands for (>= 0); ``pi r_k^2 / k`` from the `k` nearest neighbours
+        when omitted (`dipole_rs.field.point_areas`).
+    confidence : (n,) array_like of float, optional
+        Per-point confidence in the given sign (`orient`'s ``return_confidence``); points at
+        or above `protect` are never flipped.
+    k : int, optional
+        Neighbours for the level smoothing, the pieces and the default areas (>= 2).
+    iterations : int, optional
+        Rounds of trial flips (each two or three tree evaluations); 0 returns the input.
+    threshold : float, optional
+        Smallest ``n . E`` (dimensionless: a field of charges ``a_i (w_i - m)``) that
+        proposes a flip.
+    level_band : float or (float, float), optional
+        Width of the band around the median level inside which a point counts as
+        consistent and is never flipped: one width, or ``(below, above)``. Above is wider by
+        default: a surface passing inside another part of the same mesh (a spout through a
+        teapot's wall) sits legitimately high.
+    acceptance : float, optional
+        Share by which a piece of trial flips must reduce the mean ``|w - m|`` over its
+        points and their neighbours to be kept, in [0, 1).
+    protect : float, optional
+        Confidence at or above which a point is never flipped (only with `confidence`).
+    softening : float, optional
+        Plummer softening of the winding number, in point spacings (the square root of the
+        median area).
+    theta : float, optional
+        Opening angle of the Barnes-Hut tree, in [0, 1).
+    closed_level : float, optional
+        Median level under which the cloud counts as open and is returned unchanged.
+
+    Returns
+    -------
+    normals : (n, 3) float32
+        Unit normals, the flipped points negated.
+    flips : (n,) bool
+        The points that were flipped.
+
+    Raises
+    ------
+    TypeError
+        An argument of the wrong type (non-numeric arrays, a float `k`, ...).
+    ValueError
+        Wrong shapes, NaN/inf values, zero-length normals, negative areas or an option out
+        of range; the message names the argument.
+
+    Examples
+    --------
+    A torus (a grid of 120 x 40 points) with a segment of its tube turned inside out:
+
+    >>> import numpy as np
+    >>> from dipole_rs.refine import refine
+    >>> u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 120, endpoint=False), np.linspace(0, 2 * np.pi, 40, endpoint=False))
+    >>> u, v = u.ravel(), v.ravel()
+    >>> outward = np.stack([np.cos(u) * np.cos(v), np.sin(u) * np.cos(v), np.sin(v)], axis=1)
+    >>> points = np.stack([np.cos(u), np.sin(u), 0 * u], axis=1) + 0.35 * outward
+    >>> normals = np.where((u < 1.0)[:, None], -outward, outward)
+    >>> fixed, flips = refine(points, normals)
+    >>> bool(np.all(np.einsum("ij,ij->i", fixed, outward) > 0)), bool(np.array_equal(flips, u < 1.0))
+    (True, True)
+    """
+    points = as_rows(points, "points")
+    n = len(points)
+    normals = as_rows(normals, "normals")
+    if len(normals) != n:
+        raise ValueError(f"normals has {len(normals)} rows but points has {n}")
+    length = np.linalg.norm(normals, axis=1)
+    if n and not np.all(length > 0):
+        raise ValueError(f"normals: row {int(np.argmin(length > 0))} has zero length")
+    k = positive_int(k, "k", minimum=2)
+    iterations = positive_int(iterations, "iterations", minimum=0)
+    threshold = non_negative_float(threshold, "threshold")
+    band_below, band_above = _band(level_band)
+    acceptance = non_negative_float(acceptance, "acceptance", below=1.0)
+    protect = non_negative_float(protect, "protect")
+    softening = non_negative_float(softening, "softening")
+    theta = non_negative_float(theta, "theta", below=1.0)
+    closed_level = non_negative_float(closed_level, "closed_level")
+    if areas is not None:
+        areas = as_vector(areas, "areas", n)
+        if (areas < 0).any():
+            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
+    protected = np.zeros(n, dtype=bool)
+    if confidence is not None:
+        protected = as_vector(confidence, "confidence", n) >= protect
+
+    unit = normals / length[:, None] if n else normals
+    flips = np.zeros(n, dtype=bool)
+    if n < 4 or iterations == 0:
+        return unit.astype(np.float32), flips
+
+    neighbours = _core.knn(points, min(k, n))
+    if areas is None:
+        far = points[neighbours[:, -1]]
+        areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
+    spacing = float(np.sqrt(np.median(areas)))
+    soft = softening * spacing
+    signs = np.ones(n)
+
+    def level(signs):
+        w = _core.winding_number(points, points, unit * signs[:, None], areas, theta=theta, softening=soft)
+        return w[neighbours].mean(axis=1)
+
+    w = level(signs)
+    centre = float(np.median(w))
+    if not centre >= closed_level:
+        return unit.astype(np.float32), flips
+    for _ in range(iterations):
+        off = np.abs(w - centre)
+        candidates = np.flatnonzero(((w < centre - band_below) | (w > centre + band_above)) & ~protected)
+        if len(candidates) == 0:
+            break
+        field = _coulomb_field(points[candidates], points, areas * (w - centre), theta, soft)
+        push = np.einsum("ij,ij->i", unit[candidates] * signs[candidates, None], field)
+        trial = candidates[push > threshold]
+        if len(trial) == 0:
+            break
+        trial_signs = signs.copy()
+        trial_signs[trial] *= -1
+        w_trial = level(trial_signs)
+        off_trial = np.abs(w_trial - centre)
+        kept = []
+        for piece in _pieces(trial, neighbours):
+            around = np.unique(neighbours[piece])
+            if off_trial[around].mean() <= (1.0 - acceptance) * off[around].mean():
+                kept.append(piece)
+        if not kept:
+            break
+        kept = np.concatenate(kept)
+        signs[kept] *= -1
+        flips[kept] ^= True
+        w = w_trial if len(kept) == len(trial) else level(signs)
+    return (unit * signs[:, None]).astype(np.float32), flips
+
+
+def _band(level_band):
+    """``(below, above)`` from `level_band`: one width for both sides or a pair."""
+    if isinstance(level_band, (tuple, list, np.ndarray)):
+        if len(level_band) != 2:
+            raise ValueError(f"level_band must be a number or a pair (below, above), got {len(level_band)} values")
+        return (non_negative_float(level_band[0], "level_band[0]"), non_negative_float(level_band[1], "level_band[1]"))
+    width = non_negative_float(level_band, "level_band")
+    return width, width
+
+
+def _coulomb_field(queries, points, charges, theta, softening):
+    """``E(x) = sum_i q_i (x - x_i) / (4 pi |x - x_i|^3)`` at `queries`, (m, 3) float64.
+
+    The core evaluates dipole potentials only, so each component is the winding number of
+    unit dipoles along that axis carrying the charges' magnitudes (their signs in the
+    dipoles' direction): ``w_c(x) = sum_i q_i (x_i - x)_c / (4 pi r^3) = -E_c(x)``."""
+    direction = np.where(charges >= 0, 1.0, -1.0)
+    magnitude = np.abs(charges)
+    out = np.empty((len(queries), 3))
+    axis_normals = np.zeros((len(points), 3))
+    for c in range(3):
+        axis_normals[:] = 0.0
+        axis_normals[:, c] = direction
+        out[:, c] = -_core.winding_number(queries, points, axis_normals, magnitude, theta=theta, softening=softening)
+    return out
+
+
+def _pieces(members, neighbours):
+    """The kNN-connected pieces of the point set `members` (sorted int64 indices): a list of
+    index arrays, in order of their smallest member."""
+    n = len(neighbours)
+    inside = np.zeros(n, dtype=bool)
+    inside[members] = True
+    label = np.full(n, n, dtype=np.int64)
+    label[members] = members
+    rows = neighbours[members]
+    edge_ok = inside[rows]
+    src = np.repeat(members, rows.shape[1])[edge_ok.ravel()]
+    dst = rows.ravel()[edge_ok.ravel()].astype(np.int64)
+    # Min-label propagation over the (symmetrised) edges until nothing changes; pieces are
+    # small, so this converges in a few rounds.
+    while True:
+        before = label[members].copy()
+        np.minimum.at(label, src, label[dst])
+        np.minimum.at(label, dst, label[src])
+        label[members] = label[label[members]]
+        if np.array_equal(before, label[members]):
+            break
+    groups = label[members]
+    order = np.argsort(groups, kind="stable")
+    sorted_members, sorted_groups = members[order], groups[order]
+    cuts = np.flatnonzero(np.diff(sorted_groups)) + 1
+    return np.split(sorted_members, cuts)
