@@ -11,7 +11,8 @@ keep the level off, on the Barnes-Hut tree of the Rust core:
    nearest neighbours so that noise across the surface cancels; ``m`` is its median over
    the cloud (the discrete on-surface level sits a little under 1/2: about 0.45 at 10k
    points, 0.40 at 1k).
-2. Points whose level is off, ``|w_i - m| > level_band``, are candidates.
+2. Points whose level is low, ``w_i < m - level_band``, are candidates (high levels are
+   left to propagation's nesting pass, see `upper_band`).
 3. The energy ``sum_i a_i (w_i - m)^2`` is linear in each point's sign; its change when point
    ``j`` alone flips is ``-4 a_j n_j . E(x_j)`` to first order, with ``E`` the Coulomb field
    of the charges ``a_i (w_i - m)`` (WNNC's update, reduced to a sign). Candidates where
@@ -50,10 +51,11 @@ def refine(
     k=20,
     iterations=8,
     threshold=0.03,
-    level_band=(0.2, 0.35),
+    level_band=0.2,
+    upper_band=None,
     acceptance=0.1,
     protect=1.0,
-    softening=1.0,
+    softening=None,
     theta=0.5,
     closed_level=CLOSED_LEVEL,
 ):
@@ -78,11 +80,14 @@ def refine(
     threshold : float, optional
         Smallest ``n . E`` (dimensionless: a field of charges ``a_i (w_i - m)``) that
         proposes a flip.
-    level_band : float or (float, float), optional
-        Width of the band around the median level inside which a point counts as
-        consistent and is never flipped: one width, or ``(below, above)``. Above is wider by
-        default: a surface passing inside another part of the same mesh (a spout through a
-        teapot's wall) sits legitimately high.
+    level_band : float, optional
+        How far below the median level a point's must lie for it to be a candidate.
+    upper_band : float, optional
+        How far above the median level a point's must lie for it to be a candidate; None
+        (default): points above the level are never flipped. High levels are mostly
+        surfaces inside another part of the same solid (a spout passing into a teapot's
+        body) or hollow inner walls, which the nesting pass of propagation already handles;
+        flipping them cost more than it fixed on the bench clouds.
     acceptance : float, optional
         Share by which a piece of trial flips must reduce the mean ``|w - m|`` over its
         points and their neighbours to be kept, in [0, 1).
@@ -90,7 +95,9 @@ def refine(
         Confidence at or above which a point is never flipped (only with `confidence`).
     softening : float, optional
         Plummer softening of the winding number, in point spacings (the square root of the
-        median area).
+        median area). None (default) picks it from the noise: four times the median
+        distance of points from their neighbours' tangent plane, in neighbour spacings,
+        within [0.5, 2] (0.5 on clean clouds, about 1 at 0.3% noise, 1.6 at 0.6%).
     theta : float, optional
         Opening angle of the Barnes-Hut tree, in [0, 1).
     closed_level : float, optional
@@ -137,10 +144,11 @@ def refine(
     k = positive_int(k, "k", minimum=2)
     iterations = positive_int(iterations, "iterations", minimum=0)
     threshold = non_negative_float(threshold, "threshold")
-    band_below, band_above = _band(level_band)
+    band_below = non_negative_float(level_band, "level_band")
+    band_above = np.inf if upper_band is None else non_negative_float(upper_band, "upper_band")
     acceptance = non_negative_float(acceptance, "acceptance", below=1.0)
     protect = non_negative_float(protect, "protect")
-    softening = non_negative_float(softening, "softening")
+    softening = None if softening is None else non_negative_float(softening, "softening")
     theta = non_negative_float(theta, "theta", below=1.0)
     closed_level = non_negative_float(closed_level, "closed_level")
     if areas is not None:
@@ -161,6 +169,8 @@ def refine(
         far = points[neighbours[:, -1]]
         areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
     spacing = float(np.sqrt(np.median(areas)))
+    if softening is None:
+        softening = float(np.clip(SOFTENING_PER_NOISE * _noise(points, unit, neighbours), *SOFTENING_RANGE))
     soft = softening * spacing
     signs = np.ones(n)
 
@@ -200,14 +210,21 @@ def refine(
     return (unit * signs[:, None]).astype(np.float32), flips
 
 
-def _band(level_band):
-    """``(below, above)`` from `level_band`: one width for both sides or a pair."""
-    if isinstance(level_band, (tuple, list, np.ndarray)):
-        if len(level_band) != 2:
-            raise ValueError(f"level_band must be a number or a pair (below, above), got {len(level_band)} values")
-        return (non_negative_float(level_band[0], "level_band[0]"), non_negative_float(level_band[1], "level_band[1]"))
-    width = non_negative_float(level_band, "level_band")
-    return width, width
+#: Automatic softening: this many times the noise (`_noise`), clipped to this range, in
+#: spacings. Clean clouds measured best at 0.5 (1k and 10k points), 0.3% noise at 1, 0.6% at 2.
+SOFTENING_PER_NOISE = 4.0
+SOFTENING_RANGE = (0.5, 2.0)
+
+
+def _noise(points, unit, neighbours):
+    """Median over the points of the median distance of its nearest neighbours (up to 9)
+    from its tangent plane, in units of their mean distance: about 0.05 on clean clouds,
+    0.25-0.33 at 0.3% noise and 0.37-0.43 at 0.6% (bench clouds, 10k points)."""
+    near = neighbours[:, 1:min(10, neighbours.shape[1])]
+    offsets = points[near] - points[:, None, :]
+    height = np.abs(np.einsum("ijk,ik->ij", offsets, unit))
+    reach = np.linalg.norm(offsets, axis=2).mean(axis=1)
+    return float(np.median(np.median(height, axis=1) / np.maximum(reach, np.finfo(float).tiny)))
 
 
 def _coulomb_field(queries, points, charges, theta, softening):
