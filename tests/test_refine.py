@@ -126,6 +126,18 @@ def test_given_areas_are_used():
     assert outward_share(fixed, outward) > 0.995
 
 
+def test_a_given_graph_is_used_like_the_built_one():
+    from dipole_rs import _core
+
+    points, outward, u = torus()
+    normals = np.where((u < 1.0)[:, None], -outward, outward)
+    graph = _core.knn(points, 20).astype(np.uint32)  # the dtype `_core.prepare` returns
+    built = refine(points, normals, k=20)
+    given = refine(points, normals, neighbours=graph)
+    np.testing.assert_array_equal(built[0], given[0])
+    np.testing.assert_array_equal(built[1], given[1])
+
+
 def test_tiny_clouds_pass_through():
     points = np.eye(3)
     fixed, flips = refine(points, points)
@@ -144,6 +156,9 @@ def test_tiny_clouds_pass_through():
         (dict(areas=np.ones(9)), ValueError, "areas"),
         (dict(confidence=np.ones(4)), ValueError, "confidence"),
         (dict(k=2.5), TypeError, "k"),
+        (dict(neighbours=np.zeros((10, 3))), TypeError, "neighbours"),
+        (dict(neighbours=np.zeros((9, 3), dtype=int)), ValueError, "neighbours"),
+        (dict(neighbours=np.full((10, 3), 10)), ValueError, "neighbours"),
         (dict(k=1), ValueError, "k"),
         (dict(iterations=-1), ValueError, "iterations"),
         (dict(threshold="big"), TypeError, "threshold"),

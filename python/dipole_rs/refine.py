@@ -48,6 +48,7 @@ def refine(
     *,
     areas=None,
     confidence=None,
+    neighbours=None,
     k=20,
     iterations=8,
     threshold=0.03,
@@ -73,8 +74,12 @@ def refine(
     confidence : (n,) array_like of float, optional
         Per-point confidence in the given sign (`orient`'s ``return_confidence``); points at
         or above `protect` are never flipped.
+    neighbours : (n, m) array_like of int, optional
+        A kNN graph to reuse (each row a point's nearest neighbours, itself first, as
+        `_core.prepare` returns it); built from `k` when omitted.
     k : int, optional
-        Neighbours for the level smoothing, the pieces and the default areas (>= 2).
+        Neighbours for the level smoothing, the pieces and the default areas (>= 2), when
+        `neighbours` is not given.
     iterations : int, optional
         Rounds of trial flips (each two or three tree evaluations); 0 returns the input.
     threshold : float, optional
@@ -155,6 +160,8 @@ def refine(
         areas = as_vector(areas, "areas", n)
         if (areas < 0).any():
             raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
+    if neighbours is not None:
+        neighbours = _graph(neighbours, n)
     protected = np.zeros(n, dtype=bool)
     if confidence is not None:
         protected = as_vector(confidence, "confidence", n) >= protect
@@ -164,7 +171,7 @@ def refine(
     if n < 4 or iterations == 0:
         return unit.astype(np.float32), flips
 
-    neighbours = _core.knn(points, min(k, n))
+    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
     if areas is None:
         far = points[neighbours[:, -1]]
         areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
@@ -225,6 +232,18 @@ def _noise(points, unit, neighbours):
     height = np.abs(np.einsum("ijk,ik->ij", offsets, unit))
     reach = np.linalg.norm(offsets, axis=2).mean(axis=1)
     return float(np.median(np.median(height, axis=1) / np.maximum(reach, np.finfo(float).tiny)))
+
+
+def _graph(neighbours, n):
+    """`neighbours` as a C-contiguous (n, m) int64 array of indices into the cloud, m >= 2."""
+    array = np.asarray(neighbours)
+    if array.dtype.kind not in "iu":
+        raise TypeError(f"neighbours must be an integer array of shape (n, m), got dtype {array.dtype}")
+    if array.ndim != 2 or array.shape[0] != n or array.shape[1] < 2:
+        raise ValueError(f"neighbours must have shape ({n}, m) with m >= 2, got shape {array.shape}")
+    if array.size and (array.min() < 0 or array.max() >= n):
+        raise ValueError(f"neighbours holds indices outside [0, {n})")
+    return np.ascontiguousarray(array, dtype=np.int64)
 
 
 def _coulomb_field(queries, points, charges, theta, softening):
