@@ -179,18 +179,17 @@ def stage_diagnosis(entry, normals=None, tag="default"):
     judged, implied = captures.judged_mask(entry["reference"][reps], p, entry["kind"], sensor)
     prep = _core.prepare(p, None if normals is None else normals[reps], k=k, method="jet", grid=0,
                          min_patch_size=30, patch_size=60)
-    labels = prep["labels"]
+    labels = prep.labels
     row = dict(capture=entry["name"], variant=tag, k=k)
     if entry["truth"] is not None:
-        cos = np.abs(np.einsum("ij,ij->i", prep["normals"], entry["truth"][reps]))
+        cos = np.abs(np.einsum("ij,ij->i", prep.normals, entry["truth"][reps]))
         row["normals_off_30deg"] = float(np.mean(cos[~entry["outlier"][reps]] < np.cos(np.radians(30))))
-    coherent, confidence = coherent_patches(prep["points"], prep["normals"], labels, prep["planar"], k=prep["k"])
+    coherent, confidence = coherent_patches(prep.points, prep.normals, labels, prep.planar, k=prep.k)
     row["coherence"] = _patch_scores(coherent, implied, judged, labels)
     for stage, kwargs in (("propagation", dict(diffusion_passes=0, nesting_band=(-1e9, 1e9))),
                           ("+ diffusion", dict(diffusion_passes=1, nesting_band=(-1e9, 1e9))),
                           ("+ nesting (full)", dict(diffusion_passes=1))):
-        result = _core.propagate(prep["points"], coherent, labels, prep["areas"], confidence,
-                                 softening=prep["spacing"], k=prep["k"], **kwargs)
+        result = prep.propagate(coherent, confidence, softening=prep.spacing, **kwargs)
         s = _patch_scores(result["normals"], implied, judged, labels)
         s.update(global_flip=bool(result["global_flip"]), mean_winding=float(result["mean_winding"]),
                  diffusion_flips=int(result["diffusion_flips"]), nesting_flips=int(result["nesting_flips"]))

@@ -60,13 +60,12 @@ pub struct Propagated {
     pub mean_winding: f64,
     /// Patches whose sign came from the prior (0 without one).
     pub anchored_patches: usize,
-    /// Winding number at each point after the last step (area weights only).
-    pub winding: Vec<f64>,
     /// With `measure_agreement`: cosine between each final normal and the field of all other
-    /// patches at its point (1 = the field agrees fully), else empty.
+    /// patches at its point (1 = the field agrees fully), else empty. Points a certain prior
+    /// decides are not measured: they count as fully backed (1).
     pub field_cos: Vec<f64>,
     /// With `measure_agreement`: |field of the other patches| at each point, divided by its
-    /// median over the cloud, else empty.
+    /// median over the measured points (1 at points a certain prior decides), else empty.
     pub field_strength: Vec<f64>,
     /// With `measure_agreement`: mean dot product of each final normal with its kNN
     /// neighbours' (1 = all agree), else empty.
@@ -291,37 +290,32 @@ fn greedy_signs(inter: &PatchInteractions, seeds: &[(usize, i8)], cancel: &dyn C
     Ok((sign, order))
 }
 
-/// Field at every point from all sources outside the point's own patch.
+/// Field at the points `at` from all sources outside each point's own patch.
 fn field_of_other_patches(
     points: &[Vec3],
-    moments: &[Vec3],
     weights: &[f64],
     normals: &[Vec3],
     patches: &Patches,
     eps2: f64,
     make: &MakeEvaluator<'_>,
+    at: &[usize],
 ) -> Vec<Vec3> {
-    let evaluator = make(Dipoles::new(points, normals, weights));
-    let mut e = evaluator.field(points);
-    let own: Vec<(u32, Vec3)> = (0..patches.len())
-        .into_par_iter()
-        .flat_map_iter(|p| {
-            let members = patches.members(p);
-            members.iter().map(move |&i| {
-                let xi = points[i as usize];
-                let mut s = [0.0; 3];
-                for &j in members {
-                    let f = kernel::field(xi, points[j as usize], moments[j as usize], eps2);
-                    s = [s[0] + f[0], s[1] + f[1], s[2] + f[2]];
-                }
-                (i, s)
-            })
-        })
-        .collect();
-    for (i, s) in own {
-        let t = &mut e[i as usize];
-        *t = [t[0] - s[0], t[1] - s[1], t[2] - s[2]];
+    if at.is_empty() {
+        return Vec::new();
     }
+    let evaluator = make(Dipoles::new(points, normals, weights));
+    let queries: Vec<Vec3> = at.iter().map(|&i| points[i]).collect();
+    let mut e = evaluator.field(&queries);
+    e.par_iter_mut().zip(at).for_each(|(t, &i)| {
+        let xi = points[i];
+        let mut own = [0.0; 3];
+        for &j in patches.members(patches.labels[i] as usize) {
+            let j = j as usize;
+            let f = kernel::field(xi, points[j], moment(weights[j], normals[j]), eps2);
+            own = [own[0] + f[0], own[1] + f[1], own[2] + f[2]];
+        }
+        *t = [t[0] - own[0], t[1] - own[1], t[2] - own[2]];
+    });
     e
 }
 
@@ -377,12 +371,11 @@ const SAME_SHEET_COS: f64 = 0.5;
 /// Rounds of the nesting pass.
 const NESTING_PASSES: usize = 4;
 
-/// Mean of `values` over each point and its kNN neighbours on the same sheet (displaced
-/// along the tangent plane rather than across a thin wall).
-fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], (k, knn): (usize, &[u32])) -> Vec<f64> {
-    (0..points.len())
-        .into_par_iter()
-        .map(|i| {
+/// `sign` times the mean of `values` over each point of `at` and its kNN neighbours on the
+/// same sheet (displaced along the tangent plane rather than across a thin wall).
+fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], sign: f64, (k, knn): (usize, &[u32]), at: &[usize]) -> Vec<f64> {
+    at.par_iter()
+        .map(|&i| {
             let (p, n) = (points[i], normals[i]);
             let (mut sum, mut count) = (values[i], 1.0);
             for &j in &knn[i * k + 1..(i + 1) * k] {
@@ -393,7 +386,7 @@ fn same_sheet_mean(points: &[Vec3], normals: &[Vec3], values: &[f64], (k, knn): 
                     count += 1.0;
                 }
             }
-            sum / count
+            sign * sum / count
         })
         .collect()
 }
@@ -438,6 +431,42 @@ fn hinted(prior: Option<&[f64]>, i: usize) -> bool {
     prior.is_some_and(|p| p[i].abs() >= ANCHOR_EVIDENCE)
 }
 
+/// The part of propagation that depends only on the coherent normals and the dipole weights:
+/// patch-to-patch interaction energies. Runs with different priors (a probe without one, then
+/// the hinted run) share it.
+pub struct Interactions {
+    inter: PatchInteractions,
+    /// Per-point dipole strength: area times confidence.
+    weights: Vec<f64>,
+    /// Patches with no near patch (a small separate object) only see far fields, too weak to
+    /// second-guess their coherent orientation point by point: diffusion leaves them alone.
+    isolated: Vec<bool>,
+}
+
+impl Interactions {
+    /// `areas` per point, `confidence` optional per-point confidences in [0, 1]: the dipole
+    /// strengths are their product. `normals` must be coherent within each patch.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        points: &[Vec3],
+        normals: &[Vec3],
+        areas: &[f64],
+        confidence: Option<&[f64]>,
+        patches: &Patches,
+        params: &PropagationParams,
+        cancel: &dyn Cancel,
+    ) -> Result<Self> {
+        let weights: Vec<f64> = match confidence {
+            Some(c) => areas.iter().zip(c).map(|(a, c)| a * c).collect(),
+            None => areas.to_vec(),
+        };
+        let moments: Vec<Vec3> = normals.par_iter().zip(&weights).map(|(n, &w)| moment(w, *n)).collect();
+        let inter = PatchInteractions::new(points, normals, &moments, &weights, patches, params, cancel)?;
+        let isolated = (0..patches.len()).map(|p| inter.near_offsets[p] == inter.near_offsets[p + 1]).collect();
+        Ok(Self { inter, weights, isolated })
+    }
+}
+
 /// Orients coherent patches globally.
 ///
 /// `areas` are per-point areas, `confidence` optional per-point confidences in [0, 1]; the
@@ -461,36 +490,98 @@ pub fn propagate(
     make: &MakeEvaluator<'_>,
     cancel: &dyn Cancel,
 ) -> Result<Propagated> {
-    let weights: Vec<f64> = match confidence {
-        Some(c) => areas.iter().zip(c).map(|(a, c)| a * c).collect(),
-        None => areas.to_vec(),
-    };
-    let weights = &weights[..];
+    let interactions = Interactions::new(points, normals, areas, confidence, patches, &params, cancel)?;
+    propagate_with(&interactions, points, normals, areas, prior, patches, knn, params, make, cancel)
+}
+
+/// Most points the probe's mean winding number is taken over (an even stride through the
+/// cloud): its error is far below the [`ENCLOSING_WINDING`]-sized margins it is compared with.
+pub const PROBE_SAMPLE: usize = 20_000;
+
+/// A quick look at how much the cloud encloses: the greedy loop without a prior, then the
+/// area-weighted mean of `min(|w|, 1)`, `w` the winding number, over at most
+/// [`PROBE_SAMPLE`] evenly strided points (no diffusion, nesting or global sign). About 1/2
+/// for closed surfaces, near 0 for an open one (a terrain, a single view). Taking `|w|` per
+/// point keeps a separate object that the greedy loop turned inside out (-1/2 at its points,
+/// which nesting would fix later) from cancelling the others; the cap keeps a few
+/// near-singular values (coincident points without softening) from deciding.
+#[allow(clippy::too_many_arguments)]
+pub fn probe_enclosure(
+    interactions: &Interactions,
+    points: &[Vec3],
+    normals: &[Vec3],
+    areas: &[f64],
+    patches: &Patches,
+    make: &MakeEvaluator<'_>,
+    cancel: &dyn Cancel,
+) -> Result<f64> {
+    let (seeds, _) = seed_patches(areas, None, patches);
+    let (patch_sign, _) = greedy_signs(&interactions.inter, &seeds, cancel)?;
+    let normals = signed_by_patch(normals, &patches.labels, &patch_sign);
+    let sample = strided_sample(points.len(), PROBE_SAMPLE);
+    let queries: Vec<Vec3> = sample.iter().map(|&i| points[i]).collect();
+    let winding = make(Dipoles::new(points, &normals, areas)).potential(&queries);
+    let (mut sum, mut total) = (0.0, 0.0);
+    for (&i, w) in sample.iter().zip(&winding) {
+        sum += areas[i] * w.abs().min(1.0);
+        total += areas[i];
+    }
+    Ok(if total > 0.0 { sum / total } else { 0.0 })
+}
+
+/// Every `ceil(n / most)`-th index of `0..n`: all of them when `n <= most`.
+fn strided_sample(n: usize, most: usize) -> Vec<usize> {
+    let stride = n.div_ceil(most.max(1)).max(1);
+    (0..n).step_by(stride).collect()
+}
+
+fn signed_by_patch(normals: &[Vec3], labels: &[u32], patch_sign: &[i8]) -> Vec<Vec3> {
+    normals
+        .par_iter()
+        .zip(labels)
+        .map(|(n, &l)| if patch_sign[l as usize] < 0 { [-n[0], -n[1], -n[2]] } else { *n })
+        .collect()
+}
+
+/// [`propagate`] on interactions built beforehand for the same `normals` (and confidences).
+///
+/// With a prior, the work at points it already decides is skipped: diffusion and agreement
+/// are evaluated only where no certain prior holds, the winding number only where the
+/// nesting pass may act (points without anchoring evidence and their neighbours) and on an
+/// even sample for the mean.
+#[allow(clippy::too_many_arguments)]
+pub fn propagate_with(
+    interactions: &Interactions,
+    points: &[Vec3],
+    normals: &[Vec3],
+    areas: &[f64],
+    prior: Option<&[f64]>,
+    patches: &Patches,
+    knn: (usize, &[u32]),
+    params: PropagationParams,
+    make: &MakeEvaluator<'_>,
+    cancel: &dyn Cancel,
+) -> Result<Propagated> {
+    let weights = &interactions.weights[..];
+    let isolated = &interactions.isolated;
     let eps2 = params.softening * params.softening;
-    let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
-    let inter = PatchInteractions::new(points, normals, &moments, weights, patches, &params, cancel)?;
     let given = normals;
     let (seeds, anchored_patches) = seed_patches(areas, prior, patches);
-    let (patch_sign, order) = greedy_signs(&inter, &seeds, cancel)?;
-    // A patch with no near patch (a small separate object) only sees far fields, too weak to
-    // second-guess its coherent orientation point by point: diffusion leaves it alone.
-    let isolated: Vec<bool> = (0..patches.len()).map(|p| inter.near_offsets[p] == inter.near_offsets[p + 1]).collect();
-    drop(inter);
-
-    let mut normals: Vec<Vec3> = normals
-        .par_iter()
-        .zip(&patches.labels)
-        .map(|(n, &l)| if patch_sign[l as usize] < 0 { [-n[0], -n[1], -n[2]] } else { *n })
-        .collect();
+    let (patch_sign, order) = greedy_signs(&interactions.inter, &seeds, cancel)?;
+    let mut normals = signed_by_patch(normals, &patches.labels, &patch_sign);
+    let n = points.len();
+    // Where a certain prior decides the sign, nothing later may flip it: no need to look.
+    let open_to_diffusion: Vec<usize> =
+        (0..n).filter(|&i| !isolated[patches.labels[i] as usize] && certain(prior, i).is_none()).collect();
 
     let mut diffusion_flips = 0;
     for _ in 0..params.diffusion_passes {
         cancel.check()?;
-        let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
-        let e = field_of_other_patches(points, &moments, weights, &normals, patches, eps2, make);
+        let e = field_of_other_patches(points, weights, &normals, patches, eps2, make, &open_to_diffusion);
         let mut flips = 0;
-        for (i, ((n, e), &l)) in normals.iter_mut().zip(&e).zip(&patches.labels).enumerate() {
-            if dot(*n, *e) < 0.0 && !isolated[l as usize] && certain(prior, i).is_none() {
+        for (&i, e) in open_to_diffusion.iter().zip(&e) {
+            let n = &mut normals[i];
+            if dot(*n, *e) < 0.0 {
                 *n = [-n[0], -n[1], -n[2]];
                 flips += 1;
             }
@@ -501,12 +592,48 @@ pub fn propagate(
         }
     }
 
-    // Global sign, then nesting: the winding number (area weights only) at every point.
+    // Global sign, then nesting: the winding number (area weights only). Without a prior at
+    // every point; with one, where the nesting pass can act and on a sample for the mean.
     cancel.check()?;
-    let winding_at_points = |normals: &[Vec3]| make(Dipoles::new(points, normals, areas)).potential(points);
-    let mut winding = winding_at_points(&normals);
-    let total: f64 = areas.iter().sum();
-    let mean = |w: &[f64]| if total > 0.0 { w.iter().zip(areas).map(|(u, a)| u * a).sum::<f64>() / total } else { 0.0 };
+    let (evaluated, sample) = match prior {
+        None => ((0..n).collect::<Vec<usize>>(), None),
+        Some(_) => {
+            let mut wanted = vec![false; n];
+            let (k, graph) = knn;
+            for i in (0..n).filter(|&i| !hinted(prior, i)) {
+                for &j in &graph[i * k..(i + 1) * k] {
+                    wanted[j as usize] = true;
+                }
+            }
+            let sample = strided_sample(n, PROBE_SAMPLE);
+            for &i in &sample {
+                wanted[i] = true;
+            }
+            ((0..n).filter(|&i| wanted[i]).collect(), Some(sample))
+        }
+    };
+    let winding_at = |normals: &[Vec3]| {
+        let queries: Vec<Vec3> = evaluated.iter().map(|&i| points[i]).collect();
+        let values = make(Dipoles::new(points, normals, areas)).potential(&queries);
+        let mut winding = vec![f64::NAN; n];
+        for (&i, v) in evaluated.iter().zip(values) {
+            winding[i] = v;
+        }
+        winding
+    };
+    let mut winding = winding_at(&normals);
+    let mean = |w: &[f64]| {
+        let (mut sum, mut total) = (0.0, 0.0);
+        let mut add = |i: usize| {
+            sum += w[i] * areas[i];
+            total += areas[i];
+        };
+        match &sample {
+            None => (0..n).for_each(&mut add),
+            Some(sample) => sample.iter().copied().for_each(&mut add),
+        }
+        if total > 0.0 { sum / total } else { 0.0 }
+    };
     let global_flip = anchored_patches == 0 && outward_sign(points, &normals, areas, mean(&winding)) < 0.0;
     if global_flip {
         normals.par_iter_mut().for_each(|n| *n = [-n[0], -n[1], -n[2]]);
@@ -515,25 +642,27 @@ pub fn propagate(
     // Anchors may ask for inward normals (a room scanned from inside): then the winding
     // numbers of a right orientation are about -1/2 and the band is mirrored.
     let nesting_sign = if anchored_patches > 0 && mean(&winding) < 0.0 { -1.0 } else { 1.0 };
+    let nestable: Vec<usize> = (0..n).filter(|&i| !hinted(prior, i)).collect();
     let mut nesting_flips = 0;
-    {
-        for _ in 0..NESTING_PASSES {
-            cancel.check()?;
-            let signed: Vec<f64> = winding.iter().map(|w| nesting_sign * w).collect();
-            let smoothed = same_sheet_mean(points, &normals, &signed, knn);
-            let mut flipped = Vec::new();
-            for (i, (n, &w)) in normals.iter_mut().zip(&smoothed).enumerate() {
-                if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) && !hinted(prior, i) {
-                    *n = [-n[0], -n[1], -n[2]];
-                    flipped.push(i);
-                }
-            }
-            if flipped.is_empty() {
-                break;
-            }
-            nesting_flips += flipped.len();
-            add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening);
+    for _ in 0..NESTING_PASSES {
+        if nestable.is_empty() {
+            break;
         }
+        cancel.check()?;
+        let smoothed = same_sheet_mean(points, &normals, &winding, nesting_sign, knn, &nestable);
+        let mut flipped = Vec::new();
+        for (&i, &w) in nestable.iter().zip(&smoothed) {
+            if !(params.nesting_band.0..=params.nesting_band.1).contains(&w) {
+                let n = &mut normals[i];
+                *n = [-n[0], -n[1], -n[2]];
+                flipped.push(i);
+            }
+        }
+        if flipped.is_empty() {
+            break;
+        }
+        nesting_flips += flipped.len();
+        add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening, &evaluated);
     }
     // Certain priors win over every step above (they were protected in diffusion and
     // nesting; this covers a patch whose seed sign went against a few of its points).
@@ -548,12 +677,13 @@ pub fn propagate(
             }
         }
         if !flipped.is_empty() {
-            add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening);
+            add_flip_winding(&mut winding, points, &normals, areas, &flipped, params.softening, &evaluated);
         }
     }
     let mean_winding = mean(&winding);
     let (field_cos, field_strength, neighbour_agreement) = if params.measure_agreement {
-        let (cos, strength) = field_agreement(points, &normals, weights, patches, eps2, make);
+        let measured: Vec<usize> = (0..n).filter(|&i| certain(prior, i).is_none()).collect();
+        let (cos, strength) = field_agreement(points, &normals, weights, patches, eps2, make, &measured);
         (cos, strength, neighbour_dots(&normals, knn))
     } else {
         (Vec::new(), Vec::new(), Vec::new())
@@ -567,13 +697,11 @@ pub fn propagate(
         global_flip,
         mean_winding,
         anchored_patches,
-        winding,
         field_cos,
         field_strength,
         neighbour_agreement,
     })
 }
-
 /// Mean of `n_i . n_j` over each point's kNN neighbours (itself excluded).
 fn neighbour_dots(normals: &[Vec3], (k, knn): (usize, &[u32])) -> Vec<f64> {
     (0..normals.len())
@@ -588,21 +716,25 @@ fn neighbour_dots(normals: &[Vec3], (k, knn): (usize, &[u32])) -> Vec<f64> {
         .collect()
 }
 
-/// Updates `winding` (at every point) for the sign flips of the points in `flipped`, whose
+/// Updates `winding` at the points `at` for the sign flips of the points in `flipped`, whose
 /// new normals are in `normals`: each flip changes its dipole's potential from `-u` to `u`,
 /// so the winding number gains twice the potential of the flipped dipoles. A tree over the
 /// flipped points alone is far cheaper than the whole cloud's again.
-fn add_flip_winding(winding: &mut [f64], points: &[Vec3], normals: &[Vec3], areas: &[f64], flipped: &[usize], softening: f64) {
+fn add_flip_winding(winding: &mut [f64], points: &[Vec3], normals: &[Vec3], areas: &[f64], flipped: &[usize], softening: f64, at: &[usize]) {
     let src_points: Vec<Vec3> = flipped.iter().map(|&i| points[i]).collect();
     let src_normals: Vec<Vec3> = flipped.iter().map(|&i| normals[i]).collect();
     let src_areas: Vec<f64> = flipped.iter().map(|&i| areas[i]).collect();
     let tree = DipoleTree::new(Dipoles::new(&src_points, &src_normals, &src_areas), TreeParams { softening, ..TreeParams::default() });
-    let change = tree.potential(points);
-    winding.par_iter_mut().zip(&change).for_each(|(w, c)| *w += 2.0 * c);
+    let queries: Vec<Vec3> = at.iter().map(|&i| points[i]).collect();
+    let change = tree.potential(&queries);
+    for (&i, c) in at.iter().zip(change) {
+        winding[i] += 2.0 * c;
+    }
 }
 
 /// Cosine between each normal and the field of all other patches at its point, and that
-/// field's magnitude over its median: how firmly the rest of the cloud backs each sign.
+/// field's magnitude over its median, at the points `measured`: how firmly the rest of the
+/// cloud backs each sign. Points not measured (a certain prior decides them) get 1 and 1.
 fn field_agreement(
     points: &[Vec3],
     normals: &[Vec3],
@@ -610,16 +742,14 @@ fn field_agreement(
     patches: &Patches,
     eps2: f64,
     make: &MakeEvaluator<'_>,
+    measured: &[usize],
 ) -> (Vec<f64>, Vec<f64>) {
-    let moments: Vec<Vec3> = normals.par_iter().zip(weights).map(|(n, &w)| moment(w, *n)).collect();
-    let e = field_of_other_patches(points, &moments, weights, normals, patches, eps2, make);
+    let e = field_of_other_patches(points, weights, normals, patches, eps2, make, measured);
     let magnitude: Vec<f64> = e.par_iter().map(|e| dot(*e, *e).sqrt()).collect();
-    let cos: Vec<f64> = normals
-        .par_iter()
-        .zip(&e)
-        .zip(&magnitude)
-        .map(|((n, e), &m)| if m > 0.0 { (dot(*n, *e) / m).clamp(-1.0, 1.0) } else { 0.0 })
-        .collect();
+    let mut cos = vec![1.0; points.len()];
+    for ((&i, e), &m) in measured.iter().zip(&e).zip(&magnitude) {
+        cos[i] = if m > 0.0 { (dot(normals[i], *e) / m).clamp(-1.0, 1.0) } else { 0.0 };
+    }
     let mut sorted = magnitude.clone();
     let median = if sorted.is_empty() {
         0.0
@@ -627,7 +757,10 @@ fn field_agreement(
         let mid = sorted.len() / 2;
         *sorted.select_nth_unstable_by(mid, f64::total_cmp).1
     };
-    let strength = magnitude.iter().map(|&m| if median > 0.0 { m / median } else { 0.0 }).collect();
+    let mut strength = vec![1.0; points.len()];
+    for (&i, &m) in measured.iter().zip(&magnitude) {
+        strength[i] = if median > 0.0 { m / median } else { 0.0 };
+    }
     (cos, strength)
 }
 
@@ -682,5 +815,22 @@ mod tests {
         assert!(out.anchored_patches > 0);
         assert!(!out.global_flip);
         assert!(inward_share(&points, &out.normals) > 0.99, "{}", inward_share(&points, &out.normals));
+    }
+
+    #[test]
+    fn probe_tells_a_closed_sphere_from_an_open_sheet() {
+        let probe = |points: &[Vec3]| {
+            let prep = prepare(points, None, &Options::default(), &NeverCancel).unwrap();
+            let coherent = crate::coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
+            let params = PropagationParams { softening: prep.spacing, ..Default::default() };
+            let make = crate::pipeline::default_evaluator(prep.spacing);
+            let inter = Interactions::new(&prep.points, &coherent, &prep.areas, None, &prep.patches, &params, &NeverCancel).unwrap();
+            probe_enclosure(&inter, &prep.points, &coherent, &prep.areas, &prep.patches, &make, &NeverCancel).unwrap()
+        };
+        let closed = probe(&sphere(3000));
+        assert!((0.4..0.6).contains(&closed), "{closed}");
+        let sheet: Vec<Vec3> = (0..3000).map(|i| [(i % 60) as f64 / 60.0, (i / 60) as f64 / 50.0, 0.1 * ((i % 60) as f64 / 60.0).powi(2)]).collect();
+        let open = probe(&sheet);
+        assert!(open < 0.1, "{open}");
     }
 }

@@ -123,22 +123,71 @@ def test_transfer_bad_input(change, error, match):
 # --- the shared kNN graph ------------------------------------------------------------------
 
 
-def test_prepare_graph_is_shared_by_the_stages(sphere):
+def test_prepared_cloud_shares_its_graph_with_the_stages(sphere):
     from dipole_rs import _core
 
     points, _ = sphere
-    prep = _core.prepare(points, None, k=0, min_patch_size=30, patch_size=60)
-    assert prep["k"] == 20 and prep["knn"].shape == (len(points), 20) and prep["knn"].dtype == np.uint32
-    np.testing.assert_array_equal(prep["knn"][:, 0], np.arange(len(points)))
-    args = (prep["points"], prep["normals"], prep["labels"])
-    built = _core.coherent_patches(*args, k=20)
-    shared = _core.coherent_patches(*args, k=20, knn=prep["knn"])
-    np.testing.assert_array_equal(built, shared)
-    run = lambda **kw: _core.propagate(*args[:1], shared, prep["labels"], prep["areas"], softening=prep["spacing"], k=20, **kw)  # noqa: E731
-    np.testing.assert_array_equal(run()["normals"], run(knn=prep["knn"])["normals"])
-    bad = prep["knn"].copy()
+    cloud = _core.prepare(points, None, k=0, min_patch_size=30, patch_size=60)
+    assert len(cloud) == len(points) and cloud.k == 20 and "PreparedCloud" in repr(cloud)
+    assert cloud.knn.shape == (len(points), 20) and cloud.knn.dtype == np.uint32
+    np.testing.assert_array_equal(cloud.knn[:, 0], np.arange(len(points)))
+    assert cloud.points.shape == cloud.normals.shape == (len(points), 3)
+    assert cloud.labels.shape == cloud.areas.shape == (len(points),) and cloud.planar.dtype == bool
+    # The object's stages give what the array-level functions give on the same graph.
+    args = (cloud.points, cloud.normals, cloud.labels)
+    rule = cloud.coherent_patches()
+    np.testing.assert_array_equal(rule, _core.coherent_patches(*args, k=20))
+    np.testing.assert_array_equal(rule, _core.coherent_patches(*args, k=20, knn=cloud.knn))
+    free = _core.propagate(cloud.points, rule, cloud.labels, cloud.areas, softening=cloud.spacing, k=20, knn=cloud.knn)
+    probe = cloud.probe_enclosure(rule, softening=cloud.spacing)
+    first = cloud.propagate(rule, softening=cloud.spacing)
+    again = cloud.propagate(rule, softening=cloud.spacing)  # reuses the probe's interactions
+    np.testing.assert_array_equal(first["normals"], free["normals"])
+    np.testing.assert_array_equal(first["normals"], again["normals"])
+    assert 0.4 < probe < 0.6 and first["mean_winding"] == pytest.approx(free["mean_winding"])
+    bad = cloud.knn.copy()
     bad[5, 0] = 6
     with pytest.raises(ValueError, match="knn row 5"):
         _core.coherent_patches(*args, k=20, knn=bad)
     with pytest.raises(ValueError, match="shape"):
-        run(knn=prep["knn"][:-1])
+        _core.propagate(cloud.points, rule, cloud.labels, cloud.areas, softening=cloud.spacing, knn=cloud.knn[:-1])
+
+
+def test_prepared_cloud_checks_stage_inputs(sphere):
+    from dipole_rs import _core
+
+    points, _ = sphere
+    cloud = _core.prepare(points, None, k=0, min_patch_size=30, patch_size=60)
+    rule = cloud.coherent_patches()
+    n = len(points)
+    with pytest.raises(ValueError, match="normals has 10 rows"):
+        cloud.propagate(rule[:10], softening=cloud.spacing)
+    with pytest.raises(ValueError, match="confidence 3 is outside"):
+        cloud.propagate(rule, np.where(np.arange(n) == 3, 1.5, 1.0), softening=cloud.spacing)
+    with pytest.raises(ValueError, match="prior 7 is outside"):
+        cloud.propagate(rule, None, np.where(np.arange(n) == 7, np.nan, 0.0), softening=cloud.spacing)
+    with pytest.raises(ValueError, match="softening"):
+        cloud.probe_enclosure(rule, softening=-1.0)
+    with pytest.raises(ValueError, match="nesting_band"):
+        cloud.propagate(rule, softening=cloud.spacing, nesting_band=(1.0, 0.0))
+
+
+def test_certain_prior_skips_work_but_keeps_its_signs(sphere):
+    """Where a certain prior decides, diffusion and agreement are not evaluated: those points
+    keep the prior's sign and count as fully backed; the rest are measured as before."""
+    from dipole_rs import _core
+
+    points, _ = sphere
+    cloud = _core.prepare(points, None, k=0, min_patch_size=30, patch_size=60)
+    rule = cloud.coherent_patches()
+    outward = np.sign(np.einsum("ij,ij->i", rule, cloud.points - cloud.points.mean(axis=0)))
+    certain = np.arange(len(points)) % 2 == 0
+    prior = np.where(certain, outward, 0.0)
+    result = cloud.propagate(rule, None, prior, softening=cloud.spacing, measure_agreement=True)
+    signs = np.sign(np.einsum("ij,ij->i", result["normals"], rule))
+    np.testing.assert_array_equal(signs[certain], outward[certain])
+    np.testing.assert_array_equal(result["field_cos"][certain], 1.0)
+    np.testing.assert_array_equal(result["field_strength"][certain], 1.0)
+    assert np.all(np.isfinite(result["field_cos"])) and np.median(result["field_cos"][~certain]) > 0.5
+    assert np.mean(signs[~certain] == outward[~certain]) > 0.99
+    assert 0.4 < result["mean_winding"] < 0.6

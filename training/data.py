@@ -96,12 +96,14 @@ def core():
 def prepare(points, *, k=K, grid=0, patch_size=PATCH_SIZE, min_patch_size=MIN_PATCH_SIZE):
     """Normals, patches and MST hints of a cloud, by the functions `orient(network=True)` runs.
 
-    Returns ``_core.prepare``'s dict plus ``"hints"`` ((n,) float32, `network.mst_hints`).
+    Returns a dict of the ``_core.prepare`` cloud's arrays (points, normals, labels, planar,
+    areas, spacing, k, knn) plus ``"hints"`` ((n,) float32, `network.mst_hints` on its graph).
     """
     _core = core()
-    out = dict(_core.prepare(np.ascontiguousarray(points, dtype=np.float64), k=k, method="jet", grid=grid,
-                             min_patch_size=min_patch_size, patch_size=patch_size))
-    out["hints"] = network.mst_hints(out["points"], out["normals"], out["labels"], out["k"])
+    cloud = _core.prepare(np.ascontiguousarray(points, dtype=np.float64), k=k, method="jet", grid=grid,
+                          min_patch_size=min_patch_size, patch_size=patch_size)
+    out = {name: getattr(cloud, name) for name in ("points", "normals", "labels", "planar", "areas", "spacing", "k", "knn")}
+    out["hints"] = network.mst_hints(out["points"], out["normals"], out["labels"], out["k"], knn=out["knn"])
     return out
 
 

@@ -55,11 +55,11 @@ def main(argv=None):
         mesh = data.sampling.load_mesh(data.MESH_DIR / name)
         pts, true = data.sampling.sample_cloud(mesh, args.n, noise=args.noise, density_ratio=args.density, seed=args.seed)
         prep = _core.prepare(pts)
-        labels, planar = prep["labels"], np.asarray(prep["planar"], dtype=bool)
-        before = coherence_by_patch(prep["normals"], true, labels, planar)
-        network.coherent_patches(prep["points"], prep["normals"], labels, planar, models_dir=args.models)  # warm
+        labels, planar = prep.labels, np.asarray(prep.planar, dtype=bool)
+        before = coherence_by_patch(prep.normals, true, labels, planar)
+        network.coherent_patches(prep.points, prep.normals, labels, planar, models_dir=args.models)  # warm
         t = time.time()
-        normals, conf = network.coherent_patches(prep["points"], prep["normals"], labels, planar, models_dir=args.models)
+        normals, conf = network.coherent_patches(prep.points, prep.normals, labels, planar, models_dir=args.models)
         seconds = time.time() - t
         after = coherence_by_patch(normals, true, labels, planar)
         w = before[:, 0] if len(before) else np.ones(0)

@@ -15,6 +15,43 @@ def estimate_normals(points: F64, k: int, method: str) -> F64: ...
 def estimate_normals_auto(points: F64, k: int, method: str) -> tuple[F64, int]:
     """Normals and the k used; k = 0 picks it (auto_k) on the same kd-tree."""
 def knn(points: F64, k: int) -> I64: ...
+class PreparedCloud:
+    """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
+    kNN graph and patches. Each attribute read returns a fresh numpy copy."""
+
+    points: F64  # (n, 3) in the unit cube
+    normals: F64  # (n, 3) unit, each patch oriented away from its centroid
+    labels: I64  # (n,) patch ids 0 .. P-1
+    planar: npt.NDArray[np.bool_]  # (P,)
+    areas: F64  # (n,) per-point areas in the unit cube
+    spacing: float  # mean point spacing in the unit cube
+    centre: F64  # (3,) bounding-box centre
+    extent: float  # bounding box's longest side
+    k: int  # neighbours per point (k = 0 given to prepare picks it with auto_k)
+    knn: npt.NDArray[np.uint32]  # (n, k), each row the point itself first
+    def __len__(self) -> int: ...
+    def coherent_patches(self) -> F64:
+        """The network-free coherent start (MST inside each non-planar patch): (n, 3)."""
+    def probe_enclosure(self, normals: F64, confidence: Optional[F64] = None, *, softening: float, near_factor: float = 2.0) -> float:
+        """Mean of min(|winding number|, 1) after the greedy loop alone, over an even sample
+        of at most 20,000 points: about 1/2 for closed surfaces, near 0 for an open one. Its interactions
+        are kept for a `propagate` with the same normals and confidence."""
+    def propagate(
+        self,
+        normals: F64,
+        confidence: Optional[F64] = None,
+        prior: Optional[F64] = None,
+        *,
+        softening: float,
+        near_factor: float = 2.0,
+        diffusion_passes: int = 1,
+        nesting_band: tuple[float, float] = (-0.25, 1.0),
+        measure_agreement: bool = False,
+    ) -> dict[str, Any]:
+        """The module function `propagate` on this cloud's graph and patches (same keys);
+        `softening` in unit-cube coordinates. Points a certain prior decides are not measured
+        by `measure_agreement`: their field_cos and field_strength are 1."""
+
 def prepare(
     points: F64,
     normals: Optional[F64] = None,
@@ -24,11 +61,9 @@ def prepare(
     grid: int = 0,
     min_patch_size: int = 100,
     patch_size: int = 200,
-) -> dict[str, Any]:
-    """Keys: points (n,3) unit cube, normals (n,3) reference-oriented, labels (n,) int64,
-    planar (P,) bool, areas (n,), spacing float, centre (3,), extent float, k int (k = 0 picks
-    it with auto_k on the kd-tree prepare builds), knn (n, k) uint32 (each row the point itself
-    first), which coherent_patches and propagate take instead of building it again."""
+) -> PreparedCloud:
+    """Normalise, kNN (k = 0 picks k with auto_k on the same kd-tree), normals, voxel patches
+    and the reference orientation."""
 
 def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20, knn: Optional[npt.NDArray[np.uint32]] = None) -> F64:
     """`knn`: the (n, k) graph `prepare` returned (built from `k` when not given)."""
@@ -49,7 +84,7 @@ def propagate(
     knn: Optional[npt.NDArray[np.uint32]] = None,
 ) -> dict[str, Any]:
     """Keys: normals (n,3), patch_sign (P,) int8, order (P,) int64, diffusion_flips int, nesting_flips int,
-    global_flip bool, mean_winding float, anchored_patches int, patches int, winding (n,); with
+    global_flip bool, mean_winding float, anchored_patches int, patches int; with
     `measure_agreement` also field_cos (n,), field_strength (n,), neighbour_agreement (n,).
     A point whose winding number (smoothed along its sheet) leaves `nesting_band` is flipped by
     the nesting pass. `prior` (n,) in [-1, 1]: evidence that each given normal's sign is right;

@@ -390,7 +390,7 @@ def _cached_ensemble(models_dir: str, batch_size: int) -> PatchEnsemble:
 TRUST = 0.9
 
 
-def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, trust: float = TRUST, models_dir=None, batch_size: int = 64):
+def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, rule=None, decided=None, trust: float = TRUST, models_dir=None, batch_size: int = 64):
     """Make every non-planar patch coherent with the ensemble's flip predictions.
 
     The ensemble sees each patch with the network-free rule's decisions as hints. Its decision
@@ -412,6 +412,12 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, 
         Neighbours of the graph behind the hints (`mst_hints`).
     knn : (n, k) uint32, optional
         That graph, from `_core.prepare` (built when not given).
+    rule : (n, 3) float, optional
+        The network-free rule's coherent normals (`PreparedCloud.coherent_patches`), when the
+        caller has them: then `k` and `knn` are not used.
+    decided : (P,) bool, optional
+        Patches the caller's own evidence decides (certain hints): they take the rule's
+        result without the network, with confidence 1 like planar ones.
     trust : float, optional
         Confidence in [0.5, 1] the network needs to count (0.5: always the network; above 1:
         never).
@@ -426,7 +432,7 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, 
         Input normals with the decided flips applied in non-planar patches.
     confidence : (n,) float64
         ``max(p, 1 - p)`` of the ensemble's mean flip probability where it reaches `trust`,
-        else 1/2; in [0.5, 1]. 1.0 in planar patches.
+        else 1/2; in [0.5, 1]. 1.0 in planar and decided patches.
     """
     points = np.asarray(points, dtype=np.float64)
     normals = np.array(normals, dtype=np.float64, copy=True)
@@ -443,13 +449,26 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, 
     confidence = np.ones(n, dtype=np.float64)
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(len(planar) + 1))
+    if decided is not None:
+        decided = np.asarray(decided, dtype=bool)
+        if decided.shape != planar.shape:
+            raise ValueError(f"decided must have shape {planar.shape} like planar, got {decided.shape}")
     if not np.any(~planar):
         return normals, confidence
-    hints = mst_hints(points, normals, labels, k, knn)
+    if rule is None:
+        hints = mst_hints(points, normals, labels, k, knn)
+    else:
+        rule = np.asarray(rule, dtype=np.float64)
+        if rule.shape != (n, 3):
+            raise ValueError(f"rule must have shape ({n}, 3), got {rule.shape}")
+        hints = np.where(np.einsum("ij,ij->i", rule, normals) >= 0, 1.0, -1.0).astype(np.float32)
     members, patches = [], []
     for pid in range(len(planar)):
         idx = order[bounds[pid] : bounds[pid + 1]]
         if planar[pid] or len(idx) == 0:
+            continue
+        if decided is not None and decided[pid]:
+            normals[idx[hints[idx] < 0]] *= -1.0
             continue
         members.append(idx)
         patches.append(patch_features(points[idx], normals[idx], hints[idx]))

@@ -367,10 +367,26 @@ class _Stages:
 #: `k` that asks the Rust stages to choose it (`auto_k`) on the kd-tree they build anyway.
 AUTO_K = 0
 
-#: Below this |mean winding number| after propagation a cloud counts as open: only then may its
-#: geometry imply a sensor hint (`hints.implied`). Closed clouds sit near 1/2; a terrain tile
-#: whose ground came out facing down encloses a little (0.10 on autzen).
+#: Below this enclosure (`PreparedCloud.probe_enclosure`: the mean |winding number| after the
+#: greedy loop) a cloud counts as open: only then may its geometry imply a sensor hint
+#: (`hints.implied`). Closed clouds sit near 1/2; a terrain tile encloses a little (0.13 on
+#: autzen), RGB-D frames less (0.08-0.09).
 OPEN_WINDING = 0.25
+
+#: A patch in which at least this share of the points has a certain hint is decided by the
+#: hints: the network is not run on it (its points keep the hint's sign in propagation anyway,
+#: the rest follow the network-free rule).
+HINT_DECIDED_SHARE = 0.8
+
+
+def _hint_decided(evidence, labels, patch_count):
+    """(P,) bool: patches that `HINT_DECIDED_SHARE` of certain hint evidence decides, or None."""
+    if evidence is None:
+        return None
+    certain = np.abs(evidence) >= hints.CERTAIN
+    sizes = np.bincount(labels, minlength=patch_count)
+    return np.bincount(labels, weights=certain, minlength=patch_count) >= HINT_DECIDED_SHARE * np.maximum(sizes, 1)
+
 
 #: The field of the other patches backs a sign fully once it is this share of its median
 #: magnitude over the cloud; weaker fields (far from everything, or cancelling) count less.
@@ -408,38 +424,36 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
     and the stage counts."""
     with clock("prepare"):
-        prep = _core.prepare(
+        cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
         )
+    labels = cloud.labels
     with clock("coherence"):
+        rule = cloud.coherent_patches()
+        net_conf = None
         if network:
             from .network import coherent_patches
 
             coherent, net_conf = coherent_patches(
-                prep["points"], prep["normals"], prep["labels"], prep["planar"], k=prep["k"], knn=prep["knn"]
+                cloud.points, cloud.normals, labels, cloud.planar, rule=rule,
+                decided=_hint_decided(evidence(cloud.normals), labels, len(cloud.planar)),
             )
         else:
-            coherent = _core.coherent_patches(prep["points"], prep["normals"], prep["labels"], k=prep["k"], knn=prep["knn"])
-            net_conf = None
+            coherent = rule
     prior = evidence(coherent)
-
-    def propagated(prior):
-        return _core.propagate(
-            prep["points"], coherent, prep["labels"], prep["areas"], net_conf, prior,
-            softening=softening * prep["spacing"], k=prep["k"], diffusion_passes=diffusion_passes,
-            measure_agreement=confidence, knn=prep["knn"],
-        )
-
+    options = dict(softening=softening * cloud.spacing)
     implied = None
     with clock("propagation"):
-        result = propagated(prior)
         # An open cloud without hints may still carry its sensor in its geometry (a frame in
-        # camera coordinates, a terrain seen from above): then that is the hint.
-        if prior is None and abs(result["mean_winding"]) <= OPEN_WINDING:
-            implied = hints.implied(points, coherent, prep["labels"], prep["areas"])
+        # camera coordinates, a terrain seen from above): then that is the hint. The probe's
+        # interactions serve the propagation after it.
+        if prior is None and cloud.probe_enclosure(coherent, net_conf, **options) <= OPEN_WINDING:
+            implied = hints.implied(points, coherent, labels, cloud.areas)
             if implied is not None:
                 prior = hints.prior(points, coherent, **{implied[0]: implied[1]})
-                result = propagated(prior)
+        result = cloud.propagate(
+            coherent, net_conf, prior, diffusion_passes=diffusion_passes, measure_agreement=confidence, **options
+        )
     out = result["normals"]
     conf = None
     if confidence:
@@ -448,7 +462,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
     stats = {
-        "k": int(prep["k"]),
+        "k": int(cloud.k),
         "oriented_points": len(points),
         "patches": int(result["patches"]),
         "anchored_patches": int(result["anchored_patches"]),

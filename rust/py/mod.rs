@@ -11,6 +11,7 @@ use pyo3::prelude::*;
 
 use crate::error::{Cancel, DipoleError, Result};
 
+mod cloud;
 mod field;
 mod normals;
 mod pipeline;

@@ -1,10 +1,10 @@
 //! Bindings for the pipeline stages (see `crate::pipeline`).
 
-use numpy::ndarray::Array2;
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
+use super::cloud::{propagated_to_py, PreparedCloud};
 use super::{rows, rows_to_py, run_detached, vector};
 use crate::coherence;
 use crate::error::DipoleError;
@@ -29,39 +29,26 @@ fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, patch_siz
     Ok(opts)
 }
 
-/// Normalise, kNN, normals, voxel patches and the reference orientation.
+/// Normalise, kNN, normals, voxel patches and the reference orientation: a `PreparedCloud`
+/// that the later stages run on.
 #[pyfunction]
 #[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100, patch_size=200))]
 #[allow(clippy::too_many_arguments)]
-fn prepare<'py>(
-    py: Python<'py>,
-    points: PyReadonlyArray2<'py, f64>,
-    normals: Option<PyReadonlyArray2<'py, f64>>,
+fn prepare(
+    py: Python<'_>,
+    points: PyReadonlyArray2<'_, f64>,
+    normals: Option<PyReadonlyArray2<'_, f64>>,
     k: usize,
     method: &str,
     grid: usize,
     min_patch_size: usize,
     patch_size: usize,
-) -> PyResult<Bound<'py, PyDict>> {
+) -> PyResult<PreparedCloud> {
     let opts = options(k, method, grid, min_patch_size, patch_size, 1.0, 1)?;
     let points = rows(&points, "points")?;
     let normals = normals.as_ref().map(|n| rows(n, "normals")).transpose()?;
     let prep = run_detached(py, |cancel| pipeline::prepare(points, normals, &opts, cancel))?;
-    let out = PyDict::new(py);
-    let labels: Vec<i64> = prep.patches.labels.iter().map(|&l| l as i64).collect();
-    out.set_item("points", rows_to_py(py, prep.points))?;
-    out.set_item("normals", rows_to_py(py, prep.normals))?;
-    out.set_item("labels", labels.into_pyarray(py))?;
-    out.set_item("planar", prep.patches.planar.clone().into_pyarray(py))?;
-    out.set_item("areas", prep.areas.into_pyarray(py))?;
-    out.set_item("spacing", prep.spacing)?;
-    out.set_item("centre", prep.cube.centre.to_vec().into_pyarray(py))?;
-    out.set_item("extent", prep.cube.extent)?;
-    out.set_item("k", prep.k)?;
-    let n = prep.knn.len() / prep.k.max(1);
-    let knn = Array2::from_shape_vec((n, prep.k), prep.knn).expect("n * k").into_pyarray(py);
-    out.set_item("knn", knn)?;
-    Ok(out)
+    Ok(PreparedCloud::new(prep))
 }
 
 /// The network-free coherent start: MST propagation inside each non-planar patch.
@@ -131,26 +118,7 @@ fn propagate<'py>(
         let make: &MakeEvaluator<'_> = &make;
         crate::propagate::propagate(points, normals, areas, confidence, prior, &patches, (k, &knn), params, make, cancel)
     })?;
-    let out = PyDict::new(py);
-    let signs: Vec<i8> = result.patch_sign;
-    let signs_len = signs.len();
-    let order: Vec<i64> = result.order.iter().map(|&p| p as i64).collect();
-    out.set_item("normals", rows_to_py(py, result.normals))?;
-    out.set_item("patch_sign", PyArray1::from_vec(py, signs))?;
-    out.set_item("order", order.into_pyarray(py))?;
-    out.set_item("diffusion_flips", result.diffusion_flips)?;
-    out.set_item("nesting_flips", result.nesting_flips)?;
-    out.set_item("global_flip", result.global_flip)?;
-    out.set_item("mean_winding", result.mean_winding)?;
-    out.set_item("anchored_patches", result.anchored_patches)?;
-    out.set_item("patches", signs_len)?;
-    out.set_item("winding", result.winding.into_pyarray(py))?;
-    if measure_agreement {
-        out.set_item("field_cos", result.field_cos.into_pyarray(py))?;
-        out.set_item("field_strength", result.field_strength.into_pyarray(py))?;
-        out.set_item("neighbour_agreement", result.neighbour_agreement.into_pyarray(py))?;
-    }
-    Ok(out)
+    propagated_to_py(py, result, measure_agreement)
 }
 
 /// A kNN graph from `prepare` ((n, k) uint32, each row the point itself first), checked.
@@ -177,6 +145,7 @@ fn graph_or_build(points: &[[f64; 3]], k: usize, given: Option<(usize, &[u32])>)
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<PreparedCloud>()?;
     m.add_function(wrap_pyfunction!(prepare, m)?)?;
     m.add_function(wrap_pyfunction!(coherent_patches, m)?)?;
     m.add_function(wrap_pyfunction!(propagate, m)?)?;
