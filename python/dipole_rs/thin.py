@@ -1,0 +1,292 @@
+"""The side of the local medial surface: evidence about normal signs on thin walls.
+
+On a wall a few point spacings thick, a point's neighbourhood holds points of both faces. Their
+offsets along the point's normal, ``d_j = n_i . (x_j - x_i)``, form two clusters: one at 0 (its
+own face) and one at ``+t`` or ``-t`` (the other face), and the outward normal of a face points
+away from the other one, i.e. away from the wall's mid-surface. Dipole propagation cannot see
+this (the two faces' dipoles cancel at a distance), so it is given to the pipeline as evidence,
+in the form `hints.prior` uses: a number in [-1, 1] per point, positive where the given normal
+already points away from the mid-surface.
+
+The rule (`side_evidence`), per point:
+
+1. Offsets of the ``k`` nearest neighbours in the point's normal frame; a quadric ``d ~ a + b u
+   + c v + e u^2 + f uv + g v^2`` fitted to all of them is taken off, so that a curved wall (both
+   faces bend together) looks flat, and a single curved surface leaves only its noise.
+2. The residuals are split into two clusters along the normal by Otsu's criterion (the split of
+   the sorted values with the least within-cluster sum of squares).
+3. The neighbourhood counts as two-sheet when the split is clear: the clusters' gap is at least
+   `min_separation` times their pooled spread and at least `min_gap` point spacings (the spacing
+   from the own cluster's density), the smaller cluster holds at least `min_share` of the
+   neighbours, and the clusters overlap laterally (their lateral centroids less than
+   `max_lateral` of the neighbourhood radius apart: a crease or a step puts its "other sheet" to
+   one side).
+4. The point's evidence is ``-sign(its residual relative to the mid-surface)`` scaled by how
+   clearly it is on one side: 0 at the mid-surface, its full reliability once it is
+   `full_margin` pooled spreads from it.
+
+Everything else gets 0: a single sheet, a crease, three or more sheets in one neighbourhood
+(two slabs one spacing apart: the middle faces have a sheet on either side, and neither side
+is "away from the other sheet"), and points too near the mid-surface to tell.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["side_evidence", "DEFAULT_K"]
+
+#: Neighbours per point when no kNN graph is given: a wall one spacing thick still has about
+#: 15 of them on the other face.
+DEFAULT_K = 40
+#: Nearest neighbours (the point itself first) whose mid-surfaces judge a point's side.
+VOTERS = 16
+#: Points per chunk of the vectorised fit (bounds memory at about 40 MB per chunk with k = 40).
+_CHUNK = 16_384
+
+
+def side_evidence(
+    points,
+    normals,
+    knn=None,
+    *,
+    k=DEFAULT_K,
+    min_separation=4.0,
+    min_gap=0.5,
+    min_share=0.2,
+    max_lateral=0.25,
+    full_margin=2.0,
+    min_voters=4,
+    full_voters=8,
+    reliability=0.9,
+):
+    """Evidence in [-1, 1] that each given normal points away from the other face of a thin wall.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The cloud (any scale: every length is relative to the local point spacing).
+    normals : (n, 3) float
+        Unoriented normals, one per point (unit length not needed; a zero row gets 0).
+    knn : (n, m) int, optional
+        Indices of each point's nearest neighbours, itself first, nearest first
+        (`dipole_rs._core.knn`); the first `k` columns are used. Computed when None.
+    k : int, optional
+        Neighbours per point (at least 12).
+    min_separation : float, optional
+        Least gap between the two clusters of normal offsets, in pooled within-cluster standard
+        deviations (a single noisy sheet split in two gives about 2.7, a crease about 3.5).
+    min_gap : float, optional
+        Least gap between the clusters in point spacings.
+    min_share : float, optional
+        Least share of the neighbours in the smaller cluster.
+    max_lateral : float, optional
+        Largest distance between the clusters' lateral centroids, in neighbourhood radii.
+    full_margin : float, optional
+        Distance from the mid-surface, in pooled within-cluster standard deviations, at which a
+        point's evidence reaches `reliability` (linear from 0 at the mid-surface).
+    min_voters : int, optional
+        Least number of two-sheet neighbourhoods among a point's `VOTERS` nearest points (itself
+        included) for it to get any evidence: isolated splits (noise on a single sheet) say
+        nothing.
+    full_voters : int, optional
+        Evidence is scaled by ``min(1, voters / full_voters)``.
+    reliability : float, optional
+        Largest magnitude returned, in [0, 1] (values of at least `hints.CERTAIN` make the
+        pipeline keep the sign whatever propagation says).
+
+    Returns
+    -------
+    (n,) float64
+        Positive where the normal as given points away from the other face (outward on a thin
+        wall), negative where it points towards it, 0 where the neighbourhood is not a clear
+        two-sheet one.
+
+    Raises
+    ------
+    ValueError
+        Shapes that do not match, non-finite values, a `knn` with out-of-range indices or
+        fewer than `k` columns, parameters out of range.
+    TypeError
+        Non-numeric input.
+    """
+    points = _rows(points, "points")
+    normals = _rows(normals, "normals")
+    n = len(points)
+    if len(normals) != n:
+        raise ValueError(f"normals must have one row per point ({n}, 3), got shape {normals.shape}")
+    k = _int(k, "k", minimum=12)
+    min_voters = _int(min_voters, "min_voters", minimum=1)
+    full_voters = _int(full_voters, "full_voters", minimum=1)
+    for name, value, low, high in (
+        ("min_separation", min_separation, 0.0, np.inf),
+        ("min_gap", min_gap, 0.0, np.inf),
+        ("min_share", min_share, 0.0, 0.5),
+        ("max_lateral", max_lateral, 0.0, np.inf),
+        ("full_margin", full_margin, 1e-9, np.inf),
+        ("reliability", reliability, 0.0, 1.0),
+    ):
+        if not isinstance(value, (int, float, np.integer, np.floating)) or not low <= float(value) <= high:
+            raise ValueError(f"{name} must be a number in [{low}, {high}], got {value!r}")
+    if n == 0:
+        return np.zeros(0)
+    k = min(k, n)
+    if knn is None:
+        if n < 12:
+            return np.zeros(n)
+        from . import _core
+
+        knn = _core.knn(np.ascontiguousarray(points), k)
+    knn = _knn(knn, n, k)
+    if k < 12:
+        return np.zeros(n)
+    length = np.linalg.norm(normals, axis=1)
+    unit = normals / np.where(length > 0, length, 1.0)[:, None]
+    unit[length == 0] = (0.0, 0.0, 1.0)  # any frame: such points neither vote nor get evidence
+    # Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
+    frame = np.empty((n, 3, 3))
+    coef = np.empty((n, 6))
+    spread = np.empty(n)
+    two_sheet = np.empty(n, dtype=bool)
+    for start in range(0, n, _CHUNK):
+        rows = slice(start, min(n, start + _CHUNK))
+        frame[rows], coef[rows], spread[rows], two_sheet[rows] = _fit(
+            points, unit[rows], points[rows], knn[rows], min_separation, min_gap, min_share, max_lateral
+        )
+    two_sheet &= length > 0
+    # Pass 2: every point is judged against the mid-surfaces of its nearest two-sheet
+    # neighbours (itself included), so a point whose own neighbourhood split less clearly (a
+    # rim, an unlucky sample) still learns its side, and one noisy split is outvoted.
+    voters = knn[:, : min(k, VOTERS)]
+    out = np.zeros(n)
+    for start in range(0, n, _CHUNK):
+        rows = slice(start, min(n, start + _CHUNK))
+        out[rows] = _vote(points, unit, frame, coef, spread, two_sheet, voters[rows], rows, full_margin, min_voters, full_voters)
+    out *= reliability
+    out[length == 0] = 0.0
+    return out
+
+
+def _vote(points, unit, frame, coef, spread, two_sheet, voters, rows, full_margin, min_voters, full_voters):
+    """Mean over the two-sheet voters j of each point i of ``sign(n_i . n_j) * clip(h_ij /
+    (full_margin * spread_j), -1, 1)``, ``h_ij`` the height of ``x_i`` over j's mid-surface along
+    ``n_j``; scaled down where fewer than `full_voters` voters are two-sheet, 0 where fewer
+    than `min_voters`."""
+    j = voters
+    local = np.matmul((points[rows][:, None, :] - points[j])[:, :, None, :], frame[j])[:, :, 0, :]  # (m, v, 3)
+    u, v, d = local[..., 0], local[..., 1], local[..., 2]
+    c = coef[j]
+    surface = c[..., 0] + c[..., 1] * u + c[..., 2] * v + c[..., 3] * u * u + c[..., 4] * u * v + c[..., 5] * v * v
+    z = np.clip((d - surface) / (full_margin * spread[j]), -1.0, 1.0)
+    aligned = np.sign(np.einsum("ij,ikj->ik", unit[rows], unit[j]))
+    weight = two_sheet[j]
+    count = weight.sum(axis=1)
+    total = (z * aligned * weight).sum(axis=1)
+    return np.where(count >= min_voters, total / np.maximum(count, full_voters), 0.0)
+
+
+def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_lateral):
+    m, k = knn.shape
+    offsets = points[knn] - centre[:, None, :]  # (m, k, 3)
+    # A frame (e1, e2, normal) per point; offsets in it, in units of the neighbourhood radius.
+    helper = np.where(np.abs(unit[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    e1 = np.cross(unit, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(unit, e1)
+    radius = np.linalg.norm(offsets[:, -1], axis=1)
+    radius = np.where(radius > 0, radius, 1.0)
+    frame = np.stack([e1, e2, unit], axis=2) / radius[:, None, None]  # (m, 3, 3)
+    local = np.matmul(offsets, frame)  # (m, k, 3): u, v, d
+    u, v, dn = local[..., 0], local[..., 1], local[..., 2]
+    # Quadric fit of the offsets (least squares, a little ridge for degenerate neighbourhoods).
+    design = np.empty((m, 6, k))  # basis functions along the rows: contiguous per function
+    design[:, 0] = 1.0
+    design[:, 1] = u
+    design[:, 2] = v
+    np.multiply(u, u, out=design[:, 3])
+    np.multiply(u, v, out=design[:, 4])
+    np.multiply(v, v, out=design[:, 5])
+    gram = np.matmul(design, design.transpose(0, 2, 1))
+    gram += 1e-6 * k * np.eye(6)[None]
+    rhs = np.matmul(design, dn[..., None])
+    coef = np.linalg.solve(gram, rhs)  # (m, 6, 1)
+    resid = dn - np.matmul(coef.transpose(0, 2, 1), design)[:, 0]  # (m, k), in neighbourhood radii
+    # Otsu split of the sorted residuals.
+    order = np.argsort(resid, axis=1)
+    sorted_r = np.take_along_axis(resid, order, axis=1)
+    c1 = np.cumsum(sorted_r, axis=1)
+    c2 = np.cumsum(sorted_r * sorted_r, axis=1)
+    total1, total2 = c1[:, -1:], c2[:, -1:]
+    lower = np.arange(1, k)[None, :]
+    ss = (c2[:, :-1] - c1[:, :-1] ** 2 / lower) + ((total2 - c2[:, :-1]) - (total1 - c1[:, :-1]) ** 2 / (k - lower))
+    least = max(1, int(np.ceil(min_share * k)))
+    if least > 1:
+        ss[:, : least - 1] = np.inf
+        ss[:, k - least:] = np.inf
+    split = np.argmin(ss, axis=1) + 1  # points in the lower cluster
+    row = np.arange(m)
+    mean_low = c1[row, split - 1] / split
+    mean_high = (total1[:, 0] - c1[row, split - 1]) / (k - split)
+    spread = np.sqrt(np.maximum(ss[row, split - 1], 0.0) / k)
+    gap = mean_high - mean_low
+    mid = 0.5 * (mean_low + mean_high)
+    own_residual = resid[:, 0]  # the point itself (knn rows start with it)
+    in_high = resid > mid[:, None]
+    own_high = own_residual > mid
+    own = in_high == own_high[:, None]
+    own_count = own.sum(axis=1)
+    other_count = k - own_count
+    # Spacing from the own sheet's density: its points fill a disc of the neighbourhood radius.
+    spacing = np.sqrt(np.pi / np.maximum(own_count, 1))  # in neighbourhood radii
+    lat = local[..., :2]
+    own_weight = own / np.maximum(own_count, 1)[:, None]
+    other_weight = ~own / np.maximum(other_count, 1)[:, None]
+    lateral = np.linalg.norm(np.matmul((own_weight - other_weight)[:, None, :], lat)[:, 0], axis=1)
+    two_sheet = (
+        (gap >= min_separation * spread)
+        & (gap >= min_gap * spacing)
+        & (np.minimum(own_count, other_count) >= least)
+        & (lateral <= max_lateral)
+    )
+    # The mid-surface of the neighbourhood, in the point's frame: the quadric raised by `mid`.
+    coef = coef[..., 0]
+    coef[:, 0] += mid
+    return frame, coef, np.maximum(spread, 1e-12), two_sheet
+
+
+def _rows(array, name):
+    try:
+        a = np.asarray(array)
+    except Exception as exc:  # noqa: BLE001 - any conversion failure is a type problem
+        raise TypeError(f"{name} must be an (n, 3) array of real numbers: {exc}") from None
+    if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == np.bool_) or np.iscomplexobj(a):
+        raise TypeError(f"{name} must be an (n, 3) array of real numbers, got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got shape {a.shape}")
+    a = a.astype(np.float64, copy=False)
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        raise ValueError(f"{name} has {int(bad.sum())} rows with NaN or inf (first at index {int(np.flatnonzero(bad)[0])})")
+    return a
+
+
+def _int(value, name, minimum):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < minimum:
+        raise ValueError(f"{name} must be at least {minimum}, got {value}")
+    return int(value)
+
+
+def _knn(knn, n, k):
+    a = np.asarray(knn)
+    if not np.issubdtype(a.dtype, np.integer):
+        raise TypeError(f"knn must be an (n, k) array of integer indices, got dtype {a.dtype}")
+    if a.ndim != 2 or a.shape[0] != n:
+        raise ValueError(f"knn must have shape ({n}, k), got shape {a.shape}")
+    if a.shape[1] < k:
+        raise ValueError(f"knn has {a.shape[1]} columns, fewer than k = {k}")
+    a = a[:, :k].astype(np.int64, copy=False)
+    if a.size and (a.min() < 0 or a.max() >= n):
+        raise ValueError(f"knn indices must lie in [0, {n}), got values in [{int(a.min())}, {int(a.max())}]")
+    return a

@@ -1,0 +1,154 @@
+"""`dipole_rs.thin.side_evidence`: the side of the local medial surface on thin walls."""
+
+import numpy as np
+import pytest
+
+from dipole_rs import _core, thin
+from dipole_rs.sampling import sample_cloud
+
+
+def _box(extents):
+    import trimesh
+
+    return trimesh.creation.box(extents=extents)
+
+
+def _two_slabs(t):
+    import trimesh
+
+    a, b = _box([1.0, 1.0, t]), _box([1.0, 1.0, t])
+    b.apply_translation([0.0, 0.0, 4 * t])  # a gap of 3t: each slab's neighbourhoods see only it
+    return trimesh.util.concatenate([a, b])
+
+
+def _cloud(mesh, n=6000, noise=0.0, seed=0):
+    points, truth = sample_cloud(mesh, n, noise=noise, seed=seed)
+    return points, truth
+
+
+def _random_signs(truth, seed=1):
+    """Unoriented normals: the truth with random signs (the rule must not depend on them)."""
+    signs = np.where(np.random.default_rng(seed).random(len(truth)) < 0.5, -1.0, 1.0)
+    return truth * signs[:, None]
+
+
+def _score(evidence, normals, truth):
+    """Coverage (share with evidence) and accuracy (share of those whose sign is right)."""
+    said = evidence != 0
+    right = np.sign(evidence) == np.sign(np.einsum("ij,ij->i", normals, truth))
+    return said.mean(), right[said].mean() if said.any() else float("nan")
+
+
+def _spacing(mesh, n):
+    return float(np.sqrt(mesh.area / n))
+
+
+@pytest.mark.parametrize("walls", [1.5, 2.0])
+def test_side_is_right_on_a_thin_plate(walls):
+    n = 6000
+    t = walls * np.sqrt(2.0 / n)  # about `walls` spacings (the faces dominate the area)
+    mesh = _box([1.0, 1.0, t])
+    points, truth = _cloud(mesh, n)
+    normals = _random_signs(truth)
+    evidence = thin.side_evidence(points, normals)
+    assert evidence.shape == (n,) and evidence.dtype == np.float64
+    assert np.all(np.abs(evidence) <= 1.0)
+    coverage, accuracy = _score(evidence, normals, truth)
+    assert coverage > 0.7
+    assert accuracy > 0.98
+    # The sign follows the given normal: flipping every normal flips every evidence.
+    np.testing.assert_allclose(thin.side_evidence(points, -normals), -evidence)
+
+
+def test_side_is_right_on_two_slabs():
+    n = 8000
+    t = 1.5 * np.sqrt(4.0 / n)  # 1.5 spacings (four faces of about 1 x 1)
+    mesh = _two_slabs(t)
+    assert 0.95 < _spacing(mesh, n) / np.sqrt(4.0 / n) < 1.05
+    points, truth = _cloud(mesh, n, seed=3)
+    normals = _random_signs(truth, seed=4)
+    coverage, accuracy = _score(thin.side_evidence(points, normals), normals, truth)
+    assert coverage > 0.6
+    assert accuracy > 0.98
+
+
+def test_given_knn_gives_the_same_evidence():
+    n = 4000
+    mesh = _box([1.0, 1.0, 2.0 * np.sqrt(2.0 / n)])
+    points, truth = _cloud(mesh, n)
+    knn = _core.knn(points, 48)  # more columns than k: the first k are used
+    np.testing.assert_array_equal(thin.side_evidence(points, truth, knn), thin.side_evidence(points, truth))
+
+
+def test_noisy_thin_plate_is_mostly_right_where_it_speaks():
+    n = 6000
+    t = 2.0 * np.sqrt(2.0 / n)
+    points, truth = _cloud(_box([1.0, 1.0, t]), n, noise=0.002)  # about 0.15 spacings of noise
+    normals = _random_signs(truth)
+    evidence = thin.side_evidence(points, normals)
+    coverage, accuracy = _score(evidence, normals, truth)
+    assert coverage > 0.5
+    assert accuracy > 0.97
+    strong = np.abs(evidence) >= 0.6
+    assert strong.mean() > 0.2
+    assert _score(np.where(strong, evidence, 0.0), normals, truth)[1] > 0.99
+
+
+def _sphere(n, radius=0.5, seed=0):
+    rng = np.random.default_rng(seed)
+    points = rng.normal(size=(n, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    return radius * points, points.copy()
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.3])
+def test_silent_on_single_sheets(noise):
+    """A sphere, a cube and a single flat sheet have one sheet in every neighbourhood: no
+    evidence (noise given in point spacings)."""
+    rng = np.random.default_rng(7)
+    n = 5000
+    sphere, sphere_normals = _sphere(n)
+    cube, cube_normals = _cloud(_box([1.0, 1.0, 1.0]), n, seed=5)
+    sheet = np.column_stack([rng.random(n), rng.random(n), np.zeros(n)])
+    sheet_normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    for points, normals, area in ((sphere, sphere_normals, np.pi), (cube, cube_normals, 6.0), (sheet, sheet_normals, 1.0)):
+        spacing = np.sqrt(area / n)
+        noisy = points + rng.normal(scale=noise * spacing, size=points.shape)
+        evidence = thin.side_evidence(noisy, _random_signs(normals))
+        assert np.mean(evidence != 0) < 0.01, np.mean(evidence != 0)
+        assert np.mean(np.abs(evidence) >= 0.3) < 0.002
+
+
+def test_zero_normals_and_tiny_clouds_get_no_evidence():
+    n = 3000
+    points, truth = _cloud(_box([1.0, 1.0, 2.0 * np.sqrt(2.0 / n)]), n)
+    normals = truth.copy()
+    normals[:10] = 0.0
+    evidence = thin.side_evidence(points, normals)
+    assert np.all(evidence[:10] == 0.0)
+    assert thin.side_evidence(points[:5], truth[:5]).tolist() == [0.0] * 5
+    assert thin.side_evidence(np.zeros((0, 3)), np.zeros((0, 3))).shape == (0,)
+
+
+def test_bad_input():
+    points, truth = _cloud(_box([1.0, 1.0, 0.05]), 500)
+    with pytest.raises(ValueError, match="normals must have one row per point"):
+        thin.side_evidence(points, truth[:-1])
+    with pytest.raises(ValueError, match=r"points must have shape \(n, 3\)"):
+        thin.side_evidence(points[:, :2], truth)
+    bad = points.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="points has 1 rows with NaN or inf .first at index 3"):
+        thin.side_evidence(bad, truth)
+    with pytest.raises(TypeError, match="normals must be an .n, 3. array of real numbers"):
+        thin.side_evidence(points, np.full((500, 3), "a"))
+    with pytest.raises(ValueError, match="knn has 8 columns, fewer than k = 40"):
+        thin.side_evidence(points, truth, _core.knn(points, 8))
+    with pytest.raises(ValueError, match=r"knn indices must lie in \[0, 500\)"):
+        thin.side_evidence(points, truth, np.full((500, 40), 500))
+    with pytest.raises(TypeError, match="knn must be an .n, k. array of integer indices"):
+        thin.side_evidence(points, truth, np.zeros((500, 40)))
+    with pytest.raises(ValueError, match="k must be at least 12"):
+        thin.side_evidence(points, truth, k=5)
+    with pytest.raises(ValueError, match="reliability must be a number in"):
+        thin.side_evidence(points, truth, reliability=1.5)
