@@ -87,6 +87,19 @@ def test_open_surface_is_left_alone():
     assert not flips.any()
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rims_of_an_open_scan_are_left_alone(seed):
+    # The face mesh is open at the neck: near that rim the winding number falls well under
+    # the level, yet the normals there agree with their neighbours, so nothing may flip
+    # (before the seam rule, 15-112 of these correct points were flipped).
+    from conftest import mesh_path
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(mesh_path("face")), 10000, noise=0.006, density_ratio=10, seed=seed)
+    fixed, flips = refine(points, truth)
+    assert not flips.any()
+
+
 def test_confidence_protects_points():
     points, outward, u = torus()
     planted = u < 1.0

@@ -19,9 +19,11 @@ keep the level off, on the Barnes-Hut tree of the Rust core:
    ``n_j . E(x_j) > threshold`` are flipped on trial.
 4. The trial flips are grouped into kNN-connected pieces. ``w`` is evaluated again, and a
    piece is kept only where it brought its own points and their neighbours clearly nearer
-   to the level (the mean of ``|w - m|`` over them falls by ``acceptance`` at least); the
-   other pieces are flipped back. So a first-order estimate never lands a flip that the
-   actual field does not back.
+   to the level (the mean of ``|w - m|`` over them falls by ``acceptance`` at least) and
+   where it closes a seam rather than opening one (a wrong region disagrees with the right
+   surface around it; a piece that agrees with all its same-sheet neighbours is off the
+   level only because the surface is open there); the other pieces are flipped back. So a
+   first-order estimate never lands a flip that the actual field does not back.
 
 An open surface has no such level (its ``w`` falls towards its rims), so a cloud whose
 median level is under `closed_level` is returned unchanged.
@@ -207,7 +209,8 @@ def refine(
         for piece in _pieces(trial, neighbours):
             around = np.unique(neighbours[piece])
             if off_trial[around].mean() <= (1.0 - acceptance) * off[around].mean():
-                kept.append(piece)
+                if not _opens_a_seam(piece, neighbours, points, unit * signs[:, None]):
+                    kept.append(piece)
         if not kept:
             break
         kept = np.concatenate(kept)
@@ -232,6 +235,30 @@ def _noise(points, unit, neighbours):
     height = np.abs(np.einsum("ijk,ik->ij", offsets, unit))
     reach = np.linalg.norm(offsets, axis=2).mean(axis=1)
     return float(np.median(np.median(height, axis=1) / np.maximum(reach, np.finfo(float).tiny)))
+
+
+def _opens_a_seam(piece, neighbours, points, oriented):
+    """Whether flipping `piece` would open a seam where it has none: no same-sheet kNN edge
+    leaving it disagrees in sign now, and some would after the flip.
+
+    A wrong region meets the right surface along a seam of disagreeing neighbours, which its
+    flip closes. A piece that agrees with everything around it on its sheet is only off the
+    level because the surface is open there (a rim), and flipping it would cut a new seam.
+    Edges between sheets (normals within 60 degrees of perpendicular, or an offset more
+    than 30 degrees out of the tangent plane) do not count: both faces of a thin part
+    legitimately disagree."""
+    inside = np.zeros(len(points), dtype=bool)
+    inside[piece] = True
+    rows = neighbours[piece][:, 1:]
+    src = np.repeat(piece, rows.shape[1])
+    dst = rows.ravel()
+    leaving = ~inside[dst]
+    src, dst = src[leaving], dst[leaving]
+    dots = np.einsum("ij,ij->i", oriented[src], oriented[dst])
+    offset = points[dst] - points[src]
+    across = np.abs(np.einsum("ij,ij->i", offset, oriented[src])) > 0.5 * np.linalg.norm(offset, axis=1)
+    same_sheet = (np.abs(dots) > 0.5) & ~across
+    return not np.any(same_sheet & (dots < 0)) and bool(np.any(same_sheet & (dots > 0)))
 
 
 def _graph(neighbours, n):
