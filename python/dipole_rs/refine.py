@@ -52,7 +52,7 @@ def refine(
     confidence=None,
     neighbours=None,
     k=20,
-    iterations=8,
+    iterations=3,
     threshold=0.03,
     level_band=0.2,
     upper_band=None,
@@ -183,11 +183,17 @@ def refine(
     soft = softening * spacing
     signs = np.ones(n)
 
-    def level(signs):
-        w = _core.winding_number(points, points, unit * signs[:, None], areas, theta=theta, softening=soft)
+    def smoothed(w):
         return w[neighbours].mean(axis=1)
 
-    w = level(signs)
+    def change(indices):
+        # w is linear in the dipoles: flipping `indices` subtracts twice their own winding
+        # number, a tree over just those points.
+        own = _core.winding_number(points, points[indices], unit[indices] * signs[indices, None], areas[indices],
+                                   theta=theta, softening=soft)
+        return -2.0 * smoothed(own)
+
+    w = smoothed(_core.winding_number(points, points, unit, areas, theta=theta, softening=soft))
     centre = float(np.median(w))
     if not centre >= closed_level:
         return unit.astype(np.float32), flips
@@ -196,14 +202,15 @@ def refine(
         candidates = np.flatnonzero(((w < centre - band_below) | (w > centre + band_above)) & ~protected)
         if len(candidates) == 0:
             break
-        field = _coulomb_field(points[candidates], points, areas * (w - centre), theta, soft)
+        # Charges under COULOMB_FLOOR in magnitude are left out: they are the noise of the
+        # level, about as often positive as negative, and their field mostly cancels.
+        charged = np.flatnonzero(off > COULOMB_FLOOR)
+        field = _coulomb_field(points[candidates], points[charged], areas[charged] * (w[charged] - centre), theta, soft)
         push = np.einsum("ij,ij->i", unit[candidates] * signs[candidates, None], field)
         trial = candidates[push > threshold]
         if len(trial) == 0:
             break
-        trial_signs = signs.copy()
-        trial_signs[trial] *= -1
-        w_trial = level(trial_signs)
+        w_trial = w + change(trial)
         off_trial = np.abs(w_trial - centre)
         kept = []
         for piece in _pieces(trial, neighbours):
@@ -214,26 +221,30 @@ def refine(
         if not kept:
             break
         kept = np.concatenate(kept)
+        w = w_trial if len(kept) == len(trial) else w + change(kept)
         signs[kept] *= -1
         flips[kept] ^= True
-        w = w_trial if len(kept) == len(trial) else level(signs)
     return (unit * signs[:, None]).astype(np.float32), flips
 
 
 #: Automatic softening: this many times the noise (`_noise`), clipped to this range, in
 #: spacings. Clean clouds measured best at 0.5 (1k and 10k points), 0.3% noise at 1, 0.6% at 2.
 SOFTENING_PER_NOISE = 4.0
+#: Residual charges ``|w_i - m|`` under this are left out of the Coulomb field (speed).
+COULOMB_FLOOR = 0.05
 SOFTENING_RANGE = (0.5, 2.0)
 
 
-def _noise(points, unit, neighbours):
+def _noise(points, unit, neighbours, sample=2000):
     """Median over the points of the median distance of its nearest neighbours (up to 9)
     from its tangent plane, in units of their mean distance: about 0.05 on clean clouds,
-    0.25-0.33 at 0.3% noise and 0.37-0.43 at 0.6% (bench clouds, 10k points)."""
-    near = neighbours[:, 1:min(10, neighbours.shape[1])]
-    offsets = points[near] - points[:, None, :]
-    height = np.abs(np.einsum("ijk,ik->ij", offsets, unit))
-    reach = np.linalg.norm(offsets, axis=2).mean(axis=1)
+    0.25-0.33 at 0.3% noise and 0.37-0.43 at 0.6% (bench clouds, 10k points). Measured on
+    an evenly strided `sample` of the points (a median needs no more)."""
+    rows = np.arange(0, len(points), max(1, len(points) // sample))
+    near = neighbours[rows, 1:min(10, neighbours.shape[1])]
+    offsets = points[near] - points[rows, None, :]
+    height = np.abs(np.einsum("ijk,ik->ij", offsets, unit[rows]))
+    reach = np.sqrt(np.einsum("ijk,ijk->ij", offsets, offsets)).mean(axis=1)
     return float(np.median(np.median(height, axis=1) / np.maximum(reach, np.finfo(float).tiny)))
 
 
