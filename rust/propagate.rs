@@ -149,6 +149,8 @@ struct PatchInteractions {
     /// CSR near lists: `near[near_offsets[k]..near_offsets[k+1]]` = (m, W_km).
     near_offsets: Vec<usize>,
     near: Vec<(u32, f64)>,
+    /// Whether each patch has a near patch at all (before pairs of fixed patches are dropped).
+    has_near: Vec<bool>,
     eps2: f64,
 }
 
@@ -160,6 +162,7 @@ impl PatchInteractions {
         weights: &[f64],
         patches: &Patches,
         params: &PropagationParams,
+        fixed: &[bool],
         cancel: &dyn Cancel,
     ) -> Result<Self> {
         let count = patches.len();
@@ -206,6 +209,18 @@ impl PatchInteractions {
                 })
             })
             .collect();
+        let mut has_near = vec![false; count];
+        for &(a, b) in &pairs {
+            has_near[a as usize] = true;
+            has_near[b as usize] = true;
+        }
+        // The greedy loop never reads the energy between two patches whose signs are fixed
+        // beforehand (anchors): on a hinted scan most pairs.
+        let pairs: Vec<(u32, u32)> = if fixed.is_empty() {
+            pairs
+        } else {
+            pairs.into_iter().filter(|&(a, b)| !(fixed[a as usize] && fixed[b as usize])).collect()
+        };
         cancel.check()?;
         let energies = near_energies(points, normals, moments, weights, patches, &pairs, eps2, params.softening);
         cancel.check()?;
@@ -225,7 +240,7 @@ impl PatchInteractions {
             near[cursor[b as usize]] = (a, w);
             cursor[b as usize] += 1;
         }
-        Ok(Self { centre, moment, near_offsets, near, eps2 })
+        Ok(Self { centre, moment, near_offsets, near, has_near, eps2 })
     }
 
     fn far(&self, k: usize, m: usize) -> f64 {
@@ -436,6 +451,8 @@ fn hinted(prior: Option<&[f64]>, i: usize) -> bool {
 /// the hinted run) share it.
 pub struct Interactions {
     inter: PatchInteractions,
+    /// Patches whose mutual energies were not computed (both fixed by anchors); empty: none.
+    fixed: Vec<bool>,
     /// Per-point dipole strength: area times confidence.
     weights: Vec<f64>,
     /// Patches with no near patch (a small separate object) only see far fields, too weak to
@@ -445,7 +462,10 @@ pub struct Interactions {
 
 impl Interactions {
     /// `areas` per point, `confidence` optional per-point confidences in [0, 1]: the dipole
-    /// strengths are their product. `normals` must be coherent within each patch.
+    /// strengths are their product. `normals` must be coherent within each patch. `fixed`,
+    /// optional, marks patches whose signs the run will fix beforehand ([`anchored`]): the
+    /// energies between two of them are skipped, so only runs anchoring at least those may
+    /// use the result.
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         points: &[Vec3],
@@ -454,17 +474,42 @@ impl Interactions {
         confidence: Option<&[f64]>,
         patches: &Patches,
         params: &PropagationParams,
+        fixed: Option<&[bool]>,
         cancel: &dyn Cancel,
     ) -> Result<Self> {
+        let fixed = fixed.map(<[bool]>::to_vec).unwrap_or_default();
+        if !fixed.is_empty() && fixed.len() != patches.len() {
+            return Err(crate::error::DipoleError::InvalidArgument(format!(
+                "fixed has {} entries for {} patches",
+                fixed.len(),
+                patches.len()
+            )));
+        }
         let weights: Vec<f64> = match confidence {
             Some(c) => areas.iter().zip(c).map(|(a, c)| a * c).collect(),
             None => areas.to_vec(),
         };
         let moments: Vec<Vec3> = normals.par_iter().zip(&weights).map(|(n, &w)| moment(w, *n)).collect();
-        let inter = PatchInteractions::new(points, normals, &moments, &weights, patches, params, cancel)?;
-        let isolated = (0..patches.len()).map(|p| inter.near_offsets[p] == inter.near_offsets[p + 1]).collect();
-        Ok(Self { inter, weights, isolated })
+        let inter = PatchInteractions::new(points, normals, &moments, &weights, patches, params, &fixed, cancel)?;
+        let isolated = inter.has_near.iter().map(|&near| !near).collect();
+        Ok(Self { inter, fixed, weights, isolated })
     }
+
+    /// Whether a run anchoring the patches `anchors` may use these interactions.
+    pub fn serves(&self, anchors: &[bool]) -> bool {
+        self.fixed.is_empty() || (self.fixed.len() == anchors.len() && self.fixed.iter().zip(anchors).all(|(&f, &a)| !f || a))
+    }
+}
+
+/// The patches a prior anchors (see [`ANCHOR_EVIDENCE`]): their signs are fixed before the
+/// greedy loop.
+pub fn anchored(areas: &[f64], prior: Option<&[f64]>, patches: &Patches) -> Vec<bool> {
+    let (seeds, count) = seed_patches(areas, prior, patches);
+    let mut out = vec![false; patches.len()];
+    for &(p, _) in &seeds[..count] {
+        out[p] = true;
+    }
+    out
 }
 
 /// Orients coherent patches globally.
@@ -490,7 +535,8 @@ pub fn propagate(
     make: &MakeEvaluator<'_>,
     cancel: &dyn Cancel,
 ) -> Result<Propagated> {
-    let interactions = Interactions::new(points, normals, areas, confidence, patches, &params, cancel)?;
+    let fixed = anchored(areas, prior, patches);
+    let interactions = Interactions::new(points, normals, areas, confidence, patches, &params, Some(&fixed), cancel)?;
     propagate_with(&interactions, points, normals, areas, prior, patches, knn, params, make, cancel)
 }
 
@@ -567,6 +613,9 @@ pub fn propagate_with(
     let eps2 = params.softening * params.softening;
     let given = normals;
     let (seeds, anchored_patches) = seed_patches(areas, prior, patches);
+    if !interactions.serves(&anchored(areas, prior, patches)) {
+        return Err(crate::error::DipoleError::InvalidArgument("interactions were built for other anchors".into()));
+    }
     let (patch_sign, order) = greedy_signs(&interactions.inter, &seeds, cancel)?;
     let mut normals = signed_by_patch(normals, &patches.labels, &patch_sign);
     let n = points.len();
@@ -824,7 +873,7 @@ mod tests {
             let coherent = crate::coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
             let params = PropagationParams { softening: prep.spacing, ..Default::default() };
             let make = crate::pipeline::default_evaluator(prep.spacing);
-            let inter = Interactions::new(&prep.points, &coherent, &prep.areas, None, &prep.patches, &params, &NeverCancel).unwrap();
+            let inter = Interactions::new(&prep.points, &coherent, &prep.areas, None, &prep.patches, &params, None, &NeverCancel).unwrap();
             probe_enclosure(&inter, &prep.points, &coherent, &prep.areas, &prep.patches, &make, &NeverCancel).unwrap()
         };
         let closed = probe(&sphere(3000));

@@ -38,16 +38,27 @@ impl PreparedCloud {
         Self { prep, cached: Mutex::new(None) }
     }
 
-    /// Interactions for `normals`/`confidence`, built once per distinct input.
-    fn interactions(&self, normals: &[Vec3], confidence: Option<&[f64]>, params: &PropagationParams, cancel: &dyn crate::error::Cancel) -> crate::error::Result<Arc<Interactions>> {
+    /// Interactions for `normals`/`confidence`, built once per distinct input (and kept when
+    /// they serve a run with the prior's anchors: a probe's, built without any, serve all).
+    fn interactions(
+        &self,
+        normals: &[Vec3],
+        confidence: Option<&[f64]>,
+        prior: Option<&[f64]>,
+        params: &PropagationParams,
+        cancel: &dyn crate::error::Cancel,
+    ) -> crate::error::Result<Arc<Interactions>> {
+        let prep = &self.prep;
+        let anchors = propagate::anchored(&prep.areas, prior, &prep.patches);
         let mut cached = self.cached.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         if let Some(c) = cached.as_ref() {
-            if c.normals == normals && c.confidence.as_deref() == confidence && c.softening == params.softening && c.near_factor == params.near_factor {
+            let same_input = c.normals == normals && c.confidence.as_deref() == confidence;
+            if same_input && c.softening == params.softening && c.near_factor == params.near_factor && c.interactions.serves(&anchors) {
                 return Ok(Arc::clone(&c.interactions));
             }
         }
-        let prep = &self.prep;
-        let interactions = Arc::new(Interactions::new(&prep.points, normals, &prep.areas, confidence, &prep.patches, params, cancel)?);
+        let fixed = prior.map(|_| &anchors[..]);
+        let interactions = Arc::new(Interactions::new(&prep.points, normals, &prep.areas, confidence, &prep.patches, params, fixed, cancel)?);
         *cached = Some(Cached {
             normals: normals.to_vec(),
             confidence: confidence.map(<[f64]>::to_vec),
@@ -212,7 +223,7 @@ impl PreparedCloud {
         let params = params(softening, near_factor, 0, propagate::WINDING_BAND, false)?;
         let prep = &self.prep;
         run_detached(py, |cancel| {
-            let interactions = self.interactions(normals, confidence, &params, cancel)?;
+            let interactions = self.interactions(normals, confidence, None, &params, cancel)?;
             let make = pipeline::default_evaluator(softening);
             let make: &MakeEvaluator<'_> = &make;
             propagate::probe_enclosure(&interactions, &prep.points, normals, &prep.areas, &prep.patches, make, cancel)
@@ -240,7 +251,7 @@ impl PreparedCloud {
         let params = params(softening, near_factor, diffusion_passes, nesting_band, measure_agreement)?;
         let prep = &self.prep;
         let result = run_detached(py, |cancel| {
-            let interactions = self.interactions(normals, confidence, &params, cancel)?;
+            let interactions = self.interactions(normals, confidence, prior, &params, cancel)?;
             let make = pipeline::default_evaluator(softening);
             let make: &MakeEvaluator<'_> = &make;
             propagate::propagate_with(&interactions, &prep.points, normals, &prep.areas, prior, &prep.patches, (prep.k, &prep.knn), params, make, cancel)
