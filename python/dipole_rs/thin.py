@@ -14,16 +14,21 @@ The rule (`side_evidence`), per point:
    + c v + e u^2 + f uv + g v^2`` fitted to all of them is taken off, so that a curved wall (both
    faces bend together) looks flat, and a single curved surface leaves only its noise.
 2. The residuals are split into two clusters along the normal by Otsu's criterion (the split of
-   the sorted values with the least within-cluster sum of squares).
-3. The neighbourhood counts as two-sheet when the split is clear: the clusters' gap is at least
-   `min_separation` times their pooled spread and at least `min_gap` point spacings (the spacing
+   the sorted values with the least within-cluster sum of squares), and the split is refitted
+   as two parallel sheets: one quadric with an offset for each cluster (a single quadric through
+   both sheets tilts towards whichever has more points on one side and smears both).
+3. The neighbourhood counts as two-sheet when the split is clear: the sheets' offset is at
+   least `min_separation` times the pooled spread about them and at least `min_gap` point spacings (the spacing
    from the own cluster's density), the smaller cluster holds at least `min_share` of the
    neighbours, and the clusters overlap laterally (their lateral centroids less than
    `max_lateral` of the neighbourhood radius apart: a crease or a step puts its "other sheet" to
    one side).
-4. The point's evidence is ``-sign(its residual relative to the mid-surface)`` scaled by how
-   clearly it is on one side: 0 at the mid-surface, its full reliability once it is
-   `full_margin` pooled spreads from it.
+4. Every point is judged against the mid-surfaces (halfway between the two sheets) of its
+   `VOTERS` nearest two-sheet neighbourhoods, its own included: each says ``+1`` when the point
+   lies on the side the given normal points to, i.e. the normal points away from the other
+   sheet, scaled by how clearly (0 at the mid-surface, full at `full_margin` spreads from it).
+   Their mean, times ``min(1, voters / full_voters)`` and `reliability`, is the evidence; a
+   point with fewer than `min_voters` two-sheet voters gets none (isolated splits are noise).
 
 Everything else gets 0: a single sheet, a crease, three or more sheets in one neighbourhood
 (two slabs one spacing apart: the middle faces have a sheet on either side, and neither side
@@ -51,10 +56,10 @@ def side_evidence(
     knn=None,
     *,
     k=DEFAULT_K,
-    min_separation=4.0,
+    min_separation=4.5,
     min_gap=0.5,
     min_share=0.2,
-    max_lateral=0.25,
+    max_lateral=0.4,
     full_margin=2.0,
     min_voters=4,
     full_voters=8,
@@ -143,6 +148,10 @@ def side_evidence(
     length = np.linalg.norm(normals, axis=1)
     unit = normals / np.where(length > 0, length, 1.0)[:, None]
     unit[length == 0] = (0.0, 0.0, 1.0)  # any frame: such points neither vote nor get evidence
+    # Work on a canonical sign of every normal (largest component positive), so that the result
+    # depends on the given signs only through the final factor: exactly antisymmetric.
+    canonical = np.sign(unit[np.arange(n), np.argmax(np.abs(unit), axis=1)])
+    unit *= canonical[:, None]
     # Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
     frame = np.empty((n, 3, 3))
     coef = np.empty((n, 6))
@@ -162,7 +171,7 @@ def side_evidence(
     for start in range(0, n, _CHUNK):
         rows = slice(start, min(n, start + _CHUNK))
         out[rows] = _vote(points, unit, frame, coef, spread, two_sheet, voters[rows], rows, full_margin, min_voters, full_voters)
-    out *= reliability
+    out *= reliability * canonical
     out[length == 0] = 0.0
     return out
 
@@ -173,8 +182,11 @@ def _vote(points, unit, frame, coef, spread, two_sheet, voters, rows, full_margi
     ``n_j``; scaled down where fewer than `full_voters` voters are two-sheet, 0 where fewer
     than `min_voters`."""
     j = voters
-    local = np.matmul((points[rows][:, None, :] - points[j])[:, :, None, :], frame[j])[:, :, 0, :]  # (m, v, 3)
-    u, v, d = local[..., 0], local[..., 1], local[..., 2]
+    diff = points[rows][:, None, :] - points[j]  # (m, v, 3)
+    f = frame[j]  # (m, v, 3, 3): columns e1, e2, normal over the radius
+    u = diff[..., 0] * f[..., 0, 0] + diff[..., 1] * f[..., 1, 0] + diff[..., 2] * f[..., 2, 0]
+    v = diff[..., 0] * f[..., 0, 1] + diff[..., 1] * f[..., 1, 1] + diff[..., 2] * f[..., 2, 1]
+    d = diff[..., 0] * f[..., 0, 2] + diff[..., 1] * f[..., 1, 2] + diff[..., 2] * f[..., 2, 2]
     c = coef[j]
     surface = c[..., 0] + c[..., 1] * u + c[..., 2] * v + c[..., 3] * u * u + c[..., 4] * u * v + c[..., 5] * v * v
     z = np.clip((d - surface) / (full_margin * spread[j]), -1.0, 1.0)
@@ -187,33 +199,34 @@ def _vote(points, unit, frame, coef, spread, two_sheet, voters, rows, full_margi
 
 def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_lateral):
     m, k = knn.shape
-    offsets = points[knn] - centre[:, None, :]  # (m, k, 3)
     # A frame (e1, e2, normal) per point; offsets in it, in units of the neighbourhood radius.
+    # float32 from here to the residuals: they are relative to the neighbourhood, and the fit's
+    # small system is solved in float64.
     helper = np.where(np.abs(unit[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
     e1 = np.cross(unit, helper)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(unit, e1)
-    radius = np.linalg.norm(offsets[:, -1], axis=1)
+    radius = np.linalg.norm(points[knn[:, -1]] - centre, axis=1)
     radius = np.where(radius > 0, radius, 1.0)
     frame = np.stack([e1, e2, unit], axis=2) / radius[:, None, None]  # (m, 3, 3)
-    local = np.matmul(offsets, frame)  # (m, k, 3): u, v, d
+    offsets = (points[knn] - centre[:, None, :]).astype(np.float32)  # (m, k, 3)
+    local = np.matmul(offsets, frame.astype(np.float32))  # (m, k, 3): u, v, d
     u, v, dn = local[..., 0], local[..., 1], local[..., 2]
     # Quadric fit of the offsets (least squares, a little ridge for degenerate neighbourhoods).
-    design = np.empty((m, 6, k))  # basis functions along the rows: contiguous per function
+    design = np.empty((m, 6, k), dtype=np.float32)  # one basis function a row
     design[:, 0] = 1.0
     design[:, 1] = u
     design[:, 2] = v
     np.multiply(u, u, out=design[:, 3])
     np.multiply(u, v, out=design[:, 4])
     np.multiply(v, v, out=design[:, 5])
-    gram = np.matmul(design, design.transpose(0, 2, 1))
+    gram = np.matmul(design, design.transpose(0, 2, 1)).astype(np.float64)
     gram += 1e-6 * k * np.eye(6)[None]
-    rhs = np.matmul(design, dn[..., None])
+    rhs = np.matmul(design, dn[..., None]).astype(np.float64)
     coef = np.linalg.solve(gram, rhs)  # (m, 6, 1)
-    resid = dn - np.matmul(coef.transpose(0, 2, 1), design)[:, 0]  # (m, k), in neighbourhood radii
+    resid = (dn - np.matmul(coef.transpose(0, 2, 1).astype(np.float32), design)[:, 0]).astype(np.float64)  # (m, k), in radii
     # Otsu split of the sorted residuals.
-    order = np.argsort(resid, axis=1)
-    sorted_r = np.take_along_axis(resid, order, axis=1)
+    sorted_r = np.sort(resid, axis=1)
     c1 = np.cumsum(sorted_r, axis=1)
     c2 = np.cumsum(sorted_r * sorted_r, axis=1)
     total1, total2 = c1[:, -1:], c2[:, -1:]
@@ -230,9 +243,21 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     spread = np.sqrt(np.maximum(ss[row, split - 1], 0.0) / k)
     gap = mean_high - mean_low
     mid = 0.5 * (mean_low + mean_high)
-    own_residual = resid[:, 0]  # the point itself (knn rows start with it)
     in_high = resid > mid[:, None]
-    own_high = own_residual > mid
+    # Refit with the split: two parallel sheets (one quadric, two offsets). A single quadric
+    # through both sheets tilts towards whichever sheet has more points on one side, which
+    # smears both clusters; the two-offset model fits a wall exactly.
+    design2 = np.concatenate([design, in_high[:, None, :].astype(np.float32)], axis=1)  # (m, 7, k)
+    gram = np.matmul(design2, design2.transpose(0, 2, 1)).astype(np.float64)
+    gram += 1e-6 * k * np.eye(7)[None]
+    rhs = np.matmul(design2, dn[..., None]).astype(np.float64)
+    coef2 = np.linalg.solve(gram, rhs)  # (m, 7, 1)
+    resid2 = (dn - np.matmul(coef2.transpose(0, 2, 1).astype(np.float32), design2)[:, 0]).astype(np.float64)
+    gap = coef2[:, 6, 0]
+    spread = np.sqrt(np.mean(resid2 * resid2, axis=1))
+    coef = coef2[:, :6, 0].copy()
+    coef[:, 0] += 0.5 * gap  # the mid-surface: the lower sheet raised by half the gap
+    own_high = in_high[:, 0]
     own = in_high == own_high[:, None]
     own_count = own.sum(axis=1)
     other_count = k - own_count
@@ -248,9 +273,6 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
         & (np.minimum(own_count, other_count) >= least)
         & (lateral <= max_lateral)
     )
-    # The mid-surface of the neighbourhood, in the point's frame: the quadric raised by `mid`.
-    coef = coef[..., 0]
-    coef[:, 0] += mid
     return frame, coef, np.maximum(spread, 1e-12), two_sheet
 
 
