@@ -152,15 +152,18 @@ def side_evidence(
     # depends on the given signs only through the final factor: exactly antisymmetric.
     canonical = np.sign(unit[np.arange(n), np.argmax(np.abs(unit), axis=1)])
     unit *= canonical[:, None]
+    # float32 offsets are plenty relative to the neighbourhood once the cloud is centred (a scan
+    # far from the origin keeps its detail: the centring is in float64).
+    local32 = (points - points.mean(axis=0)).astype(np.float32)
     # Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
-    frame = np.empty((n, 3, 3))
+    frame = np.empty((n, 3, 3), dtype=np.float32)
     coef = np.empty((n, 6))
     spread = np.empty(n)
     two_sheet = np.empty(n, dtype=bool)
     for start in range(0, n, _CHUNK):
         rows = slice(start, min(n, start + _CHUNK))
         frame[rows], coef[rows], spread[rows], two_sheet[rows] = _fit(
-            points, unit[rows], points[rows], knn[rows], min_separation, min_gap, min_share, max_lateral
+            local32, unit[rows], local32[rows], knn[rows], min_separation, min_gap, min_share, max_lateral
         )
     two_sheet &= length > 0
     # Pass 2: every point is judged against the mid-surfaces of its nearest two-sheet
@@ -170,7 +173,7 @@ def side_evidence(
     out = np.zeros(n)
     for start in range(0, n, _CHUNK):
         rows = slice(start, min(n, start + _CHUNK))
-        out[rows] = _vote(points, unit, frame, coef, spread, two_sheet, voters[rows], rows, full_margin, min_voters, full_voters)
+        out[rows] = _vote(local32, unit, frame, coef, spread, two_sheet, voters[rows], rows, full_margin, min_voters, full_voters)
     out *= reliability * canonical
     out[length == 0] = 0.0
     return out
@@ -206,10 +209,10 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     e1 = np.cross(unit, helper)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(unit, e1)
-    radius = np.linalg.norm(points[knn[:, -1]] - centre, axis=1)
+    radius = np.linalg.norm((points[knn[:, -1]] - centre).astype(np.float64), axis=1)
     radius = np.where(radius > 0, radius, 1.0)
     frame = np.stack([e1, e2, unit], axis=2) / radius[:, None, None]  # (m, 3, 3)
-    offsets = (points[knn] - centre[:, None, :]).astype(np.float32)  # (m, k, 3)
+    offsets = points[knn] - centre[:, None, :]  # (m, k, 3) float32
     local = np.matmul(offsets, frame.astype(np.float32))  # (m, k, 3): u, v, d
     u, v, dn = local[..., 0], local[..., 1], local[..., 2]
     # Quadric fit of the offsets (least squares, a little ridge for degenerate neighbourhoods).
@@ -224,7 +227,7 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     gram += 1e-6 * k * np.eye(6)[None]
     rhs = np.matmul(design, dn[..., None]).astype(np.float64)
     coef = np.linalg.solve(gram, rhs)  # (m, 6, 1)
-    resid = (dn - np.matmul(coef.transpose(0, 2, 1).astype(np.float32), design)[:, 0]).astype(np.float64)  # (m, k), in radii
+    resid = dn - np.matmul(coef.transpose(0, 2, 1).astype(np.float32), design)[:, 0]  # (m, k) float32, in radii
     # Otsu split of the sorted residuals.
     sorted_r = np.sort(resid, axis=1)
     c1 = np.cumsum(sorted_r, axis=1)
@@ -247,15 +250,22 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     # Refit with the split: two parallel sheets (one quadric, two offsets). A single quadric
     # through both sheets tilts towards whichever sheet has more points on one side, which
     # smears both clusters; the two-offset model fits a wall exactly.
-    design2 = np.concatenate([design, in_high[:, None, :].astype(np.float32)], axis=1)  # (m, 7, k)
-    gram = np.matmul(design2, design2.transpose(0, 2, 1)).astype(np.float64)
-    gram += 1e-6 * k * np.eye(7)[None]
-    rhs = np.matmul(design2, dn[..., None]).astype(np.float64)
-    coef2 = np.linalg.solve(gram, rhs)  # (m, 7, 1)
-    resid2 = (dn - np.matmul(coef2.transpose(0, 2, 1).astype(np.float32), design2)[:, 0]).astype(np.float64)
-    gap = coef2[:, 6, 0]
-    spread = np.sqrt(np.mean(resid2 * resid2, axis=1))
-    coef = coef2[:, :6, 0].copy()
+    high = in_high.astype(np.float32)
+    cross = np.matmul(design, high[..., None])[..., 0].astype(np.float64)  # (m, 6): basis over the high sheet
+    gram7 = np.empty((m, 7, 7))
+    gram7[:, :6, :6] = gram
+    gram7[:, :6, 6] = cross
+    gram7[:, 6, :6] = cross
+    gram7[:, 6, 6] = cross[:, 0] + 1e-6 * k  # the constant basis function summed over the high sheet
+    rhs7 = np.empty((m, 7, 1))
+    rhs7[:, :6] = rhs
+    rhs7[:, 6, 0] = (dn * high).sum(axis=1)
+    coef2 = np.linalg.solve(gram7, rhs7)[..., 0]  # (m, 7)
+    fitted = np.matmul(coef2[:, None, :6].astype(np.float32), design)[:, 0] + coef2[:, 6:7].astype(np.float32) * high
+    resid2 = dn - fitted
+    gap = coef2[:, 6]
+    spread = np.sqrt(np.mean(resid2 * resid2, axis=1, dtype=np.float64))
+    coef = coef2[:, :6].copy()
     coef[:, 0] += 0.5 * gap  # the mid-surface: the lower sheet raised by half the gap
     own_high = in_high[:, 0]
     own = in_high == own_high[:, None]
@@ -263,10 +273,8 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     other_count = k - own_count
     # Spacing from the own sheet's density: its points fill a disc of the neighbourhood radius.
     spacing = np.sqrt(np.pi / np.maximum(own_count, 1))  # in neighbourhood radii
-    lat = local[..., :2]
-    own_weight = own / np.maximum(own_count, 1)[:, None]
-    other_weight = ~own / np.maximum(other_count, 1)[:, None]
-    lateral = np.linalg.norm(np.matmul((own_weight - other_weight)[:, None, :], lat)[:, 0], axis=1)
+    weight = (own / np.maximum(own_count, 1)[:, None] - ~own / np.maximum(other_count, 1)[:, None]).astype(np.float32)
+    lateral = np.hypot((weight * u).sum(axis=1), (weight * v).sum(axis=1))
     two_sheet = (
         (gap >= min_separation * spread)
         & (gap >= min_gap * spacing)
