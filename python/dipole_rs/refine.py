@@ -17,8 +17,9 @@ keep the level off, on the Barnes-Hut tree of the Rust core:
    ``j`` alone flips is ``-4 a_j n_j . E(x_j)`` to first order, with ``E`` the Coulomb field
    of the charges ``a_i (w_i - m)`` (WNNC's update, reduced to a sign). Candidates where
    ``n_j . E(x_j) > threshold`` are flipped on trial.
-4. The trial flips are grouped into kNN-connected pieces. ``w`` is evaluated again, and a
-   piece is kept only where it brought its own points and their neighbours clearly nearer
+4. The trial flips are grouped into kNN-connected pieces. ``w`` is updated (it is linear
+   in the signs: flipping points subtracts twice their own winding number, a tree over
+   just those points), and a piece is kept only where it brought its own points and their neighbours clearly nearer
    to the level (the mean of ``|w - m|`` over them falls by ``acceptance`` at least) and
    where it closes a seam rather than opening one (a wrong region disagrees with the right
    surface around it; a piece that agrees with all its same-sheet neighbours is off the
@@ -27,6 +28,11 @@ keep the level off, on the Barnes-Hut tree of the Rust core:
 
 An open surface has no such level (its ``w`` falls towards its rims), so a cloud whose
 median level is under `closed_level` is returned unchanged.
+
+What it cannot see: a wrong patch on a smooth, convex stretch of surface lowers the level
+everywhere about equally (on a sphere exactly so), so it stands out only where the rest of
+the surface is far from it: protrusions (ears, legs, tails, handles), tube segments, thin
+parts. That is where propagation's errors are; the rest it already gets right.
 """
 
 from __future__ import annotations
@@ -83,14 +89,16 @@ def refine(
         Neighbours for the level smoothing, the pieces and the default areas (>= 2), when
         `neighbours` is not given.
     iterations : int, optional
-        Rounds of trial flips (each two or three tree evaluations); 0 returns the input.
+        Rounds of trial flips, 0 returns the input. Each round costs the Coulomb field at
+        the candidates (three tree passes) and one or two small trees over the trial flips;
+        the bench clouds settle within two rounds.
     threshold : float, optional
         Smallest ``n . E`` (dimensionless: a field of charges ``a_i (w_i - m)``) that
         proposes a flip.
     level_band : float, optional
-        How far below the median level a point's must lie for it to be a candidate.
+        How far below the median level a point's level must lie for it to be a candidate.
     upper_band : float, optional
-        How far above the median level a point's must lie for it to be a candidate; None
+        How far above the median level a point's level must lie for it to be a candidate; None
         (default): points above the level are never flipped. High levels are mostly
         surfaces inside another part of the same solid (a spout passing into a teapot's
         body) or hollow inner walls, which the nesting pass of propagation already handles;
