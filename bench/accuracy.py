@@ -12,6 +12,10 @@ seeded cloud is sampled with its true normals, then oriented by
 * Open3D: PCA normals (20 neighbours) + Hoppe MST orientation (k = 20), scored sign-free as
   ``max(outward, 1 - outward)`` because it cannot tell inside from outside.
 
+Beside them, the thin-wall side rule alone (`dipole_rs.thin.side_evidence` on the unoriented
+jet normals, `auto_k` neighbours): the share of points it has evidence for and the share of
+those whose evidence has the right sign, in all and where it is strong (|evidence| >= 0.6).
+
 dipole-rs is scored by its outward share (dot with the true normal > 0). A cloud whose
 default dipole-rs outward share is below 0.5 is flagged "flipped as a whole".
 
@@ -67,6 +71,7 @@ def parse_args(argv=None):
                          f"{','.join(QUICK_SHAPES)}, 5000 points (sparse-1k: 1000); writes accuracy-quick.md, not the README")
     ap.add_argument("--no-network", action="store_true", help="skip the network column")
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D column")
+    ap.add_argument("--no-side-rule", action="store_true", help="skip the thin-wall side rule's columns")
     ap.add_argument("--name", help="result file stem (default accuracy, or accuracy-quick with --quick)")
     args = ap.parse_args(argv)
     if args.quick:
@@ -130,6 +135,27 @@ def run_method(fn, points, truth, mesh=None):
     return out
 
 
+#: Evidence of the side rule at least this large in magnitude counts as strong.
+STRONG_SIDE = 0.6
+
+
+def side_rule(points, truth, k):
+    """The thin-wall side rule alone: coverage and accuracy of `dipole_rs.thin.side_evidence` on
+    the unoriented jet normals (``k`` neighbours), in all and where it is strong."""
+    try:
+        from dipole_rs import thin
+    except ImportError as exc:
+        return {"error": f"ImportError: {exc}"}
+    normals = dipole_rs.estimate_normals(points, k=k).astype(np.float64)
+    evidence, seconds = common.timed(thin.side_evidence, points, normals)
+    right = np.sign(evidence) == np.sign(np.einsum("ij,ij->i", normals, truth))
+    out = {"seconds": seconds}
+    for key, said in (("", evidence != 0), ("strong_", np.abs(evidence) >= STRONG_SIDE)):
+        out[key + "coverage"] = float(said.mean())
+        out[key + "accuracy"] = float(right[said].mean()) if said.any() else None
+    return out
+
+
 def flipped_components(result):
     """Components (>= 2% of the points) whose outward share is below 0.5, for a result that
     is not flipped as a whole."""
@@ -156,6 +182,8 @@ def evaluate(args):
             row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh)
         if not args.no_open3d:
             row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=k, knn=k), p, q)
+        if not args.no_side_rule:
+            row["side"] = side_rule(p, q, k)
         primary = row["network" if use_network else "dipole"]
         row["flipped"] = primary.get("outward", 1.0) < 0.5
         row["flipped_components"] = flipped_components(primary)
@@ -175,6 +203,9 @@ def _progress_line(row):
         else:
             score = r["sign_free"] if key == "open3d" else r["outward"]
             parts.append(f"{key}: {score:.4f} in {r['seconds']:.2f}s")
+    side = row.get("side")
+    if side is not None and "error" not in side:
+        parts.append(f"side rule: {side['coverage']:.3f} covered, {fmt(side['accuracy'], 4)} right")
     if row["flipped"]:
         parts.append("FLIPPED AS A WHOLE")
     for c in row["flipped_components"]:
@@ -195,6 +226,22 @@ def _mean(rows, method, key):
     return float(np.mean(vals)) if vals else None
 
 
+def _side_cells(rows):
+    """``covered / right`` of the side rule, all and strong: the mean share covered over `rows`
+    and the share right among the covered points, weighted by coverage (pooled)."""
+    cells = []
+    for prefix in ("", "strong_"):
+        sides = [r["side"] for r in rows if "side" in r and "error" not in r["side"]]
+        if not sides:
+            cells.append("—")
+            continue
+        coverage = np.array([s[prefix + "coverage"] for s in sides])
+        accuracy = np.array([s[prefix + "accuracy"] or 0.0 for s in sides])
+        pooled = float((coverage * accuracy).sum() / coverage.sum()) if coverage.sum() > 0 else None
+        cells.append(f"{coverage.mean():.3f} / {fmt(pooled, 4)}")
+    return cells
+
+
 def _k_ranges(rows):
     out = {}
     for r in rows:
@@ -212,7 +259,7 @@ def _label(row):
 def report(args, rows, use_network, network_reason, env):
     net_head = "dipole-rs (default: network on)" if use_network else "dipole-rs network on (unavailable)"
     headers = ["cloud", "condition", "closed", net_head, "time", "dipole-rs network off", "time",
-               "Open3D sign-free", "time", "note"]
+               "Open3D sign-free", "time", "side rule: covered / right", "strong: covered / right", "note"]
     primary, other, primary_name, other_name = ("network", "dipole", "default run", "network-off run")
     if not use_network:
         primary, other, primary_name, other_name = ("dipole", "network", "network-off run", "network run")
@@ -235,13 +282,13 @@ def report(args, rows, use_network, network_reason, env):
             if key in r and "error" in r[key]:
                 note.append(f"{key}: {r[key]['error']}")
         table.append([_label(r), r["condition"], "yes" if r["closed"] else "no", nn, nt, d, dt, o, ot,
-                      "; ".join(note)])
+                      *_side_cells([r]), "; ".join(note)])
 
     def mean_row(label, subset):
         mt = lambda m: fmt_seconds(_mean(subset, m, "seconds"))  # noqa: E731
         return [f"**{label}**", "", "", fmt(_mean(subset, "network", "outward"), 4), mt("network"),
                 fmt(_mean(subset, "dipole", "outward"), 4), mt("dipole"),
-                fmt(_mean(subset, "open3d", "sign_free"), 4), mt("open3d"),
+                fmt(_mean(subset, "open3d", "sign_free"), 4), mt("open3d"), *_side_cells(subset),
                 f"{sum(r['flipped'] for r in subset)} of {len(subset)} flipped as a whole, "
                 f"{sum(bool(r['flipped_components']) for r in subset)} with a flipped component"]
 
@@ -251,7 +298,7 @@ def report(args, rows, use_network, network_reason, env):
     if held:
         summary.append(mean_row("mean held-out meshes †", held))
     summary.append(mean_row("mean all", rows))
-    align = ["l", "l", "l"] + ["r"] * 6 + ["l"]
+    align = ["l", "l", "l"] + ["r"] * 8 + ["l"]
     full = md_full = common.md_table(headers, table + summary, align)
     summary_table = common.md_table(["", "", "", *headers[3:]], summary, align)
     flipped = [r for r in rows if r["flipped"]]
@@ -264,6 +311,9 @@ def report(args, rows, use_network, network_reason, env):
               "normal > 0). Open3D (PCA normals + Hoppe MST, `orient_normals_consistent_tangent_plane`) "
               "cannot tell inside from outside, so it is scored sign-free, `max(outward, 1 - outward)`; its "
               "time covers normal estimation and orientation. Times are wall clock, single run each. "
+              "Side rule: `dipole_rs.thin.side_evidence` alone on the unoriented jet normals (not yet used by "
+              "`orient`), the share of points it gives evidence for and the share of those it gets right, "
+              f"in all and where |evidence| >= {STRONG_SIDE:g} (mean rows: mean coverage, accuracy pooled over the covered points). "
               "Conditions: clean (no noise, uniform density); noisy-0.3 / noisy-0.6 (Gaussian noise of "
               "0.3% / 0.6% of the bounding-box diagonal, tenfold non-uniform density); sparse-1k (the meshes "
               "clean at 1000 points); thin / thin-noisy (the thin shapes of `bench/shapes.py`, walls and gaps "
