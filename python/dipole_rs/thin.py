@@ -18,7 +18,8 @@ The rule (`side_evidence`), per point:
    as two parallel sheets: one quadric with an offset for each cluster (a single quadric through
    both sheets tilts towards whichever has more points on one side and smears both).
 3. The neighbourhood counts as two-sheet when the split is clear: the sheets' offset is at
-   least `min_separation` times the pooled spread about them and at least `min_gap` point spacings (the spacing
+   least `min_separation` times the pooled spread about them (or `loose_separation` times where
+   the region around the point is bimodal along the normal: noisy walls) and at least `min_gap` point spacings (the spacing
    from the own cluster's density), the smaller cluster holds at least `min_share` of the
    neighbours, and the clusters overlap laterally (their lateral centroids less than
    `max_lateral` of the neighbourhood radius apart: a crease or a step puts its "other sheet" to
@@ -64,6 +65,8 @@ def side_evidence(
     min_voters=4,
     full_voters=8,
     reliability=0.9,
+    loose_separation=3.0,
+    max_kurtosis=2.0,
 ):
     """Evidence in [-1, 1] that each given normal points away from the other face of a thin wall.
 
@@ -90,6 +93,13 @@ def side_evidence(
     full_margin : float, optional
         Distance from the mid-surface, in pooled within-cluster standard deviations, at which a
         point's evidence reaches `reliability` (linear from 0 at the mid-surface).
+    loose_separation : float or None, optional
+        A split at least this clear (in the units of `min_separation`) also counts where the
+        region is bimodal along the normal: the mean kurtosis of the offsets about the single
+        quadric over the `VOTERS` nearest neighbourhoods at most `max_kurtosis` (one noisy
+        sheet: about 3; two sheets: under 2). None: only `min_separation` counts.
+    max_kurtosis : float, optional
+        See `loose_separation`.
     min_voters : int, optional
         Least number of two-sheet neighbourhoods among a point's `VOTERS` nearest points (itself
         included) for it to get any evidence: isolated splits (noise on a single sheet) say
@@ -130,6 +140,8 @@ def side_evidence(
         ("max_lateral", max_lateral, 0.0, np.inf),
         ("full_margin", full_margin, 1e-9, np.inf),
         ("reliability", reliability, 0.0, 1.0),
+        ("max_kurtosis", max_kurtosis, 0.0, np.inf),
+        *([] if loose_separation is None else [("loose_separation", loose_separation, 0.0, np.inf)]),
     ):
         if not isinstance(value, (int, float, np.integer, np.floating)) or not low <= float(value) <= high:
             raise ValueError(f"{name} must be a number in [{low}, {high}], got {value!r}")
@@ -159,12 +171,19 @@ def side_evidence(
     frame = np.empty((n, 3, 3), dtype=np.float32)
     coef = np.empty((n, 6))
     spread = np.empty(n)
-    two_sheet = np.empty(n, dtype=bool)
+    separation = np.empty(n)
+    kurtosis = np.empty(n)
     for start in range(0, n, _CHUNK):
         rows = slice(start, min(n, start + _CHUNK))
-        frame[rows], coef[rows], spread[rows], two_sheet[rows] = _fit(
+        frame[rows], coef[rows], spread[rows], separation[rows], kurtosis[rows] = _fit(
             local32, unit[rows], local32[rows], knn[rows], min_separation, min_gap, min_share, max_lateral
         )
+    two_sheet = separation >= min_separation
+    if loose_separation is not None and loose_separation < min_separation:
+        # Where the region around a point is clearly bimodal along the normal (the mean
+        # kurtosis of its nearest neighbourhoods), a less clear split of its own counts too.
+        regional = kurtosis[knn[:, : min(k, VOTERS)]].mean(axis=1)
+        two_sheet |= (separation >= loose_separation) & (regional <= max_kurtosis)
     two_sheet &= length > 0
     # Pass 2: every point is judged against the mid-surfaces of its nearest two-sheet
     # neighbours (itself included), so a point whose own neighbourhood split less clearly (a
@@ -275,13 +294,14 @@ def _fit(points, unit, centre, knn, min_separation, min_gap, min_share, max_late
     spacing = np.sqrt(np.pi / np.maximum(own_count, 1))  # in neighbourhood radii
     weight = (own / np.maximum(own_count, 1)[:, None] - ~own / np.maximum(other_count, 1)[:, None]).astype(np.float32)
     lateral = np.hypot((weight * u).sum(axis=1), (weight * v).sum(axis=1))
-    two_sheet = (
-        (gap >= min_separation * spread)
-        & (gap >= min_gap * spacing)
-        & (np.minimum(own_count, other_count) >= least)
-        & (lateral <= max_lateral)
-    )
-    return frame, coef, np.maximum(spread, 1e-12), two_sheet
+    shape_ok = (gap >= min_gap * spacing) & (np.minimum(own_count, other_count) >= least) & (lateral <= max_lateral)
+    separation = gap / np.maximum(spread, 1e-12)
+    # Kurtosis of the offsets about the single quadric: about 3 for one noisy sheet, under 2 for
+    # two sheets (a bimodal mixture), whatever the noise.
+    m2 = np.mean(resid * resid, axis=1, dtype=np.float64)
+    m4 = np.mean((resid * resid) ** 2, axis=1, dtype=np.float64)
+    kurtosis = m4 / np.maximum(m2 * m2, 1e-300)
+    return frame, coef, np.maximum(spread, 1e-12), np.where(shape_ok, separation, 0.0), kurtosis
 
 
 def _rows(array, name):
