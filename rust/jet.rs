@@ -43,7 +43,9 @@ pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: N
     if k < 3 {
         return Err(DipoleError::InvalidArgument(format!("k must be at least 3 to fit a plane, got {k}")));
     }
-    let both = crate::knn::map_in_spatial_order(
+    let mut normals = vec![[0.0; 3]; points.len()];
+    let mut radius = vec![0.0; points.len()];
+    crate::knn::for_each_in_spatial_order(
         points,
         || (Vec::with_capacity(k), Vec::with_capacity(k)),
         |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
@@ -54,8 +56,11 @@ pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: N
             let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
             (normal_at(p, local, method), radius)
         },
+        |i, (n, r)| {
+            normals[i] = n;
+            radius[i] = r;
+        },
     );
-    let (normals, radius) = both.into_iter().unzip();
     Ok(LocalNormals { normals, radius })
 }
 

@@ -72,19 +72,35 @@ pub fn spatial_order(points: &[[f64; 3]]) -> Vec<u32> {
     keyed.into_iter().map(|(_, i)| i).collect()
 }
 
-/// Runs `f` on every point in Morton order (for cache locality) and returns the results in
-/// input order.
-pub fn map_in_spatial_order<T: Send + Sync + Clone + Default, S: Send>(
+/// Results computed (in Morton order) before they are handed back in input order: bounds the
+/// memory the reordering costs to a block instead of a second copy of the whole output.
+const SPATIAL_BLOCK: usize = 1 << 18;
+
+/// Runs `f` on every point in Morton order (for cache locality), in parallel over blocks of
+/// points, and hands each result to `sink(index, result)` (sequentially, block after block).
+pub fn for_each_in_spatial_order<T: Send, S: Send>(
+    points: &[[f64; 3]],
+    init: impl Fn() -> S + Send + Sync,
+    f: impl Fn(&mut S, usize) -> T + Send + Sync,
+    mut sink: impl FnMut(usize, T),
+) {
+    let order = spatial_order(points);
+    for block in order.chunks(SPATIAL_BLOCK) {
+        let computed: Vec<T> = block.par_iter().map_init(&init, |s, &i| f(s, i as usize)).collect();
+        for (&i, v) in block.iter().zip(computed) {
+            sink(i as usize, v);
+        }
+    }
+}
+
+/// [`for_each_in_spatial_order`], collecting the results in input order.
+pub fn map_in_spatial_order<T: Send + Clone + Default, S: Send>(
     points: &[[f64; 3]],
     init: impl Fn() -> S + Send + Sync,
     f: impl Fn(&mut S, usize) -> T + Send + Sync,
 ) -> Vec<T> {
-    let order = spatial_order(points);
-    let computed: Vec<T> = order.par_iter().map_init(&init, |s, &i| f(s, i as usize)).collect();
     let mut out = vec![T::default(); points.len()];
-    for (&i, v) in order.iter().zip(computed) {
-        out[i as usize] = v;
-    }
+    for_each_in_spatial_order(points, init, f, |i, v| out[i] = v);
     out
 }
 

@@ -70,10 +70,14 @@ pub fn transfer_with_confidence(
     k: usize,
 ) -> (Vec<Vec3>, Vec<f64>) {
     let index = PointIndex::new(rep_points);
-    let both: Vec<(Vec3, f64)> = crate::knn::map_in_spatial_order(points, Vec::new, |buf, i| {
+    // Keeps coincident representatives finite, at the scale of the cloud (any coordinates).
+    let eps = 1e-12 * bounding_extent(rep_points).max(f64::MIN_POSITIVE);
+    let mut out = vec![[0.0; 3]; points.len()];
+    let mut confidence = vec![0.0; points.len()];
+    let vote = |buf: &mut Vec<(f64, u32)>, i: usize| {
         let (p, n) = (points[i], normals[i]);
         index.nearest(&p, k.max(1), buf);
-        let terms = buf.iter().map(|&(d2, r)| (dot(n, rep_normals[r as usize]) / (d2.sqrt() + 1e-12), r as usize));
+        let terms = buf.iter().map(|&(d2, r)| (dot(n, rep_normals[r as usize]) / (d2.sqrt() + eps), r as usize));
         let vote: f64 = terms.clone().map(|(t, _)| t).sum();
         let sign = if vote < 0.0 { -1.0 } else { 1.0 };
         let (mut agree, mut total) = (0.0, 0.0);
@@ -85,8 +89,24 @@ pub fn transfer_with_confidence(
         }
         let confidence = if total > 0.0 { agree / total } else { 0.0 };
         ([sign * n[0], sign * n[1], sign * n[2]], confidence)
+    };
+    crate::knn::for_each_in_spatial_order(points, Vec::new, vote, |i, (n, c)| {
+        out[i] = n;
+        confidence[i] = c;
     });
-    both.into_iter().unzip()
+    (out, confidence)
+}
+
+/// The longest side of the bounding box (0 for no points).
+fn bounding_extent(points: &[Vec3]) -> f64 {
+    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (0..3).map(|a| hi[a] - lo[a]).fold(0.0, f64::max)
 }
 
 /// Evidence in [-1, 1] about each point's given normal sign from an oriented reference cloud.

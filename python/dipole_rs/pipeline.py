@@ -46,9 +46,10 @@ def check_memory(n_points):
 
 
 def _unit_float32(normals):
-    out = np.asarray(normals, dtype=np.float32)
+    out = np.array(normals, dtype=np.float32, order="C")  # a copy, normalised in place
     length = np.linalg.norm(out, axis=1, keepdims=True)
-    return np.ascontiguousarray(out / np.where(length > 0, length, 1), dtype=np.float32)
+    out /= np.where(length > 0, length, 1)
+    return out
 
 
 @dataclass

@@ -76,8 +76,7 @@ fn vector<'a, T: numpy::Element>(array: &'a PyReadonlyArray1<'_, T>, name: &str,
 
 fn rows_to_py(py: Python<'_>, rows: Vec<[f64; 3]>) -> Bound<'_, PyArray2<f64>> {
     let n = rows.len();
-    let flat: Vec<f64> = rows.into_iter().flatten().collect();
-    Array2::from_shape_vec((n, 3), flat).expect("n * 3 values").into_pyarray(py)
+    Array2::from_shape_vec((n, 3), rows.into_flattened()).expect("n * 3 values").into_pyarray(py)
 }
 
 #[pymodule]

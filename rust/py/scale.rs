@@ -5,7 +5,7 @@ use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached, vector};
 use crate::error::DipoleError;
-use crate::normalize::UnitCube;
+use crate::normalize::{check_finite, UnitCube};
 use crate::subsample;
 
 /// Indices (sorted, int64) of about `target` well-spread representatives.
@@ -46,9 +46,11 @@ fn transfer_orientation<'py>(
         if let Some(bad) = rep_index.iter().find(|&&i| i < 0 || i as usize >= points.len()) {
             return Err(DipoleError::InvalidArgument(format!("representative index {bad} is out of range")));
         }
-        let unit = UnitCube::fit(points)?.apply(points);
-        let rep_points: Vec<[f64; 3]> = rep_index.iter().map(|&i| unit[i as usize]).collect();
-        Ok(subsample::transfer_with_confidence(&unit, normals, &rep_points, rep_normals, rep_confidence, k))
+        // In the input's coordinates: a unit-cube copy of a large cloud would cost as much
+        // memory as the cloud, and nearest neighbours do not need one.
+        check_finite(points)?;
+        let rep_points: Vec<[f64; 3]> = rep_index.iter().map(|&i| points[i as usize]).collect();
+        Ok(subsample::transfer_with_confidence(points, normals, &rep_points, rep_normals, rep_confidence, k))
     })?;
     Ok((rows_to_py(py, out), confidence.into_pyarray(py)))
 }
