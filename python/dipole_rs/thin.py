@@ -67,6 +67,7 @@ def side_evidence(
     reliability=0.9,
     loose_separation=3.0,
     max_kurtosis=2.0,
+    min_support=0.5,
 ):
     """Evidence in [-1, 1] that each given normal points away from the other face of a thin wall.
 
@@ -100,6 +101,9 @@ def side_evidence(
         sheet: about 3; two sheets: under 2). None: only `min_separation` counts.
     max_kurtosis : float, optional
         See `loose_separation`.
+    min_support : float, optional
+        Least share of a point's `k` neighbours that have evidence themselves for it to keep its
+        own (0: no such test).
     min_voters : int, optional
         Least number of two-sheet neighbourhoods among a point's `VOTERS` nearest points (itself
         included) for it to get any evidence: isolated splits (noise on a single sheet) say
@@ -141,6 +145,7 @@ def side_evidence(
         ("full_margin", full_margin, 1e-9, np.inf),
         ("reliability", reliability, 0.0, 1.0),
         ("max_kurtosis", max_kurtosis, 0.0, np.inf),
+        ("min_support", min_support, 0.0, 1.0),
         *([] if loose_separation is None else [("loose_separation", loose_separation, 0.0, np.inf)]),
     ):
         if not isinstance(value, (int, float, np.integer, np.floating)) or not low <= float(value) <= high:
@@ -193,6 +198,10 @@ def side_evidence(
     for start in range(0, n, _CHUNK):
         rows = slice(start, min(n, start + _CHUNK))
         out[rows] = _vote(local32, unit, frame, coef, spread, two_sheet, voters[rows], rows, full_margin, min_voters, full_voters)
+    if min_support > 0:
+        # Walls are wide: evidence that few of a point's k neighbours share is a clump of noise.
+        support = (out[knn] != 0).mean(axis=1)
+        out[support < min_support] = 0.0
     out *= reliability * canonical
     out[length == 0] = 0.0
     return out
