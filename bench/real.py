@@ -178,7 +178,7 @@ def stage_diagnosis(entry, normals=None, tag="default"):
         sensor = sensor[reps]
     judged, implied = captures.judged_mask(entry["reference"][reps], p, entry["kind"], sensor)
     prep = _core.prepare(p, None if normals is None else normals[reps], k=k, method="jet", grid=0,
-                         min_patch_size=30, patch_size=60)
+                         min_patch_size=15, patch_size=30)
     labels = prep.labels
     row = dict(capture=entry["name"], variant=tag, k=k)
     if entry["truth"] is not None:

@@ -232,15 +232,23 @@ pub fn local_shape(points: &[Vec3], index: &PointIndex) -> (f64, f64) {
 const ANISOTROPIC_SPREAD: f64 = 0.4;
 const ISOTROPIC_SPREAD: f64 = 0.45;
 
+/// Small clouds start from fewer neighbours: `n / SMALL_CLOUD_POINTS_PER_K`, at least
+/// [`MIN_BASE_K`], at most [`BASE_K`]. At 1k points 20 neighbours are 2% of the cloud and reach
+/// across ears, legs and fingers one to three spacings thick (15 meshes, 3 seeds each: 1k
+/// clouds 97.8% outward at k = 20, 98.2% at 10; no change from 2k points on).
+const SMALL_CLOUD_POINTS_PER_K: usize = 100;
+const MIN_BASE_K: usize = 10;
+
 pub fn auto_k(points: &[Vec3], index: &PointIndex) -> usize {
+    let base = (points.len() / SMALL_CLOUD_POINTS_PER_K).clamp(MIN_BASE_K, BASE_K);
     let (noise, spread) = local_shape(points, index);
     let wanted = std::f64::consts::PI * (noise / NOISE_TO_RADIUS).powi(2);
     let mut k = if wanted.is_finite() { wanted.round() as usize } else { MAX_AUTO_K };
     if spread < ANISOTROPIC_SPREAD {
         let scale = (ISOTROPIC_SPREAD / spread.max(1e-6)).powi(2);
-        k = k.max((BASE_K as f64 * scale).round().min(MAX_AUTO_K as f64) as usize);
+        k = k.max((base as f64 * scale).round().min(MAX_AUTO_K as f64) as usize);
     }
-    k.clamp(BASE_K, MAX_AUTO_K).min(points.len().max(3))
+    k.clamp(base, MAX_AUTO_K).min(points.len().max(3))
 }
 
 #[cfg(test)]
@@ -303,6 +311,9 @@ mod tests {
         let scaled: Vec<Vec3> = noisy.iter().map(|p| [p[0] * 1e3 + 5.0, p[1] * 1e3, p[2] * 1e3]).collect();
         assert_eq!(k_of(&scaled), k_noisy);
         assert_eq!(k_of(&clean[..5]), 5.min(BASE_K).max(3));
+        // Small clouds start from fewer neighbours (n / 100, at least 10).
+        assert_eq!(k_of(&fibonacci_sphere(1000, 0.4)), MIN_BASE_K);
+        assert_eq!(k_of(&fibonacci_sphere(1500, 0.4)), 15);
     }
 
     #[test]

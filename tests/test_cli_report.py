@@ -29,7 +29,7 @@ def test_json_report(ball, tmp_path):
     assert report["version"] == dipole_rs.__version__
     assert report["model_version"]
     assert report["input"] == {"path": str(ball), "format": "ply-binary_little_endian", "points": 1500}
-    assert report["k"] == 20 and report["options"]["network"] is False
+    assert report["k"] == 15 and report["options"]["network"] is False  # auto_k: 1500 points / 100
     assert report["hints"] == {}
     assert report["counts"]["points"] == 1500 and report["counts"]["patches"] > 1
     assert {"prepare", "coherence", "propagation", "confidence"} <= set(report["timings"]["stages"])

@@ -76,9 +76,11 @@ network, sampling = import_package_modules()
 # --------------------------------------------------------------------------------------------
 
 #: Patch sizes of the data: `dipole_rs.orient`'s defaults, so that the network trains on the
-#: patches it will see (tests/test_training.py checks they agree).
-PATCH_SIZE = 60
-MIN_PATCH_SIZE = 30
+#: patches it will see (tests/test_training_data.py checks they agree). The shipped ensemble
+#: (model card v4) was trained at 60 / 30, before the default became 30 / 15; it measured
+#: better on the smaller patches as it is (bench/accuracy.py).
+PATCH_SIZE = 30
+MIN_PATCH_SIZE = 15
 #: Neighbours of normal estimation and of the MST hints: what `orient` picks on clean and
 #: mildly noisy clouds (`dipole_rs.auto_k`; heavier noise gets more at inference).
 K = 20

@@ -99,10 +99,11 @@ def orient(
     k=None,
     method="jet",
     grid=0,
-    patch_size=60,
-    min_patch_size=30,
+    patch_size=30,
+    min_patch_size=15,
     softening=1.0,
     diffusion_passes=1,
+    refine=True,
     max_points=100_000,
     progress=None,
 ):
@@ -131,11 +132,11 @@ def orient(
         Points whose given `normals` sign is trusted: they keep it and anchor the rest.
     return_confidence : bool, optional
         Also return each point's confidence in its sign.
-    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, max_points, progress
+    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, max_points, progress
         See `orient_detailed`: the network ensemble (default on), neighbours (None: `auto_k`),
         the normal estimator ("jet" or "pca"), the patch grid and sizes, dipole softening,
-        diffusion passes, the representative count for large clouds (100 000) and a
-        ``progress(stage, fraction)`` callback.
+        diffusion passes, the winding-number refinement (default on), the representative
+        count for large clouds (100 000) and a ``progress(stage, fraction)`` callback.
 
     Returns
     -------
@@ -179,7 +180,7 @@ def orient(
     result = orient_detailed(
         points, normals, viewpoint=viewpoint, up=up, known=known, confidence=bool(return_confidence),
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
-        softening=softening, diffusion_passes=diffusion_passes, max_points=max_points, progress=progress,
+        softening=softening, diffusion_passes=diffusion_passes, refine=refine, max_points=max_points, progress=progress,
     )
     return (result.normals, result.confidence) if return_confidence else result.normals
 
@@ -196,10 +197,11 @@ def orient_detailed(
     k=None,
     method="jet",
     grid=0,
-    patch_size=60,
-    min_patch_size=30,
+    patch_size=30,
+    min_patch_size=15,
     softening=1.0,
     diffusion_passes=1,
+    refine=True,
     max_points=100_000,
     progress=None,
     reference=None,
@@ -231,8 +233,9 @@ def orient_detailed(
         and it needs no model.
     k : int, optional
         Neighbours for normal estimation, patch connectivity and point areas (>= 3). None
-        (default) picks it from the cloud's noise: 20 on clean and mildly noisy clouds, more
-        (up to 60) when the noise is a large share of the point spacing (`auto_k`).
+        (default) picks it from the cloud's noise: 20 on clean and mildly noisy clouds (fewer
+        below 2000 points: n / 100, at least 10), more (up to 60) when the noise is a large
+        share of the point spacing or the sampling follows scan lines (`auto_k`).
     method : {"jet", "pca"}, optional
         Normal estimator when `normals` is not given: degree-2 jets (default) or PCA.
     grid : int, optional
@@ -241,13 +244,18 @@ def orient_detailed(
     patch_size : int, optional
         Mean cell population the automatic grid aims for. The paper uses about 200 points a
         patch (100 at least); finer patches measured better here, with and without the
-        network (bench/accuracy.py), so the default is 60.
+        network, at 1k to 10k points (bench/accuracy.py: 60 -> 30 took clean 10k clouds
+        from 99.52% to 99.62% outward with the refinement), so the default is 30.
     min_patch_size : int, optional
         Patches with fewer points are merged into a neighbour.
     softening : float, optional
         Dipole softening length in units of the mean point spacing (>= 0).
     diffusion_passes : int, optional
         Passes of the diffusion step after propagation (0 turns it off).
+    refine : bool, optional
+        After propagation, flip the pieces of a closed cloud that keep its winding number off
+        the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never
+        a point a hint is certain about (default True; open clouds are left as they are).
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
@@ -274,10 +282,10 @@ def orient_detailed(
     k = None if k is None else positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    for flag, name in ((network, "network"), (confidence, "confidence")):
+    for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine")):
         if not isinstance(flag, (bool, np.bool_)):
             raise TypeError(f"{name} must be True or False, got {flag!r}")
-    network, confidence = bool(network), bool(confidence)
+    network, confidence, refine = bool(network), bool(confidence), bool(refine)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     patch_size = positive_int(patch_size, "patch_size")
@@ -308,7 +316,7 @@ def orient_detailed(
         reference_vectors = _reference_vectors(points, normals, reference, reference_distance)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
-        softening=softening, diffusion_passes=diffusion_passes, confidence=confidence,
+        softening=softening, diffusion_passes=diffusion_passes, refine=refine, confidence=confidence,
     )
     # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
     def evidence(rows, subset=slice(None)):
@@ -421,7 +429,7 @@ def _with_hints(conf, evidence):
     return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, confidence):
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, confidence):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
     and the stage counts."""
     with clock("prepare"):
@@ -456,10 +464,22 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             coherent, net_conf, prior, diffusion_passes=diffusion_passes, measure_agreement=confidence, **options
         )
     out = result["normals"]
+    refined = None
+    if refine:
+        from .refine import refine as refine_signs
+
+        with clock("refine"):
+            out, refined = refine_signs(
+                cloud.points, out, areas=cloud.areas, neighbours=cloud.knn,
+                confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN,
+            )
+            out = out.astype(np.float64)
     conf = None
     if confidence:
         with clock("confidence"):
             conf = _confidence(result["field_cos"], result["field_strength"], result["neighbour_agreement"], net_conf)
+            if refined is not None:
+                conf = np.where(refined, 1.0 - conf, conf)  # it measured the other sign
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
     stats = {
@@ -471,6 +491,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "nesting_flips": int(result["nesting_flips"]),
         "global_flip": bool(result["global_flip"]),
         "mean_winding": float(result["mean_winding"]),
+        "refine_flips": 0 if refined is None else int(refined.sum()),
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}
@@ -586,6 +607,8 @@ def auto_k(points):
     The noise is measured as the median distance of points from the plane of their 10 nearest
     neighbours, in point spacings; k grows with its square so that the noise stays about a
     tenth of a neighbourhood's radius: 20 up to about 0.27 spacings of noise, at most 60.
+    Clouds under 2000 points start from n / 100 (at least 10) instead of 20: on a sparse
+    cloud 20 neighbours reach across thin parts.
 
     Parameters
     ----------
