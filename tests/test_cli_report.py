@@ -30,9 +30,10 @@ def test_json_report(ball, tmp_path):
     assert report["model_version"]
     assert report["input"] == {"path": str(ball), "format": "ply-binary_little_endian", "points": 1500}
     assert report["k"] == 15 and report["options"]["network"] is False  # auto_k: 1500 points / 100
+    assert report["options"]["refine"] is True
     assert report["hints"] == {}
     assert report["counts"]["points"] == 1500 and report["counts"]["patches"] > 1
-    assert {"prepare", "coherence", "propagation", "confidence"} <= set(report["timings"]["stages"])
+    assert {"prepare", "coherence", "propagation", "refine", "confidence"} <= set(report["timings"]["stages"])
     assert {"read", "write"} <= set(report["timings"]["cli"])
     summary = report["confidence"]
     assert 0.5 < summary["mean"] <= 1 and summary["share_at_least_0.9"] > 0.9
