@@ -2,8 +2,8 @@
 
 For every mesh and condition a seeded cloud is sampled (as in `accuracy.py`: clean; 0.3% and
 0.6% Gaussian noise of the bounding-box diagonal with a tenfold density change), and the same
-reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth and
-density trim), is run with three sets of normals:
+reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth, screening
+weight and density trim), is run with these sets of normals:
 
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on),
 * (a') dipole-rs's normals with every sign set by the truth: what (a) would reach with a
@@ -15,6 +15,10 @@ density trim), is run with three sets of normals:
   k that dipole-rs picks for the cloud (`auto_k`) for both, as in `accuracy.py`. The MST
   cannot tell inside from outside (its global sign is arbitrary), so Open3D's normals are
   reconstructed with both signs and the better mesh is kept.
+
+Beside them, (a) and (b) are run once more with PoissonRecon's default screening weight of 4
+(`reconstruct`'s fixed default before it picked the weight from the cloud's noise), to show what
+that choice changes for each.
 
 The score is the symmetric Chamfer distance between the reconstruction and the true mesh:
 50k points sampled uniformly on each surface, the mean exact point-to-triangle distance to the
@@ -46,6 +50,8 @@ CONDITIONS = ("clean", "noisy-0.3", "noisy-0.6")
 QUICK_CONDITIONS = ("clean", "noisy-0.6")
 CHAMFER_SAMPLES = 50_000
 TARGET_RATIO = 1.10
+#: The screening weight of the "old settings" columns (PoissonRecon's default).
+FIXED_POINT_WEIGHT = 4.0
 
 
 def parse_args(argv=None):
@@ -115,16 +121,17 @@ class TrueSurface:
                 to_reconstruction / self.diagonal)
 
 
-def run_case(points, normals, truth, seed, threads=1):
+def run_case(points, normals, truth, seed, threads=1, **options):
     t0 = time.perf_counter()
     try:
-        mesh = dipole_rs.reconstruct(points, normals, threads=threads)
+        mesh = dipole_rs.reconstruct(points, normals, threads=threads, **options)
     except Exception as exc:  # noqa: BLE001 - a failure is a result
         return {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
     seconds = time.perf_counter() - t0
     chamfer, to_truth, to_reconstruction = truth.chamfer(mesh, seed)
     return {"chamfer": chamfer, "to_truth": to_truth, "to_reconstruction": to_reconstruction,
             "poisson_seconds": seconds, "faces": int(len(mesh.faces)), "depth": int(mesh.metadata["poisson_depth"]),
+            "point_weight": float(mesh.metadata["poisson_point_weight"]),
             "watertight": bool(mesh.is_watertight)}
 
 
@@ -167,6 +174,10 @@ def evaluate(args):
             signs = np.where(np.einsum("ij,ij->i", oriented, true_normals) < 0, -1.0, 1.0)
             row["dipole_signs_fixed"] = run_case(points, oriented * signs[:, None], truth, chamfer_seed, args.threads)
             row["truth"] = run_case(points, true_normals, truth, chamfer_seed, args.threads)
+            row["dipole_fixed_weight"] = run_case(points, oriented, truth, chamfer_seed, args.threads,
+                                                  point_weight=FIXED_POINT_WEIGHT)
+            row["truth_fixed_weight"] = run_case(points, true_normals, truth, chamfer_seed, args.threads,
+                                                 point_weight=FIXED_POINT_WEIGHT)
 
             open3d_normals, seconds = common.timed(common.open3d_orient, points, k=k, knn=k)
             plus = run_case(points, open3d_normals, truth, chamfer_seed, args.threads)
@@ -186,6 +197,9 @@ def evaluate(args):
                 row["ratio_signs_fixed_truth"] = row["dipole_signs_fixed"]["chamfer"] / row["truth"]["chamfer"]
             if "chamfer" in row["dipole"] and "chamfer" in row["open3d"]:
                 row["ratio_open3d"] = row["dipole"]["chamfer"] / row["open3d"]["chamfer"]
+            if "chamfer" in row["dipole_fixed_weight"] and "chamfer" in row["truth_fixed_weight"]:
+                row["ratio_truth_fixed_weight"] = (row["dipole_fixed_weight"]["chamfer"]
+                                                   / row["truth_fixed_weight"]["chamfer"])
             rows.append(row)
             print(_progress_line(row), flush=True)
     return rows
@@ -198,12 +212,18 @@ def _c(result):
 def _progress_line(row):
     return (f"{row['name']:>12s} {row['condition']:<10s} k={row['k']:<3d} dipole {_c(row['dipole'])} "
             f"signs-fixed {_c(row['dipole_signs_fixed'])} truth {_c(row['truth'])} open3d {_c(row['open3d'])} (x1e-3 of the diagonal) "
-            f"ratio {fmt(row.get('ratio_truth'), 3)}")
+            f"ratio {fmt(row.get('ratio_truth'), 3)} (weight {fmt(row['dipole'].get('point_weight'), 2)}); "
+            f"weight {FIXED_POINT_WEIGHT:g}: dipole {_c(row['dipole_fixed_weight'])} truth {_c(row['truth_fixed_weight'])} "
+            f"ratio {fmt(row.get('ratio_truth_fixed_weight'), 3)}")
 
 
 def summarise(rows):
     ratios = [r["ratio_truth"] for r in rows if "ratio_truth" in r]
     fixed_ratios = [r["ratio_signs_fixed_truth"] for r in rows if "ratio_signs_fixed_truth" in r]
+    fixed_weight_ratios = [r["ratio_truth_fixed_weight"] for r in rows if "ratio_truth_fixed_weight" in r]
+    dipole_chamfers = [r["dipole"]["chamfer"] for r in rows if "chamfer" in r["dipole"]]
+    dipole_fixed_weight_chamfers = [r["dipole_fixed_weight"]["chamfer"] for r in rows
+                                    if "chamfer" in r["dipole_fixed_weight"]]
     noisy = [r for r in rows if r["condition"] != "clean"]
     noisy_better = [r for r in noisy if r.get("ratio_open3d", np.inf) < 1]
     by_condition = {}
@@ -217,11 +237,21 @@ def summarise(rows):
                                               if "chamfer" in r["dipole_signs_fixed"]])),
                 "open3d": float(np.mean([r["open3d"]["chamfer"] for r in sub if "chamfer" in r["open3d"]])),
                 "ratio_truth": float(np.mean([r["ratio_truth"] for r in sub])),
+                "dipole_fixed_weight": float(np.mean([r["dipole_fixed_weight"]["chamfer"] for r in sub
+                                                      if "chamfer" in r["dipole_fixed_weight"]])),
+                "truth_fixed_weight": float(np.mean([r["truth_fixed_weight"]["chamfer"] for r in sub
+                                                     if "chamfer" in r["truth_fixed_weight"]])),
+                "ratio_truth_fixed_weight": float(np.mean([r["ratio_truth_fixed_weight"] for r in sub
+                                                           if "ratio_truth_fixed_weight" in r])),
             }
     return {
         "mean_ratio_truth": float(np.mean(ratios)) if ratios else None,
         "max_ratio_truth": float(np.max(ratios)) if ratios else None,
         "mean_ratio_signs_fixed_truth": float(np.mean(fixed_ratios)) if fixed_ratios else None,
+        "mean_ratio_truth_fixed_weight": float(np.mean(fixed_weight_ratios)) if fixed_weight_ratios else None,
+        "mean_dipole_chamfer": float(np.mean(dipole_chamfers)) if dipole_chamfers else None,
+        "mean_dipole_chamfer_fixed_weight": (float(np.mean(dipole_fixed_weight_chamfers))
+                                             if dipole_fixed_weight_chamfers else None),
         "clouds": len(rows),
         "noisy_clouds": len(noisy),
         "noisy_better_than_open3d": len(noisy_better),
@@ -232,21 +262,34 @@ def summarise(rows):
     }
 
 
+COND_HEADERS = ["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)",
+                f"(a) weight {FIXED_POINT_WEIGHT:g}", f"(b) weight {FIXED_POINT_WEIGHT:g}",
+                f"(a)/(b) weight {FIXED_POINT_WEIGHT:g}"]
+
+
+def _milli(x):
+    return None if x is None else x * 1e3
+
+
 def markdown(rows, summary, args, env):
     headers = ["mesh", "condition", "k", "(a) dipole-rs normals", "(a') signs fixed", "(b) true normals", "(c) Open3D normals + MST",
-               "(a)/(b)", "(a)/(c)", "dipole-rs outward", "Poisson time (a)"]
+               "(a)/(b)", "(a)/(c)", "screening weight", f"(a) weight {FIXED_POINT_WEIGHT:g}",
+               f"(b) weight {FIXED_POINT_WEIGHT:g}", "dipole-rs outward", "Poisson time (a)"]
     table = []
     for r in rows:
         name = r["name"] + (" †" if r["held_out"] else "") + ("" if r["closed"] else " (open)")
         table.append([name, r["condition"], r["k"], _c(r["dipole"]), _c(r["dipole_signs_fixed"]), _c(r["truth"]),
                       _c(r["open3d"]),
                       fmt(r.get("ratio_truth"), 3), fmt(r.get("ratio_open3d"), 3),
+                      fmt(r["dipole"].get("point_weight"), 2), _c(r["dipole_fixed_weight"]), _c(r["truth_fixed_weight"]),
                       fmt(r["dipole"].get("outward"), 4), fmt_seconds(r["dipole"].get("poisson_seconds"))])
     cond_table = []
     for cond, s in summary["by_condition"].items():
         cond_table.append([f"**mean {cond}**", fmt(s["dipole"] * 1e3, 3), fmt(s["signs_fixed"] * 1e3, 3),
                            fmt(s["truth"] * 1e3, 3),
-                           fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3)])
+                           fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3),
+                           fmt(s["dipole_fixed_weight"] * 1e3, 3), fmt(s["truth_fixed_weight"] * 1e3, 3),
+                           fmt(s["ratio_truth_fixed_weight"], 3)])
     ratio_line = (f"Mean (a)/(b) over the {summary['clouds']} clouds: **{fmt(summary['mean_ratio_truth'], 3)}** "
                   f"(target at most {TARGET_RATIO:.2f}: {'met' if summary['target_ratio_met'] else 'missed'}; "
                   f"worst cloud {fmt(summary['max_ratio_truth'], 3)}); with dipole-rs's normals but every sign "
@@ -254,11 +297,17 @@ def markdown(rows, summary, args, env):
                   "gap is normal estimation (smooth jets on noisy points against exact face normals), not "
                   "orientation. dipole-rs beats Open3D's pipeline on "
                   f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
-                  f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}).")
+                  f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}). "
+                  f"The screening weight chosen from the cloud's noise (`default_point_weight`) brought (a)'s mean "
+                  f"Chamfer distance from {fmt(_milli(summary['mean_dipole_chamfer_fixed_weight']), 3)} (PoissonRecon's "
+                  f"default weight of {FIXED_POINT_WEIGHT:g}) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with "
+                  f"that fixed weight (a)/(b) is {fmt(summary['mean_ratio_truth_fixed_weight'], 3)} (true normals gain "
+                  "more from less screening on noisy clouds than estimated ones).")
     notes = (f"{args.n} points per cloud, seeded (base seed {args.seed}); conditions as in `bench/accuracy.py` "
              "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
              "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
-             "Poisson, depth from the point count, density trim 1.25 levels below the median). Chamfer distance: "
+             "Poisson, depth from the point count, screening weight from the cloud's noise, density trim 1.25 "
+             "levels below the median); the weight-4 columns differ only in the screening weight. Chamfer distance: "
              f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
              "(a) `dipole_rs.orient` defaults (network on); (a') the same normals, each sign set to agree with the "
@@ -266,12 +315,12 @@ def markdown(rows, summary, args, env):
              "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
              "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "
              "† held-out mesh (never used in training); (open): the true mesh is not closed.")
-    lines = [ratio_line, "", common.md_table(["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)"], cond_table),
+    lines = [ratio_line, "", common.md_table(COND_HEADERS, cond_table),
              "", notes]
     readme = "\n".join(lines) + "\nPer cloud: `bench/results/reconstruct.md`."
     full = "\n".join([f"# Surface reconstruction (`python bench/{Path(__file__).name}`)", "",
                       common.environment_line(env), "", ratio_line, "",
-                      common.md_table(["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)"], cond_table), "",
+                      common.md_table(COND_HEADERS, cond_table), "",
                       common.md_table(headers, table, ["l", "l"] + ["r"] * (len(headers) - 2)), "", notes])
     return full, readme
 

@@ -67,9 +67,10 @@ def test_trim_removes_the_unsupported_shell(hemisphere):
     closed = dipole_rs.reconstruct(points, normals, depth=6, trim=0)
     trimmed = dipole_rs.reconstruct(points, normals, depth=6)  # default trim
     # Poisson closes the open hemisphere with a shell far below the points ...
-    assert (closed.vertices[:, 2] < -0.1).sum() > 100
-    # ... which the density trim removes, keeping the supported part whole.
-    assert (trimmed.vertices[:, 2] < -0.1).sum() == 0
+    assert (closed.vertices[:, 2] < -0.15).sum() > 100
+    # ... which the density trim removes, keeping the supported part whole (the rim, at z = 0,
+    # curls down by about a tenth of the radius: no samples hold it there)
+    assert (trimmed.vertices[:, 2] < -0.15).sum() == 0
     assert np.abs(np.linalg.norm(trimmed.vertices, axis=1) - 1).max() < 0.06
     assert trimmed.area == pytest.approx(2 * np.pi, rel=0.08)
     assert not trimmed.is_watertight
@@ -107,9 +108,60 @@ def test_default_depth():
     assert [depth(n) for n in (10, 1000, 10_000, 20_000, 100_000, 1_000_000, 10**8)] == [6, 6, 8, 8, 9, 10, 10]
 
 
+def _noisy_sphere(sigma, n=3000, seed=0):
+    points, normals = fibonacci_sphere(n)
+    return points + np.random.default_rng(seed).normal(scale=sigma, size=points.shape), normals
+
+
+def test_noise_in_spacings():
+    noise = reconstruct_module.noise_in_spacings
+    clean, _ = fibonacci_sphere(3000)
+    levels = [noise(_noisy_sphere(sigma)[0]) for sigma in (0.0, 0.01, 0.03)]
+    assert levels[0] < 0.05  # curvature alone
+    assert levels[0] < levels[1] < levels[2]
+    # the measure auto_k uses: 0.03 of a radius-1 sphere of 3000 points is ~0.33 spacings, k 29
+    assert 0.28 < levels[2] < 0.38 and dipole_rs.auto_k(_noisy_sphere(0.03)[0]) > 20
+    points = _noisy_sphere(0.01)[0]
+    assert noise(points * 1000 + 5) == pytest.approx(noise(points), rel=1e-6)  # scale-free
+    assert noise(clean[:9]) == 0.0 and noise(np.ones((50, 3))) == 0.0
+    with pytest.raises(ValueError, match=r"points.*shape \(n, 3\)"):
+        noise(clean[:, :2])
+
+
+def test_default_point_weight_follows_the_noise():
+    weight_for = reconstruct_module._point_weight_for_noise
+    unit = reconstruct_module.UNIT_WEIGHT_NOISE
+    assert weight_for(0.0) == 16.0 and weight_for(unit / 4) == pytest.approx(16.0)
+    assert weight_for(unit / 2) == pytest.approx(4.0) and weight_for(unit) == pytest.approx(1.0)
+    assert weight_for(2 * unit) == 1.0 and weight_for(0.01) == 16.0
+    default = reconstruct_module.default_point_weight
+    assert default(fibonacci_sphere(3000)[0]) == 16.0
+    assert 1.0 <= default(_noisy_sphere(0.03)[0]) < 2.0
+
+
+def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
+    assert sphere_mesh.metadata["poisson_point_weight"] == 16.0  # a clean cloud: interpolated
+    points, normals = _noisy_sphere(0.03)
+    default = dipole_rs.reconstruct(points, normals, depth=6)
+    assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(points)
+    fixed = dipole_rs.reconstruct(points, normals, depth=6, point_weight=16)
+    assert fixed.metadata["poisson_point_weight"] == 16.0
+
+    def error(mesh):
+        return np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).mean()
+
+    # a noisy cloud gets a low weight: the surface is smoothed instead of following the noise
+    assert error(default) < 0.7 * error(fixed)
+    unscreened = dipole_rs.reconstruct(points, normals, depth=6, point_weight=0)
+    assert unscreened.metadata["poisson_point_weight"] == 0.0 and unscreened.is_watertight
+
+
 @pytest.mark.parametrize(
     ("kwargs", "error", "message"),
     [
+        ({"point_weight": -1}, ValueError, "point_weight must be a finite number >= 0"),
+        ({"point_weight": float("nan")}, ValueError, "point_weight must be a finite number >= 0"),
+        ({"point_weight": "high"}, TypeError, "point_weight must be a number"),
         ({"depth": 1}, ValueError, "depth must be >= 2"),
         ({"depth": 15}, ValueError, "depth must be <= 14"),
         ({"depth": 7.5}, TypeError, "depth must be an integer"),

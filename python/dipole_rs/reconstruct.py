@@ -14,6 +14,24 @@ density changes): a fixed quantile, as in Open3D's tutorial, cannot serve both k
 closed one, where every vertex is supported), while a cut at a fixed number of levels below
 the median vertex density does: 1.25 levels (about 5.6 times sparser than the median) removed
 the shells of the open clouds and left the closed ones nearly whole.
+
+How strongly the surface is pulled through the points (the screening weight) was measured on
+the same kind of clouds: a clean cloud is best interpolated and a noisy one best smoothed, with
+any normals (dipole-rs's, Open3D's or the true ones). On 5 meshes, with dipole-rs's normals,
+weight 16 instead of PoissonRecon's default of 4 lowered the mean Chamfer distance of clean
+clouds by 17%, weight 1 lowered it by 3% at 0.3% noise and 8% at 0.6%, and at 0.1% and 0.18%
+noise the best weights lay between (4-8 and about 2). `default_point_weight` therefore makes
+the weight inverse to the variance of the noise it measures in point spacings
+(`noise_in_spacings`), from 16 down to 1. True normals gain more from less screening than
+estimated ones, so the ratio of the two grows on noisy clouds even as both distances fall
+(``bench/reconstruct.py`` reports both weights).
+
+Measured and left out: weighting the samples by the orientation's confidence (PoissonRecon's
+``--confidence``) or dropping the least confident ones (both made the surfaces worse: the
+points whose sign is uncertain lie on thin parts, where the surface needs them); more samples
+per node (smoother, but worse for every kind of normals); averaging or re-fitting the oriented
+normals over other neighbourhoods before Poisson (within 3%, better on some clouds and worse
+on others).
 """
 
 from __future__ import annotations
@@ -23,12 +41,21 @@ import math
 import numpy as np
 
 from ._interop import as_points_and_normals
-from ._validate import non_negative_float, positive_int
+from ._validate import as_rows, non_negative_float, positive_int
 
-__all__ = ["reconstruct", "default_depth"]
+__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
+
+#: Screening weights `default_point_weight` picks for a clean cloud and for a noisy one.
+CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 16.0, 1.0
+#: The noise, in point spacings, at which `default_point_weight` reaches its low weight: it is
+#: ``(UNIT_WEIGHT_NOISE / noise)^2`` in between (inverse to the noise variance).
+UNIT_WEIGHT_NOISE = 0.37
+#: Neighbours of the noise estimate, and at most this many points sampled for it (as in the
+#: core's `auto_k`, so both see the same noise).
+_NOISE_K, _NOISE_SAMPLE = 10, 20_000
 
 _INSTALL_HINT = 'pip install "dipole-rs[mesh]"'
 
@@ -64,13 +91,75 @@ def default_depth(n_points):
     return int(np.clip(round(math.log(n_points, 4)) + 1, 6, 10))
 
 
+def default_point_weight(points):
+    """Screening weight `reconstruct` uses for a cloud: high when it is clean, low when noisy.
+
+    ``clip((0.37 / noise)^2, 1, 16)``, inverse to the variance of the cloud's noise (measured
+    as `noise_in_spacings` does): 16 up to 0.09 spacings of noise (clean scans measure about
+    0.02-0.09), 1 from 0.37 on. On the benchmark's clouds (15k points) a clean one measures
+    0.002-0.05 spacings (weight 16), 0.3% noise of the diagonal 0.30-0.34 (1.2-1.5) and 0.6%
+    noise 0.40-0.42 (1); see the module notes for what each weight gained.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    float
+    """
+    return _point_weight_for_noise(noise_in_spacings(points))
+
+
+def _point_weight_for_noise(noise):
+    if not noise > 0:
+        return CLEAN_POINT_WEIGHT
+    return float(np.clip((UNIT_WEIGHT_NOISE / noise) ** 2, NOISY_POINT_WEIGHT, CLEAN_POINT_WEIGHT))
+
+
+def noise_in_spacings(points):
+    """How far the points scatter off their surface, in point spacings (scale-free).
+
+    The median, over at most 20 000 points spread through the cloud, of the RMS distance of
+    each point's 10 nearest neighbours (itself included) from their best-fit plane, divided by
+    the spacing their radius r implies, ``r / sqrt(10 / pi)``; the same measure
+    `dipole_rs.auto_k` grows k with. Curvature adds a little (a sphere of 3000 points: 0.02).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    float
+        0 for fewer than 10 points or points that all coincide.
+    """
+    from . import _core
+
+    points = as_rows(points, "points")
+    n = len(points)
+    if n < _NOISE_K or not np.ptp(points, axis=0).max() > 0:  # too few, or all coincide
+        return 0.0
+    stride = max(-(-n // _NOISE_SAMPLE), 1)
+    neighbours = points[_core.knn(points, _NOISE_K)[::stride]]  # (m, 10, 3), each point first
+    centred = neighbours - neighbours.mean(axis=1, keepdims=True)
+    smallest = np.linalg.eigvalsh(np.einsum("mki,mkj->mij", centred, centred))[:, 0]
+    radius = np.linalg.norm(neighbours[:, -1] - neighbours[:, 0], axis=1)
+    spacing = radius / math.sqrt(_NOISE_K / math.pi)
+    off_plane = np.sqrt(np.maximum(smallest, 0.0) / _NOISE_K)
+    usable = spacing > 0  # duplicate points: no spacing to measure against
+    if not usable.any():
+        return 0.0
+    return float(np.median(off_plane[usable] / spacing[usable]))
+
+
 def reconstruct(
     points,
     normals=None,
     *,
     depth=None,
     trim=1.25,
-    point_weight=4.0,
+    point_weight=None,
     samples_per_node=1.5,
     threads=None,
     orient_options=None,
@@ -95,8 +184,10 @@ def reconstruct(
         them (1.25, the default, is about 5.6 times sparser than the median; see the module
         notes). 0 or None keeps the closed Poisson surface.
     point_weight : float, optional
-        Screening weight (PoissonRecon's ``--pointWeight``, 4 by default): how strongly the
-        surface is pulled through the points rather than smoothed.
+        Screening weight (PoissonRecon's ``--pointWeight``, >= 0): how strongly the surface
+        is pulled through the points rather than smoothed. None (default) picks it from the
+        cloud's noise (`default_point_weight`: 16 for a clean cloud down to 1 for a noisy
+        one); PoissonRecon's own default is 4.
     samples_per_node : float, optional
         Minimum samples per octree leaf (``--samplesPerNode``); raise it (5-20) for noisy
         clouds to smooth more.
@@ -114,7 +205,8 @@ def reconstruct(
         Vertices ``(m, 3)`` float64 in the input's coordinates, faces ``(f, 3)`` int64 wound
         so that face normals point the way the input normals do (outward). The Poisson
         density of each vertex is in ``mesh.vertex_attributes["poisson_density"]``
-        (``(m,)`` float64) and the depth used in ``mesh.metadata["poisson_depth"]``.
+        (``(m,)`` float64); the depth and screening weight used are in
+        ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``.
 
     Raises
     ------
@@ -153,7 +245,8 @@ def reconstruct(
     if depth is not None:
         depth = positive_int(depth, "depth", minimum=MIN_DEPTH, maximum=MAX_DEPTH)
     trim = 0.0 if trim is None else non_negative_float(trim, "trim")
-    point_weight = non_negative_float(point_weight, "point_weight")
+    if point_weight is not None:
+        point_weight = non_negative_float(point_weight, "point_weight")
     samples_per_node = non_negative_float(samples_per_node, "samples_per_node")
     if samples_per_node < 1:
         raise ValueError(f"samples_per_node must be >= 1, got {samples_per_node}")
@@ -189,6 +282,8 @@ def reconstruct(
     local = (points - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
+    if point_weight is None:
+        point_weight = default_point_weight(points)
 
     mesh_set = pymeshlab.MeshSet()
     mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=local, v_normals_matrix=normals))
@@ -219,6 +314,7 @@ def reconstruct(
     mesh = trimesh.Trimesh(vertices * scale + centre, faces, process=False)
     mesh.vertex_attributes["poisson_density"] = density
     mesh.metadata["poisson_depth"] = depth
+    mesh.metadata["poisson_point_weight"] = point_weight
     return mesh
 
 
