@@ -33,19 +33,16 @@ impl std::str::FromStr for NormalMethod {
     }
 }
 
-/// Unit normals (sign arbitrary) and, per point, the distance to its k-th nearest neighbour.
+/// Unit normals (sign arbitrary).
 pub struct LocalNormals {
     pub normals: Vec<Vec3>,
-    pub radius: Vec<f64>,
 }
 
 pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: NormalMethod) -> Result<LocalNormals> {
     if k < 3 {
         return Err(DipoleError::InvalidArgument(format!("k must be at least 3 to fit a plane, got {k}")));
     }
-    let mut normals = vec![[0.0; 3]; points.len()];
-    let mut radius = vec![0.0; points.len()];
-    crate::knn::for_each_in_spatial_order(
+    let normals = crate::knn::map_in_spatial_order(
         points,
         || (Vec::with_capacity(k), Vec::with_capacity(k)),
         |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
@@ -53,15 +50,10 @@ pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: N
             index.nearest(&p, k, nbrs);
             local.clear();
             local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
-            let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
-            (normal_at(p, local, method), radius)
-        },
-        |i, (n, r)| {
-            normals[i] = n;
-            radius[i] = r;
+            normal_at(p, local, method)
         },
     );
-    Ok(LocalNormals { normals, radius })
+    Ok(LocalNormals { normals })
 }
 
 /// Normals from a precomputed kNN graph (`k` entries a row, the point itself first).

@@ -207,8 +207,6 @@ proptest! {
             Ok(est) => {
                 prop_assert!(k >= 3);
                 prop_assert_eq!(est.normals.len(), pts.len());
-                prop_assert_eq!(est.radius.len(), pts.len());
-                prop_assert!(est.radius.iter().all(|r| r.is_nan() || *r >= 0.0));
                 if all_finite(&pts) {
                     assert_unit(&est.normals)?;
                 }
