@@ -34,6 +34,12 @@ The rule (`side_evidence`), per point:
 Everything else gets 0: a single sheet, a crease, three or more sheets in one neighbourhood
 (two slabs one spacing apart: the middle faces have a sheet on either side, and neither side
 is "away from the other sheet"), and points too near the mid-surface to tell.
+
+The rule cannot tell a wall (material between the sheets) from a gap (air between two thick
+parts, e.g. an arm against a body): on a gap it is wrong with the same confidence. Magnitudes
+are calibrated on walls (bench/accuracy.py's thin-wall set: about 99% right at 0.6 and above,
+98% over all the evidence it gives); `reliability` caps them below `hints.CERTAIN` by default,
+so a caller decides what survives propagation.
 """
 
 from __future__ import annotations
@@ -83,8 +89,8 @@ def side_evidence(
     k : int, optional
         Neighbours per point (at least 12).
     min_separation : float, optional
-        Least gap between the two clusters of normal offsets, in pooled within-cluster standard
-        deviations (a single noisy sheet split in two gives about 2.7, a crease about 3.5).
+        Least offset between the two fitted sheets, in standard deviations of the neighbours
+        about them (a single noisy sheet split in two gives about 2.7, a crease about 3.5).
     min_gap : float, optional
         Least gap between the clusters in point spacings.
     min_share : float, optional
