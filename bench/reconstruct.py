@@ -5,8 +5,10 @@ For every mesh and condition a seeded cloud is sampled (as in `accuracy.py`: cle
 reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth, screening
 weight and density trim), is run with these sets of normals:
 
-* (a) dipole-rs: `dipole_rs.orient` with its defaults (network on),
-* (a') dipole-rs's normals with every sign set by the truth: what (a) would reach with a
+* (a) dipole-rs: `dipole_rs.orient` with its defaults (network on), reconstructed as
+  `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: on a
+  noisy cloud the directions are refitted over 1.5 times the neighbours, the signs kept),
+* (a') dipole-rs's normals with every sign set by the truth (refitted as in (a)): what (a) would reach with a
   perfect orientation, so (a) - (a') is the orientation's share of the gap and (a') - (b) is
   the share of normal estimation (jets on noisy points against exact face normals),
 * (b) the true normals (the mesh's face normals at the samples): the best any orientation
@@ -16,9 +18,9 @@ weight and density trim), is run with these sets of normals:
   cannot tell inside from outside (its global sign is arbitrary), so Open3D's normals are
   reconstructed with both signs and the better mesh is kept.
 
-Beside them, (a) and (b) are run once more with PoissonRecon's default screening weight of 4
-(`reconstruct`'s fixed default before it picked the weight from the cloud's noise), to show what
-that choice changes for each.
+Beside them, (a) and (b) are run once more as `reconstruct` did before: PoissonRecon's default
+screening weight of 4 (now it is picked from the cloud's noise) and, for (a), the normals as
+`orient` returns them (no refit), to show what the new defaults change for each.
 
 The score is the symmetric Chamfer distance between the reconstruction and the true mesh:
 50k points sampled uniformly on each surface, the mean exact point-to-triangle distance to the
@@ -131,7 +133,7 @@ def run_case(points, normals, truth, seed, threads=1, **options):
     chamfer, to_truth, to_reconstruction = truth.chamfer(mesh, seed)
     return {"chamfer": chamfer, "to_truth": to_truth, "to_reconstruction": to_reconstruction,
             "poisson_seconds": seconds, "faces": int(len(mesh.faces)), "depth": int(mesh.metadata["poisson_depth"]),
-            "point_weight": float(mesh.metadata["poisson_point_weight"]),
+            "point_weight": float(mesh.metadata["poisson_point_weight"]), "refit_k": mesh.metadata["refit_k"],
             "watertight": bool(mesh.is_watertight)}
 
 
@@ -168,11 +170,12 @@ def evaluate(args):
             chamfer_seed = common.stable_seed(name, cond, "chamfer", base=args.seed)
 
             oriented, seconds = common.timed(dipole_rs.orient, points)
-            row["dipole"] = run_case(points, oriented, truth, chamfer_seed, args.threads)
+            row["dipole"] = run_case(points, oriented, truth, chamfer_seed, args.threads, refit_normals=True)
             row["dipole"]["orient_seconds"] = seconds
             row["dipole"]["outward"] = common.outward(oriented, true_normals)
             signs = np.where(np.einsum("ij,ij->i", oriented, true_normals) < 0, -1.0, 1.0)
-            row["dipole_signs_fixed"] = run_case(points, oriented * signs[:, None], truth, chamfer_seed, args.threads)
+            row["dipole_signs_fixed"] = run_case(points, oriented * signs[:, None], truth, chamfer_seed, args.threads,
+                                                 refit_normals=True)
             row["truth"] = run_case(points, true_normals, truth, chamfer_seed, args.threads)
             row["dipole_fixed_weight"] = run_case(points, oriented, truth, chamfer_seed, args.threads,
                                                   point_weight=FIXED_POINT_WEIGHT)
@@ -298,19 +301,23 @@ def markdown(rows, summary, args, env):
                   "orientation. dipole-rs beats Open3D's pipeline on "
                   f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
                   f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}). "
-                  f"The screening weight chosen from the cloud's noise (`default_point_weight`) brought (a)'s mean "
-                  f"Chamfer distance from {fmt(_milli(summary['mean_dipole_chamfer_fixed_weight']), 3)} (PoissonRecon's "
-                  f"default weight of {FIXED_POINT_WEIGHT:g}) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with "
-                  f"that fixed weight (a)/(b) is {fmt(summary['mean_ratio_truth_fixed_weight'], 3)} (true normals gain "
+                  f"The screening weight chosen from the cloud's noise (`default_point_weight`) and the refit of "
+                  f"noisy clouds' normals brought (a)'s mean Chamfer distance from "
+                  f"{fmt(_milli(summary['mean_dipole_chamfer_fixed_weight']), 3)} (the previous defaults: weight "
+                  f"{FIXED_POINT_WEIGHT:g}, no refit) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with the "
+                  f"previous defaults (a)/(b) is {fmt(summary['mean_ratio_truth_fixed_weight'], 3)} (true normals gain "
                   "more from less screening on noisy clouds than estimated ones).")
     notes = (f"{args.n} points per cloud, seeded (base seed {args.seed}); conditions as in `bench/accuracy.py` "
              "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
              "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
              "Poisson, depth from the point count, screening weight from the cloud's noise, density trim 1.25 "
-             "levels below the median); the weight-4 columns differ only in the screening weight. Chamfer distance: "
+             "levels below the median); the weight-4 columns are the previous defaults (screening weight 4, "
+             "no refit). Chamfer distance: "
              f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
-             "(a) `dipole_rs.orient` defaults (network on); (a') the same normals, each sign set to agree with the "
+             "(a) `dipole_rs.orient` defaults (network on), reconstructed with `refit_normals=True` (as "
+             "`reconstruct(points)` and `--mesh` do: on a noisy cloud the directions refitted with jets over 1.5x "
+             "the neighbours, the signs kept); (a') the same normals, each sign set to agree with the "
              "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
              "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
              "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "

@@ -156,9 +156,54 @@ def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
     assert unscreened.metadata["poisson_point_weight"] == 0.0 and unscreened.is_watertight
 
 
+def test_refit_k():
+    refit_k = reconstruct_module.refit_k
+    assert refit_k(fibonacci_sphere(3000)[0]) is None  # clean: the orientation's k is kept
+    noisy = _noisy_sphere(0.03)[0]
+    assert refit_k(noisy) == round(1.5 * dipole_rs.auto_k(noisy)) > 40
+    small = _noisy_sphere(0.05, n=1500)[0]  # clean k is n / 100 = 15 below 2000 points
+    assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(1.5 * dipole_rs.auto_k(small))
+    with pytest.raises(ValueError, match="points"):
+        refit_k(noisy[:, :2])
+
+
+def test_refit_normals_keeps_signs_and_smooths_directions():
+    points, truth = _noisy_sphere(0.03)
+    k = dipole_rs.auto_k(points)
+    estimated = dipole_rs.estimate_normals(points, k=k).astype(np.float64)
+    estimated *= np.where(np.einsum("ij,ij->i", estimated, truth) < 0, -1.0, 1.0)[:, None]  # outward
+    given = dipole_rs.reconstruct(points, estimated, depth=6)
+    assert given.metadata["refit_k"] is None  # given normals are used as they are by default
+    refitted = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=True)
+    assert refitted.metadata["refit_k"] == reconstruct_module.refit_k(points)
+    assert refitted.volume > 0  # outward, as given
+    inward = dipole_rs.reconstruct(points, -estimated, depth=6, refit_normals=True)
+    assert inward.volume < 0 and inward.metadata["refit_k"] == refitted.metadata["refit_k"]
+
+    def error(mesh):
+        return np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).mean()
+
+    assert error(refitted) < error(given)  # smoother directions, a smoother surface
+    unchanged = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=False)
+    np.testing.assert_array_equal(unchanged.vertices, given.vertices)
+    # a clean cloud is not refitted even when asked
+    clean, normals = fibonacci_sphere(3000)
+    assert dipole_rs.reconstruct(clean, normals, depth=6, refit_normals=True).metadata["refit_k"] is None
+
+
+def test_orienting_itself_refits_a_noisy_cloud():
+    points, _ = _noisy_sphere(0.03)
+    mesh = dipole_rs.reconstruct(points, depth=6, orient_options={"network": False})
+    assert mesh.metadata["refit_k"] == reconstruct_module.refit_k(points) and mesh.volume > 0
+    kept = dipole_rs.reconstruct(points, depth=6, orient_options={"network": False}, refit_normals=False)
+    assert kept.metadata["refit_k"] is None
+
+
 @pytest.mark.parametrize(
     ("kwargs", "error", "message"),
     [
+        ({"refit_normals": "yes"}, TypeError, "refit_normals must be True, False or None"),
+        ({"refit_normals": 1}, TypeError, "refit_normals must be True, False or None"),
         ({"point_weight": -1}, ValueError, "point_weight must be a finite number >= 0"),
         ({"point_weight": float("nan")}, ValueError, "point_weight must be a finite number >= 0"),
         ({"point_weight": "high"}, TypeError, "point_weight must be a number"),
@@ -238,6 +283,28 @@ def test_cli_mesh(tmp_path, sphere, capsys):
     assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.03
     assert (tmp_path / "sphere.oriented.ply").exists()
     assert sorted(os.listdir(tmp_path)) == ["sphere.mesh.ply", "sphere.oriented.ply", "sphere.ply"]
+
+
+@pytest.mark.parametrize(("extra", "refit"), [([], True), (["--normals", "keep"], False)])
+def test_cli_mesh_refits_estimated_normals_only(tmp_path, monkeypatch, extra, refit):
+    points, normals = _noisy_sphere(0.03)
+    from dipole_rs.io import write_point_cloud
+
+    source = tmp_path / "noisy.ply"
+    write_point_cloud(source, points, normals)
+    real, calls = dipole_rs.reconstruct, []
+
+    def spy(*args, **kwargs):
+        mesh = real(*args, **kwargs)
+        calls.append((kwargs.get("refit_normals"), mesh.metadata["refit_k"]))
+        return mesh
+
+    monkeypatch.setattr(dipole_rs, "reconstruct", spy)
+    out = tmp_path / "noisy.mesh.ply"
+    assert main([str(source), "--no-network", "--mesh", str(out), "--mesh-depth", "6", "-q", *extra]) == 0
+    assert len(calls) == 1 and calls[0][0] is refit
+    assert (calls[0][1] is not None) is refit  # a noisy cloud: refitted unless the file's normals are kept
+    assert trimesh.load(out, process=False).volume > 0
 
 
 @pytest.mark.parametrize(

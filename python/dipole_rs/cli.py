@@ -595,7 +595,10 @@ def _write_extras(args, points, normals, progress, confidence=None):
         from dipole_rs.io import _atomic_write
 
         progress("mesh", 0.0)
-        mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads)
+        # Estimated normals are refitted for the surface on a noisy cloud (signs kept); a
+        # file's own normals (--normals keep) are used as they are.
+        mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads,
+                                     refit_normals=args.normals != "keep")
         path = Path(args.mesh)
         _atomic_write(path, lambda f: mesh.export(file_obj=f, file_type=path.suffix.lower()[1:]))
         progress("mesh", 1.0)

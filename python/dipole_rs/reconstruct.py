@@ -43,7 +43,7 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int
 
-__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings"]
+__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
@@ -153,6 +153,33 @@ def noise_in_spacings(points):
     return float(np.median(off_plane[usable] / spacing[usable]))
 
 
+def refit_k(points):
+    """Neighbours `reconstruct` refits estimated normals with: None for a clean cloud.
+
+    ``round(1.5 * k)`` (at most the point count) for ``k = dipole_rs.auto_k(points)`` when k is above its clean
+    value (``clip(n // 100, 10, 20)``; k grows with the noise), None otherwise. On the
+    benchmark's clouds, at the default screening weight, jets over 1.5k neighbours lowered the
+    Chamfer distance of noisy clouds by 1-3% against the k orientation uses, and raised it on
+    clean ones.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    int or None
+    """
+    from .pipeline import auto_k
+
+    points = as_rows(points, "points")
+    k = auto_k(points)
+    clean_k = int(np.clip(len(points) // 100, 10, 20))
+    if k <= clean_k:
+        return None
+    return int(min(round(1.5 * k), len(points)))
+
+
 def reconstruct(
     points,
     normals=None,
@@ -163,6 +190,7 @@ def reconstruct(
     samples_per_node=1.5,
     threads=None,
     orient_options=None,
+    refit_normals=None,
 ):
     """A triangle mesh of the surface the cloud samples (screened Poisson, trimmed).
 
@@ -196,6 +224,17 @@ def reconstruct(
         spin-wait, and on a machine whose CPUs are busy with other work two threads were
         measured ten times slower than one (73 s against 7.5 s for 15k points); pass more on
         a machine of your own.
+    refit_normals : bool, optional
+        Treat the normals as estimates and, on a noisy cloud (one whose `dipole_rs.auto_k` is
+        above its clean value, 20 from 2000 points on), fit their directions again with jets
+        over 1.5 times as many neighbours (`refit_k`), keeping only their signs: each refitted
+        normal takes the side of the given one. On a clean cloud nothing changes. The
+        neighbourhood that is best for orientation is not the best for the surface: on the
+        benchmark's noisy clouds this lowered the Chamfer distance by 1-3%
+        (``bench/reconstruct.py``). None (default) refits when `normals` is None (the normals are
+        then `dipole_rs.orient`'s own) and uses given normals as they are; pass True for
+        normals from `dipole_rs.orient` (the CLI's ``--mesh`` does), False to keep estimated
+        directions as they are.
     orient_options : dict, optional
         Keyword arguments for `dipole_rs.orient` when `normals` is None (``k``, ``network``).
 
@@ -206,7 +245,9 @@ def reconstruct(
         so that face normals point the way the input normals do (outward). The Poisson
         density of each vertex is in ``mesh.vertex_attributes["poisson_density"]``
         (``(m,)`` float64); the depth and screening weight used are in
-        ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``.
+        ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``, the
+        neighbours the normals were refitted with in ``mesh.metadata["refit_k"]`` (None: not
+        refitted).
 
     Raises
     ------
@@ -253,6 +294,10 @@ def reconstruct(
     threads = 1 if threads is None else positive_int(threads, "threads", maximum=1024)
     if orient_options is not None and not isinstance(orient_options, dict):
         raise TypeError(f"orient_options must be a dict of dipole_rs.orient arguments, got {orient_options!r:.60}")
+    if refit_normals is not None and not isinstance(refit_normals, (bool, np.bool_)):
+        raise TypeError(f"refit_normals must be True, False or None, got {refit_normals!r:.60}")
+    if refit_normals is None:
+        refit_normals = normals is None
     if orient_options and normals is not None:
         raise ValueError("orient_options is only used when normals is None (the cloud is oriented first)")
     if len(points) < 3:
@@ -279,6 +324,12 @@ def reconstruct(
     scale = float(np.max(hi - lo)) / 2
     if not scale > 0:
         raise DipoleRsError("reconstruct: all points coincide")
+    surface_k = refit_k(points) if refit_normals else None
+    if surface_k is not None:
+        from .pipeline import estimate_normals
+
+        refitted = estimate_normals(points, k=surface_k).astype(np.float64)
+        normals = np.where((np.einsum("ij,ij->i", refitted, normals) < 0)[:, None], -refitted, refitted)
     local = (points - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
@@ -315,6 +366,7 @@ def reconstruct(
     mesh.vertex_attributes["poisson_density"] = density
     mesh.metadata["poisson_depth"] = depth
     mesh.metadata["poisson_point_weight"] = point_weight
+    mesh.metadata["refit_k"] = surface_k
     return mesh
 
 
