@@ -8,7 +8,9 @@ use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 
 pub struct PointIndex {
-    tree: ImmutableKdTree<f64, u32, 3, 32>,
+    /// Leaves of 16 points: about 10% less CPU than 32 for 20-50 neighbours at 1M points
+    /// (process time of jet normals, k = 20 and 50), 64 no better.
+    tree: ImmutableKdTree<f64, u32, 3, 16>,
     len: usize,
 }
 
