@@ -17,21 +17,26 @@ the shells of the open clouds and left the closed ones nearly whole.
 
 How strongly the surface is pulled through the points (the screening weight) was measured on
 the same kind of clouds: a clean cloud is best interpolated and a noisy one best smoothed, with
-any normals (dipole-rs's, Open3D's or the true ones). On 5 meshes, with dipole-rs's normals,
-weight 16 instead of PoissonRecon's default of 4 lowered the mean Chamfer distance of clean
-clouds by 17%, weight 1 lowered it by 3% at 0.3% noise and 8% at 0.6%, and at 0.1% and 0.18%
-noise the best weights lay between (4-8 and about 2). `default_point_weight` therefore makes
-the weight inverse to the variance of the noise it measures in point spacings
-(`noise_in_spacings`), from 16 down to 1. True normals gain more from less screening than
-estimated ones, so the ratio of the two grows on noisy clouds even as both distances fall
-(``bench/reconstruct.py`` reports both weights).
+any normals (dipole-rs's, Open3D's or the true ones). Weight 16 for clean clouds, 1-1.5 for
+noisy ones (`default_point_weight`: inverse to the variance of the noise measured in point
+spacings, `noise_in_spacings`, between 16 and 1) instead of PoissonRecon's default of 4 lowered
+the mean Chamfer distance with the true normals by 14% on clean clouds, 11% at 0.3% noise and
+16% at 0.6% (8 meshes; at 0.1% and 0.18% noise the best weights lay between, 4-8 and about 2).
+True normals gain more from less screening than estimated ones, so the ratio of the two grows
+on noisy clouds even as both distances fall (``bench/reconstruct.py`` reports both weights).
+
+Normals estimated for orientation (`refit_normals`) are refitted on noisy clouds with jets over
+1.5 times the neighbours. This is a trade, not a gain on average: over 12 noisy clouds it
+lowered the Chamfer distance of smooth shapes by 1-3.5% and raised it by 1.5-3% on shapes with
+sharp edges or thin parts (fandisk, cheburashka), the mean unchanged (within 0.2%); it is what
+makes dipole-rs's surfaces better than Open3D's (PCA normals at the same k) on the smooth
+shapes as well.
 
 Measured and left out: weighting the samples by the orientation's confidence (PoissonRecon's
 ``--confidence``) or dropping the least confident ones (both made the surfaces worse: the
 points whose sign is uncertain lie on thin parts, where the surface needs them); more samples
-per node (smoother, but worse for every kind of normals); averaging or re-fitting the oriented
-normals over other neighbourhoods before Poisson (within 3%, better on some clouds and worse
-on others).
+per node (smoother, but worse for every kind of normals); averaging the oriented normals over
+their neighbours before Poisson (within 1%).
 """
 
 from __future__ import annotations
@@ -156,11 +161,12 @@ def noise_in_spacings(points):
 def refit_k(points):
     """Neighbours `reconstruct` refits estimated normals with: None for a clean cloud.
 
-    ``round(1.5 * k)`` (at most the point count) for ``k = dipole_rs.auto_k(points)`` when k is above its clean
-    value (``clip(n // 100, 10, 20)``; k grows with the noise), None otherwise. On the
-    benchmark's clouds, at the default screening weight, jets over 1.5k neighbours lowered the
-    Chamfer distance of noisy clouds by 1-3% against the k orientation uses, and raised it on
-    clean ones.
+    ``round(1.5 * k)`` (at most the point count) for ``k = dipole_rs.auto_k(points)`` when k
+    is above its clean value (``clip(n // 100, 10, 20)``; k grows with the noise), None
+    otherwise. On the
+    benchmark's noisy clouds this smoothed smooth shapes' surfaces (1-3.5% lower Chamfer
+    distance) and rounded sharp edges and thin parts (1.5-3% higher), the mean unchanged;
+    on clean clouds larger neighbourhoods only lost detail (see the module notes).
 
     Parameters
     ----------
@@ -228,9 +234,9 @@ def reconstruct(
         Treat the normals as estimates and, on a noisy cloud (one whose `dipole_rs.auto_k` is
         above its clean value, 20 from 2000 points on), fit their directions again with jets
         over 1.5 times as many neighbours (`refit_k`), keeping only their signs: each refitted
-        normal takes the side of the given one. On a clean cloud nothing changes. The
-        neighbourhood that is best for orientation is not the best for the surface: on the
-        benchmark's noisy clouds this lowered the Chamfer distance by 1-3%
+        normal takes the side of the given one. On a clean cloud nothing changes. On the
+        benchmark's noisy clouds this lowered the Chamfer distance of smooth shapes by 1-3.5%
+        and raised it by 1.5-3% on shapes with sharp edges or thin parts, the mean unchanged
         (``bench/reconstruct.py``). None (default) refits when `normals` is None (the normals are
         then `dipole_rs.orient`'s own) and uses given normals as they are; pass True for
         normals from `dipole_rs.orient` (the CLI's ``--mesh`` does), False to keep estimated
