@@ -78,7 +78,7 @@ def test_progress_reports_each_stage(sphere):
     seen = []
     dipole_rs.orient(sphere[0], network=False, progress=lambda stage, f: seen.append((stage, f)))
     stages = [s for s, f in seen if f == 1.0]
-    assert stages == ["prepare", "coherence", "propagation", "refine"]
+    assert stages == ["prepare", "coherence", "propagation", "refine", "thin walls"]
     assert all(0.0 <= f <= 1.0 for _, f in seen)
 
 

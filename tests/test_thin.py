@@ -153,3 +153,55 @@ def test_bad_input():
         thin.side_evidence(points, truth, k=5)
     with pytest.raises(ValueError, match="reliability must be a number in"):
         thin.side_evidence(points, truth, reliability=1.5)
+
+
+# --- wall_faces: fixing the face that took its other face's sign ----------------------------
+
+
+def _plate(walls=1.5, n=6000, noise=0.0, seed=0):
+    t = walls * np.sqrt(2.0 / n)
+    return _cloud(_box([1.0, 1.0, t]), n, noise=noise, seed=seed)
+
+
+def test_wall_faces_flips_the_wrong_face_of_a_plate():
+    points, truth = _plate()
+    both_up = np.where(truth[:, 2:3] >= 0, truth, -truth)  # both faces up: the bottom one is wrong
+    fixed, flipped, evidence = thin.wall_faces(points, both_up)
+    assert fixed.shape == points.shape and flipped.dtype == bool and evidence.shape == (len(points),)
+    outward = np.einsum("ij,ij->i", fixed, truth) > 0
+    assert outward.mean() > 0.95
+    assert np.all(truth[flipped, 2] < 0)  # only the bottom face flipped
+    # Evidence is relative to the returned normals: the flipped points now agree.
+    assert np.all(evidence[flipped] > 0)
+
+
+def test_wall_faces_leaves_right_walls_gaps_and_single_sheets_alone():
+    points, truth = _plate()
+    fixed, flipped, _ = thin.wall_faces(points, truth)  # already right
+    assert flipped.mean() < 0.005
+    # Two sheets facing each other across air (the inner sides of two fingers): normals point
+    # at each other; the side rule would call both wrong, and nothing must flip.
+    _, flipped, _ = thin.wall_faces(points, -truth)
+    assert flipped.mean() < 0.01
+    sphere, radial = _sphere(4000)
+    _, flipped, _ = thin.wall_faces(sphere, radial)
+    assert not flipped.any()
+
+
+def test_wall_faces_bad_input():
+    points, truth = _plate(n=2000)
+    with pytest.raises(ValueError, match="strong"):
+        thin.wall_faces(points, truth, strong=0.0)
+    with pytest.raises(ValueError, match="share"):
+        thin.wall_faces(points, truth, share=2)
+    with pytest.raises(ValueError, match="rows"):
+        thin.wall_faces(points, truth[:-1])
+
+
+def test_orient_gets_both_faces_of_a_thin_plate():
+    import dipole_rs
+
+    points, truth = _plate(walls=1.5, n=8000)
+    result = dipole_rs.orient_detailed(points)
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) > 0.95
+    assert result.stats["wall_flips"] > 0 and "thin walls" in result.timings

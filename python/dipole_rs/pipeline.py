@@ -418,6 +418,13 @@ def _confidence(field_cos, field_strength, neighbour_agreement, net_confidence):
     return np.clip(0.5 + 0.5 * agreement, 0.0, 1.0)
 
 
+def _against_thin_walls(conf, side):
+    """`conf` lowered where the side of a thin wall's mid-surface (`thin.side_evidence`, relative
+    to the final normals) says the sign is wrong: a face the wall rule could not fix (three
+    sheets, a gap it took for a wall) can still have a firm field behind it."""
+    return conf * (1.0 - np.clip(-side, 0.0, 1.0))
+
+
 def _with_hints(conf, evidence):
     """`conf` moved by the hint evidence about the final signs: towards 1 as far as the
     evidence backs a sign (1 where it is certain), down by up to half where it goes against it."""
@@ -474,14 +481,24 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN,
             )
             out = out.astype(np.float64)
+    side = None
+    if implied is not None or prior is None:  # no user hint decides the faces of thin walls
+        from .thin import wall_faces
+
+        with clock("thin walls"):
+            out, wall_flips, side = wall_faces(cloud.points, out)
     conf = None
     if confidence:
         with clock("confidence"):
             conf = _confidence(result["field_cos"], result["field_strength"], result["neighbour_agreement"], net_conf)
             if refined is not None:
                 conf = np.where(refined, 1.0 - conf, conf)  # it measured the other sign
+            if side is not None:
+                conf = np.where(wall_flips, 1.0 - conf, conf)
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
+            if side is not None:  # a guessed (implied) hint does not outweigh a wall's side
+                conf = _against_thin_walls(conf, side)
     stats = {
         "k": int(cloud.k),
         "oriented_points": len(points),
@@ -492,6 +509,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "global_flip": bool(result["global_flip"]),
         "mean_winding": float(result["mean_winding"]),
         "refine_flips": 0 if refined is None else int(refined.sum()),
+        "wall_flips": 0 if side is None else int(wall_flips.sum()),
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}

@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["side_evidence", "DEFAULT_K"]
+__all__ = ["side_evidence", "wall_faces", "DEFAULT_K"]
 
 #: Neighbours per point when no kNN graph is given: a wall one spacing thick still has about
 #: 15 of them on the other face.
@@ -355,3 +355,81 @@ def _knn(knn, n, k):
     if a.size and (a.min() < 0 or a.max() >= n):
         raise ValueError(f"knn indices must lie in [0, {n}), got values in [{int(a.min())}, {int(a.max())}]")
     return a
+
+
+#: Side evidence at least this strong counts in `wall_faces` (the rule is about 99% right there).
+WALL_EVIDENCE = 0.6
+#: A face is flipped when at least this share of its neighbours with strong evidence agree with it.
+WALL_AGREEING_SHARE = 0.25
+
+
+def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE):
+    """Flip the face of a thin wall that came out with its other face's sign.
+
+    Propagation can give both faces of a wall one or two spacings thick the same sign: their
+    dipoles cancel from afar, and nearby each face's field is the other's. The side of the
+    local mid-surface (`side_evidence`) then says that one face is right and the other wrong.
+    A point with strong evidence against its sign is flipped when a fair share
+    (`share`) of its neighbours with strong evidence agree with theirs: that is the right face
+    beside it. Where all of them disagree, the two sheets face each other across a gap of air
+    (the inner sides of two fingers), not a wall, and the rule does not apply: nothing flips.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float
+        Oriented normals.
+    knn : (n, m) int, optional
+        Nearest neighbours, itself first (`dipole_rs._core.knn`); computed when None.
+    k : int, optional
+        Neighbours of the side evidence and of the vote.
+    strong : float, optional
+        Evidence magnitude that counts, in (0, 1].
+    share : float, optional
+        Least share of agreeing neighbours among those with strong evidence, in (0, 1].
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        With the wrong faces flipped.
+    flipped : (n,) bool
+    evidence : (n,) float64
+        `side_evidence` relative to the returned normals.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from dipole_rs.thin import wall_faces
+    >>> g = np.stack(np.meshgrid(np.arange(40.0), np.arange(40.0)), axis=-1).reshape(-1, 2)
+    >>> top = np.c_[g, np.full(len(g), 0.5)]; bottom = np.c_[g, np.full(len(g), -0.5)]
+    >>> points = np.vstack([top, bottom]) + np.random.default_rng(0).normal(0, 0.02, (3200, 3))
+    >>> normals = np.tile([0.0, 0.0, 1.0], (3200, 1))          # both faces up: one is wrong
+    >>> fixed, flipped, _ = wall_faces(points, normals)
+    >>> bool(np.mean(fixed[1600:, 2] < 0) > 0.9 and np.mean(fixed[:1600, 2] > 0) > 0.9)
+    True
+    """
+    points = _rows(points, "points")
+    normals = _rows(normals, "normals")
+    if len(normals) != len(points):
+        raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    for name, value in (("strong", strong), ("share", share)):
+        if not isinstance(value, (int, float, np.integer, np.floating)) or not 0.0 < float(value) <= 1.0:
+            raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
+    n = len(points)
+    k = _int(k, "k", 12)
+    if knn is None and n >= 12:
+        from . import _core
+
+        knn = _core.knn(np.ascontiguousarray(points), min(k, n))
+    evidence = side_evidence(points, normals, knn, k=k)
+    out = np.array(normals, dtype=np.float64)
+    if n < 12:
+        return out, np.zeros(n, dtype=bool), evidence
+    neighbours = _knn(knn, n, min(k, n))[:, 1:]
+    covered = np.abs(evidence) >= strong
+    agreeing = covered & (evidence > 0)
+    counted = covered[neighbours].sum(axis=1)
+    flipped = covered & (evidence < 0) & (counted > 0) & (agreeing[neighbours].sum(axis=1) >= share * np.maximum(counted, 1))
+    out[flipped] *= -1.0
+    return out, flipped, np.where(flipped, -evidence, evidence)
+
