@@ -255,7 +255,8 @@ def orient_detailed(
     refine : bool, optional
         After propagation, flip the pieces of a closed cloud that keep its winding number off
         the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never
-        a point a hint is certain about (default True; open clouds are left as they are).
+        a point a hint is certain about (default True; open clouds, whose mean winding number
+        is at most 0.25, are left as they are).
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
@@ -472,7 +473,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         )
     out = result["normals"]
     refined = None
-    if refine:
+    # Open clouds have no on-surface level to refine towards (refine would find that out
+    # itself, after a winding-number pass over every point).
+    if refine and abs(result["mean_winding"]) > OPEN_WINDING:
         from .refine import refine as refine_signs
 
         with clock("refine"):
@@ -482,7 +485,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             )
             out = out.astype(np.float64)
     side = None
-    if implied is not None or prior is None:  # no user hint decides the faces of thin walls
+    # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
+    # single view that its geometry shows (every face it holds faces the sensor).
+    if prior is None or (implied is not None and implied[0] == "up"):
         from .thin import wall_faces
 
         with clock("thin walls"):
