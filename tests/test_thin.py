@@ -205,3 +205,7 @@ def test_orient_gets_both_faces_of_a_thin_plate():
     result = dipole_rs.orient_detailed(points)
     assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) > 0.95
     assert result.stats["wall_flips"] > 0 and "thin walls" in result.timings
+    off = dipole_rs.orient_detailed(points, thin_walls=False)
+    assert off.stats["wall_flips"] == 0 and "thin walls" not in off.timings
+    with pytest.raises(TypeError, match="thin_walls"):
+        dipole_rs.orient(points, thin_walls="yes")

@@ -80,6 +80,8 @@ def _parser():
                          help="the network-free rule only (faster, no model)")
     parser.add_argument("--no-refine", action="store_true",
                         help="skip the winding-number refinement after propagation")
+    parser.add_argument("--no-thin-walls", action="store_true",
+                        help="skip the thin-wall rule (faces of walls one or two spacings thick)")
     parser.add_argument("--k", type=int, default=None, metavar="K",
                         help="neighbours for normals, patches and areas (default: library's)")
     parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
@@ -458,7 +460,8 @@ def _run(args, progress):
         raise CliError(f"{source} contains no points")
 
     normals = None
-    kwargs = {"network": not args.no_network, "refine": not args.no_refine, "progress": progress}
+    kwargs = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
+              "progress": progress}
     if args.normals == "keep":
         normals = cloud.normals
         if normals is None:
@@ -545,7 +548,7 @@ def _write_report(path, args, source, target, cloud, result, progress):
         "input": {"path": str(source), "format": cloud.format, "points": len(cloud.points)},
         "output": {"path": str(target), "mesh": args.mesh, "preview": args.preview,
                    "confidence_property": CONFIDENCE_PROPERTY if args.confidence else None},
-        "options": {"network": not args.no_network, "refine": not args.no_refine, "k": args.k, "normals": args.normals,
+        "options": {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls, "k": args.k, "normals": args.normals,
                     "threads": args.threads, "reference": args.reference,
                     "no_hints": args.no_hints},
         "k": result.k,

@@ -104,6 +104,7 @@ def orient(
     softening=1.0,
     diffusion_passes=1,
     refine=True,
+    thin_walls=True,
     max_points=100_000,
     progress=None,
 ):
@@ -132,11 +133,12 @@ def orient(
         Points whose given `normals` sign is trusted: they keep it and anchor the rest.
     return_confidence : bool, optional
         Also return each point's confidence in its sign.
-    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, max_points, progress
+    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, max_points, progress
         See `orient_detailed`: the network ensemble (default on), neighbours (None: `auto_k`),
         the normal estimator ("jet" or "pca"), the patch grid and sizes, dipole softening,
-        diffusion passes, the winding-number refinement (default on), the representative
-        count for large clouds (100 000) and a ``progress(stage, fraction)`` callback.
+        diffusion passes, the winding-number refinement and the thin-wall rule (default on),
+        the representative count for large clouds (100 000) and a ``progress(stage,
+        fraction)`` callback.
 
     Returns
     -------
@@ -180,7 +182,8 @@ def orient(
     result = orient_detailed(
         points, normals, viewpoint=viewpoint, up=up, known=known, confidence=bool(return_confidence),
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
-        softening=softening, diffusion_passes=diffusion_passes, refine=refine, max_points=max_points, progress=progress,
+        softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
+        max_points=max_points, progress=progress,
     )
     return (result.normals, result.confidence) if return_confidence else result.normals
 
@@ -202,6 +205,7 @@ def orient_detailed(
     softening=1.0,
     diffusion_passes=1,
     refine=True,
+    thin_walls=True,
     max_points=100_000,
     progress=None,
     reference=None,
@@ -257,6 +261,13 @@ def orient_detailed(
         the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never
         a point a hint is certain about (default True; open clouds, whose mean winding number
         is at most 0.25, are left as they are).
+    thin_walls : bool, optional
+        Then flip the face of a thin wall (one or two spacings thick) that took its other
+        face's sign, where the side of the local mid-surface says so (`dipole_rs.thin`), and
+        lower the confidence of what still goes against it (default True; not where a hint
+        given by the caller decides, nor on a single view in its sensor's coordinates). It
+        costs about 0.15 s per 10k points; bench: walls sets 55% -> 79% outward, the mesh set
+        -0.02 points.
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
@@ -283,10 +294,10 @@ def orient_detailed(
     k = None if k is None else positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine")):
+    for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine"), (thin_walls, "thin_walls")):
         if not isinstance(flag, (bool, np.bool_)):
             raise TypeError(f"{name} must be True or False, got {flag!r}")
-    network, confidence, refine = bool(network), bool(confidence), bool(refine)
+    network, confidence, refine, thin_walls = bool(network), bool(confidence), bool(refine), bool(thin_walls)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     patch_size = positive_int(patch_size, "patch_size")
@@ -317,7 +328,8 @@ def orient_detailed(
         reference_vectors = _reference_vectors(points, normals, reference, reference_distance)
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
-        softening=softening, diffusion_passes=diffusion_passes, refine=refine, confidence=confidence,
+        softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
+        confidence=confidence,
     )
     # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
     def evidence(rows, subset=slice(None)):
@@ -437,7 +449,7 @@ def _with_hints(conf, evidence):
     return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, confidence):
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
     and the stage counts."""
     with clock("prepare"):
@@ -487,7 +499,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     side = None
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor).
-    if prior is None or (implied is not None and implied[0] == "up"):
+    if thin_walls and (prior is None or (implied is not None and implied[0] == "up")):
         from .thin import wall_faces
 
         with clock("thin walls"):
