@@ -39,17 +39,30 @@ pub struct LocalNormals {
 }
 
 pub fn estimate_normals(points: &[Vec3], index: &PointIndex, k: usize, method: NormalMethod) -> Result<LocalNormals> {
+    estimate_normals_at(points, &|i| points[i], index, k, method)
+}
+
+/// [`estimate_normals`] with the coordinates `index` was built on given point by point by
+/// `at` (`order` only orders the work spatially: any affine image of them will do). A
+/// large cloud then needs no second copy of itself beside the kd-tree's.
+pub fn estimate_normals_at(
+    order: &[Vec3],
+    at: &(dyn Fn(usize) -> Vec3 + Sync),
+    index: &PointIndex,
+    k: usize,
+    method: NormalMethod,
+) -> Result<LocalNormals> {
     if k < 3 {
         return Err(DipoleError::InvalidArgument(format!("k must be at least 3 to fit a plane, got {k}")));
     }
     let normals = crate::knn::map_in_spatial_order(
-        points,
+        order,
         || (Vec::with_capacity(k), Vec::with_capacity(k)),
         |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
-            let p = points[i];
+            let p = at(i);
             index.nearest(&p, k, nbrs);
             local.clear();
-            local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
+            local.extend(nbrs.iter().map(|&(_, j)| at(j as usize)));
             normal_at(p, local, method)
         },
     );
@@ -183,7 +196,11 @@ const NOISE_TO_RADIUS: f64 = 0.107;
 /// grids, 0.24-0.35 on airborne scan lines two to five times denser along track than across,
 /// where the nearest points lie on one line).
 pub fn local_shape(points: &[Vec3], index: &PointIndex) -> (f64, f64) {
-    let n = points.len();
+    local_shape_at(points.len(), &|i| points[i], index)
+}
+
+/// [`local_shape`] with the coordinates of the `n` points `index` was built on given by `at`.
+pub fn local_shape_at(n: usize, at: &(dyn Fn(usize) -> Vec3 + Sync), index: &PointIndex) -> (f64, f64) {
     if n < NOISE_K {
         return (0.0, 1.0);
     }
@@ -194,9 +211,9 @@ pub fn local_shape(points: &[Vec3], index: &PointIndex) -> (f64, f64) {
         .map_init(
             || (Vec::with_capacity(NOISE_K), Vec::with_capacity(NOISE_K)),
             |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
-                index.nearest(&points[i], NOISE_K, nbrs);
+                index.nearest(&at(i), NOISE_K, nbrs);
                 local.clear();
-                local.extend(nbrs.iter().map(|&(_, j)| points[j as usize]));
+                local.extend(nbrs.iter().map(|&(_, j)| at(j as usize)));
                 let radius = nbrs.last().map_or(0.0, |nb| nb.0.sqrt());
                 let (_, scatter) = centroid_and_scatter(local.iter().copied());
                 let (values, _) = sym_eigen3(scatter);
@@ -232,15 +249,20 @@ const SMALL_CLOUD_POINTS_PER_K: usize = 100;
 const MIN_BASE_K: usize = 10;
 
 pub fn auto_k(points: &[Vec3], index: &PointIndex) -> usize {
-    let base = (points.len() / SMALL_CLOUD_POINTS_PER_K).clamp(MIN_BASE_K, BASE_K);
-    let (noise, spread) = local_shape(points, index);
+    auto_k_at(points.len(), &|i| points[i], index)
+}
+
+/// [`auto_k`] with the coordinates of the `n` points `index` was built on given by `at`.
+pub fn auto_k_at(n: usize, at: &(dyn Fn(usize) -> Vec3 + Sync), index: &PointIndex) -> usize {
+    let base = (n / SMALL_CLOUD_POINTS_PER_K).clamp(MIN_BASE_K, BASE_K);
+    let (noise, spread) = local_shape_at(n, at, index);
     let wanted = std::f64::consts::PI * (noise / NOISE_TO_RADIUS).powi(2);
     let mut k = if wanted.is_finite() { wanted.round() as usize } else { MAX_AUTO_K };
     if spread < ANISOTROPIC_SPREAD {
         let scale = (ISOTROPIC_SPREAD / spread.max(1e-6)).powi(2);
         k = k.max((base as f64 * scale).round().min(MAX_AUTO_K as f64) as usize);
     }
-    k.clamp(base, MAX_AUTO_K).min(points.len().max(3))
+    k.clamp(base, MAX_AUTO_K).min(n.max(3))
 }
 
 #[cfg(test)]

@@ -62,16 +62,18 @@ pub fn spatial_order(points: &[[f64; 3]]) -> Vec<u32> {
         x = (x | x << 4) & 0x10c30c30c30c30c3;
         (x | x << 2) & 0x1249249249249249
     };
-    let mut keyed: Vec<(u64, u32)> = points
+    // Keys and indices apart (12 bytes a point, not 16 plus the 4 of the result): this runs
+    // on every point of the largest clouds.
+    let keys: Vec<u64> = points
         .par_iter()
-        .enumerate()
-        .map(|(i, p)| {
+        .map(|p| {
             let q = |a: usize| ((p[a] - lo[a]) * scale) as u64;
-            (spread(q(0)) | spread(q(1)) << 1 | spread(q(2)) << 2, i as u32)
+            spread(q(0)) | spread(q(1)) << 1 | spread(q(2)) << 2
         })
         .collect();
-    keyed.par_sort_unstable();
-    keyed.into_iter().map(|(_, i)| i).collect()
+    let mut order: Vec<u32> = (0..points.len() as u32).collect();
+    order.par_sort_unstable_by_key(|&i| (keys[i as usize], i));
+    order
 }
 
 /// Results computed (in Morton order) before they are handed back in input order: bounds the

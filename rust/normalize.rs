@@ -52,6 +52,17 @@ impl UnitCube {
         Ok(Self { centre, extent })
     }
 
+    /// One point in the unit cube, bit for bit as [`UnitCube::apply`] maps it (so a kd-tree
+    /// over `apply`'s points finds a point queried this way at distance 0).
+    pub fn point(&self, p: [f64; 3]) -> [f64; 3] {
+        let s = 1.0 / self.extent;
+        if !s.is_finite() {
+            let e = self.extent;
+            return [(p[0] - self.centre[0]) / e, (p[1] - self.centre[1]) / e, (p[2] - self.centre[2]) / e];
+        }
+        [(p[0] - self.centre[0]) * s, (p[1] - self.centre[1]) * s, (p[2] - self.centre[2]) * s]
+    }
+
     pub fn apply(&self, points: &[[f64; 3]]) -> Vec<[f64; 3]> {
         let s = 1.0 / self.extent;
         if !s.is_finite() {

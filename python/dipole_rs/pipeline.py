@@ -357,12 +357,17 @@ def orient_detailed(
                 # The representatives' confidences already carry the hints' backing; only the
                 # points a hint is certain about (now all agreeing with it) are certain.
                 conf = np.where(np.abs(final) >= hints.CERTAIN, 1.0, conf)
+            # Large clouds: float32 copies made one at a time, each float64 original freed
+            # before the next (three copies of a 10M cloud at once were the peak).
+            normals = final = None
+            out = _unit_float32(out)
+            conf = np.ascontiguousarray(conf, dtype=np.float32) if confidence else None
     k = stats.pop("k")
     stats["points"] = n
     if ignored:
         stats["ignored_hints"] = ignored
     return Orientation(
-        normals=_unit_float32(out),
+        normals=out if out.dtype == np.float32 else _unit_float32(out),
         confidence=np.ascontiguousarray(conf, dtype=np.float32) if confidence else None,
         k=int(k),
         hints=hints.describe(viewpoint, up, known, None if reference_vectors is None else np.linalg.norm(reference_vectors, axis=1)),

@@ -17,10 +17,11 @@ fn estimate_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, k:
     let points = rows(&points, "points")?;
     let method: NormalMethod = method.parse().map_err(super::to_pyerr)?;
     let normals = run_detached(py, |cancel| {
-        let unit = UnitCube::fit(points)?.apply(points);
+        let cube = UnitCube::fit(points)?;
+        let index = PointIndex::new(&cube.apply(points));
         cancel.check()?;
-        let index = PointIndex::new(&unit);
-        Ok(jet::estimate_normals(&unit, &index, k.min(unit.len()).max(3), method)?.normals)
+        let at = |i: usize| cube.point(points[i]);
+        Ok(jet::estimate_normals_at(points, &at, &index, k.min(points.len()).max(3), method)?.normals)
     })?;
     Ok(rows_to_py(py, normals))
 }
@@ -38,11 +39,14 @@ fn estimate_normals_auto<'py>(
     let points = rows(&points, "points")?;
     let method: NormalMethod = method.parse().map_err(super::to_pyerr)?;
     let (normals, k) = run_detached(py, |cancel| {
-        let unit = UnitCube::fit(points)?.apply(points);
+        let cube = UnitCube::fit(points)?;
+        // The kd-tree keeps its own copy of the unit-cube points; the jets take theirs from
+        // the input point by point, so a large cloud is not held a third time.
+        let index = PointIndex::new(&cube.apply(points));
         cancel.check()?;
-        let index = PointIndex::new(&unit);
-        let k = if k == 0 { jet::auto_k(&unit, &index) } else { k.min(unit.len()).max(3) };
-        Ok((jet::estimate_normals(&unit, &index, k, method)?.normals, k))
+        let at = |i: usize| cube.point(points[i]);
+        let k = if k == 0 { jet::auto_k_at(points.len(), &at, &index) } else { k.min(points.len()).max(3) };
+        Ok((jet::estimate_normals_at(points, &at, &index, k, method)?.normals, k))
     })?;
     Ok((rows_to_py(py, normals), k))
 }
