@@ -432,6 +432,9 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
         return summary, {"rows": core_rows, "normals": np.zeros((0, 3), np.float32), "confidence": None}
     points = np.concatenate([core_points, halo_points]) if len(halo_points) else core_points
     tile_options = dict(options)
+    # A tile is one piece of a cloud: the 100 000 representatives the tiled bench was sized
+    # for, not the larger count a whole large cloud gets (`auto_max_points`).
+    tile_options.setdefault("max_points", 100_000)
     if sample is not None:
         near = _in_box(sample[0][:, :2], tile.lo, tile.hi, REFERENCE_MARGIN * halo)
         if np.count_nonzero(near) >= 3:

@@ -105,7 +105,7 @@ def orient(
     diffusion_passes=1,
     refine=True,
     thin_walls=True,
-    max_points=100_000,
+    max_points=None,
     progress=None,
 ):
     """Consistent, outward-facing unit normals for an unoriented point cloud.
@@ -137,8 +137,8 @@ def orient(
         See `orient_detailed`: the network ensemble (default on), neighbours (None: `auto_k`),
         the normal estimator ("jet" or "pca"), the patch grid and sizes, dipole softening,
         diffusion passes, the winding-number refinement and the thin-wall rule (default on),
-        the representative count for large clouds (100 000) and a ``progress(stage,
-        fraction)`` callback.
+        the representative count for large clouds (None: a fifth of the points, 100 000 to
+        200 000) and a ``progress(stage, fraction)`` callback.
 
     Returns
     -------
@@ -206,7 +206,7 @@ def orient_detailed(
     diffusion_passes=1,
     refine=True,
     thin_walls=True,
-    max_points=100_000,
+    max_points=None,
     progress=None,
     reference=None,
     reference_distance=None,
@@ -271,7 +271,10 @@ def orient_detailed(
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
-        the orientation of its nearest representatives. 0 never subsamples.
+        the orientation of its nearest representatives. 0 never subsamples. None (default):
+        a fifth of the points, at least 100 000 and at most 200 000 (`auto_max_points`: at 1M
+        points 200 000 representatives took cheburashka from 99.46% to 99.93% outward, cow
+        from 99.27% to 99.32%, for about 4 s more).
     progress : callable, optional
         ``progress(stage: str, fraction: float)`` called as the stages advance.
 
@@ -304,7 +307,7 @@ def orient_detailed(
     min_patch_size = positive_int(min_patch_size, "min_patch_size")
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
-    max_points = positive_int(max_points, "max_points", minimum=0)
+    max_points = auto_max_points(n) if max_points is None else positive_int(max_points, "max_points", minimum=0)
     check_memory(n)
     ignored = {}
     if viewpoint is not None:  # work (a kNN over directions): only once the input is valid
@@ -639,6 +642,27 @@ def _reference_vectors(points, normals, reference, max_distance):
         points, unit, reference_points, hints.unit_rows(reference_normals), k=REFERENCE_VOTERS, max_distance=max_distance
     )
     return evidence[:, None] * unit
+
+
+#: Representatives of large clouds: a fifth of the points, within these bounds.
+MAX_POINTS_RANGE = (100_000, 200_000)
+
+
+def auto_max_points(n_points):
+    """Representatives `orient` uses for a cloud of ``n_points`` points by default: a fifth of
+    them, at least 100 000 and at most 200 000 (clouds up to 100 000 points are oriented in
+    full).
+
+    Parameters
+    ----------
+    n_points : int
+
+    Returns
+    -------
+    int
+    """
+    low, high = MAX_POINTS_RANGE
+    return int(np.clip(int(n_points) // 5, low, high))
 
 
 def auto_k(points):
