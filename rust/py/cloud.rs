@@ -83,13 +83,9 @@ impl PreparedCloud {
             return Err(bad(format!("normals has {} rows, the cloud {n} points", normals.len())));
         }
         let confidence = confidence.map(|c| vector(c, "confidence", n)).transpose()?;
-        if let Some(i) = confidence.and_then(|c| c.iter().position(|v| !(0.0..=1.0).contains(v))) {
-            return Err(bad(format!("confidence {i} is outside [0, 1] (or NaN)")));
-        }
+        check_range(confidence, "confidence", 0.0, 1.0)?;
         let prior = prior.map(|p| vector(p, "prior", n)).transpose()?;
-        if let Some(i) = prior.and_then(|p| p.iter().position(|v| !(-1.0..=1.0).contains(v))) {
-            return Err(bad(format!("prior {i} is outside [-1, 1] (or NaN)")));
-        }
+        check_range(prior, "prior", -1.0, 1.0)?;
         Ok((normals, confidence, prior))
     }
 }
@@ -98,7 +94,16 @@ fn bad(message: String) -> PyErr {
     to_pyerr(DipoleError::InvalidArgument(message))
 }
 
-fn params(softening: f64, near_factor: f64, diffusion_passes: usize, nesting_band: (f64, f64), measure_agreement: bool) -> PyResult<PropagationParams> {
+/// An error naming the first entry of `values` outside `[low, high]` (or NaN).
+pub fn check_range(values: Option<&[f64]>, name: &str, low: f64, high: f64) -> PyResult<()> {
+    match values.and_then(|v| v.iter().position(|x| !(low..=high).contains(x))) {
+        Some(i) => Err(bad(format!("{name} {i} is outside [{low}, {high}] (or NaN)"))),
+        None => Ok(()),
+    }
+}
+
+/// Propagation parameters from the bindings' arguments, checked.
+pub fn params(softening: f64, near_factor: f64, diffusion_passes: usize, nesting_band: (f64, f64), measure_agreement: bool) -> PyResult<PropagationParams> {
     if !(softening >= 0.0 && softening.is_finite()) {
         return Err(bad(format!("softening must be a finite number >= 0, got {softening}")));
     }

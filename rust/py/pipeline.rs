@@ -4,7 +4,7 @@ use numpy::{PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use super::cloud::{propagated_to_py, PreparedCloud};
+use super::cloud::{check_range, params, propagated_to_py, PreparedCloud};
 use super::{rows, rows_to_py, run_detached, vector};
 use crate::coherence;
 use crate::error::DipoleError;
@@ -12,7 +12,7 @@ use crate::jet::NormalMethod;
 use crate::knn::{knn_graph, PointIndex};
 use crate::patches::{PatchParams, Patches};
 use crate::pipeline::{self, Options};
-use crate::propagate::{MakeEvaluator, PropagationParams};
+use crate::propagate::MakeEvaluator;
 
 #[allow(clippy::too_many_arguments)]
 fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, patch_size: usize, softening: f64, diffusion_passes: usize) -> PyResult<Options> {
@@ -94,11 +94,7 @@ fn propagate<'py>(
     measure_agreement: bool,
     knn: Option<PyReadonlyArray2<'py, u32>>,
 ) -> PyResult<Bound<'py, PyDict>> {
-    if !(nesting_band.0.is_finite() && nesting_band.1.is_finite() && nesting_band.0 < nesting_band.1) {
-        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!(
-            "nesting_band must be finite (low, high) with low < high, got {nesting_band:?}"
-        ))));
-    }
+    let params = params(softening, near_factor, diffusion_passes, nesting_band, measure_agreement)?;
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
     let n = points.len();
@@ -107,10 +103,7 @@ fn propagate<'py>(
     let confidence = confidence.as_ref().map(|c| vector(c, "confidence", n)).transpose()?;
     let prior = prior.as_ref().map(|c| vector(c, "prior", n)).transpose()?;
     let given = knn.as_ref().map(|g| graph(g, n)).transpose()?;
-    if let Some(bad) = prior.and_then(|p| p.iter().position(|v| !(-1.0..=1.0).contains(v))) {
-        return Err(super::to_pyerr(DipoleError::InvalidArgument(format!("prior {bad} is outside [-1, 1] (or NaN)"))));
-    }
-    let params = PropagationParams { softening, near_factor, diffusion_passes, nesting_band, measure_agreement };
+    check_range(prior, "prior", -1.0, 1.0)?;
     let result = run_detached(py, |cancel| {
         let patches = Patches::from_labels(points, normals, labels)?;
         let (k, knn) = graph_or_build(points, k.max(1), given);
