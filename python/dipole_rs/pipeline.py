@@ -464,16 +464,18 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
         )
-    labels = cloud.labels
+    # Each attribute read is a fresh copy: the ones several stages use are read once.
+    unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):
         rule = cloud.coherent_patches()
         net_conf = None
         if network:
             from .network import coherent_patches
 
+            reference, planar = cloud.normals, cloud.planar
             coherent, net_conf = coherent_patches(
-                cloud.points, cloud.normals, labels, cloud.planar, rule=rule,
-                decided=_hint_decided(evidence(cloud.normals), labels, len(cloud.planar)),
+                unit_points, reference, labels, planar, rule=rule,
+                decided=_hint_decided(evidence(reference), labels, len(planar)),
             )
         else:
             coherent = rule
@@ -500,7 +502,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
 
         with clock("refine"):
             out, refined = refine_signs(
-                cloud.points, out, areas=cloud.areas, neighbours=cloud.knn,
+                unit_points, out, areas=cloud.areas, neighbours=cloud.knn,
                 confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN,
             )
             out = out.astype(np.float64)
@@ -511,7 +513,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         from .thin import wall_faces
 
         with clock("thin walls"):
-            out, wall_flips, side = wall_faces(cloud.points, out)
+            out, wall_flips, side = wall_faces(unit_points, out)
     conf = None
     if confidence:
         with clock("confidence"):
