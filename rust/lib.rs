@@ -13,6 +13,7 @@ pub mod normalize;
 pub mod patches;
 pub mod pipeline;
 pub mod propagate;
+pub mod side;
 pub mod subsample;
 
 #[cfg(feature = "python")]

@@ -104,3 +104,24 @@ def reference_evidence(
     points: F64, normals: F64, reference_points: F64, reference_normals: F64, *, k: int, max_distance: float
 ) -> F64:
     """(n,) evidence in [-1, 1] that each normal's sign agrees with the nearby reference normals."""
+def side_evidence(
+    points: F64,
+    unit: F64,
+    valid: npt.NDArray[np.bool_],
+    knn: npt.NDArray[np.uint32],
+    *,
+    k: int,
+    min_separation: float,
+    min_gap: float,
+    min_share: float,
+    max_lateral: float,
+    full_margin: float,
+    min_voters: int,
+    full_voters: int,
+    loose_separation: float | None,
+    max_kurtosis: float,
+    min_support: float,
+) -> F64:
+    """(n,) thin-wall side evidence before `reliability` (`dipole_rs.thin.side_evidence` validates
+    and scales it): points (n, 3) centred, unit (n, 3) unit normals, valid (n,) bool, knn (n, m)
+    uint32 with m >= k, each row the point itself first."""

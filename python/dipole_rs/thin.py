@@ -175,9 +175,38 @@ def side_evidence(
     # depends on the given signs only through the final factor: exactly antisymmetric.
     canonical = np.sign(unit[np.arange(n), np.argmax(np.abs(unit), axis=1)])
     unit *= canonical[:, None]
+    out = _side_votes(
+        points - points.mean(axis=0), unit, length > 0, knn, k=k, min_separation=min_separation, min_gap=min_gap,
+        min_share=min_share, max_lateral=max_lateral, full_margin=full_margin, min_voters=min_voters,
+        full_voters=full_voters, loose_separation=loose_separation, max_kurtosis=max_kurtosis, min_support=min_support,
+    )
+    out *= reliability * canonical
+    out[length == 0] = 0.0
+    return out
+
+
+def _side_votes(centred, unit, valid, knn, *, k, min_separation, min_gap, min_share, max_lateral, full_margin,
+                min_voters, full_voters, loose_separation, max_kurtosis, min_support, engine="rust"):
+    """Steps 1-4 of the rule on centred points and unit normals of fixed signs: (n,) float64
+    before `reliability`. ``engine="rust"`` runs `dipole_rs._core.side_evidence` (per point, in
+    parallel); ``"numpy"`` the vectorised reference below, kept as its test oracle."""
+    if engine == "rust":
+        from . import _core
+
+        return _core.side_evidence(
+            np.ascontiguousarray(centred, dtype=np.float64), np.ascontiguousarray(unit, dtype=np.float64),
+            np.ascontiguousarray(valid, dtype=bool), np.ascontiguousarray(knn, dtype=np.uint32), k=k,
+            min_separation=float(min_separation), min_gap=float(min_gap), min_share=float(min_share),
+            max_lateral=float(max_lateral), full_margin=float(full_margin), min_voters=min_voters,
+            full_voters=full_voters, loose_separation=None if loose_separation is None else float(loose_separation),
+            max_kurtosis=float(max_kurtosis), min_support=float(min_support),
+        )
+    if engine != "numpy":
+        raise ValueError(f"engine must be 'rust' or 'numpy', got {engine!r}")
+    n = len(centred)
     # float32 offsets are plenty relative to the neighbourhood once the cloud is centred (a scan
     # far from the origin keeps its detail: the centring is in float64).
-    local32 = (points - points.mean(axis=0)).astype(np.float32)
+    local32 = centred.astype(np.float32)
     # Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
     frame = np.empty((n, 3, 3), dtype=np.float32)
     coef = np.empty((n, 6))
@@ -195,7 +224,7 @@ def side_evidence(
         # kurtosis of its nearest neighbourhoods), a less clear split of its own counts too.
         regional = kurtosis[knn[:, : min(k, VOTERS)]].mean(axis=1)
         two_sheet |= (separation >= loose_separation) & (regional <= max_kurtosis)
-    two_sheet &= length > 0
+    two_sheet &= valid
     # Pass 2: every point is judged against the mid-surfaces of its nearest two-sheet
     # neighbours (itself included), so a point whose own neighbourhood split less clearly (a
     # rim, an unlucky sample) still learns its side, and one noisy split is outvoted.
@@ -208,8 +237,6 @@ def side_evidence(
         # Walls are wide: evidence that few of a point's k neighbours share is a clump of noise.
         support = (out[knn] != 0).mean(axis=1)
         out[support < min_support] = 0.0
-    out *= reliability * canonical
-    out[length == 0] = 0.0
     return out
 
 

@@ -16,6 +16,7 @@ mod field;
 mod normals;
 mod pipeline;
 mod scale;
+mod side;
 
 pyo3::create_exception!(_core, DipoleRsError, PyValueError, "A point cloud that cannot be oriented as given.");
 
@@ -86,5 +87,6 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     pipeline::register(m)?;
     field::register(m)?;
     scale::register(m)?;
+    side::register(m)?;
     Ok(())
 }

@@ -1,0 +1,63 @@
+//! Bindings for the thin-wall side evidence (`dipole_rs.thin.side_evidence` validates and
+//! scales; this runs the per-point fits and votes).
+
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use super::{rows, run_detached, vector};
+use crate::side::{self, SideParams};
+
+/// (n,) float64 side evidence before `reliability` (see `side::side_evidence`): `unit` unit
+/// normals, `valid` (n,) bool, `knn` (n, m) uint32 with m >= k, the point itself first.
+#[pyfunction]
+#[pyo3(signature = (points, unit, valid, knn, *, k, min_separation, min_gap, min_share, max_lateral, full_margin, min_voters, full_voters, loose_separation, max_kurtosis, min_support))]
+#[allow(clippy::too_many_arguments)]
+fn side_evidence<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    unit: PyReadonlyArray2<'py, f64>,
+    valid: PyReadonlyArray1<'py, bool>,
+    knn: PyReadonlyArray2<'py, u32>,
+    k: usize,
+    min_separation: f64,
+    min_gap: f64,
+    min_share: f64,
+    max_lateral: f64,
+    full_margin: f64,
+    min_voters: usize,
+    full_voters: usize,
+    loose_separation: Option<f64>,
+    max_kurtosis: f64,
+    min_support: f64,
+) -> PyResult<Bound<'py, PyArray1<f64>>> {
+    let points = rows(&points, "points")?;
+    let unit = rows(&unit, "unit")?;
+    let valid = vector(&valid, "valid", points.len())?;
+    let shape = knn.shape();
+    if shape[0] != points.len() {
+        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {shape:?}", points.len())));
+    }
+    let m = shape[1];
+    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let params = SideParams {
+        k,
+        min_separation,
+        min_gap,
+        min_share,
+        max_lateral,
+        full_margin,
+        min_voters,
+        full_voters,
+        loose_separation,
+        max_kurtosis,
+        min_support,
+    };
+    let out = run_detached(py, |_| side::side_evidence(points, unit, valid, knn, m, &params))?;
+    Ok(out.into_pyarray(py))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(side_evidence, m)?)?;
+    Ok(())
+}

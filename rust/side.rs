@@ -1,0 +1,327 @@
+//! The side of the local medial surface on thin walls: the per-point work of
+//! `dipole_rs.thin.side_evidence` (whose docstring states the rule), one point at a time in
+//! parallel instead of numpy's (n, k, ...) temporaries.
+//!
+//! Per point: a quadric fit of its neighbours' offsets along its normal, an Otsu split of the
+//! residuals into two clusters, a refit as two parallel sheets, and the tests that make the
+//! neighbourhood two-sheet; then every point is judged against the mid-surfaces of its nearest
+//! two-sheet neighbourhoods.
+
+use rayon::prelude::*;
+
+use crate::error::{DipoleError, Result};
+use crate::linalg::{cross, dot, norm, solve_dense, sub, Vec3};
+
+/// Nearest neighbours (the point itself first) whose mid-surfaces judge a point's side.
+pub const VOTERS: usize = 16;
+
+/// The thresholds of `side_evidence` (see the Python docstring for each).
+#[derive(Clone, Debug)]
+pub struct SideParams {
+    pub k: usize,
+    pub min_separation: f64,
+    pub min_gap: f64,
+    pub min_share: f64,
+    pub max_lateral: f64,
+    pub full_margin: f64,
+    pub min_voters: usize,
+    pub full_voters: usize,
+    /// A looser separation where the region around a point is bimodal along the normal.
+    pub loose_separation: Option<f64>,
+    pub max_kurtosis: f64,
+    pub min_support: f64,
+}
+
+/// One neighbourhood's two-sheet fit.
+#[derive(Clone, Copy, Debug, Default)]
+struct Fit {
+    /// e1, e2 and the normal, each divided by the neighbourhood radius.
+    frame: [Vec3; 3],
+    /// The mid-surface's quadric in (1, u, v, u^2, uv, v^2), in radii.
+    coef: [f64; 6],
+    /// RMS residual about the two sheets (at least 1e-12).
+    spread: f64,
+    /// Sheet offset over spread where the shape tests pass, else 0.
+    separation: f64,
+    /// Kurtosis of the residuals about the single quadric (under 2: bimodal).
+    kurtosis: f64,
+}
+
+fn basis(u: f64, v: f64) -> [f64; 6] {
+    [1.0, u, v, u * u, u * v, v * v]
+}
+
+fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &SideParams) -> Fit {
+    let k = row.len();
+    let helper = if unit[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let e1 = cross(unit, helper);
+    let e1 = {
+        let l = norm(e1);
+        [e1[0] / l, e1[1] / l, e1[2] / l]
+    };
+    let e2 = cross(unit, e1);
+    let radius = norm(sub(points[row[k - 1] as usize], centre));
+    let radius = if radius > 0.0 { radius } else { 1.0 };
+    let frame = [e1, e2, unit].map(|e| e.map(|c| c / radius));
+    let local: Vec<[f64; 3]> = row
+        .iter()
+        .map(|&j| {
+            let o = sub(points[j as usize], centre);
+            [dot(o, frame[0]), dot(o, frame[1]), dot(o, frame[2])]
+        })
+        .collect();
+    // Quadric fit (least squares, a little ridge for degenerate neighbourhoods).
+    let ridge = 1e-6 * k as f64;
+    let mut gram = [[0.0; 6]; 6];
+    let mut rhs = [0.0; 6];
+    for l in &local {
+        let b = basis(l[0], l[1]);
+        for r in 0..6 {
+            rhs[r] += b[r] * l[2];
+            for c in 0..6 {
+                gram[r][c] += b[r] * b[c];
+            }
+        }
+    }
+    for (r, row) in gram.iter_mut().enumerate() {
+        row[r] += ridge;
+    }
+    let Some(coef1) = solve_dense(gram, rhs) else {
+        return Fit { frame, spread: 1e-12, ..Fit::default() };
+    };
+    let resid: Vec<f64> = local.iter().map(|l| l[2] - dot6(coef1, basis(l[0], l[1]))).collect();
+    // Otsu split of the sorted residuals: the lower cluster's size with the least
+    // within-cluster sum of squares, each cluster at least `least` points.
+    let mut sorted = resid.clone();
+    sorted.sort_by(f64::total_cmp);
+    let (total1, total2) = sorted.iter().fold((0.0, 0.0), |(a, b), &r| (a + r, b + r * r));
+    let least = ((p.min_share * k as f64).ceil() as usize).max(1);
+    let (mut c1, mut c2) = (0.0, 0.0);
+    let (mut best, mut split) = (f64::INFINITY, 1usize);
+    for (s, &r) in sorted.iter().enumerate().take(k - 1) {
+        c1 += r;
+        c2 += r * r;
+        let lower = s + 1;
+        if lower < least || lower > k - least {
+            continue;
+        }
+        let ss = (c2 - c1 * c1 / lower as f64) + ((total2 - c2) - (total1 - c1).powi(2) / (k - lower) as f64);
+        if ss < best {
+            best = ss;
+            split = lower;
+        }
+    }
+    let low_sum: f64 = sorted[..split].iter().sum();
+    let mean_low = low_sum / split as f64;
+    let mean_high = (total1 - low_sum) / (k - split) as f64;
+    let mid = 0.5 * (mean_low + mean_high);
+    let in_high: Vec<bool> = resid.iter().map(|&r| r > mid).collect();
+    // Refit as two parallel sheets: one quadric, an offset for the high cluster.
+    let mut gram7 = [[0.0; 7]; 7];
+    let mut rhs7 = [0.0; 7];
+    for r in 0..6 {
+        gram7[r][..6].copy_from_slice(&gram[r]);
+        rhs7[r] = rhs[r];
+    }
+    for (l, &high) in local.iter().zip(&in_high) {
+        if high {
+            let b = basis(l[0], l[1]);
+            for r in 0..6 {
+                gram7[r][6] += b[r];
+                gram7[6][r] += b[r];
+            }
+            rhs7[6] += l[2];
+        }
+    }
+    gram7[6][6] = gram7[0][6] + ridge;
+    let Some(coef2) = solve_dense(gram7, rhs7) else {
+        return Fit { frame, spread: 1e-12, ..Fit::default() };
+    };
+    let mut sheet = [0.0; 6];
+    sheet.copy_from_slice(&coef2[..6]);
+    let gap = coef2[6];
+    let sq: f64 = local
+        .iter()
+        .zip(&in_high)
+        .map(|(l, &high)| {
+            let e = l[2] - dot6(sheet, basis(l[0], l[1])) - if high { gap } else { 0.0 };
+            e * e
+        })
+        .sum();
+    let spread = (sq / k as f64).sqrt();
+    let mut coef = sheet;
+    coef[0] += 0.5 * gap; // the mid-surface: the lower sheet raised by half the gap
+    let own_high = in_high[0];
+    let own_count = in_high.iter().filter(|&&h| h == own_high).count();
+    let other_count = k - own_count;
+    // Spacing from the own sheet's density: its points fill a disc of the neighbourhood radius.
+    let spacing = (std::f64::consts::PI / own_count.max(1) as f64).sqrt();
+    let (mut lu, mut lv) = (0.0, 0.0);
+    for (l, &high) in local.iter().zip(&in_high) {
+        let w = if high == own_high { 1.0 / own_count.max(1) as f64 } else { -1.0 / other_count.max(1) as f64 };
+        lu += w * l[0];
+        lv += w * l[1];
+    }
+    let lateral = lu.hypot(lv);
+    let shape_ok = gap >= p.min_gap * spacing && own_count.min(other_count) >= least && lateral <= p.max_lateral;
+    let separation = if shape_ok { gap / spread.max(1e-12) } else { 0.0 };
+    let (m2, m4) = resid.iter().fold((0.0, 0.0), |(a, b), &r| (a + r * r, b + r.powi(4)));
+    let (m2, m4) = (m2 / k as f64, m4 / k as f64);
+    let kurtosis = m4 / (m2 * m2).max(1e-300);
+    Fit { frame, coef, spread: spread.max(1e-12), separation, kurtosis }
+}
+
+fn dot6(a: [f64; 6], b: [f64; 6]) -> f64 {
+    a.iter().zip(&b).map(|(x, y)| x * y).sum()
+}
+
+/// Side evidence per point before `reliability` and the sign canonicalisation of the Python
+/// wrapper: positive where `x_i` lies on the side of its two-sheet neighbours' mid-surfaces
+/// that `unit[i]` points to.
+///
+/// `unit`: unit normals (any fixed sign per point); `valid[i]` false for a point without a
+/// normal (it neither votes nor gets evidence). `knn`: row-major `(n, m)` neighbour lists, the
+/// point itself (or a coincident duplicate) first, `m >= params.k`; the first `params.k`
+/// columns are used.
+pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32], m: usize, params: &SideParams) -> Result<Vec<f64>> {
+    let n = points.len();
+    let k = params.k;
+    if unit.len() != n || valid.len() != n || knn.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "side_evidence: {n} points, {} normals, {} flags, {} neighbour entries for {m} columns",
+            unit.len(),
+            valid.len(),
+            knn.len()
+        )));
+    }
+    if k < 2 || k > m {
+        return Err(DipoleError::InvalidArgument(format!("side_evidence: k must be in [2, {m}], got {k}")));
+    }
+    if let Some(&j) = knn.iter().find(|&&j| j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("side_evidence: neighbour index {j} out of range for {n} points")));
+    }
+    let row = |i: usize| &knn[i * m..i * m + k];
+    // Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
+    let fits: Vec<Fit> = (0..n).into_par_iter().map(|i| fit(points, unit[i], points[i], row(i), params)).collect();
+    let voters = k.min(VOTERS);
+    let two_sheet: Vec<bool> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let f = &fits[i];
+            let mut two = f.separation >= params.min_separation;
+            if let Some(loose) = params.loose_separation.filter(|&l| l < params.min_separation) {
+                // Where the region is clearly bimodal along the normal, a less clear split counts.
+                let regional = row(i)[..voters].iter().map(|&j| fits[j as usize].kurtosis).sum::<f64>() / voters as f64;
+                two |= f.separation >= loose && regional <= params.max_kurtosis;
+            }
+            two && valid[i]
+        })
+        .collect();
+    // Pass 2: every point judged against the mid-surfaces of its nearest two-sheet neighbours.
+    let votes: Vec<f64> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let (mut count, mut total) = (0usize, 0.0);
+            for &j in &row(i)[..voters] {
+                let j = j as usize;
+                if !two_sheet[j] {
+                    continue;
+                }
+                let f = &fits[j];
+                let diff = sub(points[i], points[j]);
+                let (u, v, d) = (dot(diff, f.frame[0]), dot(diff, f.frame[1]), dot(diff, f.frame[2]));
+                let surface = dot6(f.coef, basis(u, v));
+                let z = ((d - surface) / (params.full_margin * f.spread)).clamp(-1.0, 1.0);
+                let aligned = dot(unit[i], unit[j]);
+                let aligned = if aligned > 0.0 { 1.0 } else if aligned < 0.0 { -1.0 } else { 0.0 };
+                count += 1;
+                total += z * aligned;
+            }
+            if count >= params.min_voters {
+                total / count.max(params.full_voters) as f64
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    if params.min_support <= 0.0 {
+        return Ok(votes);
+    }
+    // Walls are wide: evidence that few of a point's k neighbours share is a clump of noise.
+    Ok((0..n)
+        .into_par_iter()
+        .map(|i| {
+            let support = row(i).iter().filter(|&&j| votes[j as usize] != 0.0).count() as f64 / k as f64;
+            if support < params.min_support {
+                0.0
+            } else {
+                votes[i]
+            }
+        })
+        .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::knn::{knn_graph, PointIndex};
+
+    fn params(k: usize) -> SideParams {
+        SideParams {
+            k,
+            min_separation: 4.5,
+            min_gap: 0.5,
+            min_share: 0.2,
+            max_lateral: 0.4,
+            full_margin: 2.0,
+            min_voters: 4,
+            full_voters: 8,
+            loose_separation: Some(3.0),
+            max_kurtosis: 2.0,
+            min_support: 0.5,
+        }
+    }
+
+    /// Two parallel grids one spacing apart, all normals +z: the top face points away from the
+    /// bottom one (positive), the bottom face towards the top (negative).
+    #[test]
+    fn two_sheets_get_opposite_sides_and_one_sheet_none() {
+        let mut points = Vec::new();
+        for z in [0.5, -0.5] {
+            for i in 0..30 {
+                for j in 0..30 {
+                    // A small deterministic jitter keeps the neighbourhoods generic.
+                    let e = ((i * 7 + j * 13) % 11) as f64 * 1e-3;
+                    points.push([i as f64 + e, j as f64 - e, z]);
+                }
+            }
+        }
+        let n = points.len();
+        let unit = vec![[0.0, 0.0, 1.0]; n];
+        let valid = vec![true; n];
+        let index = PointIndex::new(&points);
+        let (m, knn) = knn_graph(&points, &index, 40);
+        let side = side_evidence(&points, &unit, &valid, &knn, m, &params(40)).unwrap();
+        let interior = |i: usize| {
+            let (x, y) = (points[i][0], points[i][1]);
+            (5.0..25.0).contains(&x) && (5.0..25.0).contains(&y)
+        };
+        assert!((0..n / 2).filter(|&i| interior(i)).all(|i| side[i] > 0.3), "top face");
+        assert!((n / 2..n).filter(|&i| interior(i)).all(|i| side[i] < -0.3), "bottom face");
+        // One sheet alone: no evidence anywhere.
+        let top = &points[..n / 2];
+        let index = PointIndex::new(top);
+        let (m, knn) = knn_graph(top, &index, 40);
+        let side = side_evidence(top, &unit[..n / 2], &valid[..n / 2], &knn, m, &params(40)).unwrap();
+        assert!(side.iter().all(|&s| s == 0.0));
+    }
+
+    #[test]
+    fn bad_graph_is_an_error_not_a_panic() {
+        let points = vec![[0.0; 3]; 4];
+        let unit = vec![[0.0, 0.0, 1.0]; 4];
+        let valid = vec![true; 4];
+        assert!(side_evidence(&points, &unit, &valid, &[0, 1, 2, 9, 0, 1, 2, 3, 0, 1, 2, 3, 0, 1, 2, 3], 4, &params(4)).is_err());
+        assert!(side_evidence(&points, &unit, &valid, &[0; 16], 4, &params(5)).is_err());
+    }
+}
