@@ -78,7 +78,14 @@ def test_progress_reports_each_stage(sphere):
     seen = []
     dipole_rs.orient(sphere[0], network=False, progress=lambda stage, f: seen.append((stage, f)))
     stages = [s for s, f in seen if f == 1.0]
-    assert stages == ["prepare", "coherence", "propagation", "refine", "thin walls"]
+    assert stages == ["prepare", "coherence", "probe", "propagation", "refine", "thin walls"]
+    seen.clear()
+    known = np.zeros(len(sphere[0]), dtype=bool)
+    known[:10] = True
+    dipole_rs.orient(sphere[0], normals=sphere[1], known=known, network=False,
+                     progress=lambda stage, f: seen.append((stage, f)))
+    # Trusted normals are a given hint: no probe for an implied one, no thin-wall stage.
+    assert [s for s, f in seen if f == 1.0] == ["prepare", "coherence", "propagation", "refine"]
     assert all(0.0 <= f <= 1.0 for _, f in seen)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 from contextlib import contextmanager
@@ -75,7 +76,8 @@ class Orientation:
         sensor (`hints.check_visibility`: too many points hidden behind others from it), with
         the reason.
     timings : dict
-        Seconds per stage (``normals``, ``prepare``, ``coherence``, ``propagation``,
+        Seconds per stage (``normals``, ``prepare``, ``coherence``, ``probe`` (no hint given:
+        does the cloud imply one), ``network``, ``propagation``, ``refine``, ``thin walls``,
         ``transfer``, ``confidence``), in the order they ran.
     """
 
@@ -468,28 +470,31 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):
         rule = cloud.coherent_patches()
-        net_conf = None
-        if network:
-            from .network import coherent_patches
+    options = dict(softening=softening * cloud.spacing)
+    implied = None
+    if evidence(rule) is None:
+        # An open cloud without hints may still carry its sensor in its geometry (a frame in
+        # camera coordinates, a terrain seen from above): then that is the hint. Probed on the
+        # network-free patch signs, before the network, so that the network is not run on the
+        # patches such a hint decides (on a terrain, nearly all); the probe's interactions
+        # serve the propagation when the network is off.
+        with clock("probe"):
+            if cloud.probe_enclosure(rule, None, **options) <= OPEN_WINDING:
+                implied = hints.implied(points, rule, labels, cloud.areas)
+        if implied is not None:
+            evidence = functools.partial(hints.prior, points, **{implied[0]: implied[1]})
+    coherent, net_conf = rule, None
+    if network:
+        from .network import coherent_patches
 
+        with clock("network"):
             reference, planar = cloud.normals, cloud.planar
             coherent, net_conf = coherent_patches(
                 unit_points, reference, labels, planar, rule=rule,
                 decided=_hint_decided(evidence(reference), labels, len(planar)),
             )
-        else:
-            coherent = rule
     prior = evidence(coherent)
-    options = dict(softening=softening * cloud.spacing)
-    implied = None
     with clock("propagation"):
-        # An open cloud without hints may still carry its sensor in its geometry (a frame in
-        # camera coordinates, a terrain seen from above): then that is the hint. The probe's
-        # interactions serve the propagation after it.
-        if prior is None and cloud.probe_enclosure(coherent, net_conf, **options) <= OPEN_WINDING:
-            implied = hints.implied(points, coherent, labels, cloud.areas)
-            if implied is not None:
-                prior = hints.prior(points, coherent, **{implied[0]: implied[1]})
         result = cloud.propagate(
             coherent, net_conf, prior, diffusion_passes=diffusion_passes, measure_agreement=confidence, **options
         )
