@@ -172,14 +172,134 @@ def _patch_agreement(cos, labels, areas):
     return float(np.abs(per_patch).sum() / total), float(total / areas.sum())
 
 
-def implied(points, normals, labels, areas):
+#: World-coordinate frames (`frame_statistics`): points of the density sample the camera centre
+#: is fitted on (`sensor.estimate_viewpoint`), and of the angular windows the visibility and
+#: lattice tests look at, in this many windows.
+FRAME_FIT_POINTS = 4000
+FRAME_WINDOW_POINTS = 16_000
+FRAME_WINDOWS = 8
+#: A frame lies inside its camera's field of view: every point within this many degrees of
+#: the mean view direction (a centre fitted inside a closed object sees all round).
+FRAME_HALF_ANGLE = 75.0
+#: A camera samples its frame on a lattice of pixel rays: the angular distance from each point
+#: to its nearest direction neighbour varies little from one point to the next (the median of
+#: ``|log(nn / median nn of its neighbours)|``), where random samples of a surface (a cloud
+#: sampled from a mesh, however dense or noisy) sit at about 0.35.
+FRAME_IRREGULARITY = 0.25
+#: At most this share of the window points hidden behind others from the fitted centre (a
+#: closed object seen from outside hides about 30%; a frame hides up to 3% from its camera
+#: and, from the fitted centre, a few per cent of the distance off, up to 16% of the
+#: simulated cluttered table-tops: parallax at every depth jump).
+FRAME_HIDDEN = 0.2
+
+
+def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
+    """The tests that tell a single-view frame in world coordinates, at its fitted centre.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The cloud (or its representatives).
+    normals : (n, 3) float
+        Unit normals, coherent within each patch (signs otherwise free).
+    labels : (n,) int
+        Patch of every point.
+    areas : (n,) float
+        Point areas (any common scale).
+    sample : tuple of (m, 3) float arrays, optional
+        ``(points, normals)`` whose density is the capture's: the whole cloud where `points`
+        are a voxel grid's representatives (which even the density out). Default: `points`,
+        `normals`.
+    seed : int, optional
+        Seed of the fit's subset and of the windows.
+
+    Returns
+    -------
+    dict or None
+        None when no centre could be fitted; else ``viewpoint`` (3,) float64 and the
+        statistics: ``half_angle`` (degrees, the widest point from the mean view direction),
+        ``irregularity`` (of the nearest-neighbour angles), ``hidden`` (share of the window
+        points behind others), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
+        centre), ``residual`` (of the density fit). Cheapest first: a statistic that already
+        fails its threshold ends the tests (the later ones are missing).
+    """
+    from . import _core
+    from .sensor import estimate_viewpoint
+
+    fit_points, fit_normals = (points, normals) if sample is None else sample
+    try:
+        centre, residual = estimate_viewpoint(fit_points, fit_normals, max_points=FRAME_FIT_POINTS, seed=seed,
+                                              return_residual=True)
+    except ValueError:
+        return None
+    stats = dict(viewpoint=centre, residual=residual)
+    offset = points - centre
+    depth = np.linalg.norm(offset, axis=1)
+    if not np.all(depth > 0):
+        stats["half_angle"] = 180.0
+        return stats
+    direction = offset / depth[:, None]
+    axis = direction.mean(axis=0)
+    axis /= max(np.linalg.norm(axis), 1e-300)
+    stats["half_angle"] = float(np.degrees(np.arccos(np.clip((direction @ axis).min(), -1.0, 1.0))))
+    if stats["half_angle"] > FRAME_HALF_ANGLE:
+        return stats
+    # Angular windows (all points around a few seed directions): every ray in them is
+    # complete, so the occlusion and lattice tests see what they would on the whole cloud.
+    rng = np.random.default_rng(seed)
+    per_window = max(1, min(len(points), FRAME_WINDOW_POINTS) // FRAME_WINDOWS)
+    seeds = direction[rng.choice(len(points), size=min(FRAME_WINDOWS, len(points)), replace=False)]
+    rows, interior = [], []
+    for s in seeds:
+        closeness = direction @ s
+        chosen = np.argpartition(-closeness, per_window - 1)[:per_window] if per_window < len(points) else np.arange(len(points))
+        rows.append(chosen)
+        # the window's outer fifth has neighbours outside it: left out of the lattice test
+        edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
+        interior.append(chosen[np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge])
+    rows = np.unique(np.concatenate(rows))
+    if len(rows) < OCCLUSION_K + 2:
+        return stats
+    inner = np.isin(rows, np.concatenate(interior))
+    window_direction = np.ascontiguousarray(direction[rows])
+    neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
+    nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
+    nearest = np.maximum(nearest, 1e-12)
+    local = np.median(nearest[neighbours], axis=1)
+    stats["irregularity"] = float(np.median(np.abs(np.log(nearest / local))[inner])) if inner.any() else np.inf
+    if stats["irregularity"] > FRAME_IRREGULARITY:
+        return stats
+    window_depth = depth[rows]
+    stats["hidden"] = float((window_depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * window_depth[:, None]).any(axis=1).mean())
+    if stats["hidden"] > FRAME_HIDDEN:
+        return stats
+    cos = -np.einsum("ij,ij->i", normals, direction)
+    stats["agreement"], stats["coverage"] = _patch_agreement(cos, labels, areas)
+    return stats
+
+
+def _is_frame(stats):
+    """Whether `frame_statistics` passed every test."""
+    return (stats is not None and stats.get("coverage", 0.0) >= IMPLIED_COVERAGE
+            and stats.get("agreement", 0.0) >= IMPLIED_AGREEMENT)
+
+
+def implied(points, normals, labels, areas, *, sample=None):
     """The sensor context a cloud without hints implies, if any: ``(name, value)`` or None.
 
-    Tried in order, on an open cloud (the caller checks): a cloud in its sensor's own
-    coordinates (an RGB-D frame, one terrestrial scan: the origin outside the cloud, every
-    coherent patch seen clearly from it faces it or away as a whole) -> ``("viewpoint",
-    origin)``; then a height field (terrain, a roof scan: most of the area faces along z, patch
-    by patch) -> ``("up", +z)``, the convention of GIS tools.
+    Tried in order, on an open cloud (the caller checks):
+
+    1. a cloud in its sensor's own coordinates (an RGB-D frame, one terrestrial scan: the
+       origin outside the cloud, every coherent patch seen clearly from it faces it or away as
+       a whole) -> ``("viewpoint", origin)``;
+    2. a height field (terrain, a roof scan: most of the area faces along z, patch by patch)
+       -> ``("up", +z)``, the convention of GIS tools;
+    3. a single-view frame in world coordinates -> ``("viewpoint", centre)``: the camera
+       centre fitted to the point density (`sensor.estimate_viewpoint`), seen from which the
+       cloud lies inside one field of view (`FRAME_HALF_ANGLE`), sampled on a lattice of rays
+       (`FRAME_IRREGULARITY`: a mesh's random samples are not), hides almost nothing
+       (`FRAME_HIDDEN`) and faces it patch by patch (as the origin in 1.). See
+       `frame_statistics`.
 
     Parameters
     ----------
@@ -191,6 +311,14 @@ def implied(points, normals, labels, areas):
         Patch of every point.
     areas : (n,) float
         Point areas (any common scale).
+    sample : tuple of (m, 3) float arrays, optional
+        ``(points, normals)`` with the capture's density, for the fit of 3. (the whole cloud
+        where `points` are voxel representatives); default `points`, `normals`.
+
+    Returns
+    -------
+    tuple or None
+        ``("viewpoint", (3,) float64)``, ``("up", (3,) float64)`` or None.
     """
     lower, upper = points.min(axis=0), points.max(axis=0)
     margin = 0.05 * (upper - lower)
@@ -204,6 +332,9 @@ def implied(points, normals, labels, areas):
     agreement, coverage = _patch_agreement(normals[:, 2], labels, areas)
     if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
         return "up", np.array([0.0, 0.0, 1.0])
+    stats = frame_statistics(points, normals, labels, areas, sample=sample)
+    if _is_frame(stats):
+        return "viewpoint", stats["viewpoint"]
     return None
 
 

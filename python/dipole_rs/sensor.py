@@ -65,7 +65,65 @@ def _spacing(points, k):
     return d.mean(axis=1)
 
 
-def estimate_viewpoint(points, normals, *, k=8, max_points=50_000, seed=0, iterations=60, return_residual=False):
+#: Points below this obliquity cosine (80 degrees) are left out of the fit: their spacing is
+#: dominated by noise.
+_FIT_COS_FLOOR = float(np.cos(np.radians(80.0)))
+
+
+def _fit_residuals(c, x, n, log_s):
+    """Log-spacing residuals of the perspective model at centre `c` on the points seen at
+    less than 80 degrees: ``(residuals, used mask, offsets c - x, distances)``."""
+    d = c - x
+    r = np.linalg.norm(d, axis=1)
+    cos = np.abs(np.einsum("ij,ij->i", n, d)) / np.maximum(r, 1e-300)
+    use = cos > _FIT_COS_FLOOR
+    pred = np.log(np.maximum(r[use], 1e-300)) - 0.5 * np.log(cos[use])
+    res = pred - np.median(pred - log_s[use]) - log_s[use] if use.any() else pred
+    return res, use, d, r
+
+
+def _gauss_newton(c, x, n, log_s, iterations, size):
+    """`iterations` robust (Huber) Gauss-Newton steps of the centre from `c`; None if the fit
+    loses the points (fewer than 20 seen at less than 80 degrees) or leaves the finite numbers."""
+    for _ in range(iterations):
+        res, use, d, r = _fit_residuals(c, x, n, log_s)
+        if use.sum() < 20:
+            return None
+        scale = 1.4826 * np.median(np.abs(res)) + 1e-12
+        w = np.minimum(1.0, 1.345 * scale / np.maximum(np.abs(res), 1e-300))
+        du, nu = d[use], n[use]
+        ru2 = (r[use] ** 2)[:, None]
+        dot = np.einsum("ij,ij->i", nu, du)[:, None]
+        # model: log s = log r - 0.5 log cos - log f; d log r / dc = d / r^2,
+        # d log cos / dc = n / (n . d) - d / r^2 (the sign of n . d cancels)
+        jac_c = du / ru2 - 0.5 * (nu / np.where(np.abs(dot) > 1e-300, dot, 1e-300) - du / ru2)
+        jac = np.concatenate([jac_c, -np.ones((len(du), 1))], axis=1)
+        jtw = jac.T * w
+        step = np.linalg.lstsq(jtw @ jac + 1e-9 * np.eye(4), -(jtw @ res), rcond=None)[0]
+        move = step[:3]
+        limit = 0.5 * size
+        if np.linalg.norm(move) > limit:  # damp: a step across the cloud jumps to the other side
+            move *= limit / np.linalg.norm(move)
+        c = c + move
+        if not np.all(np.isfinite(c)):
+            return None
+        if np.linalg.norm(move) < 1e-6 * size:
+            break
+    return c
+
+
+def _fit_cost(c, x, n, log_s):
+    """``(cost, residual)`` of centre `c`: the median absolute log-spacing residual, plus the
+    share of points not seen at less than 80 degrees (a centre that sees fewer points face-on
+    explains less of the cloud)."""
+    res, use, _, _ = _fit_residuals(c, x, n, log_s)
+    if use.sum() < 20:
+        return np.inf, np.inf
+    residual = float(np.median(np.abs(res)))
+    return residual + 1.0 - float(use.mean()), residual
+
+
+def estimate_viewpoint(points, normals, *, k=8, max_points=8000, seed=0, iterations=20, return_residual=False):
     """The camera centre of a single-view frame, from its point density.
 
     Parameters
@@ -75,18 +133,18 @@ def estimate_viewpoint(points, normals, *, k=8, max_points=50_000, seed=0, itera
     normals : (n, 3) float
         Unit normals; their signs are not used.
     k : int, optional
-        Neighbours that measure each point's local spacing.
+        Neighbours that measure each point's local spacing (within the fitted subset).
     max_points : int, optional
-        Fit on at most this many points (an evenly spread, seeded subset).
+        Fit on at most this many points: a seeded uniform random subset, whose spacing keeps
+        the frame's density ratios (measured on the simulated frames: 8000 points place the
+        centre within 3-9% of the viewing distance, as 50 000 do, in a twentieth of the time).
     seed : int, optional
         Seed of that subset.
     iterations : int, optional
-        Gauss-Newton iterations per start.
+        Gauss-Newton iterations of the best starts.
     return_residual : bool, optional
         Also return the fit's median absolute residual (in log spacing): how well one
-        perspective centre explains the cloud's density. Measured: 0.03-0.11 on real and
-        simulated RGB-D frames, 0.16-0.23 on clouds sampled uniformly from meshes (which have
-        no viewpoint), so it tells a single-view frame from other clouds.
+        perspective centre explains the cloud's density.
 
     Returns
     -------
@@ -104,12 +162,15 @@ def estimate_viewpoint(points, normals, *, k=8, max_points=50_000, seed=0, itera
     Notes
     -----
     The model ``log s_i = log r_i - 0.5 log cos theta_i - log f`` (s: local spacing) is fitted
-    by Gauss-Newton with a robust (Huber) weight, from starting points on both sides of the
-    cloud along its least-spread axis and along the mean normal; the fit with the lowest
-    residual wins. Points seen at more than 80 degrees of obliquity are left out of the fit
-    (their spacing is dominated by noise). A frame whose points all lie on one plane cannot fix
-    the distance (any centre on a ray gives the same relative areas up to ``f``), so the
-    estimate then is only good for orienting, not as a position.
+    by Gauss-Newton with a robust (Huber) weight. Eight starts (both sides of the cloud along
+    its least-spread axis and along the mean normal, at 1.5 and 4 cloud radii) take a few steps
+    on a quarter of the subset; the two with the lowest cost go on to convergence on all of
+    it, and the fit with the lowest cost wins. Points seen at more than 80 degrees of obliquity
+    are left out of the fit. A random subset (not a voxel grid, which evens the density out)
+    thins the density by the same factor everywhere, which only changes ``f``. A frame whose
+    points all lie on one plane cannot fix the distance (any centre on a ray gives the same
+    relative areas up to ``f``), so the estimate then is only good for orienting, not as a
+    position.
     """
     points = as_rows(points, "points")
     normals = as_rows(normals, "normals")
@@ -117,75 +178,37 @@ def estimate_viewpoint(points, normals, *, k=8, max_points=50_000, seed=0, itera
         raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
     if len(points) < 50:
         raise ValueError(f"estimate_viewpoint needs at least 50 points, got {len(points)}")
-    normals = _unit(normals)
+    if not (isinstance(max_points, (int, np.integer)) and max_points >= 50):
+        raise ValueError(f"max_points must be an integer >= 50, got {max_points!r}")
     rng = np.random.default_rng(seed)
-    spacing = _spacing(points, k)
     pick = np.arange(len(points)) if len(points) <= max_points else np.sort(rng.choice(len(points), max_points, replace=False))
-    x, n, log_s = points[pick], normals[pick], np.log(np.maximum(spacing[pick], 1e-300))
+    x, n = points[pick], _unit(normals[pick])
+    log_s = np.log(np.maximum(_spacing(x, k), 1e-300))
     centroid = x.mean(axis=0)
     size = float(np.sqrt(((x - centroid) ** 2).sum(axis=1).mean()))
     if not size > 0:
         raise ValueError("all points coincide; no viewpoint can be estimated")
     # starts: both sides along the mean normal and along the axis of least spread
-    mean_normal = n.mean(axis=0)
-    flipped = np.where((n @ mean_normal)[:, None] >= 0, n, -n).mean(axis=0)
+    flipped = np.where((n @ n.mean(axis=0))[:, None] >= 0, n, -n).mean(axis=0)
     _, _, vt = np.linalg.svd(x - centroid, full_matrices=False)
-    starts = []
-    for axis in (_unit(flipped), vt[2]):
-        for side in (1.0, -1.0):
-            for dist in (1.5, 4.0):
-                starts.append(centroid + side * dist * size * axis)
-
-    def residuals(c):
-        d = c - x
-        r = np.linalg.norm(d, axis=1)
-        cos = np.abs(np.einsum("ij,ij->i", n, d)) / np.maximum(r, 1e-300)
-        return r, cos, d
-
-    best = None
-    cos_floor = np.cos(np.radians(80.0))
+    starts = [centroid + side * dist * size * axis
+              for axis in (_unit(flipped), vt[2]) for side in (1.0, -1.0) for dist in (1.5, 4.0)]
+    # coarse: a few steps of every start on a quarter of the points (a strided, so even, share)
+    coarse = slice(None, None, 4) if len(x) >= 800 else slice(None)
+    xc, nc, sc = x[coarse], n[coarse], log_s[coarse]
+    ranked = []
     for start in starts:
-        c = start.copy()
-        log_f = 0.0
-        ok = True
-        for _ in range(iterations):
-            r, cos, d = residuals(c)
-            use = cos > cos_floor
-            if use.sum() < 20:
-                ok = False
-                break
-            # model: log_s = log r - 0.5 log cos - log_f ; unknowns c (3) and log_f
-            pred = np.log(r[use]) - 0.5 * np.log(cos[use])
-            log_f = float(np.median(pred - log_s[use]))
-            res = pred - log_f - log_s[use]
-            scale = 1.4826 * np.median(np.abs(res)) + 1e-12
-            w = np.minimum(1.0, 1.345 * scale / np.maximum(np.abs(res), 1e-300))
-            du = d[use]
-            ru = r[use][:, None]
-            sgn = np.sign(np.einsum("ij,ij->i", n[use], du))[:, None]
-            # d log r / dc = d / r^2 ; d log cos / dc = n sgn / |n.d| - d / r^2
-            dot = np.abs(np.einsum("ij,ij->i", n[use], du))[:, None]
-            jac_c = du / ru**2 - 0.5 * (sgn * n[use] / np.maximum(dot, 1e-300) - du / ru**2)
-            jac = np.concatenate([jac_c, -np.ones((len(du), 1))], axis=1)
-            jtw = jac.T * w
-            step = np.linalg.lstsq(jtw @ jac + 1e-9 * np.eye(4), -(jtw @ res), rcond=None)[0]
-            move = step[:3]
-            limit = 0.5 * size
-            if np.linalg.norm(move) > limit:  # damp: a step across the cloud jumps to the other side
-                move *= limit / np.linalg.norm(move)
-            c = c + move
-            if np.linalg.norm(move) < 1e-6 * size:
-                break
-        if not ok or not np.all(np.isfinite(c)):
+        c = _gauss_newton(start.copy(), xc, nc, sc, 6, size)
+        if c is not None:
+            ranked.append((_fit_cost(c, xc, nc, sc)[0], len(ranked), c))
+    ranked.sort(key=lambda item: item[:2])
+    best = None
+    for _, _, c in ranked[:2]:
+        c = _gauss_newton(c, x, n, log_s, iterations, size)
+        if c is None:
             continue
-        r, cos, _ = residuals(c)
-        use = cos > cos_floor
-        pred = np.log(r[use]) - 0.5 * np.log(cos[use])
-        res = pred - np.median(pred - log_s[use]) - log_s[use]
-        residual = float(np.median(np.abs(res)))
-        # a centre that sees fewer points face-on explains less of the cloud: count them
-        cost = residual + 1.0 - use.mean()
-        if best is None or cost < best[0]:
+        cost, residual = _fit_cost(c, x, n, log_s)
+        if np.isfinite(cost) and (best is None or cost < best[0]):
             best = (cost, c, residual)
     if best is None:
         raise ValueError("no viewpoint fit converged: the cloud does not look like a single perspective frame")

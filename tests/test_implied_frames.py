@@ -1,0 +1,72 @@
+"""Single-view frames in world coordinates imply their camera (`hints.implied`, case 3); clouds
+sampled from meshes do not."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dipole_rs
+from dipole_rs import _core, captures, hints
+from dipole_rs.sampling import load_mesh, sample_cloud
+from dipole_rs.sensor import estimate_viewpoint
+
+MESHES = Path(__file__).resolve().parent.parent / "data" / "meshes"
+
+
+@pytest.fixture(scope="module")
+def world_frame():
+    """A 320x240 table-top frame, in the scene's coordinates (the origin inside the cloud)."""
+    scene = captures.tabletop_scene(objects=("3holes", "decimated-knight", "screwdriver", "spot", "cow"), seed=2,
+                                    mesh_dir=MESHES)
+    camera = scene.camera(width=320, height=240, focal=262.5, azimuth_deg=-65.0)
+    return captures.depth_frame(scene, camera, seed=0)
+
+
+def implied_inputs(points):
+    """What the pipeline hands `hints.implied`: the network-free patch normals, labels, areas."""
+    cloud = _core.prepare(points, None, k=dipole_rs.auto_k(points), method="jet", grid=0, min_patch_size=15,
+                          patch_size=30)
+    return cloud.coherent_patches(), cloud.labels, cloud.areas
+
+
+def test_a_world_frame_implies_its_camera(world_frame):
+    points = world_frame.points
+    lower, upper = points.min(axis=0), points.max(axis=0)
+    assert np.all(lower < 0) and np.all(upper > 0)  # the origin test cannot decide it
+    normals, labels, areas = implied_inputs(points)
+    implied = hints.implied(points, normals, labels, areas)
+    assert implied is not None and implied[0] == "viewpoint"
+    distance = np.linalg.norm(points - world_frame.sensor, axis=1).mean()
+    assert np.linalg.norm(implied[1] - world_frame.sensor) <= 0.15 * distance
+    again = hints.implied(points, normals, labels, areas)
+    np.testing.assert_array_equal(again[1], implied[1])  # deterministic
+    stats = hints.frame_statistics(points, normals, labels, areas)
+    assert stats["irregularity"] <= hints.FRAME_IRREGULARITY and stats["hidden"] <= hints.FRAME_HIDDEN
+
+
+def test_a_world_frame_faces_its_camera_without_hints(world_frame):
+    result = dipole_rs.orient_detailed(world_frame.points, network=False)
+    assert "viewpoint" in result.stats["implied_hint"]
+    score = captures.judged_score(np.asarray(result.normals, dtype=np.float64), world_frame.normals,
+                                  world_frame.sensor, world_frame.points, "rgbd")
+    assert score["outward"] >= 0.97
+
+
+@pytest.mark.parametrize("mesh, noise, density_ratio", [("spot", 0.0, 1.0), ("face", 0.003, 10.0)])
+def test_mesh_clouds_imply_no_viewpoint(mesh, noise, density_ratio):
+    # A closed mesh and an open one (noisy, tenfold density change: the density fit explains
+    # part of that): random samples are no lattice of rays, whatever centre is fitted.
+    points, _ = sample_cloud(load_mesh(MESHES / f"{mesh}.obj"), 6000, noise=noise, density_ratio=density_ratio, seed=3)
+    centred = points - points.mean(axis=0)  # the origin inside: only a fitted centre could decide
+    normals, labels, areas = implied_inputs(centred)
+    implied = hints.implied(centred, normals, labels, areas)
+    assert implied is None or implied[0] == "up"
+    stats = hints.frame_statistics(centred, normals, labels, areas)
+    assert stats is None or stats.get("irregularity", np.inf) > hints.FRAME_IRREGULARITY or stats["half_angle"] > hints.FRAME_HALF_ANGLE
+
+
+def test_estimate_viewpoint_checks_max_points():
+    points = np.random.default_rng(0).normal(size=(100, 3))
+    with pytest.raises(ValueError, match="max_points"):
+        estimate_viewpoint(points, points, max_points=10)
