@@ -273,10 +273,12 @@ def orient_detailed(
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
-        the orientation of its nearest representatives. 0 never subsamples. None (default):
-        a fifth of the points, at least 100 000 and at most 200 000 (`auto_max_points`: at 1M
-        points 200 000 representatives took cheburashka from 99.46% to 99.93% outward, cow
-        from 99.27% to 99.32%, for about 4 s more).
+        the orientation of its nearest representatives; then the points that came out least
+        confident (below 0.9) are oriented again at full resolution, with the confident points
+        around them as trusted signs (at most ``2 * max_points`` points in that pass). 0 never
+        subsamples. None (default): a fifth of the points, at least 100 000 and at most
+        200 000 (`auto_max_points`). At 1M points (bench clouds, 0.03% noise): cheburashka
+        99.93% -> 99.94% outward with the full-resolution pass, cow 99.32% -> 99.49%.
     progress : callable, optional
         ``progress(stage: str, fraction: float)`` called as the stages advance.
 
@@ -337,10 +339,15 @@ def orient_detailed(
         confidence=confidence,
     )
     # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
-    def evidence(rows, subset=slice(None)):
+    def evidence(rows, subset=slice(None), trusted=None):
+        known_mask = None if known is None else known[subset]
+        known_rows = None if normals is None else normals[subset]
+        if trusted is not None:  # (mask, oriented rows) of the subset: more signs to keep
+            known_mask = trusted[0] if known_mask is None else known_mask | trusted[0]
+            known_rows = trusted[1]  # they agree with every certain hint already
         return hints.prior(
             points[subset], rows, viewpoint=viewpoint if np.ndim(viewpoint) != 2 else viewpoint[subset], up=up,
-            known=None if known is None else known[subset], known_normals=None if normals is None else normals[subset],
+            known=known_mask, known_normals=known_rows,
             reference=None if reference_vectors is None else np.einsum("ij,ij->i", hints.unit_rows(rows), reference_vectors[subset]),
         )
 
@@ -348,20 +355,23 @@ def orient_detailed(
         out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
     else:
         reps = _core.representatives(points, max_points)
+        # Confidences always: the full-resolution pass needs them.
         rep_normals, rep_conf, stats = _orient_all(
-            points[reps], normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock, **options
+            points[reps], normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock,
+            **{**options, "confidence": True},
         )
         with clock("transfer"):
-            out, conf = _core.transfer_orientation(
-                points, normals, reps, rep_normals, None if rep_conf is None else rep_conf.astype(np.float64)
-            )
+            out, conf = _core.transfer_orientation(points, normals, reps, rep_normals, rep_conf.astype(np.float64))
             stats["oriented_points"] = len(reps)
             final = evidence(out)
             hints.enforce_certain(out, final)
-            if confidence and final is not None:
+            if final is not None:
                 # The representatives' confidences already carry the hints' backing; only the
                 # points a hint is certain about (now all agreeing with it) are certain.
                 conf = np.where(np.abs(final) >= hints.CERTAIN, 1.0, conf)
+            final = None
+        with clock("full resolution"):
+            stats.update(_full_resolution(points, out, conf, reps, max_points, evidence, options))
             # Large clouds: float32 copies made one at a time, each float64 original freed
             # before the next (three copies of a 10M cloud at once were the peak).
             normals = final = None
@@ -459,9 +469,14 @@ def _with_hints(conf, evidence):
     return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence):
+#: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
+#: winding numbers say nothing about the whole).
+NO_NESTING = (-1e300, 1e300)
+
+
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence, nesting=True):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
-    and the stage counts."""
+    and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting pass)."""
     with clock("prepare"):
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
@@ -495,6 +510,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             )
     prior = evidence(coherent)
     with clock("propagation"):
+        if not nesting:
+            options["nesting_band"] = NO_NESTING
         result = cloud.propagate(
             coherent, net_conf, prior, diffusion_passes=diffusion_passes, measure_agreement=confidence, **options
         )
@@ -546,6 +563,96 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}
     return out, conf, stats
+
+
+#: After transfer from representatives, points less confident than this are oriented again at
+#: full resolution (`_full_resolution`).
+FULL_RESOLUTION_BELOW = 0.9
+#: Their context: the points in the cells (this many representative spacings wide) that hold
+#: them and the cells around those.
+FULL_RESOLUTION_CELL = 4.0
+
+
+def _full_resolution(points, out, conf, reps, budget, evidence, options):
+    """Orient the least confident points of a large cloud again, at full resolution, in place.
+
+    The representatives' result is coarser than the cloud: where it is unsure (a part that
+    nearly touches another, a thin piece a few representative spacings wide) the full cloud
+    has the detail to decide. Those points and their surroundings (`FULL_RESOLUTION_CELL`) go
+    through the pipeline again, with every confident point there trusted as a known sign, so
+    the dipoles around the unsure points decide them; at most ``2 * budget`` points (the
+    least confident first). `out` (n, 3) and `conf` (n,) are updated; returns stats.
+    """
+    low = conf < FULL_RESOLUTION_BELOW
+    count = int(np.count_nonzero(low))
+    if count == 0:
+        return {"full_resolution_points": 0, "full_resolution_flips": 0}
+    cell = FULL_RESOLUTION_CELL * max(_median_spacing(points[reps]), np.finfo(float).tiny)
+    keys = _cell_keys(points, cell)
+    while True:
+        low_keys = np.unique(keys[low])
+        around = _dilated_cells(low_keys)
+        region = np.flatnonzero(np.isin(keys, around))
+        if len(region) <= 2 * budget or count <= 1:
+            break
+        # Too many unsure points for the budget: the least confident half of them.
+        count //= 2
+        low = conf <= np.partition(conf, count - 1)[count - 1]
+        low &= conf < FULL_RESOLUTION_BELOW
+    keys = None
+    sub_low = low[region]
+    sub_out = out[region]
+    oriented, sub_conf, _ = _orient_all(
+        points[region], sub_out, evidence=lambda rows: evidence(rows, region, trusted=(~sub_low, sub_out)),
+        clock=_Stages(lambda stage, fraction: None, {}),
+        **{**options, "refine": False, "thin_walls": False, "confidence": True,
+           "grid": _region_grid(points, reps, region, options["grid"], options["patch_size"])},
+        nesting=False,
+    )
+    changed = region[sub_low]
+    flips = int(np.count_nonzero(np.einsum("ij,ij->i", oriented[sub_low], out[changed]) < 0))
+    out[changed] = oriented[sub_low]
+    conf[changed] = sub_conf[sub_low]
+    return {"full_resolution_points": int(len(region)), "full_resolution_flips": flips}
+
+
+def _region_grid(points, reps, region, grid, patch_size):
+    """The patch grid for a region of a cloud that makes its cells as large (in the cloud's
+    units) as those of the whole cloud at full resolution: `grid` of the whole, or the grid
+    that gives about `patch_size` points a cell (occupied cells at a trial grid of 8, as the
+    core's automatic grid counts them, from the representatives: they fill the same cells)."""
+    lower, upper = points.min(axis=0), points.max(axis=0)
+    extent = float(np.max(upper - lower))
+    if not extent > 0:
+        return max(grid, 2)
+    if grid == 0:
+        trial = 8
+        cells = np.clip(np.floor((points[reps] - lower) / extent * trial), 0, trial - 1).astype(np.int64)
+        occupied = len(np.unique(cells[:, 0] * trial * trial + cells[:, 1] * trial + cells[:, 2]))
+        grid = trial * np.sqrt(max(len(points) / max(patch_size, 1), 1.0) / max(occupied, 1))
+    sub = points[region]
+    sub_extent = float(np.max(sub.max(axis=0) - sub.min(axis=0)))
+    return int(np.clip(round(grid * sub_extent / extent), 2, 256))
+
+
+def _cell_keys(points, cell, chunk=1_000_000):
+    """(n,) int64 key of the cubic cell of side `cell` holding each point (21 bits an axis)."""
+    lower = points.min(axis=0)
+    keys = np.empty(len(points), dtype=np.int64)
+    for start in range(0, len(points), chunk):
+        ijk = np.floor((points[start:start + chunk] - lower) / cell).astype(np.int64)
+        np.clip(ijk, 0, (1 << 21) - 2, out=ijk)
+        keys[start:start + chunk] = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+    return keys
+
+
+def _dilated_cells(keys):
+    """Sorted unique keys of the given cells and their 26 neighbours."""
+    mask = (1 << 21) - 1
+    ijk = np.stack([(keys >> 42) & mask, (keys >> 21) & mask, keys & mask], axis=1)
+    steps = np.array([(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1)])
+    near = np.clip((ijk[:, None, :] + steps[None]).reshape(-1, 3), 0, mask)
+    return np.unique((near[:, 0] << 42) | (near[:, 1] << 21) | near[:, 2])
 
 
 def _median_spacing(points):
