@@ -219,8 +219,12 @@ def run(quick, open3d_k, skip_open3d, skip_cc, diagnose):
         entry["reference_pca"] = entry["reference"] if entry["source"] == "real" else _core.estimate_normals(points, 30, "pca")
         r = dict(capture=entry["name"], source=entry["source"], kind=entry["kind"], points=len(points))
         t0 = time.perf_counter()
-        default = np.asarray(dipole_rs.orient(points), dtype=np.float64)
+        detailed = dipole_rs.orient_detailed(points)
         r["dipole_time"] = time.perf_counter() - t0
+        default = np.asarray(detailed.normals, dtype=np.float64)
+        # the hint the geometry implied (hints.implied), and the probe stage that found it
+        r["implied_hint"] = next(iter(detailed.stats.get("implied_hint", {})), None)
+        r["probe_time"] = detailed.timings.get("probe")
         r["dipole"] = score(entry, default)
         r["judged"] = r["dipole"]["judged"]
         if hints:
@@ -278,7 +282,8 @@ def render(rows, stages, setup, info, quick):
             r["capture"], f"{r['points']:,}", f"{r['judged']:,}",
             (pct(r.get("hint")) + f" ({r['hint_kind']})") if "hint" in r else "not run",
             fmt_seconds(r["hint_time"]) if "hint_time" in r else "—",
-            pct(r["dipole"]) + (f" (truth {truth:.4f})" if truth is not None else ""),
+            pct(r["dipole"]) + (f" (truth {truth:.4f})" if truth is not None else "")
+            + (f" (implied {r['implied_hint']})" if r.get("implied_hint") else ""),
             pct(r["dipole"], "sign_free"), fmt_seconds(r["dipole_time"]),
             pct(r.get("recovered")) if "recovered" in r else "—",
             pct(r.get("cc"), "sign_free") if "cc" in r else r.get("cc_error", "not run")[:40],
@@ -299,6 +304,8 @@ def render(rows, stages, setup, info, quick):
         "`orient(points, viewpoint=...)` with the camera centre estimated from the frame by "
         "`dipole_rs.sensor.estimate_viewpoint`, or the aircraft positions recovered from GPS time, scan angle and scan "
         "direction by `dipole_rs.sensor.viewpoints_from_scanlines` (time includes the estimate). "
+        "No hint: `implied` names the hint the geometry implied (`hints.implied`: origin or fitted camera centre "
+        "= viewpoint, height field = up). "
         f"CloudCompare: `-OCTREE_NORMALS AUTO -ORIENT_NORMS_MST {CC_MST_NEIGHBOURS}` headless, its time is the whole "
         "process (start-up and text I/O included); its MST is not deterministic: the same input scored 0.54-0.96 "
         "(sim frame A) and 0.93-0.99 (milk) over four runs of this bench. Open3D: `estimate_normals` + `orient_normals_consistent_tangent_plane`"
@@ -323,7 +330,8 @@ def render(rows, stages, setup, info, quick):
                   md_table(s_headers, s_rows, align=["l", "l"] + ["r"] * (len(s_headers) - 2)), "",
                   "The core's stages as `pipeline._orient_all` chains them (`_core.prepare`, the network's `coherent_patches`, "
                   "`_core.propagate`), on at most 100k representatives, without the prior that `orient` now adds on "
-                  "open clouds (`hints.implied`: a frame in sensor coordinates faces the origin, a height field +z), "
+                  "open clouds (`hints.implied`: a frame in sensor coordinates faces the origin, a height field +z, a frame "
+                  "in world coordinates its fitted camera centre), "
                   "scored on the judged points: "
                   "`normals > 30° off`: unoriented normals more than 30° from the truth (simulated only); "
                   "`inside patches`: judged points that disagree with their patch's majority (the coherence step's "
