@@ -30,11 +30,15 @@ def _evidence(points):
 
 def test_cell_keys_and_their_neighbours():
     points = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.5], [2.5, 0.1, 0.0], [0.9, 0.9, 0.9], [1.5, 1.2, 0.3]])
-    keys = pipeline._cell_keys(points, 1.0)
+    lower = points.min(axis=0)
+    keys = pipeline._cell_keys(points, 1.0, lower)
     assert keys[0] == keys[1] == keys[3] != keys[2]
     around = pipeline._dilated_cells(keys[:1])
     assert len(around) == 8  # the cell at the corner and its in-range neighbours (no negative index)
     assert keys[4] in around and keys[2] not in around and np.all(np.diff(around) > 0)
+    for chunk in (1, 2, 10):
+        assert list(pipeline._in_cells(points, 1.0, lower, around, chunk=chunk)) == [0, 1, 3, 4]
+    assert list(pipeline._in_cells(points, 1.0, lower, np.sort(keys[2:3]), chunk=2)) == [2]
 
 
 def test_unsure_flipped_cluster_is_put_right_and_sure_points_keep_their_sign():

@@ -362,21 +362,21 @@ def orient_detailed(
         )
         with clock("transfer"):
             out, conf = _core.transfer_orientation(points, normals, reps, rep_normals, rep_conf.astype(np.float64))
+            conf = conf.astype(np.float32)
             stats["oriented_points"] = len(reps)
             final = evidence(out)
             hints.enforce_certain(out, final)
             if final is not None:
                 # The representatives' confidences already carry the hints' backing; only the
                 # points a hint is certain about (now all agreeing with it) are certain.
-                conf = np.where(np.abs(final) >= hints.CERTAIN, 1.0, conf)
-            final = None
+                conf[np.abs(final) >= hints.CERTAIN] = 1.0
+            # Freed before the next pass (which trusts the signs of `out`, not these normals):
+            # three float64 copies of a 10M cloud at once were the peak.
+            normals = final = None
         with clock("full resolution"):
             stats.update(_full_resolution(points, out, conf, reps, max_points, evidence, options))
-            # Large clouds: float32 copies made one at a time, each float64 original freed
-            # before the next (three copies of a 10M cloud at once were the peak).
-            normals = final = None
             out = _unit_float32(out)
-            conf = np.ascontiguousarray(conf, dtype=np.float32) if confidence else None
+            conf = conf if confidence else None
     k = stats.pop("k")
     stats["points"] = n
     if ignored:
@@ -588,18 +588,16 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     if count == 0:
         return {"full_resolution_points": 0, "full_resolution_flips": 0}
     cell = FULL_RESOLUTION_CELL * max(_median_spacing(points[reps]), np.finfo(float).tiny)
-    keys = _cell_keys(points, cell)
+    lower = points.min(axis=0)
     while True:
-        low_keys = np.unique(keys[low])
-        around = _dilated_cells(low_keys)
-        region = np.flatnonzero(np.isin(keys, around))
+        around = _dilated_cells(np.unique(_cell_keys(points[low], cell, lower)))
+        region = _in_cells(points, cell, lower, around)
         if len(region) <= 2 * budget or count <= 1:
             break
         # Too many unsure points for the budget: the least confident half of them.
         count //= 2
         low = conf <= np.partition(conf, count - 1)[count - 1]
         low &= conf < FULL_RESOLUTION_BELOW
-    keys = None
     sub_low = low[region]
     sub_out = out[region]
     oriented, sub_conf, _ = _orient_all(
@@ -635,15 +633,23 @@ def _region_grid(points, reps, region, grid, patch_size):
     return int(np.clip(round(grid * sub_extent / extent), 2, 256))
 
 
-def _cell_keys(points, cell, chunk=1_000_000):
-    """(n,) int64 key of the cubic cell of side `cell` holding each point (21 bits an axis)."""
-    lower = points.min(axis=0)
-    keys = np.empty(len(points), dtype=np.int64)
+def _cell_keys(points, cell, lower):
+    """(n,) int64 key of the cubic cell of side `cell` (grid from `lower`) holding each point
+    (21 bits an axis)."""
+    ijk = np.floor((points - lower) / cell).astype(np.int64)
+    np.clip(ijk, 0, (1 << 21) - 2, out=ijk)
+    return (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
+
+
+def _in_cells(points, cell, lower, cells, chunk=1_000_000):
+    """Indices of the points that lie in the sorted `cells` (keys of `_cell_keys`), a chunk of
+    points at a time (no key array of the whole cloud)."""
+    found = []
     for start in range(0, len(points), chunk):
-        ijk = np.floor((points[start:start + chunk] - lower) / cell).astype(np.int64)
-        np.clip(ijk, 0, (1 << 21) - 2, out=ijk)
-        keys[start:start + chunk] = (ijk[:, 0] << 42) | (ijk[:, 1] << 21) | ijk[:, 2]
-    return keys
+        keys = _cell_keys(points[start:start + chunk], cell, lower)
+        at = np.minimum(np.searchsorted(cells, keys), len(cells) - 1)
+        found.append(start + np.flatnonzero(cells[at] == keys))
+    return np.concatenate(found) if found else np.zeros(0, dtype=np.int64)
 
 
 def _dilated_cells(keys):
