@@ -66,6 +66,12 @@ def test_nothing_unsure_nothing_done():
     stats = pipeline._full_resolution(points, out, conf, np.arange(0, 2000, 4), 500, _evidence(points), _options())
     assert stats == {"full_resolution_points": 0, "full_resolution_flips": 0}
     assert np.array_equal(out, truth)
+    # Unsure points, but representatives nearly as dense as the cloud: nothing to gain.
+    out[:50] *= -1
+    conf[:50] = 0.3
+    stats = pipeline._full_resolution(points, out, conf, np.arange(1200),
+                                      1000, _evidence(points), _options())
+    assert stats["full_resolution_points"] == 0 and np.array_equal(out[:50], -truth[:50])
 
 
 def test_large_path_reports_the_pass_and_stays_right():

@@ -568,6 +568,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
 #: After transfer from representatives, points less confident than this are oriented again at
 #: full resolution (`_full_resolution`).
 FULL_RESOLUTION_BELOW = 0.9
+#: ... when the cloud has at least this many points per representative (with fewer, the
+#: representatives already have nearly its detail).
+FULL_RESOLUTION_MIN_RATIO = 2.0
 #: Their context: the points in the cells (this many representative spacings wide) that hold
 #: them and the cells around those.
 FULL_RESOLUTION_CELL = 4.0
@@ -581,11 +584,12 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     has the detail to decide. Those points and their surroundings (`FULL_RESOLUTION_CELL`) go
     through the pipeline again, with every confident point there trusted as a known sign, so
     the dipoles around the unsure points decide them; at most ``2 * budget`` points (the
-    least confident first). `out` (n, 3) and `conf` (n,) are updated; returns stats.
+    least confident first), and only on clouds `FULL_RESOLUTION_MIN_RATIO` times denser than
+    the representatives. `out` (n, 3) and `conf` (n,) are updated; returns stats.
     """
     low = conf < FULL_RESOLUTION_BELOW
     count = int(np.count_nonzero(low))
-    if count == 0:
+    if count == 0 or len(points) < FULL_RESOLUTION_MIN_RATIO * len(reps):
         return {"full_resolution_points": 0, "full_resolution_flips": 0}
     cell = FULL_RESOLUTION_CELL * max(_median_spacing(points[reps]), np.finfo(float).tiny)
     lower = points.min(axis=0)
