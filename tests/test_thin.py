@@ -169,23 +169,99 @@ def test_wall_faces_flips_the_wrong_face_of_a_plate():
     fixed, flipped, evidence = thin.wall_faces(points, both_up)
     assert fixed.shape == points.shape and flipped.dtype == bool and evidence.shape == (len(points),)
     outward = np.einsum("ij,ij->i", fixed, truth) > 0
-    assert outward.mean() > 0.95
-    assert np.all(truth[flipped, 2] < 0)  # only the bottom face flipped
-    # Evidence is relative to the returned normals: the flipped points now agree.
-    assert np.all(evidence[flipped] > 0)
+    assert outward.mean() > 0.97
+    assert np.mean(truth[flipped, 2] < 0) > 0.99  # (nearly) only the bottom face flipped
+    # Evidence is relative to the returned normals: the flipped points it is sure about agree.
+    sure = flipped & (np.abs(evidence) >= thin.WALL_EVIDENCE)
+    assert sure.sum() > 0.8 * flipped.sum() and np.all(evidence[sure] > 0)
+    assert np.array_equal(fixed[flipped], -both_up[flipped]) and np.array_equal(fixed[~flipped], both_up[~flipped])
+
+
+def _outward(normals, truth):
+    return np.mean(np.einsum("ij,ij->i", normals, truth) > 0)
+
+
+def test_wall_faces_turns_a_wall_whose_faces_both_point_inward():
+    # Both faces towards the mid-surface: locally that is a gap, and only the winding number
+    # (the plate encloses its mid-surface) says it is a wall.
+    points, truth = _plate()
+    fixed, flipped, _ = thin.wall_faces(points, -truth)
+    faces = np.abs(truth[:, 2]) > 0.9  # the rims (about 5% of the points) are one sheet each
+    assert _outward(fixed[faces], truth[faces]) > 0.99 and not flipped[~faces].any()
+
+
+def _gap(gap_spacings=1.5, n=8000, seed=0):
+    """Two 0.5 x 1 x 1 boxes side by side, `gap_spacings` point spacings of air between them."""
+    import trimesh
+
+    area = 2 * (2 * 0.5 + 1.0) * 1.0 * 2  # two boxes of 0.5 x 1 x 1
+    gap = gap_spacings * np.sqrt(area / n)
+    a, b = _box([0.5, 1.0, 1.0]), _box([0.5, 1.0, 1.0])
+    a.apply_translation([-0.25 - gap / 2, 0.0, 0.0])
+    b.apply_translation([0.25 + gap / 2, 0.0, 0.0])
+    mesh = trimesh.util.concatenate([a, b])
+    points, truth = _cloud(mesh, n, seed=seed)
+    facing = (np.abs(points[:, 0]) < gap) & (np.abs(truth[:, 0]) > 0.9)  # the two faces across the gap
+    return points, truth, facing
 
 
 def test_wall_faces_leaves_right_walls_gaps_and_single_sheets_alone():
     points, truth = _plate()
     fixed, flipped, _ = thin.wall_faces(points, truth)  # already right
     assert flipped.mean() < 0.005
-    # Two sheets facing each other across air (the inner sides of two fingers): normals point
-    # at each other; the side rule would call both wrong, and nothing must flip.
-    _, flipped, _ = thin.wall_faces(points, -truth)
-    assert flipped.mean() < 0.01
+    # Two sheets facing each other across air: the side rule calls both wrong, the winding
+    # number says they are right.
+    points, truth, facing = _gap()
+    evidence = thin.side_evidence(points, truth)
+    assert np.mean(evidence[facing] < 0) > 0.8  # the rule alone is wrong there
+    fixed, flipped, _ = thin.wall_faces(points, truth)
+    assert flipped[facing].mean() < 0.01 and _outward(fixed, truth) > 0.995
     sphere, radial = _sphere(4000)
     _, flipped, _ = thin.wall_faces(sphere, radial)
     assert not flipped.any()
+
+
+def test_wall_faces_turns_a_gap_read_as_a_wall():
+    # The faces across the gap turned into the boxes (as the side rule would have them): the
+    # winding number inside the boxes says they belong the other way.
+    points, truth, facing = _gap()
+    wrong = np.where(facing[:, None], -truth, truth)
+    said = facing & (np.abs(thin.side_evidence(points, wrong)) >= thin.REGION_EVIDENCE)
+    assert said.sum() > 0.8 * facing.sum()
+    fixed, flipped, _ = thin.wall_faces(points, wrong)
+    assert _outward(fixed[said], truth[said]) > 0.99  # the rest has no evidence: left alone
+    assert not flipped[~facing].any()
+
+
+def test_wall_faces_grows_into_a_noisy_plate_one_spacing_thick():
+    # 0.3 spacings of noise on a wall 1 spacing thick: the two-sheet split is unclear at most
+    # points, so the side rule says nothing there; growth gives them their face by position.
+    n = 8000
+    points, truth = _plate(walls=1.0, n=n, noise=0.003, seed=3)  # 0.3% of the diagonal, as the bench
+    both_up = np.where(truth[:, 2:3] >= 0, truth, -truth)
+    evidence = thin.side_evidence(points, both_up)
+    assert np.mean(evidence == 0) > 0.3
+    grown, _, _ = thin.wall_faces(points, both_up)
+    fixed, _, _ = thin.wall_faces(points, both_up, grow=False)
+    assert _outward(grown, truth) > 0.85 and _outward(grown, truth) > _outward(fixed, truth) + 0.1
+    # Deterministic.
+    again, _, _ = thin.wall_faces(points, both_up)
+    assert np.array_equal(grown, again)
+
+
+def test_components_of_a_mask():
+    # Two rows of points along x, far apart in y: two pieces; a piece under the minimum drops.
+    x = np.arange(30.0)
+    points = np.vstack([np.c_[x, np.zeros(30), np.zeros(30)], np.c_[x[:10], np.full(10, 100.0), np.zeros(10)]])
+    normals = np.tile([0.0, 0.0, 1.0], (40, 1))
+    normals[5] = (1.0, 0.0, 0.0)  # not parallel to its neighbours: cut off, and alone
+    knn = _core.knn(points, 5)
+    labels = thin._components(np.ones(40, bool), knn[:, 1:], normals, 0.7, 5)
+    assert labels[5] == -1 and np.all(labels[30:] == labels[30]) and labels[30] >= 0
+    assert len(set(labels[:5])) == 1 and len(set(labels[6:30])) == 1 and labels[0] != labels[30]
+    mask = np.ones(40, bool)
+    mask[30:] = False
+    assert np.all(thin._components(mask, knn[:, 1:], normals, 0.7, 5)[30:] == -1)
 
 
 def test_wall_faces_bad_input():
@@ -196,6 +272,8 @@ def test_wall_faces_bad_input():
         thin.wall_faces(points, truth, share=2)
     with pytest.raises(ValueError, match="rows"):
         thin.wall_faces(points, truth[:-1])
+    with pytest.raises(TypeError, match="grow"):
+        thin.wall_faces(points, truth, grow="yes")
 
 
 def test_orient_gets_both_faces_of_a_thin_plate():

@@ -388,18 +388,58 @@ def _knn(knn, n, k):
 WALL_EVIDENCE = 0.6
 #: A face is flipped when at least this share of its neighbours with strong evidence agree with it.
 WALL_AGREEING_SHARE = 0.25
+#: Evidence at least this strong puts a point in a wall region (the rule is about 98% right there).
+REGION_EVIDENCE = 0.3
+#: Wall regions and growth seeds need at least this many points; smaller pieces keep the
+#: neighbour rule (`share`).
+MIN_REGION = 20
+#: Two points are in one region when their normals are within about 45 degrees of parallel
+#: (either sign: the two faces of a wall are anti-parallel).
+REGION_PARALLEL = 0.7
+#: A region's two readings (wall or gap) must differ by this much in mean distance from the
+#: on-surface winding-number level, or the region keeps the neighbour rule.
+LEVEL_MARGIN = 0.03
+#: Points whose winding number gives the cloud's on-surface level (an even sample).
+LEVEL_SAMPLE = 3000
+#: At most about this many points a region (an even subsample) judge its two readings.
+REGION_QUERIES = 1500
+#: Neighbours of the growth step (the first of the given kNN graph) and its passes.
+GROW_K = 20
+GROW_PASSES = 30
 
 
-def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE):
-    """Flip the face of a thin wall that came out with its other face's sign.
+def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True):
+    """Orient both faces of thin walls: the side of the mid-surface, wall or gap by the winding number.
 
     Propagation can give both faces of a wall one or two spacings thick the same sign: their
     dipoles cancel from afar, and nearby each face's field is the other's. The side of the
-    local mid-surface (`side_evidence`) then says that one face is right and the other wrong.
-    A point with strong evidence against its sign is flipped when a fair share
-    (`share`) of its neighbours with strong evidence agree with theirs: that is the right face
-    beside it. Where all of them disagree, the two sheets face each other across a gap of air
-    (the inner sides of two fingers), not a wall, and the rule does not apply: nothing flips.
+    local mid-surface (`side_evidence`) says which way each face of a wall points, but it cannot
+    tell a wall (material between the sheets) from a gap (air between them, e.g. an arm against
+    a body, the slots of a comb), where both faces point the other way. Three steps:
+
+    1. **Regions.** Points with evidence of at least `REGION_EVIDENCE` in magnitude, connected
+       through kNN edges with near-parallel normals, form regions (a whole plate is one). Each
+       region of at least `MIN_REGION` points is read both ways: as a wall (every strong enough
+       point away from the mid-surface) and as a gap (every such point towards it). The reading
+       kept is the one whose generalised winding number, at the region's points and their
+       nearest neighbours, lies nearer the cloud's on-surface level (the median over an even
+       sample): the faces of a wall read as a gap, or of a gap read as a wall, put the winding
+       number half a turn off it. This also fixes a wall whose faces both came out inward,
+       which no local rule can tell from a gap.
+    2. **Small pieces** and regions whose two readings are about equally consistent
+       (`LEVEL_MARGIN`) keep the neighbour rule: a point with strong evidence against its
+       sign (`strong`) is flipped when a fair share (`share`) of its neighbours with strong
+       evidence agree with theirs (that is the right face beside it); where all disagree,
+       nothing flips.
+    3. **Growth** (`grow`): on a noisy wall about one spacing thick the two-sheet split is
+       unclear at most points, so most get no evidence. Starting from the points whose strong
+       evidence agrees with their (now final) sign, in groups of at least `MIN_REGION`, each
+       point without strong evidence takes the sign its trusted neighbours give it by
+       position: the same as a neighbour that lies on its own face (less than half the wall's
+       thickness behind it), the opposite of one on the other face (half to one and a half
+       thicknesses behind it), counting only near-parallel neighbours and needing both faces
+       among them; decided points become trusted, for `GROW_PASSES` passes. The thickness is
+       the median offset between trusted neighbours with opposite normals.
 
     Parameters
     ----------
@@ -409,11 +449,13 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
     knn : (n, m) int, optional
         Nearest neighbours, itself first (`dipole_rs._core.knn`); computed when None.
     k : int, optional
-        Neighbours of the side evidence and of the vote.
+        Neighbours of the side evidence, the regions and the neighbour rule (at least 12).
     strong : float, optional
-        Evidence magnitude that counts, in (0, 1].
+        Evidence magnitude of the neighbour rule and of growth seeds, in (0, 1].
     share : float, optional
         Least share of agreeing neighbours among those with strong evidence, in (0, 1].
+    grow : bool, optional
+        Run step 3.
 
     Returns
     -------
@@ -442,6 +484,8 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
     for name, value in (("strong", strong), ("share", share)):
         if not isinstance(value, (int, float, np.integer, np.floating)) or not 0.0 < float(value) <= 1.0:
             raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
+    if not isinstance(grow, (bool, np.bool_)):
+        raise TypeError(f"grow must be True or False, got {grow!r}")
     n = len(points)
     k = _int(k, "k", 12)
     if knn is None and n >= 12:
@@ -450,13 +494,161 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
         knn = _core.knn(np.ascontiguousarray(points), min(k, n))
     evidence = side_evidence(points, normals, knn, k=k)
     out = np.array(normals, dtype=np.float64)
+    flipped = np.zeros(n, dtype=bool)
     if n < 12:
-        return out, np.zeros(n, dtype=bool), evidence
-    neighbours = _knn(knn, n, min(k, n))[:, 1:]
+        return out, flipped, evidence
+    knn = _knn(knn, n, min(k, n))
+    neighbours = knn[:, 1:]
     covered = np.abs(evidence) >= strong
     agreeing = covered & (evidence > 0)
     counted = covered[neighbours].sum(axis=1)
-    flipped = covered & (evidence < 0) & (counted > 0) & (agreeing[neighbours].sum(axis=1) >= share * np.maximum(counted, 1))
-    out[flipped] *= -1.0
+    neighbour_rule = covered & (evidence < 0) & (counted > 0) & (agreeing[neighbours].sum(axis=1) >= share * np.maximum(counted, 1))
+    regional = np.abs(evidence) >= REGION_EVIDENCE
+    region = _components(regional, neighbours, out, REGION_PARALLEL, MIN_REGION)
+    small = neighbour_rule & (region < 0)
+    out[small] *= -1.0
+    flipped |= small
+    if (region >= 0).any():
+        out, flipped = _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule)
+    if grow:
+        out, flipped = _grow(points, out, flipped, np.where(flipped, -evidence, evidence), neighbours[:, :GROW_K], strong)
     return out, flipped, np.where(flipped, -evidence, evidence)
 
+
+def _components(mask, neighbours, normals, parallel, minimum):
+    """(n,) int64 labels 0.. of the pieces of `mask` connected through kNN edges whose normals
+    are within ``|n_i . n_j| >= parallel``, -1 outside `mask` and for pieces under `minimum`
+    points (labels of the kept pieces are consecutive)."""
+    n = len(mask)
+    labels = np.full(n, -1, dtype=np.int64)
+    idx = np.flatnonzero(mask)
+    if len(idx) < minimum:
+        return labels
+    nb = neighbours[idx]
+    keep = mask[nb] & (np.abs(np.einsum("ij,ikj->ik", normals[idx], normals[nb])) >= parallel)
+    a = np.repeat(idx, keep.sum(axis=1))
+    b = nb[keep]
+    # Minimum-label propagation over the symmetric edges, with pointer jumping.
+    lab = np.arange(n, dtype=np.int64)
+    while True:
+        new = lab.copy()
+        np.minimum.at(new, a, lab[b])
+        np.minimum.at(new, b, lab[a])
+        new = new[new]
+        if np.array_equal(new, lab):
+            break
+        lab = new
+    roots, piece, size = np.unique(lab[idx], return_inverse=True, return_counts=True)
+    kept = size >= minimum
+    renumber = np.where(kept, np.cumsum(kept) - 1, -1)
+    labels[idx] = renumber[piece]
+    return labels
+
+
+def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
+    """Step 1 of `wall_faces`: each region as a wall or a gap, by the winding number."""
+    from . import _core
+
+    n = len(points)
+    # Areas of the 20 nearest neighbours' disc and a softening of one spacing (the pipeline's).
+    radius = np.linalg.norm(points[knn[:, min(GROW_K, knn.shape[1]) - 1]] - points, axis=1)
+    areas = np.pi * radius * radius / GROW_K
+    softening = float(np.sqrt(np.mean(areas)))
+
+    def winding(queries, normals):
+        return _core.winding_number(np.ascontiguousarray(points[queries]), points, normals, areas, theta=0.5, softening=softening)
+
+    inside = region >= 0
+    decisive = inside & (np.abs(evidence) >= REGION_EVIDENCE)
+    wall = decisive & (evidence < 0)
+    out[wall] *= -1.0  # read every region as a wall
+    flipped ^= wall
+    # Where each region is judged: its points and their nearest neighbours (a face's sign shows
+    # in the winding number at the other face), at most `REGION_QUERIES` of them a region.
+    judged = region.copy()
+    near = region[knn[:, 1 : GROW_K + 1]]
+    outside = (judged < 0) & (near >= 0).any(axis=1)
+    judged[outside] = near[outside, np.argmax(near[outside] >= 0, axis=1)]
+    count = region.max() + 1
+    queries = np.flatnonzero(judged >= 0)
+    size = np.bincount(judged[queries], minlength=count)
+    # An even, deterministic subsample of each large region's queries.
+    stride = np.maximum(size // REGION_QUERIES, 1)[judged[queries]]
+    queries = queries[np.arange(len(queries)) % stride == 0]
+    which = judged[queries]
+    sample = np.linspace(0, n - 1, min(n, LEVEL_SAMPLE)).astype(np.int64)
+    as_wall = winding(np.concatenate([sample, queries]), out)
+    level = float(np.median(as_wall[: len(sample)]))
+    as_gap = out.copy()
+    as_gap[decisive] *= -1.0
+    total = np.maximum(np.bincount(which, minlength=count), 1)
+    off_wall = np.bincount(which, weights=np.abs(as_wall[len(sample):] - level), minlength=count) / total
+    off_gap = np.bincount(which, weights=np.abs(winding(queries, as_gap) - level), minlength=count) / total
+    gap = (off_gap < off_wall)[region]
+    turn = decisive & gap
+    out[turn] *= -1.0
+    flipped ^= turn
+    unsure = inside & (np.abs(off_gap - off_wall) < LEVEL_MARGIN)[region]
+    if unsure.any():
+        # Neither reading is clearly more consistent: back to the given signs, then the
+        # neighbour rule.
+        back = unsure & flipped
+        out[back] *= -1.0
+        flipped[back] = False
+        rule = unsure & neighbour_rule
+        out[rule] *= -1.0
+        flipped[rule] = True
+    return out, flipped
+
+
+def _grow(points, out, flipped, evidence, neighbours, strong):
+    """Step 3 of `wall_faces`: signs by position from trusted neighbours on noisy walls."""
+    trusted = evidence >= strong
+    seeds = _components(trusted, neighbours, out, REGION_PARALLEL, MIN_REGION)
+    trusted = seeds >= 0
+    if trusted.sum() < MIN_REGION:
+        return out, flipped
+    t_idx = np.flatnonzero(trusted)
+    t_nb = neighbours[t_idx]
+    opposite = trusted[t_nb] & (np.einsum("ij,ikj->ik", out[t_idx], out[t_nb]) < -0.8)
+    if opposite.sum() < MIN_REGION:
+        return out, flipped
+    # Thickness: how far behind a trusted point its trusted neighbours of opposite normal lie.
+    behind = -np.einsum("ij,ikj->ik", out[t_idx], points[t_nb] - points[t_idx][:, None, :])
+    thickness = float(np.median(behind[opposite]))
+    if thickness <= 0:
+        return out, flipped
+    half = 0.5 * thickness
+    # Heights of every point over its neighbours along their normals, and the normals' dot
+    # products, for the signs as they are now; a flip only changes signs (`sign`).
+    height = np.einsum("ikj,ikj->ik", out[neighbours], points[:, None, :] - points[neighbours])
+    aligned = np.einsum("ij,ikj->ik", out, out[neighbours])
+    parallel = np.abs(aligned) >= 0.8
+    sign = np.ones(len(points))
+    open_ = np.abs(evidence) < strong
+    for _ in range(GROW_PASSES):
+        cand = np.flatnonzero(open_)
+        nb = neighbours[cand]
+        usable = trusted[nb]
+        ok = usable.mean(axis=1) >= 0.15
+        cand, nb, usable = cand[ok], nb[ok], usable[ok]
+        if not len(cand):
+            break
+        d = height[cand] * sign[nb]
+        dot = aligned[cand] * sign[nb] * sign[cand][:, None]
+        same = d > -half
+        other = (d <= -half) & (d > -3.0 * half)
+        weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel[cand] & (same | other))
+        total = weight.sum(axis=1)
+        vote = (np.sign(dot) * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum(total, 1e-12)
+        decided = (np.abs(vote) >= 0.5) & (total >= 2.0) & ((weight * other).sum(axis=1) >= 1.0) & ((weight * same).sum(axis=1) >= 1.0)
+        if not decided.any():
+            break
+        turn = cand[decided & (vote < 0)]
+        sign[turn] *= -1.0
+        trusted[cand[decided]] = True
+        open_[cand[decided]] = False
+    turned = sign < 0
+    out[turned] *= -1.0
+    flipped ^= turned
+    return out, flipped
