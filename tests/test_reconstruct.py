@@ -158,11 +158,14 @@ def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
 
 def test_refit_k():
     refit_k = reconstruct_module.refit_k
-    assert refit_k(fibonacci_sphere(3000)[0]) is None  # clean: the orientation's k is kept
+    clean = fibonacci_sphere(3000)[0]  # auto_k 20: a clean cloud's fits reach less far
+    assert dipole_rs.auto_k(clean) == 20 and refit_k(clean) == 15
     noisy = _noisy_sphere(0.03)[0]
-    assert refit_k(noisy) == round(1.5 * dipole_rs.auto_k(noisy)) > 40
+    assert refit_k(noisy) == round(2 * dipole_rs.auto_k(noisy)) > 50
     small = _noisy_sphere(0.05, n=1500)[0]  # clean k is n / 100 = 15 below 2000 points
-    assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(1.5 * dipole_rs.auto_k(small))
+    assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(2 * dipole_rs.auto_k(small))
+    assert refit_k(fibonacci_sphere(800)[0]) == 10  # at least 10 (auto_k 10 -> 7.5)
+    assert refit_k(fibonacci_sphere(8)[0]) == 8  # at most the point count
     with pytest.raises(ValueError, match="points"):
         refit_k(noisy[:, :2])
 
@@ -186,9 +189,9 @@ def test_refit_normals_keeps_signs_and_smooths_directions():
     assert error(refitted) < error(given)  # smoother directions, a smoother surface
     unchanged = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=False)
     np.testing.assert_array_equal(unchanged.vertices, given.vertices)
-    # a clean cloud is not refitted even when asked
+    # a clean cloud is refitted over fewer neighbours
     clean, normals = fibonacci_sphere(3000)
-    assert dipole_rs.reconstruct(clean, normals, depth=6, refit_normals=True).metadata["refit_k"] is None
+    assert dipole_rs.reconstruct(clean, normals, depth=6, refit_normals=True).metadata["refit_k"] == 15
 
 
 def test_orienting_itself_refits_a_noisy_cloud():

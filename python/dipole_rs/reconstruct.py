@@ -25,12 +25,19 @@ the mean Chamfer distance with the true normals by 14% on clean clouds, 11% at 0
 True normals gain more from less screening than estimated ones, so the ratio of the two grows
 on noisy clouds even as both distances fall (``bench/reconstruct.py`` reports both weights).
 
-Normals estimated for orientation (`refit_normals`) are refitted on noisy clouds with jets over
-1.5 times the neighbours. This is a trade, not a gain on average: over 12 noisy clouds it
-lowered the Chamfer distance of smooth shapes by 1-3.5% and raised it by 1.5-3% on shapes with
-sharp edges or thin parts (fandisk, cheburashka), the mean unchanged (within 0.2%); it is what
-makes dipole-rs's surfaces better than Open3D's (PCA normals at the same k) on the smooth
-shapes as well.
+Normals estimated for orientation (`refit_normals`) are fitted again for the surface, each
+point's jet over only those neighbours whose given normal lies within 32 degrees of its own
+(``REFIT_AGREEMENT``): a neighbourhood then stops at a sharp edge and at the far side of a thin
+part instead of rounding both, and it can reach further on a noisy cloud (twice the
+orientation's k, ``NOISY_REFIT_SCALE``) and less far on a clean one (0.75 times,
+``CLEAN_REFIT_SCALE``). On the benchmark's clouds (``bench/reconstruct.py``) this lowered the
+Chamfer distance of noisy clouds by about 8% on average against plain jets over 1.5 times the
+neighbours (the previous refit; fandisk at 0.6% noise by 20%, smooth shapes by 0-5%) and of
+clean clouds by about 4%. Plain jets over larger neighbourhoods smooth smooth shapes but round
+sharp edges and thin parts; iid angular noise, by contrast, hardly matters to Poisson (true
+normals with 10 degrees of random error: +0.5%): what costs is error correlated over a
+neighbourhood, the rounding at features above all (the true normals averaged over the
+orientation's k neighbours were as far from the truth as the estimated ones on fandisk).
 
 Measured and left out: weighting the samples by the orientation's confidence (PoissonRecon's
 ``--confidence``) or dropping the least confident ones (both made the surfaces worse: the
@@ -48,7 +55,8 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int
 
-__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k"]
+__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
+           "refit_directions"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
@@ -58,6 +66,17 @@ CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 16.0, 1.0
 #: The noise, in point spacings, at which `default_point_weight` reaches its low weight: it is
 #: ``(UNIT_WEIGHT_NOISE / noise)^2`` in between (inverse to the noise variance).
 UNIT_WEIGHT_NOISE = 0.37
+#: Neighbours of the refit of estimated normals, as multiples of `dipole_rs.auto_k`: a noisy
+#: cloud's fits reach further (the noise averages out), a clean cloud's less far (detail).
+NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.0, 0.75
+#: A neighbour joins a point's refit only when their given normals agree this well (cosine;
+#: 0.85 is 32 degrees): fits stop at sharp edges and at the far side of thin parts.
+REFIT_AGREEMENT = 0.85
+#: Fewest agreeing neighbours (the point included) of a refit; with fewer, or a degenerate
+#: fit, the given direction is kept.
+_REFIT_MIN_NEIGHBOURS = 10
+#: Points refitted per block (bounds the temporaries: block x k x 6 floats).
+_REFIT_BLOCK = 4096
 #: Neighbours of the noise estimate, and at most this many points sampled for it (as in the
 #: core's `auto_k`, so both see the same noise).
 _NOISE_K, _NOISE_SAMPLE = 10, 20_000
@@ -159,14 +178,13 @@ def noise_in_spacings(points):
 
 
 def refit_k(points):
-    """Neighbours `reconstruct` refits estimated normals with: None for a clean cloud.
+    """Neighbours `reconstruct` refits estimated normals with.
 
-    ``round(1.5 * k)`` (at most the point count) for ``k = dipole_rs.auto_k(points)`` when k
-    is above its clean value (``clip(n // 100, 10, 20)``; k grows with the noise), None
-    otherwise. On the
-    benchmark's noisy clouds this smoothed smooth shapes' surfaces (1-3.5% lower Chamfer
-    distance) and rounded sharp edges and thin parts (1.5-3% higher), the mean unchanged;
-    on clean clouds larger neighbourhoods only lost detail (see the module notes).
+    ``round(2 * k)`` on a noisy cloud and ``round(0.75 * k)`` on a clean one, for
+    ``k = dipole_rs.auto_k(points)`` (a cloud is noisy when k is above its clean value,
+    ``clip(n // 100, 10, 20)``: k grows with the noise), at least 10 and at most the point
+    count. Each fit uses only the neighbours whose given normal agrees with the point's (see
+    `reconstruct`'s `refit_normals`), so the wider noisy neighbourhoods stop at sharp edges.
 
     Parameters
     ----------
@@ -174,16 +192,115 @@ def refit_k(points):
 
     Returns
     -------
-    int or None
+    int
     """
     from .pipeline import auto_k
 
     points = as_rows(points, "points")
     k = auto_k(points)
     clean_k = int(np.clip(len(points) // 100, 10, 20))
-    if k <= clean_k:
-        return None
-    return int(min(round(1.5 * k), len(points)))
+    scale = NOISY_REFIT_SCALE if k > clean_k else CLEAN_REFIT_SCALE
+    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points)))
+
+
+def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
+    """Normals fitted again, each over only the neighbours whose given normal agrees with its own.
+
+    For every point, a degree-2 jet (height function over the PCA plane of the neighbourhood,
+    centred on the point) is fitted to those of its ``k`` nearest neighbours (itself included)
+    whose given normal has a cosine of at least ``agreement`` with its given normal; its
+    normal at the point takes the side of the given one. A neighbourhood thus stops at a sharp
+    edge (the other face's normals disagree) and at the far side of a thin part (opposite
+    normals). Where fewer than 10 neighbours agree, or the fit is degenerate, the given normal
+    is kept.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    normals : (n, 3) array_like of float
+        Oriented normals (estimates: their directions are refitted, their signs kept); zero
+        rows are an error.
+    k : int
+        Neighbours considered for each fit (3 to n).
+    agreement : float, optional
+        Least cosine between two given normals for one point to join the other's fit
+        (0.85, the default, is 32 degrees; -1 uses every neighbour).
+
+    Returns
+    -------
+    (n, 3) float64
+        Unit normals.
+    """
+    from . import _core
+
+    points, normals = as_points_and_normals(points, normals)
+    if normals is None:
+        raise TypeError("refit_directions needs normals (their signs and agreement guide the fit)")
+    k = positive_int(k, "k", minimum=3, maximum=max(len(points), 3))
+    if isinstance(agreement, bool) or not isinstance(agreement, (int, float, np.integer, np.floating)):
+        raise TypeError(f"agreement must be a number, got {agreement!r:.60}")
+    agreement = float(agreement)
+    if not -1.0 <= agreement <= 1.0:
+        raise ValueError(f"agreement must be a cosine in [-1, 1], got {agreement}")
+    normals = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(normals, axis=1)
+    zero = ~(length > 0)
+    if zero.any():
+        raise ValueError(
+            f"normals: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}"
+        )
+    normals = normals / length[:, None]
+    n = len(points)
+    if n < _REFIT_MIN_NEIGHBOURS:
+        return normals.copy()
+    # Fit in a centred unit frame (scale-free tolerances, no cancellation far from the origin).
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    scale = float(np.max(hi - lo))
+    if not scale > 0:
+        return normals.copy()
+    local = (points - (lo + hi) / 2) / scale
+    neighbours = _core.knn(local, k).astype(np.intp, copy=False)  # (n, k), each point first
+    out = normals.copy()
+    for start in range(0, n, _REFIT_BLOCK):
+        rows = slice(start, min(start + _REFIT_BLOCK, n))
+        out[rows] = _agreeing_jets(local, normals, neighbours[rows], local[rows], normals[rows], agreement)
+    return out
+
+
+def _agreeing_jets(points, normals, neighbours, centres, given, agreement):
+    """`refit_directions` for one block: ``neighbours`` (m, k) indices, ``centres`` and
+    ``given`` (m, 3) the block's points and unit normals."""
+    near = points[neighbours]  # (m, k, 3)
+    mask = np.einsum("mkj,mj->mk", normals[neighbours], given) >= agreement
+    mask[:, 0] = True  # the point itself
+    weight = mask.astype(np.float64)
+    count = weight.sum(axis=1)
+    centroid = np.einsum("mk,mkj->mj", weight, near) / count[:, None]
+    spread = (near - centroid[:, None]) * weight[..., None]
+    _, frames = np.linalg.eigh(np.einsum("mki,mkj->mij", spread, spread))  # ascending eigenvalues
+    plane_normal, minor, major = frames[:, :, 0], frames[:, :, 1], frames[:, :, 2]
+    offset = near - centres[:, None]  # the jet is centred on the point
+    x = np.einsum("mki,mi->mk", offset, major)
+    y = np.einsum("mki,mi->mk", offset, minor)
+    z = np.einsum("mki,mi->mk", offset, plane_normal)
+    radius = np.sqrt(np.max((x * x + y * y) * weight, axis=1))
+    safe = np.where(radius > 0, radius, 1.0)[:, None]
+    x, y = x / safe, y / safe
+    basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)  # (m, k, 6)
+    gram = np.einsum("mk,mka,mkb->mab", weight, basis, basis)
+    rhs = np.einsum("mk,mka,mk->ma", weight, basis, z)
+    # A fit is used where it is well determined: enough agreeing points and a Gram matrix far
+    # from singular (points on a line or two scan lines leave the quadratic undetermined).
+    eigenvalues = np.linalg.eigvalsh(gram)
+    usable = (count >= _REFIT_MIN_NEIGHBOURS) & (radius > 0) & (eigenvalues[:, 0] > 1e-6 * eigenvalues[:, -1])
+    gram[~usable] = np.eye(6)
+    coefficients = np.linalg.solve(gram, rhs[..., None])[..., 0]
+    slope_x = coefficients[:, 1] / safe[:, 0]
+    slope_y = coefficients[:, 2] / safe[:, 0]
+    fitted = plane_normal - slope_x[:, None] * major - slope_y[:, None] * minor
+    fitted /= np.linalg.norm(fitted, axis=1, keepdims=True)
+    fitted *= np.where(np.einsum("ij,ij->i", fitted, given) < 0, -1.0, 1.0)[:, None]
+    return np.where(usable[:, None], fitted, given)
 
 
 def reconstruct(
@@ -231,14 +348,15 @@ def reconstruct(
         measured ten times slower than one (73 s against 7.5 s for 15k points); pass more on
         a machine of your own.
     refit_normals : bool, optional
-        Treat the normals as estimates and, on a noisy cloud (one whose `dipole_rs.auto_k` is
-        above its clean value, 20 from 2000 points on), fit their directions again with jets
-        over 1.5 times as many neighbours (`refit_k`), keeping only their signs: each refitted
-        normal takes the side of the given one. On a clean cloud nothing changes. On the
-        benchmark's noisy clouds this lowered the Chamfer distance of smooth shapes by 1-3.5%
-        and raised it by 1.5-3% on shapes with sharp edges or thin parts, the mean unchanged
-        (``bench/reconstruct.py``). None (default) refits when `normals` is None (the normals are
-        then `dipole_rs.orient`'s own) and uses given normals as they are; pass True for
+        Treat the normals as estimates and fit their directions again for the surface,
+        keeping only their signs (`refit_directions`): each point's jet uses those of its
+        `refit_k` nearest neighbours (twice `dipole_rs.auto_k` on a noisy cloud, 0.75 times
+        on a clean one) whose given normal is within 32 degrees of its own, so fits stop at
+        sharp edges and at the far side of thin parts. On the benchmark's clouds this lowered
+        the Chamfer distance by about 8% on noisy clouds and 4% on clean ones against the
+        previous refit (plain jets over 1.5 times the neighbours, noisy clouds only;
+        ``bench/reconstruct.py``). None (default) refits when `normals` is None (the normals
+        are then `dipole_rs.orient`'s own) and uses given normals as they are; pass True for
         normals from `dipole_rs.orient` (the CLI's ``--mesh`` does), False to keep estimated
         directions as they are.
     orient_options : dict, optional
@@ -332,10 +450,7 @@ def reconstruct(
         raise DipoleRsError("reconstruct: all points coincide")
     surface_k = refit_k(points) if refit_normals else None
     if surface_k is not None:
-        from .pipeline import estimate_normals
-
-        refitted = estimate_normals(points, k=surface_k).astype(np.float64)
-        normals = np.where((np.einsum("ij,ij->i", refitted, normals) < 0)[:, None], -refitted, refitted)
+        normals = refit_directions(points, normals, surface_k)
     local = (points - centre) / scale
     if depth is None:
         depth = default_depth(len(points))

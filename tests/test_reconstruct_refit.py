@@ -1,0 +1,101 @@
+"""dipole_rs.reconstruct.refit_directions: jets over the neighbours whose normals agree."""
+
+import importlib
+
+import numpy as np
+import pytest
+
+import dipole_rs
+
+from conftest import fibonacci_sphere
+
+reconstruct_module = importlib.import_module("dipole_rs.reconstruct")
+refit_directions = reconstruct_module.refit_directions
+
+
+def _angles(a, b):
+    cos = np.abs(np.einsum("ij,ij->i", a, b)) / np.linalg.norm(a, axis=1) / np.linalg.norm(b, axis=1)
+    return np.degrees(np.arccos(np.clip(cos, 0.0, 1.0)))
+
+
+def _noisy_cube(n=6000, sigma=0.01, seed=0):
+    """Points on the surface of the cube [-1, 1]^3 (sharp 90-degree edges), Gaussian noise,
+    and the true (face) normals."""
+    rng = np.random.default_rng(seed)
+    face = rng.integers(0, 6, n)
+    axis, side = face // 2, np.where(face % 2 == 0, -1.0, 1.0)
+    points = rng.uniform(-1, 1, (n, 3))
+    points[np.arange(n), axis] = side
+    normals = np.zeros((n, 3))
+    normals[np.arange(n), axis] = side
+    return points + rng.normal(scale=sigma, size=points.shape), normals
+
+
+def test_sharp_edges_stay_sharp():
+    points, truth = _noisy_cube()
+    k = 60
+    plain = dipole_rs.estimate_normals(points, k=k).astype(np.float64)
+    plain *= np.where(np.einsum("ij,ij->i", plain, truth) < 0, -1.0, 1.0)[:, None]  # outward
+    refitted = refit_directions(points, plain, k)
+    assert refitted.dtype == np.float64 and refitted.shape == points.shape
+    np.testing.assert_allclose(np.linalg.norm(refitted, axis=1), 1.0, atol=1e-12)
+    assert np.all(np.einsum("ij,ij->i", refitted, plain) > 0)  # the given sides
+    # near an edge (within 0.15 of two faces) a plain fit over 60 neighbours rounds the edge;
+    # one over the agreeing neighbours keeps to its face
+    near_edge = (np.sort(1 - np.abs(points), axis=1)[:, 1] < 0.15)
+    assert near_edge.sum() > 500
+    assert np.median(_angles(plain, truth)[near_edge]) > 10
+    assert np.median(_angles(refitted, truth)[near_edge]) < 0.5 * np.median(_angles(plain, truth)[near_edge])
+    # with every neighbour allowed it is a plain jet again (centred on the point): rounded
+    everything = refit_directions(points, plain, k, agreement=-1)
+    assert np.median(_angles(everything, truth)[near_edge]) > 0.8 * np.median(_angles(plain, truth)[near_edge])
+
+
+def test_thin_part_sides_are_fitted_apart():
+    # two sheets 0.02 apart (facing away from each other), sampled 0.03 apart: the nearest
+    # neighbours of a point hold both sheets
+    g = np.arange(-1, 1, 0.03)
+    x, y = np.meshgrid(g, g)
+    sheet = np.c_[x.ravel(), y.ravel(), np.zeros(x.size)]
+    rng = np.random.default_rng(1)
+    sheet[:, 2] = 0.2 * np.sin(2 * sheet[:, 0])  # curved, so that a plane fit is not exact either
+    bottom = sheet - [0, 0, 0.02]
+    points = np.r_[sheet, bottom] + rng.normal(scale=0.002, size=(2 * len(sheet), 3))
+    up = np.c_[-0.4 * np.cos(2 * sheet[:, 0]), np.zeros(len(sheet)), np.ones(len(sheet))]
+    up /= np.linalg.norm(up, axis=1, keepdims=True)
+    truth = np.r_[up, -up]
+    tilted = truth + rng.normal(scale=0.2, size=truth.shape)  # rough but oriented estimates
+    refitted = refit_directions(points, tilted, 40)
+    assert np.all(np.einsum("ij,ij->i", refitted, truth) > 0)  # each sheet keeps its side
+    assert np.median(_angles(refitted, truth)) < 2.0
+    assert np.median(_angles(refitted, truth)) < 0.25 * np.median(_angles(tilted, truth))
+
+
+def test_sphere_and_small_inputs():
+    points, normals = fibonacci_sphere(2000)
+    refitted = refit_directions(points * 50 + 1e4, normals * 3, 20)  # scale, offset, lengths ignored
+    assert _angles(refitted, normals).max() < 0.5
+    # fewer points than the fewest agreeing neighbours of a fit: the given directions, unit
+    few = refit_directions(points[:5], normals[:5] * 2, 5)
+    np.testing.assert_allclose(few, normals[:5])
+    # points on a line: no fit is determined, the given normals are kept
+    line = np.c_[np.linspace(0, 1, 50), np.zeros(50), np.zeros(50)]
+    up = np.tile([0.0, 0.0, 1.0], (50, 1))
+    np.testing.assert_array_equal(refit_directions(line, up, 20), up)
+
+
+@pytest.mark.parametrize(
+    ("args", "kwargs", "error", "message"),
+    [
+        ((None, 20), {}, TypeError, "needs normals"),
+        ((np.zeros((2000, 3)), 20), {}, ValueError, "zero length"),
+        ((None, 2), {}, ValueError, "k must be >= 3"),
+        ((None, 20), {"agreement": 2.0}, ValueError, "agreement must be a cosine"),
+        ((None, 20), {"agreement": "high"}, TypeError, "agreement must be a number"),
+    ],
+)
+def test_bad_arguments(args, kwargs, error, message):
+    points, normals = fibonacci_sphere(2000)
+    given = normals if args[0] is None and message != "needs normals" else args[0]
+    with pytest.raises(error, match=message):
+        refit_directions(points, given, args[1], **kwargs)
