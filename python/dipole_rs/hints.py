@@ -220,19 +220,28 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
         statistics: ``half_angle`` (degrees, the widest point from the mean view direction),
         ``irregularity`` (of the nearest-neighbour angles), ``hidden`` (share of the window
         points behind others), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
-        centre), ``residual`` (of the density fit). Cheapest first: a statistic that already
-        fails its threshold ends the tests (the later ones are missing).
+        centre), ``residual`` (of the density fit) and ``explained`` (``1 - residual / spread``
+        of the log spacing: a diagnostic, not a test, since it is 0.05-0.6 on frames and up to
+        0.26 on noisy mesh samples with a density gradient). Cheapest first: a statistic that
+        already fails its threshold ends the tests (the later ones are missing).
+
+    Notes
+    -----
+    The fit needs the capture's own density: voxel representatives (what `orient` propagates
+    on for clouds over ``max_points``) even it out, and a centre fitted to them can be a whole
+    viewing distance off (measured on the 300k frames: 0.6-1.4), so pass the whole cloud as
+    `sample` there.
     """
     from . import _core
-    from .sensor import estimate_viewpoint
+    from .sensor import _fit_viewpoint
 
     fit_points, fit_normals = (points, normals) if sample is None else sample
     try:
-        centre, residual = estimate_viewpoint(fit_points, fit_normals, max_points=FRAME_FIT_POINTS, seed=seed,
-                                              return_residual=True)
+        centre, residual, spread = _fit_viewpoint(fit_points, fit_normals, k=8, max_points=FRAME_FIT_POINTS, seed=seed,
+                                                  iterations=20)
     except ValueError:
         return None
-    stats = dict(viewpoint=centre, residual=residual)
+    stats = dict(viewpoint=centre, residual=residual, explained=1.0 - residual / max(spread, 1e-300))
     offset = points - centre
     depth = np.linalg.norm(offset, axis=1)
     if not np.all(depth > 0):

@@ -113,14 +113,16 @@ def _gauss_newton(c, x, n, log_s, iterations, size):
 
 
 def _fit_cost(c, x, n, log_s):
-    """``(cost, residual)`` of centre `c`: the median absolute log-spacing residual, plus the
-    share of points not seen at less than 80 degrees (a centre that sees fewer points face-on
-    explains less of the cloud)."""
+    """``(cost, residual, spread)`` of centre `c`: the median absolute log-spacing residual plus
+    the share of points not seen at less than 80 degrees (a centre that sees fewer points
+    face-on explains less of the cloud), the residual, and the median absolute deviation of the
+    log spacing itself over the same points (what a centre could explain)."""
     res, use, _, _ = _fit_residuals(c, x, n, log_s)
     if use.sum() < 20:
-        return np.inf, np.inf
+        return np.inf, np.inf, 0.0
     residual = float(np.median(np.abs(res)))
-    return residual + 1.0 - float(use.mean()), residual
+    spread = float(np.median(np.abs(log_s[use] - np.median(log_s[use]))))
+    return residual + 1.0 - float(use.mean()), residual, spread
 
 
 def estimate_viewpoint(points, normals, *, k=8, max_points=8000, seed=0, iterations=20, return_residual=False):
@@ -172,6 +174,13 @@ def estimate_viewpoint(points, normals, *, k=8, max_points=8000, seed=0, iterati
     relative areas up to ``f``), so the estimate then is only good for orienting, not as a
     position.
     """
+    centre, residual, _ = _fit_viewpoint(points, normals, k=k, max_points=max_points, seed=seed, iterations=iterations)
+    return (centre, residual) if return_residual else centre
+
+
+def _fit_viewpoint(points, normals, *, k, max_points, seed, iterations):
+    """`estimate_viewpoint`'s fit: ``(centre, residual, spread)``, spread being the median
+    absolute deviation of the log spacing the fit explains (`_fit_cost`)."""
     points = as_rows(points, "points")
     normals = as_rows(normals, "normals")
     if len(normals) != len(points):
@@ -207,12 +216,12 @@ def estimate_viewpoint(points, normals, *, k=8, max_points=8000, seed=0, iterati
         c = _gauss_newton(c, x, n, log_s, iterations, size)
         if c is None:
             continue
-        cost, residual = _fit_cost(c, x, n, log_s)
+        cost, residual, spread = _fit_cost(c, x, n, log_s)
         if np.isfinite(cost) and (best is None or cost < best[0]):
-            best = (cost, c, residual)
+            best = (cost, c, residual, spread)
     if best is None:
         raise ValueError("no viewpoint fit converged: the cloud does not look like a single perspective frame")
-    return (best[1], best[2]) if return_residual else best[1]
+    return best[1], best[2], best[3]
 
 
 def viewpoints_from_scanlines(points, gps_time, scan_angle, scan_direction, *, degree=3, min_line_points=10):
