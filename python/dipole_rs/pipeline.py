@@ -532,10 +532,12 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor).
     if thin_walls and (prior is None or (implied is not None and implied[0] == "up")):
-        from .thin import wall_faces
+        from .thin import DEFAULT_K, wall_faces
 
         with clock("thin walls"):
-            out, wall_flips, side = wall_faces(unit_points, out)
+            # The cloud's own graph serves where it has the neighbours the rule needs (noisy
+            # clouds: auto_k picks 35-60).
+            out, wall_flips, side = wall_faces(unit_points, out, cloud.knn if cloud.k >= DEFAULT_K else None)
     conf = None
     if confidence:
         with clock("confidence"):
