@@ -35,21 +35,26 @@ def test_a_world_frame_implies_its_camera(world_frame):
     lower, upper = points.min(axis=0), points.max(axis=0)
     assert np.all(lower < 0) and np.all(upper > 0)  # the origin test cannot decide it
     normals, labels, areas = implied_inputs(points)
-    implied = hints.implied(points, normals, labels, areas)
+    # without the capture's density (a sample of the whole cloud) no centre is fitted
+    assert hints.implied(points, normals, labels, areas) is None
+    implied = hints.implied(points, normals, labels, areas, sample=(points, normals))
     assert implied is not None and implied[0] == "viewpoint"
     distance = np.linalg.norm(points - world_frame.sensor, axis=1).mean()
     assert np.linalg.norm(implied[1] - world_frame.sensor) <= 0.15 * distance
-    again = hints.implied(points, normals, labels, areas)
+    again = hints.implied(points, normals, labels, areas, sample=(points, normals))
     np.testing.assert_array_equal(again[1], implied[1])  # deterministic
     stats = hints.frame_statistics(points, normals, labels, areas)
     assert stats["irregularity"] <= hints.FRAME_IRREGULARITY and stats["hidden"] <= hints.FRAME_HIDDEN
 
 
-def test_a_world_frame_faces_its_camera_without_hints(world_frame):
-    result = dipole_rs.orient_detailed(world_frame.points, network=False)
-    assert "viewpoint" in result.stats["implied_hint"]
+def test_a_world_frame_faces_the_camera_it_implies(world_frame):
+    # The frame alone, no hint: the implied centre as orient's viewpoint faces the camera.
+    points = world_frame.points
+    normals, labels, areas = implied_inputs(points)
+    name, centre = hints.implied(points, normals, labels, areas, sample=(points, normals))
+    result = dipole_rs.orient_detailed(points, network=False, **{name: centre})
     score = captures.judged_score(np.asarray(result.normals, dtype=np.float64), world_frame.normals,
-                                  world_frame.sensor, world_frame.points, "rgbd")
+                                  world_frame.sensor, points, "rgbd")
     assert score["outward"] >= 0.97
 
 
@@ -60,7 +65,7 @@ def test_mesh_clouds_imply_no_viewpoint(mesh, noise, density_ratio):
     points, _ = sample_cloud(load_mesh(MESHES / f"{mesh}.obj"), 6000, noise=noise, density_ratio=density_ratio, seed=3)
     centred = points - points.mean(axis=0)  # the origin inside: only a fitted centre could decide
     normals, labels, areas = implied_inputs(centred)
-    implied = hints.implied(centred, normals, labels, areas)
+    implied = hints.implied(centred, normals, labels, areas, sample=(centred, normals))
     assert implied is None or implied[0] == "up"
     stats = hints.frame_statistics(centred, normals, labels, areas)
     assert stats is None or stats.get("irregularity", np.inf) > hints.FRAME_IRREGULARITY or stats["half_angle"] > hints.FRAME_HALF_ANGLE

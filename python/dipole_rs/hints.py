@@ -303,7 +303,7 @@ def implied(points, normals, labels, areas, *, sample=None):
        a whole) -> ``("viewpoint", origin)``;
     2. a height field (terrain, a roof scan: most of the area faces along z, patch by patch)
        -> ``("up", +z)``, the convention of GIS tools;
-    3. a single-view frame in world coordinates -> ``("viewpoint", centre)``: the camera
+    3. given `sample`, a single-view frame in world coordinates -> ``("viewpoint", centre)``: the camera
        centre fitted to the point density (`sensor.estimate_viewpoint`), seen from which the
        cloud lies inside one field of view (`FRAME_HALF_ANGLE`), sampled on a lattice of rays
        (`FRAME_IRREGULARITY`: a mesh's random samples are not), hides almost nothing
@@ -321,8 +321,12 @@ def implied(points, normals, labels, areas, *, sample=None):
     areas : (n,) float
         Point areas (any common scale).
     sample : tuple of (m, 3) float arrays, optional
-        ``(points, normals)`` with the capture's density, for the fit of 3. (the whole cloud
-        where `points` are voxel representatives); default `points`, `normals`.
+        ``(points, normals)`` with the capture's density, for the camera fit of 3.: the whole
+        cloud (``(points, normals)`` themselves when they are the whole cloud). Without it, 3.
+        is not tried: on voxel representatives alone (whose density is even) the fitted
+        centre can be a viewing distance off and still pass every test where the frame is
+        mostly one plane (measured: the PCL table frame moved into world coordinates, 0.41
+        judged outward with that centre).
 
     Returns
     -------
@@ -341,6 +345,8 @@ def implied(points, normals, labels, areas, *, sample=None):
     agreement, coverage = _patch_agreement(normals[:, 2], labels, areas)
     if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
         return "up", np.array([0.0, 0.0, 1.0])
+    if sample is None:  # without the capture's own density the camera fit cannot be trusted
+        return None
     stats = frame_statistics(points, normals, labels, areas, sample=sample)
     if _is_frame(stats):
         return "viewpoint", stats["viewpoint"]
