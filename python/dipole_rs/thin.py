@@ -405,7 +405,12 @@ LEVEL_SAMPLE = 3000
 REGION_QUERIES = 1500
 #: Neighbours of the growth step (the first of the given kNN graph) and its passes.
 GROW_K = 20
-GROW_PASSES = 30
+GROW_PASSES = 60
+#: A point grows from its trusted neighbours once at least this share of them are trusted.
+GROW_SHARE = 0.1
+#: Neighbours count in growth when their normals are within 60 degrees of parallel (noisy
+#: normals of a wall one spacing thick scatter by tens of degrees).
+GROW_PARALLEL = 0.5
 
 
 def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True):
@@ -437,8 +442,8 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
        point without strong evidence takes the sign its trusted neighbours give it by
        position: the same as a neighbour that lies on its own face (less than half the wall's
        thickness behind it), the opposite of one on the other face (half to one and a half
-       thicknesses behind it), counting only near-parallel neighbours and needing both faces
-       among them; decided points become trusted, for `GROW_PASSES` passes. The thickness is
+       thicknesses behind it), counting neighbours within 60 degrees of parallel
+       (`GROW_PARALLEL`) and needing both faces among them; decided points become trusted, for `GROW_PASSES` passes. The thickness is
        the median offset between trusted neighbours with opposite normals.
 
     Parameters
@@ -623,14 +628,14 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
     # products, for the signs as they are now; a flip only changes signs (`sign`).
     height = np.einsum("ikj,ikj->ik", out[neighbours], points[:, None, :] - points[neighbours])
     aligned = np.einsum("ij,ikj->ik", out, out[neighbours])
-    parallel = np.abs(aligned) >= 0.8
+    parallel = np.abs(aligned) >= GROW_PARALLEL
     sign = np.ones(len(points))
     open_ = np.abs(evidence) < strong
     for _ in range(GROW_PASSES):
         cand = np.flatnonzero(open_)
         nb = neighbours[cand]
         usable = trusted[nb]
-        ok = usable.mean(axis=1) >= 0.15
+        ok = usable.mean(axis=1) >= GROW_SHARE
         cand, nb, usable = cand[ok], nb[ok], usable[ok]
         if not len(cand):
             break
