@@ -75,3 +75,21 @@ def test_estimate_viewpoint_checks_max_points():
     points = np.random.default_rng(0).normal(size=(100, 3))
     with pytest.raises(ValueError, match="max_points"):
         estimate_viewpoint(points, points, max_points=10)
+
+
+def test_a_height_field_seen_from_below_faces_its_camera_not_up(world_frame):
+    # The table of the frame, turned upside down (180 degrees about x): a height field whose
+    # camera looks up at it, where the height-field rule (up = +z) would turn every normal
+    # away from the camera.
+    keep = (world_frame.labels == 2) & ~world_frame.outlier
+    turn = np.diag([1.0, -1.0, -1.0])
+    points, truth, sensor = world_frame.points[keep] @ turn, world_frame.normals[keep] @ turn, world_frame.sensor @ turn
+    normals, labels, areas = implied_inputs(points)
+    agreement, coverage = hints._patch_agreement(normals[:, 2], labels, areas)
+    assert coverage >= hints.IMPLIED_COVERAGE and agreement >= hints.IMPLIED_AGREEMENT  # it is a height field
+    assert hints.implied(points, normals, labels, areas)[0] == "up"  # what the rule alone says
+    name, centre = hints.implied(points, normals, labels, areas, sample=(points, normals))
+    assert name == "viewpoint"
+    result = dipole_rs.orient(points, network=False, viewpoint=centre)
+    score = captures.judged_score(np.asarray(result, dtype=np.float64), truth, sensor, points, "rgbd")
+    assert score["outward"] >= 0.97

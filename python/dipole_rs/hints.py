@@ -186,6 +186,10 @@ FRAME_HALF_ANGLE = 75.0
 #: ``|log(nn / median nn of its neighbours)|``), where random samples of a surface (a cloud
 #: sampled from a mesh, however dense or noisy) sit at about 0.35.
 FRAME_IRREGULARITY = 0.25
+#: A frame whose camera looks down to within this many degrees of -z and whose patches face
+#: along z is left to the height-field rule (`up`): airborne strips fit a centre far above,
+#: 3-10 degrees off straight down; table-top frames look 70 degrees and more off it.
+FRAME_FROM_ABOVE = 30.0
 #: At most this share of the window points hidden behind others from the fitted centre (a
 #: closed object seen from outside hides about 30%; a frame hides up to 3% from its camera
 #: and, from the fitted centre, a few per cent of the distance off, up to 16% of the
@@ -216,8 +220,8 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     Returns
     -------
     dict or None
-        None when no centre could be fitted; else ``viewpoint`` (3,) float64 and the
-        statistics: ``half_angle`` (degrees, the widest point from the mean view direction),
+        None when no centre could be fitted; else ``viewpoint`` (3,) float64, ``axis`` (3,)
+        float64 (the unit mean view direction) and the statistics: ``half_angle`` (degrees, the widest point from the mean view direction),
         ``irregularity`` (of the nearest-neighbour angles), ``hidden`` (share of the window
         points behind others), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
         centre), ``residual`` (of the density fit) and ``explained`` (``1 - residual / spread``
@@ -250,6 +254,7 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     direction = offset / depth[:, None]
     axis = direction.mean(axis=0)
     axis /= max(np.linalg.norm(axis), 1e-300)
+    stats["axis"] = axis
     stats["half_angle"] = float(np.degrees(np.arccos(np.clip((direction @ axis).min(), -1.0, 1.0))))
     if stats["half_angle"] > FRAME_HALF_ANGLE:
         return stats
@@ -301,14 +306,16 @@ def implied(points, normals, labels, areas, *, sample=None):
     1. a cloud in its sensor's own coordinates (an RGB-D frame, one terrestrial scan: the
        origin outside the cloud, every coherent patch seen clearly from it faces it or away as
        a whole) -> ``("viewpoint", origin)``;
-    2. a height field (terrain, a roof scan: most of the area faces along z, patch by patch)
-       -> ``("up", +z)``, the convention of GIS tools;
-    3. given `sample`, a single-view frame in world coordinates -> ``("viewpoint", centre)``: the camera
-       centre fitted to the point density (`sensor.estimate_viewpoint`), seen from which the
-       cloud lies inside one field of view (`FRAME_HALF_ANGLE`), sampled on a lattice of rays
-       (`FRAME_IRREGULARITY`: a mesh's random samples are not), hides almost nothing
-       (`FRAME_HIDDEN`) and faces it patch by patch (as the origin in 1.). See
-       `frame_statistics`.
+    2. given `sample`, a single-view frame in world coordinates -> ``("viewpoint", centre)``:
+       the camera centre fitted to the point density (`sensor.estimate_viewpoint`), seen from
+       which the cloud lies inside one field of view (`FRAME_HALF_ANGLE`), sampled on a
+       lattice of rays (`FRAME_IRREGULARITY`: a mesh's random samples are not), hides almost
+       nothing (`FRAME_HIDDEN`) and faces it patch by patch (as the origin in 1.); see
+       `frame_statistics`. Not where the camera looks down (`FRAME_FROM_ABOVE`) on a height
+       field: that is 3.;
+    3. a height field (terrain, a roof scan: most of the area faces along z, patch by patch)
+       -> ``("up", +z)``, the convention of GIS tools. (A frame seen from below or from the
+       side can pass this test too: 2. comes first for it.)
 
     Parameters
     ----------
@@ -321,8 +328,8 @@ def implied(points, normals, labels, areas, *, sample=None):
     areas : (n,) float
         Point areas (any common scale).
     sample : tuple of (m, 3) float arrays, optional
-        ``(points, normals)`` with the capture's density, for the camera fit of 3.: the whole
-        cloud (``(points, normals)`` themselves when they are the whole cloud). Without it, 3.
+        ``(points, normals)`` with the capture's density, for the camera fit of 2.: the whole
+        cloud (``(points, normals)`` themselves when they are the whole cloud). Without it, 2.
         is not tried: on voxel representatives alone (whose density is even) the fitted
         centre can be a viewing distance off and still pass every test where the frame is
         mostly one plane (measured: the PCL table frame moved into world coordinates, 0.41
@@ -343,13 +350,15 @@ def implied(points, normals, labels, areas, *, sample=None):
         if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
             return "viewpoint", np.zeros(3)
     agreement, coverage = _patch_agreement(normals[:, 2], labels, areas)
-    if coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT:
-        return "up", np.array([0.0, 0.0, 1.0])
-    if sample is None:  # without the capture's own density the camera fit cannot be trusted
-        return None
-    stats = frame_statistics(points, normals, labels, areas, sample=sample)
+    height_field = coverage >= IMPLIED_COVERAGE and agreement >= IMPLIED_AGREEMENT
+    # Without the capture's own density the camera fit cannot be trusted: no frame test.
+    stats = None if sample is None else frame_statistics(points, normals, labels, areas, sample=sample)
     if _is_frame(stats):
-        return "viewpoint", stats["viewpoint"]
+        looking_down = float(np.degrees(np.arccos(np.clip(-stats["axis"][2], -1.0, 1.0)))) <= FRAME_FROM_ABOVE
+        if not (height_field and looking_down):
+            return "viewpoint", stats["viewpoint"]
+    if height_field:
+        return "up", np.array([0.0, 0.0, 1.0])
     return None
 
 
