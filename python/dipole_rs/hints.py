@@ -179,12 +179,15 @@ FRAME_FIT_POINTS = 4000
 FRAME_WINDOW_POINTS = 16_000
 FRAME_WINDOWS = 8
 #: A frame lies inside its camera's field of view: every point within this many degrees of
-#: the mean view direction (a centre fitted inside a closed object sees all round).
+#: the mean view direction (measured 18-45 on the real and simulated frames; a centre fitted
+#: inside a closed object sees all round).
 FRAME_HALF_ANGLE = 75.0
 #: A camera samples its frame on a lattice of pixel rays: the angular distance from each point
 #: to its nearest direction neighbour varies little from one point to the next (the median of
 #: ``|log(nn / median nn of its neighbours)|``), where random samples of a surface (a cloud
-#: sampled from a mesh, however dense or noisy) sit at about 0.35.
+#: sampled from a mesh, however dense or noisy) do not. Measured: 0.003-0.19 on the real and
+#: simulated frames at their fitted centres, 0.33-0.48 on the 240 accuracy-bench clouds
+#: (sparse-1k lowest) from theirs.
 FRAME_IRREGULARITY = 0.25
 #: A frame whose camera looks down to within this many degrees of -z and whose patches face
 #: along z is left to the height-field rule (`up`): airborne strips fit a centre far above,
@@ -221,10 +224,11 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     -------
     dict or None
         None when no centre could be fitted; else ``viewpoint`` (3,) float64, ``axis`` (3,)
-        float64 (the unit mean view direction) and the statistics: ``half_angle`` (degrees, the widest point from the mean view direction),
-        ``irregularity`` (of the nearest-neighbour angles), ``hidden`` (share of the window
-        points behind others), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
-        centre), ``residual`` (of the density fit) and ``explained`` (``1 - residual / spread``
+        float64 (the unit mean view direction) and the statistics: ``half_angle`` (degrees,
+        the widest point from the mean view direction), ``irregularity`` (of the
+        nearest-neighbour angles), ``hidden`` (share of the window points behind others),
+        ``agreement`` and ``coverage`` (`_patch_agreement` towards the centre), ``residual``
+        (of the density fit) and ``explained`` (``1 - residual / spread``
         of the log spacing: a diagnostic, not a test, since it is 0.05-0.6 on frames and up to
         0.26 on noisy mesh samples with a density gradient). Cheapest first: a statistic that
         already fails its threshold ends the tests (the later ones are missing).
