@@ -139,3 +139,19 @@ def test_auto_k_follows_the_noise_not_the_scale():
     np.testing.assert_array_equal(auto, dipole_rs.orient(noisy, network=False, k=k))
     assert outward_score(auto, truth) >= outward_score(dipole_rs.orient(noisy, network=False, k=20), truth) - 0.002
     assert dipole_rs.auto_k(clean[:3]) == 3
+
+
+def test_patch_size_follows_the_cloud_size():
+    from dipole_rs.pipeline import auto_patch_size
+
+    assert auto_patch_size(1000) == auto_patch_size(9999) == 20
+    assert auto_patch_size(10_000) == auto_patch_size(5_000_000) == 30
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1500, 3))
+    points /= np.linalg.norm(points, axis=1, keepdims=True)
+    default = dipole_rs.orient(points, network=False)
+    assert np.array_equal(default, dipole_rs.orient(points, network=False, patch_size=20, min_patch_size=10))
+    assert not np.array_equal(
+        dipole_rs.orient_detailed(points, network=False).stats["patches"],
+        dipole_rs.orient_detailed(points, network=False, patch_size=60).stats["patches"],
+    )

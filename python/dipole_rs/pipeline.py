@@ -101,8 +101,8 @@ def orient(
     k=None,
     method="jet",
     grid=0,
-    patch_size=30,
-    min_patch_size=15,
+    patch_size=None,
+    min_patch_size=None,
     softening=1.0,
     diffusion_passes=1,
     refine=True,
@@ -202,8 +202,8 @@ def orient_detailed(
     k=None,
     method="jet",
     grid=0,
-    patch_size=30,
-    min_patch_size=15,
+    patch_size=None,
+    min_patch_size=None,
     softening=1.0,
     diffusion_passes=1,
     refine=True,
@@ -250,10 +250,12 @@ def orient_detailed(
     patch_size : int, optional
         Mean cell population the automatic grid aims for. The paper uses about 200 points a
         patch (100 at least); finer patches measured better here, with and without the
-        network, at 1k to 10k points (bench/accuracy.py: 60 -> 30 took clean 10k clouds
-        from 99.52% to 99.62% outward with the refinement), so the default is 30.
+        network (bench/accuracy.py: 60 -> 30 took clean 10k clouds from 99.52% to 99.62%
+        outward with the refinement). None (default): `auto_patch_size` of the points the
+        pipeline orients (30; 20 below 10 000 points).
     min_patch_size : int, optional
-        Patches with fewer points are merged into a neighbour.
+        Patches with fewer points are merged into a neighbour. None (default): half of
+        `patch_size`.
     softening : float, optional
         Dipole softening length in units of the mean point spacing (>= 0).
     diffusion_passes : int, optional
@@ -307,11 +309,13 @@ def orient_detailed(
     network, confidence, refine, thin_walls = bool(network), bool(confidence), bool(refine), bool(thin_walls)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
-    patch_size = positive_int(patch_size, "patch_size")
-    min_patch_size = positive_int(min_patch_size, "min_patch_size")
+    max_points = auto_max_points(n) if max_points is None else positive_int(max_points, "max_points", minimum=0)
+    oriented_points = min(n, max_points) if max_points else n
+    patch_size = auto_patch_size(oriented_points) if patch_size is None else positive_int(patch_size, "patch_size")
+    min_patch_size = (max(1, patch_size // 2) if min_patch_size is None
+                      else positive_int(min_patch_size, "min_patch_size"))
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
-    max_points = auto_max_points(n) if max_points is None else positive_int(max_points, "max_points", minimum=0)
     check_memory(n)
     ignored = {}
     if viewpoint is not None:  # work (a kNN over directions): only once the input is valid
@@ -772,6 +776,29 @@ def _reference_vectors(points, normals, reference, max_distance):
 
 #: Representatives of large clouds: a fifth of the points, within these bounds.
 MAX_POINTS_RANGE = (100_000, 200_000)
+
+
+#: `auto_patch_size`: patches of clouds under `SPARSE_POINTS` points, and of the others.
+PATCH_SIZES = (20, 30)
+SPARSE_POINTS = 10_000
+
+
+def auto_patch_size(n_points):
+    """Mean patch population `orient` aims for on a cloud of ``n_points`` oriented points: 30,
+    or 20 below 10 000 points, where 30-point patches reach across the few points of thin
+    parts (bench/accuracy.py clouds, clean, two seeds: at 1000 points 98.35% -> 98.52% mean
+    outward, 2500 99.09% -> 99.13%, 5000 99.44% -> 99.47%; at 10 000 no difference).
+
+    Parameters
+    ----------
+    n_points : int
+
+    Returns
+    -------
+    int
+    """
+    sparse, dense = PATCH_SIZES
+    return sparse if int(n_points) < SPARSE_POINTS else dense
 
 
 def auto_max_points(n_points):
