@@ -408,9 +408,10 @@ GROW_K = 20
 GROW_PASSES = 60
 #: A point grows from its trusted neighbours once at least this share of them are trusted.
 GROW_SHARE = 0.1
-#: Neighbours count in growth when their normals are within 60 degrees of parallel (noisy
-#: normals of a wall one spacing thick scatter by tens of degrees).
-GROW_PARALLEL = 0.5
+#: Neighbours count in growth when their normals are within about 70 degrees of parallel
+#: (noisy normals of a wall one spacing thick scatter by tens of degrees); each counts by its
+#: normal's dot product with the candidate's.
+GROW_PARALLEL = 0.3
 
 
 def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True):
@@ -442,8 +443,8 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
        point without strong evidence takes the sign its trusted neighbours give it by
        position: the same as a neighbour that lies on its own face (less than half the wall's
        thickness behind it), the opposite of one on the other face (half to one and a half
-       thicknesses behind it), counting neighbours within 60 degrees of parallel
-       (`GROW_PARALLEL`) and needing both faces among them; decided points become trusted, for `GROW_PASSES` passes. The thickness is
+       thicknesses behind it), counting neighbours within about 70 degrees of parallel
+       (`GROW_PARALLEL`) by their normals' dot product and needing both faces among them; decided points become trusted, for `GROW_PASSES` passes. The thickness is
        the median offset between trusted neighbours with opposite normals.
 
     Parameters
@@ -645,7 +646,7 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
         other = (d <= -half) & (d > -3.0 * half)
         weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel[cand] & (same | other))
         total = weight.sum(axis=1)
-        vote = (np.sign(dot) * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum(total, 1e-12)
+        vote = (dot * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum((np.abs(dot) * weight).sum(axis=1), 1e-12)
         decided = (np.abs(vote) >= 0.5) & (total >= 2.0) & ((weight * other).sum(axis=1) >= 1.0) & ((weight * same).sum(axis=1) >= 1.0)
         if not decided.any():
             break
