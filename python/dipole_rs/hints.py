@@ -189,6 +189,14 @@ FRAME_HALF_ANGLE = 75.0
 #: simulated frames at their fitted centres, 0.33-0.48 on the 240 accuracy-bench clouds
 #: (sparse-1k lowest) from theirs.
 FRAME_IRREGULARITY = 0.25
+#: The cheap test first, on the sample itself (no centre needed): the nearest-neighbour
+#: distances of a depth camera's points are as regular in space as in angle wherever the depth
+#: is quantised or its noise is small beside the pixel spacing (0.000-0.002 on the real and
+#: simulated frames, 0.25-0.41 on the accuracy-bench clouds, 0.14 on the autzen tile), in the
+#: better of `FRAME_PRETEST_WINDOWS` windows of `FRAME_PRETEST_POINTS` points.
+FRAME_PRETEST_IRREGULARITY = 0.15
+FRAME_PRETEST_POINTS = 2000
+FRAME_PRETEST_WINDOWS = 2
 #: A frame whose camera looks down to within this many degrees of -z and whose patches face
 #: along z is left to the height-field rule (`up`): airborne strips fit a centre far above,
 #: 3-10 degrees off straight down; table-top frames look 70 degrees and more off it.
@@ -198,6 +206,34 @@ FRAME_FROM_ABOVE = 30.0
 #: and, from the fitted centre, a few per cent of the distance off, up to 16% of the
 #: simulated cluttered table-tops: parallax at every depth jump).
 FRAME_HIDDEN = 0.2
+
+
+def _irregularity(neighbours, distance, inner):
+    """Median over the `inner` rows of ``|log(nearest / median nearest of the neighbours)|``:
+    ``neighbours`` (m, k) int of each row's nearest others, ``distance`` (m,) the distance to
+    the first of them."""
+    nearest = np.maximum(distance, 1e-12)
+    local = np.median(nearest[neighbours], axis=1)
+    return float(np.median(np.abs(np.log(nearest / local))[inner])) if inner.any() else np.inf
+
+
+def _spatial_irregularity(points, seed):
+    """`_irregularity` of the 3-D nearest-neighbour distances in the most regular of a few
+    windows of `points` (each the `FRAME_PRETEST_POINTS` nearest to a seeded point)."""
+    from . import _core
+
+    rng = np.random.default_rng(seed)
+    count = min(len(points), FRAME_PRETEST_POINTS)
+    best = np.inf
+    for centre in points[rng.choice(len(points), size=min(FRAME_PRETEST_WINDOWS, len(points)), replace=False)]:
+        reach = np.einsum("ij,ij->i", points - centre, points - centre)
+        rows = np.argpartition(reach, count - 1)[:count] if count < len(points) else np.arange(len(points))
+        window = np.ascontiguousarray(points[rows])
+        neighbours = _core.knn(window, OCCLUSION_K + 1)[:, 1:]
+        distance = np.linalg.norm(window[neighbours[:, 0]] - window, axis=1)
+        inner = reach[rows] <= 0.64 * reach[rows].max()  # the outer fifth of the radius: neighbours outside
+        best = min(best, _irregularity(neighbours, distance, inner))
+    return best
 
 
 def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
@@ -223,7 +259,9 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     Returns
     -------
     dict or None
-        None when no centre could be fitted; else ``viewpoint`` (3,) float64, ``axis`` (3,)
+        None when there is too little to test or no centre could be fitted; only
+        ``spatial_irregularity`` where that first, cheap test fails (`FRAME_PRETEST_IRREGULARITY`);
+        else ``viewpoint`` (3,) float64, ``axis`` (3,)
         float64 (the unit mean view direction) and the statistics: ``half_angle`` (degrees,
         the widest point from the mean view direction), ``irregularity`` (of the
         nearest-neighbour angles), ``hidden`` (share of the window points behind others),
@@ -244,12 +282,19 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     from .sensor import _fit_viewpoint
 
     fit_points, fit_normals = (points, normals) if sample is None else sample
+    fit_points = as_rows(fit_points, "sample points")
+    if len(fit_points) < OCCLUSION_K + 2:
+        return None
+    pretest = _spatial_irregularity(fit_points, seed)
+    if pretest > FRAME_PRETEST_IRREGULARITY:
+        return dict(spatial_irregularity=pretest)
     try:
         centre, residual, spread = _fit_viewpoint(fit_points, fit_normals, k=8, max_points=FRAME_FIT_POINTS, seed=seed,
                                                   iterations=20)
     except ValueError:
         return None
-    stats = dict(viewpoint=centre, residual=residual, explained=1.0 - residual / max(spread, 1e-300))
+    stats = dict(viewpoint=centre, spatial_irregularity=pretest, residual=residual,
+                 explained=1.0 - residual / max(spread, 1e-300))
     offset = points - centre
     depth = np.linalg.norm(offset, axis=1)
     if not np.all(depth > 0):
@@ -282,9 +327,7 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     window_direction = np.ascontiguousarray(direction[rows])
     neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
     nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
-    nearest = np.maximum(nearest, 1e-12)
-    local = np.median(nearest[neighbours], axis=1)
-    stats["irregularity"] = float(np.median(np.abs(np.log(nearest / local))[inner])) if inner.any() else np.inf
+    stats["irregularity"] = _irregularity(neighbours, nearest, inner)
     if stats["irregularity"] > FRAME_IRREGULARITY:
         return stats
     window_depth = depth[rows]
