@@ -277,7 +277,8 @@ def orient_detailed(
         representatives: their orientation is computed in full, then every other point takes
         the orientation of its nearest representatives; then the points that came out least
         confident (below 0.9) are oriented again at full resolution, with the confident points
-        around them as trusted signs (at most ``2 * max_points`` points in that pass). 0 never
+        around them as trusted signs (at most `max_points` points in that pass, on clouds at least
+        four times denser than the representatives). 0 never
         subsamples. None (default): a fifth of the points, at least 100 000 and at most
         200 000 (`auto_max_points`). At 1M points (bench clouds, 0.03% noise): cheburashka
         99.93% -> 99.94% outward with the full-resolution pass, cow 99.32% -> 99.49%.
@@ -362,7 +363,7 @@ def orient_detailed(
         # Confidences always: the full-resolution pass needs them.
         rep_normals, rep_conf, stats = _orient_all(
             points[reps], normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock,
-            **{**options, "confidence": True},
+            **{**options, "confidence": True}, sample=(points, normals),
         )
         with clock("transfer"):
             out, conf = _core.transfer_orientation(points, normals, reps, rep_normals, rep_conf.astype(np.float64))
@@ -478,9 +479,11 @@ def _with_hints(conf, evidence):
 NO_NESTING = (-1e300, 1e300)
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence, nesting=True):
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence, nesting=True, sample=None):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
-    and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting pass)."""
+    and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
+    pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
+    its representatives (for `hints.implied`); None: the points are the whole cloud."""
     with clock("prepare"):
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
@@ -576,7 +579,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
 FULL_RESOLUTION_BELOW = 0.9
 #: ... when the cloud has at least this many points per representative (with fewer, the
 #: representatives already have nearly its detail).
-FULL_RESOLUTION_MIN_RATIO = 2.0
+FULL_RESOLUTION_MIN_RATIO = 4.0
 #: Their context: the points in the cells (this many representative spacings wide) that hold
 #: them and the cells around those.
 FULL_RESOLUTION_CELL = 4.0
@@ -589,8 +592,8 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     nearly touches another, a thin piece a few representative spacings wide) the full cloud
     has the detail to decide. Those points and their surroundings (`FULL_RESOLUTION_CELL`) go
     through the pipeline again, with every confident point there trusted as a known sign, so
-    the dipoles around the unsure points decide them; at most ``2 * budget`` points (the
-    least confident first), and only on clouds `FULL_RESOLUTION_MIN_RATIO` times denser than
+    the dipoles around the unsure points decide them; at most `budget` points (the least
+    confident first), and only on clouds `FULL_RESOLUTION_MIN_RATIO` times denser than
     the representatives. `out` (n, 3) and `conf` (n,) are updated; returns stats.
     """
     low = conf < FULL_RESOLUTION_BELOW
@@ -602,7 +605,7 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     while True:
         around = _dilated_cells(np.unique(_cell_keys(points[low], cell, lower)))
         region = _in_cells(points, cell, lower, around)
-        if len(region) <= 2 * budget or count <= 1:
+        if len(region) <= budget or count <= 1:
             break
         # Too many unsure points for the budget: the least confident half of them.
         count //= 2
