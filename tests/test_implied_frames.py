@@ -59,7 +59,7 @@ def test_a_world_frame_faces_the_camera_it_implies(world_frame):
 
 
 @pytest.mark.parametrize("mesh, noise, density_ratio", [("spot", 0.0, 1.0), ("face", 0.003, 10.0)])
-def test_mesh_clouds_imply_no_viewpoint(mesh, noise, density_ratio):
+def test_mesh_clouds_imply_no_viewpoint(mesh, noise, density_ratio, monkeypatch):
     # A closed mesh and an open one (noisy, tenfold density change: the density fit explains
     # part of that): random samples are no lattice of rays, whatever centre is fitted.
     points, _ = sample_cloud(load_mesh(MESHES / f"{mesh}.obj"), 6000, noise=noise, density_ratio=density_ratio, seed=3)
@@ -67,8 +67,12 @@ def test_mesh_clouds_imply_no_viewpoint(mesh, noise, density_ratio):
     normals, labels, areas = implied_inputs(centred)
     implied = hints.implied(centred, normals, labels, areas, sample=(centred, normals))
     assert implied is None or implied[0] == "up"
+    # both lattice tests reject them: the cheap one in space, and the one in angle at the
+    # fitted centre (run here with the first one off)
+    assert hints.frame_statistics(centred, normals, labels, areas)["spatial_irregularity"] > hints.FRAME_PRETEST_IRREGULARITY
+    monkeypatch.setattr(hints, "FRAME_PRETEST_IRREGULARITY", np.inf)
     stats = hints.frame_statistics(centred, normals, labels, areas)
-    assert stats is None or stats.get("irregularity", np.inf) > hints.FRAME_IRREGULARITY or stats["half_angle"] > hints.FRAME_HALF_ANGLE
+    assert stats["half_angle"] > hints.FRAME_HALF_ANGLE or stats["irregularity"] > hints.FRAME_IRREGULARITY
 
 
 def test_estimate_viewpoint_checks_max_points():
