@@ -131,16 +131,17 @@ def test_noise_in_spacings():
 def test_default_point_weight_follows_the_noise():
     weight_for = reconstruct_module._point_weight_for_noise
     unit = reconstruct_module.UNIT_WEIGHT_NOISE
-    assert weight_for(0.0) == 16.0 and weight_for(unit / 4) == pytest.approx(16.0)
-    assert weight_for(unit / 2) == pytest.approx(4.0) and weight_for(unit) == pytest.approx(1.0)
-    assert weight_for(2 * unit) == 1.0 and weight_for(0.01) == 16.0
+    assert weight_for(0.0) == 64.0 and weight_for(unit / 8) == pytest.approx(64.0)
+    assert weight_for(unit / 4) == pytest.approx(16.0) and weight_for(unit / 2) == pytest.approx(4.0)
+    assert weight_for(unit) == pytest.approx(1.0)
+    assert weight_for(2 * unit) == 1.0 and weight_for(0.01) == 64.0
     default = reconstruct_module.default_point_weight
-    assert default(fibonacci_sphere(3000)[0]) == 16.0
+    assert default(fibonacci_sphere(3000)[0]) == 64.0
     assert 1.0 <= default(_noisy_sphere(0.03)[0]) < 2.0
 
 
 def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
-    assert sphere_mesh.metadata["poisson_point_weight"] == 16.0  # a clean cloud: interpolated
+    assert sphere_mesh.metadata["poisson_point_weight"] == 64.0  # a clean cloud: interpolated
     points, normals = _noisy_sphere(0.03)
     default = dipole_rs.reconstruct(points, normals, depth=6)
     assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(points)
@@ -161,9 +162,9 @@ def test_refit_k():
     clean = fibonacci_sphere(3000)[0]  # auto_k 20: a clean cloud's fits reach less far
     assert dipole_rs.auto_k(clean) == 20 and refit_k(clean) == 15
     noisy = _noisy_sphere(0.03)[0]
-    assert refit_k(noisy) == round(2 * dipole_rs.auto_k(noisy)) > 50
+    assert refit_k(noisy) == round(2.5 * dipole_rs.auto_k(noisy)) > 60
     small = _noisy_sphere(0.05, n=1500)[0]  # clean k is n / 100 = 15 below 2000 points
-    assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(2 * dipole_rs.auto_k(small))
+    assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(2.5 * dipole_rs.auto_k(small))
     assert refit_k(fibonacci_sphere(800)[0]) == 10  # at least 10 (auto_k 10 -> 7.5)
     assert refit_k(fibonacci_sphere(8)[0]) == 8  # at most the point count
     with pytest.raises(ValueError, match="points"):

@@ -19,21 +19,25 @@ How strongly the surface is pulled through the points (the screening weight) was
 the same kind of clouds: a clean cloud is best interpolated and a noisy one best smoothed, with
 any normals (dipole-rs's, Open3D's or the true ones). Weight 16 for clean clouds, 1-1.5 for
 noisy ones (`default_point_weight`: inverse to the variance of the noise measured in point
-spacings, `noise_in_spacings`, between 16 and 1) instead of PoissonRecon's default of 4 lowered
-the mean Chamfer distance with the true normals by 14% on clean clouds, 11% at 0.3% noise and
-16% at 0.6% (8 meshes; at 0.1% and 0.18% noise the best weights lay between, 4-8 and about 2).
-True normals gain more from less screening than estimated ones, so the ratio of the two grows
-on noisy clouds even as both distances fall (``bench/reconstruct.py`` reports both weights).
+spacings, `noise_in_spacings`, clipped to [1, 16] then) instead of PoissonRecon's default of 4
+lowered the mean Chamfer distance with the true normals by 14% on clean clouds, 11% at 0.3%
+noise and 16% at 0.6% (8 meshes; at 0.1% and 0.18% noise the best weights lay between, 4-8
+and about 2). Raising the clean clouds' weight further, to 64 (the clip now), lowered it by
+another 6% with the true normals and 7% with dipole-rs's refitted ones (8 clean clouds; 128
+gained 1-3% more on four of them and lost 1-3% on bumpy-cube, face and lilium). True normals gain more
+from less screening than estimated ones, so the ratio of the two grows on noisy clouds even
+as both distances fall (``bench/reconstruct.py`` reports weight 4 beside the default).
 
 Normals estimated for orientation (`refit_normals`) are fitted again for the surface, each
 point's jet over only those neighbours whose given normal lies within 32 degrees of its own
 (``REFIT_AGREEMENT``): a neighbourhood then stops at a sharp edge and at the far side of a thin
-part instead of rounding both, and it can reach further on a noisy cloud (twice the
+part instead of rounding both, and it can reach further on a noisy cloud (2.5 times the
 orientation's k, ``NOISY_REFIT_SCALE``) and less far on a clean one (0.75 times,
 ``CLEAN_REFIT_SCALE``). On the benchmark's clouds (``bench/reconstruct.py``) this lowered the
 Chamfer distance of noisy clouds by about 8% on average against plain jets over 1.5 times the
-neighbours (the previous refit; fandisk at 0.6% noise by 20%, smooth shapes by 0-5%) and of
-clean clouds by about 4%. Plain jets over larger neighbourhoods smooth smooth shapes but round
+neighbours (the previous refit; fandisk at 0.6% noise by 20%, smooth shapes by 0-8%) and of
+clean clouds by about 4% (2 times the k instead of 2.5: about 1% less gain; 3 times: none
+more; agreement within 45 or 60 degrees instead of 32: 1-6% less). Plain jets over larger neighbourhoods smooth smooth shapes but round
 sharp edges and thin parts; iid angular noise, by contrast, hardly matters to Poisson (true
 normals with 10 degrees of random error: +0.5%): what costs is error correlated over a
 neighbourhood, the rounding at features above all (the true normals averaged over the
@@ -62,13 +66,13 @@ __all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spa
 MIN_DEPTH, MAX_DEPTH = 2, 14
 
 #: Screening weights `default_point_weight` picks for a clean cloud and for a noisy one.
-CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 16.0, 1.0
+CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 64.0, 1.0
 #: The noise, in point spacings, at which `default_point_weight` reaches its low weight: it is
 #: ``(UNIT_WEIGHT_NOISE / noise)^2`` in between (inverse to the noise variance).
 UNIT_WEIGHT_NOISE = 0.37
 #: Neighbours of the refit of estimated normals, as multiples of `dipole_rs.auto_k`: a noisy
 #: cloud's fits reach further (the noise averages out), a clean cloud's less far (detail).
-NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.0, 0.75
+NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.5, 0.75
 #: A neighbour joins a point's refit only when their given normals agree this well (cosine;
 #: 0.85 is 32 degrees): fits stop at sharp edges and at the far side of thin parts.
 REFIT_AGREEMENT = 0.85
@@ -118,11 +122,11 @@ def default_depth(n_points):
 def default_point_weight(points):
     """Screening weight `reconstruct` uses for a cloud: high when it is clean, low when noisy.
 
-    ``clip((0.37 / noise)^2, 1, 16)``, inverse to the variance of the cloud's noise (measured
-    as `noise_in_spacings` does): 16 up to 0.09 spacings of noise (clean scans measure about
-    0.02-0.09), 1 from 0.37 on. On the benchmark's clouds (15k points) a clean one measures
-    0.002-0.05 spacings (weight 16), 0.3% noise of the diagonal 0.30-0.34 (1.2-1.5) and 0.6%
-    noise 0.40-0.42 (1); see the module notes for what each weight gained.
+    ``clip((0.37 / noise)^2, 1, 64)``, inverse to the variance of the cloud's noise (measured
+    as `noise_in_spacings` does): 64 up to 0.046 spacings of noise, 16 at 0.09 (clean scans
+    measure about 0.02-0.09), 1 from 0.37 on. On the benchmark's clouds (15k points) a clean
+    one measures 0.002-0.05 spacings (weight 55-64), 0.3% noise of the diagonal 0.30-0.34
+    (1.2-1.5) and 0.6% noise 0.40-0.42 (1); see the module notes for what each weight gained.
 
     Parameters
     ----------
@@ -180,7 +184,7 @@ def noise_in_spacings(points):
 def refit_k(points):
     """Neighbours `reconstruct` refits estimated normals with.
 
-    ``round(2 * k)`` on a noisy cloud and ``round(0.75 * k)`` on a clean one, for
+    ``round(2.5 * k)`` on a noisy cloud and ``round(0.75 * k)`` on a clean one, for
     ``k = dipole_rs.auto_k(points)`` (a cloud is noisy when k is above its clean value,
     ``clip(n // 100, 10, 20)``: k grows with the noise), at least 10 and at most the point
     count. Each fit uses only the neighbours whose given normal agrees with the point's (see
@@ -337,7 +341,7 @@ def reconstruct(
     point_weight : float, optional
         Screening weight (PoissonRecon's ``--pointWeight``, >= 0): how strongly the surface
         is pulled through the points rather than smoothed. None (default) picks it from the
-        cloud's noise (`default_point_weight`: 16 for a clean cloud down to 1 for a noisy
+        cloud's noise (`default_point_weight`: 64 for a clean cloud down to 1 for a noisy
         one); PoissonRecon's own default is 4.
     samples_per_node : float, optional
         Minimum samples per octree leaf (``--samplesPerNode``); raise it (5-20) for noisy
@@ -350,7 +354,7 @@ def reconstruct(
     refit_normals : bool, optional
         Treat the normals as estimates and fit their directions again for the surface,
         keeping only their signs (`refit_directions`): each point's jet uses those of its
-        `refit_k` nearest neighbours (twice `dipole_rs.auto_k` on a noisy cloud, 0.75 times
+        `refit_k` nearest neighbours (2.5 times `dipole_rs.auto_k` on a noisy cloud, 0.75 times
         on a clean one) whose given normal is within 32 degrees of its own, so fits stop at
         sharp edges and at the far side of thin parts. On the benchmark's clouds this lowered
         the Chamfer distance by about 8% on noisy clouds and 4% on clean ones against the
