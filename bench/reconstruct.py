@@ -6,8 +6,9 @@ reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default d
 weight and density trim), is run with these sets of normals:
 
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on), reconstructed as
-  `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: on a
-  noisy cloud the directions are refitted over 1.5 times the neighbours, the signs kept),
+  `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: the
+  directions are refitted with jets over the neighbours whose normals agree, 2.5 times the
+  neighbours on a noisy cloud and 0.75 times on a clean one, the signs kept),
 * (a') dipole-rs's normals with every sign set by the truth (refitted as in (a)): what (a) would reach with a
   perfect orientation, so (a) - (a') is the orientation's share of the gap and (a') - (b) is
   the share of normal estimation (jets on noisy points against exact face normals),
@@ -302,7 +303,7 @@ def markdown(rows, summary, args, env):
                   f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
                   f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}). "
                   f"The screening weight chosen from the cloud's noise (`default_point_weight`) and the refit of "
-                  f"noisy clouds' normals brought (a)'s mean Chamfer distance from "
+                  f"the normals over agreeing neighbours (`refit_directions`) brought (a)'s mean Chamfer distance from "
                   f"{fmt(_milli(summary['mean_dipole_chamfer_fixed_weight']), 3)} (the previous defaults: weight "
                   f"{FIXED_POINT_WEIGHT:g}, no refit) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with the "
                   f"previous defaults (a)/(b) is {fmt(summary['mean_ratio_truth_fixed_weight'], 3)} (true normals gain "
@@ -316,8 +317,9 @@ def markdown(rows, summary, args, env):
              f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
              "(a) `dipole_rs.orient` defaults (network on), reconstructed with `refit_normals=True` (as "
-             "`reconstruct(points)` and `--mesh` do: on a noisy cloud the directions refitted with jets over 1.5x "
-             "the neighbours, the signs kept); (a') the same normals, each sign set to agree with the "
+             "`reconstruct(points)` and `--mesh` do: the directions refitted with jets over the neighbours whose "
+             "normals are within 32 degrees, 2.5x `auto_k` of them on a noisy cloud and 0.75x on a clean one, the "
+             "signs kept); (a') the same normals, each sign set to agree with the "
              "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
              "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
              "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "
