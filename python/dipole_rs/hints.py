@@ -197,10 +197,13 @@ FRAME_IRREGULARITY = 0.25
 FRAME_PRETEST_IRREGULARITY = 0.15
 FRAME_PRETEST_POINTS = 2000
 FRAME_PRETEST_WINDOWS = 2
-#: A frame whose camera looks down to within this many degrees of -z and whose patches face
-#: along z is left to the height-field rule (`up`): airborne strips fit a centre far above,
-#: 3-10 degrees off straight down; table-top frames look 70 degrees and more off it.
-FRAME_FROM_ABOVE = 30.0
+#: A frame whose camera looks along z (up or down) to within this many degrees and whose
+#: patches face along z is left to the height-field rule (`up`): the density of a nearly
+#: planar capture cannot tell its side (the mirror image of the centre through the plane fits
+#: as well: the autzen tile's fit lands 3 km below the ground, looking up), and airborne
+#: captures fit a centre 3-12 degrees off vertical; table-top frames look 70 degrees and more
+#: off it.
+FRAME_VERTICAL = 30.0
 #: At most this share of the window points hidden behind others from the fitted centre (a
 #: closed object seen from outside hides about 30%; a frame hides up to 3% from its camera
 #: and, from the fitted centre, a few per cent of the distance off, up to 16% of the
@@ -358,7 +361,7 @@ def implied(points, normals, labels, areas, *, sample=None):
        which the cloud lies inside one field of view (`FRAME_HALF_ANGLE`), sampled on a
        lattice of rays (`FRAME_IRREGULARITY`: a mesh's random samples are not), hides almost
        nothing (`FRAME_HIDDEN`) and faces it patch by patch (as the origin in 1.); see
-       `frame_statistics`. Not where the camera looks down (`FRAME_FROM_ABOVE`) on a height
+       `frame_statistics`. Not where the camera looks along z (`FRAME_VERTICAL`) on a height
        field: that is 3.;
     3. a height field (terrain, a roof scan: most of the area faces along z, patch by patch)
        -> ``("up", +z)``, the convention of GIS tools. (A frame seen from below or from the
@@ -401,8 +404,8 @@ def implied(points, normals, labels, areas, *, sample=None):
     # Without the capture's own density the camera fit cannot be trusted: no frame test.
     stats = None if sample is None else frame_statistics(points, normals, labels, areas, sample=sample)
     if _is_frame(stats):
-        looking_down = float(np.degrees(np.arccos(np.clip(-stats["axis"][2], -1.0, 1.0)))) <= FRAME_FROM_ABOVE
-        if not (height_field and looking_down):
+        vertical = float(np.degrees(np.arccos(min(abs(float(stats["axis"][2])), 1.0)))) <= FRAME_VERTICAL
+        if not (height_field and vertical):
             return "viewpoint", stats["viewpoint"]
     if height_field:
         return "up", np.array([0.0, 0.0, 1.0])
