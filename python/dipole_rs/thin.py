@@ -532,15 +532,20 @@ def _components(mask, neighbours, normals, parallel, minimum):
         return labels
     nb = neighbours[idx]
     keep = mask[nb] & (np.abs(np.einsum("ij,ikj->ik", normals[idx], normals[nb])) >= parallel)
-    a = np.repeat(idx, keep.sum(axis=1))
-    b = nb[keep]
-    # Minimum-label propagation over the symmetric edges, with pointer jumping.
+    # Minimum-label propagation over the edges both ways (a pull along each point's kept
+    # neighbours, a push back along them), with pointer jumping.
+    pull = np.where(keep, nb, idx[:, None])
+    back_from, back_to = np.repeat(idx, keep.sum(axis=1)), nb[keep]
     lab = np.arange(n, dtype=np.int64)
     while True:
         new = lab.copy()
-        np.minimum.at(new, a, lab[b])
-        np.minimum.at(new, b, lab[a])
-        new = new[new]
+        new[idx] = np.minimum(lab[idx], lab[pull].min(axis=1))
+        np.minimum.at(new, back_to, lab[back_from])
+        while True:  # pointer jumping to the current roots
+            jumped = new[new]
+            if np.array_equal(jumped, new):
+                break
+            new = jumped
         if np.array_equal(new, lab):
             break
         lab = new
@@ -632,8 +637,8 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
     parallel = np.abs(aligned) >= GROW_PARALLEL
     sign = np.ones(len(points))
     open_ = np.abs(evidence) < strong
+    cand = np.flatnonzero(open_)
     for _ in range(GROW_PASSES):
-        cand = np.flatnonzero(open_)
         nb = neighbours[cand]
         usable = trusted[nb]
         ok = usable.mean(axis=1) >= GROW_SHARE
@@ -652,8 +657,14 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
             break
         turn = cand[decided & (vote < 0)]
         sign[turn] *= -1.0
-        trusted[cand[decided]] = True
-        open_[cand[decided]] = False
+        now = cand[decided]
+        trusted[now] = True
+        open_[now] = False
+        # Only points beside the newly decided ones can change their vote.
+        changed = np.zeros(len(points), dtype=bool)
+        changed[now] = True
+        rest = np.flatnonzero(open_)
+        cand = rest[changed[neighbours[rest]].any(axis=1)]
     turned = sign < 0
     out[turned] *= -1.0
     flipped ^= turned
