@@ -261,6 +261,40 @@ pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32]
         .collect())
 }
 
+/// Share of two-sheet neighbourhoods (separation at least `params.min_separation`; the
+/// fit of pass 1 only, no votes) among every `every`-th point, its `params.k` nearest
+/// neighbours found on a kd-tree over all points: a cheap measure of how much of a cloud is
+/// thin walls (0 for no points).
+pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &SideParams) -> Result<f64> {
+    let n = points.len();
+    if unit.len() != n {
+        return Err(DipoleError::InvalidArgument(format!("two_sheet_share: {n} points, {} normals", unit.len())));
+    }
+    if every == 0 || params.k < 2 {
+        return Err(DipoleError::InvalidArgument(format!("two_sheet_share: every >= 1 and k >= 2, got {every} and {}", params.k)));
+    }
+    if n <= params.k {
+        return Ok(0.0);
+    }
+    let index = crate::knn::PointIndex::new(points);
+    let queries: Vec<usize> = (0..n).step_by(every).collect();
+    let two = queries
+        .par_iter()
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(buf, row): &mut (Vec<(f64, u32)>, Vec<u32>), &i| {
+                index.nearest(&points[i], params.k, buf);
+                row.clear();
+                row.push(i as u32);
+                row.extend(buf.iter().map(|nb| nb.1).filter(|&j| j as usize != i).take(params.k - 1));
+                row.len() == params.k && fit(points, unit[i], points[i], row, params).separation >= params.min_separation
+            },
+        )
+        .filter(|&two| two)
+        .count();
+    Ok(two as f64 / queries.len() as f64)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -314,6 +348,27 @@ mod tests {
         let (m, knn) = knn_graph(top, &index, 40);
         let side = side_evidence(top, &unit[..n / 2], &valid[..n / 2], &knn, m, &params(40)).unwrap();
         assert!(side.iter().all(|&s| s == 0.0));
+    }
+
+    #[test]
+    fn two_sheet_share_sees_a_wall_and_not_a_sheet() {
+        let mut points = Vec::new();
+        for z in [0.5, -0.5] {
+            for i in 0..30 {
+                for j in 0..30 {
+                    let e = ((i * 7 + j * 13) % 11) as f64 * 1e-3;
+                    points.push([i as f64 + e, j as f64 - e, z]);
+                }
+            }
+        }
+        let n = points.len();
+        let unit = vec![[0.0, 0.0, 1.0]; n];
+        let wall = two_sheet_share(&points, &unit, 7, &params(40)).unwrap();
+        let sheet = two_sheet_share(&points[..n / 2], &unit[..n / 2], 7, &params(40)).unwrap();
+        assert!(wall > 0.5, "{wall}");
+        assert_eq!(sheet, 0.0);
+        assert!(two_sheet_share(&points, &unit, 0, &params(40)).is_err());
+        assert_eq!(two_sheet_share(&points[..10], &unit[..10], 1, &params(40)).unwrap(), 0.0);
     }
 
     #[test]

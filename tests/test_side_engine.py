@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import dipole_rs
 from dipole_rs import _core, thin
 
 
@@ -68,3 +69,28 @@ def test_core_side_evidence_rejects_bad_graphs():
         _core.side_evidence(points, unit, valid, knn[:10], k=20, **params)
     with pytest.raises(ValueError):
         thin._side_votes(points, unit, valid, knn, k=20, engine="gpu", **params)
+
+
+def _terrain(n=6000, seed=1):
+    rng = np.random.default_rng(seed)
+    xy = rng.uniform(0, 60, (n, 2))
+    z = 2.0 * np.sin(xy[:, 0] / 9.0) * np.cos(xy[:, 1] / 13.0) + rng.normal(0, 0.02, n)
+    return np.c_[xy, z]
+
+
+def test_two_sheet_share_tells_a_plate_from_a_terrain():
+    from dipole_rs import pipeline
+
+    wall, _ = _wall(n=6000, noise=0.02)
+    up = np.tile([0.0, 0.0, 1.0], (len(wall), 1))
+    terrain = _terrain()
+    normals = dipole_rs.estimate_normals(terrain).astype(np.float64)
+    assert pipeline._two_sheet_share(wall, up) > 5 * pipeline.HEIGHT_FIELD_WALL_SHARE
+    assert pipeline._two_sheet_share(terrain, normals) < pipeline.HEIGHT_FIELD_WALL_SHARE / 2
+
+
+def test_a_terrain_skips_the_thin_wall_stage_and_faces_up():
+    result = dipole_rs.orient_detailed(_terrain(), network=False)
+    assert result.stats.get("implied_hint") == {"up": [0.0, 0.0, 1.0]}
+    assert "thin walls" not in result.timings
+    assert np.mean(result.normals[:, 2] > 0) > 0.99

@@ -19,9 +19,13 @@ import dipole_rs  # noqa: E402
 
 
 def test_patch_sizes_and_k_are_orients_defaults():
+    from dipole_rs.pipeline import auto_patch_size
+
     params = inspect.signature(dipole_rs.orient).parameters
-    assert data.PATCH_SIZE == params["patch_size"].default
-    assert data.MIN_PATCH_SIZE == params["min_patch_size"].default
+    # orient picks the patch size from the cloud size (None); the training clouds are dense.
+    assert params["patch_size"].default is None and params["min_patch_size"].default is None
+    assert data.PATCH_SIZE == auto_patch_size(10_000)
+    assert data.MIN_PATCH_SIZE == data.PATCH_SIZE // 2
     # orient picks k from the noise; on clean and mildly noisy clouds that is the training k.
     assert params["k"].default is None
     sphere = np.random.default_rng(0).normal(size=(4000, 3))

@@ -75,8 +75,9 @@ network, sampling = import_package_modules()
 # prepare: the Rust stages inference uses
 # --------------------------------------------------------------------------------------------
 
-#: Patch sizes of the data: `dipole_rs.orient`'s defaults, so that the network trains on the
-#: patches it will see (tests/test_training_data.py checks they agree). The shipped ensemble
+#: Patch sizes of the data: what `dipole_rs.orient` uses on clouds of 10 000 points and more
+#: (`pipeline.auto_patch_size`; min half of it), so that the network trains on the patches it
+#: will see (tests/test_training_data.py checks they agree). The shipped ensemble
 #: (model card v4) was trained at 60 / 30, before the default became 30 / 15; it measured
 #: better on the smaller patches as it is (bench/accuracy.py).
 PATCH_SIZE = 30

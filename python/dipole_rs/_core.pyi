@@ -125,3 +125,9 @@ def side_evidence(
     """(n,) thin-wall side evidence before `reliability` (`dipole_rs.thin.side_evidence` validates
     and scales it): points (n, 3) centred, unit (n, 3) unit normals, valid (n,) bool, knn (n, m)
     uint32 with m >= k, each row the point itself first."""
+def two_sheet_share(
+    points: F64, unit: F64, *, every: int, k: int, min_separation: float, min_gap: float, min_share: float,
+    max_lateral: float,
+) -> float:
+    """Share of two-sheet neighbourhoods (the first pass of `side_evidence`) among every
+    `every`-th point, their k nearest neighbours found among all points."""

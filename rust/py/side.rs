@@ -57,7 +57,43 @@ fn side_evidence<'py>(
     Ok(out.into_pyarray(py))
 }
 
+/// Share of two-sheet neighbourhoods among every `every`-th point (see
+/// `side::two_sheet_share`): `unit` (n, 3) unit normals.
+#[pyfunction]
+#[pyo3(signature = (points, unit, *, every, k, min_separation, min_gap, min_share, max_lateral))]
+#[allow(clippy::too_many_arguments)]
+fn two_sheet_share(
+    py: Python<'_>,
+    points: PyReadonlyArray2<'_, f64>,
+    unit: PyReadonlyArray2<'_, f64>,
+    every: usize,
+    k: usize,
+    min_separation: f64,
+    min_gap: f64,
+    min_share: f64,
+    max_lateral: f64,
+) -> PyResult<f64> {
+    let points = rows(&points, "points")?;
+    let unit = rows(&unit, "unit")?;
+    // Only the pass-1 thresholds matter here; the vote parameters are unused.
+    let params = SideParams {
+        k,
+        min_separation,
+        min_gap,
+        min_share,
+        max_lateral,
+        full_margin: 1.0,
+        min_voters: 1,
+        full_voters: 1,
+        loose_separation: None,
+        max_kurtosis: 0.0,
+        min_support: 0.0,
+    };
+    run_detached(py, |_| side::two_sheet_share(points, unit, every, &params))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(side_evidence, m)?)?;
+    m.add_function(wrap_pyfunction!(two_sheet_share, m)?)?;
     Ok(())
 }
