@@ -267,11 +267,13 @@ def orient_detailed(
         is at most 0.25, are left as they are).
     thin_walls : bool, optional
         Then flip the face of a thin wall (one or two spacings thick) that took its other
-        face's sign, where the side of the local mid-surface says so (`dipole_rs.thin`), and
-        lower the confidence of what still goes against it (default True; not where a hint
-        given by the caller decides, nor on a single view in its sensor's coordinates). It
-        costs about 0.15 s per 10k points; bench: walls sets 55% -> 79% outward, the mesh set
-        -0.02 points.
+        face's sign, where the side of the local mid-surface says so (`dipole_rs.thin`): each
+        wall region is read as a wall or as a gap of air, whichever keeps the winding number
+        there nearer the on-surface level, and on noisy walls the faces grow from the trusted
+        ones. What still goes against it lowers the confidence. Default True; not where a hint
+        given by the caller decides, nor on a single view its geometry shows, nor on a height
+        field that is one sheet (terrain). Bench (10k points): walls sets 84.8% -> 90.0%,
+        noisy 73.2% -> 87.0%, the mesh sets level or better.
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
