@@ -47,14 +47,11 @@ def test_a_world_frame_implies_its_camera(world_frame):
     assert stats["irregularity"] <= hints.FRAME_IRREGULARITY and stats["hidden"] <= hints.FRAME_HIDDEN
 
 
-def test_a_world_frame_faces_the_camera_it_implies(world_frame):
-    # The frame alone, no hint: the implied centre as orient's viewpoint faces the camera.
-    points = world_frame.points
-    normals, labels, areas = implied_inputs(points)
-    name, centre = hints.implied(points, normals, labels, areas, sample=(points, normals))
-    result = dipole_rs.orient_detailed(points, network=False, **{name: centre})
+def test_a_world_frame_faces_its_camera_without_hints(world_frame):
+    result = dipole_rs.orient_detailed(world_frame.points, network=False)
+    assert "viewpoint" in result.stats["implied_hint"]
     score = captures.judged_score(np.asarray(result.normals, dtype=np.float64), world_frame.normals,
-                                  world_frame.sensor, points, "rgbd")
+                                  world_frame.sensor, world_frame.points, "rgbd")
     assert score["outward"] >= 0.97
 
 
