@@ -47,7 +47,17 @@ Measured and left out: weighting the samples by the orientation's confidence (Po
 ``--confidence``) or dropping the least confident ones (both made the surfaces worse: the
 points whose sign is uncertain lie on thin parts, where the surface needs them); more samples
 per node (smoother, but worse for every kind of normals); averaging the oriented normals over
-their neighbours before Poisson (within 1%).
+their neighbours before Poisson (within 1%). For the refit (noisy clouds unless said): jets of
+degree 3 or 4 over 2-3 times the neighbours (worse directions than degree 2); a bilateral
+filter of the normals (as good at sharp edges, worse on smooth shapes); a second pass with the
+refitted normals as the reference (within 1%, worse on smooth shapes); choosing per point
+between the agreeing fits over 1 and 2.5 times the neighbours by their residuals (within 1%);
+normals taken from a first Poisson surface, iterated (worse: the surface is smoother still);
+screening weights below 1 (better with the true normals, worse with estimated ones); flipping
+points whose neighbours in their tangent plane mostly face the other way (the wrong signs
+come in patches: a tenth of them fixed, with some right ones flipped). Depth 9 instead of 8 on
+the clean 15k-point clouds lowered the Chamfer distance by 1-12% with the true normals and
+with dipole-rs's alike (not adopted yet: the depth follows the point count only).
 """
 
 from __future__ import annotations
