@@ -598,8 +598,8 @@ def _write_extras(args, points, normals, progress, confidence=None):
         from dipole_rs.io import _atomic_write
 
         progress("mesh", 0.0)
-        # Estimated normals are refitted for the surface on a noisy cloud (signs kept); a
-        # file's own normals (--normals keep) are used as they are.
+        # Estimated normals are refitted over their agreeing neighbours for the surface (signs
+        # kept); a file's own normals (--normals keep) are used as they are.
         mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads,
                                      refit_normals=args.normals != "keep")
         path = Path(args.mesh)

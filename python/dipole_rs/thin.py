@@ -469,7 +469,9 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
         With the wrong faces flipped.
     flipped : (n,) bool
     evidence : (n,) float64
-        `side_evidence` relative to the returned normals.
+        How far the side of the mid-surface backs each returned sign, in [-1, 1]:
+        `side_evidence` relative to the returned normals, negated in the regions read as a
+        gap (where facing the mid-surface is right).
 
     Examples
     --------
@@ -514,11 +516,13 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
     small = neighbour_rule & (region < 0)
     out[small] *= -1.0
     flipped |= small
+    gap = np.zeros(n, dtype=bool)
     if (region >= 0).any():
-        out, flipped = _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule)
+        out, flipped, gap = _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule)
     if grow:
         out, flipped = _grow(points, out, flipped, np.where(flipped, -evidence, evidence), neighbours[:, :GROW_K], strong)
-    return out, flipped, np.where(flipped, -evidence, evidence)
+    # Support for the final signs: in a region read as a gap, facing the mid-surface is right.
+    return out, flipped, np.where(flipped ^ gap, -evidence, evidence)
 
 
 def _components(mask, neighbours, normals, parallel, minimum):
@@ -600,6 +604,7 @@ def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
     out[turn] *= -1.0
     flipped ^= turn
     unsure = inside & (np.abs(off_gap - off_wall) < LEVEL_MARGIN)[region]
+    gap_points = inside & gap & ~unsure
     if unsure.any():
         # Neither reading is clearly more consistent: back to the given signs, then the
         # neighbour rule.
@@ -609,7 +614,7 @@ def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
         rule = unsure & neighbour_rule
         out[rule] *= -1.0
         flipped[rule] = True
-    return out, flipped
+    return out, flipped, gap_points
 
 
 def _grow(points, out, flipped, evidence, neighbours, strong):
