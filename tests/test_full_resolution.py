@@ -80,3 +80,14 @@ def test_large_path_reports_the_pass_and_stays_right():
     assert result.confidence is None and "full resolution" in result.timings
     assert {"full_resolution_points", "full_resolution_flips"} <= set(result.stats)
     assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) == 1.0
+
+
+def test_too_few_points_around_the_unsure_ones_are_left_alone():
+    points, truth = _sphere()
+    points = np.vstack([points, [[5.0, 5.0, 5.0]]])  # a lone unsure point far from the rest
+    out = np.vstack([truth, [[0.0, 0.0, 1.0]]])
+    conf = np.ones(len(points))
+    conf[-1] = 0.3
+    reps = _core.representatives(points, 4000)
+    stats = pipeline._full_resolution(points, out, conf, reps, 4000, _evidence(points), _options())
+    assert stats["full_resolution_points"] == 0 and conf[-1] == 0.3

@@ -609,6 +609,8 @@ FULL_RESOLUTION_BELOW = 0.9
 #: ... when the cloud has at least this many points per representative (with fewer, the
 #: representatives already have nearly its detail).
 FULL_RESOLUTION_MIN_RATIO = 4.0
+#: Fewer points around them than this are left as they are (too few for patches).
+FULL_RESOLUTION_MIN_POINTS = 200
 #: Their context: the points in the cells (this many representative spacings wide) that hold
 #: them and the cells around those.
 FULL_RESOLUTION_CELL = 4.0
@@ -640,15 +642,22 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
         count //= 2
         low = conf <= np.partition(conf, count - 1)[count - 1]
         low &= conf < FULL_RESOLUTION_BELOW
+    if len(region) < FULL_RESOLUTION_MIN_POINTS:
+        return {"full_resolution_points": 0, "full_resolution_flips": 0}
     sub_low = low[region]
     sub_out = out[region]
-    oriented, sub_conf, _ = _orient_all(
+    try:
+        oriented, sub_conf, _ = _orient_all(
         points[region], sub_out, evidence=lambda rows: evidence(rows, region, trusted=(~sub_low, sub_out)),
-        clock=_Stages(lambda stage, fraction: None, {}),
-        **{**options, "refine": False, "thin_walls": False, "confidence": True,
-           "grid": _region_grid(points, reps, region, options["grid"], options["patch_size"])},
-        nesting=False,
-    )
+            clock=_Stages(lambda stage, fraction: None, {}),
+            **{**options, "refine": False, "thin_walls": False, "confidence": True,
+               "grid": _region_grid(points, reps, region, options["grid"], options["patch_size"])},
+            nesting=False,
+        )
+    except _core.DipoleRsError as exc:
+        # A piece the core cannot orient on its own (degenerate: a line of points): the
+        # representatives' result stands there.
+        return {"full_resolution_points": 0, "full_resolution_flips": 0, "full_resolution_skipped": str(exc)}
     changed = region[sub_low]
     flips = int(np.count_nonzero(np.einsum("ij,ij->i", oriented[sub_low], out[changed]) < 0))
     out[changed] = oriented[sub_low]
