@@ -220,3 +220,16 @@ def test_hidden_share_tells_single_views_from_closed_objects():
     sphere_points, _ = fibonacci_sphere(6000)
     assert hints.hidden_share(sphere_points, np.array([0.0, 0.0, 4.0])) > 2 * hints.OCCLUDED_MAX
     assert hints.hidden_share(sphere_points, np.zeros(3)) == 0.0  # a room seen from inside
+
+
+def test_weak_tests_off_leaves_height_fields_alone():
+    from dipole_rs import _core
+
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(0, 60, (5000, 2))
+    terrain = np.c_[xy, 2.0 * np.sin(xy[:, 0] / 9.0) + rng.normal(0, 0.02, 5000)] + [100.0, 200.0, 10.0]
+    cloud = _core.prepare(terrain, None, k=0, method="jet", grid=0, min_patch_size=15, patch_size=30)
+    rule = cloud.coherent_patches()
+    args = (terrain, rule, cloud.labels, cloud.areas)
+    assert hints.implied(*args, sample=(terrain, rule))[0] == "up"
+    assert hints.implied(*args, sample=(terrain, rule), weak_tests=False) is None

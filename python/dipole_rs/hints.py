@@ -348,7 +348,7 @@ def _is_frame(stats):
             and stats.get("agreement", 0.0) >= IMPLIED_AGREEMENT)
 
 
-def implied(points, normals, labels, areas, *, sample=None):
+def implied(points, normals, labels, areas, *, sample=None, weak_tests=True):
     """The sensor context a cloud without hints implies, if any: ``(name, value)`` or None.
 
     Tried in order, on an open cloud (the caller checks):
@@ -384,6 +384,10 @@ def implied(points, normals, labels, areas, *, sample=None):
         centre can be a viewing distance off and still pass every test where the frame is
         mostly one plane (measured: the PCL table frame moved into world coordinates, 0.41
         judged outward with that centre).
+    weak_tests : bool, optional
+        Try 1. and 3. (default). They hold on many closed clouds too (planar patches agree
+        from almost any direction), so the caller asks for them only on clearly open clouds;
+        2. is specific enough for clouds that enclose a little more (a frame's objects).
 
     Returns
     -------
@@ -392,7 +396,8 @@ def implied(points, normals, labels, areas, *, sample=None):
     """
     lower, upper = points.min(axis=0), points.max(axis=0)
     margin = 0.05 * (upper - lower)
-    if np.any(0.0 < lower - margin) or np.any(0.0 > upper + margin):  # the origin is outside
+    outside = np.any(0.0 < lower - margin) or np.any(0.0 > upper + margin)
+    if weak_tests and outside:  # the origin is outside
         ray = -points
         distance = np.linalg.norm(ray, axis=1)
         cos = np.einsum("ij,ij->i", normals, ray) / np.where(distance > 0, distance, np.inf)
@@ -407,7 +412,7 @@ def implied(points, normals, labels, areas, *, sample=None):
         vertical = float(np.degrees(np.arccos(min(abs(float(stats["axis"][2])), 1.0)))) <= FRAME_VERTICAL
         if not (height_field and vertical):
             return "viewpoint", stats["viewpoint"]
-    if height_field:
+    if height_field and weak_tests:
         return "up", np.array([0.0, 0.0, 1.0])
     return None
 

@@ -422,6 +422,13 @@ AUTO_K = 0
 #: autzen), RGB-D frames less (0.08-0.09).
 OPEN_WINDING = 0.25
 
+#: A world-coordinate frame (`hints.implied`'s specific frame test) may enclose a little more:
+#: the probe measured 0.20-0.29 on simulated 240-640 pixel frames.
+FRAME_WINDING = 0.35
+#: Near-field reach of the probe's interactions when they cannot serve the propagation (the
+#: propagation's default is 2).
+PROBE_NEAR_FACTOR = 1.0
+
 #: A patch in which at least this share of the points has a certain hint is decided by the
 #: hints: the network is not run on it (its points keep the hint's sign in propagation anyway,
 #: the rest follow the network-free rule).
@@ -527,9 +534,15 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         # patches such a hint decides (on a terrain, nearly all); the probe's interactions
         # serve the propagation when the network is off.
         with clock("probe"):
-            if cloud.probe_enclosure(rule, None, **options) <= OPEN_WINDING:
+            # With the network on, the probe's interactions cannot serve the propagation (other
+            # normals and weights): then a smaller near field does, at half the cost (measured:
+            # the same enclosure to 0.015 on the real and simulated captures and mesh clouds).
+            near = {"near_factor": PROBE_NEAR_FACTOR} if network else {}
+            enclosure = cloud.probe_enclosure(rule, None, **options, **near)
+            if enclosure <= FRAME_WINDING:
                 implied = hints.implied(points, rule, labels, cloud.areas,
-                                        sample=(points, rule) if sample is None else sample)
+                                        sample=(points, rule) if sample is None else sample,
+                                        weak_tests=enclosure <= OPEN_WINDING)
         if implied is not None:
             evidence = functools.partial(hints.prior, points, **{implied[0]: implied[1]})
     coherent, net_conf = rule, None
