@@ -213,6 +213,9 @@ def run(quick, open3d_k, skip_open3d, skip_cc, diagnose):
     entries = [real_capture(n) for n in names] + simulated_captures(quick)
     hints = orient_has_hints()
     cc = None if skip_cc else cloudcompare_binary()
+    # One small call first: the ensemble's sessions load once per process (about 0.1-0.2 s),
+    # which would otherwise fall on whichever capture comes first.
+    dipole_rs.orient(entries[0]["points"][:5000])
     rows = []
     for entry in entries:
         points = entry["points"]
@@ -274,7 +277,7 @@ def render(rows, stages, setup, info, quick):
 
     headers = ["capture", "points", "judged", "dipole-rs with hint", "time", "dipole-rs no hint", "sign-free", "time",
                "dipole-rs recovered sensor", "CloudCompare MST sign-free", "time", "Open3D sign-free", "time",
-               "dipole-rs / Open3D time", "dipole-rs / CloudCompare time"]
+               "dipole-rs (no hint) / Open3D time", "dipole-rs (no hint) / CloudCompare time"]
     table = []
     for r in rows:
         truth = r["dipole"].get("truth")
@@ -310,7 +313,8 @@ def render(rows, stages, setup, info, quick):
         "process (start-up and text I/O included); its MST is not deterministic: the same input scored 0.54-0.96 "
         "(sim frame A) and 0.93-0.99 (milk) over four runs of this bench. Open3D: `estimate_normals` + `orient_normals_consistent_tangent_plane`"
         f" with k = {setup['open3d_k']}. Both cannot know the side, so they are given their sign-free score. "
-        "Wall clock, one run each, in one process."
+        "Wall clock, one run each, in one process, after one warm-up call of dipole-rs (the network's "
+        "sessions load once per process)."
     )
     parts = ["# Real captures\n", environment_line(info) + "\n", main, "", note, ""]
     if stages:
