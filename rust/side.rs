@@ -316,20 +316,26 @@ mod tests {
         }
     }
 
-    /// Two parallel grids one spacing apart, all normals +z: the top face points away from the
-    /// bottom one (positive), the bottom face towards the top (negative).
-    #[test]
-    fn two_sheets_get_opposite_sides_and_one_sheet_none() {
+    /// Two parallel 30 x 30 grids one spacing apart (top first), with a small deterministic
+    /// jitter that keeps the neighbourhoods generic.
+    fn two_grids() -> Vec<Vec3> {
         let mut points = Vec::new();
         for z in [0.5, -0.5] {
             for i in 0..30 {
                 for j in 0..30 {
-                    // A small deterministic jitter keeps the neighbourhoods generic.
                     let e = ((i * 7 + j * 13) % 11) as f64 * 1e-3;
                     points.push([i as f64 + e, j as f64 - e, z]);
                 }
             }
         }
+        points
+    }
+
+    /// All normals +z: the top face points away from the bottom one (positive), the bottom
+    /// face towards the top (negative).
+    #[test]
+    fn two_sheets_get_opposite_sides_and_one_sheet_none() {
+        let points = two_grids();
         let n = points.len();
         let unit = vec![[0.0, 0.0, 1.0]; n];
         let valid = vec![true; n];
@@ -352,15 +358,7 @@ mod tests {
 
     #[test]
     fn two_sheet_share_sees_a_wall_and_not_a_sheet() {
-        let mut points = Vec::new();
-        for z in [0.5, -0.5] {
-            for i in 0..30 {
-                for j in 0..30 {
-                    let e = ((i * 7 + j * 13) % 11) as f64 * 1e-3;
-                    points.push([i as f64 + e, j as f64 - e, z]);
-                }
-            }
-        }
+        let points = two_grids();
         let n = points.len();
         let unit = vec![[0.0, 0.0, 1.0]; n];
         let wall = two_sheet_share(&points, &unit, 7, &params(40)).unwrap();
