@@ -394,6 +394,14 @@ def implied(points, normals, labels, areas, *, sample=None, weak_tests=True):
     tuple or None
         ``("viewpoint", (3,) float64)``, ``("up", (3,) float64)`` or None.
     """
+    # Coordinates near the float limit overflow to inf in the tests below, which then simply
+    # fail (infinite distances; NaN cosines count as not seen clearly): no warnings for them.
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _implied(points, normals, labels, areas, sample, weak_tests)
+
+
+def _implied(points, normals, labels, areas, sample, weak_tests):
+    """`implied` without its floating-point error state."""
     lower, upper = points.min(axis=0), points.max(axis=0)
     margin = 0.05 * (upper - lower)
     outside = np.any(0.0 < lower - margin) or np.any(0.0 > upper + margin)
