@@ -15,14 +15,21 @@ use crate::linalg::{cross, dot, norm, solve_dense, sub, Vec3};
 /// Nearest neighbours (the point itself first) whose mid-surfaces judge a point's side.
 pub const VOTERS: usize = 16;
 
-/// The thresholds of `side_evidence` (see the Python docstring for each).
+/// The thresholds of one neighbourhood's two-sheet fit (pass 1; see the Python docstring of
+/// `side_evidence` for each).
 #[derive(Clone, Debug)]
-pub struct SideParams {
+pub struct FitParams {
     pub k: usize,
     pub min_separation: f64,
     pub min_gap: f64,
     pub min_share: f64,
     pub max_lateral: f64,
+}
+
+/// All thresholds of `side_evidence`: the fit's, then the votes'.
+#[derive(Clone, Debug)]
+pub struct SideParams {
+    pub fit: FitParams,
     pub full_margin: f64,
     pub min_voters: usize,
     pub full_voters: usize,
@@ -51,7 +58,7 @@ fn basis(u: f64, v: f64) -> [f64; 6] {
     [1.0, u, v, u * u, u * v, v * v]
 }
 
-fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &SideParams) -> Fit {
+fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) -> Fit {
     let k = row.len();
     let helper = if unit[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
     let e1 = cross(unit, helper);
@@ -181,11 +188,11 @@ fn dot6(a: [f64; 6], b: [f64; 6]) -> f64 {
 ///
 /// `unit`: unit normals (any fixed sign per point); `valid[i]` false for a point without a
 /// normal (it neither votes nor gets evidence). `knn`: row-major `(n, m)` neighbour lists, the
-/// point itself (or a coincident duplicate) first, `m >= params.k`; the first `params.k`
+/// point itself (or a coincident duplicate) first, `m >= params.fit.k`; the first `params.fit.k`
 /// columns are used.
 pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32], m: usize, params: &SideParams) -> Result<Vec<f64>> {
     let n = points.len();
-    let k = params.k;
+    let k = params.fit.k;
     if unit.len() != n || valid.len() != n || knn.len() != n * m {
         return Err(DipoleError::InvalidArgument(format!(
             "side_evidence: {n} points, {} normals, {} flags, {} neighbour entries for {m} columns",
@@ -202,14 +209,14 @@ pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32]
     }
     let row = |i: usize| &knn[i * m..i * m + k];
     // Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
-    let fits: Vec<Fit> = (0..n).into_par_iter().map(|i| fit(points, unit[i], points[i], row(i), params)).collect();
+    let fits: Vec<Fit> = (0..n).into_par_iter().map(|i| fit(points, unit[i], points[i], row(i), &params.fit)).collect();
     let voters = k.min(VOTERS);
     let two_sheet: Vec<bool> = (0..n)
         .into_par_iter()
         .map(|i| {
             let f = &fits[i];
-            let mut two = f.separation >= params.min_separation;
-            if let Some(loose) = params.loose_separation.filter(|&l| l < params.min_separation) {
+            let mut two = f.separation >= params.fit.min_separation;
+            if let Some(loose) = params.loose_separation.filter(|&l| l < params.fit.min_separation) {
                 // Where the region is clearly bimodal along the normal, a less clear split counts.
                 let regional = row(i)[..voters].iter().map(|&j| fits[j as usize].kurtosis).sum::<f64>() / voters as f64;
                 two |= f.separation >= loose && regional <= params.max_kurtosis;
@@ -265,7 +272,7 @@ pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32]
 /// fit of pass 1 only, no votes) among every `every`-th point, its `params.k` nearest
 /// neighbours found on a kd-tree over all points: a cheap measure of how much of a cloud is
 /// thin walls (0 for no points).
-pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &SideParams) -> Result<f64> {
+pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &FitParams) -> Result<f64> {
     let n = points.len();
     if unit.len() != n {
         return Err(DipoleError::InvalidArgument(format!("two_sheet_share: {n} points, {} normals", unit.len())));
@@ -302,11 +309,7 @@ mod tests {
 
     fn params(k: usize) -> SideParams {
         SideParams {
-            k,
-            min_separation: 4.5,
-            min_gap: 0.5,
-            min_share: 0.2,
-            max_lateral: 0.4,
+            fit: FitParams { k, min_separation: 4.5, min_gap: 0.5, min_share: 0.2, max_lateral: 0.4 },
             full_margin: 2.0,
             min_voters: 4,
             full_voters: 8,
@@ -361,12 +364,12 @@ mod tests {
         let points = two_grids();
         let n = points.len();
         let unit = vec![[0.0, 0.0, 1.0]; n];
-        let wall = two_sheet_share(&points, &unit, 7, &params(40)).unwrap();
-        let sheet = two_sheet_share(&points[..n / 2], &unit[..n / 2], 7, &params(40)).unwrap();
+        let wall = two_sheet_share(&points, &unit, 7, &params(40).fit).unwrap();
+        let sheet = two_sheet_share(&points[..n / 2], &unit[..n / 2], 7, &params(40).fit).unwrap();
         assert!(wall > 0.5, "{wall}");
         assert_eq!(sheet, 0.0);
-        assert!(two_sheet_share(&points, &unit, 0, &params(40)).is_err());
-        assert_eq!(two_sheet_share(&points[..10], &unit[..10], 1, &params(40)).unwrap(), 0.0);
+        assert!(two_sheet_share(&points, &unit, 0, &params(40).fit).is_err());
+        assert_eq!(two_sheet_share(&points[..10], &unit[..10], 1, &params(40).fit).unwrap(), 0.0);
     }
 
     #[test]

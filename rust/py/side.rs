@@ -6,7 +6,7 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use super::{rows, run_detached, vector};
-use crate::side::{self, SideParams};
+use crate::side::{self, FitParams, SideParams};
 
 /// (n,) float64 side evidence before `reliability` (see `side::side_evidence`): `unit` unit
 /// normals, `valid` (n,) bool, `knn` (n, m) uint32 with m >= k, the point itself first.
@@ -41,11 +41,7 @@ fn side_evidence<'py>(
     let m = shape[1];
     let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
     let params = SideParams {
-        k,
-        min_separation,
-        min_gap,
-        min_share,
-        max_lateral,
+        fit: FitParams { k, min_separation, min_gap, min_share, max_lateral },
         full_margin,
         min_voters,
         full_voters,
@@ -75,20 +71,7 @@ fn two_sheet_share(
 ) -> PyResult<f64> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
-    // Only the pass-1 thresholds matter here; the vote parameters are unused.
-    let params = SideParams {
-        k,
-        min_separation,
-        min_gap,
-        min_share,
-        max_lateral,
-        full_margin: 1.0,
-        min_voters: 1,
-        full_voters: 1,
-        loose_separation: None,
-        max_kurtosis: 0.0,
-        min_support: 0.0,
-    };
+    let params = FitParams { k, min_separation, min_gap, min_share, max_lateral };
     run_detached(py, |_| side::two_sheet_share(points, unit, every, &params))
 }
 
