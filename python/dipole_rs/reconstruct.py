@@ -217,6 +217,18 @@ def refit_k(points):
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points)))
 
 
+def _unit_normals(normals):
+    """(n, 3) float64 unit rows of `normals`; a zero row is a ValueError naming it."""
+    normals = np.asarray(normals, dtype=np.float64)
+    length = np.linalg.norm(normals, axis=1)
+    zero = ~(length > 0)
+    if zero.any():
+        raise ValueError(
+            f"normals: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}"
+        )
+    return normals / length[:, None]
+
+
 def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
     """Normals fitted again, each over only the neighbours whose given normal agrees with its own.
 
@@ -256,14 +268,7 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
     agreement = float(agreement)
     if not -1.0 <= agreement <= 1.0:
         raise ValueError(f"agreement must be a cosine in [-1, 1], got {agreement}")
-    normals = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(normals, axis=1)
-    zero = ~(length > 0)
-    if zero.any():
-        raise ValueError(
-            f"normals: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}"
-        )
-    normals = normals / length[:, None]
+    normals = _unit_normals(normals)
     n = len(points)
     if n < _REFIT_MIN_NEIGHBOURS:
         return normals.copy()
@@ -446,14 +451,7 @@ def reconstruct(
         from .pipeline import orient
 
         normals = orient(points, **(orient_options or {}))
-    normals = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(normals, axis=1)
-    zero = ~(length > 0)
-    if zero.any():
-        raise ValueError(
-            f"normals: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}"
-        )
-    normals = normals / length[:, None]
+    normals = _unit_normals(normals)
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
     # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64.
