@@ -527,7 +527,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         rule = cloud.coherent_patches()
     options = dict(softening=softening * cloud.spacing)
     implied = None
-    if evidence(rule) is None:
+    prior = evidence(rule)
+    if prior is None:
         # An open cloud without hints may still carry its sensor in its geometry (a frame in
         # camera coordinates, a terrain seen from above): then that is the hint. Probed on the
         # network-free patch signs, before the network, so that the network is not run on the
@@ -545,17 +546,20 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                                         weak_tests=enclosure <= OPEN_WINDING)
         if implied is not None:
             evidence = functools.partial(hints.prior, points, **{implied[0]: implied[1]})
+            prior = evidence(rule)
     coherent, net_conf = rule, None
     if network:
         from .network import coherent_patches
 
         with clock("network"):
             reference, planar = cloud.normals, cloud.planar
+            # Evidence flips with the normal's sign: its magnitude on the rule's signs is the
+            # magnitude on any others.
             coherent, net_conf = coherent_patches(
                 unit_points, reference, labels, planar, rule=rule,
-                decided=_hint_decided(evidence(reference), labels, len(planar)),
+                decided=_hint_decided(prior, labels, len(planar)),
             )
-    prior = evidence(coherent)
+        prior = evidence(coherent)  # the network may have flipped points of the rule's signs
     with clock("propagation"):
         if not nesting:
             options["nesting_band"] = NO_NESTING
@@ -644,8 +648,9 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     count = int(np.count_nonzero(low))
     if count == 0 or len(points) < FULL_RESOLUTION_MIN_RATIO * len(reps):
         return {"full_resolution_points": 0, "full_resolution_flips": 0}
-    cell = FULL_RESOLUTION_CELL * max(_median_spacing(points[reps]), np.finfo(float).tiny)
-    lower = points.min(axis=0)
+    rep_points = points[reps]
+    cell = FULL_RESOLUTION_CELL * max(_median_spacing(rep_points), np.finfo(float).tiny)
+    lower, upper = points.min(axis=0), points.max(axis=0)
     while True:
         around = _dilated_cells(np.unique(_cell_keys(points[low], cell, lower)))
         region = _in_cells(points, cell, lower, around)
@@ -657,14 +662,13 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
         low &= conf < FULL_RESOLUTION_BELOW
     if len(region) < FULL_RESOLUTION_MIN_POINTS:
         return {"full_resolution_points": 0, "full_resolution_flips": 0}
-    sub_low = low[region]
-    sub_out = out[region]
+    sub_points, sub_low, sub_out = points[region], low[region], out[region]
+    grid = _region_grid(rep_points, len(points), (lower, upper), sub_points, options["grid"], options["patch_size"])
     try:
         oriented, sub_conf, _ = _orient_all(
-        points[region], sub_out, evidence=lambda rows: evidence(rows, region, trusted=(~sub_low, sub_out)),
+            sub_points, sub_out, evidence=lambda rows: evidence(rows, region, trusted=(~sub_low, sub_out)),
             clock=_Stages(lambda stage, fraction: None, {}),
-            **{**options, "refine": False, "thin_walls": False, "confidence": True,
-               "grid": _region_grid(points, reps, region, options["grid"], options["patch_size"])},
+            **{**options, "refine": False, "thin_walls": False, "confidence": True, "grid": grid},
             nesting=False,
         )
     except _core.DipoleRsError as exc:
@@ -678,22 +682,22 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
     return {"full_resolution_points": int(len(region)), "full_resolution_flips": flips}
 
 
-def _region_grid(points, reps, region, grid, patch_size):
-    """The patch grid for a region of a cloud that makes its cells as large (in the cloud's
-    units) as those of the whole cloud at full resolution: `grid` of the whole, or the grid
-    that gives about `patch_size` points a cell (occupied cells at a trial grid of 8, as the
-    core's automatic grid counts them, from the representatives: they fill the same cells)."""
-    lower, upper = points.min(axis=0), points.max(axis=0)
+def _region_grid(rep_points, n_points, bounds, sub_points, grid, patch_size):
+    """The patch grid for a region (`sub_points`) of a cloud of `n_points` within `bounds`
+    (lower, upper) that makes its cells as large (in the cloud's units) as those of the whole
+    cloud at full resolution: `grid` of the whole, or the grid that gives about `patch_size`
+    points a cell (occupied cells at a trial grid of 8, as the core's automatic grid counts
+    them, from the representatives `rep_points`: they fill the same cells)."""
+    lower, upper = bounds
     extent = float(np.max(upper - lower))
     if not extent > 0:
         return max(grid, 2)
     if grid == 0:
         trial = 8
-        cells = np.clip(np.floor((points[reps] - lower) / extent * trial), 0, trial - 1).astype(np.int64)
+        cells = np.clip(np.floor((rep_points - lower) / extent * trial), 0, trial - 1).astype(np.int64)
         occupied = len(np.unique(cells[:, 0] * trial * trial + cells[:, 1] * trial + cells[:, 2]))
-        grid = trial * np.sqrt(max(len(points) / max(patch_size, 1), 1.0) / max(occupied, 1))
-    sub = points[region]
-    sub_extent = float(np.max(sub.max(axis=0) - sub.min(axis=0)))
+        grid = trial * np.sqrt(max(n_points / max(patch_size, 1), 1.0) / max(occupied, 1))
+    sub_extent = float(np.max(sub_points.max(axis=0) - sub_points.min(axis=0)))
     return int(np.clip(round(grid * sub_extent / extent), 2, 256))
 
 
