@@ -184,6 +184,42 @@ impl UnionFind {
     }
 }
 
+/// Labels 0.. of the connected components of the graph on `n` nodes with edges
+/// `first[e] - second[e]`, numbered in order of their smallest node (deterministic).
+pub fn connected_components(n: usize, first: &[i64], second: &[i64]) -> Result<Vec<i64>> {
+    if first.len() != second.len() {
+        return Err(DipoleError::InvalidArgument(format!(
+            "first has {} edges but second has {}",
+            first.len(),
+            second.len()
+        )));
+    }
+    if n > u32::MAX as usize {
+        return Err(DipoleError::InvalidArgument(format!("{n} nodes is more than {}", u32::MAX)));
+    }
+    let mut uf = UnionFind::new(n);
+    for (&a, &b) in first.iter().zip(second) {
+        if a < 0 || b < 0 || a as usize >= n || b as usize >= n {
+            return Err(DipoleError::InvalidArgument(format!("edge ({a}, {b}) is outside 0..{n}")));
+        }
+        uf.union(a as u32, b as u32);
+    }
+    // Roots are each component's smallest node, so numbering roots in node order numbers the
+    // components by their smallest node.
+    let mut label = vec![-1i64; n];
+    let mut next = 0i64;
+    let mut out = Vec::with_capacity(n);
+    for i in 0..n {
+        let root = uf.find(i as u32) as usize;
+        if label[root] < 0 {
+            label[root] = next;
+            next += 1;
+        }
+        out.push(label[root]);
+    }
+    Ok(out)
+}
+
 fn cell_of(p: Vec3, grid: usize) -> [u32; 3] {
     let g = grid as f64;
     p.map(|c| ((c + 0.5) * g).floor().clamp(0.0, g - 1.0) as u32)
@@ -301,6 +337,14 @@ pub fn voxel_patches(points: &[Vec3], normals: &[Vec3], k: usize, knn: &[u32], p
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn components_are_numbered_by_their_smallest_node() {
+        let labels = super::connected_components(6, &[4, 1, 5], &[1, 3, 2]).unwrap();
+        assert_eq!(labels, vec![0, 1, 2, 1, 1, 2]);
+        assert!(super::connected_components(3, &[0], &[3]).is_err());
+        assert!(super::connected_components(3, &[0, 1], &[2]).is_err());
+    }
+
     use super::*;
     use crate::knn::{knn_graph, PointIndex};
 

@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop")
+MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop", "dipole_rs.stacks")
 
 
 @pytest.mark.parametrize("name", MODULES)

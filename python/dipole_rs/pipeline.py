@@ -591,6 +591,13 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
             # clouds: auto_k picks 35-60).
             out, wall_flips, side = wall_faces(unit_points, out, cloud.knn if cloud.k >= DEFAULT_K else None)
+        from .stacks import stack_consistency
+
+        with clock("stacks"):
+            # Three or more sheets in a neighbourhood (slabs, fins) have no two-sheet
+            # mid-surface for the wall rule: their faces alternate instead. A cloud with few
+            # broken alternations skips it after the relations.
+            out, stack_flips = stack_consistency(unit_points, out)
     conf = None
     if confidence:
         with clock("confidence"):
@@ -598,7 +605,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             if refined is not None:
                 conf = np.where(refined, 1.0 - conf, conf)  # it measured the other sign
             if side is not None:
-                conf = np.where(wall_flips, 1.0 - conf, conf)
+                conf = np.where(wall_flips ^ stack_flips, 1.0 - conf, conf)
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
             if side is not None:  # a guessed (implied) hint does not outweigh a wall's side
@@ -614,6 +621,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "mean_winding": float(result["mean_winding"]),
         "refine_flips": 0 if refined is None else int(refined.sum()),
         "wall_flips": 0 if side is None else int(wall_flips.sum()),
+        "stack_flips": 0 if side is None else int(stack_flips.sum()),
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}

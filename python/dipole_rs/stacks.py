@@ -1,0 +1,246 @@
+"""Stacked sheets: the nearest parallel face along a normal faces the other way.
+
+Along any line through a closed surface, inside and outside alternate, so two faces that are
+parallel and next to each other along their normal have opposite normals, whether material
+lies between them (the two faces of a wall) or air (two walls a gap apart: slabs, the fins of
+a heat sink, the teeth of a comb). The thin-wall stage (`dipole_rs.thin`) reads a wall
+and its gap from the side of a two-sheet mid-surface; a stack of three or more sheets within
+a neighbourhood has no such mid-surface, and there dipole propagation, whose patches straddle
+the sheets, leaves whole regions of a sheet with the sign of its neighbour.
+
+`stack_consistency` builds two kinds of relations from the oriented normals' directions:
+
+* *same sheet*: kNN neighbours that are parallel and within a small offset of the point's
+  tangent plane (their signs should agree),
+* *across*: for each side of a point, its nearest parallel neighbour beyond a clear gap (no
+  point in between) within a few spacings along the normal (their signs should differ),
+
+then groups the points into pieces (connected by same-sheet relations whose current signs
+agree) and flips, a few at a time (the most broken first, then the largest gain), the pieces
+most of whose relations to other pieces are broken, until no piece has a clear majority of
+broken relations. A piece whose broken
+relations are a minority is left alone: a large, right region bordered by many small wrong
+ones is not flipped for their sake. Noisy clouds are left alone (their noise opens gaps
+that are not between sheets). At the end the whole cloud is turned outward if its
+mean winding number went negative.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import _core
+from ._validate import as_rows, non_negative_float, positive_int
+from .refine import _noise
+
+__all__ = ["stack_consistency"]
+
+#: A relation across a gap counts as much as this many same-sheet relations: a point has one
+#: or two across relations against several same-sheet ones.
+ACROSS_WEIGHT = 3.0
+#: Noise (median distance of neighbours from the tangent plane, in neighbour spacings; see
+#: `dipole_rs.refine`) above which the pass is skipped: on noisy clouds the gaps it reads
+#: between sheets are the noise's (a noisy sphere at 0.6%: 0.35, 15% of its points flipped
+#: wrongly when it ran); clean clouds measured 0.0-0.08, 0.3% noise 0.18-0.33.
+MAX_NOISE = 0.12
+#: A cloud whose mean winding number after the pass is under minus this is turned around.
+OUTWARD_WINDING = 0.1
+
+
+def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
+                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE):
+    """Flip the regions whose signs break the alternation of stacked parallel sheets.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud.
+    normals : (n, 3) array_like of float
+        Oriented normals (e.g. `orient`'s); their directions define the sheets.
+    k : int, optional
+        Neighbours searched for relations (>= 4).
+    parallel : float, optional
+        Smallest ``|n_i . n_j|`` of two related points, in (0, 1].
+    same_sheet : float, optional
+        Largest offset along the normal of a same-sheet neighbour, in point spacings.
+    gap : float, optional
+        Smallest offset of the face across, in point spacings; no point may lie between
+        `same_sheet` and `gap` on that side.
+    reach : float, optional
+        Largest offset of the face across, in point spacings.
+    lateral : float, optional
+        Largest distance of the face across from the normal line, in point spacings.
+    broken_share : float, optional
+        Share of a piece's (weighted) relations to other pieces that must be broken for it to
+        be flipped, in [0.5, 1).
+    per_round : int, optional
+        Pieces flipped per round at most (non-adjacent ones, the most broken first, then the largest gain).
+    max_rounds : int, optional
+        Rounds at most.
+    min_broken : float, optional
+        The pass runs only when the broken across relations are at least this share of the
+        points (a cloud without stacks skips it after the relations).
+    max_noise : float, optional
+        The pass runs only on clouds whose noise (`MAX_NOISE`) is under this.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        Unit normals, the flipped points negated.
+    flips : (n,) bool
+        The points whose sign changed.
+
+    Raises
+    ------
+    TypeError
+        Non-numeric arrays or a float `k`.
+    ValueError
+        Wrong shapes, NaN/inf values, zero-length normals or an option out of range.
+
+    Examples
+    --------
+    Two plates a gap apart (four sheets, a spacing of 0.05 apart) with the lower plate's top
+    face given the sign of the face below it:
+
+    >>> import numpy as np
+    >>> from dipole_rs.stacks import stack_consistency
+    >>> g = np.linspace(0, 1, 21)
+    >>> x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    >>> sheets = [(0.0, -1), (0.05, 1), (0.1, -1), (0.15, 1)]
+    >>> points = np.vstack([np.column_stack([x, y, np.full_like(x, z)]) for z, _ in sheets])
+    >>> truth = np.vstack([np.tile([0.0, 0.0, s], (len(x), 1)) for _, s in sheets])
+    >>> given = truth.copy(); given[len(x):2 * len(x)] *= -1
+    >>> fixed, flips = stack_consistency(points, given)
+    >>> bool(np.all(np.einsum("ij,ij->i", fixed, truth) > 0)), int(flips.sum())
+    (True, 441)
+    """
+    points = as_rows(points, "points")
+    normals = as_rows(normals, "normals")
+    n = len(points)
+    if len(normals) != n:
+        raise ValueError(f"normals has {len(normals)} rows but points has {n}")
+    length = np.linalg.norm(normals, axis=1)
+    if n and not np.all(length > 0):
+        raise ValueError(f"normals: row {int(np.argmin(length > 0))} has zero length")
+    k = positive_int(k, "k", minimum=4)
+    parallel = non_negative_float(parallel, "parallel")
+    if not 0 < parallel <= 1:
+        raise ValueError(f"parallel must be in (0, 1], got {parallel}")
+    same_sheet = non_negative_float(same_sheet, "same_sheet")
+    gap = non_negative_float(gap, "gap")
+    reach = non_negative_float(reach, "reach")
+    lateral = non_negative_float(lateral, "lateral")
+    if not same_sheet < gap < reach:
+        raise ValueError(f"need same_sheet < gap < reach, got {same_sheet}, {gap}, {reach}")
+    broken_share = non_negative_float(broken_share, "broken_share", below=1.0)
+    if broken_share < 0.5:
+        raise ValueError(f"broken_share must be in [0.5, 1), got {broken_share}")
+    per_round = positive_int(per_round, "per_round", minimum=1)
+    max_rounds = positive_int(max_rounds, "max_rounds", minimum=0)
+    min_broken = non_negative_float(min_broken, "min_broken")
+    max_noise = non_negative_float(max_noise, "max_noise")
+
+    unit = normals / length[:, None] if n else normals.copy()
+    flips = np.zeros(n, dtype=bool)
+    if n <= k or max_rounds == 0:
+        return unit, flips
+    knn = _core.knn(points, k + 1)
+    if _noise(points, unit, knn) >= max_noise:
+        return unit, flips
+    neighbours = knn[:, 1:]
+    spacing = _spacing(points, neighbours)
+    relations = _relations(points, unit, neighbours, spacing, parallel, same_sheet, gap, reach, lateral)
+    (same_i, same_j), (across_i, across_j) = relations
+    broken = np.einsum("ij,ij->i", unit[across_i], unit[across_j]) > 0
+    if broken.sum() < min_broken * n:
+        return unit, flips
+
+    out = unit.copy()
+    first = np.concatenate([same_i, across_i])
+    second = np.concatenate([same_j, across_j])
+    relation = np.concatenate([np.ones(len(same_i)), -np.ones(len(across_i))])
+    weight = np.concatenate([np.ones(len(same_i)), np.full(len(across_i), ACROSS_WEIGHT)])
+    for _ in range(max_rounds):
+        agreeing = np.einsum("ij,ij->i", out[same_i], out[same_j]) > 0
+        labels = _labels(n, same_i[agreeing], same_j[agreeing])
+        pieces = int(labels.max()) + 1
+        kept = np.sign(np.einsum("ij,ij->i", out[first], out[second])) == relation
+        a, b = labels[first], labels[second]
+        between = a != b
+        ends = np.concatenate([a[between], b[between]])
+        signed = np.tile(np.where(kept, weight, -weight)[between], 2)
+        score = np.bincount(ends, weights=signed, minlength=pieces)
+        total = np.bincount(ends, weights=np.tile(weight[between], 2), minlength=pieces)
+        share = 0.5 - 0.5 * score / np.maximum(total, 1e-12)
+        sizes = np.bincount(labels, minlength=pieces)
+        # Flipping a piece turns each of its relations to other pieces: the gain is -score.
+        candidates = np.flatnonzero((-score > np.maximum(5.0, 0.02 * sizes)) & (share > broken_share))
+        if not len(candidates):
+            break
+        # Most broken first (to the percent), then the largest gain.
+        order = np.lexsort((score[candidates], -np.round(share[candidates], 2)))
+        chosen = _independent(candidates[order], a[between], b[between],
+                              pieces, per_round)
+        flip_piece = np.zeros(pieces, dtype=bool)
+        flip_piece[chosen] = True
+        out[flip_piece[labels]] *= -1
+    flips = np.einsum("ij,ij->i", out, unit) < 0
+    if flips.any():
+        areas = np.pi * spacing**2 * np.ones(n)
+        winding = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing)
+        if float(np.mean(winding)) < -OUTWARD_WINDING:
+            out = -out
+            flips = ~flips
+    return out, flips
+
+
+def _spacing(points, neighbours):
+    """Median point spacing: sqrt of the median ``pi r^2 / k`` over the kNN radius ``r``."""
+    far = points[neighbours[:, -1]]
+    return float(np.sqrt(np.median(np.pi * np.sum((far - points) ** 2, axis=1) / (neighbours.shape[1] + 1))))
+
+
+def _relations(points, unit, neighbours, spacing, parallel, same_sheet, gap, reach, lateral):
+    """Same-sheet pairs ``(i, j)`` and across pairs ``(i, j)``, each as two int64 arrays."""
+    n, k = neighbours.shape
+    offset = points[neighbours] - points[:, None, :]
+    along = np.einsum("ic,ikc->ik", unit, offset)
+    aside = np.sqrt(np.maximum(np.einsum("ikc,ikc->ik", offset, offset) - along**2, 0.0))
+    is_parallel = np.abs(np.einsum("ic,ikc->ik", unit, unit[neighbours])) >= parallel
+    same = is_parallel & (np.abs(along) < same_sheet * spacing) & (aside < 2.5 * spacing)
+    near_line = aside < lateral * spacing
+    beyond = is_parallel & near_line & (np.abs(along) >= gap * spacing) & (np.abs(along) < reach * spacing)
+    between = near_line & (np.abs(along) > same_sheet * spacing) & (np.abs(along) < gap * spacing)
+    on_a_sheet = same.sum(axis=1) >= 3
+    across_i, across_j = [], []
+    for side in (1.0, -1.0):
+        on_side = np.sign(along) == side
+        distance = np.where(beyond & on_side, np.abs(along), np.inf)
+        nearest = distance.argmin(axis=1)
+        ok = np.isfinite(distance.min(axis=1)) & ~(between & on_side).any(axis=1) & on_a_sheet
+        across_i.append(np.flatnonzero(ok))
+        across_j.append(neighbours[ok, nearest[ok]])
+    rows = np.repeat(np.arange(n), k).reshape(n, k)
+    return (rows[same], neighbours[same].astype(np.int64)), (
+        np.concatenate(across_i), np.concatenate(across_j).astype(np.int64))
+
+
+def _labels(n, first, second):
+    """(n,) int64 labels 0.. of the connected pieces of the graph with edges ``first - second``."""
+    return _core.connected_components(n, np.ascontiguousarray(first, dtype=np.int64),
+                                      np.ascontiguousarray(second, dtype=np.int64))
+
+
+def _independent(order, a, b, pieces, limit):
+    """Up to `limit` pieces from `order` (best first), none related to an earlier choice."""
+    chosen = []
+    blocked = np.zeros(pieces, dtype=bool)
+    for piece in order:
+        if blocked[piece]:
+            continue
+        chosen.append(int(piece))
+        if len(chosen) == limit:
+            break
+        blocked[b[a == piece]] = True
+        blocked[a[b == piece]] = True
+    return np.asarray(chosen, dtype=np.int64)

@@ -1,0 +1,115 @@
+"""Stacked sheets (`dipole_rs.stacks`): adjacent parallel faces get opposite normals."""
+
+import numpy as np
+import pytest
+
+import dipole_rs
+from dipole_rs import _core
+from dipole_rs.stacks import stack_consistency
+
+
+def _slabs(spacing_ratio=1.5, n_side=30, seed=0):
+    """Two unit slabs a gap apart (four jittered sheets `spacing_ratio` spacings apart) with
+    their true outward normals (z only; the side faces are left out)."""
+    rng = np.random.default_rng(seed)
+    h = 1.0 / n_side
+    g = (np.arange(n_side) + 0.5) * h
+    x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    sheets = [(0.0, -1.0), (1.0, 1.0), (2.0, -1.0), (3.0, 1.0)]
+    pts, nrm = [], []
+    for level, sign in sheets:
+        jitter = rng.uniform(-0.3 * h, 0.3 * h, (len(x), 2))
+        pts.append(np.column_stack([x + jitter[:, 0], y + jitter[:, 1], np.full_like(x, level * spacing_ratio * h)]))
+        nrm.append(np.tile([0.0, 0.0, sign], (len(x), 1)))
+    return np.vstack(pts), np.vstack(nrm)
+
+
+def test_a_wrong_sheet_in_a_stack_is_flipped():
+    points, truth = _slabs()
+    given = truth.copy()
+    sheet = len(points) // 4
+    given[2 * sheet:3 * sheet] *= -1  # the upper slab's bottom face has its neighbour's sign
+    fixed, flips = stack_consistency(points, given)
+    assert np.all(np.einsum("ij,ij->i", fixed, truth) > 0)
+    assert np.array_equal(flips, np.arange(len(points)) // sheet == 2)
+
+
+def test_a_wrong_patch_inside_a_sheet_is_flipped_and_a_right_stack_is_kept():
+    points, truth = _slabs(seed=1)
+    fixed, flips = stack_consistency(points, truth)
+    assert not flips.any() and np.allclose(fixed, truth)
+    given = truth.copy()
+    patch = (np.abs(points[:, 0] - 0.5) < 0.2) & (np.abs(points[:, 1] - 0.5) < 0.2) & (points[:, 2] < 0.01)
+    given[patch] *= -1
+    fixed, flips = stack_consistency(points, given)
+    assert np.array_equal(flips, patch)
+    assert np.all(np.einsum("ij,ij->i", fixed, truth) > 0)
+
+
+def test_a_closed_surface_without_stacks_is_unchanged():
+    rng = np.random.default_rng(2)
+    v = rng.normal(size=(3000, 3))
+    sphere = v / np.linalg.norm(v, axis=1, keepdims=True)
+    fixed, flips = stack_consistency(sphere, sphere)
+    assert not flips.any() and np.allclose(fixed, sphere)
+
+
+def test_orient_runs_the_stage_and_reports_its_flips():
+    points, _ = _slabs(n_side=25)
+    result = dipole_rs.orient_detailed(points, network=False)
+    assert "stacks" in result.timings and result.stats["stack_flips"] >= 0
+
+
+def test_results_are_deterministic():
+    points, truth = _slabs(seed=3)
+    given = truth * np.where(np.random.default_rng(4).random(len(points)) < 0.1, -1, 1)[:, None]
+    a = stack_consistency(points, given)
+    b = stack_consistency(points, given)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, match",
+    [
+        (dict(k=2), ValueError, "k"),
+        (dict(k=3.0), TypeError, "k"),
+        (dict(parallel=1.5), ValueError, "parallel"),
+        (dict(same_sheet=0.7), ValueError, "same_sheet < gap < reach"),
+        (dict(broken_share=0.4), ValueError, "broken_share"),
+        (dict(per_round=0), ValueError, "per_round"),
+    ],
+)
+def test_bad_options_are_named(kwargs, error, match):
+    points, truth = _slabs(n_side=10)
+    with pytest.raises(error, match=match):
+        stack_consistency(points, truth, **kwargs)
+
+
+def test_bad_arrays_are_named():
+    points, truth = _slabs(n_side=10)
+    with pytest.raises(ValueError, match="normals has"):
+        stack_consistency(points, truth[:-1])
+    zero = truth.copy()
+    zero[5] = 0
+    with pytest.raises(ValueError, match="row 5 has zero length"):
+        stack_consistency(points, zero)
+    bad = points.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError):
+        stack_consistency(bad, truth)
+
+
+def test_connected_components_binding_checks_its_edges():
+    assert _core.connected_components(4, np.array([0, 2]), np.array([1, 3])).tolist() == [0, 0, 1, 1]
+    with pytest.raises(ValueError, match="outside"):
+        _core.connected_components(2, np.array([0]), np.array([5]))
+
+
+def test_a_noisy_cloud_is_left_alone():
+    # Noise opens gaps that are not between sheets: the pass must not read them as stacks.
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(6000, 3))
+    sphere = v / np.linalg.norm(v, axis=1, keepdims=True)
+    noisy = sphere * (1 + rng.normal(scale=0.02, size=(6000, 1)))
+    fixed, flips = stack_consistency(noisy, sphere)
+    assert not flips.any()
