@@ -105,11 +105,13 @@ def test_connected_components_binding_checks_its_edges():
         _core.connected_components(2, np.array([0]), np.array([5]))
 
 
-def test_a_noisy_cloud_is_left_alone():
-    # Noise opens gaps that are not between sheets: the pass must not read them as stacks.
+@pytest.mark.parametrize("noise", [0.01, 0.03])
+def test_a_noisy_sphere_with_true_normals_is_left_alone(noise):
+    # 1% noise: the pass runs with a sheet band widened to the noise and finds nothing to
+    # mend; 3%: the noise spans any gap it could read and the pass is skipped.
     rng = np.random.default_rng(5)
     v = rng.normal(size=(6000, 3))
     sphere = v / np.linalg.norm(v, axis=1, keepdims=True)
-    noisy = sphere * (1 + rng.normal(scale=0.02, size=(6000, 1)))
+    noisy = sphere * (1 + rng.normal(scale=noise, size=(6000, 1)))
     fixed, flips = stack_consistency(noisy, sphere)
     assert not flips.any()

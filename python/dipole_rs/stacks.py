@@ -20,8 +20,9 @@ agree) and flips, a few at a time (the most broken first, then the largest gain)
 most of whose relations to other pieces are broken, until no piece has a clear majority of
 broken relations. A piece whose broken
 relations are a minority is left alone: a large, right region bordered by many small wrong
-ones is not flipped for their sake. Noisy clouds are left alone (their noise opens gaps
-that are not between sheets). At the end the whole cloud is turned outward if its
+ones is not flipped for their sake. On noisy clouds the sheets are wider bands (a few
+times the noise) and the gaps begin beyond them; above `MAX_NOISE` a sheet's noise spans the
+gaps and the pass is skipped. At the end the whole cloud is turned outward if its
 mean winding number went negative.
 """
 
@@ -39,16 +40,21 @@ __all__ = ["stack_consistency"]
 #: or two across relations against several same-sheet ones.
 ACROSS_WEIGHT = 3.0
 #: Noise (median distance of neighbours from the tangent plane, in neighbour spacings; see
-#: `dipole_rs.refine`) above which the pass is skipped: on noisy clouds the gaps it reads
-#: between sheets are the noise's (a noisy sphere at 0.6%: 0.35, 15% of its points flipped
-#: wrongly when it ran); clean clouds measured 0.0-0.08, 0.3% noise 0.18-0.33.
-MAX_NOISE = 0.12
+#: `dipole_rs.refine`) at which the pass is skipped: there a sheet's noise spans the gaps it
+#: would read between sheets (measured: clean clouds 0.0-0.08, 0.3% noise 0.18-0.33, 0.6%
+#: noise and walls one spacing thick at 0.3% 0.35-0.40; above 0.3 it flipped more right
+#: points than wrong ones).
+MAX_NOISE = 0.3
+#: On a noisy cloud the same-sheet band widens to this many times the noise (in spacings)...
+NOISE_BAND = 2.5
+#: ... and the gap begins this many spacings beyond it.
+NOISY_GAP_MARGIN = 0.4
 #: A cloud whose mean winding number after the pass is under minus this is turned around.
 OUTWARD_WINDING = 0.1
 
 
 def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
-                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE):
+                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -62,7 +68,8 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     parallel : float, optional
         Smallest ``|n_i . n_j|`` of two related points, in (0, 1].
     same_sheet : float, optional
-        Largest offset along the normal of a same-sheet neighbour, in point spacings.
+        Largest offset along the normal of a same-sheet neighbour, in point spacings (on a
+        noisy cloud at least `NOISE_BAND` times its noise, the gap `NOISY_GAP_MARGIN` beyond).
     gap : float, optional
         Smallest offset of the face across, in point spacings; no point may lie between
         `same_sheet` and `gap` on that side.
@@ -82,6 +89,8 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         points (a cloud without stacks skips it after the relations).
     max_noise : float, optional
         The pass runs only on clouds whose noise (`MAX_NOISE`) is under this.
+    min_gain : float, optional
+        Smallest net number of (weighted) relations a flip must mend.
 
     Returns
     -------
@@ -139,14 +148,20 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     max_rounds = positive_int(max_rounds, "max_rounds", minimum=0)
     min_broken = non_negative_float(min_broken, "min_broken")
     max_noise = non_negative_float(max_noise, "max_noise")
+    min_gain = non_negative_float(min_gain, "min_gain")
 
     unit = normals / length[:, None] if n else normals.copy()
     flips = np.zeros(n, dtype=bool)
     if n <= k or max_rounds == 0:
         return unit, flips
     knn = _core.knn(points, k + 1)
-    if _noise(points, unit, knn) >= max_noise:
+    noise = _noise(points, unit, knn)
+    if noise >= max_noise:
         return unit, flips
+    if NOISE_BAND * noise > same_sheet:  # noisy: a wider sheet and the gap beyond it
+        same_sheet = NOISE_BAND * noise
+        gap = max(gap, same_sheet + NOISY_GAP_MARGIN)
+        reach = max(reach, gap + 2.0)
     neighbours = knn[:, 1:]
     spacing = _spacing(points, neighbours)
     relations = _relations(points, unit, neighbours, spacing, parallel, same_sheet, gap, reach, lateral)
@@ -174,7 +189,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         share = 0.5 - 0.5 * score / np.maximum(total, 1e-12)
         sizes = np.bincount(labels, minlength=pieces)
         # Flipping a piece turns each of its relations to other pieces: the gain is -score.
-        candidates = np.flatnonzero((-score > np.maximum(5.0, 0.02 * sizes)) & (share > broken_share))
+        candidates = np.flatnonzero((-score > np.maximum(min_gain, 0.02 * sizes)) & (share > broken_share))
         if not len(candidates):
             break
         # Most broken first (to the percent), then the largest gain.
