@@ -14,6 +14,7 @@ pub mod patches;
 pub mod pipeline;
 pub mod propagate;
 pub mod side;
+pub mod stacks;
 pub mod subsample;
 
 #[cfg(feature = "python")]

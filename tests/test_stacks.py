@@ -99,12 +99,6 @@ def test_bad_arrays_are_named():
         stack_consistency(bad, truth)
 
 
-def test_connected_components_binding_checks_its_edges():
-    assert _core.connected_components(4, np.array([0, 2]), np.array([1, 3])).tolist() == [0, 0, 1, 1]
-    with pytest.raises(ValueError, match="outside"):
-        _core.connected_components(2, np.array([0]), np.array([5]))
-
-
 @pytest.mark.parametrize("noise", [0.01, 0.03])
 def test_a_noisy_sphere_with_true_normals_is_left_alone(noise):
     # 1% noise: the pass runs with a sheet band widened to the noise and finds nothing to

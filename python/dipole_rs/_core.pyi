@@ -1,7 +1,7 @@
 """Type stubs for the Rust extension (see rust/py/). Arrays are C-contiguous float64 unless
 noted; the public, validating wrappers live in dipole_rs.pipeline and dipole_rs.field."""
 
-from typing import Any, Optional
+from typing import Any, Optional, Tuple
 
 import numpy as np
 import numpy.typing as npt
@@ -15,7 +15,11 @@ def estimate_normals(points: F64, k: int, method: str) -> F64: ...
 def estimate_normals_auto(points: F64, k: int, method: str) -> tuple[F64, int]:
     """Normals and the k used; k = 0 picks it (auto_k) on the same kd-tree."""
 def knn(points: F64, k: int) -> I64: ...
-def connected_components(n: int, first: I64, second: I64) -> I64: ...
+def stack_flips(
+    points: F64, unit: F64, knn: I64, *, spacing: float, parallel: float, same_sheet: float, gap: float,
+    reach: float, lateral: float, across_weight: float, broken_share: float, min_gain: float, per_round: int,
+    max_rounds: int, min_broken: int,
+) -> Tuple[F64, int, int]: ...
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""

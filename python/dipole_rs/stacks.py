@@ -162,46 +162,19 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         same_sheet = NOISE_BAND * noise
         gap = max(gap, same_sheet + NOISY_GAP_MARGIN)
         reach = max(reach, gap + 2.0)
-    neighbours = knn[:, 1:]
-    spacing = _spacing(points, neighbours)
-    relations = _relations(points, unit, neighbours, spacing, parallel, same_sheet, gap, reach, lateral)
-    (same_i, same_j), (across_i, across_j) = relations
-    broken = np.einsum("ij,ij->i", unit[across_i], unit[across_j]) > 0
-    if broken.sum() < min_broken * n:
-        return unit, flips
-
-    out = unit.copy()
-    first = np.concatenate([same_i, across_i])
-    second = np.concatenate([same_j, across_j])
-    relation = np.concatenate([np.ones(len(same_i)), -np.ones(len(across_i))])
-    weight = np.concatenate([np.ones(len(same_i)), np.full(len(across_i), ACROSS_WEIGHT)])
-    for _ in range(max_rounds):
-        agreeing = np.einsum("ij,ij->i", out[same_i], out[same_j]) > 0
-        labels = _labels(n, same_i[agreeing], same_j[agreeing])
-        pieces = int(labels.max()) + 1
-        kept = np.sign(np.einsum("ij,ij->i", out[first], out[second])) == relation
-        a, b = labels[first], labels[second]
-        between = a != b
-        ends = np.concatenate([a[between], b[between]])
-        signed = np.tile(np.where(kept, weight, -weight)[between], 2)
-        score = np.bincount(ends, weights=signed, minlength=pieces)
-        total = np.bincount(ends, weights=np.tile(weight[between], 2), minlength=pieces)
-        share = 0.5 - 0.5 * score / np.maximum(total, 1e-12)
-        sizes = np.bincount(labels, minlength=pieces)
-        # Flipping a piece turns each of its relations to other pieces: the gain is -score.
-        candidates = np.flatnonzero((-score > np.maximum(min_gain, 0.02 * sizes)) & (share > broken_share))
-        if not len(candidates):
-            break
-        # Most broken first (to the percent), then the largest gain.
-        order = np.lexsort((score[candidates], -np.round(share[candidates], 2)))
-        chosen = _independent(candidates[order], a[between], b[between],
-                              pieces, per_round)
-        flip_piece = np.zeros(pieces, dtype=bool)
-        flip_piece[chosen] = True
-        out[flip_piece[labels]] *= -1
+    spacing = _spacing(points, knn[:, 1:])
+    # The relations and the rounds run in Rust (`rust/stacks.rs`): per round, the pieces
+    # (same-sheet relations whose signs agree), each piece's share of broken relations to
+    # other pieces and its gain, and the chosen flips.
+    out, _broken, _rounds = _core.stack_flips(
+        np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
+        spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
+        across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
+        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)),
+    )
     flips = np.einsum("ij,ij->i", out, unit) < 0
     if flips.any():
-        areas = np.pi * spacing**2 * np.ones(n)
+        areas = np.full(n, spacing**2)  # each point stands for a spacing squared
         winding = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing)
         if float(np.mean(winding)) < -OUTWARD_WINDING:
             out = -out
@@ -213,49 +186,3 @@ def _spacing(points, neighbours):
     """Median point spacing: sqrt of the median ``pi r^2 / k`` over the kNN radius ``r``."""
     far = points[neighbours[:, -1]]
     return float(np.sqrt(np.median(np.pi * np.sum((far - points) ** 2, axis=1) / (neighbours.shape[1] + 1))))
-
-
-def _relations(points, unit, neighbours, spacing, parallel, same_sheet, gap, reach, lateral):
-    """Same-sheet pairs ``(i, j)`` and across pairs ``(i, j)``, each as two int64 arrays."""
-    n, k = neighbours.shape
-    offset = points[neighbours] - points[:, None, :]
-    along = np.einsum("ic,ikc->ik", unit, offset)
-    aside = np.sqrt(np.maximum(np.einsum("ikc,ikc->ik", offset, offset) - along**2, 0.0))
-    is_parallel = np.abs(np.einsum("ic,ikc->ik", unit, unit[neighbours])) >= parallel
-    same = is_parallel & (np.abs(along) < same_sheet * spacing) & (aside < 2.5 * spacing)
-    near_line = aside < lateral * spacing
-    beyond = is_parallel & near_line & (np.abs(along) >= gap * spacing) & (np.abs(along) < reach * spacing)
-    between = near_line & (np.abs(along) > same_sheet * spacing) & (np.abs(along) < gap * spacing)
-    on_a_sheet = same.sum(axis=1) >= 3
-    across_i, across_j = [], []
-    for side in (1.0, -1.0):
-        on_side = np.sign(along) == side
-        distance = np.where(beyond & on_side, np.abs(along), np.inf)
-        nearest = distance.argmin(axis=1)
-        ok = np.isfinite(distance.min(axis=1)) & ~(between & on_side).any(axis=1) & on_a_sheet
-        across_i.append(np.flatnonzero(ok))
-        across_j.append(neighbours[ok, nearest[ok]])
-    rows = np.repeat(np.arange(n), k).reshape(n, k)
-    return (rows[same], neighbours[same].astype(np.int64)), (
-        np.concatenate(across_i), np.concatenate(across_j).astype(np.int64))
-
-
-def _labels(n, first, second):
-    """(n,) int64 labels 0.. of the connected pieces of the graph with edges ``first - second``."""
-    return _core.connected_components(n, np.ascontiguousarray(first, dtype=np.int64),
-                                      np.ascontiguousarray(second, dtype=np.int64))
-
-
-def _independent(order, a, b, pieces, limit):
-    """Up to `limit` pieces from `order` (best first), none related to an earlier choice."""
-    chosen = []
-    blocked = np.zeros(pieces, dtype=bool)
-    for piece in order:
-        if blocked[piece]:
-            continue
-        chosen.append(int(piece))
-        if len(chosen) == limit:
-            break
-        blocked[b[a == piece]] = True
-        blocked[a[b == piece]] = True
-    return np.asarray(chosen, dtype=np.int64)

@@ -75,22 +75,7 @@ fn two_sheet_share(
     run_detached(py, |_| side::two_sheet_share(points, unit, every, &params))
 }
 
-/// (n,) int64 labels of the connected components of the graph with edges `first - second`
-/// (see `patches::connected_components`); used by `dipole_rs.stacks`.
-#[pyfunction]
-fn connected_components<'py>(
-    py: Python<'py>,
-    n: usize,
-    first: PyReadonlyArray1<'py, i64>,
-    second: PyReadonlyArray1<'py, i64>,
-) -> PyResult<Bound<'py, PyArray1<i64>>> {
-    let (first, second) = (first.as_slice()?, second.as_slice()?);
-    let labels = run_detached(py, |_| crate::patches::connected_components(n, first, second))?;
-    Ok(labels.into_pyarray(py))
-}
-
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(connected_components, m)?)?;
     m.add_function(wrap_pyfunction!(side_evidence, m)?)?;
     m.add_function(wrap_pyfunction!(two_sheet_share, m)?)?;
     Ok(())

@@ -1,0 +1,58 @@
+//! Bindings for the stacked-sheet pass (`dipole_rs.stacks.stack_consistency` validates, measures
+//! the noise and turns the cloud outward; this builds the relations and runs the flip rounds).
+
+use numpy::{PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+use super::{rows, rows_to_py, run_detached};
+use crate::linalg::dot;
+use crate::stacks::{flip_rounds, relations, RelationParams, RoundParams};
+
+/// `((n, 3) float64 normals, broken across relations, flip rounds)`: `unit` (n, 3) unit
+/// normals, `knn` (n, m) int64 with the point itself first. The rounds run only when the
+/// broken across relations number at least `min_broken`.
+#[pyfunction]
+#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken))]
+#[allow(clippy::too_many_arguments)]
+fn stack_flips<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    unit: PyReadonlyArray2<'py, f64>,
+    knn: PyReadonlyArray2<'py, i64>,
+    spacing: f64,
+    parallel: f64,
+    same_sheet: f64,
+    gap: f64,
+    reach: f64,
+    lateral: f64,
+    across_weight: f64,
+    broken_share: f64,
+    min_gain: f64,
+    per_round: usize,
+    max_rounds: usize,
+    min_broken: usize,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, usize, usize)> {
+    let points = rows(&points, "points")?;
+    let unit = rows(&unit, "unit")?;
+    if knn.shape()[0] != points.len() {
+        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {:?}", points.len(), knn.shape())));
+    }
+    let m = knn.shape()[1];
+    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
+    let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds };
+    let (out, broken, rounds) = run_detached(py, |_| {
+        let (same, across) = relations(points, unit, knn, m, &rp)?;
+        let broken = across.iter().filter(|e| dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0).count();
+        let mut out = unit.to_vec();
+        let rounds = if broken >= min_broken { flip_rounds(&mut out, &same, &across, &params)? } else { 0 };
+        Ok((out, broken, rounds))
+    })?;
+    Ok((rows_to_py(py, out), broken, rounds))
+}
+
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(stack_flips, m)?)?;
+    Ok(())
+}

@@ -1,0 +1,237 @@
+//! Stacked sheets: the per-point relations and the flip rounds of
+//! `dipole_rs.stacks.stack_consistency` (whose docstring states the rule). Two parallel faces
+//! next to each other along their normal have opposite normals; same-sheet neighbours agree.
+
+use rayon::prelude::*;
+
+use crate::error::{DipoleError, Result};
+use crate::linalg::{dot, sub, Vec3};
+use crate::patches::connected_components;
+
+/// Thresholds of the relations, lengths in point spacings.
+#[derive(Clone, Debug)]
+pub struct RelationParams {
+    pub spacing: f64,
+    pub parallel: f64,
+    pub same_sheet: f64,
+    pub gap: f64,
+    pub reach: f64,
+    pub lateral: f64,
+}
+
+/// Thresholds of the flip rounds.
+#[derive(Clone, Debug)]
+pub struct RoundParams {
+    pub across_weight: f64,
+    pub broken_share: f64,
+    pub min_gain: f64,
+    pub per_round: usize,
+    pub max_rounds: usize,
+}
+
+/// Same-sheet pairs and across pairs `(i, j)` from each point's kNN row (`knn` row-major,
+/// `m` columns, the point itself first).
+pub fn relations(
+    points: &[Vec3],
+    unit: &[Vec3],
+    knn: &[i64],
+    m: usize,
+    p: &RelationParams,
+) -> Result<(Vec<[u32; 2]>, Vec<[u32; 2]>)> {
+    let n = points.len();
+    if unit.len() != n || m == 0 || knn.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "relations: {n} points, {} normals, knn of {} entries for {m} columns",
+            unit.len(),
+            knn.len()
+        )));
+    }
+    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
+    }
+    let s = p.spacing;
+    let per_point: Vec<(Vec<[u32; 2]>, Vec<[u32; 2]>)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let row = &knn[i * m + 1..(i + 1) * m];
+            let ni = unit[i];
+            let mut same = Vec::new();
+            // Nearest face across on each side: (offset, index), and whether a point lies in
+            // the gap on that side.
+            let mut nearest = [(f64::INFINITY, 0u32); 2];
+            let mut in_gap = [false; 2];
+            for &j in row {
+                let j = j as usize;
+                let o = sub(points[j], points[i]);
+                let along = dot(ni, o);
+                let aside = (dot(o, o) - along * along).max(0.0).sqrt();
+                let parallel = dot(ni, unit[j]).abs() >= p.parallel;
+                let side = usize::from(along < 0.0);
+                let depth = along.abs();
+                if parallel && depth < p.same_sheet * s && aside < 2.5 * s {
+                    same.push([i as u32, j as u32]);
+                }
+                if aside < p.lateral * s {
+                    if depth > p.same_sheet * s && depth < p.gap * s {
+                        in_gap[side] = true;
+                    }
+                    if parallel && depth >= p.gap * s && depth < p.reach * s && depth < nearest[side].0 {
+                        nearest[side] = (depth, j as u32);
+                    }
+                }
+            }
+            let mut across = Vec::new();
+            if same.len() >= 3 {
+                for side in 0..2 {
+                    if nearest[side].0.is_finite() && !in_gap[side] {
+                        across.push([i as u32, nearest[side].1]);
+                    }
+                }
+            }
+            (same, across)
+        })
+        .collect();
+    let mut same = Vec::new();
+    let mut across = Vec::new();
+    for (s, a) in per_point {
+        same.extend(s);
+        across.extend(a);
+    }
+    Ok((same, across))
+}
+
+/// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
+pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
+    let n = unit.len();
+    if let Some(bad) = same.iter().chain(across).flatten().find(|&&j| j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("relation holds {bad}, outside 0..{n}")));
+    }
+    let mut rounds = 0;
+    for _ in 0..p.max_rounds {
+        let (first, second): (Vec<i64>, Vec<i64>) = same
+            .iter()
+            .filter(|e| dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0)
+            .map(|e| (e[0] as i64, e[1] as i64))
+            .unzip();
+        let labels = connected_components(n, &first, &second)?;
+        let pieces = labels.iter().max().map_or(0, |&l| l as usize + 1);
+        let mut score = vec![0.0f64; pieces];
+        let mut total = vec![0.0f64; pieces];
+        let mut size = vec![0usize; pieces];
+        for &l in &labels {
+            size[l as usize] += 1;
+        }
+        // Relations between pieces: (piece a, piece b) for the independence test.
+        let mut between: Vec<[u32; 2]> = Vec::new();
+        let relations = same.iter().map(|e| (e, 1.0, 1.0)).chain(across.iter().map(|e| (e, -1.0, p.across_weight)));
+        for (e, relation, weight) in relations {
+            let (a, b) = (labels[e[0] as usize] as usize, labels[e[1] as usize] as usize);
+            if a == b {
+                continue;
+            }
+            let agree = dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0;
+            let kept = if relation > 0.0 { agree } else { !agree };
+            let signed = if kept { weight } else { -weight };
+            score[a] += signed;
+            score[b] += signed;
+            total[a] += weight;
+            total[b] += weight;
+            between.push([a as u32, b as u32]);
+        }
+        let share: Vec<f64> = (0..pieces).map(|c| 0.5 - 0.5 * score[c] / total[c].max(1e-12)).collect();
+        // Flipping a piece turns each of its relations to other pieces: the gain is -score.
+        let mut candidates: Vec<usize> = (0..pieces)
+            .filter(|&c| -score[c] > p.min_gain.max(0.02 * size[c] as f64) && share[c] > p.broken_share)
+            .collect();
+        if candidates.is_empty() {
+            break;
+        }
+        // Most broken first (to the percent), then the largest gain; ties by piece number.
+        let percent = |c: usize| (share[c] * 100.0).round() as i64;
+        candidates.sort_by(|&x, &y| {
+            percent(y).cmp(&percent(x)).then(score[x].total_cmp(&score[y])).then(x.cmp(&y))
+        });
+        let mut neighbours: Vec<Vec<u32>> = vec![Vec::new(); pieces];
+        for &[a, b] in &between {
+            neighbours[a as usize].push(b);
+            neighbours[b as usize].push(a);
+        }
+        let mut blocked = vec![false; pieces];
+        let mut flip = vec![false; pieces];
+        let mut chosen = 0;
+        for c in candidates {
+            if blocked[c] {
+                continue;
+            }
+            flip[c] = true;
+            chosen += 1;
+            if chosen == p.per_round {
+                break;
+            }
+            for &d in &neighbours[c] {
+                blocked[d as usize] = true;
+            }
+        }
+        for (v, &l) in unit.iter_mut().zip(&labels) {
+            if flip[l as usize] {
+                *v = [-v[0], -v[1], -v[2]];
+            }
+        }
+        rounds += 1;
+    }
+    Ok(rounds)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stack(flip_sheet: Option<usize>) -> (Vec<Vec3>, Vec<Vec3>) {
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        for (s, z) in [(-1.0, 0.0), (1.0, 1.5), (-1.0, 3.0), (1.0, 4.5)].iter().enumerate().map(|(i, v)| (i, *v)) {
+            let (sign, level) = z;
+            for x in 0..20 {
+                for y in 0..20 {
+                    points.push([x as f64, y as f64, level]);
+                    let sign = if flip_sheet == Some(s) { -sign } else { sign };
+                    normals.push([0.0, 0.0, sign]);
+                }
+            }
+        }
+        (points, normals)
+    }
+
+    fn brute_knn(points: &[Vec3], m: usize) -> Vec<i64> {
+        let mut out = Vec::new();
+        for p in points {
+            let mut d: Vec<(f64, usize)> =
+                points.iter().enumerate().map(|(j, q)| (dot(sub(*q, *p), sub(*q, *p)), j)).collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            out.extend(d[..m].iter().map(|&(_, j)| j as i64));
+        }
+        out
+    }
+
+    #[test]
+    fn a_wrong_sheet_is_flipped_back() {
+        let (points, truth) = stack(None);
+        let (_, mut given) = stack(Some(1));
+        let knn = brute_knn(&points, 31);
+        let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
+        let (same, across) = relations(&points, &given, &knn, 31, &rp).unwrap();
+        assert!(!same.is_empty() && !across.is_empty());
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100 };
+        flip_rounds(&mut given, &same, &across, &params).unwrap();
+        assert_eq!(given, truth);
+    }
+
+    #[test]
+    fn bad_relations_are_errors_not_panics() {
+        let mut unit = vec![[0.0, 0.0, 1.0]; 3];
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 3 };
+        assert!(flip_rounds(&mut unit, &[[0, 7]], &[], &params).is_err());
+        let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
+        assert!(relations(&[[0.0; 3]; 3], &unit, &[0, 1, 9, 1, 0, 2, 2, 1, 0], 3, &rp).is_err());
+    }
+}
