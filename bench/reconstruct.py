@@ -7,8 +7,9 @@ weight and density trim), is run with these sets of normals:
 
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on), reconstructed as
   `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: the
-  directions are refitted with jets over the neighbours whose normals agree, 2.5 times the
-  neighbours on a noisy cloud and 0.75 times on a clean one, the signs kept),
+  directions are refitted with jets over the neighbours whose normals agree: quadratic ones
+  over 2.5 times the neighbours on a noisy cloud, cubic ones over 1.25 times on a clean one,
+  the signs kept),
 * (a') dipole-rs's normals with every sign set by the truth (refitted as in (a)): what (a) would reach with a
   perfect orientation, so (a) - (a') is the orientation's share of the gap and (a') - (b) is
   the share of normal estimation (jets on noisy points against exact face normals),
@@ -135,6 +136,7 @@ def run_case(points, normals, truth, seed, threads=1, **options):
     return {"chamfer": chamfer, "to_truth": to_truth, "to_reconstruction": to_reconstruction,
             "poisson_seconds": seconds, "faces": int(len(mesh.faces)), "depth": int(mesh.metadata["poisson_depth"]),
             "point_weight": float(mesh.metadata["poisson_point_weight"]), "refit_k": mesh.metadata["refit_k"],
+            "refit_degree": mesh.metadata["refit_degree"],
             "watertight": bool(mesh.is_watertight)}
 
 
@@ -318,8 +320,8 @@ def markdown(rows, summary, args, env):
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
              "(a) `dipole_rs.orient` defaults (network on), reconstructed with `refit_normals=True` (as "
              "`reconstruct(points)` and `--mesh` do: the directions refitted with jets over the neighbours whose "
-             "normals are within 32 degrees, 2.5x `auto_k` of them on a noisy cloud and 0.75x on a clean one, the "
-             "signs kept); (a') the same normals, each sign set to agree with the "
+             "normals are within 32 degrees: quadratic jets over 2.5x `auto_k` of them on a noisy cloud, cubic "
+             "ones over 1.25x on a clean one, the signs kept); (a') the same normals, each sign set to agree with the "
              "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
              "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
              "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "

@@ -157,18 +157,20 @@ def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
     assert unscreened.metadata["poisson_point_weight"] == 0.0 and unscreened.is_watertight
 
 
-def test_refit_k():
-    refit_k = reconstruct_module.refit_k
-    clean = fibonacci_sphere(3000)[0]  # auto_k 20: a clean cloud's fits reach less far
-    assert dipole_rs.auto_k(clean) == 20 and refit_k(clean) == 15
-    noisy = _noisy_sphere(0.03)[0]
-    assert refit_k(noisy) == round(2.5 * dipole_rs.auto_k(noisy)) > 60
+def test_refit_k_and_degree():
+    refit_k, refit_degree = reconstruct_module.refit_k, reconstruct_module.refit_degree
+    clean = fibonacci_sphere(3000)[0]  # auto_k 20: a clean cloud's cubic fits over 1.25 times k
+    assert dipole_rs.auto_k(clean) == 20 and refit_k(clean) == 25 and refit_degree(clean) == 3
+    noisy = _noisy_sphere(0.03)[0]  # a noisy one's quadratic fits reach further
+    assert refit_k(noisy) == round(2.5 * dipole_rs.auto_k(noisy)) > 60 and refit_degree(noisy) == 2
     small = _noisy_sphere(0.05, n=1500)[0]  # clean k is n / 100 = 15 below 2000 points
     assert dipole_rs.auto_k(small) > 15 and refit_k(small) == round(2.5 * dipole_rs.auto_k(small))
-    assert refit_k(fibonacci_sphere(800)[0]) == 10  # at least 10 (auto_k 10 -> 7.5)
+    assert refit_degree(small) == 2
+    assert refit_k(fibonacci_sphere(500)[0]) == 12  # auto_k 10 -> 12.5, rounded to even
     assert refit_k(fibonacci_sphere(8)[0]) == 8  # at most the point count
-    with pytest.raises(ValueError, match="points"):
-        refit_k(noisy[:, :2])
+    for function in (refit_k, refit_degree):
+        with pytest.raises(ValueError, match="points"):
+            function(noisy[:, :2])
 
 
 def test_refit_normals_keeps_signs_and_smooths_directions():
@@ -190,9 +192,11 @@ def test_refit_normals_keeps_signs_and_smooths_directions():
     assert error(refitted) < error(given)  # smoother directions, a smoother surface
     unchanged = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=False)
     np.testing.assert_array_equal(unchanged.vertices, given.vertices)
-    # a clean cloud is refitted over fewer neighbours
+    assert refitted.metadata["refit_degree"] == 2 and given.metadata["refit_degree"] is None
+    # a clean cloud is refitted with cubic jets over fewer neighbours
     clean, normals = fibonacci_sphere(3000)
-    assert dipole_rs.reconstruct(clean, normals, depth=6, refit_normals=True).metadata["refit_k"] == 15
+    clean_mesh = dipole_rs.reconstruct(clean, normals, depth=6, refit_normals=True)
+    assert clean_mesh.metadata["refit_k"] == 25 and clean_mesh.metadata["refit_degree"] == 3
 
 
 def test_orienting_itself_refits_a_noisy_cloud():

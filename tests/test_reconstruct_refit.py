@@ -84,6 +84,45 @@ def test_sphere_and_small_inputs():
     np.testing.assert_array_equal(refit_directions(line, up, 20), up)
 
 
+def _clean_waves(n=4000, seed=2):
+    """A clean height field whose curvature changes within a neighbourhood, and its normals."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(-1, 1, (2, n))
+    z = 0.15 * np.sin(4 * x) * np.cos(3 * y)
+    dzdx, dzdy = 0.6 * np.cos(4 * x) * np.cos(3 * y), -0.45 * np.sin(4 * x) * np.sin(3 * y)
+    normals = np.c_[-dzdx, -dzdy, np.ones(n)]
+    return np.c_[x, y, z], normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_cubic_jets_follow_changing_curvature():
+    points, truth = _clean_waves()
+    inner = np.all(np.abs(points[:, :2]) < 0.8, axis=1)  # away from the border
+    quadratic = refit_directions(points, truth, 25)
+    cubic = refit_directions(points, truth, 25, degree=3)
+    np.testing.assert_allclose(np.linalg.norm(cubic, axis=1), 1.0, atol=1e-12)
+    assert np.all(np.einsum("ij,ij->i", cubic, truth) > 0)
+    assert np.median(_angles(cubic, truth)[inner]) < 0.5 * np.median(_angles(quadratic, truth)[inner])
+    # with fewer than 15 agreeing neighbours a cubic fit is the quadratic one
+    np.testing.assert_array_equal(refit_directions(points, truth, 14, degree=3),
+                                  refit_directions(points, truth, 14))
+
+
+def test_neighbours_by_region_are_the_whole_clouds(monkeypatch):
+    from dipole_rs import _core
+
+    points, truth = _noisy_cube(n=5000)
+    whole = refit_directions(points, truth, 40)
+    monkeypatch.setattr(reconstruct_module, "_KNN_LEAF", 600)  # sixteen regions
+    np.testing.assert_array_equal(refit_directions(points, truth, 40), whole)
+    seen = np.zeros(len(points), dtype=int)
+    expected = _core.knn(points, 40)
+    for rows, neighbours in reconstruct_module._knn_by_region(points, 40, 600):
+        assert len(rows) <= 600
+        seen[rows] += 1
+        np.testing.assert_array_equal(neighbours, expected[rows])
+    assert np.all(seen == 1)
+
+
 @pytest.mark.parametrize(
     ("args", "kwargs", "error", "message"),
     [
@@ -92,6 +131,9 @@ def test_sphere_and_small_inputs():
         ((None, 2), {}, ValueError, "k must be >= 3"),
         ((None, 20), {"agreement": 2.0}, ValueError, "agreement must be a cosine"),
         ((None, 20), {"agreement": "high"}, TypeError, "agreement must be a number"),
+        ((None, 20), {"degree": 4}, ValueError, "degree must be one of"),
+        ((None, 20), {"degree": 2.0}, TypeError, "degree must be an integer"),
+        ((None, 20), {"degree": True}, TypeError, "degree must be an integer"),
     ],
 )
 def test_bad_arguments(args, kwargs, error, message):

@@ -32,13 +32,19 @@ Normals estimated for orientation (`refit_normals`) are fitted again for the sur
 point's jet over only those neighbours whose given normal lies within 32 degrees of its own
 (``REFIT_AGREEMENT``): a neighbourhood then stops at a sharp edge and at the far side of a thin
 part instead of rounding both, and it can reach further on a noisy cloud (2.5 times the
-orientation's k, ``NOISY_REFIT_SCALE``) and less far on a clean one (0.75 times,
-``CLEAN_REFIT_SCALE``). On the benchmark's clouds (``bench/reconstruct.py``) this lowered the
-Chamfer distance of noisy clouds by about 8% on average against plain jets over 1.5 times the
-neighbours (the previous refit; fandisk at 0.6% noise by 20%, smooth shapes by 0-8%) and of
-clean clouds by about 4% (2 times the k instead of 2.5: about 1% less gain; 3 times: none
-more; agreement within 45 or 60 degrees instead of 32: 1-6% less). Plain jets over larger neighbourhoods smooth smooth shapes but round
-sharp edges and thin parts; iid angular noise, by contrast, hardly matters to Poisson (true
+orientation's k, ``NOISY_REFIT_SCALE``). On the benchmark's clouds (``bench/reconstruct.py``)
+this lowered the Chamfer distance of noisy clouds by about 8% on average against plain jets
+over 1.5 times the neighbours (the previous refit; fandisk at 0.6% noise by 20%, smooth shapes
+by 0-8%; 2 times the k instead of 2.5: about 1% less gain; 3 times: none more; agreement
+within 45 or 60 degrees instead of 32: 1-6% less). A clean cloud's jets are cubic
+(``CLEAN_REFIT_DEGREE``) over 1.25 times the k (``CLEAN_REFIT_SCALE``): against quadratic jets
+over 0.75 times (the previous refit) the mean ratio of the Chamfer distance to the true
+normals' on the 8 clean clouds fell from 1.088 to 1.062, lower on every mesh (bumpy-cube 1.036
+-> 1.002, fandisk 1.112 -> 1.074, homer 1.092 -> 1.065); cubics over 1 or 1.5 times the k were
+within 0.3% of that, quartics over 1.5 or 2 times 1% worse, quadratics over 0.55 times no
+better; where fewer than 15 neighbours agree (near edges) the fit stays quadratic. On noisy
+clouds cubics over 4-6 times the k were 1-3% worse than the quadratics. Plain jets over larger
+neighbourhoods smooth smooth shapes but round sharp edges and thin parts; iid angular noise, by contrast, hardly matters to Poisson (true
 normals with 10 degrees of random error: +0.5%): what costs is error correlated over a
 neighbourhood, the rounding at features above all (the true normals averaged over the
 orientation's k neighbours were as far from the truth as the estimated ones on fandisk).
@@ -56,8 +62,22 @@ normals taken from a first Poisson surface, iterated (worse: the surface is smoo
 screening weights below 1 (better with the true normals, worse with estimated ones); flipping
 points whose neighbours in their tangent plane mostly face the other way (the wrong signs
 come in patches: a tenth of them fixed, with some right ones flipped). Depth 9 instead of 8 on
-the clean 15k-point clouds lowered the Chamfer distance by 1-12% with the true normals and
-with dipole-rs's alike (not adopted yet: the depth follows the point count only).
+the clean 15k-point clouds lowered the Chamfer distance with the true normals and with
+dipole-rs's alike (not adopted yet: the depth follows the point count only; measured twice,
+the second time with the quadratic refit over 0.75 times the k: dipole-rs's fell by 0-19%, the
+true normals' by 2-19%, their ratio rose by about 1.5%); depth 7 or 9 instead of 8 on the noisy
+clouds: within 2% either way.
+
+Measured for the noisy clouds' refit and left out, each on 12 noisy clouds (6 meshes, 0.3% and
+0.6% noise) against the ratio of 1.196 of the adopted refit: Gaussian weights over 4 times the
+k (1.198); Tukey reweighting by the jet's residuals, two passes (1.207); 3.5 or 5 times the k
+(1.191, 1.194); agreement within 26 degrees over 5 times (1.199); one radius for the whole
+cloud (the 80% quantile of the 2.5k-th neighbour distance, so that the dense parts of a cloud
+of uneven density fit up to 3 times as many points) (1.190). None moves the ratio by more than
+1%: what normals estimated from the points cost on a noisy cloud is mostly the points' own
+noise at scales above the fit's radius, which such normals follow and the true normals do not
+(Poisson then reproduces it, as the positions agree with it); the excess distance is spread
+over the whole surface (its median as much as its 99th percentile), not concentrated at edges.
 """
 
 from __future__ import annotations
@@ -70,7 +90,7 @@ from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int
 
 __all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
-           "refit_directions"]
+           "refit_degree", "refit_directions"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
@@ -81,16 +101,29 @@ CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 64.0, 1.0
 #: ``(UNIT_WEIGHT_NOISE / noise)^2`` in between (inverse to the noise variance).
 UNIT_WEIGHT_NOISE = 0.37
 #: Neighbours of the refit of estimated normals, as multiples of `dipole_rs.auto_k`: a noisy
-#: cloud's fits reach further (the noise averages out), a clean cloud's less far (detail).
-NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.5, 0.75
+#: cloud's fits reach further (the noise averages out), a clean cloud's cubic fits a little
+#: further than its k (a cubic has 10 coefficients against the quadratic's 6).
+NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.5, 1.25
+#: Jet degrees of the refit: quadratic on a noisy cloud (higher degrees fit the noise), cubic
+#: on a clean one (less bias where the curvature changes).
+NOISY_REFIT_DEGREE, CLEAN_REFIT_DEGREE = 2, 3
+#: Jet degrees `refit_directions` fits.
+REFIT_DEGREES = (2, 3)
 #: A neighbour joins a point's refit only when their given normals agree this well (cosine;
 #: 0.85 is 32 degrees): fits stop at sharp edges and at the far side of thin parts.
 REFIT_AGREEMENT = 0.85
 #: Fewest agreeing neighbours (the point included) of a refit; with fewer, or a degenerate
 #: fit, the given direction is kept.
 _REFIT_MIN_NEIGHBOURS = 10
-#: Points refitted per block (bounds the temporaries: block x k x 6 floats).
+#: A cubic fit needs this many agreeing neighbours (1.5 times its 10 coefficients); a point with
+#: fewer gets the quadratic fit.
+_CUBIC_MIN_NEIGHBOURS = 15
+#: Points refitted per block (bounds the temporaries: block x k x 10 floats).
 _REFIT_BLOCK = 4096
+#: Most points whose neighbour lists are held at once (a leaf of a median split of the cloud,
+#: with its margin): bounds the kNN array at about leaf x k x 8 bytes (31 MB at k = 120)
+#: instead of n x k x 8 (1 GB at a million points).
+_KNN_LEAF = 32768
 #: Neighbours of the noise estimate, and at most this many points sampled for it (as in the
 #: core's `auto_k`, so both see the same noise).
 _NOISE_K, _NOISE_SAMPLE = 10, 20_000
@@ -194,7 +227,7 @@ def noise_in_spacings(points):
 def refit_k(points):
     """Neighbours `reconstruct` refits estimated normals with.
 
-    ``round(2.5 * k)`` on a noisy cloud and ``round(0.75 * k)`` on a clean one, for
+    ``round(2.5 * k)`` on a noisy cloud and ``round(1.25 * k)`` on a clean one, for
     ``k = dipole_rs.auto_k(points)`` (a cloud is noisy when k is above its clean value,
     ``clip(n // 100, 10, 20)``: k grows with the noise), at least 10 and at most the point
     count. Each fit uses only the neighbours whose given normal agrees with the point's (see
@@ -208,13 +241,37 @@ def refit_k(points):
     -------
     int
     """
+    return _refit_settings(as_rows(points, "points"))[0]
+
+
+def refit_degree(points):
+    """Jet degree `reconstruct` refits estimated normals with: 2 on a noisy cloud, 3 on a clean one.
+
+    The cloud is noisy as `refit_k` judges it (`dipole_rs.auto_k` above its clean value). On a
+    noisy cloud a cubic fits the noise (worse directions over 2.5-6 times the neighbours than
+    the quadratic); on a clean one it follows changing curvature that the quadratic rounds.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    int
+    """
+    return _refit_settings(as_rows(points, "points"))[1]
+
+
+def _refit_settings(points):
+    """``(k, degree)`` of `refit_k` and `refit_degree` for validated ``(n, 3)`` points."""
     from .pipeline import auto_k
 
-    points = as_rows(points, "points")
     k = auto_k(points)
     clean_k = int(np.clip(len(points) // 100, 10, 20))
-    scale = NOISY_REFIT_SCALE if k > clean_k else CLEAN_REFIT_SCALE
-    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points)))
+    noisy = k > clean_k
+    scale = NOISY_REFIT_SCALE if noisy else CLEAN_REFIT_SCALE
+    degree = NOISY_REFIT_DEGREE if noisy else CLEAN_REFIT_DEGREE
+    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree
 
 
 def _unit_normals(normals):
@@ -229,16 +286,20 @@ def _unit_normals(normals):
     return normals / length[:, None]
 
 
-def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
+def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2):
     """Normals fitted again, each over only the neighbours whose given normal agrees with its own.
 
-    For every point, a degree-2 jet (height function over the PCA plane of the neighbourhood,
-    centred on the point) is fitted to those of its ``k`` nearest neighbours (itself included)
-    whose given normal has a cosine of at least ``agreement`` with its given normal; its
-    normal at the point takes the side of the given one. A neighbourhood thus stops at a sharp
-    edge (the other face's normals disagree) and at the far side of a thin part (opposite
-    normals). Where fewer than 10 neighbours agree, or the fit is degenerate, the given normal
-    is kept.
+    For every point, a jet (height function of degree ``degree`` over the PCA plane of the
+    neighbourhood, centred on the point) is fitted to those of its ``k`` nearest neighbours
+    (itself included) whose given normal has a cosine of at least ``agreement`` with its given
+    normal; its normal at the point takes the side of the given one. A neighbourhood thus stops
+    at a sharp edge (the other face's normals disagree) and at the far side of a thin part
+    (opposite normals). Where fewer than 10 neighbours agree, or the fit is degenerate, the
+    given normal is kept; a cubic fit with fewer than 15 agreeing neighbours is a quadratic one.
+
+    The neighbour lists are found a region at a time (leaves of a median split of the cloud,
+    32 768 points each, with a margin that holds their neighbours), so memory stays bounded
+    on large clouds; the result is the same as with one list for the whole cloud.
 
     Parameters
     ----------
@@ -251,14 +312,15 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
     agreement : float, optional
         Least cosine between two given normals for one point to join the other's fit
         (0.85, the default, is 32 degrees; -1 uses every neighbour).
+    degree : int, optional
+        Jet degree, 2 (default: quadratic, for noisy clouds) or 3 (cubic, for clean ones; see
+        `refit_degree`).
 
     Returns
     -------
     (n, 3) float64
         Unit normals.
     """
-    from . import _core
-
     points, normals = as_points_and_normals(points, normals)
     if normals is None:
         raise TypeError("refit_directions needs normals (their signs and agreement guide the fit)")
@@ -268,6 +330,11 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
     agreement = float(agreement)
     if not -1.0 <= agreement <= 1.0:
         raise ValueError(f"agreement must be a cosine in [-1, 1], got {agreement}")
+    if isinstance(degree, (bool, np.bool_)) or not isinstance(degree, (int, np.integer)):
+        raise TypeError(f"degree must be an integer, got {degree!r:.60}")
+    if int(degree) not in REFIT_DEGREES:
+        raise ValueError(f"degree must be one of {REFIT_DEGREES}, got {degree}")
+    degree = int(degree)
     normals = _unit_normals(normals)
     n = len(points)
     if n < _REFIT_MIN_NEIGHBOURS:
@@ -278,15 +345,85 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT):
     if not scale > 0:
         return normals.copy()
     local = (points - (lo + hi) / 2) / scale
-    neighbours = _core.knn(local, k).astype(np.intp, copy=False)  # (n, k), each point first
     out = normals.copy()
-    for start in range(0, n, _REFIT_BLOCK):
-        rows = slice(start, min(start + _REFIT_BLOCK, n))
-        out[rows] = _agreeing_jets(local, normals, neighbours[rows], local[rows], normals[rows], agreement)
+    for rows, neighbours in _knn_by_region(local, k, _KNN_LEAF):
+        for start in range(0, len(rows), _REFIT_BLOCK):
+            block = rows[start:start + _REFIT_BLOCK]
+            out[block] = _agreeing_jets(local, normals, neighbours[start:start + _REFIT_BLOCK], local[block],
+                                        normals[block], agreement, degree)
     return out
 
 
-def _agreeing_jets(points, normals, neighbours, centres, given, agreement):
+def _knn_by_region(points, k, leaf_size):
+    """``(rows, neighbours)`` pairs covering every point once: ``rows`` (m,) indices and
+    ``neighbours`` (m, k) intp their k nearest points of the whole cloud, each point first.
+
+    A cloud of at most ``leaf_size`` points is one pair. A larger one is split at the median
+    of its widest axis until the leaves hold at most ``leaf_size`` points; a leaf's lists are
+    found among the points of its box and are exact for the points whose k-th neighbour lies
+    nearer than the box's side; the others are found again among the points of a box grown by
+    their largest k-th distance, which holds every nearer point.
+    """
+    from . import _core
+
+    if len(points) <= leaf_size:
+        yield np.arange(len(points)), _core.knn(points, k).astype(np.intp, copy=False)
+        return
+    for rows in _median_leaves(points, np.arange(len(points)), leaf_size):
+        yield rows, _leaf_knn(points, rows, k, 0.0)
+
+
+def _median_leaves(points, rows, leaf_size):
+    """Index arrays of the leaves of a median split of ``points[rows]`` (deterministic order)."""
+    pending = [rows]
+    while pending:
+        rows = pending.pop()
+        if len(rows) <= leaf_size:
+            yield rows
+            continue
+        subset = points[rows]
+        axis = int(np.argmax(np.ptp(subset, axis=0)))
+        order = np.argsort(subset[:, axis], kind="stable")
+        half = len(rows) // 2
+        pending.append(rows[order[half:]])
+        pending.append(rows[order[:half]])
+
+
+def _leaf_knn(points, rows, k, margin):
+    """The k nearest points of the cloud for each of ``rows``, found among the points within
+    ``margin`` of the box of ``points[rows]`` (grown where that cannot hold them)."""
+    from . import _core
+
+    inner = points[rows]
+    lo, hi = inner.min(axis=0) - margin, inner.max(axis=0) + margin
+    candidates = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
+    if len(candidates) < k:  # a box too small to hold k points: the whole cloud's
+        candidates = np.arange(len(points))
+    found = candidates[_core.knn(points[candidates], k)[np.searchsorted(candidates, rows)]]
+    if len(candidates) == len(points):
+        return found
+    # A list is exact when the ball through its k-th neighbour lies inside the box: no point
+    # outside can be nearer.
+    kth = np.linalg.norm(points[found[:, -1]] - inner, axis=1)
+    room = np.minimum((inner - lo).min(axis=1), (hi - inner).min(axis=1))
+    short = kth > room
+    if short.any():
+        # Their true k-th distance is at most the one found: a box grown by the largest holds them.
+        found[short] = _leaf_knn(points, rows[short], k, float(kth[short].max()))
+    return found
+
+
+def _determined(gram, size, rows):
+    """``rows`` (m,) bool narrowed to the fits whose leading ``size`` x ``size`` Gram block is
+    far from singular: points on a line or two scan lines leave the jet undetermined."""
+    rows = rows.copy()
+    if rows.any():
+        eigenvalues = np.linalg.eigvalsh(gram[rows, :size, :size])
+        rows[rows] = eigenvalues[:, 0] > 1e-6 * eigenvalues[:, -1]
+    return rows
+
+
+def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree):
     """`refit_directions` for one block: ``neighbours`` (m, k) indices, ``centres`` and
     ``given`` (m, 3) the block's points and unit normals."""
     near = points[neighbours]  # (m, k, 3)
@@ -305,17 +442,25 @@ def _agreeing_jets(points, normals, neighbours, centres, given, agreement):
     radius = np.sqrt(np.max((x * x + y * y) * weight, axis=1))
     safe = np.where(radius > 0, radius, 1.0)[:, None]
     x, y = x / safe, y / safe
-    basis = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)  # (m, k, 6)
+    # Monomials by degree (1, x, y, x^2, xy, y^2, then the cubics): the quadratic fit's Gram
+    # matrix is the leading 6 x 6 block of the cubic's.
+    columns = [np.ones_like(x), x, y, x * x, x * y, y * y]
+    if degree == 3:
+        columns += [x * x * x, x * x * y, x * y * y, y * y * y]
+    basis = np.stack(columns, axis=-1)  # (m, k, 6 or 10)
     gram = np.einsum("mk,mka,mkb->mab", weight, basis, basis)
     rhs = np.einsum("mk,mka,mk->ma", weight, basis, z)
-    # A fit is used where it is well determined: enough agreeing points and a Gram matrix far
-    # from singular (points on a line or two scan lines leave the quadratic undetermined).
-    eigenvalues = np.linalg.eigvalsh(gram)
-    usable = (count >= _REFIT_MIN_NEIGHBOURS) & (radius > 0) & (eigenvalues[:, 0] > 1e-6 * eigenvalues[:, -1])
-    gram[~usable] = np.eye(6)
-    coefficients = np.linalg.solve(gram, rhs[..., None])[..., 0]
-    slope_x = coefficients[:, 1] / safe[:, 0]
-    slope_y = coefficients[:, 2] / safe[:, 0]
+    enough = (count >= _REFIT_MIN_NEIGHBOURS) & (radius > 0)
+    cubic = _determined(gram, 10, enough & (count >= _CUBIC_MIN_NEIGHBOURS)) if degree == 3 else None
+    quadratic = _determined(gram, 6, enough if cubic is None else enough & ~cubic)
+    usable = quadratic if cubic is None else quadratic | cubic
+    slopes = np.zeros((len(neighbours), 2))
+    for fit, size in ((quadratic, 6), (cubic, 10)):
+        if fit is not None and fit.any():
+            coefficients = np.linalg.solve(gram[fit, :size, :size], rhs[fit, :size, None])[..., 0]
+            slopes[fit] = coefficients[:, 1:3]  # the x and y coefficients: the slopes at the point
+    slope_x = slopes[:, 0] / safe[:, 0]
+    slope_y = slopes[:, 1] / safe[:, 0]
     fitted = plane_normal - slope_x[:, None] * major - slope_y[:, None] * minor
     fitted /= np.linalg.norm(fitted, axis=1, keepdims=True)
     fitted *= np.where(np.einsum("ij,ij->i", fitted, given) < 0, -1.0, 1.0)[:, None]
@@ -369,12 +514,13 @@ def reconstruct(
     refit_normals : bool, optional
         Treat the normals as estimates and fit their directions again for the surface,
         keeping only their signs (`refit_directions`): each point's jet uses those of its
-        `refit_k` nearest neighbours (2.5 times `dipole_rs.auto_k` on a noisy cloud, 0.75 times
-        on a clean one) whose given normal is within 32 degrees of its own, so fits stop at
-        sharp edges and at the far side of thin parts. On the benchmark's clouds this lowered
-        the Chamfer distance by about 8% on noisy clouds and 4% on clean ones against the
-        previous refit (plain jets over 1.5 times the neighbours, noisy clouds only;
-        ``bench/reconstruct.py``). None (default) refits when `normals` is None (the normals
+        `refit_k` nearest neighbours whose given normal is within 32 degrees of its own, so
+        fits stop at sharp edges and at the far side of thin parts; quadratic jets over 2.5
+        times `dipole_rs.auto_k` on a noisy cloud, cubic ones over 1.25 times on a clean one
+        (`refit_degree`). On the benchmark's clouds (``bench/reconstruct.py``) the quadratic
+        refit lowered the Chamfer distance by about 8% on noisy clouds against plain jets over
+        1.5 times the neighbours, and the cubic one on clean clouds brought it from 1.088 to
+        1.062 times the true normals' (see the module notes). None (default) refits when `normals` is None (the normals
         are then `dipole_rs.orient`'s own) and uses given normals as they are; pass True for
         normals from `dipole_rs.orient` (the CLI's ``--mesh`` does), False to keep estimated
         directions as they are.
@@ -389,7 +535,8 @@ def reconstruct(
         density of each vertex is in ``mesh.vertex_attributes["poisson_density"]``
         (``(m,)`` float64); the depth and screening weight used are in
         ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``, the
-        neighbours the normals were refitted with in ``mesh.metadata["refit_k"]`` (None: not
+        neighbours and jet degree the normals were refitted with in
+        ``mesh.metadata["refit_k"]`` and ``mesh.metadata["refit_degree"]`` (None: not
         refitted).
 
     Raises
@@ -460,9 +607,9 @@ def reconstruct(
     scale = float(np.max(hi - lo)) / 2
     if not scale > 0:
         raise DipoleRsError("reconstruct: all points coincide")
-    surface_k = refit_k(points) if refit_normals else None
+    surface_k, surface_degree = _refit_settings(points) if refit_normals else (None, None)
     if surface_k is not None:
-        normals = refit_directions(points, normals, surface_k)
+        normals = refit_directions(points, normals, surface_k, degree=surface_degree)
     local = (points - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
@@ -500,6 +647,7 @@ def reconstruct(
     mesh.metadata["poisson_depth"] = depth
     mesh.metadata["poisson_point_weight"] = point_weight
     mesh.metadata["refit_k"] = surface_k
+    mesh.metadata["refit_degree"] = surface_degree
     return mesh
 
 
