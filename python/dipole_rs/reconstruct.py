@@ -63,10 +63,10 @@ screening weights below 1 (better with the true normals, worse with estimated on
 points whose neighbours in their tangent plane mostly face the other way (the wrong signs
 come in patches: a tenth of them fixed, with some right ones flipped). Depth 9 instead of 8 on
 the clean 15k-point clouds lowered the Chamfer distance with the true normals and with
-dipole-rs's alike (not adopted yet: the depth follows the point count only; measured twice,
-the second time with the quadratic refit over 0.75 times the k: dipole-rs's fell by 0-19%, the
-true normals' by 2-19%, their ratio rose by about 1.5%); depth 7 or 9 instead of 8 on the noisy
-clouds: within 2% either way.
+dipole-rs's alike (not adopted yet: the depth follows the point count only; remeasured with
+the cubic refit: dipole-rs's fell by 0-19%, 6.6% on average, the true normals' by 1-19%, 7.4%,
+so their ratio rose from 1.062 to 1.072); depth 7 or 9 instead of 8 on the noisy clouds: within
+2% either way.
 
 Measured for the noisy clouds' refit and left out, each on 12 noisy clouds (6 meshes, 0.3% and
 0.6% noise) against the ratio of 1.196 of the adopted refit: Gaussian weights over 4 times the
