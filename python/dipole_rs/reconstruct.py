@@ -75,11 +75,12 @@ k (1.198); Tukey reweighting by the jet's residuals, two passes (1.207); 3.5 or 
 cloud (the 80% quantile of the 2.5k-th neighbour distance, so that the dense parts of a cloud
 of uneven density fit up to 3 times as many points) (1.190); the 2.5k neighbours nearest in
 the tangent plane of the point's normal out of 3.75 times the k nearest (so that a point's
-offset along the normal does not pick neighbours offset the same way) (1.201). None moves the ratio by more than
-1%: what normals estimated from the points cost on a noisy cloud is mostly the points' own
-noise at scales above the fit's radius, which such normals follow and the true normals do not
-(Poisson then reproduces it, as the positions agree with it); the excess distance is spread
-over the whole surface (its median as much as its 99th percentile), not concentrated at edges.
+offset along the normal does not pick neighbours offset the same way) (1.201). None moves the
+ratio by more than 1%: what normals estimated from the points cost on a noisy cloud is mostly
+the points' own noise at scales above the fit's radius, which such normals follow and the true
+normals do not (Poisson then reproduces it, as the positions agree with it); the excess
+distance is spread over the whole surface (its median as much as its 99th percentile), not
+concentrated at edges.
 """
 
 from __future__ import annotations
