@@ -182,6 +182,26 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
     Ok(rounds)
 }
 
+/// Per point, the weighted share of its relations that the signs of `unit` keep, as a value
+/// in [-1, 1] (1: all kept, -1: all broken), and the total weight; 0 and 0 without relations.
+pub fn agreement(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_weight: f64) -> (Vec<f64>, Vec<f64>) {
+    let n = unit.len();
+    let mut signed = vec![0.0f64; n];
+    let mut total = vec![0.0f64; n];
+    let relations = same.iter().map(|e| (e, true, 1.0)).chain(across.iter().map(|e| (e, false, across_weight)));
+    for (e, same_sheet, weight) in relations {
+        let (i, j) = (e[0] as usize, e[1] as usize);
+        let agree = dot(unit[i], unit[j]) > 0.0;
+        let value = if agree == same_sheet { weight } else { -weight };
+        for end in [i, j] {
+            signed[end] += value;
+            total[end] += weight;
+        }
+    }
+    let share = signed.iter().zip(&total).map(|(&s, &t)| if t > 0.0 { s / t } else { 0.0 }).collect();
+    (share, total)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -222,8 +242,12 @@ mod tests {
         let (same, across) = relations(&points, &given, &knn, 31, &rp).unwrap();
         assert!(!same.is_empty() && !across.is_empty());
         let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100 };
+        let (before, weight) = agreement(&given, &same, &across, 3.0);
         flip_rounds(&mut given, &same, &across, &params).unwrap();
         assert_eq!(given, truth);
+        let (after, _) = agreement(&given, &same, &across, 3.0);
+        assert!(weight.iter().all(|&w| w > 0.0));
+        assert!(after.iter().all(|&a| a == 1.0) && before.iter().any(|&a| a < 0.0));
     }
 
     #[test]

@@ -19,7 +19,7 @@ def stack_flips(
     points: F64, unit: F64, knn: I64, *, spacing: float, parallel: float, same_sheet: float, gap: float,
     reach: float, lateral: float, across_weight: float, broken_share: float, min_gain: float, per_round: int,
     max_rounds: int, min_broken: int,
-) -> Tuple[F64, int, int]: ...
+) -> Tuple[F64, F64, F64, int, int]: ...
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""

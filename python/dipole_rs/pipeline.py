@@ -489,11 +489,33 @@ def _confidence(field_cos, field_strength, neighbour_agreement, net_confidence):
     return np.clip(0.5 + 0.5 * agreement, 0.0, 1.0)
 
 
-def _against_thin_walls(conf, side):
+#: Relations (`dipole_rs.stacks`, weighted) a point needs for their agreement to count in its
+#: confidence: a few same-sheet neighbours, or one across and a couple on its sheet.
+RELATION_WEIGHT_MIN = 4.0
+
+
+def _wall_evidence(side, agreement, relation_weight):
+    """(n,) evidence in [-1, 1] for the final signs from the wall and stack stages: the side of
+    the wall's mid-surface where it speaks, else the agreement of the stack relations."""
+    related = relation_weight >= RELATION_WEIGHT_MIN
+    return np.where(side != 0, side, np.where(related, agreement, 0.0))
+
+
+def _after_wall_stages(conf, flipped, side, agreement, relation_weight):
+    """`conf` of the points the wall or stack stage flipped: the field measured the other sign
+    (``1 - conf``), and the stage's own evidence backs this one (``1/2 + e/2``); the larger
+    stands. (Only ``1 - conf`` put the right faces of thin walls, which the field had wrong,
+    at the bottom: 0.10 mean confidence on the bench's walls, 97% of them right.)"""
+    backing = 0.5 + 0.5 * np.clip(_wall_evidence(side, agreement, relation_weight), 0.0, 1.0)
+    return np.where(flipped, np.maximum(1.0 - conf, backing), conf)
+
+
+def _against_thin_walls(conf, side, agreement, relation_weight):
     """`conf` lowered where the side of a thin wall's mid-surface (`thin.side_evidence`, relative
-    to the final normals) says the sign is wrong: a face the wall rule could not fix (three
-    sheets, a gap it took for a wall) can still have a firm field behind it."""
-    return conf * (1.0 - np.clip(-side, 0.0, 1.0))
+    to the final normals) or the stack relations (`dipole_rs.stacks`) say the sign is wrong: a
+    face the wall rule could not fix (three sheets, a gap it took for a wall) can still have a
+    firm field behind it."""
+    return conf * (1.0 - np.clip(-_wall_evidence(side, agreement, relation_weight), 0.0, 1.0))
 
 
 def _with_hints(conf, evidence):
@@ -597,7 +619,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # Three or more sheets in a neighbourhood (slabs, fins) have no two-sheet
             # mid-surface for the wall rule: their faces alternate instead. A cloud with few
             # broken alternations skips it after the relations.
-            out, stack_flips = stack_consistency(unit_points, out)
+            out, stack_flips, agreement, relation_weight = stack_consistency(unit_points, out, return_agreement=True)
+        side = np.where(stack_flips, -side, side)  # relative to the final normals
     conf = None
     if confidence:
         with clock("confidence"):
@@ -605,11 +628,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             if refined is not None:
                 conf = np.where(refined, 1.0 - conf, conf)  # it measured the other sign
             if side is not None:
-                conf = np.where(wall_flips ^ stack_flips, 1.0 - conf, conf)
+                conf = _after_wall_stages(conf, wall_flips ^ stack_flips, side, agreement, relation_weight)
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
             if side is not None:  # a guessed (implied) hint does not outweigh a wall's side
-                conf = _against_thin_walls(conf, side)
+                conf = _against_thin_walls(conf, side, agreement, relation_weight)
     stats = {
         "k": int(cloud.k),
         "oriented_points": len(points),

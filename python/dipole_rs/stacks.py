@@ -54,7 +54,7 @@ OUTWARD_WINDING = 0.1
 
 
 def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
-                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0):
+                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -91,6 +91,8 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         The pass runs only on clouds whose noise (`MAX_NOISE`) is under this.
     min_gain : float, optional
         Smallest net number of (weighted) relations a flip must mend.
+    return_agreement : bool, optional
+        Also return each point's relation agreement and its weight.
 
     Returns
     -------
@@ -98,6 +100,13 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         Unit normals, the flipped points negated.
     flips : (n,) bool
         The points whose sign changed.
+    agreement : (n,) float64
+        Only with `return_agreement`: the weighted share of each point's relations that the
+        returned signs keep, in [-1, 1] (1: all kept, -1: all broken; 0 without relations).
+    weight : (n,) float64
+        Only with `return_agreement`: the total weight of each point's relations (a
+        same-sheet relation counts 1, an across one `ACROSS_WEIGHT`); 0 where it has none or
+        the pass was skipped.
 
     Raises
     ------
@@ -152,12 +161,13 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
 
     unit = normals / length[:, None] if n else normals.copy()
     flips = np.zeros(n, dtype=bool)
+    skipped = (unit, flips, np.zeros(n), np.zeros(n)) if return_agreement else (unit, flips)
     if n <= k or max_rounds == 0:
-        return unit, flips
+        return skipped
     knn = _core.knn(points, k + 1)
     noise = _noise(points, unit, knn)
     if noise >= max_noise:
-        return unit, flips
+        return skipped
     if NOISE_BAND * noise > same_sheet:  # noisy: a wider sheet and the gap beyond it
         same_sheet = NOISE_BAND * noise
         gap = max(gap, same_sheet + NOISY_GAP_MARGIN)
@@ -166,7 +176,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     # The relations and the rounds run in Rust (`rust/stacks.rs`): per round, the pieces
     # (same-sheet relations whose signs agree), each piece's share of broken relations to
     # other pieces and its gain, and the chosen flips.
-    out, _broken, _rounds = _core.stack_flips(
+    out, agreement, weight, _broken, _rounds = _core.stack_flips(
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
         spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
@@ -179,7 +189,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         if float(np.mean(winding)) < -OUTWARD_WINDING:
             out = -out
             flips = ~flips
-    return out, flips
+    return (out, flips, agreement, weight) if return_agreement else (out, flips)
 
 
 def _spacing(points, neighbours):

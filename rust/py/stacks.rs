@@ -1,17 +1,20 @@
 //! Bindings for the stacked-sheet pass (`dipole_rs.stacks.stack_consistency` validates, measures
 //! the noise and turns the cloud outward; this builds the relations and runs the flip rounds).
 
-use numpy::{PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached};
 use crate::linalg::dot;
-use crate::stacks::{flip_rounds, relations, RelationParams, RoundParams};
+use crate::stacks::{agreement, flip_rounds, relations, RelationParams, RoundParams};
 
-/// `((n, 3) float64 normals, broken across relations, flip rounds)`: `unit` (n, 3) unit
-/// normals, `knn` (n, m) int64 with the point itself first. The rounds run only when the
-/// broken across relations number at least `min_broken`.
+/// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, broken across relations,
+/// flip rounds)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
+/// The rounds run only when the broken across relations number at least `min_broken`; the
+/// agreement (see `stacks::agreement`) is of the returned normals.
+type StackFlips<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, usize, usize);
+
 #[pyfunction]
 #[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken))]
 #[allow(clippy::too_many_arguments)]
@@ -32,7 +35,7 @@ fn stack_flips<'py>(
     per_round: usize,
     max_rounds: usize,
     min_broken: usize,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, usize, usize)> {
+) -> PyResult<StackFlips<'py>> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
     if knn.shape()[0] != points.len() {
@@ -42,14 +45,15 @@ fn stack_flips<'py>(
     let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
     let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds };
-    let (out, broken, rounds) = run_detached(py, |_| {
+    let (out, share, weight, broken, rounds) = run_detached(py, |_| {
         let (same, across) = relations(points, unit, knn, m, &rp)?;
         let broken = across.iter().filter(|e| dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0).count();
         let mut out = unit.to_vec();
         let rounds = if broken >= min_broken { flip_rounds(&mut out, &same, &across, &params)? } else { 0 };
-        Ok((out, broken, rounds))
+        let (share, weight) = agreement(&out, &same, &across, across_weight);
+        Ok((out, share, weight, broken, rounds))
     })?;
-    Ok((rows_to_py(py, out), broken, rounds))
+    Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), broken, rounds))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
