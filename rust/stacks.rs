@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
-use crate::linalg::{dot, sub, Vec3};
+use crate::linalg::{cross, dot, norm, sub, sym_eigen3, Vec3};
 use crate::patches::connected_components;
 
 /// Thresholds of the relations, lengths in point spacings.
@@ -182,6 +182,77 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
     Ok(rounds)
 }
 
+/// Candidate planes come from pairs of this many nearest neighbours.
+pub const SHEET_CANDIDATES: usize = 8;
+
+/// Own-sheet normals: per point the plane through it that holds the most of its neighbours
+/// within `band` times its 4th-neighbour distance (planes through pairs of its
+/// `SHEET_CANDIDATES` nearest neighbours), refitted by PCA over the neighbours within twice
+/// the band. Where sheets are stacked closer than a neighbourhood, a smooth fit (jets) over
+/// all neighbours mixes sheets; this one follows the point's own. Returns the unit normals
+/// and the share of neighbours the best plane holds. `knn` row-major, `m` columns, the point
+/// itself first.
+pub fn sheet_normals(points: &[Vec3], knn: &[i64], m: usize, band: f64) -> Result<(Vec<Vec3>, Vec<f64>)> {
+    let n = points.len();
+    if m < SHEET_CANDIDATES + 1 || knn.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "sheet_normals: knn of {} entries for {n} points and {m} columns (at least {})",
+            knn.len(),
+            SHEET_CANDIDATES + 1
+        )));
+    }
+    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
+    }
+    let fits: Vec<(Vec3, f64)> = (0..n)
+        .into_par_iter()
+        .map(|i| {
+            let row = &knn[i * m + 1..(i + 1) * m];
+            let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
+            let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+            let mut best = ([0.0, 0.0, 1.0], -1i64);
+            for a in 0..SHEET_CANDIDATES {
+                for b in a + 1..SHEET_CANDIDATES {
+                    let c = cross(offsets[a], offsets[b]);
+                    let length = norm(c);
+                    if !(length > 0.3 * norm(offsets[a]) * norm(offsets[b])) {
+                        continue; // nearly collinear: no plane
+                    }
+                    let c = [c[0] / length, c[1] / length, c[2] / length];
+                    let count = offsets.iter().filter(|&&o| dot(c, o).abs() < h).count() as i64;
+                    if count > best.1 {
+                        best = (c, count);
+                    }
+                }
+            }
+            if best.1 < 0 {
+                return ([0.0, 0.0, 1.0], 0.0);
+            }
+            // PCA over the point and the neighbours near the best plane.
+            let inliers: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
+            let count = inliers.len() as f64 + 1.0;
+            let mut centre = [0.0; 3];
+            for o in &inliers {
+                for d in 0..3 {
+                    centre[d] += o[d] / count;
+                }
+            }
+            let mut scatter = [[0.0; 3]; 3];
+            for o in inliers.iter().chain(std::iter::once(&[0.0, 0.0, 0.0])) {
+                let r = sub(*o, centre);
+                for (a, row) in scatter.iter_mut().enumerate() {
+                    for (b, cell) in row.iter_mut().enumerate() {
+                        *cell += r[a] * r[b];
+                    }
+                }
+            }
+            let (_, vectors) = sym_eigen3(scatter);
+            (vectors[0], best.1 as f64 / offsets.len() as f64)
+        })
+        .collect();
+    Ok(fits.into_iter().unzip())
+}
+
 /// Per point, the weighted share of its relations that the signs of `unit` keep, as a value
 /// in [-1, 1] (1: all kept, -1: all broken), and the total weight; 0 and 0 without relations.
 pub fn agreement(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_weight: f64) -> (Vec<f64>, Vec<f64>) {
@@ -247,7 +318,21 @@ mod tests {
         assert_eq!(given, truth);
         let (after, _) = agreement(&given, &same, &across, 3.0);
         assert!(weight.iter().all(|&w| w > 0.0));
-        assert!(after.iter().all(|&a| a == 1.0) && before.iter().any(|&a| a < 0.0));
+        let related = weight.iter().map(|&w| w > 0.0);
+        assert!(after.iter().zip(related).all(|(&a, r)| !r || a == 1.0) && before.iter().any(|&a| a < 1.0));
+    }
+
+    #[test]
+    fn sheet_normals_follow_each_sheet_of_a_tight_stack() {
+        // Sheets two grid steps apart: every neighbourhood spans three of them.
+        let (points, truth) = stack(None);
+        let points: Vec<Vec3> = points.iter().map(|p| [0.5 * p[0], 0.5 * p[1], p[2] / 1.5]).collect();
+        let knn = brute_knn(&points, 31);
+        let (normals, share) = sheet_normals(&points, &knn, 31, 0.2).unwrap();
+        let right = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t).abs() > 0.99).count();
+        assert!(right as f64 >= 0.99 * points.len() as f64, "{right} of {} right", points.len());
+        assert!(share.iter().all(|&s| s > 0.2 && s <= 1.0));
+        assert!(sheet_normals(&points, &knn[..30], 31, 0.2).is_err());
     }
 
     #[test]

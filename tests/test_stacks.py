@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 import dipole_rs
+import dipole_rs.stacks
 from dipole_rs import _core
 from dipole_rs.stacks import stack_consistency
 
@@ -109,3 +110,44 @@ def test_a_noisy_sphere_with_true_normals_is_left_alone(noise):
     noisy = sphere * (1 + rng.normal(scale=noise, size=(6000, 1)))
     fixed, flips = stack_consistency(noisy, sphere)
     assert not flips.any()
+
+
+def test_sheet_normals_follow_each_sheet_where_jets_mix_them():
+    points, truth = _slabs(spacing_ratio=1.0, n_side=30, seed=6)
+    normals, share = dipole_rs.stacks.sheet_normals(points)
+    right = np.abs(np.einsum("ij,ij->i", normals, truth)) > np.cos(np.radians(25))
+    jets = np.abs(np.einsum("ij,ij->i", dipole_rs.estimate_normals(points, k=30), truth)) > np.cos(np.radians(25))
+    assert right.mean() > 0.95 > jets.mean()
+    assert normals.shape == points.shape and share.shape == (len(points),)
+    assert np.allclose(np.linalg.norm(normals, axis=1), 1.0) and np.all((share >= 0) & (share <= 1))
+
+
+def test_orient_uses_sheet_normals_on_a_clean_tight_stack_only():
+    points, truth = _slabs(spacing_ratio=1.5, n_side=30, seed=7)
+    result = dipole_rs.orient_detailed(points, network=False)
+    assert result.stats["sheet_normals"] and "sheet normals" in result.timings
+    rng = np.random.default_rng(8)
+    v = rng.normal(size=(4000, 3))
+    sphere = v / np.linalg.norm(v, axis=1, keepdims=True)
+    assert not dipole_rs.orient_detailed(sphere, network=False).stats["sheet_normals"]
+    off = dipole_rs.orient_detailed(points, network=False, thin_walls=False)
+    assert not off.stats["sheet_normals"] and "sheet normals" not in off.timings
+
+
+@pytest.mark.parametrize("kwargs, error, match", [(dict(k=5), ValueError, "k"), (dict(band=0.0), ValueError, "band"),
+                                                  (dict(k=9.5), TypeError, "k")])
+def test_sheet_normals_names_bad_options(kwargs, error, match):
+    points, _ = _slabs(n_side=10)
+    with pytest.raises(error, match=match):
+        dipole_rs.stacks.sheet_normals(points, **kwargs)
+    with pytest.raises(ValueError, match="needs more than"):
+        dipole_rs.stacks.sheet_normals(points[:20])
+
+
+def test_sheet_normals_score_a_reference():
+    points, truth = _slabs(spacing_ratio=1.5, n_side=30, seed=9)
+    _, share, truth_share = dipole_rs.stacks.sheet_normals(points, reference=truth)
+    _, _, jet_share = dipole_rs.stacks.sheet_normals(points, reference=dipole_rs.estimate_normals(points, k=40))
+    assert truth_share.mean() >= 0.9 * share.mean() > jet_share.mean()
+    with pytest.raises(ValueError, match="reference has"):
+        dipole_rs.stacks.sheet_normals(points, reference=truth[:-1])

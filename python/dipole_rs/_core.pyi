@@ -20,6 +20,7 @@ def stack_flips(
     reach: float, lateral: float, across_weight: float, broken_share: float, min_gain: float, per_round: int,
     max_rounds: int, min_broken: int,
 ) -> Tuple[F64, F64, F64, int, int]: ...
+def sheet_normals(points: F64, knn: I64, *, band: float) -> Tuple[F64, F64]: ...
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""

@@ -529,6 +529,17 @@ def _with_hints(conf, evidence):
     return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
 
 
+#: `auto_k` above this (the jets' neighbourhoods look noisy) on a cloud whose own-sheet planes
+#: hold at least `STACKED_SHARE` of `STACKED_NEIGHBOURS` neighbours (clean: sheets) means
+#: sheets stacked closer than a neighbourhood: the own-sheet normals replace the jets.
+#: Measured (bench walls, 10k points): clean walls of 1-1.5 spacings auto_k 31-56, share
+#: 0.45-0.60; the same at 0.3% noise share 0.32-0.39; clean meshes auto_k 20. The jets' own
+#: planes must hold less than the sheets' (stacks: 0.46-0.92 of it; airborne scan lines,
+#: where auto_k is 37 and the jets fit: 1.2 of it).
+STACKED_MIN_K = 20
+STACKED_SHARE = 0.43
+STACKED_NEIGHBOURS = 30
+
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
 NO_NESTING = (-1e300, 1e300)
@@ -543,6 +554,20 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
         )
+    sheets = False
+    if normals is None and thin_walls and cloud.k > STACKED_MIN_K and len(points) > STACKED_NEIGHBOURS:
+        # The jets saw noise where a clean cloud has sheets stacked closer than their
+        # neighbourhood (walls and gaps of 1-1.5 spacings): then each point's own sheet gives
+        # its normal (`stacks.sheet_normals`).
+        from .stacks import sheet_normals
+
+        with clock("sheet normals"):
+            sheet, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, reference=cloud.normals)
+            # Scan lines also look noisy to the jets, but the jets' planes hold their points.
+            sheets = float(np.mean(share)) >= STACKED_SHARE and float(np.mean(jet_share)) < float(np.mean(share))
+            if sheets:
+                cloud = _core.prepare(points, sheet, k=cloud.k, method=method, grid=grid,
+                                      min_patch_size=min_patch_size, patch_size=patch_size)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):
@@ -644,6 +669,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "mean_winding": float(result["mean_winding"]),
         "refine_flips": 0 if refined is None else int(refined.sum()),
         "wall_flips": 0 if side is None else int(wall_flips.sum()),
+        "sheet_normals": bool(sheets),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
     }
     if implied is not None:

@@ -34,7 +34,7 @@ from . import _core
 from ._validate import as_rows, non_negative_float, positive_int
 from .refine import _noise
 
-__all__ = ["stack_consistency"]
+__all__ = ["sheet_normals", "stack_consistency"]
 
 #: A relation across a gap counts as much as this many same-sheet relations: a point has one
 #: or two across relations against several same-sheet ones.
@@ -190,6 +190,83 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
             out = -out
             flips = ~flips
     return (out, flips, agreement, weight) if return_agreement else (out, flips)
+
+
+def sheet_normals(points, *, k=30, band=0.2, reference=None):
+    """Unoriented normals that follow each point's own sheet, for sheets stacked closer than a
+    neighbourhood.
+
+    A smooth fit over all `k` neighbours (jets, PCA) averages the sheets of a stack one or
+    1.5 spacings apart (slabs, fins, a wall's two faces) into a wrong direction. Here each
+    point takes the plane through it, among the planes through it and pairs of its 8 nearest
+    neighbours, that holds the most neighbours within `band` times its 4th-neighbour distance,
+    refitted by PCA over the neighbours within twice that (Rust, `rust/stacks.rs`).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud (n > `k`).
+    k : int, optional
+        Neighbours per point (>= 9).
+    band : float, optional
+        Half-width of a sheet, in 4th-neighbour distances (> 0).
+    reference : (n, 3) array_like of float, optional
+        Other normals (e.g. jets) whose planes through the points are scored the same way.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        Unit normals, unoriented.
+    share : (n,) float64
+        Share of the `k` neighbours on the chosen plane: about 0.5 on clean stacked sheets,
+        0.3-0.4 on noisy ones.
+    reference_share : (n,) float64
+        Only with `reference`: the same share for the plane of each reference normal. Where it
+        is about the sheet's or more (a smooth surface, scan lines), the reference fits
+        already; where it is well under (0.2-0.35 against 0.45-0.6 on stacks one or 1.5
+        spacings apart), the reference mixes sheets.
+
+    Raises
+    ------
+    TypeError
+        Non-numeric points or a float `k`.
+    ValueError
+        Wrong shape, NaN/inf values, too few points or an option out of range.
+
+    Examples
+    --------
+    Three sheets two grid steps apart, where every neighbourhood holds all three:
+
+    >>> import numpy as np
+    >>> from dipole_rs.stacks import sheet_normals
+    >>> g = np.arange(0.0, 10.0, 0.5)
+    >>> x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    >>> points = np.vstack([np.column_stack([x, y, np.full_like(x, z)]) for z in (0.0, 1.0, 2.0)])
+    >>> normals, share = sheet_normals(points)
+    >>> bool(np.mean(np.abs(normals[:, 2]) > 0.99) > 0.99)  # jets over 30 neighbours: 0.43
+    True
+    """
+    points = as_rows(points, "points")
+    k = positive_int(k, "k", minimum=9)
+    band = non_negative_float(band, "band")
+    if band == 0:
+        raise ValueError("band must be > 0")
+    if len(points) <= k:
+        raise ValueError(f"points has {len(points)} rows; sheet_normals needs more than k = {k}")
+    if reference is not None:
+        reference = as_rows(reference, "reference")
+        if len(reference) != len(points):
+            raise ValueError(f"reference has {len(reference)} rows but points has {len(points)}")
+    knn = np.ascontiguousarray(_core.knn(points, k + 1), dtype=np.int64)
+    normals, share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band)
+    if reference is None:
+        return normals, share
+    offsets = points[knn[:, 1:]] - points[:, None, :]
+    half_width = band * np.linalg.norm(offsets[:, 3], axis=1)
+    length = np.linalg.norm(reference, axis=1)
+    unit = reference / np.where(length > 0, length, 1.0)[:, None]
+    held = np.abs(np.einsum("ic,ikc->ik", unit, offsets)) < half_width[:, None]
+    return normals, share, held.mean(axis=1)
 
 
 def _spacing(points, neighbours):

@@ -7,7 +7,7 @@ use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached};
 use crate::linalg::dot;
-use crate::stacks::{agreement, flip_rounds, relations, RelationParams, RoundParams};
+use crate::stacks::{agreement, flip_rounds, relations, sheet_normals as fit_sheet_normals, RelationParams, RoundParams};
 
 /// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, broken across relations,
 /// flip rounds)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
@@ -56,7 +56,28 @@ fn stack_flips<'py>(
     Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), broken, rounds))
 }
 
+/// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet)` (see
+/// `stacks::sheet_normals`): `knn` (n, m) int64 with the point itself first.
+#[pyfunction]
+#[pyo3(signature = (points, knn, *, band))]
+fn sheet_normals<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    knn: PyReadonlyArray2<'py, i64>,
+    band: f64,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    let points = rows(&points, "points")?;
+    if knn.shape()[0] != points.len() {
+        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {:?}", points.len(), knn.shape())));
+    }
+    let m = knn.shape()[1];
+    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let (normals, share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band))?;
+    Ok((rows_to_py(py, normals), share.into_pyarray(py)))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stack_flips, m)?)?;
+    m.add_function(wrap_pyfunction!(sheet_normals, m)?)?;
     Ok(())
 }
