@@ -110,6 +110,18 @@ def as_vector(value, name, length):
     return array
 
 
+def unit_rows(normals, n, name="normals"):
+    """``normals`` as (n, 3) float64 unit rows: `n` rows (those of the points), none of zero
+    length."""
+    normals = as_rows(normals, name)
+    if len(normals) != n:
+        raise ValueError(f"{name} has {len(normals)} rows but points has {n}")
+    length = np.linalg.norm(normals, axis=1)
+    if n and not np.all(length > 0):
+        raise ValueError(f"{name}: row {int(np.argmin(length > 0))} has zero length")
+    return normals / length[:, None] if n else normals
+
+
 def positive_int(value, name, *, minimum=1, maximum=MAX_INT):
     """``value`` as an int in ``[minimum, maximum]`` (bools and floats are refused)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):

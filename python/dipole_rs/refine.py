@@ -40,7 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
-from ._validate import as_rows, as_vector, non_negative_float, positive_int
+from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
 
 __all__ = ["refine"]
 
@@ -150,12 +150,7 @@ def refine(
     """
     points = as_rows(points, "points")
     n = len(points)
-    normals = as_rows(normals, "normals")
-    if len(normals) != n:
-        raise ValueError(f"normals has {len(normals)} rows but points has {n}")
-    length = np.linalg.norm(normals, axis=1)
-    if n and not np.all(length > 0):
-        raise ValueError(f"normals: row {int(np.argmin(length > 0))} has zero length")
+    unit = unit_rows(normals, n)
     k = positive_int(k, "k", minimum=2)
     iterations = positive_int(iterations, "iterations", minimum=0)
     threshold = non_negative_float(threshold, "threshold")
@@ -176,7 +171,6 @@ def refine(
     if confidence is not None:
         protected = as_vector(confidence, "confidence", n) >= protect
 
-    unit = normals / length[:, None] if n else normals
     flips = np.zeros(n, dtype=bool)
     if n < 4 or iterations == 0:
         return unit.astype(np.float32), flips

@@ -31,7 +31,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
-from ._validate import as_rows, non_negative_float, positive_int
+from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 from .refine import _noise
 
 __all__ = ["sheet_normals", "stack_consistency"]
@@ -133,13 +133,8 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     (True, 441)
     """
     points = as_rows(points, "points")
-    normals = as_rows(normals, "normals")
     n = len(points)
-    if len(normals) != n:
-        raise ValueError(f"normals has {len(normals)} rows but points has {n}")
-    length = np.linalg.norm(normals, axis=1)
-    if n and not np.all(length > 0):
-        raise ValueError(f"normals: row {int(np.argmin(length > 0))} has zero length")
+    unit = unit_rows(normals, n)
     k = positive_int(k, "k", minimum=4)
     parallel = non_negative_float(parallel, "parallel")
     if not 0 < parallel <= 1:
@@ -159,7 +154,6 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     max_noise = non_negative_float(max_noise, "max_noise")
     min_gain = non_negative_float(min_gain, "min_gain")
 
-    unit = normals / length[:, None] if n else normals.copy()
     flips = np.zeros(n, dtype=bool)
     skipped = (unit, flips, np.zeros(n), np.zeros(n)) if return_agreement else (unit, flips)
     if n <= k or max_rounds == 0:
