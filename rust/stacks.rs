@@ -190,9 +190,15 @@ pub const SHEET_CANDIDATES: usize = 8;
 /// `SHEET_CANDIDATES` nearest neighbours), refitted by PCA over the neighbours within twice
 /// the band. Where sheets are stacked closer than a neighbourhood, a smooth fit (jets) over
 /// all neighbours mixes sheets; this one follows the point's own. Returns the unit normals
-/// and the share of neighbours the best plane holds. `knn` row-major, `m` columns, the point
-/// itself first.
-pub fn sheet_normals(points: &[Vec3], knn: &[i64], m: usize, band: f64) -> Result<(Vec<Vec3>, Vec<f64>)> {
+/// and the share of neighbours the best plane holds, and with `reference` (unit normals) the
+/// share their planes hold (0 without). `knn` row-major, `m` columns, the point itself first.
+pub fn sheet_normals(
+    points: &[Vec3],
+    knn: &[i64],
+    m: usize,
+    band: f64,
+    reference: Option<&[Vec3]>,
+) -> Result<(Vec<Vec3>, Vec<f64>, Vec<f64>)> {
     let n = points.len();
     if m < SHEET_CANDIDATES + 1 || knn.len() != n * m {
         return Err(DipoleError::InvalidArgument(format!(
@@ -204,12 +210,17 @@ pub fn sheet_normals(points: &[Vec3], knn: &[i64], m: usize, band: f64) -> Resul
     if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
         return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
     }
-    let fits: Vec<(Vec3, f64)> = (0..n)
+    if reference.is_some_and(|r| r.len() != n) {
+        return Err(DipoleError::InvalidArgument(format!("reference must have {n} rows")));
+    }
+    let fits: Vec<(Vec3, f64, f64)> = (0..n)
         .into_par_iter()
         .map(|i| {
             let row = &knn[i * m + 1..(i + 1) * m];
             let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
             let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+            let held = |c: Vec3| offsets.iter().filter(|&&o| dot(c, o).abs() < h).count();
+            let reference_share = reference.map_or(0.0, |r| held(r[i]) as f64 / offsets.len() as f64);
             let mut best = ([0.0, 0.0, 1.0], -1i64);
             for a in 0..SHEET_CANDIDATES {
                 for b in a + 1..SHEET_CANDIDATES {
@@ -219,14 +230,14 @@ pub fn sheet_normals(points: &[Vec3], knn: &[i64], m: usize, band: f64) -> Resul
                         continue; // nearly collinear: no plane
                     }
                     let c = [c[0] / length, c[1] / length, c[2] / length];
-                    let count = offsets.iter().filter(|&&o| dot(c, o).abs() < h).count() as i64;
+                    let count = held(c) as i64;
                     if count > best.1 {
                         best = (c, count);
                     }
                 }
             }
             if best.1 < 0 {
-                return ([0.0, 0.0, 1.0], 0.0);
+                return ([0.0, 0.0, 1.0], 0.0, reference_share);
             }
             // PCA over the point and the neighbours near the best plane.
             let inliers: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
@@ -247,10 +258,18 @@ pub fn sheet_normals(points: &[Vec3], knn: &[i64], m: usize, band: f64) -> Resul
                 }
             }
             let (_, vectors) = sym_eigen3(scatter);
-            (vectors[0], best.1 as f64 / offsets.len() as f64)
+            (vectors[0], best.1 as f64 / offsets.len() as f64, reference_share)
         })
         .collect();
-    Ok(fits.into_iter().unzip())
+    let mut normals = Vec::with_capacity(n);
+    let mut share = Vec::with_capacity(n);
+    let mut reference_share = Vec::with_capacity(n);
+    for (v, s, r) in fits {
+        normals.push(v);
+        share.push(s);
+        reference_share.push(r);
+    }
+    Ok((normals, share, reference_share))
 }
 
 /// Per point, the weighted share of its relations that the signs of `unit` keep, as a value
@@ -328,11 +347,13 @@ mod tests {
         let (points, truth) = stack(None);
         let points: Vec<Vec3> = points.iter().map(|p| [0.5 * p[0], 0.5 * p[1], p[2] / 1.5]).collect();
         let knn = brute_knn(&points, 31);
-        let (normals, share) = sheet_normals(&points, &knn, 31, 0.2).unwrap();
+        let (normals, share, truth_share) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth)).unwrap();
+        assert!(truth_share.iter().zip(&share).all(|(t, s)| t >= s));
         let right = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t).abs() > 0.99).count();
         assert!(right as f64 >= 0.99 * points.len() as f64, "{right} of {} right", points.len());
         assert!(share.iter().all(|&s| s > 0.2 && s <= 1.0));
-        assert!(sheet_normals(&points, &knn[..30], 31, 0.2).is_err());
+        assert!(sheet_normals(&points, &knn[..30], 31, 0.2, None).is_err());
+        assert!(sheet_normals(&points, &knn, 31, 0.2, Some(&truth[..5])).is_err());
     }
 
     #[test]

@@ -151,3 +151,19 @@ def test_sheet_normals_score_a_reference():
     assert truth_share.mean() >= 0.9 * share.mean() > jet_share.mean()
     with pytest.raises(ValueError, match="reference has"):
         dipole_rs.stacks.sheet_normals(points, reference=truth[:-1])
+
+
+def test_given_neighbours_give_the_same_result_and_bad_ones_are_named():
+    points, truth = _slabs(seed=10)
+    given = truth.copy()
+    given[: len(points) // 4] *= -1
+    knn = _core.knn(points, 31)
+    a = stack_consistency(points, given)
+    b = stack_consistency(points, given, neighbours=knn)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+    assert np.array_equal(dipole_rs.stacks.sheet_normals(points)[0],
+                          dipole_rs.stacks.sheet_normals(points, neighbours=knn)[0])
+    with pytest.raises(ValueError, match="neighbours must be an integer array of shape"):
+        stack_consistency(points, given, neighbours=knn[:, :5])
+    with pytest.raises(ValueError, match="indices in"):
+        stack_consistency(points, given, neighbours=knn + len(points))

@@ -555,14 +555,28 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
         )
     sheets = False
-    if normals is None and thin_walls and cloud.k > STACKED_MIN_K and len(points) > STACKED_NEIGHBOURS:
+    found = []
+
+    def stack_knn():
+        # The stacked-sheet steps share one neighbour search, made when the first needs it.
+        if len(points) <= STACKED_NEIGHBOURS:
+            return None
+        if not found:
+            # The cloud's own graph serves where it is wide enough (noisy clouds: k of 30-60).
+            wide = cloud.k >= STACKED_NEIGHBOURS + 1
+            found.append(np.ascontiguousarray(cloud.knn[:, :STACKED_NEIGHBOURS + 1], dtype=np.int64) if wide
+                         else _core.knn(points, STACKED_NEIGHBOURS + 1))
+        return found[0]
+
+    if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and cloud.k > STACKED_MIN_K:
         # The jets saw noise where a clean cloud has sheets stacked closer than their
         # neighbourhood (walls and gaps of 1-1.5 spacings): then each point's own sheet gives
         # its normal (`stacks.sheet_normals`).
         from .stacks import sheet_normals
 
         with clock("sheet normals"):
-            sheet, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, reference=cloud.normals)
+            sheet, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, reference=cloud.normals,
+                                                    neighbours=stack_knn())
             # Scan lines also look noisy to the jets, but the jets' planes hold their points.
             sheets = float(np.mean(share)) >= STACKED_SHARE and float(np.mean(jet_share)) < float(np.mean(share))
             if sheets:
@@ -644,7 +658,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # Three or more sheets in a neighbourhood (slabs, fins) have no two-sheet
             # mid-surface for the wall rule: their faces alternate instead. A cloud with few
             # broken alternations skips it after the relations.
-            out, stack_flips, agreement, relation_weight = stack_consistency(unit_points, out, return_agreement=True)
+            out, stack_flips, agreement, relation_weight = stack_consistency(
+                unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn())
         side = np.where(stack_flips, -side, side)  # relative to the final normals
     conf = None
     if confidence:

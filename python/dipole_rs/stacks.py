@@ -54,7 +54,8 @@ OUTWARD_WINDING = 0.1
 
 
 def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
-                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False):
+                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
+                      neighbours=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -93,6 +94,9 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         Smallest net number of (weighted) relations a flip must mend.
     return_agreement : bool, optional
         Also return each point's relation agreement and its weight.
+    neighbours : (n, k + 1) array_like of int, optional
+        The `k` nearest neighbours of each point, itself first (as `_core.knn` returns them),
+        to reuse; searched when omitted.
 
     Returns
     -------
@@ -158,7 +162,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     skipped = (unit, flips, np.zeros(n), np.zeros(n)) if return_agreement else (unit, flips)
     if n <= k or max_rounds == 0:
         return skipped
-    knn = _core.knn(points, k + 1)
+    knn = _neighbours(points, k, neighbours)
     noise = _noise(points, unit, knn)
     if noise >= max_noise:
         return skipped
@@ -186,7 +190,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     return (out, flips, agreement, weight) if return_agreement else (out, flips)
 
 
-def sheet_normals(points, *, k=30, band=0.2, reference=None):
+def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
     """Unoriented normals that follow each point's own sheet, for sheets stacked closer than a
     neighbourhood.
 
@@ -206,6 +210,8 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None):
         Half-width of a sheet, in 4th-neighbour distances (> 0).
     reference : (n, 3) array_like of float, optional
         Other normals (e.g. jets) whose planes through the points are scored the same way.
+    neighbours : (n, k + 1) array_like of int, optional
+        As for `stack_consistency`.
 
     Returns
     -------
@@ -251,16 +257,29 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None):
         reference = as_rows(reference, "reference")
         if len(reference) != len(points):
             raise ValueError(f"reference has {len(reference)} rows but points has {len(points)}")
-    knn = np.ascontiguousarray(_core.knn(points, k + 1), dtype=np.int64)
-    normals, share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band)
-    if reference is None:
-        return normals, share
-    offsets = points[knn[:, 1:]] - points[:, None, :]
-    half_width = band * np.linalg.norm(offsets[:, 3], axis=1)
-    length = np.linalg.norm(reference, axis=1)
-    unit = reference / np.where(length > 0, length, 1.0)[:, None]
-    held = np.abs(np.einsum("ic,ikc->ik", unit, offsets)) < half_width[:, None]
-    return normals, share, held.mean(axis=1)
+    knn = _neighbours(points, k, neighbours)
+    unit = None if reference is None else np.ascontiguousarray(_unit_or_zero(reference))
+    normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit)
+    return (normals, share) if reference is None else (normals, share, reference_share)
+
+
+def _unit_or_zero(rows):
+    """Rows scaled to unit length; zero rows stay zero."""
+    length = np.linalg.norm(rows, axis=1)
+    return rows / np.where(length > 0, length, 1.0)[:, None]
+
+
+def _neighbours(points, k, given):
+    """(n, k + 1) int64 C-contiguous kNN rows, the point itself first: `given` checked, or searched."""
+    if given is None:
+        return np.ascontiguousarray(_core.knn(points, k + 1), dtype=np.int64)
+    rows = np.asarray(given)
+    if rows.ndim != 2 or rows.shape != (len(points), k + 1) or not np.issubdtype(rows.dtype, np.integer):
+        raise ValueError(f"neighbours must be an integer array of shape ({len(points)}, {k + 1}), got "
+                         f"{rows.dtype} {rows.shape}")
+    if rows.size and (rows.min() < 0 or rows.max() >= len(points)):
+        raise ValueError(f"neighbours must hold indices in [0, {len(points)})")
+    return np.ascontiguousarray(rows, dtype=np.int64)
 
 
 def _spacing(points, neighbours):

@@ -56,24 +56,30 @@ fn stack_flips<'py>(
     Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), broken, rounds))
 }
 
-/// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet)` (see
-/// `stacks::sheet_normals`): `knn` (n, m) int64 with the point itself first.
+/// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet, (n,) share on
+/// the planes of `reference`)` (see `stacks::sheet_normals`): `knn` (n, m) int64 with the point
+/// itself first, `reference` (n, 3) unit normals or None.
 #[pyfunction]
-#[pyo3(signature = (points, knn, *, band))]
+#[pyo3(signature = (points, knn, *, band, reference=None))]
 fn sheet_normals<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
     knn: PyReadonlyArray2<'py, i64>,
     band: f64,
-) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>)> {
+    reference: Option<PyReadonlyArray2<'py, f64>>,
+) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
     let points = rows(&points, "points")?;
+    let reference = match &reference {
+        Some(r) => Some(rows(r, "reference")?),
+        None => None,
+    };
     if knn.shape()[0] != points.len() {
         return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {:?}", points.len(), knn.shape())));
     }
     let m = knn.shape()[1];
     let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
-    let (normals, share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band))?;
-    Ok((rows_to_py(py, normals), share.into_pyarray(py)))
+    let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference))?;
+    Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
