@@ -539,6 +539,13 @@ def _with_hints(conf, evidence):
 STACKED_MIN_K = 20
 STACKED_SHARE = 0.43
 STACKED_NEIGHBOURS = 30
+#: The sheet's half-width (in 4th-neighbour distances) for that test, and for the normals the
+#: test admits. The test's band is tight: on clean sheets the share hardly changes with it
+#: (0.54 at 0.2, 0.54 at 0.25), on noisy ones it grows (0.35 -> 0.40), so a wider one would
+#: admit noisy clouds (cheburashka at 0.3% noise, 0.99 -> 0.86 outward). The fit takes a
+#: little more of the sheet (walls 0.935 -> 0.942: fins 1.5 spacings apart 0.63 -> 0.92).
+STACKED_BAND = 0.2
+STACKED_FIT_BAND = 0.25
 
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
@@ -575,11 +582,12 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         from .stacks import sheet_normals
 
         with clock("sheet normals"):
-            sheet, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, reference=cloud.normals,
-                                                    neighbours=stack_knn())
+            _, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND,
+                                                reference=cloud.normals, neighbours=stack_knn())
             # Scan lines also look noisy to the jets, but the jets' planes hold their points.
             sheets = float(np.mean(share)) >= STACKED_SHARE and float(np.mean(jet_share)) < float(np.mean(share))
             if sheets:
+                sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND, neighbours=stack_knn())
                 cloud = _core.prepare(points, sheet, k=cloud.k, method=method, grid=grid,
                                       min_patch_size=min_patch_size, patch_size=patch_size)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
