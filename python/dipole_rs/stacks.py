@@ -24,6 +24,12 @@ ones is not flipped for their sake. On noisy clouds the sheets are wider bands (
 times the noise) and the gaps begin beyond them; above `MAX_NOISE` a sheet's noise spans the
 gaps and the pass is skipped. At the end the whole cloud is turned outward if its
 mean winding number went negative.
+
+`sheet_normals` gives the pass (and propagation) normals to work with where the sheets are
+stacked closer than a neighbourhood: a jet over all neighbours averages the sheets into a
+wrong direction, the plane through a point that holds the most of its neighbours follows its
+own sheet. `orient` uses them on clean clouds whose jets saw noise (see
+`dipole_rs.pipeline.STACKED_SHARE`).
 """
 
 from __future__ import annotations
