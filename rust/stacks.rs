@@ -5,7 +5,7 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
-use crate::linalg::{cross, dot, norm, sub, sym_eigen3, Vec3};
+use crate::linalg::{centroid_and_scatter, cross, dot, norm, sub, sym_eigen3, Vec3};
 use crate::patches::connected_components;
 
 /// Thresholds of the relations, lengths in point spacings.
@@ -100,6 +100,20 @@ pub fn relations(
     Ok((same, across))
 }
 
+/// Every relation with whether it is same-sheet and its weight (1, or `across_weight`).
+fn weighted<'a>(
+    same: &'a [[u32; 2]],
+    across: &'a [[u32; 2]],
+    across_weight: f64,
+) -> impl Iterator<Item = (&'a [u32; 2], bool, f64)> {
+    same.iter().map(|e| (e, true, 1.0)).chain(across.iter().map(move |e| (e, false, across_weight)))
+}
+
+/// Whether the signs of `unit` keep a relation: same-sheet signs agree, across ones differ.
+fn kept(unit: &[Vec3], e: &[u32; 2], same_sheet: bool) -> bool {
+    (dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0) == same_sheet
+}
+
 /// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
 pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
     let n = unit.len();
@@ -123,15 +137,12 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         }
         // Relations between pieces: (piece a, piece b) for the independence test.
         let mut between: Vec<[u32; 2]> = Vec::new();
-        let relations = same.iter().map(|e| (e, 1.0, 1.0)).chain(across.iter().map(|e| (e, -1.0, p.across_weight)));
-        for (e, relation, weight) in relations {
+        for (e, same_sheet, weight) in weighted(same, across, p.across_weight) {
             let (a, b) = (labels[e[0] as usize] as usize, labels[e[1] as usize] as usize);
             if a == b {
                 continue;
             }
-            let agree = dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0;
-            let kept = if relation > 0.0 { agree } else { !agree };
-            let signed = if kept { weight } else { -weight };
+            let signed = if kept(unit, e, same_sheet) { weight } else { -weight };
             score[a] += signed;
             score[b] += signed;
             total[a] += weight;
@@ -180,6 +191,28 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         rounds += 1;
     }
     Ok(rounds)
+}
+
+/// The whole pass on `unit`: the relations, the flip rounds when at least `min_broken` across
+/// relations are broken, and the agreement (see [`agreement`]) of the result. Returns the
+/// normals, the agreement and the relation weight per point.
+pub fn stack_flips(
+    points: &[Vec3],
+    unit: &[Vec3],
+    knn: &[i64],
+    m: usize,
+    relation: &RelationParams,
+    rounds: &RoundParams,
+    min_broken: usize,
+) -> Result<(Vec<Vec3>, Vec<f64>, Vec<f64>)> {
+    let (same, across) = relations(points, unit, knn, m, relation)?;
+    let broken = across.iter().filter(|e| !kept(unit, e, false)).count();
+    let mut out = unit.to_vec();
+    if broken >= min_broken {
+        flip_rounds(&mut out, &same, &across, rounds)?;
+    }
+    let (share, weight) = agreement(&out, &same, &across, rounds.across_weight);
+    Ok((out, share, weight))
 }
 
 /// Candidate planes come from pairs of this many nearest neighbours.
@@ -239,24 +272,9 @@ pub fn sheet_normals(
             if best.1 < 0 {
                 return ([0.0, 0.0, 1.0], 0.0, reference_share);
             }
-            // PCA over the point and the neighbours near the best plane.
-            let inliers: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
-            let count = inliers.len() as f64 + 1.0;
-            let mut centre = [0.0; 3];
-            for o in &inliers {
-                for d in 0..3 {
-                    centre[d] += o[d] / count;
-                }
-            }
-            let mut scatter = [[0.0; 3]; 3];
-            for o in inliers.iter().chain(std::iter::once(&[0.0, 0.0, 0.0])) {
-                let r = sub(*o, centre);
-                for (a, row) in scatter.iter_mut().enumerate() {
-                    for (b, cell) in row.iter_mut().enumerate() {
-                        *cell += r[a] * r[b];
-                    }
-                }
-            }
+            // PCA over the point (the origin of the offsets) and the neighbours near the best plane.
+            let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
+            let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
             let (_, vectors) = sym_eigen3(scatter);
             (vectors[0], best.1 as f64 / offsets.len() as f64, reference_share)
         })
@@ -278,12 +296,9 @@ pub fn agreement(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_w
     let n = unit.len();
     let mut signed = vec![0.0f64; n];
     let mut total = vec![0.0f64; n];
-    let relations = same.iter().map(|e| (e, true, 1.0)).chain(across.iter().map(|e| (e, false, across_weight)));
-    for (e, same_sheet, weight) in relations {
-        let (i, j) = (e[0] as usize, e[1] as usize);
-        let agree = dot(unit[i], unit[j]) > 0.0;
-        let value = if agree == same_sheet { weight } else { -weight };
-        for end in [i, j] {
+    for (e, same_sheet, weight) in weighted(same, across, across_weight) {
+        let value = if kept(unit, e, same_sheet) { weight } else { -weight };
+        for end in [e[0] as usize, e[1] as usize] {
             signed[end] += value;
             total[end] += weight;
         }

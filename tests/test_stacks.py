@@ -165,5 +165,5 @@ def test_given_neighbours_give_the_same_result_and_bad_ones_are_named():
                           dipole_rs.stacks.sheet_normals(points, neighbours=knn)[0])
     with pytest.raises(ValueError, match="neighbours must be an integer array of shape"):
         stack_consistency(points, given, neighbours=knn[:, :5])
-    with pytest.raises(ValueError, match="indices in"):
+    with pytest.raises(ValueError, match="indices outside"):
         stack_consistency(points, given, neighbours=knn + len(points))

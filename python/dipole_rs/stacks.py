@@ -36,9 +36,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import _core
+from . import _core, hints
 from ._validate import as_rows, non_negative_float, positive_int, unit_rows
-from .refine import _noise
+from .refine import _graph, _noise
 
 __all__ = ["sheet_normals", "stack_consistency"]
 
@@ -180,7 +180,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     # The relations and the rounds run in Rust (`rust/stacks.rs`): per round, the pieces
     # (same-sheet relations whose signs agree), each piece's share of broken relations to
     # other pieces and its gain, and the chosen flips.
-    out, agreement, weight, _broken, _rounds = _core.stack_flips(
+    out, agreement, weight = _core.stack_flips(
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
         spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
@@ -264,15 +264,9 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
         if len(reference) != len(points):
             raise ValueError(f"reference has {len(reference)} rows but points has {len(points)}")
     knn = _neighbours(points, k, neighbours)
-    unit = None if reference is None else np.ascontiguousarray(_unit_or_zero(reference))
+    unit = None if reference is None else np.ascontiguousarray(hints.unit_rows(reference))  # zero rows stay zero
     normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit)
     return (normals, share) if reference is None else (normals, share, reference_share)
-
-
-def _unit_or_zero(rows):
-    """Rows scaled to unit length; zero rows stay zero."""
-    length = np.linalg.norm(rows, axis=1)
-    return rows / np.where(length > 0, length, 1.0)[:, None]
 
 
 def _neighbours(points, k, given):
@@ -283,9 +277,7 @@ def _neighbours(points, k, given):
     if rows.ndim != 2 or rows.shape != (len(points), k + 1) or not np.issubdtype(rows.dtype, np.integer):
         raise ValueError(f"neighbours must be an integer array of shape ({len(points)}, {k + 1}), got "
                          f"{rows.dtype} {rows.shape}")
-    if rows.size and (rows.min() < 0 or rows.max() >= len(points)):
-        raise ValueError(f"neighbours must hold indices in [0, {len(points)})")
-    return np.ascontiguousarray(rows, dtype=np.int64)
+    return _graph(rows, len(points))  # indices in range, as refine's graphs
 
 
 def _spacing(points, neighbours):

@@ -6,14 +6,13 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached};
-use crate::linalg::dot;
-use crate::stacks::{agreement, flip_rounds, relations, sheet_normals as fit_sheet_normals, RelationParams, RoundParams};
+use crate::stacks::{sheet_normals as fit_sheet_normals, stack_flips as stack_flips_core, RelationParams, RoundParams};
 
-/// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, broken across relations,
-/// flip rounds)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
+/// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight)`: `unit` (n, 3) unit
+/// normals, `knn` (n, m) int64 with the point itself first.
 /// The rounds run only when the broken across relations number at least `min_broken`; the
 /// agreement (see `stacks::agreement`) is of the returned normals.
-type StackFlips<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>, usize, usize);
+type StackFlips<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>);
 
 #[pyfunction]
 #[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken))]
@@ -38,22 +37,11 @@ fn stack_flips<'py>(
 ) -> PyResult<StackFlips<'py>> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
-    if knn.shape()[0] != points.len() {
-        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {:?}", points.len(), knn.shape())));
-    }
-    let m = knn.shape()[1];
-    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let (knn, m) = knn_rows(&knn, points.len())?;
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
     let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds };
-    let (out, share, weight, broken, rounds) = run_detached(py, |_| {
-        let (same, across) = relations(points, unit, knn, m, &rp)?;
-        let broken = across.iter().filter(|e| dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0).count();
-        let mut out = unit.to_vec();
-        let rounds = if broken >= min_broken { flip_rounds(&mut out, &same, &across, &params)? } else { 0 };
-        let (share, weight) = agreement(&out, &same, &across, across_weight);
-        Ok((out, share, weight, broken, rounds))
-    })?;
-    Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), broken, rounds))
+    let (out, share, weight) = run_detached(py, |_| stack_flips_core(points, unit, knn, m, &rp, &params, min_broken))?;
+    Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py)))
 }
 
 /// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet, (n,) share on
@@ -73,13 +61,19 @@ fn sheet_normals<'py>(
         Some(r) => Some(rows(r, "reference")?),
         None => None,
     };
-    if knn.shape()[0] != points.len() {
-        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {:?}", points.len(), knn.shape())));
-    }
-    let m = knn.shape()[1];
-    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let (knn, m) = knn_rows(&knn, points.len())?;
     let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference))?;
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
+}
+
+/// The (n, m) int64 kNN array as a row-major slice and its width `m`.
+fn knn_rows<'a>(knn: &'a PyReadonlyArray2<'_, i64>, n: usize) -> PyResult<(&'a [i64], usize)> {
+    let shape = knn.shape();
+    if shape[0] != n {
+        return Err(PyValueError::new_err(format!("knn must have {n} rows, got shape {shape:?}")));
+    }
+    let flat = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    Ok((flat, shape[1]))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
