@@ -6,7 +6,6 @@ use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
 use crate::linalg::{centroid_and_scatter, cross, dot, norm, sub, sym_eigen3, Vec3};
-use crate::patches::connected_components;
 
 /// Thresholds of the relations, lengths in point spacings.
 #[derive(Clone, Debug)]
@@ -27,10 +26,14 @@ pub struct RoundParams {
     pub min_gain: f64,
     pub per_round: usize,
     pub max_rounds: usize,
+    /// A clean cloud: pieces keep across pairs apart (see [`sheet_pieces`]) and the tree signs
+    /// follow the rounds. On a noisy one the relations are too loose for either.
+    pub clean: bool,
 }
 
 /// Same-sheet pairs and across pairs `(i, j)` from each point's kNN row (`knn` row-major,
-/// `m` columns, the point itself first).
+/// `m` columns, the point itself first). The same-sheet pairs come sorted by their depth (the
+/// offset along the first point's normal; ties by the pair), the surest first.
 pub fn relations(
     points: &[Vec3],
     unit: &[Vec3],
@@ -50,7 +53,7 @@ pub fn relations(
         return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
     }
     let s = p.spacing;
-    let per_point: Vec<(Vec<[u32; 2]>, Vec<[u32; 2]>)> = (0..n)
+    let per_point: Vec<(Vec<(f64, [u32; 2])>, Vec<[u32; 2]>)> = (0..n)
         .into_par_iter()
         .map(|i| {
             let row = &knn[i * m + 1..(i + 1) * m];
@@ -69,7 +72,7 @@ pub fn relations(
                 let side = usize::from(along < 0.0);
                 let depth = along.abs();
                 if parallel && depth < p.same_sheet * s && aside < 2.5 * s {
-                    same.push([i as u32, j as u32]);
+                    same.push((depth, [i as u32, j as u32]));
                 }
                 if aside < p.lateral * s {
                     if depth > p.same_sheet * s && depth < p.gap * s {
@@ -97,7 +100,8 @@ pub fn relations(
         same.extend(s);
         across.extend(a);
     }
-    Ok((same, across))
+    same.par_sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
+    Ok((same.into_iter().map(|(_, e)| e).collect(), across))
 }
 
 /// Every relation with whether it is same-sheet and its weight (1, or `across_weight`).
@@ -122,12 +126,7 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
     }
     let mut rounds = 0;
     for _ in 0..p.max_rounds {
-        let (first, second): (Vec<i64>, Vec<i64>) = same
-            .iter()
-            .filter(|e| dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0)
-            .map(|e| (e[0] as i64, e[1] as i64))
-            .unzip();
-        let labels = connected_components(n, &first, &second)?;
+        let labels = sheet_pieces(unit, same, if p.clean { across } else { &[] })?;
         let pieces = labels.iter().max().map_or(0, |&l| l as usize + 1);
         let mut score = vec![0.0f64; pieces];
         let mut total = vec![0.0f64; pieces];
@@ -193,9 +192,168 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
     Ok(rounds)
 }
 
-/// The whole pass on `unit`: the relations, the flip rounds when at least `min_broken` across
-/// relations are broken, and the agreement (see [`agreement`]) of the result. Returns the
-/// normals, the agreement and the relation weight per point.
+/// The pieces of `unit`'s signs: the points joined by same-sheet relations whose signs agree,
+/// a component label per point (numbered in order of their first point). Two points with an
+/// across relation are on different faces, so no piece may hold both: the same-sheet
+/// relations join in their given order (`same` sorted by depth, the surest first, see
+/// [`relations`]) and a join that would put an across pair in one piece is refused. (Without
+/// that, the same-sheet chains round the tip of a fin one spacing thick put both its faces in
+/// one piece, with one sign.)
+pub fn sheet_pieces(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<Vec<i64>> {
+    let n = unit.len();
+    if let Some(bad) = same.iter().chain(across).flatten().find(|&&j| j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("relation holds {bad}, outside 0..{n}")));
+    }
+    let mut parent: Vec<u32> = (0..n as u32).collect();
+    fn find(parent: &mut [u32], mut i: u32) -> u32 {
+        while parent[i as usize] != i {
+            let grand = parent[parent[i as usize] as usize];
+            parent[i as usize] = grand;
+            i = grand;
+        }
+        i
+    }
+    // Per root, the points its piece must not join (the across partners of its points).
+    let mut apart: Vec<Vec<u32>> = vec![Vec::new(); n];
+    for e in across {
+        apart[e[0] as usize].push(e[1]);
+        apart[e[1] as usize].push(e[0]);
+    }
+    for e in same.iter().filter(|e| kept(unit, e, true)) {
+        let (a, b) = (find(&mut parent, e[0]), find(&mut parent, e[1]));
+        if a == b {
+            continue;
+        }
+        let (small, large) = if apart[a as usize].len() <= apart[b as usize].len() { (a, b) } else { (b, a) };
+        let list = std::mem::take(&mut apart[small as usize]);
+        if list.iter().any(|&x| find(&mut parent, x) == large) {
+            apart[small as usize] = list;
+            continue;
+        }
+        // Keep the smaller index as the root (deterministic), the merged list at it.
+        let (root, child) = if a < b { (a, b) } else { (b, a) };
+        let mut merged = std::mem::take(&mut apart[large as usize]);
+        merged.extend(list);
+        parent[child as usize] = root;
+        apart[root as usize] = merged;
+    }
+    let mut id = vec![-1i64; n];
+    let mut next = 0;
+    let mut labels = Vec::with_capacity(n);
+    for i in 0..n as u32 {
+        let r = find(&mut parent, i) as usize;
+        if id[r] < 0 {
+            id[r] = next;
+            next += 1;
+        }
+        labels.push(id[r]);
+    }
+    Ok(labels)
+}
+
+/// Least net weight (kept minus broken) of the relations between two pieces, and least share
+/// of their total, for [`tree_signs`] to tie the two pieces' signs.
+pub const TREE_MIN_WEIGHT: f64 = 6.0;
+pub const TREE_MIN_SHARE: f64 = 0.3;
+
+/// Signs of whole pieces from the relations between them, in place: each pair of pieces that
+/// their relations tie (net weight, kept minus broken, at least [`TREE_MIN_WEIGHT`] and
+/// [`TREE_MIN_SHARE`] of their total) wants the same relative sign as the majority of its
+/// relations, and a maximum spanning tree over those ties (the strongest first) decides every
+/// piece relative to the others of its tree; each tree keeps the overall sign that changes the
+/// fewest points. Where the rounds leave a stack in runs of faces, each run consistent and the
+/// wrong way round to the next, every piece at a run's end has about half its relations broken
+/// and none is flipped; the tree ties each pair of faces by their own relations, so the runs
+/// join up. Returns a tree label per point (numbered in order of their first point).
+pub fn tree_signs(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_weight: f64) -> Result<Vec<i64>> {
+    let labels = sheet_pieces(unit, same, across)?;
+    let count = labels.iter().max().map_or(0, |&l| l as usize + 1);
+    let mut between: std::collections::HashMap<(u32, u32), (f64, f64)> = std::collections::HashMap::new();
+    for (e, same_sheet, weight) in weighted(same, across, across_weight) {
+        let (a, b) = (labels[e[0] as usize] as u32, labels[e[1] as usize] as u32);
+        if a == b {
+            continue;
+        }
+        let entry = between.entry((a.min(b), a.max(b))).or_insert((0.0, 0.0));
+        entry.0 += if kept(unit, e, same_sheet) { weight } else { -weight };
+        entry.1 += weight;
+    }
+    let mut ties: Vec<(u32, u32, f64)> = between
+        .into_iter()
+        .filter(|&(_, (net, total))| net.abs() >= TREE_MIN_WEIGHT && net.abs() >= TREE_MIN_SHARE * total)
+        .map(|((a, b), (net, _))| (a, b, net))
+        .collect();
+    ties.sort_by(|x, y| y.2.abs().total_cmp(&x.2.abs()).then((x.0, x.1).cmp(&(y.0, y.1))));
+    // Union-find with each piece's parity (flipped or not) relative to its parent.
+    let mut parent: Vec<u32> = (0..count as u32).collect();
+    let mut parity = vec![false; count];
+    fn root(parent: &mut [u32], parity: &mut [bool], i: u32) -> (u32, bool) {
+        let mut path = Vec::new();
+        let mut r = i;
+        while parent[r as usize] != r {
+            path.push(r);
+            r = parent[r as usize];
+        }
+        // Compress: each node on the path points at the root with its parity to it.
+        let mut acc = false;
+        for &node in path.iter().rev() {
+            acc ^= parity[node as usize];
+            parity[node as usize] = acc;
+            parent[node as usize] = r;
+        }
+        (r, if path.is_empty() { false } else { parity[i as usize] })
+    }
+    for (a, b, net) in ties {
+        let (ra, pa) = root(&mut parent, &mut parity, a);
+        let (rb, pb) = root(&mut parent, &mut parity, b);
+        if ra == rb {
+            continue;
+        }
+        let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+        parent[hi as usize] = lo;
+        parity[hi as usize] = pa ^ pb ^ (net < 0.0);
+    }
+    let mut size = vec![0usize; count];
+    for &l in &labels {
+        size[l as usize] += 1;
+    }
+    let relative: Vec<(u32, bool)> = (0..count as u32).map(|c| root(&mut parent, &mut parity, c)).collect();
+    // Per tree, the points its relative signs would flip; flipping the tree instead flips the rest.
+    let (mut flipped, mut total) = (vec![0usize; count], vec![0usize; count]);
+    for (c, &(r, p)) in relative.iter().enumerate() {
+        total[r as usize] += size[c];
+        if p {
+            flipped[r as usize] += size[c];
+        }
+    }
+    let turn: Vec<bool> = (0..count).map(|r| 2 * flipped[r] > total[r]).collect();
+    for (v, &l) in unit.iter_mut().zip(&labels) {
+        let (r, p) = relative[l as usize];
+        if p ^ turn[r as usize] {
+            *v = [-v[0], -v[1], -v[2]];
+        }
+    }
+    let roots: Vec<u32> = labels.iter().map(|&l| relative[l as usize].0).collect();
+    let mut id = vec![-1i64; count];
+    let mut next = 0;
+    let mut out = Vec::with_capacity(roots.len());
+    for &r in &roots {
+        if id[r as usize] < 0 {
+            id[r as usize] = next;
+            next += 1;
+        }
+        out.push(id[r as usize]);
+    }
+    Ok(out)
+}
+
+/// What [`stack_flips`] returns: the normals, the agreement and the relation weight per point,
+/// and the tree labels of [`tree_signs`] (empty where the rounds did not run).
+pub type StackResult = (Vec<Vec3>, Vec<f64>, Vec<f64>, Vec<i64>);
+
+/// The whole pass on `unit`: the relations and, when at least `min_broken` across relations
+/// are broken, the flip rounds and (on a clean cloud) the tree signs, then the agreement (see
+/// [`agreement`]) of the result.
 pub fn stack_flips(
     points: &[Vec3],
     unit: &[Vec3],
@@ -204,15 +362,19 @@ pub fn stack_flips(
     relation: &RelationParams,
     rounds: &RoundParams,
     min_broken: usize,
-) -> Result<(Vec<Vec3>, Vec<f64>, Vec<f64>)> {
+) -> Result<StackResult> {
     let (same, across) = relations(points, unit, knn, m, relation)?;
     let broken = across.iter().filter(|e| !kept(unit, e, false)).count();
     let mut out = unit.to_vec();
+    let mut trees = Vec::new();
     if broken >= min_broken {
         flip_rounds(&mut out, &same, &across, rounds)?;
+        if rounds.clean {
+            trees = tree_signs(&mut out, &same, &across, rounds.across_weight)?;
+        }
     }
     let (share, weight) = agreement(&out, &same, &across, rounds.across_weight);
-    Ok((out, share, weight))
+    Ok((out, share, weight, trees))
 }
 
 /// Candidate planes come from pairs of this many nearest neighbours.
@@ -231,6 +393,7 @@ pub fn sheet_normals(
     m: usize,
     band: f64,
     reference: Option<&[Vec3]>,
+    passes: usize,
 ) -> Result<(Vec<Vec3>, Vec<f64>, Vec<f64>)> {
     let n = points.len();
     if m < SHEET_CANDIDATES + 1 || knn.len() != n * m {
@@ -287,7 +450,46 @@ pub fn sheet_normals(
         share.push(s);
         reference_share.push(r);
     }
+    for _ in 0..passes {
+        normals = consistent_sheets(points, knn, m, band, &normals);
+    }
     Ok((normals, share, reference_share))
+}
+
+/// Largest angle between a candidate plane's normal and the normal of a neighbour it holds
+/// for that neighbour to count in `consistent_sheets` (cos 25 degrees).
+const SHEET_AGREEMENT: f64 = 0.906;
+
+/// One pass that makes own-sheet normals agree along each sheet: per point, among its own
+/// normal and its neighbours', the one whose plane holds the most neighbours that have (nearly)
+/// that normal too, refitted by PCA as in `sheet_normals`. Between stacked sheets a plane across
+/// them (through points of two sheets) can hold as many neighbours as the point's own sheet,
+/// but those neighbours' own normals disagree with it: on one spacing between sheets this
+/// brought the normals more than 30 degrees off from 14% to 4% (slabs) and 23% to 7% (fins).
+fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals: &[Vec3]) -> Vec<Vec3> {
+    (0..points.len())
+        .into_par_iter()
+        .map(|i| {
+            let row = &knn[i * m + 1..(i + 1) * m];
+            let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
+            let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+            let mut best = (normals[i], -1i64);
+            for c in std::iter::once(normals[i]).chain(row.iter().map(|&j| normals[j as usize])) {
+                let count = row
+                    .iter()
+                    .zip(&offsets)
+                    .filter(|(&j, &o)| dot(c, o).abs() < h && dot(c, normals[j as usize]).abs() > SHEET_AGREEMENT)
+                    .count() as i64;
+                if count > best.1 {
+                    best = (c, count);
+                }
+            }
+            let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
+            let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
+            let (_, vectors) = sym_eigen3(scatter);
+            vectors[0]
+        })
+        .collect()
 }
 
 /// Per point, the weighted share of its relations that the signs of `unit` keep, as a value
@@ -346,7 +548,7 @@ mod tests {
         let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
         let (same, across) = relations(&points, &given, &knn, 31, &rp).unwrap();
         assert!(!same.is_empty() && !across.is_empty());
-        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100 };
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100, clean: true };
         let (before, weight) = agreement(&given, &same, &across, 3.0);
         flip_rounds(&mut given, &same, &across, &params).unwrap();
         assert_eq!(given, truth);
@@ -362,19 +564,59 @@ mod tests {
         let (points, truth) = stack(None);
         let points: Vec<Vec3> = points.iter().map(|p| [0.5 * p[0], 0.5 * p[1], p[2] / 1.5]).collect();
         let knn = brute_knn(&points, 31);
-        let (normals, share, truth_share) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth)).unwrap();
+        let (normals, share, truth_share) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth), 2).unwrap();
         assert!(truth_share.iter().zip(&share).all(|(t, s)| t >= s));
         let right = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t).abs() > 0.99).count();
         assert!(right as f64 >= 0.99 * points.len() as f64, "{right} of {} right", points.len());
         assert!(share.iter().all(|&s| s > 0.2 && s <= 1.0));
-        assert!(sheet_normals(&points, &knn[..30], 31, 0.2, None).is_err());
-        assert!(sheet_normals(&points, &knn, 31, 0.2, Some(&truth[..5])).is_err());
+        assert!(sheet_normals(&points, &knn[..30], 31, 0.2, None, 0).is_err());
+        assert!(sheet_normals(&points, &knn, 31, 0.2, Some(&truth[..5]), 0).is_err());
+    }
+
+    #[test]
+    fn pieces_keep_the_ends_of_an_across_relation_apart() {
+        // A chain of agreeing same-sheet relations 0-1-2-3 round a tip, and 0 across from 3.
+        let unit = vec![[0.0, 0.0, 1.0]; 4];
+        let same = [[0, 1], [1, 2], [2, 3]];
+        let joined = sheet_pieces(&unit, &same, &[]).unwrap();
+        assert!(joined.iter().all(|&l| l == 0));
+        let apart = sheet_pieces(&unit, &same, &[[0, 3]]).unwrap();
+        assert_ne!(apart[0], apart[3]);
+        assert_eq!(apart[0], apart[1]); // the surest (first) relations still join
+        assert!(sheet_pieces(&unit, &[[0, 9]], &[]).is_err());
+    }
+
+    #[test]
+    fn runs_of_a_stack_join_up_in_the_tree() {
+        // Eight sheets one step apart (four plates, alternating signs); sheets 5-7 are a run
+        // the wrong way round, so sheets 4 and 5 each have half their across relations broken.
+        let mut points = Vec::new();
+        let mut truth = Vec::new();
+        for sheet in 0..8 {
+            for x in 0..12 {
+                for y in 0..12 {
+                    points.push([x as f64, y as f64, 1.5 * sheet as f64]);
+                    truth.push([0.0, 0.0, if sheet % 2 == 0 { -1.0 } else { 1.0 }]);
+                }
+            }
+        }
+        let mut given: Vec<Vec3> =
+            truth.iter().enumerate().map(|(i, &t)| if i >= 5 * 144 { [0.0, 0.0, -t[2]] } else { t }).collect();
+        let knn = brute_knn(&points, 31);
+        let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
+        let (same, across) = relations(&points, &given, &knn, 31, &rp).unwrap();
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100, clean: true };
+        flip_rounds(&mut given, &same, &across, &params).unwrap();
+        assert_ne!(given, truth, "the rounds alone leave the run");
+        let trees = tree_signs(&mut given, &same, &across, 3.0).unwrap();
+        assert_eq!(given, truth);
+        assert!(trees.iter().all(|&t| t == 0));
     }
 
     #[test]
     fn bad_relations_are_errors_not_panics() {
         let mut unit = vec![[0.0, 0.0, 1.0]; 3];
-        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 3 };
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 3, clean: true };
         assert!(flip_rounds(&mut unit, &[[0, 7]], &[], &params).is_err());
         let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
         assert!(relations(&[[0.0; 3]; 3], &unit, &[0, 1, 9, 1, 0, 2, 2, 1, 0], 3, &rp).is_err());

@@ -135,7 +135,8 @@ def test_orient_uses_sheet_normals_on_a_clean_tight_stack_only():
 
 
 @pytest.mark.parametrize("kwargs, error, match", [(dict(k=5), ValueError, "k"), (dict(band=0.0), ValueError, "band"),
-                                                  (dict(k=9.5), TypeError, "k")])
+                                                  (dict(k=9.5), TypeError, "k"), (dict(passes=-1), ValueError, "passes"),
+                                                  (dict(passes=1.5), TypeError, "passes")])
 def test_sheet_normals_names_bad_options(kwargs, error, match):
     points, _ = _slabs(n_side=10)
     with pytest.raises(error, match=match):
@@ -167,3 +168,52 @@ def test_given_neighbours_give_the_same_result_and_bad_ones_are_named():
         stack_consistency(points, given, neighbours=knn[:, :5])
     with pytest.raises(ValueError, match="indices outside"):
         stack_consistency(points, given, neighbours=knn + len(points))
+
+
+def _stack(sheets=8, per_sheet=900, seed=11):
+    """`sheets` unit squares one spacing apart, uniformly random points (alternating true
+    normals, -z first: plates and gaps one spacing thick)."""
+    rng = np.random.default_rng(seed)
+    h = 1.0 / np.sqrt(per_sheet)
+    pts, nrm = [], []
+    for s in range(sheets):
+        xy = rng.uniform(0, 1, (per_sheet, 2))
+        pts.append(np.column_stack([xy, np.full(per_sheet, s * h)]))
+        nrm.append(np.tile([0.0, 0.0, -1.0 if s % 2 == 0 else 1.0], (per_sheet, 1)))
+    return np.vstack(pts), np.vstack(nrm)
+
+
+def test_consistency_passes_keep_sheet_normals_on_their_sheet():
+    points, truth = _stack(sheets=4, seed=12)
+    right = {}
+    for passes in (0, 2):
+        normals, _ = dipole_rs.stacks.sheet_normals(points, passes=passes)
+        right[passes] = np.mean(np.abs(np.einsum("ij,ij->i", normals, truth)) > np.cos(np.radians(30)))
+    assert right[2] > right[0] and right[2] > 0.93
+
+
+def test_a_run_of_sheets_the_wrong_way_round_is_mended():
+    # Sheets 5-7 of 8 have the alternation the wrong way round: at the run's end each face has
+    # half its across relations broken, so no single flip mends it; the tree of ties does.
+    points, truth = _stack(seed=13)
+    given = truth.copy()
+    given[5 * 900:] *= -1
+    fixed, flips = stack_consistency(points, given)
+    assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
+    assert flips[5 * 900:].mean() > 0.99 and flips[:5 * 900].mean() < 0.01
+
+
+def test_a_tree_the_wrong_way_round_is_turned_by_the_winding_number():
+    rng = np.random.default_rng(14)
+    v = rng.normal(size=(4000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    points = np.vstack([v, v * 0.8 + [3.0, 0.0, 0.0]])  # two spheres apart
+    truth = np.vstack([v, v])
+    given = truth.copy()
+    given[4000:] *= -1
+    trees = np.repeat([0, 1], 4000)
+    knn = dipole_rs.stacks._neighbours(points, 30, None)
+    spacing = dipole_rs.stacks._spacing(points, knn[:, 1:])
+    fixed = dipole_rs.stacks._outward_trees(points, given, trees, knn, spacing)
+    assert np.allclose(fixed, truth)
+    assert np.allclose(dipole_rs.stacks._outward_trees(points, truth, trees, knn, spacing), truth)

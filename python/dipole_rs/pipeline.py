@@ -530,20 +530,22 @@ def _with_hints(conf, evidence):
 
 
 #: `auto_k` above this (the jets' neighbourhoods look noisy) on a cloud whose own-sheet planes
-#: hold at least `STACKED_SHARE` of `STACKED_NEIGHBOURS` neighbours (clean: sheets) means
-#: sheets stacked closer than a neighbourhood: the own-sheet normals replace the jets.
-#: Measured (bench walls, 10k points): clean walls of 1-1.5 spacings auto_k 31-56, share
-#: 0.45-0.60; the same at 0.3% noise share 0.32-0.39; clean meshes auto_k 20. The jets' own
-#: planes must hold less than the sheets' (stacks: 0.46-0.92 of it; airborne scan lines,
-#: where auto_k is 37 and the jets fit: 1.2 of it).
+#: hold at least `STACKED_SHARE` of `STACKED_NEIGHBOURS` neighbours within `STACKED_TIGHT_BAND`
+#: (clean: exact sheets, not noise) means sheets stacked closer than a neighbourhood: the
+#: own-sheet normals replace the jets. Measured (10k points; the share within the tight band):
+#: clean walls of 1-1.5 spacings (bench walls) auto_k 31-57, share 0.38-0.59; the same at 0.3%
+#: noise 0.17-0.20, noisy meshes 0.17-0.19 (0.3% and 0.6%), depth frames 0.45-0.52. Within
+#: `STACKED_BAND` the shares overlapped (clean fins one spacing apart 0.41, noisy meshes up to
+#: 0.41). The jets' own planes must also hold fewer neighbours than the sheets' within
+#: `STACKED_BAND` (stacks: 0.46-0.92 of it; airborne scan lines, where auto_k is 37-60 and the
+#: jets fit: 1.04-1.2 of it, though their tight shares pass).
 STACKED_MIN_K = 20
-STACKED_SHARE = 0.43
+STACKED_SHARE = 0.3
 STACKED_NEIGHBOURS = 30
-#: The sheet's half-width (in 4th-neighbour distances) for that test, and for the normals the
-#: test admits. The test's band is tight: on clean sheets the share hardly changes with it
-#: (0.54 at 0.2, 0.54 at 0.25), on noisy ones it grows (0.35 -> 0.40), so a wider one would
-#: admit noisy clouds (cheburashka at 0.3% noise, 0.99 -> 0.86 outward). The fit takes a
-#: little more of the sheet (walls 0.935 -> 0.942: fins 1.5 spacings apart 0.63 -> 0.92).
+STACKED_TIGHT_BAND = 0.05
+#: The sheet's half-width (in 4th-neighbour distances) for the jets' test, and for the fit of
+#: the normals the test admits (walls 0.935 -> 0.942 against a fit at 0.2: fins 1.5 spacings
+#: apart 0.63 -> 0.92).
 STACKED_BAND = 0.2
 STACKED_FIT_BAND = 0.25
 
@@ -582,10 +584,14 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         from .stacks import sheet_normals
 
         with clock("sheet normals"):
-            _, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND,
-                                                reference=cloud.normals, neighbours=stack_knn())
-            # Scan lines also look noisy to the jets, but the jets' planes hold their points.
-            sheets = float(np.mean(share)) >= STACKED_SHARE and float(np.mean(jet_share)) < float(np.mean(share))
+            _, tight = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_TIGHT_BAND, passes=0,
+                                     neighbours=stack_knn())
+            sheets = float(np.mean(tight)) >= STACKED_SHARE
+            if sheets:
+                # Scan lines also look noisy to the jets, but the jets' planes hold their points.
+                _, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
+                                                    reference=cloud.normals, neighbours=stack_knn())
+                sheets = float(np.mean(jet_share)) < float(np.mean(share))
             if sheets:
                 sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND, neighbours=stack_knn())
                 cloud = _core.prepare(points, sheet, k=cloud.k, method=method, grid=grid,

@@ -22,13 +22,24 @@ broken relations. A piece whose broken
 relations are a minority is left alone: a large, right region bordered by many small wrong
 ones is not flipped for their sake. On noisy clouds the sheets are wider bands (a few
 times the noise) and the gaps begin beyond them; above `MAX_NOISE` a sheet's noise spans the
-gaps and the pass is skipped. At the end the whole cloud is turned outward if its
-mean winding number went negative.
+gaps and the pass is skipped.
+
+On a clean cloud (noise under `CLEAN_NOISE`) two more steps follow. Flips of single pieces
+can leave a stack in runs of faces, each consistent and each the wrong way round to the next
+(the piece at a run's end has half its relations broken); so every pair of pieces gets the
+relative sign the majority of their relations asks for, a maximum spanning tree over those
+ties (strongest first) sets each piece's sign within its tree, and each tree is then turned
+as a whole where that brings the winding number on the points closer to 1/2 (a closed
+surface's value there). Pieces never hold both ends of an across relation (the chain of
+same-sheet relations round the tip of a fin one spacing thick would otherwise join its two
+faces). At the end the whole cloud is turned outward if its mean winding number went
+negative.
 
 `sheet_normals` gives the pass (and propagation) normals to work with where the sheets are
 stacked closer than a neighbourhood: a jet over all neighbours averages the sheets into a
 wrong direction, the plane through a point that holds the most of its neighbours follows its
-own sheet. `orient` uses them on clean clouds whose jets saw noise (see
+own sheet, and a few passes that prefer the planes its neighbours agree with keep it there.
+`orient` uses them on clean clouds whose jets saw noise (see
 `dipole_rs.pipeline.STACKED_SHARE`).
 """
 
@@ -57,6 +68,25 @@ NOISE_BAND = 2.5
 NOISY_GAP_MARGIN = 0.4
 #: A cloud whose mean winding number after the pass is under minus this is turned around.
 OUTWARD_WINDING = 0.1
+#: Noise (as `MAX_NOISE`) under which the cloud counts as clean for the rounds: pieces keep
+#: the two ends of an across relation apart, and the rounds are followed by the tree signs
+#: (`rust/stacks.rs` ``tree_signs``: each piece's sign tied to its neighbours' by the majority
+#: of their relations). On noisy meshes (0.3%: 0.18-0.33) the smaller pieces and the ties took
+#: a part's noisy relations for a stack's (homer 0.992 -> 0.975), and noisy walls gained nothing.
+CLEAN_NOISE = 0.15
+#: `_outward_trees`: a tree is flipped when that lowers the squared distance of the winding
+#: numbers on the points from 1/2 by at least `TREE_GAIN` per point of the tree; trees of at
+#: least `TREE_MIN_POINTS` and `TREE_MIN_SHARE` of the points, at most `TREE_FIELD_BUDGET`
+#: field values in all (trees times points; the largest trees first).
+TREE_GAIN = 0.2
+TREE_MIN_POINTS = 50
+TREE_MIN_SHARE = 0.01
+TREE_FIELD_BUDGET = 20_000_000
+#: A point's own sheet for its area (`_sheet_areas`), in 4th-neighbour distances.
+SHEET_AREA_BAND = 0.3
+#: Consistency passes of `sheet_normals` (measured, walls one spacing apart: normals more than
+#: 30 degrees off 14% -> 4.4% -> 3.6% -> 3.6% on slabs, 23% -> 9% -> 7% -> 7% on fins).
+SHEET_PASSES = 2
 
 
 def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
@@ -180,12 +210,14 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     # The relations and the rounds run in Rust (`rust/stacks.rs`): per round, the pieces
     # (same-sheet relations whose signs agree), each piece's share of broken relations to
     # other pieces and its gain, and the chosen flips.
-    out, agreement, weight = _core.stack_flips(
+    out, agreement, weight, trees = _core.stack_flips(
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
         spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
-        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)),
+        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), clean=noise < CLEAN_NOISE,
     )
+    if len(trees):
+        out = _outward_trees(points, out, trees, knn, spacing)
     flips = np.einsum("ij,ij->i", out, unit) < 0
     if flips.any():
         areas = np.full(n, spacing**2)  # each point stands for a spacing squared
@@ -196,7 +228,55 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     return (out, flips, agreement, weight) if return_agreement else (out, flips)
 
 
-def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
+def _sheet_areas(points, unit, knn, band):
+    """Per point the area it stands for on its own sheet: the disk of its kNN radius over the
+    neighbours on that sheet (within `band` times its 4th-neighbour distance of its plane).
+    (Over all neighbours, a ball that holds three sheets would give a third of it.)"""
+    offsets = points[knn[:, 1:]] - points[:, None, :]
+    radius2 = np.sum(offsets[:, -1] ** 2, axis=1)
+    h = band * np.linalg.norm(offsets[:, 3], axis=1)
+    on_sheet = np.sum(np.abs(np.einsum("ijk,ik->ij", offsets, unit)) < h[:, None], axis=1)
+    return np.pi * radius2 / (1.0 + on_sheet)
+
+
+def _outward_trees(points, out, trees, knn, spacing):
+    """`out` with whole trees (`trees` labels: pieces whose signs the relations tie, see
+    `rust/stacks.rs` ``tree_signs``) flipped where that brings the winding number on the points
+    closer to 1/2, the largest gain first.
+
+    A tree's signs are consistent with each other (a stack's faces alternate), but its sign
+    as a whole is what the field around it says: on the points of a closed surface the
+    winding number is about 1/2, and a tree the wrong way round moves it by about 1 on the
+    faces next to it (a point does not see its own sheet). Each large tree's share of the
+    field is computed once, so a flip is a subtraction; flips go on while one gains at least
+    `TREE_GAIN` per point it flips."""
+    n = len(points)
+    size = np.bincount(trees)
+    large = np.flatnonzero(size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n))
+    large = large[np.argsort(-size[large], kind="stable")][: max(1, TREE_FIELD_BUDGET // n)]
+    if len(large) == 0:
+        return out
+    areas = _sheet_areas(points, out, knn, SHEET_AREA_BAND)
+    members = [np.flatnonzero(trees == c) for c in large]
+    fields = np.stack([_core.winding_number(points, points[m], out[m], areas[m], theta=0.5, softening=spacing)
+                       for m in members])
+    excess = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing) - 0.5
+    counts = np.array([len(m) for m in members], dtype=np.float64)
+    out = out.copy()
+    for _ in range(len(large)):
+        # Flipping field f: w -> w - 2 f, so sum((e - 2 f)^2 - e^2) = 4 sum(f^2 - f e).
+        gain = -4.0 * (np.einsum("ij,ij->i", fields, fields) - fields @ excess)
+        gain[gain <= TREE_GAIN * counts] = -np.inf
+        best = int(np.argmax(gain))
+        if not np.isfinite(gain[best]):
+            break
+        out[members[best]] *= -1
+        excess -= 2.0 * fields[best]
+        fields[best] *= -1
+    return out
+
+
+def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None):
     """Unoriented normals that follow each point's own sheet, for sheets stacked closer than a
     neighbourhood.
 
@@ -204,7 +284,10 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
     1.5 spacings apart (slabs, fins, a wall's two faces) into a wrong direction. Here each
     point takes the plane through it, among the planes through it and pairs of its 8 nearest
     neighbours, that holds the most neighbours within `band` times its 4th-neighbour distance,
-    refitted by PCA over the neighbours within twice that (Rust, `rust/stacks.rs`).
+    refitted by PCA over the neighbours within twice that (Rust, `rust/stacks.rs`). Then
+    `passes` times, each point takes, among its own normal and its neighbours', the one whose
+    plane holds the most neighbours that have (within 25 degrees) that normal too: a plane
+    across two sheets can hold as many points as the point's own, but their normals disagree.
 
     Parameters
     ----------
@@ -216,6 +299,8 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
         Half-width of a sheet, in 4th-neighbour distances (> 0).
     reference : (n, 3) array_like of float, optional
         Other normals (e.g. jets) whose planes through the points are scored the same way.
+    passes : int, optional
+        Consistency passes after the first fit (>= 0; `SHEET_PASSES` by default).
     neighbours : (n, k + 1) array_like of int, optional
         As for `stack_consistency`.
 
@@ -224,7 +309,7 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
     normals : (n, 3) float64
         Unit normals, unoriented.
     share : (n,) float64
-        Share of the `k` neighbours on the chosen plane: about 0.5 on clean stacked sheets,
+        Share of the `k` neighbours on the plane the first fit chose: about 0.5 on clean stacked sheets,
         0.3-0.4 on noisy ones.
     reference_share : (n,) float64
         Only with `reference`: the same share for the plane of each reference normal. Where it
@@ -257,6 +342,7 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
     band = non_negative_float(band, "band")
     if band == 0:
         raise ValueError("band must be > 0")
+    passes = positive_int(passes, "passes", minimum=0)
     if len(points) <= k:
         raise ValueError(f"points has {len(points)} rows; sheet_normals needs more than k = {k}")
     if reference is not None:
@@ -265,7 +351,8 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, neighbours=None):
             raise ValueError(f"reference has {len(reference)} rows but points has {len(points)}")
     knn = _neighbours(points, k, neighbours)
     unit = None if reference is None else np.ascontiguousarray(hints.unit_rows(reference))  # zero rows stay zero
-    normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit)
+    normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit,
+                                                         passes=passes)
     return (normals, share) if reference is None else (normals, share, reference_share)
 
 

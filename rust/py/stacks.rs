@@ -8,14 +8,20 @@ use pyo3::prelude::*;
 use super::{rows, rows_to_py, run_detached};
 use crate::stacks::{sheet_normals as fit_sheet_normals, stack_flips as stack_flips_core, RelationParams, RoundParams};
 
-/// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight)`: `unit` (n, 3) unit
-/// normals, `knn` (n, m) int64 with the point itself first.
-/// The rounds run only when the broken across relations number at least `min_broken`; the
-/// agreement (see `stacks::agreement`) is of the returned normals.
-type StackFlips<'py> = (Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>);
+/// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, (n,) or (0,) int64 tree
+/// labels)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
+/// The rounds and (`clean`, see `stacks::RoundParams`) the tree signs run only when the broken
+/// across relations number at least `min_broken` (no tree labels otherwise); the agreement (see `stacks::agreement`) is of the
+/// returned normals.
+type StackFlips<'py> = (
+    Bound<'py, PyArray2<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<f64>>,
+    Bound<'py, PyArray1<i64>>,
+);
 
 #[pyfunction]
-#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken))]
+#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken, clean))]
 #[allow(clippy::too_many_arguments)]
 fn stack_flips<'py>(
     py: Python<'py>,
@@ -34,27 +40,30 @@ fn stack_flips<'py>(
     per_round: usize,
     max_rounds: usize,
     min_broken: usize,
+    clean: bool,
 ) -> PyResult<StackFlips<'py>> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
     let (knn, m) = knn_rows(&knn, points.len())?;
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
-    let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds };
-    let (out, share, weight) = run_detached(py, |_| stack_flips_core(points, unit, knn, m, &rp, &params, min_broken))?;
-    Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py)))
+    let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds, clean };
+    let (out, share, weight, trees) =
+        run_detached(py, |_| stack_flips_core(points, unit, knn, m, &rp, &params, min_broken))?;
+    Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), trees.into_pyarray(py)))
 }
 
 /// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet, (n,) share on
 /// the planes of `reference`)` (see `stacks::sheet_normals`): `knn` (n, m) int64 with the point
-/// itself first, `reference` (n, 3) unit normals or None.
+/// itself first, `reference` (n, 3) unit normals or None, `passes` consistency passes.
 #[pyfunction]
-#[pyo3(signature = (points, knn, *, band, reference=None))]
+#[pyo3(signature = (points, knn, *, band, reference=None, passes=0))]
 fn sheet_normals<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
     knn: PyReadonlyArray2<'py, i64>,
     band: f64,
     reference: Option<PyReadonlyArray2<'py, f64>>,
+    passes: usize,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
     let points = rows(&points, "points")?;
     let reference = match &reference {
@@ -62,7 +71,7 @@ fn sheet_normals<'py>(
         None => None,
     };
     let (knn, m) = knn_rows(&knn, points.len())?;
-    let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference))?;
+    let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference, passes))?;
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
 
