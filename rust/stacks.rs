@@ -461,7 +461,7 @@ pub fn sheet_normals(
 const SHEET_AGREEMENT: f64 = 0.906;
 
 /// One pass that makes own-sheet normals agree along each sheet: per point, among its own
-/// normal and its neighbours', the one whose plane holds the most neighbours that have (nearly)
+/// normal and its `SHEET_CANDIDATES` nearest neighbours', the one whose plane holds the most neighbours that have (nearly)
 /// that normal too, refitted by PCA as in `sheet_normals`. Between stacked sheets a plane across
 /// them (through points of two sheets) can hold as many neighbours as the point's own sheet,
 /// but those neighbours' own normals disagree with it: on one spacing between sheets this
@@ -474,7 +474,10 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
             let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
             let h = band * norm(offsets[3.min(offsets.len() - 1)]);
             let mut best = (normals[i], -1i64);
-            for c in std::iter::once(normals[i]).chain(row.iter().map(|&j| normals[j as usize])) {
+            // Candidates: its own normal and those of its nearest neighbours (the most likely
+            // on its sheet; all 30 found the same planes at three times the cost).
+            let nearest = row.iter().take(SHEET_CANDIDATES).map(|&j| normals[j as usize]);
+            for c in std::iter::once(normals[i]).chain(nearest) {
                 let count = row
                     .iter()
                     .zip(&offsets)

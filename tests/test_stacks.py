@@ -214,6 +214,8 @@ def test_a_tree_the_wrong_way_round_is_turned_by_the_winding_number():
     trees = np.repeat([0, 1], 4000)
     knn = dipole_rs.stacks._neighbours(points, 30, None)
     spacing = dipole_rs.stacks._spacing(points, knn[:, 1:])
-    fixed = dipole_rs.stacks._outward_trees(points, given, trees, knn, spacing)
+    fixed, winding = dipole_rs.stacks._outward_trees(points, given, trees, knn, spacing)
     assert np.allclose(fixed, truth)
-    assert np.allclose(dipole_rs.stacks._outward_trees(points, truth, trees, knn, spacing), truth)
+    assert abs(float(np.median(winding)) - 0.5) < 0.05  # the field of the turned normals
+    kept, _ = dipole_rs.stacks._outward_trees(points, truth, trees, knn, spacing)
+    assert np.allclose(kept, truth)

@@ -216,12 +216,14 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
         max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), clean=noise < CLEAN_NOISE,
     )
+    winding = None
     if len(trees):
-        out = _outward_trees(points, out, trees, knn, spacing)
+        out, winding = _outward_trees(points, out, trees, knn, spacing)
     flips = np.einsum("ij,ij->i", out, unit) < 0
     if flips.any():
-        areas = np.full(n, spacing**2)  # each point stands for a spacing squared
-        winding = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing)
+        if winding is None:
+            areas = np.full(n, spacing**2)  # each point stands for a spacing squared
+            winding = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing)
         if float(np.mean(winding)) < -OUTWARD_WINDING:
             out = -out
             flips = ~flips
@@ -242,25 +244,32 @@ def _sheet_areas(points, unit, knn, band):
 def _outward_trees(points, out, trees, knn, spacing):
     """`out` with whole trees (`trees` labels: pieces whose signs the relations tie, see
     `rust/stacks.rs` ``tree_signs``) flipped where that brings the winding number on the points
-    closer to 1/2, the largest gain first.
+    closer to 1/2, the largest gain first, and the winding number on the points after it
+    (None without large trees).
 
     A tree's signs are consistent with each other (a stack's faces alternate), but its sign
     as a whole is what the field around it says: on the points of a closed surface the
     winding number is about 1/2, and a tree the wrong way round moves it by about 1 on the
     faces next to it (a point does not see its own sheet). Each large tree's share of the
-    field is computed once, so a flip is a subtraction; flips go on while one gains at least
-    `TREE_GAIN` per point it flips."""
+    field is computed once (and the rest's), so a flip is a subtraction; flips go on while one
+    gains at least `TREE_GAIN` per point it flips."""
     n = len(points)
     size = np.bincount(trees)
     large = np.flatnonzero(size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n))
-    large = large[np.argsort(-size[large], kind="stable")][: max(1, TREE_FIELD_BUDGET // n)]
+    large = large[np.argsort(-size[large], kind="stable")][: max(1, TREE_FIELD_BUDGET // n - 1)]
     if len(large) == 0:
-        return out
+        return out, None
     areas = _sheet_areas(points, out, knn, SHEET_AREA_BAND)
     members = [np.flatnonzero(trees == c) for c in large]
-    fields = np.stack([_core.winding_number(points, points[m], out[m], areas[m], theta=0.5, softening=spacing)
-                       for m in members])
-    excess = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing) - 0.5
+    rest = np.ones(n, dtype=bool)
+    for m in members:
+        rest[m] = False
+
+    def field(m):
+        return _core.winding_number(points, points[m], out[m], areas[m], theta=0.5, softening=spacing)
+
+    fields = np.stack([field(m) for m in members])
+    excess = fields.sum(axis=0) + (field(rest) if rest.any() else 0.0) - 0.5
     counts = np.array([len(m) for m in members], dtype=np.float64)
     out = out.copy()
     for _ in range(len(large)):
@@ -273,7 +282,7 @@ def _outward_trees(points, out, trees, knn, spacing):
         out[members[best]] *= -1
         excess -= 2.0 * fields[best]
         fields[best] *= -1
-    return out
+    return out, excess + 0.5
 
 
 def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None):
