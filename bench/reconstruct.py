@@ -3,7 +3,9 @@
 For every mesh and condition a seeded cloud is sampled (as in `accuracy.py`: clean; 0.3% and
 0.6% Gaussian noise of the bounding-box diagonal with a tenfold density change), and the same
 reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth, screening
-weight and density trim), is run with these sets of normals:
+weight and density trim; on a noisy cloud the points are first moved onto jets over the neighbours
+whose normals agree with theirs, `denoise_points`, whatever the normals), is run with these sets of
+normals:
 
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on), reconstructed as
   `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: the
@@ -21,8 +23,9 @@ weight and density trim), is run with these sets of normals:
   reconstructed with both signs and the better mesh is kept.
 
 Beside them, (a) and (b) are run once more as `reconstruct` did before: PoissonRecon's default
-screening weight of 4 (now it is picked from the cloud's noise) and, for (a), the normals as
-`orient` returns them (no refit), to show what the new defaults change for each.
+screening weight of 4 (now it is picked from the cloud's noise), the points as sampled (no
+denoising) and, for (a), the normals as `orient` returns them (no refit), to show what the new
+defaults change for each.
 
 The score is the symmetric Chamfer distance between the reconstruction and the true mesh:
 50k points sampled uniformly on each surface, the mean exact point-to-triangle distance to the
@@ -136,7 +139,7 @@ def run_case(points, normals, truth, seed, threads=1, **options):
     return {"chamfer": chamfer, "to_truth": to_truth, "to_reconstruction": to_reconstruction,
             "poisson_seconds": seconds, "faces": int(len(mesh.faces)), "depth": int(mesh.metadata["poisson_depth"]),
             "point_weight": float(mesh.metadata["poisson_point_weight"]), "refit_k": mesh.metadata["refit_k"],
-            "refit_degree": mesh.metadata["refit_degree"],
+            "refit_degree": mesh.metadata["refit_degree"], "denoise_k": mesh.metadata["denoise_k"],
             "watertight": bool(mesh.is_watertight)}
 
 
@@ -181,9 +184,9 @@ def evaluate(args):
                                                  refit_normals=True)
             row["truth"] = run_case(points, true_normals, truth, chamfer_seed, args.threads)
             row["dipole_fixed_weight"] = run_case(points, oriented, truth, chamfer_seed, args.threads,
-                                                  point_weight=FIXED_POINT_WEIGHT)
+                                                  point_weight=FIXED_POINT_WEIGHT, denoise=False)
             row["truth_fixed_weight"] = run_case(points, true_normals, truth, chamfer_seed, args.threads,
-                                                 point_weight=FIXED_POINT_WEIGHT)
+                                                 point_weight=FIXED_POINT_WEIGHT, denoise=False)
 
             open3d_normals, seconds = common.timed(common.open3d_orient, points, k=k, knn=k)
             plus = run_case(points, open3d_normals, truth, chamfer_seed, args.threads)
@@ -304,17 +307,20 @@ def markdown(rows, summary, args, env):
                   "orientation. dipole-rs beats Open3D's pipeline on "
                   f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
                   f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}). "
-                  f"The screening weight chosen from the cloud's noise (`default_point_weight`) and the refit of "
-                  f"the normals over agreeing neighbours (`refit_directions`) brought (a)'s mean Chamfer distance from "
+                  f"The screening weight chosen from the noise (`default_point_weight`), the refit of "
+                  f"the normals over agreeing neighbours (`refit_directions`) and the denoising of noisy clouds' "
+                  f"points (`denoise_points`) brought (a)'s mean Chamfer distance from "
                   f"{fmt(_milli(summary['mean_dipole_chamfer_fixed_weight']), 3)} (the previous defaults: weight "
-                  f"{FIXED_POINT_WEIGHT:g}, no refit) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with the "
+                  f"{FIXED_POINT_WEIGHT:g}, no refit, no denoising) to {fmt(_milli(summary['mean_dipole_chamfer']), 3)}; with the "
                   f"previous defaults (a)/(b) is {fmt(summary['mean_ratio_truth_fixed_weight'], 3)} (true normals gain "
                   "more from less screening on noisy clouds than estimated ones).")
     notes = (f"{args.n} points per cloud, seeded (base seed {args.seed}); conditions as in `bench/accuracy.py` "
              "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
              "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
-             "Poisson, depth from the point count, screening weight from the cloud's noise, density trim 1.25 "
-             "levels below the median); the weight-4 columns are the previous defaults (screening weight 4, "
+             "Poisson, depth from the point count, on a noisy cloud the points first moved onto quadratic jets "
+             "over the 2.5x `auto_k` neighbours whose normals (those Poisson gets) agree within 32 degrees, "
+             "screening weight from the noise left in the points, density trim 1.25 levels below the median); "
+             "the weight-4 columns are the previous defaults (screening weight 4, the points as sampled, "
              "no refit). Chamfer distance: "
              f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "

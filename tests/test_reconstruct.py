@@ -143,9 +143,9 @@ def test_default_point_weight_follows_the_noise():
 def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
     assert sphere_mesh.metadata["poisson_point_weight"] == 64.0  # a clean cloud: interpolated
     points, normals = _noisy_sphere(0.03)
-    default = dipole_rs.reconstruct(points, normals, depth=6)
+    default = dipole_rs.reconstruct(points, normals, depth=6, denoise=False)  # the points as given
     assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(points)
-    fixed = dipole_rs.reconstruct(points, normals, depth=6, point_weight=16)
+    fixed = dipole_rs.reconstruct(points, normals, depth=6, point_weight=16, denoise=False)
     assert fixed.metadata["poisson_point_weight"] == 16.0
 
     def error(mesh):
@@ -155,6 +155,30 @@ def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
     assert error(default) < 0.7 * error(fixed)
     unscreened = dipole_rs.reconstruct(points, normals, depth=6, point_weight=0)
     assert unscreened.metadata["poisson_point_weight"] == 0.0 and unscreened.is_watertight
+
+
+def test_noisy_clouds_are_denoised_before_poisson(sphere_mesh):
+    assert sphere_mesh.metadata["denoise_k"] is None  # a clean cloud is not
+    points, normals = _noisy_sphere(0.03)
+    k = reconstruct_module.refit_k(points)
+    default = dipole_rs.reconstruct(points, normals, depth=6)  # given (true) normals: denoised too
+    assert default.metadata["denoise_k"] == k and default.metadata["refit_k"] is None
+    samples = reconstruct_module.denoise_points(points, normals, k)
+    # the screening weight follows the noise left in the points Poisson gets
+    assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(samples)
+    assert default.metadata["poisson_point_weight"] > 4 * reconstruct_module.default_point_weight(points)
+    raw = dipole_rs.reconstruct(points, normals, depth=6, denoise=False)
+    assert raw.metadata["denoise_k"] is None
+
+    def error(mesh):
+        return np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).mean()
+
+    assert error(default) < 0.98 * error(raw)  # closer to the sphere (depth 6 limits the gain)
+    refitted = dipole_rs.reconstruct(points, normals, depth=6, refit_normals=True)
+    assert refitted.metadata["denoise_k"] == refitted.metadata["refit_k"] == k
+    clean, clean_normals = fibonacci_sphere(3000)
+    forced = dipole_rs.reconstruct(clean, clean_normals, depth=6, denoise=True)
+    assert forced.metadata["denoise_k"] == reconstruct_module.refit_k(clean) and forced.volume > 0
 
 
 def test_refit_k_and_degree():
@@ -212,6 +236,8 @@ def test_orienting_itself_refits_a_noisy_cloud():
     [
         ({"refit_normals": "yes"}, TypeError, "refit_normals must be True, False or None"),
         ({"refit_normals": 1}, TypeError, "refit_normals must be True, False or None"),
+        ({"denoise": "yes"}, TypeError, "denoise must be True, False or None"),
+        ({"denoise": 0}, TypeError, "denoise must be True, False or None"),
         ({"point_weight": -1}, ValueError, "point_weight must be a finite number >= 0"),
         ({"point_weight": float("nan")}, ValueError, "point_weight must be a finite number >= 0"),
         ({"point_weight": "high"}, TypeError, "point_weight must be a number"),

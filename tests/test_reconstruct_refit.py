@@ -1,4 +1,5 @@
-"""dipole_rs.reconstruct.refit_directions: jets over the neighbours whose normals agree."""
+"""dipole_rs.reconstruct.refit_directions and denoise_points: jets over the neighbours whose
+normals agree."""
 
 import importlib
 
@@ -11,6 +12,7 @@ from conftest import fibonacci_sphere
 
 reconstruct_module = importlib.import_module("dipole_rs.reconstruct")
 refit_directions = reconstruct_module.refit_directions
+denoise_points = reconstruct_module.denoise_points
 
 
 def _angles(a, b):
@@ -121,6 +123,47 @@ def test_neighbours_by_region_are_the_whole_clouds(monkeypatch):
         seen[rows] += 1
         np.testing.assert_array_equal(neighbours, expected[rows])
     assert np.all(seen == 1)
+
+
+def test_denoised_points_keep_to_their_faces():
+    points, truth = _noisy_cube(sigma=0.02)
+    k = 60
+
+    def off_surface(p):  # distance to the cube's surface (the points lie near it)
+        return np.abs(np.max(np.abs(p), axis=1) - 1)
+
+    moved = denoise_points(points, truth, k)
+    assert moved.dtype == np.float64 and moved.shape == points.shape
+    # each point moves along its face's normal, onto the face
+    step = moved - points
+    along = np.abs(np.einsum("ij,ij->i", step, truth))
+    assert np.median(np.linalg.norm(step, axis=1) - along) < 1e-3
+    assert off_surface(moved).mean() < 0.35 * off_surface(points).mean()
+    # near an edge too (the other face's points disagree); every neighbour rounds it
+    near_edge = (np.sort(1 - np.abs(np.clip(points, -1, 1)), axis=1)[:, 1] < 0.1)
+    assert near_edge.sum() > 300
+    rounded = denoise_points(points, truth, k, agreement=-1)
+    assert off_surface(moved)[near_edge].mean() < 0.5 * off_surface(rounded)[near_edge].mean()
+    # only the directions choose the neighbours: a flipped normal keeps the point's own fit
+    np.testing.assert_allclose(denoise_points(points, -truth, k), moved, atol=1e-12)
+    small, small_normals = fibonacci_sphere(8)  # fewer than 10 points: left as they are
+    np.testing.assert_array_equal(denoise_points(small, small_normals, 5), small)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"normals": None}, TypeError, "needs normals"),
+        ({"k": 2}, ValueError, "k must be >= 3"),
+        ({"agreement": -2.0}, ValueError, "agreement must be a cosine"),
+        ({"agreement": True}, TypeError, "agreement must be a number"),
+    ],
+)
+def test_denoise_bad_arguments(kwargs, error, message):
+    points, normals = fibonacci_sphere(2000)
+    arguments = {"normals": normals, "k": 20, **kwargs}
+    with pytest.raises(error, match=message):
+        denoise_points(points, arguments.pop("normals"), arguments.pop("k"), **arguments)
 
 
 @pytest.mark.parametrize(

@@ -49,6 +49,42 @@ normals with 10 degrees of random error: +0.5%): what costs is error correlated 
 neighbourhood, the rounding at features above all (the true normals averaged over the
 orientation's k neighbours were as far from the truth as the estimated ones on fandisk).
 
+A noisy cloud's points are moved onto a smooth surface before Poisson (`denoise_points`, the
+``denoise`` option), whatever the normals (given, refitted or oriented here: the same for true
+normals as for estimated ones): each point onto its quadratic jet over those of its `refit_k`
+neighbours whose normal, the one Poisson gets, is within 32 degrees of its own (the refit's
+jets, so the projection stops at sharp edges and at the far side of thin parts), and the
+screening weight is then picked from the noise left in the moved points (a 10-neighbour plane
+fit sees little of it: 20-64 instead of 1-1.5). Poisson is given samples that agree with the
+jets the normals came from and interpolates them instead of smoothing the raw ones. On the 16
+noisy clouds of ``bench/reconstruct.py`` (8 meshes, 15k points) it lowered the Chamfer distance
+with dipole-rs's refitted normals by 10.4% at 0.3% noise (lower on all 8 meshes; fandisk and
+face 18-19%) and 3.8% at 0.6% (homer, spot and cheburashka 2%, 7% and 10% higher, fandisk, face
+and lilium 16-21% lower), with the true normals by 7.2% and 3.6%: the ratio of the two fell from 1.166 to
+1.120 and from 1.183 to 1.171 (Open3D's normals gain too: on homer at 0.6% noise they now come
+out 0.1% better than dipole-rs's). On clean clouds it was worse for every kind of normals (+9% with
+dipole-rs's, +8% with the true ones; the points are already on the surface, and the jets round
+detail), so a clean cloud is left as it is. Measured and left out: the moved points with the
+weight of the raw cloud (1-1.5: 5.3% and 4.6% lower with dipole-rs's normals, 8.2% and 6.9%
+with the true ones, a ratio of 1.198 and 1.206); jets over half the neighbours (5.2% and 0.5%
+lower with dipole-rs's normals, the true normals' 0.4% and 2.4% higher: the ratio falls to
+1.099 and 1.145 only because the true normals do worse); an MLS projection over every neighbour
+(thin parts collapse: twice the distance for every kind of normals); for refitted normals, the
+points moved onto the refit's own jets (whose neighbours agree by the normals as given, not the
+refitted ones: 1.8% and 1.1% higher). The true normals gain from
+the moved points about as much as estimated ones do, so they are moved whatever the normals' origin.
+
+Measured and left out for the noisy clouds' normals, on 8 of them (homer, cow, cheburashka and
+fandisk at 0.3% and 0.6% noise), against the refit alone: a bilateral filter of the refitted
+normals (a Gaussian over the neighbour distance times one over the angle, 20 neighbours, two
+passes: 2.8% and 0.5% worse); a second refit over the points moved onto the first jets (within
+0.4%); more samples per node (3 instead of 1.5: 7% worse at 0.3% noise and 1% better at 0.6%,
+the true normals 13% and 3% worse); the screening weight of the refitted normals' reconstruction
+alone scaled by 0.6, 1.5 or 2.5 (worse). What estimated normals cost on such clouds is mostly the
+noise of the positions they are fitted to: refitted over the noise-free samples (the same
+neighbours, every sign set from the truth, the points as sampled) the ratio to the true normals
+fell to 1.10-1.16 on homer, cow and cheburashka, where it is 1.17-1.29 from the noisy ones.
+
 Measured and left out: weighting the samples by the orientation's confidence (PoissonRecon's
 ``--confidence``) or dropping the least confident ones (both made the surfaces worse: the
 points whose sign is uncertain lie on thin parts, where the surface needs them); more samples
@@ -93,7 +129,7 @@ from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int
 
 __all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
-           "refit_degree", "refit_directions"]
+           "refit_degree", "refit_directions", "denoise_points"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
@@ -266,7 +302,8 @@ def refit_degree(points):
 
 
 def _refit_settings(points):
-    """``(k, degree)`` of `refit_k` and `refit_degree` for validated ``(n, 3)`` points."""
+    """``(k, degree, noisy)`` for validated ``(n, 3)`` points: `refit_k`, `refit_degree`, and
+    whether the cloud is noisy (`dipole_rs.auto_k` above its clean value)."""
     from .pipeline import auto_k
 
     k = auto_k(points)
@@ -274,7 +311,7 @@ def _refit_settings(points):
     noisy = k > clean_k
     scale = NOISY_REFIT_SCALE if noisy else CLEAN_REFIT_SCALE
     degree = NOISY_REFIT_DEGREE if noisy else CLEAN_REFIT_DEGREE
-    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree
+    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy
 
 
 def _unit_normals(normals):
@@ -328,33 +365,79 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     if normals is None:
         raise TypeError("refit_directions needs normals (their signs and agreement guide the fit)")
     k = positive_int(k, "k", minimum=3, maximum=max(len(points), 3))
-    if isinstance(agreement, bool) or not isinstance(agreement, (int, float, np.integer, np.floating)):
-        raise TypeError(f"agreement must be a number, got {agreement!r:.60}")
-    agreement = float(agreement)
-    if not -1.0 <= agreement <= 1.0:
-        raise ValueError(f"agreement must be a cosine in [-1, 1], got {agreement}")
+    agreement = _cosine(agreement, "agreement")
     if isinstance(degree, (bool, np.bool_)) or not isinstance(degree, (int, np.integer)):
         raise TypeError(f"degree must be an integer, got {degree!r:.60}")
     if int(degree) not in REFIT_DEGREES:
         raise ValueError(f"degree must be one of {REFIT_DEGREES}, got {degree}")
     degree = int(degree)
-    normals = _unit_normals(normals)
+    return _fit_jets(points, _unit_normals(normals), k, agreement, degree, feet=False)
+
+
+def _fit_jets(points, normals, k, agreement, degree, feet):
+    """`refit_directions` (``feet`` False) or `denoise_points` (True) for validated ``(n, 3)``
+    points and unit normals."""
     n = len(points)
     if n < _REFIT_MIN_NEIGHBOURS:
-        return normals.copy()
+        return (points if feet else normals).copy()
     # Fit in a centred unit frame (scale-free tolerances, no cancellation far from the origin).
     lo, hi = points.min(axis=0), points.max(axis=0)
     scale = float(np.max(hi - lo))
     if not scale > 0:
-        return normals.copy()
-    local = (points - (lo + hi) / 2) / scale
-    out = normals.copy()
+        return (points if feet else normals).copy()
+    centre = (lo + hi) / 2
+    local = (points - centre) / scale
+    out = local.copy() if feet else normals.copy()
     for rows, neighbours in _knn_by_region(local, k, _KNN_LEAF):
         for start in range(0, len(rows), _REFIT_BLOCK):
             block = rows[start:start + _REFIT_BLOCK]
             out[block] = _agreeing_jets(local, normals, neighbours[start:start + _REFIT_BLOCK], local[block],
-                                        normals[block], agreement, degree)
-    return out
+                                        normals[block], agreement, degree, feet)
+    return out * scale + centre if feet else out
+
+
+def denoise_points(points, normals, k, *, agreement=REFIT_AGREEMENT):
+    """The points moved onto a smooth surface: each onto its quadratic jet over the neighbours
+    whose normal agrees with its own (an MLS projection that stops at sharp edges).
+
+    The jets are those of `refit_directions` (degree 2): fitted to those of each point's ``k``
+    nearest neighbours (itself included) whose normal has a cosine of at least ``agreement``
+    with its own, as a height over their PCA plane; the point moves along that plane's normal
+    to the jet's height at it. Only the normals' directions matter (the agreement is signed:
+    the far side of a thin part, with opposite normals, is left out). Where fewer than 10
+    neighbours agree, or the fit is degenerate, the point stays where it is. `reconstruct`
+    does this on noisy clouds (`denoise`), whatever the normals' origin.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    normals : (n, 3) array_like of float
+        Oriented normals (they choose each fit's neighbours); zero rows are an error.
+    k : int
+        Neighbours considered for each fit (3 to n).
+    agreement : float, optional
+        Least cosine between two normals for one point to join the other's fit (0.85, the
+        default, is 32 degrees; -1 uses every neighbour).
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    points, normals = as_points_and_normals(points, normals)
+    if normals is None:
+        raise TypeError("denoise_points needs normals (their agreement chooses each fit's neighbours)")
+    k = positive_int(k, "k", minimum=3, maximum=max(len(points), 3))
+    agreement = _cosine(agreement, "agreement")
+    return _fit_jets(points, _unit_normals(normals), k, agreement, 2, feet=True)
+
+
+def _cosine(value, name):
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {value!r:.60}")
+    value = float(value)
+    if not -1.0 <= value <= 1.0:
+        raise ValueError(f"{name} must be a cosine in [-1, 1], got {value}")
+    return value
 
 
 def _knn_by_region(points, k, leaf_size):
@@ -426,9 +509,11 @@ def _determined(gram, size, rows):
     return rows
 
 
-def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree):
+def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree, feet=False):
     """`refit_directions` for one block: ``neighbours`` (m, k) indices, ``centres`` and
-    ``given`` (m, 3) the block's points and unit normals."""
+    ``given`` (m, 3) the block's points and unit normals. With ``feet``, `denoise_points`'s
+    instead: the points moved onto their jets (along the PCA normal, to the jet's height at
+    the point), those without a usable fit where they are."""
     near = points[neighbours]  # (m, k, 3)
     mask = np.einsum("mkj,mj->mk", normals[neighbours], given) >= agreement
     mask[:, 0] = True  # the point itself
@@ -458,10 +543,14 @@ def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degre
     quadratic = _determined(gram, 6, enough if cubic is None else enough & ~cubic)
     usable = quadratic if cubic is None else quadratic | cubic
     slopes = np.zeros((len(neighbours), 2))
+    heights = np.zeros(len(neighbours))
     for fit, size in ((quadratic, 6), (cubic, 10)):
         if fit is not None and fit.any():
             coefficients = np.linalg.solve(gram[fit, :size, :size], rhs[fit, :size, None])[..., 0]
             slopes[fit] = coefficients[:, 1:3]  # the x and y coefficients: the slopes at the point
+            heights[fit] = coefficients[:, 0]  # the jet's height at the point
+    if feet:
+        return centres + np.where(usable, heights, 0.0)[:, None] * plane_normal
     slope_x = slopes[:, 0] / safe[:, 0]
     slope_y = slopes[:, 1] / safe[:, 0]
     fitted = plane_normal - slope_x[:, None] * major - slope_y[:, None] * minor
@@ -481,6 +570,7 @@ def reconstruct(
     threads=None,
     orient_options=None,
     refit_normals=None,
+    denoise=None,
 ):
     """A triangle mesh of the surface the cloud samples (screened Poisson, trimmed).
 
@@ -504,8 +594,9 @@ def reconstruct(
     point_weight : float, optional
         Screening weight (PoissonRecon's ``--pointWeight``, >= 0): how strongly the surface
         is pulled through the points rather than smoothed. None (default) picks it from the
-        cloud's noise (`default_point_weight`: 64 for a clean cloud down to 1 for a noisy
-        one); PoissonRecon's own default is 4.
+        noise of the points Poisson gets (`default_point_weight`: 64 for a clean cloud down to
+        1 for a noisy one; a denoised cloud, see `denoise`, gets 20-64); PoissonRecon's own
+        default is 4.
     samples_per_node : float, optional
         Minimum samples per octree leaf (``--samplesPerNode``); raise it (5-20) for noisy
         clouds to smooth more.
@@ -529,6 +620,15 @@ def reconstruct(
         directions as they are.
     orient_options : dict, optional
         Keyword arguments for `dipole_rs.orient` when `normals` is None (``k``, ``network``).
+    denoise : bool, optional
+        Move the points onto a smooth surface before Poisson (`denoise_points`: each onto its
+        quadratic jet over those of its `refit_k` nearest neighbours whose normal, the one
+        Poisson gets, is within 32 degrees of its own) and pick the default screening weight
+        from the noise left in them. None (default) does it on a noisy cloud (as `refit_k`
+        judges it: `dipole_rs.auto_k` above its clean value) and not on a clean one, whatever
+        the normals' origin (given, refitted or oriented here); True or False forces it. On the
+        benchmark's noisy clouds it lowered the Chamfer distance by about 6% with dipole-rs's
+        normals and 5% with the true ones (see the module notes).
 
     Returns
     -------
@@ -540,7 +640,8 @@ def reconstruct(
         ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``, the
         neighbours and jet degree the normals were refitted with in
         ``mesh.metadata["refit_k"]`` and ``mesh.metadata["refit_degree"]`` (None: not
-        refitted).
+        refitted), the neighbours the points were denoised with in
+        ``mesh.metadata["denoise_k"]`` (None: not denoised).
 
     Raises
     ------
@@ -591,6 +692,8 @@ def reconstruct(
         raise TypeError(f"refit_normals must be True, False or None, got {refit_normals!r:.60}")
     if refit_normals is None:
         refit_normals = normals is None
+    if denoise is not None and not isinstance(denoise, (bool, np.bool_)):
+        raise TypeError(f"denoise must be True, False or None, got {denoise!r:.60}")
     if orient_options and normals is not None:
         raise ValueError("orient_options is only used when normals is None (the cloud is oriented first)")
     if len(points) < 3:
@@ -610,14 +713,17 @@ def reconstruct(
     scale = float(np.max(hi - lo)) / 2
     if not scale > 0:
         raise DipoleRsError("reconstruct: all points coincide")
-    surface_k, surface_degree = _refit_settings(points) if refit_normals else (None, None)
+    settings = _refit_settings(points) if refit_normals or denoise is not False else None
+    surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
     if surface_k is not None:
-        normals = refit_directions(points, normals, surface_k, degree=surface_degree)
-    local = (points - centre) / scale
+        normals = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False)
+    denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
+    samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, REFIT_AGREEMENT, 2, feet=True)
+    local = (samples - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
     if point_weight is None:
-        point_weight = default_point_weight(points)
+        point_weight = default_point_weight(samples)
 
     mesh_set = pymeshlab.MeshSet()
     mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=local, v_normals_matrix=normals))
@@ -651,6 +757,7 @@ def reconstruct(
     mesh.metadata["poisson_point_weight"] = point_weight
     mesh.metadata["refit_k"] = surface_k
     mesh.metadata["refit_degree"] = surface_degree
+    mesh.metadata["denoise_k"] = denoise_k
     return mesh
 
 
