@@ -32,8 +32,7 @@ pub struct RoundParams {
 }
 
 /// Same-sheet pairs and across pairs `(i, j)` from each point's kNN row (`knn` row-major,
-/// `m` columns, the point itself first). The same-sheet pairs come sorted by their depth (the
-/// offset along the first point's normal; ties by the pair), the surest first.
+/// `m` columns, the point itself first).
 pub fn relations(
     points: &[Vec3],
     unit: &[Vec3],
@@ -53,7 +52,7 @@ pub fn relations(
         return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
     }
     let s = p.spacing;
-    let per_point: Vec<(Vec<(f64, [u32; 2])>, Vec<[u32; 2]>)> = (0..n)
+    let per_point: Vec<(Vec<[u32; 2]>, Vec<[u32; 2]>)> = (0..n)
         .into_par_iter()
         .map(|i| {
             let row = &knn[i * m + 1..(i + 1) * m];
@@ -72,7 +71,7 @@ pub fn relations(
                 let side = usize::from(along < 0.0);
                 let depth = along.abs();
                 if parallel && depth < p.same_sheet * s && aside < 2.5 * s {
-                    same.push((depth, [i as u32, j as u32]));
+                    same.push([i as u32, j as u32]);
                 }
                 if aside < p.lateral * s {
                     if depth > p.same_sheet * s && depth < p.gap * s {
@@ -100,8 +99,7 @@ pub fn relations(
         same.extend(s);
         across.extend(a);
     }
-    same.par_sort_by(|x, y| x.0.total_cmp(&y.0).then(x.1.cmp(&y.1)));
-    Ok((same.into_iter().map(|(_, e)| e).collect(), across))
+    Ok((same, across))
 }
 
 /// Every relation with whether it is same-sheet and its weight (1, or `across_weight`).
@@ -363,11 +361,20 @@ pub fn stack_flips(
     rounds: &RoundParams,
     min_broken: usize,
 ) -> Result<StackResult> {
-    let (same, across) = relations(points, unit, knn, m, relation)?;
+    let (mut same, across) = relations(points, unit, knn, m, relation)?;
     let broken = across.iter().filter(|e| !kept(unit, e, false)).count();
     let mut out = unit.to_vec();
     let mut trees = Vec::new();
     if broken >= min_broken {
+        if rounds.clean {
+            // The surest same-sheet relations join pieces first (see `sheet_pieces`): by depth,
+            // the offset along the first point's normal, ties by the pair.
+            // (A depth >= 0 orders as its bits do.)
+            let depth = |e: &[u32; 2]| dot(unit[e[0] as usize], sub(points[e[1] as usize], points[e[0] as usize])).abs();
+            let mut keyed: Vec<(u64, [u32; 2])> = same.par_iter().map(|e| (depth(e).to_bits(), *e)).collect();
+            keyed.par_sort_unstable();
+            same = keyed.into_iter().map(|(_, e)| e).collect();
+        }
         flip_rounds(&mut out, &same, &across, rounds)?;
         if rounds.clean {
             trees = tree_signs(&mut out, &same, &across, rounds.across_weight)?;
