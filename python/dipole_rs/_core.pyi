@@ -18,9 +18,12 @@ def knn(points: F64, k: int) -> I64: ...
 def stack_flips(
     points: F64, unit: F64, knn: I64, *, spacing: float, parallel: float, same_sheet: float, gap: float,
     reach: float, lateral: float, across_weight: float, broken_share: float, min_gain: float, per_round: int,
-    max_rounds: int, min_broken: int,
+    max_rounds: int, min_broken: int, clean: bool,
+) -> Tuple[F64, F64, F64, I64]:
+    """Normals, agreement, relation weight and tree labels ((0,) where the rounds did not run)."""
+def sheet_normals(
+    points: F64, knn: I64, *, band: float, reference: Optional[F64] = None, passes: int = 0,
 ) -> Tuple[F64, F64, F64]: ...
-def sheet_normals(points: F64, knn: I64, *, band: float, reference: Optional[F64] = None) -> Tuple[F64, F64, F64]: ...
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""
