@@ -81,7 +81,9 @@ CLEAN_NOISE = 0.15
 TREE_GAIN = 0.2
 TREE_MIN_POINTS = 50
 TREE_MIN_SHARE = 0.01
-TREE_FIELD_BUDGET = 20_000_000
+#: ... and at most this many trees (each costs a winding-number evaluation over the cloud).
+TREE_MAX = 32
+TREE_FIELD_BUDGET = 5_000_000  # 40 MB of float64
 #: A point's own sheet for its area (`_sheet_areas`), in 4th-neighbour distances.
 SHEET_AREA_BAND = 0.3
 #: Consistency passes of `sheet_normals` (measured, walls one spacing apart: normals more than
@@ -256,7 +258,7 @@ def _outward_trees(points, out, trees, knn, spacing):
     n = len(points)
     size = np.bincount(trees)
     large = np.flatnonzero(size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n))
-    large = large[np.argsort(-size[large], kind="stable")][: max(1, TREE_FIELD_BUDGET // n - 1)]
+    large = large[np.argsort(-size[large], kind="stable")][: max(1, min(TREE_MAX, TREE_FIELD_BUDGET // n - 1))]
     if len(large) == 0:
         return out, None
     areas = _sheet_areas(points, out, knn, SHEET_AREA_BAND)
