@@ -384,6 +384,18 @@ pub fn stack_flips(
     Ok((out, share, weight, trees))
 }
 
+/// Share of the points that have an across relation (a parallel face beyond a clear gap, see
+/// [`relations`]) under the directions of `unit`: most points of a stack of sheets whose
+/// directions are right, few of a single surface.
+pub fn across_share(points: &[Vec3], unit: &[Vec3], knn: &[i64], m: usize, p: &RelationParams) -> Result<f64> {
+    let (_, across) = relations(points, unit, knn, m, p)?;
+    let mut has = vec![false; points.len()];
+    for e in &across {
+        has[e[0] as usize] = true;
+    }
+    Ok(has.iter().filter(|&&h| h).count() as f64 / points.len().max(1) as f64)
+}
+
 /// Candidate planes come from pairs of this many nearest neighbours.
 pub const SHEET_CANDIDATES: usize = 8;
 
@@ -621,6 +633,18 @@ mod tests {
         let trees = tree_signs(&mut given, &same, &across, 3.0).unwrap();
         assert_eq!(given, truth);
         assert!(trees.iter().all(|&t| t == 0));
+    }
+
+    #[test]
+    fn across_share_sees_a_stack_and_not_a_sheet() {
+        let (points, truth) = stack(None);
+        let knn = brute_knn(&points, 31);
+        let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
+        assert!(across_share(&points, &truth, &knn, 31, &rp).unwrap() > 0.9);
+        let sheet = &points[..400];
+        let knn = brute_knn(sheet, 31);
+        assert_eq!(across_share(sheet, &truth[..400], &knn, 31, &rp).unwrap(), 0.0);
+        assert!(across_share(sheet, &truth[..400], &knn[..31], 31, &rp).is_err());
     }
 
     #[test]

@@ -219,3 +219,55 @@ def test_a_tree_the_wrong_way_round_is_turned_by_the_winding_number():
     assert abs(float(np.median(winding)) - 0.5) < 0.05  # the field of the turned normals
     kept, _ = dipole_rs.stacks._outward_trees(points, truth, trees, knn, spacing)
     assert np.allclose(kept, truth)
+
+
+def _noisy_stack(sheets=6, per_sheet=1500, gap=1.5, noise=0.15, seed=15):
+    """`sheets` unit squares `gap` spacings apart with Gaussian noise of `noise` spacings."""
+    rng = np.random.default_rng(seed)
+    h = 1.0 / np.sqrt(per_sheet)
+    pts, nrm = [], []
+    for s in range(sheets):
+        z = s * gap * h + rng.normal(scale=noise * h, size=per_sheet)
+        pts.append(np.column_stack([rng.uniform(0, 1, (per_sheet, 2)), z]))
+        nrm.append(np.tile([0.0, 0.0, -1.0 if s % 2 == 0 else 1.0], (per_sheet, 1)))
+    return np.vstack(pts), np.vstack(nrm)
+
+
+def test_orient_finds_a_noisy_stack_and_gives_it_the_clean_pass(monkeypatch):
+    points, truth = _noisy_stack()
+    result = dipole_rs.orient_detailed(points, network=False)
+    assert result.stats["noisy_stack"] and result.stats["sheet_normals"]
+    outward = np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0)
+    assert outward > 0.98
+    import dipole_rs.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "NOISY_STACK_PROBE", 2.0)  # never looked for: the jets' directions
+    jets = dipole_rs.orient_detailed(points, network=False)
+    assert not jets.stats["noisy_stack"]
+    assert np.mean(np.einsum("ij,ij->i", jets.normals, truth) > 0) < outward - 0.1
+    rng = np.random.default_rng(16)
+    v = rng.normal(size=(6000, 3))
+    sphere = v / np.linalg.norm(v, axis=1, keepdims=True) * (1 + rng.normal(scale=0.006, size=(6000, 1)))
+    assert not dipole_rs.orient_detailed(sphere, network=False).stats["noisy_stack"]
+
+
+def test_across_share_tells_a_stack_from_a_surface_and_names_bad_input():
+    points, truth = _stack(sheets=4, seed=17)
+    assert dipole_rs.stacks.across_share(points, truth) > 0.9
+    assert dipole_rs.stacks.across_share(points[:900], truth[:900]) < 0.05  # one sheet alone
+    with pytest.raises(ValueError, match="needs more than"):
+        dipole_rs.stacks.across_share(points[:20], truth[:20])
+    with pytest.raises(ValueError):
+        dipole_rs.stacks.across_share(points, truth[:-1])
+
+
+def test_clean_forces_the_tree_signs_on_or_off():
+    points, truth = _stack(seed=13)
+    given = truth.copy()
+    given[5 * 900:] *= -1
+    kept, _ = stack_consistency(points, given, clean=False)  # the rounds alone leave the run
+    assert np.mean(np.einsum("ij,ij->i", kept, truth) > 0) < 0.9
+    fixed, _ = stack_consistency(points, given, clean=True)
+    assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
+    with pytest.raises(TypeError, match="clean must be"):
+        stack_consistency(points, given, clean="yes")

@@ -21,6 +21,10 @@ def stack_flips(
     max_rounds: int, min_broken: int, clean: bool,
 ) -> Tuple[F64, F64, F64, I64]:
     """Normals, agreement, relation weight and tree labels ((0,) where the rounds did not run)."""
+def across_share(
+    points: F64, unit: F64, knn: I64, *, spacing: float, parallel: float, same_sheet: float, gap: float,
+    reach: float, lateral: float,
+) -> float: ...
 def sheet_normals(
     points: F64, knn: I64, *, band: float, reference: Optional[F64] = None, passes: int = 0,
 ) -> Tuple[F64, F64, F64]: ...

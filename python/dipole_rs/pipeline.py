@@ -548,6 +548,22 @@ STACKED_TIGHT_BAND = 0.05
 #: apart 0.63 -> 0.92).
 STACKED_BAND = 0.2
 STACKED_FIT_BAND = 0.25
+#: A noisy cloud (the tight test fails) is a stack when own-sheet normals over
+#: `NOISY_STACK_NEIGHBOURS` neighbours (`NOISY_SHEET_PASSES` passes) give at least
+#: `NOISY_STACK_ACROSS` of the points a face across a gap (`stacks.across_share`), and at least
+#: `NOISY_STACK_GAIN` more of them than the jets do. Measured at 0.3-0.6% noise (10k points):
+#: stacks 1-2 spacings apart 0.52-0.81 against the jets' 0.11-0.36; single walls and plates
+#: 0.33-0.52, within 0.05 of the jets; noisy meshes 0.06-0.34, at most 0.03 above the jets.
+#: Those normals are looked for only where the first own-sheet planes (30 neighbours, no
+#: passes) give `NOISY_STACK_PROBE` of the points a face across (stacks 1.5-2 spacings apart
+#: at 0.3% noise 0.24-0.47, fins one spacing apart 0.18, where the turn below failed; noisy
+#: meshes at most 0.064). A noisy stack then gets the stack pass of a clean cloud (pieces
+#: that keep across pairs apart, tree signs and turns): fins 1.5 spacings apart 0.77 -> 0.96.
+NOISY_STACK_PROBE = 0.2
+NOISY_STACK_NEIGHBOURS = 60
+NOISY_SHEET_PASSES = 2
+NOISY_STACK_ACROSS = 0.45
+NOISY_STACK_GAIN = 0.15
 
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
@@ -563,19 +579,18 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
         )
-    sheets = False
+    sheets = noisy_stack = False
     found = []
 
-    def stack_knn():
-        # The stacked-sheet steps share one neighbour search, made when the first needs it.
-        if len(points) <= STACKED_NEIGHBOURS:
+    def stack_knn(width=STACKED_NEIGHBOURS):
+        # The stacked-sheet steps share one neighbour search, made when the first needs it (as
+        # wide as the widest asks for); the cloud's own graph serves where it is wide enough.
+        if len(points) <= width:
             return None
-        if not found:
-            # The cloud's own graph serves where it is wide enough (noisy clouds: k of 30-60).
-            wide = cloud.k >= STACKED_NEIGHBOURS + 1
-            found.append(np.ascontiguousarray(cloud.knn[:, :STACKED_NEIGHBOURS + 1], dtype=np.int64) if wide
-                         else _core.knn(points, STACKED_NEIGHBOURS + 1))
-        return found[0]
+        if not found or found[0].shape[1] < width + 1:
+            found[:] = [np.ascontiguousarray(cloud.knn[:, :width + 1], dtype=np.int64) if cloud.k >= width + 1
+                        else _core.knn(points, width + 1)]
+        return np.ascontiguousarray(found[0][:, :width + 1])
 
     if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and cloud.k > STACKED_MIN_K:
         # The jets saw noise where a clean cloud has sheets stacked closer than their
@@ -586,14 +601,26 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         with clock("sheet normals"):
             _, tight = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_TIGHT_BAND, passes=0,
                                      neighbours=stack_knn())
-            sheets = float(np.mean(tight)) >= STACKED_SHARE
-            if sheets:
-                # Scan lines also look noisy to the jets, but the jets' planes hold their points.
-                _, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
+            first, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
                                                     reference=cloud.normals, neighbours=stack_knn())
+            if float(np.mean(tight)) >= STACKED_SHARE:
+                # Scan lines also look noisy to the jets, but the jets' planes hold their points.
                 sheets = float(np.mean(jet_share)) < float(np.mean(share))
+                if sheets:
+                    sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND, neighbours=stack_knn())
+            elif len(points) > NOISY_STACK_NEIGHBOURS:
+                # Noisy sheets: a wider neighbourhood finds each one's plane through the noise,
+                # and the stack shows itself in the faces across gaps that those planes have
+                # and the jets' have not. The first planes' faces across decide whether to look.
+                from .stacks import across_share
+
+                if across_share(points, first, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_PROBE:
+                    sheet, _ = sheet_normals(points, k=NOISY_STACK_NEIGHBOURS, band=STACKED_FIT_BAND,
+                                             passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS))
+                    stacked = across_share(points, sheet, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
+                    noisy_stack = sheets = (stacked >= NOISY_STACK_ACROSS and stacked - across_share(
+                        points, cloud.normals, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_GAIN)
             if sheets:
-                sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND, neighbours=stack_knn())
                 cloud = _core.prepare(points, sheet, k=cloud.k, method=method, grid=grid,
                                       min_patch_size=min_patch_size, patch_size=patch_size)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
@@ -673,7 +700,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # mid-surface for the wall rule: their faces alternate instead. A cloud with few
             # broken alternations skips it after the relations.
             out, stack_flips, agreement, relation_weight = stack_consistency(
-                unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn())
+                unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(),
+                clean=True if noisy_stack else None)
         side = np.where(stack_flips, -side, side)  # relative to the final normals
     conf = None
     if confidence:
@@ -699,6 +727,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "refine_flips": 0 if refined is None else int(refined.sum()),
         "wall_flips": 0 if side is None else int(wall_flips.sum()),
         "sheet_normals": bool(sheets),
+        "noisy_stack": bool(noisy_stack),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
     }
     if implied is not None:

@@ -51,7 +51,7 @@ from . import _core, hints
 from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 from .refine import _graph, _noise
 
-__all__ = ["sheet_normals", "stack_consistency"]
+__all__ = ["across_share", "sheet_normals", "stack_consistency"]
 
 #: A relation across a gap counts as much as this many same-sheet relations: a point has one
 #: or two across relations against several same-sheet ones.
@@ -93,7 +93,7 @@ SHEET_PASSES = 2
 
 def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
                       broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
-                      neighbours=None):
+                      neighbours=None, clean=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -135,6 +135,11 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     neighbours : (n, k + 1) array_like of int, optional
         The `k` nearest neighbours of each point, itself first (as `_core.knn` returns them),
         to reuse; searched when omitted.
+    clean : bool, optional
+        Whether to treat the cloud as clean (pieces keep across pairs apart; tree signs and
+        turns follow the rounds; see the module notes). None (default): when its noise is under
+        `CLEAN_NOISE`. True suits a cloud known to be a stack whose directions follow its
+        sheets (`orient` passes it for noisy stacks).
 
     Returns
     -------
@@ -195,6 +200,8 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     min_broken = non_negative_float(min_broken, "min_broken")
     max_noise = non_negative_float(max_noise, "max_noise")
     min_gain = non_negative_float(min_gain, "min_gain")
+    if clean is not None and not isinstance(clean, (bool, np.bool_)):
+        raise TypeError(f"clean must be True, False or None, got {clean!r:.60}")
 
     flips = np.zeros(n, dtype=bool)
     skipped = (unit, flips, np.zeros(n), np.zeros(n)) if return_agreement else (unit, flips)
@@ -204,10 +211,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
     noise = _noise(points, unit, knn)
     if noise >= max_noise:
         return skipped
-    if NOISE_BAND * noise > same_sheet:  # noisy: a wider sheet and the gap beyond it
-        same_sheet = NOISE_BAND * noise
-        gap = max(gap, same_sheet + NOISY_GAP_MARGIN)
-        reach = max(reach, gap + 2.0)
+    same_sheet, gap, reach = _noisy_bands(noise, same_sheet, gap, reach)
     spacing = _spacing(points, knn[:, 1:])
     # The relations and the rounds run in Rust (`rust/stacks.rs`): per round, the pieces
     # (same-sheet relations whose signs agree), each piece's share of broken relations to
@@ -216,7 +220,7 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
         spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
-        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), clean=noise < CLEAN_NOISE,
+        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), clean=bool(noise < CLEAN_NOISE if clean is None else clean),
     )
     winding = None
     if len(trees):
@@ -230,6 +234,68 @@ def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, ga
             out = -out
             flips = ~flips
     return (out, flips, agreement, weight) if return_agreement else (out, flips)
+
+
+def _noisy_bands(noise, same_sheet, gap, reach):
+    """The relation bands for a cloud of this noise: on a noisy one a wider sheet (`NOISE_BAND`
+    times the noise) and the gap beyond it."""
+    if NOISE_BAND * noise > same_sheet:
+        same_sheet = NOISE_BAND * noise
+        gap = max(gap, same_sheet + NOISY_GAP_MARGIN)
+        reach = max(reach, gap + 2.0)
+    return same_sheet, gap, reach
+
+
+def across_share(points, normals, *, k=30, neighbours=None):
+    """Share of the points that have a parallel face across a clear gap (the across relations
+    of `stack_consistency`, with its default bands, widened for the cloud's noise) under the
+    directions of `normals`.
+
+    Most points of a stack of sheets have one where the directions follow the sheets; few of
+    a single surface, noisy or not (the noisy meshes of ``bench/accuracy.py``: 0.06-0.40).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud (n > `k`).
+    normals : (n, 3) array_like of float
+        Directions (signs do not matter); zero rows are an error.
+    k : int, optional
+        Neighbours searched (>= 4).
+    neighbours : (n, k + 1) array_like of int, optional
+        As for `stack_consistency`.
+
+    Returns
+    -------
+    float
+        In [0, 1].
+
+    Examples
+    --------
+    Three sheets 1.5 spacings apart, and one alone:
+
+    >>> import numpy as np
+    >>> from dipole_rs.stacks import across_share
+    >>> rng = np.random.default_rng(0)
+    >>> def sheet(z):
+    ...     return np.column_stack([rng.uniform(0, 10, (400, 2)), np.full(400, z)])
+    >>> stack = np.vstack([sheet(0.0), sheet(0.75), sheet(1.5)])
+    >>> up = np.tile([0.0, 0.0, 1.0], (1200, 1))
+    >>> bool(across_share(stack, up) > 0.9), bool(across_share(sheet(0.0), up[:400]) < 0.05)
+    (True, True)
+    """
+    points = as_rows(points, "points")
+    n = len(points)
+    unit = unit_rows(normals, n)
+    k = positive_int(k, "k", minimum=4)
+    if n <= k:
+        raise ValueError(f"points has {n} rows; across_share needs more than k = {k}")
+    knn = _neighbours(points, k, neighbours)
+    same_sheet, gap, reach = _noisy_bands(_noise(points, unit, knn), 0.3, 0.6, 3.0)
+    return float(_core.across_share(
+        np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
+        spacing=_spacing(points, knn[:, 1:]), parallel=0.9, same_sheet=same_sheet, gap=gap, reach=reach, lateral=1.2,
+    ))
 
 
 def _sheet_areas(points, unit, knn, band):
@@ -254,7 +320,7 @@ def _outward_trees(points, out, trees, knn, spacing):
     winding number is about 1/2, and a tree the wrong way round moves it by about 1 on the
     faces next to it (a point does not see its own sheet). Each large tree's share of the
     field is computed once (and the rest's), so a flip is a subtraction; flips go on while one
-    gains at least `TREE_GAIN` per point it flips."""
+    gains at least `TREE_GAIN` per point of the tree or of the rest of the cloud, the fewer."""
     n = len(points)
     size = np.bincount(trees)
     large = np.flatnonzero(size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n))
@@ -272,7 +338,10 @@ def _outward_trees(points, out, trees, knn, spacing):
 
     fields = np.stack([field(m) for m in members])
     excess = fields.sum(axis=0) + (field(rest) if rest.any() else 0.0) - 0.5
-    counts = np.array([len(m) for m in members], dtype=np.float64)
+    # A tree's turn is its complement's turn and a turn of the whole: the gain asked for scales
+    # with the smaller of the two (a tree of most of the cloud the wrong way round: fins one
+    # spacing apart at 0.3% noise, 0.10 per point of the tree, 0.25 per point of the rest).
+    counts = np.array([min(len(m), n - len(m)) for m in members], dtype=np.float64)
     out = out.copy()
     for _ in range(len(large)):
         # Flipping field f: w -> w - 2 f, so sum((e - 2 f)^2 - e^2) = 4 sum(f^2 - f e).

@@ -6,7 +6,10 @@ use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached};
-use crate::stacks::{sheet_normals as fit_sheet_normals, stack_flips as stack_flips_core, RelationParams, RoundParams};
+use crate::stacks::{
+    across_share as across_share_core, sheet_normals as fit_sheet_normals, stack_flips as stack_flips_core, RelationParams,
+    RoundParams,
+};
 
 /// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, (n,) or (0,) int64 tree
 /// labels)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
@@ -75,6 +78,30 @@ fn sheet_normals<'py>(
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
 
+/// Share of the points with an across relation under the directions of `unit` (see
+/// `stacks::across_share`); the relation options as for `stack_flips`.
+#[pyfunction]
+#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral))]
+#[allow(clippy::too_many_arguments)]
+fn across_share<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    unit: PyReadonlyArray2<'py, f64>,
+    knn: PyReadonlyArray2<'py, i64>,
+    spacing: f64,
+    parallel: f64,
+    same_sheet: f64,
+    gap: f64,
+    reach: f64,
+    lateral: f64,
+) -> PyResult<f64> {
+    let points = rows(&points, "points")?;
+    let unit = rows(&unit, "unit")?;
+    let (knn, m) = knn_rows(&knn, points.len())?;
+    let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
+    run_detached(py, |_| across_share_core(points, unit, knn, m, &rp))
+}
+
 /// The (n, m) int64 kNN array as a row-major slice and its width `m`.
 fn knn_rows<'a>(knn: &'a PyReadonlyArray2<'_, i64>, n: usize) -> PyResult<(&'a [i64], usize)> {
     let shape = knn.shape();
@@ -87,6 +114,7 @@ fn knn_rows<'a>(knn: &'a PyReadonlyArray2<'_, i64>, n: usize) -> PyResult<(&'a [
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stack_flips, m)?)?;
+    m.add_function(wrap_pyfunction!(across_share, m)?)?;
     m.add_function(wrap_pyfunction!(sheet_normals, m)?)?;
     Ok(())
 }
