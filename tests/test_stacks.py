@@ -92,7 +92,7 @@ def test_bad_arrays_are_named():
         stack_consistency(points, truth[:-1])
     zero = truth.copy()
     zero[5] = 0
-    with pytest.raises(ValueError, match="row 5 has zero length"):
+    with pytest.raises(ValueError, match="1 row.*zero length; the first is index 5"):
         stack_consistency(points, zero)
     bad = points.copy()
     bad[0, 0] = np.nan

@@ -117,8 +117,9 @@ def unit_rows(normals, n, name="normals"):
     if len(normals) != n:
         raise ValueError(f"{name} has {len(normals)} rows but points has {n}")
     length = np.linalg.norm(normals, axis=1)
-    if n and not np.all(length > 0):
-        raise ValueError(f"{name}: row {int(np.argmin(length > 0))} has zero length")
+    zero = ~(length > 0)
+    if n and zero.any():
+        raise ValueError(f"{name}: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}")
     return normals / length[:, None] if n else normals
 
 

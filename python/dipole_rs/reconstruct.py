@@ -126,7 +126,7 @@ import math
 import numpy as np
 
 from ._interop import as_points_and_normals
-from ._validate import as_rows, non_negative_float, positive_int
+from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 
 __all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
            "refit_degree", "refit_directions", "denoise_points"]
@@ -314,18 +314,6 @@ def _refit_settings(points):
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy
 
 
-def _unit_normals(normals):
-    """(n, 3) float64 unit rows of `normals`; a zero row is a ValueError naming it."""
-    normals = np.asarray(normals, dtype=np.float64)
-    length = np.linalg.norm(normals, axis=1)
-    zero = ~(length > 0)
-    if zero.any():
-        raise ValueError(
-            f"normals: {int(zero.sum())} row(s) have zero length; the first is index {int(np.argmax(zero))}"
-        )
-    return normals / length[:, None]
-
-
 def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2):
     """Normals fitted again, each over only the neighbours whose given normal agrees with its own.
 
@@ -371,7 +359,7 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     if int(degree) not in REFIT_DEGREES:
         raise ValueError(f"degree must be one of {REFIT_DEGREES}, got {degree}")
     degree = int(degree)
-    return _fit_jets(points, _unit_normals(normals), k, agreement, degree, feet=False)
+    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, degree, feet=False)
 
 
 def _fit_jets(points, normals, k, agreement, degree, feet):
@@ -428,7 +416,7 @@ def denoise_points(points, normals, k, *, agreement=REFIT_AGREEMENT):
         raise TypeError("denoise_points needs normals (their agreement chooses each fit's neighbours)")
     k = positive_int(k, "k", minimum=3, maximum=max(len(points), 3))
     agreement = _cosine(agreement, "agreement")
-    return _fit_jets(points, _unit_normals(normals), k, agreement, 2, feet=True)
+    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, 2, feet=True)
 
 
 def _cosine(value, name):
@@ -704,7 +692,7 @@ def reconstruct(
         from .pipeline import orient
 
         normals = orient(points, **(orient_options or {}))
-    normals = _unit_normals(normals)
+    normals = unit_rows(normals, len(points))
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
     # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64.
