@@ -256,6 +256,27 @@ def _label(row):
     return name
 
 
+def _shape_tables(rows, primary):
+    """Per thin or wall shape, a row: dipole-rs (`primary` column) and Open3D (sign-free) under
+    each of its set's conditions; one table per shape set (thin, walls)."""
+    by_name = {}
+    for r in rows:
+        if r["kind"] == "shape":
+            by_name.setdefault(r["name"], {})[r["condition"]] = r
+    groups = {}
+    for name, per in by_name.items():
+        groups.setdefault(tuple(per), []).append(name)
+    tables = []
+    for conds, names in groups.items():
+        headers = ["shape"] + [f"{c}: dipole-rs" for c in conds] + [f"{c}: Open3D" for c in conds]
+        table = [[name] + [fmt(by_name[name][c][primary].get("outward"), 4) if primary in by_name[name][c] else "—"
+                           for c in conds]
+                 + [fmt(by_name[name][c]["open3d"].get("sign_free"), 4) if "open3d" in by_name[name][c] else "—"
+                    for c in conds] for name in names]
+        tables.append(common.md_table(headers, table, ["l"] + ["r"] * (2 * len(conds))))
+    return tables
+
+
 def report(args, rows, use_network, network_reason, env):
     net_head = "dipole-rs (default: network on)" if use_network else "dipole-rs network on (unavailable)"
     headers = ["cloud", "condition", "closed", net_head, "time", "dipole-rs network off", "time",
@@ -340,7 +361,10 @@ def report(args, rows, use_network, network_reason, env):
         md_full,
         flip_text,
     ])
-    readme_md = "\n\n".join([summary_table, legend + " Full table: `bench/results/accuracy.md`.", flip_text])
+    per_shape = _shape_tables(rows, primary)
+    readme_md = "\n\n".join([summary_table, legend + " Full table: `bench/results/accuracy.md`.", flip_text]
+                            + (["Per thin and wall shape (dipole-rs default path; Open3D sign-free):", *per_shape]
+                               if per_shape else []))
     raw = {"environment": env, "args": {k: v for k, v in vars(args).items()}, "network_unavailable": network_reason,
            "rows": rows}
     if args.quick or args.name != "accuracy":
