@@ -158,15 +158,16 @@ impl Patches {
     }
 }
 
-struct UnionFind {
+/// Disjoint sets of the nodes `0..n`, with path halving; a join keeps the smaller root.
+pub(crate) struct UnionFind {
     parent: Vec<u32>,
 }
 
 impl UnionFind {
-    fn new(n: usize) -> Self {
+    pub(crate) fn new(n: usize) -> Self {
         Self { parent: (0..n as u32).collect() }
     }
-    fn find(&mut self, mut i: u32) -> u32 {
+    pub(crate) fn find(&mut self, mut i: u32) -> u32 {
         while self.parent[i as usize] != i {
             let grand = self.parent[self.parent[i as usize] as usize];
             self.parent[i as usize] = grand;
@@ -175,13 +176,31 @@ impl UnionFind {
         i
     }
     /// Joins the sets; the smaller root index becomes the root (deterministic).
-    fn union(&mut self, a: u32, b: u32) {
+    pub(crate) fn union(&mut self, a: u32, b: u32) {
         let (ra, rb) = (self.find(a), self.find(b));
         if ra != rb {
             let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
             self.parent[hi as usize] = lo;
         }
     }
+}
+
+/// Labels 0.. for a root id per node (each below `count`), numbered in the order the roots
+/// first appear. Where each root is its set's smallest node, that is by smallest node.
+pub(crate) fn number_in_order(roots: impl IntoIterator<Item = u32>, count: usize) -> Vec<i64> {
+    let mut label = vec![-1i64; count];
+    let mut next = 0i64;
+    roots
+        .into_iter()
+        .map(|root| {
+            let slot = &mut label[root as usize];
+            if *slot < 0 {
+                *slot = next;
+                next += 1;
+            }
+            *slot
+        })
+        .collect()
 }
 
 /// Labels 0.. of the connected components of the graph on `n` nodes with edges
@@ -204,20 +223,8 @@ pub fn connected_components(n: usize, first: &[i64], second: &[i64]) -> Result<V
         }
         uf.union(a as u32, b as u32);
     }
-    // Roots are each component's smallest node, so numbering roots in node order numbers the
-    // components by their smallest node.
-    let mut label = vec![-1i64; n];
-    let mut next = 0i64;
-    let mut out = Vec::with_capacity(n);
-    for i in 0..n {
-        let root = uf.find(i as u32) as usize;
-        if label[root] < 0 {
-            label[root] = next;
-            next += 1;
-        }
-        out.push(label[root]);
-    }
-    Ok(out)
+    // Roots are each component's smallest node.
+    Ok(number_in_order((0..n as u32).map(|i| uf.find(i)), n))
 }
 
 fn cell_of(p: Vec3, grid: usize) -> [u32; 3] {

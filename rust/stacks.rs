@@ -6,6 +6,7 @@ use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
 use crate::linalg::{centroid_and_scatter, cross, dot, norm, sub, sym_eigen3, Vec3};
+use crate::patches::{number_in_order, UnionFind};
 
 /// Thresholds of the relations, lengths in point spacings.
 #[derive(Clone, Debug)]
@@ -118,13 +119,10 @@ fn kept(unit: &[Vec3], e: &[u32; 2], same_sheet: bool) -> bool {
 
 /// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
 pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
-    let n = unit.len();
-    if let Some(bad) = same.iter().chain(across).flatten().find(|&&j| j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("relation holds {bad}, outside 0..{n}")));
-    }
+    check_relations(unit.len(), same, across)?;
     let mut rounds = 0;
     for _ in 0..p.max_rounds {
-        let labels = sheet_pieces(unit, same, if p.clean { across } else { &[] })?;
+        let labels = pieces_of(unit, same, if p.clean { across } else { &[] });
         let pieces = labels.iter().max().map_or(0, |&l| l as usize + 1);
         let mut score = vec![0.0f64; pieces];
         let mut total = vec![0.0f64; pieces];
@@ -198,19 +196,22 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
 /// that, the same-sheet chains round the tip of a fin one spacing thick put both its faces in
 /// one piece, with one sign.)
 pub fn sheet_pieces(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<Vec<i64>> {
+    check_relations(unit.len(), same, across)?;
+    Ok(pieces_of(unit, same, across))
+}
+
+/// Every relation's ends in `0..n`.
+fn check_relations(n: usize, same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<()> {
+    match same.iter().chain(across).flatten().find(|&&j| j as usize >= n) {
+        Some(bad) => Err(DipoleError::InvalidArgument(format!("relation holds {bad}, outside 0..{n}"))),
+        None => Ok(()),
+    }
+}
+
+/// [`sheet_pieces`] on relations already checked.
+fn pieces_of(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Vec<i64> {
     let n = unit.len();
-    if let Some(bad) = same.iter().chain(across).flatten().find(|&&j| j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("relation holds {bad}, outside 0..{n}")));
-    }
-    let mut parent: Vec<u32> = (0..n as u32).collect();
-    fn find(parent: &mut [u32], mut i: u32) -> u32 {
-        while parent[i as usize] != i {
-            let grand = parent[parent[i as usize] as usize];
-            parent[i as usize] = grand;
-            i = grand;
-        }
-        i
-    }
+    let mut sets = UnionFind::new(n);
     // Per root, the points its piece must not join (the across partners of its points).
     let mut apart: Vec<Vec<u32>> = vec![Vec::new(); n];
     for e in across {
@@ -218,35 +219,23 @@ pub fn sheet_pieces(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Re
         apart[e[1] as usize].push(e[0]);
     }
     for e in same.iter().filter(|e| kept(unit, e, true)) {
-        let (a, b) = (find(&mut parent, e[0]), find(&mut parent, e[1]));
+        let (a, b) = (sets.find(e[0]), sets.find(e[1]));
         if a == b {
             continue;
         }
         let (small, large) = if apart[a as usize].len() <= apart[b as usize].len() { (a, b) } else { (b, a) };
         let list = std::mem::take(&mut apart[small as usize]);
-        if list.iter().any(|&x| find(&mut parent, x) == large) {
+        if list.iter().any(|&x| sets.find(x) == large) {
             apart[small as usize] = list;
             continue;
         }
-        // Keep the smaller index as the root (deterministic), the merged list at it.
-        let (root, child) = if a < b { (a, b) } else { (b, a) };
+        // The join keeps the smaller root; the merged list goes with it.
         let mut merged = std::mem::take(&mut apart[large as usize]);
         merged.extend(list);
-        parent[child as usize] = root;
-        apart[root as usize] = merged;
+        sets.union(a, b);
+        apart[a.min(b) as usize] = merged;
     }
-    let mut id = vec![-1i64; n];
-    let mut next = 0;
-    let mut labels = Vec::with_capacity(n);
-    for i in 0..n as u32 {
-        let r = find(&mut parent, i) as usize;
-        if id[r] < 0 {
-            id[r] = next;
-            next += 1;
-        }
-        labels.push(id[r]);
-    }
-    Ok(labels)
+    number_in_order((0..n as u32).map(|i| sets.find(i)), n)
 }
 
 /// Least net weight (kept minus broken) of the relations between two pieces, and least share
@@ -331,18 +320,7 @@ pub fn tree_signs(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], acr
             *v = [-v[0], -v[1], -v[2]];
         }
     }
-    let roots: Vec<u32> = labels.iter().map(|&l| relative[l as usize].0).collect();
-    let mut id = vec![-1i64; count];
-    let mut next = 0;
-    let mut out = Vec::with_capacity(roots.len());
-    for &r in &roots {
-        if id[r as usize] < 0 {
-            id[r as usize] = next;
-            next += 1;
-        }
-        out.push(id[r as usize]);
-    }
-    Ok(out)
+    Ok(number_in_order(labels.iter().map(|&l| relative[l as usize].0), count))
 }
 
 /// What [`stack_flips`] returns: the normals, the agreement and the relation weight per point,
