@@ -53,6 +53,10 @@ from .refine import _graph, _noise
 
 __all__ = ["across_share", "sheet_normals", "stack_consistency"]
 
+#: The relations' defaults (`stack_consistency`, `across_share`): least ``|n_i . n_j|`` of related
+#: points; in point spacings, the same-sheet band, where the face across may begin and end, and
+#: its largest distance from the normal line.
+PARALLEL, SAME_SHEET, GAP, REACH, LATERAL = 0.9, 0.3, 0.6, 3.0, 1.2
 #: A relation across a gap counts as much as this many same-sheet relations: a point has one
 #: or two across relations against several same-sheet ones.
 ACROSS_WEIGHT = 3.0
@@ -91,7 +95,8 @@ SHEET_AREA_BAND = 0.3
 SHEET_PASSES = 2
 
 
-def stack_consistency(points, normals, *, k=30, parallel=0.9, same_sheet=0.3, gap=0.6, reach=3.0, lateral=1.2,
+def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SAME_SHEET, gap=GAP, reach=REACH,
+                      lateral=LATERAL,
                       broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
                       neighbours=None, clean=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
@@ -291,10 +296,11 @@ def across_share(points, normals, *, k=30, neighbours=None):
     if n <= k:
         raise ValueError(f"points has {n} rows; across_share needs more than k = {k}")
     knn = _neighbours(points, k, neighbours)
-    same_sheet, gap, reach = _noisy_bands(_noise(points, unit, knn), 0.3, 0.6, 3.0)
+    same_sheet, gap, reach = _noisy_bands(_noise(points, unit, knn), SAME_SHEET, GAP, REACH)
     return float(_core.across_share(
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
-        spacing=_spacing(points, knn[:, 1:]), parallel=0.9, same_sheet=same_sheet, gap=gap, reach=reach, lateral=1.2,
+        spacing=_spacing(points, knn[:, 1:]), parallel=PARALLEL, same_sheet=same_sheet, gap=gap, reach=reach,
+        lateral=LATERAL,
     ))
 
 
