@@ -271,3 +271,67 @@ def test_clean_forces_the_tree_signs_on_or_off():
     assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
     with pytest.raises(TypeError, match="clean must be"):
         stack_consistency(points, given, clean="yes")
+
+
+def test_smoothing_straightens_noisy_sheet_normals_and_names_bad_values():
+    points, truth = _noisy_stack(sheets=4, per_sheet=2000, gap=1.0, noise=0.2, seed=21)
+
+    def angles(normals):
+        return np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", normals, truth)), 0, 1)))
+
+    plain, _ = dipole_rs.stacks.sheet_normals(points, k=60, band=0.25)
+    smooth, _ = dipole_rs.stacks.sheet_normals(points, k=60, band=0.25, smoothing=2)
+    assert np.allclose(np.linalg.norm(smooth, axis=1), 1.0)
+    assert np.median(angles(smooth)) < 0.8 * np.median(angles(plain))
+    assert np.mean(angles(smooth) > 30) < np.mean(angles(plain) > 30)
+    with pytest.raises(ValueError, match="smoothing"):
+        dipole_rs.stacks.sheet_normals(points, smoothing=-1)
+    with pytest.raises(TypeError, match="smoothing"):
+        dipole_rs.stacks.sheet_normals(points, smoothing=1.5)
+
+
+def test_evidence_sets_the_sign_of_the_trees_it_is_sure_about():
+    # Three trees the wrong way round, right, and unsure: evidence (for the given signs) sums
+    # to -9, +6 and 1 over them. The first is flipped, the first two are left out of the
+    # winding-number turn, the third is left to it.
+    unit = np.tile([0.0, 0.0, 1.0], (30, 1))
+    trees = np.repeat([0, 1, 2], 10)
+    evidence = np.concatenate([np.full(10, -0.9), np.full(10, 0.6), np.full(10, 0.1)])
+    out, undecided = dipole_rs.stacks._trees_by_evidence(unit.copy(), unit, trees, evidence)
+    assert np.all(out[:10, 2] == -1) and np.all(out[10:, 2] == 1)
+    assert undecided.tolist() == [False, False, True]
+    # Evidence is for the given signs: after the relations flipped a tree, it counts negated.
+    flipped = unit.copy()
+    flipped[:10] *= -1
+    out, _ = dipole_rs.stacks._trees_by_evidence(flipped, unit, trees, evidence)
+    assert np.all(out[:10, 2] == -1)
+
+
+def test_stack_consistency_takes_evidence_and_names_bad_values():
+    points, truth = _stack(seed=22)
+    given = -truth
+    given[3 * 900:4 * 900] *= -1
+    evidence = np.zeros(len(points))
+    evidence[:900] = evidence[-900:] = -0.9  # the outer faces say the given signs are wrong
+    fixed, _ = stack_consistency(points, given, clean=True, evidence=evidence)
+    assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
+    with pytest.raises(ValueError, match="evidence must lie in"):
+        stack_consistency(points, given, evidence=evidence * 2)
+    with pytest.raises(ValueError, match="evidence"):
+        stack_consistency(points, given, evidence=evidence[:-1])
+
+
+def test_orient_looks_for_noisy_stacks_at_a_small_k(monkeypatch):
+    # Sheets two spacings apart at 0.2 spacings of noise: auto_k stays at 20, where the tight
+    # test does not run; the jets' noise sends the cloud to the probe.
+    points, truth = _noisy_stack(sheets=6, gap=2.0, noise=0.2)
+    result = dipole_rs.orient_detailed(points, network=False)
+    assert result.k == 20 and result.stats["noisy_stack"]
+    outward = np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0)
+    assert outward > 0.99
+    import dipole_rs.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "NOISY_STACK_PROBE", 2.0)
+    jets = dipole_rs.orient_detailed(points, network=False)
+    assert not jets.stats["noisy_stack"]
+    assert np.mean(np.einsum("ij,ij->i", jets.normals, truth) > 0) < outward - 0.02

@@ -559,9 +559,10 @@ STACKED_FIT_BAND = 0.25
 #: at 0.3% noise 0.24-0.47, fins one spacing apart 0.18, where the turn below failed; noisy
 #: meshes at most 0.064). A noisy stack then gets the stack pass of a clean cloud (pieces
 #: that keep across pairs apart, tree signs and turns): fins 1.5 spacings apart 0.77 -> 0.96.
-NOISY_STACK_PROBE = 0.2
+NOISY_STACK_PROBE = 0.08
 NOISY_STACK_NEIGHBOURS = 60
 NOISY_SHEET_PASSES = 2
+NOISY_SHEET_SMOOTHING = 2
 NOISY_STACK_ACROSS = 0.45
 NOISY_STACK_GAIN = 0.15
 
@@ -592,31 +593,42 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                         else _core.knn(points, width + 1)]
         return np.ascontiguousarray(found[0][:, :width + 1])
 
-    if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and cloud.k > STACKED_MIN_K:
-        # The jets saw noise where a clean cloud has sheets stacked closer than their
-        # neighbourhood (walls and gaps of 1-1.5 spacings): then each point's own sheet gives
-        # its normal (`stacks.sheet_normals`).
-        from .stacks import sheet_normals
+    from .refine import _noise
+    from .stacks import CLEAN_NOISE
+
+    # The jets saw noise (a large auto_k, or noise in their planes at a small one) where a
+    # clean cloud has sheets stacked closer than their neighbourhood (walls and gaps of 1-1.5
+    # spacings) or a noisy one has sheets: then each point's own sheet gives its normal
+    # (`stacks.sheet_normals`).
+    if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and (
+            cloud.k > STACKED_MIN_K or _noise(points, cloud.normals, cloud.knn) >= CLEAN_NOISE):
+        from .stacks import across_share, sheet_normals
 
         with clock("sheet normals"):
-            _, tight = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_TIGHT_BAND, passes=0,
-                                     neighbours=stack_knn())
-            first, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
-                                                    reference=cloud.normals, neighbours=stack_knn())
-            if float(np.mean(tight)) >= STACKED_SHARE:
-                # Scan lines also look noisy to the jets, but the jets' planes hold their points.
-                sheets = float(np.mean(jet_share)) < float(np.mean(share))
-                if sheets:
-                    sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND, neighbours=stack_knn())
-            elif len(points) > NOISY_STACK_NEIGHBOURS:
+            exact = False  # exact sheets (the tight test): a clean stack, or scan lines that the jets fit
+            if cloud.k > STACKED_MIN_K:
+                _, tight = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_TIGHT_BAND, passes=0,
+                                         neighbours=stack_knn())
+                first, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
+                                                        reference=cloud.normals, neighbours=stack_knn())
+                exact = float(np.mean(tight)) >= STACKED_SHARE
+                if exact:
+                    # Scan lines also look noisy to the jets, but the jets' planes hold their points.
+                    sheets = float(np.mean(jet_share)) < float(np.mean(share))
+                    if sheets:
+                        sheet, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_FIT_BAND,
+                                                 neighbours=stack_knn())
+            else:  # a noisy cloud at a small auto_k: walls and gaps of 2 spacings at 0.3% noise
+                first, _ = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
+                                         neighbours=stack_knn())
+            if not exact and len(points) > NOISY_STACK_NEIGHBOURS:
                 # Noisy sheets: a wider neighbourhood finds each one's plane through the noise,
                 # and the stack shows itself in the faces across gaps that those planes have
                 # and the jets' have not. The first planes' faces across decide whether to look.
-                from .stacks import across_share
-
                 if across_share(points, first, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_PROBE:
                     sheet, _ = sheet_normals(points, k=NOISY_STACK_NEIGHBOURS, band=STACKED_FIT_BAND,
-                                             passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS))
+                                             passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS),
+                                             smoothing=NOISY_SHEET_SMOOTHING)
                     stacked = across_share(points, sheet, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
                     noisy_stack = sheets = (stacked >= NOISY_STACK_ACROSS and stacked - across_share(
                         points, cloud.normals, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_GAIN)
@@ -701,7 +713,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # broken alternations skips it after the relations.
             out, stack_flips, agreement, relation_weight = stack_consistency(
                 unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(),
-                clean=True if noisy_stack else None)
+                clean=True if noisy_stack else None, evidence=side if noisy_stack else None)
         side = np.where(stack_flips, -side, side)  # relative to the final normals
     conf = None
     if confidence:

@@ -48,7 +48,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core, hints
-from ._validate import as_rows, non_negative_float, positive_int, unit_rows
+from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
 from .refine import _graph, _noise
 
 __all__ = ["across_share", "sheet_normals", "stack_consistency"]
@@ -83,6 +83,9 @@ CLEAN_NOISE = 0.15
 #: least `TREE_MIN_POINTS` and `TREE_MIN_SHARE` of the points, at most `TREE_FIELD_BUDGET`
 #: field values in all (trees times points; the largest trees first).
 TREE_GAIN = 0.2
+#: `stack_consistency(evidence=...)`: a tree whose evidence sums to this either way takes the
+#: sign it asks for (a few points sure of their side: the rule is about 98% right where it speaks).
+TREE_EVIDENCE = 3.0
 TREE_MIN_POINTS = 50
 TREE_MIN_SHARE = 0.01
 #: ... and at most this many trees (each costs a winding-number evaluation over the cloud).
@@ -98,7 +101,7 @@ SHEET_PASSES = 2
 def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SAME_SHEET, gap=GAP, reach=REACH,
                       lateral=LATERAL,
                       broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
-                      neighbours=None, clean=None):
+                      neighbours=None, clean=None, evidence=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -145,6 +148,13 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
         turns follow the rounds; see the module notes). None (default): when its noise is under
         `CLEAN_NOISE`. True suits a cloud known to be a stack whose directions follow its
         sheets (`orient` passes it for noisy stacks).
+    evidence : (n,) array_like of float, optional
+        Evidence in [-1, 1] for each given sign (positive: it is right), e.g. the side of a
+        wall's mid-surface (`dipole_rs.thin.wall_faces`). A tree of pieces (clean mode) whose
+        evidence sums to at least `TREE_EVIDENCE` either way takes the sign it asks for; the
+        others are turned by the winding number. (`orient` passes the wall rule's side for
+        noisy stacks only: on the clean teapot a few points of the lid, a gap that the rule
+        read as a wall, turned it inside out.)
 
     Returns
     -------
@@ -207,6 +217,11 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     min_gain = non_negative_float(min_gain, "min_gain")
     if clean is not None and not isinstance(clean, (bool, np.bool_)):
         raise TypeError(f"clean must be True, False or None, got {clean!r:.60}")
+    if evidence is not None:
+        evidence = as_vector(evidence, "evidence", n)
+        if n and np.abs(evidence).max() > 1.0:
+            raise ValueError(f"evidence must lie in [-1, 1]; index {int(np.argmax(np.abs(evidence)))} is "
+                             f"{evidence[np.argmax(np.abs(evidence))]!r}")
 
     flips = np.zeros(n, dtype=bool)
     skipped = (unit, flips, np.zeros(n), np.zeros(n)) if return_agreement else (unit, flips)
@@ -229,7 +244,10 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     )
     winding = None
     if len(trees):
-        out, winding = _outward_trees(points, out, trees, knn, spacing)
+        undecided = None
+        if evidence is not None:
+            out, undecided = _trees_by_evidence(out, unit, trees, evidence)
+        out, winding = _outward_trees(points, out, trees, knn, spacing, undecided)
     flips = np.einsum("ij,ij->i", out, unit) < 0
     if flips.any():
         if winding is None:
@@ -315,11 +333,29 @@ def _sheet_areas(points, unit, knn, band):
     return np.pi * radius2 / (1.0 + on_sheet)
 
 
-def _outward_trees(points, out, trees, knn, spacing):
+def _trees_by_evidence(out, unit, trees, evidence):
+    """`out` with each tree whose `evidence` (for the signs of `unit`) sums to at most
+    ``-TREE_EVIDENCE`` on the signs of `out` flipped, and a (trees,) bool mask of the trees
+    whose evidence is weaker than that either way (left to the winding-number turn).
+
+    A stack's faces alternate either way round: the relations set a tree's signs relative to
+    each other, and its outer faces say which way round it is (each faces away from the other
+    sheets: on fins one spacing apart at 0.3% noise the side rule speaks on 2% of the points,
+    and their sum (-101 on a tree of 7500 points turned inwards) tells the tree's sign where
+    the winding number could not: 0.17 -> 0.88; letting the turn overrule it afterwards cost
+    fins two spacings apart 0.977 -> 0.943)."""
+    backing = evidence * np.sign(np.einsum("ij,ij->i", out, unit))
+    total = np.bincount(trees, weights=backing)
+    wrong = total <= -TREE_EVIDENCE
+    return np.where(wrong[trees][:, None], -out, out), np.abs(total) < TREE_EVIDENCE
+
+
+def _outward_trees(points, out, trees, knn, spacing, undecided=None):
     """`out` with whole trees (`trees` labels: pieces whose signs the relations tie, see
     `rust/stacks.rs` ``tree_signs``) flipped where that brings the winding number on the points
     closer to 1/2, the largest gain first, and the winding number on the points after it
-    (None without large trees).
+    (None without large trees). Only the `undecided` trees ((trees,) bool; None: all) turn;
+    the others count in the field.
 
     A tree's signs are consistent with each other (a stack's faces alternate), but its sign
     as a whole is what the field around it says: on the points of a closed surface the
@@ -329,7 +365,10 @@ def _outward_trees(points, out, trees, knn, spacing):
     gains at least `TREE_GAIN` per point of the tree or of the rest of the cloud, the fewer."""
     n = len(points)
     size = np.bincount(trees)
-    large = np.flatnonzero(size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n))
+    movable = size >= max(TREE_MIN_POINTS, TREE_MIN_SHARE * n)
+    if undecided is not None:
+        movable &= undecided
+    large = np.flatnonzero(movable)
     large = large[np.argsort(-size[large], kind="stable")][: max(1, min(TREE_MAX, TREE_FIELD_BUDGET // n - 1))]
     if len(large) == 0:
         return out, None
@@ -362,7 +401,7 @@ def _outward_trees(points, out, trees, knn, spacing):
     return out, excess + 0.5
 
 
-def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None):
+def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None, smoothing=0):
     """Unoriented normals that follow each point's own sheet, for sheets stacked closer than a
     neighbourhood.
 
@@ -374,6 +413,8 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
     `passes` times, each point takes, among its own normal and its neighbours', the one whose
     plane holds the most neighbours that have (within 25 degrees) that normal too: a plane
     across two sheets can hold as many points as the point's own, but their normals disagree.
+    Last, `smoothing` times, each normal is averaged with those of its own sheet's neighbours
+    (`_own_sheet_smoothing`): on noisy sheets a plane through three points tilts by the noise.
 
     Parameters
     ----------
@@ -389,6 +430,8 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
         Consistency passes after the first fit (>= 0; `SHEET_PASSES` by default).
     neighbours : (n, k + 1) array_like of int, optional
         As for `stack_consistency`.
+    smoothing : int, optional
+        Averaging passes over each point's own sheet after the fit (>= 0; default 0).
 
     Returns
     -------
@@ -429,6 +472,7 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
     if band == 0:
         raise ValueError("band must be > 0")
     passes = positive_int(passes, "passes", minimum=0)
+    smoothing = positive_int(smoothing, "smoothing", minimum=0)
     if len(points) <= k:
         raise ValueError(f"points has {len(points)} rows; sheet_normals needs more than k = {k}")
     if reference is not None:
@@ -439,7 +483,44 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
     unit = None if reference is None else np.ascontiguousarray(hints.unit_rows(reference))  # zero rows stay zero
     normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit,
                                                          passes=passes)
+    if smoothing:
+        normals = _own_sheet_smoothing(points, normals, knn[:, :SMOOTHING_NEIGHBOURS + 1], smoothing)
     return (normals, share) if reference is None else (normals, share, reference_share)
+
+
+#: `_own_sheet_smoothing`: neighbours averaged (the nearest of the fit's), the sheet's half-width
+#: in 4th-neighbour distances and the least ``|n_i . n_j|`` of a neighbour on the same sheet.
+#: Measured at 0.3% noise (10k points, after 60-neighbour fits with 2 passes): normals more than
+#: 30 degrees off on slabs one spacing apart 28% -> 21%, median 8.2 -> 5.0 degrees; on fins
+#: one spacing apart median 2.8 -> 1.8 degrees, faces across a gap 0.59 -> 0.63 of the points.
+SMOOTHING_NEIGHBOURS = 40
+SMOOTHING_BAND = 0.6
+SMOOTHING_PARALLEL = 0.8
+
+
+def _own_sheet_smoothing(points, normals, knn, passes):
+    """(n, 3) unit `normals`, each replaced `passes` times by the sum of itself and the normals
+    (sign-aligned) of its neighbours on its own sheet: within `SMOOTHING_BAND` 4th-neighbour
+    distances of its tangent plane and within `SMOOTHING_PARALLEL` of parallel. A neighbour on
+    the next sheet of a stack (a spacing or more off the plane) does not count."""
+    unit = np.array(normals, dtype=np.float64)
+    n = len(points)
+    width = np.linalg.norm(points[knn[:, min(4, knn.shape[1] - 1)]] - points, axis=1) * SMOOTHING_BAND
+    for _ in range(passes):
+        new = np.empty_like(unit)
+        for start in range(0, n, _SMOOTHING_CHUNK):
+            rows = slice(start, min(n, start + _SMOOTHING_CHUNK))
+            near = knn[rows, 1:]
+            offsets = points[near] - points[rows, None, :]
+            height = np.abs(np.einsum("ijk,ik->ij", offsets, unit[rows]))
+            dots = np.einsum("ijk,ik->ij", unit[near], unit[rows])
+            same = (height < width[rows, None]) & (np.abs(dots) >= SMOOTHING_PARALLEL)
+            new[rows] = unit[rows] + np.einsum("ij,ijk->ik", np.where(same, np.sign(dots), 0.0), unit[near])
+        unit = new / np.linalg.norm(new, axis=1, keepdims=True)  # the point's own normal keeps it non-zero
+    return unit
+
+
+_SMOOTHING_CHUNK = 50_000
 
 
 def _neighbours(points, k, given):
