@@ -335,3 +335,54 @@ def test_orient_looks_for_noisy_stacks_at_a_small_k(monkeypatch):
     jets = dipole_rs.orient_detailed(points, network=False)
     assert not jets.stats["noisy_stack"]
     assert np.mean(np.einsum("ij,ij->i", jets.normals, truth) > 0) < outward - 0.02
+
+
+def test_wide_sheet_normals_follow_a_flat_stack_deeper_than_a_neighbourhood():
+    # Four noisy sheets one spacing apart: 60 neighbours are as deep as they are wide, 200 are not.
+    points, truth = _noisy_stack(sheets=4, per_sheet=2500, gap=1.0, noise=0.2)
+
+    def off(normals):
+        return np.mean(np.abs(np.einsum("ij,ij->i", normals, truth)) < np.cos(np.radians(30)))
+
+    wide = dipole_rs.stacks.wide_sheet_normals(points)
+    sheet, _ = dipole_rs.stacks.sheet_normals(points, k=60, band=0.25, smoothing=2)
+    assert off(wide) < 0.02 and off(sheet) > 0.1
+    knn = _core.knn(points, 41)
+    assert np.array_equal(dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn), wide)
+    with pytest.raises(ValueError, match="needs more than"):
+        dipole_rs.stacks.wide_sheet_normals(points[:150])
+    with pytest.raises(ValueError, match="neighbours"):
+        dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn[:, :10])
+
+
+def test_orient_gets_a_noisy_stack_one_spacing_apart(monkeypatch):
+    # The slabs of bench/accuracy.py's walls-noisy set: the pass needs the wide normals and the
+    # capped noise (measured, the next sheets' points make it 0.3-0.36: bands that lose the
+    # faces across).
+    import dipole_rs.pipeline as pipeline
+
+    points, truth = _noisy_stack(sheets=4, per_sheet=2500, gap=1.0, noise=0.2)
+
+    def outward():
+        result = dipole_rs.orient_detailed(points, network=False)
+        return np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0), result.stats
+
+    right, stats = outward()
+    assert right > 0.95 and stats["noisy_stack"] and stats["stack_flips"] > 0
+    monkeypatch.setattr(dipole_rs.stacks, "NOISY_STACK_NOISE", 10.0)  # the measured noise: the pass is skipped
+    assert outward()[0] < right - 0.2
+    monkeypatch.undo()
+    monkeypatch.setattr(pipeline, "NOISY_STACK_SURE", 0.0)  # no wide normals
+    assert outward()[0] < right - 0.1
+
+
+def test_stack_consistency_takes_a_given_noise():
+    points, truth = _stack(seed=13)
+    given = truth.copy()
+    given[5 * 900:] *= -1
+    skipped, flips = stack_consistency(points, given, noise=0.5)  # over max_noise: skipped
+    assert not flips.any() and np.array_equal(skipped, given)
+    fixed, _ = stack_consistency(points, given, noise=0.01)
+    assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
+    with pytest.raises(ValueError, match="noise"):
+        stack_consistency(points, given, noise=-1.0)

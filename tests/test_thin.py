@@ -249,6 +249,31 @@ def test_wall_faces_grows_into_a_noisy_plate_one_spacing_thick():
     assert np.array_equal(grown, again)
 
 
+def test_noisy_options_speak_on_most_of_a_noisy_plate_one_spacing_thick():
+    # The same plate: over 80 neighbours, with the looser split where the region is bimodal,
+    # the rule speaks on most points (the noise puts some past the mid-surface, where it is
+    # wrong), and the faces come out better than with the clean defaults; a noisy sphere
+    # stays (nearly) silent.
+    n = 8000
+    points, truth = _plate(walls=1.0, n=n, noise=0.003, seed=3)
+    both_up = np.where(truth[:, 2:3] >= 0, truth, -truth)
+    options = thin.NOISY_SIDE_OPTIONS
+    default = _score(thin.side_evidence(points, both_up), both_up, truth)
+    noisy = _score(thin.side_evidence(points, both_up, k=thin.NOISY_WALL_K, **options), both_up, truth)
+    assert noisy[0] > 0.8 and noisy[0] > default[0] + 0.3 and noisy[1] > 0.9
+    grown, _, _ = thin.wall_faces(points, both_up)
+    wider, _, _ = thin.wall_faces(points, both_up, noisy=True)
+    assert _outward(wider, truth) > _outward(grown, truth) + 0.005
+    # A noisy sphere: the default rule is silent there, so noisy=True changes nothing.
+    sphere, normals = _sphere(n)
+    sphere = sphere + np.random.default_rng(4).normal(scale=0.3 * np.sqrt(np.pi / n), size=sphere.shape)
+    assert np.mean(thin.side_evidence(sphere, normals) != 0) < thin.NOISY_WALL_SHARE
+    plain = thin.wall_faces(sphere, normals)
+    assert all(np.array_equal(a, b) for a, b in zip(plain, thin.wall_faces(sphere, normals, noisy=True)))
+    with pytest.raises(TypeError, match="noisy"):
+        thin.wall_faces(points, both_up, noisy="yes")
+
+
 def test_components_of_a_mask():
     # Two rows of points along x, far apart in y: two pieces; a piece under the minimum drops.
     x = np.arange(30.0)

@@ -563,6 +563,13 @@ NOISY_STACK_PROBE = 0.08
 NOISY_STACK_NEIGHBOURS = 60
 NOISY_SHEET_PASSES = 2
 NOISY_SHEET_SMOOTHING = 2
+#: Where those normals give fewer than `NOISY_STACK_SURE` of the points a face across, wide
+#: ones (`stacks.wide_sheet_normals`) replace them if they give `NOISY_WIDE_MARGIN` more.
+#: Measured (0.3% noise): slabs one spacing apart 0.48 -> 0.68 (own-sheet normals more than
+#: 30 degrees off 22% -> 4%); fins one spacing apart 0.62 (kept: wide planes mix their 16
+#: sheets); slabs 1.5 spacings apart 0.77 (kept).
+NOISY_STACK_SURE = 0.6
+NOISY_WIDE_MARGIN = 0.05
 NOISY_STACK_ACROSS = 0.45
 NOISY_STACK_GAIN = 0.15
 
@@ -594,7 +601,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         return np.ascontiguousarray(found[0][:, :width + 1])
 
     from .refine import _noise
-    from .stacks import CLEAN_NOISE
+    from .stacks import CLEAN_NOISE, NOISY_STACK_NOISE
 
     # The jets saw noise (a large auto_k, or noise in their planes at a small one) where a
     # clean cloud has sheets stacked closer than their neighbourhood (walls and gaps of 1-1.5
@@ -602,7 +609,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # (`stacks.sheet_normals`).
     if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and (
             cloud.k > STACKED_MIN_K or _noise(points, cloud.normals, cloud.knn) >= CLEAN_NOISE):
-        from .stacks import across_share, sheet_normals
+        from .stacks import across_share, sheet_normals, wide_sheet_normals
 
         with clock("sheet normals"):
             exact = False  # exact sheets (the tight test): a clean stack, or scan lines that the jets fit
@@ -630,6 +637,12 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                                              passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS),
                                              smoothing=NOISY_SHEET_SMOOTHING)
                     stacked = across_share(points, sheet, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
+                    if stacked < NOISY_STACK_SURE:
+                        # A flat stack as deep as the neighbourhood is wide: wider planes.
+                        wide = wide_sheet_normals(points, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS))
+                        wide_share = across_share(points, wide, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
+                        if wide_share >= stacked + NOISY_WIDE_MARGIN:
+                            sheet, stacked = wide, wide_share
                     noisy_stack = sheets = (stacked >= NOISY_STACK_ACROSS and stacked - across_share(
                         points, cloud.normals, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_GAIN)
             if sheets:
@@ -704,16 +717,23 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         with clock("thin walls"):
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
             # clouds: auto_k picks 35-60).
-            out, wall_flips, side = wall_faces(unit_points, out, cloud.knn if cloud.k >= DEFAULT_K else None)
+            graph = cloud.knn
+            out, wall_flips, side = wall_faces(unit_points, out, graph if cloud.k >= DEFAULT_K else None,
+                                               noisy=_noise(unit_points, out, graph) >= CLEAN_NOISE)
         from .stacks import stack_consistency
 
         with clock("stacks"):
             # Three or more sheets in a neighbourhood (slabs, fins) have no two-sheet
             # mid-surface for the wall rule: their faces alternate instead. A cloud with few
             # broken alternations skips it after the relations.
+            stack_options = {}
+            if noisy_stack:
+                # Clean mode, the wall rule's side for the trees, and the noise capped (see
+                # `stacks.NOISY_STACK_NOISE`).
+                noise = min(_noise(unit_points, out, stack_knn()), NOISY_STACK_NOISE)
+                stack_options = dict(clean=True, evidence=side, noise=noise)
             out, stack_flips, agreement, relation_weight = stack_consistency(
-                unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(),
-                clean=True if noisy_stack else None, evidence=side if noisy_stack else None)
+                unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(), **stack_options)
         side = np.where(stack_flips, -side, side)  # relative to the final normals
     conf = None
     if confidence:

@@ -78,6 +78,12 @@ OUTWARD_WINDING = 0.1
 #: of their relations). On noisy meshes (0.3%: 0.18-0.33) the smaller pieces and the ties took
 #: a part's noisy relations for a stack's (homer 0.992 -> 0.975), and noisy walls gained nothing.
 CLEAN_NOISE = 0.15
+#: The noise `orient` gives the pass on a cloud it found to be a noisy stack, at most: sheets one
+#: spacing apart (slabs at 0.3% noise, about 0.2 spacings per sheet) measure 0.31-0.36 even
+#: along their true normals, because the next sheet's points are among the nearest and shorten
+#: the neighbour distances the noise is measured in; with bands for that noise the faces across
+#: are lost in the band between the sheets (0.50), with bands for 0.25 the pass gets 0.96.
+NOISY_STACK_NOISE = 0.25
 #: `_outward_trees`: a tree is flipped when that lowers the squared distance of the winding
 #: numbers on the points from 1/2 by at least `TREE_GAIN` per point of the tree; trees of at
 #: least `TREE_MIN_POINTS` and `TREE_MIN_SHARE` of the points, at most `TREE_FIELD_BUDGET`
@@ -101,7 +107,7 @@ SHEET_PASSES = 2
 def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SAME_SHEET, gap=GAP, reach=REACH,
                       lateral=LATERAL,
                       broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
-                      neighbours=None, clean=None, evidence=None):
+                      neighbours=None, clean=None, evidence=None, noise=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
     Parameters
@@ -155,6 +161,9 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
         others are turned by the winding number. (`orient` passes the wall rule's side for
         noisy stacks only: on the clean teapot a few points of the lid, a gap that the rule
         read as a wall, turned it inside out.)
+    noise : float, optional
+        The cloud's noise (as `MAX_NOISE`) for the bands and `max_noise`; measured when None.
+        (`orient` caps it at `NOISY_STACK_NOISE` on a noisy stack: see there.)
 
     Returns
     -------
@@ -228,7 +237,7 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     if n <= k or max_rounds == 0:
         return skipped
     knn = _neighbours(points, k, neighbours)
-    noise = _noise(points, unit, knn)
+    noise = _noise(points, unit, knn) if noise is None else non_negative_float(noise, "noise")
     if noise >= max_noise:
         return skipped
     same_sheet, gap, reach = _noisy_bands(noise, same_sheet, gap, reach)
@@ -494,8 +503,54 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
 #: 30 degrees off on slabs one spacing apart 28% -> 21%, median 8.2 -> 5.0 degrees; on fins
 #: one spacing apart median 2.8 -> 1.8 degrees, faces across a gap 0.59 -> 0.63 of the points.
 SMOOTHING_NEIGHBOURS = 40
+#: `wide_sheet_normals`: neighbours of its PCA planes.
+WIDE_NEIGHBOURS = 200
 SMOOTHING_BAND = 0.6
 SMOOTHING_PARALLEL = 0.8
+
+
+def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=None):
+    """Unoriented normals of flat stacks thicker than a neighbourhood is wide: PCA over `k`
+    neighbours, then `smoothing` passes over each point's own sheet (as `sheet_normals`).
+
+    Four sheets one spacing apart at 0.3% noise fill a neighbourhood of 60 points as deep as it
+    is wide, and a plane through three of them tilts by the noise: 22% of the own-sheet normals
+    are more than 30 degrees off. Over 200 neighbours the stack is much wider than deep: 4%.
+    Where sheets are stacked deeper than that (fins), the wide planes mix them.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud (n > `k`).
+    k : int, optional
+        Neighbours of the PCA fit (>= 9).
+    smoothing : int, optional
+        Passes over each point's own sheet (>= 0).
+    neighbours : (n, m + 1) array_like of int, optional
+        At least `SMOOTHING_NEIGHBOURS` nearest neighbours of each point, itself first, for the
+        smoothing (searched when omitted).
+
+    Returns
+    -------
+    (n, 3) float64
+    """
+    from .pipeline import estimate_normals
+
+    points = as_rows(points, "points")
+    k = positive_int(k, "k", minimum=9)
+    smoothing = positive_int(smoothing, "smoothing", minimum=0)
+    if len(points) <= k:
+        raise ValueError(f"points has {len(points)} rows; wide_sheet_normals needs more than k = {k}")
+    if neighbours is None:
+        knn = _neighbours(points, SMOOTHING_NEIGHBOURS, None)
+    else:
+        rows = np.asarray(neighbours)
+        if rows.ndim != 2 or rows.shape[0] != len(points) or rows.shape[1] < SMOOTHING_NEIGHBOURS + 1:
+            raise ValueError(f"neighbours must have shape ({len(points)}, m) with m >= {SMOOTHING_NEIGHBOURS + 1}, "
+                             f"got {rows.shape}")
+        knn = _neighbours(points, SMOOTHING_NEIGHBOURS, rows[:, :SMOOTHING_NEIGHBOURS + 1])
+    normals = estimate_normals(points, k=k, method="pca").astype(np.float64)
+    return _own_sheet_smoothing(points, normals, knn, smoothing) if smoothing else normals
 
 
 def _own_sheet_smoothing(points, normals, knn, passes):

@@ -384,6 +384,17 @@ def _knn(knn, n, k):
     return a
 
 
+#: `wall_faces(noisy=True)`: where the default rule speaks on at least `NOISY_WALL_SHARE` of
+#: the points, it is rerun over `NOISY_WALL_K` neighbours with `NOISY_SIDE_OPTIONS`. A noisy
+#: wall one spacing thick splits clearly only over more neighbours, and a looser split counts
+#: where the region is bimodal (kurtosis up to 2.3: one noisy sheet gives about 3). Measured at
+#: 0.3% noise (10k points), share of the points with evidence and its accuracy: plates one
+#: spacing thick 0.35 -> 0.97 at 0.95 -> 0.94 (the noise puts about 5% of the points past the
+#: mid-surface), bent sheets 0.38 -> 0.96, combs 0.07 -> 0.64. Noisy meshes, where the default
+#: rule speaks on at most 0.007 of the points, would get 1-3% at 50-70% right: they keep it.
+NOISY_WALL_K = 80
+NOISY_WALL_SHARE = 0.03
+NOISY_SIDE_OPTIONS = {"loose_separation": 2.5, "max_kurtosis": 2.3}
 #: Side evidence at least this strong counts in `wall_faces` (the rule is about 99% right there).
 WALL_EVIDENCE = 0.6
 #: A face is flipped when at least this share of its neighbours with strong evidence agree with it.
@@ -414,7 +425,8 @@ GROW_SHARE = 0.1
 GROW_PARALLEL = 0.3
 
 
-def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True):
+def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True,
+               noisy=False):
     """Orient both faces of thin walls: the side of the mid-surface, wall or gap by the winding number.
 
     Propagation can give both faces of a wall one or two spacings thick the same sign: their
@@ -462,6 +474,10 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
         Least share of agreeing neighbours among those with strong evidence, in (0, 1].
     grow : bool, optional
         Run step 3.
+    noisy : bool, optional
+        The cloud is noisy: where the rule speaks on at least `NOISY_WALL_SHARE` of the points
+        (thin walls, not a noisy single surface), it is rerun over `NOISY_WALL_K` neighbours
+        with `NOISY_SIDE_OPTIONS` (`knn`, when given, is used if it is that wide).
 
     Returns
     -------
@@ -494,6 +510,8 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
             raise ValueError(f"{name} must be a number in (0, 1], got {value!r}")
     if not isinstance(grow, (bool, np.bool_)):
         raise TypeError(f"grow must be True or False, got {grow!r}")
+    if not isinstance(noisy, (bool, np.bool_)):
+        raise TypeError(f"noisy must be True or False, got {noisy!r}")
     n = len(points)
     k = _int(k, "k", 12)
     if knn is None and n >= 12:
@@ -501,6 +519,9 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
 
         knn = _core.knn(np.ascontiguousarray(points), min(k, n))
     evidence = side_evidence(points, normals, knn, k=k)
+    if noisy and n >= NOISY_WALL_K and np.mean(evidence != 0) >= NOISY_WALL_SHARE:
+        wide = knn if knn is not None and np.shape(knn)[1] >= NOISY_WALL_K else None
+        evidence = side_evidence(points, normals, wide, k=NOISY_WALL_K, **NOISY_SIDE_OPTIONS)
     out = np.array(normals, dtype=np.float64)
     flipped = np.zeros(n, dtype=bool)
     if n < 12:
