@@ -39,6 +39,25 @@ def test_confidence_is_low_where_the_orientation_is_wrong():
     assert wrong[bottom].sum() >= 0.3 * wrong.sum()
 
 
+def test_wall_and_stack_evidence_move_the_confidence():
+    from dipole_rs.pipeline import _by_thin_walls
+
+    conf = np.array([0.47, 0.47, 0.9, 0.9, 0.9])
+    # A face the field had wrong but the side rule backs; a stack's middle face the side rule
+    # misreads but its relations hold; a face both say is wrong; a point near a noisy wall's
+    # mid-surface; one far from it.
+    side = np.array([0.9, -0.4, -0.9, 0.1, 0.9])
+    agreement = np.array([0.0, 1.0, -1.0, 0.0, 0.0])
+    weight = np.array([0.0, 24.0, 24.0, 0.0, 0.0])
+    clean = _by_thin_walls(conf, side, agreement, weight, noisy=False)
+    assert np.allclose(clean, [0.95, 1.0, 0.0, 0.9, 0.95])
+    # Noisy: every point the side rule speaks on is capped by its distance from the mid-surface.
+    noisy = _by_thin_walls(conf, side, agreement, weight, noisy=True)
+    assert np.allclose(noisy, [0.95, 0.5 + 0.5 * 0.4 / 0.9, 0.0, 0.5 + 0.5 * 0.1 / 0.9, 0.95])
+    # Few relations: the side rule speaks.
+    assert np.isclose(_by_thin_walls(conf[1:2], side[1:2], agreement[1:2], np.array([2.0]), noisy=False)[0], 0.47 * 0.6)
+
+
 def test_orient_detailed_reports_stages_and_counts(sphere):
     result = dipole_rs.orient_detailed(sphere[0], network=False)
     assert isinstance(result, dipole_rs.Orientation)

@@ -490,15 +490,24 @@ def _confidence(field_cos, field_strength, neighbour_agreement, net_confidence):
 
 
 #: Relations (`dipole_rs.stacks`, weighted) a point needs for their agreement to count in its
-#: confidence: a few same-sheet neighbours, or one across and a couple on its sheet.
+#: confidence (a few same-sheet neighbours, or one across and a couple on its sheet), and the
+#: weight at which it counts fully.
 RELATION_WEIGHT_MIN = 4.0
+RELATION_WEIGHT_FULL = 24.0
+#: Wall or stack evidence above this for a point's final sign raises its confidence to
+#: ``1/2 + e/2`` whichever stage set the sign (the field of a thin wall's other face says the
+#: opposite: the right faces of the bench's clean walls sat at 0.47, below most wrong points).
+WALL_BACKING = 0.5
 
 
 def _wall_evidence(side, agreement, relation_weight):
-    """(n,) evidence in [-1, 1] for the final signs from the wall and stack stages: the side of
-    the wall's mid-surface where it speaks, else the agreement of the stack relations."""
+    """(n,) evidence in [-1, 1] for the final signs from the wall and stack stages: the
+    agreement of the stack relations where a point has them (scaled by their weight up to
+    `RELATION_WEIGHT_FULL`), else the side of the wall's mid-surface. In a stack the middle
+    faces have a sheet on either side and the side rule misreads them (right points at
+    -0.2 to -0.6 on noisy slabs), while their relations hold."""
     related = relation_weight >= RELATION_WEIGHT_MIN
-    return np.where(side != 0, side, np.where(related, agreement, 0.0))
+    return np.where(related, agreement * np.minimum(1.0, relation_weight / RELATION_WEIGHT_FULL), side)
 
 
 def _after_wall_stages(conf, flipped, side, agreement, relation_weight):
@@ -510,12 +519,27 @@ def _after_wall_stages(conf, flipped, side, agreement, relation_weight):
     return np.where(flipped, np.maximum(1.0 - conf, backing), conf)
 
 
-def _against_thin_walls(conf, side, agreement, relation_weight):
-    """`conf` lowered where the side of a thin wall's mid-surface (`thin.side_evidence`, relative
-    to the final normals) or the stack relations (`dipole_rs.stacks`) say the sign is wrong: a
-    face the wall rule could not fix (three sheets, a gap it took for a wall) can still have a
-    firm field behind it."""
-    return conf * (1.0 - np.clip(-_wall_evidence(side, agreement, relation_weight), 0.0, 1.0))
+def _by_thin_walls(conf, side, agreement, relation_weight, noisy):
+    """`conf` moved by the wall and stack evidence about the final signs (`_wall_evidence`):
+
+    * lowered where it says the sign is wrong: a face the wall rule could not fix (three
+      sheets, a gap it took for a wall) can still have a firm field behind it;
+    * raised to ``1/2 + e/2`` where it backs the sign by more than `WALL_BACKING`;
+    * on a `noisy` cloud, capped at ``1/2 + 1/2 |side| / 0.9`` where the side rule speaks:
+      a point near a wall's mid-surface may have been sampled on either face (plates one
+      spacing thick at 0.3% noise: about 5% of the points lie past the mid-surface).
+
+    On the bench's clouds (bench/confidence.py) these took the points at 0.9 and above from
+    99.19% to 99.47% right and the share of the wrong points in the bottom 5% from 0.26 to 0.51."""
+    evidence = _wall_evidence(side, agreement, relation_weight)
+    conf = conf * (1.0 - np.clip(-evidence, 0.0, 1.0))
+    conf = np.where(evidence > WALL_BACKING, np.maximum(conf, 0.5 + 0.5 * np.clip(evidence, 0.0, 1.0)), conf)
+    if noisy:
+        from .thin import SIDE_RELIABILITY
+
+        near = np.minimum(1.0, np.abs(side) / SIDE_RELIABILITY)
+        conf = np.where(side != 0, np.minimum(conf, 0.5 + 0.5 * near), conf)
+    return conf
 
 
 def _with_hints(conf, evidence):
@@ -718,8 +742,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
             # clouds: auto_k picks 35-60).
             graph = cloud.knn
+            noisy_walls = _noise(unit_points, out, graph) >= CLEAN_NOISE
             out, wall_flips, side = wall_faces(unit_points, out, graph if cloud.k >= DEFAULT_K else None,
-                                               noisy=_noise(unit_points, out, graph) >= CLEAN_NOISE)
+                                               noisy=noisy_walls)
         from .stacks import stack_consistency
 
         with clock("stacks"):
@@ -746,7 +771,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             if prior is not None:
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
             if side is not None:  # a guessed (implied) hint does not outweigh a wall's side
-                conf = _against_thin_walls(conf, side, agreement, relation_weight)
+                conf = _by_thin_walls(conf, side, agreement, relation_weight, noisy_walls)
     stats = {
         "k": int(cloud.k),
         "oriented_points": len(points),

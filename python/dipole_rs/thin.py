@@ -48,6 +48,9 @@ import numpy as np
 
 __all__ = ["side_evidence", "wall_faces", "DEFAULT_K"]
 
+#: `side_evidence`'s largest magnitude by default: below `hints.CERTAIN`, so that propagation
+#: can still overrule it.
+SIDE_RELIABILITY = 0.9
 #: Neighbours per point when no kNN graph is given: a wall one spacing thick still has about
 #: 15 of them on the other face.
 DEFAULT_K = 40
@@ -70,7 +73,7 @@ def side_evidence(
     full_margin=2.0,
     min_voters=4,
     full_voters=8,
-    reliability=0.9,
+    reliability=SIDE_RELIABILITY,
     loose_separation=3.0,
     max_kurtosis=2.0,
     min_support=0.5,
