@@ -373,7 +373,7 @@ def test_orient_gets_a_noisy_stack_one_spacing_apart(monkeypatch):
     assert outward()[0] < right - 0.2
     monkeypatch.undo()
     monkeypatch.setattr(pipeline, "NOISY_STACK_SURE", 0.0)  # no wide normals
-    assert outward()[0] < right - 0.1
+    assert outward()[0] < right - 0.05
 
 
 def test_stack_consistency_takes_a_given_noise():

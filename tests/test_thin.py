@@ -274,6 +274,22 @@ def test_noisy_options_speak_on_most_of_a_noisy_plate_one_spacing_thick():
         thin.wall_faces(points, both_up, noisy="yes")
 
 
+def test_orient_uses_the_noisy_wall_steps(monkeypatch):
+    # A noisy plate one spacing thick: the wider side rule and the flips of the points it puts
+    # on the other face (`orient` on a noisy cloud whose walls the rule sees) against neither.
+    import dipole_rs
+
+    points, truth = _plate(walls=1.0, n=8000, noise=0.003, seed=3)
+
+    def outward():
+        return _outward(dipole_rs.orient(points, network=False), truth)
+
+    both = outward()
+    assert both > 0.93
+    monkeypatch.setattr(thin, "NOISY_WALL_SHARE", 2.0)  # never seen as walls: neither step
+    assert outward() < both - 0.01
+
+
 def test_components_of_a_mask():
     # Two rows of points along x, far apart in y: two pieces; a piece under the minimum drops.
     x = np.arange(30.0)

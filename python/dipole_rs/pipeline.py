@@ -572,27 +572,33 @@ STACKED_TIGHT_BAND = 0.05
 #: apart 0.63 -> 0.92).
 STACKED_BAND = 0.2
 STACKED_FIT_BAND = 0.25
-#: A noisy cloud (the tight test fails) is a stack when own-sheet normals over
-#: `NOISY_STACK_NEIGHBOURS` neighbours (`NOISY_SHEET_PASSES` passes) give at least
+#: A noisy cloud (the tight test fails, or the jets see noise at auto_k 20) is a stack when
+#: own-sheet normals over `NOISY_STACK_NEIGHBOURS` neighbours (`NOISY_SHEET_PASSES` consistency
+#: passes, `NOISY_SHEET_SMOOTHING` smoothing passes over each point's own sheet) give at least
 #: `NOISY_STACK_ACROSS` of the points a face across a gap (`stacks.across_share`), and at least
 #: `NOISY_STACK_GAIN` more of them than the jets do. Measured at 0.3-0.6% noise (10k points):
 #: stacks 1-2 spacings apart 0.52-0.81 against the jets' 0.11-0.36; single walls and plates
 #: 0.33-0.52, within 0.05 of the jets; noisy meshes 0.06-0.34, at most 0.03 above the jets.
 #: Those normals are looked for only where the first own-sheet planes (30 neighbours, no
-#: passes) give `NOISY_STACK_PROBE` of the points a face across (stacks 1.5-2 spacings apart
-#: at 0.3% noise 0.24-0.47, fins one spacing apart 0.18, where the turn below failed; noisy
-#: meshes at most 0.064). A noisy stack then gets the stack pass of a clean cloud (pieces
-#: that keep across pairs apart, tree signs and turns): fins 1.5 spacings apart 0.77 -> 0.96.
+#: passes) give `NOISY_STACK_PROBE` of the points a face across (noisy walls and stacks at
+#: 0.3% noise 0.07-0.60, slabs one spacing apart 0.09, fins 0.18; noisy meshes at most 0.056).
+#: A noisy stack then gets the stack pass of a clean cloud (pieces that keep across pairs
+#: apart, tree signs from the wall rule's side evidence, and turns): fins 1.5 spacings apart
+#: 0.77 -> 0.97. Four consistency passes rather than two: fins one spacing apart, normals more
+#: than 60 degrees off 22% -> 16% and 0.86 -> 0.90 outward (six: slabs one spacing apart
+#: 0.96 -> 0.85).
 NOISY_STACK_PROBE = 0.08
 NOISY_STACK_NEIGHBOURS = 60
-NOISY_SHEET_PASSES = 2
+NOISY_SHEET_PASSES = 4
 NOISY_SHEET_SMOOTHING = 2
 #: Where those normals give fewer than `NOISY_STACK_SURE` of the points a face across, wide
 #: ones (`stacks.wide_sheet_normals`) replace them if they give `NOISY_WIDE_MARGIN` more.
-#: Measured (0.3% noise): slabs one spacing apart 0.48 -> 0.68 (own-sheet normals more than
-#: 30 degrees off 22% -> 4%); fins one spacing apart 0.62 (kept: wide planes mix their 16
-#: sheets); slabs 1.5 spacings apart 0.77 (kept).
-NOISY_STACK_SURE = 0.6
+#: Measured (0.3% noise, two consistency passes): slabs one spacing apart 0.48 -> 0.68
+#: (own-sheet normals more than 30 degrees off 22% -> 4%); fins one spacing apart 0.62 (kept:
+#: wide planes mix their 16 sheets, 0.50); slabs 1.5 spacings apart 0.77 (kept). With four
+#: passes a synthetic stack of four noisy sheets one spacing apart reaches 0.60 (12% off)
+#: against the wide normals' 0.69 (none off): hence 0.7.
+NOISY_STACK_SURE = 0.7
 NOISY_WIDE_MARGIN = 0.05
 NOISY_STACK_ACROSS = 0.45
 NOISY_STACK_GAIN = 0.15
@@ -736,7 +742,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # height field that is one sheet (terrain) rather than a thin part seen from both sides.
     if thin_walls and (prior is None or (implied is not None and implied[0] == "up"
                                          and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)):
-        from .thin import DEFAULT_K, wall_faces
+        from .thin import DEFAULT_K, NOISY_WALL_SHARE, wall_faces
 
         with clock("thin walls"):
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
@@ -760,6 +766,14 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             out, stack_flips, agreement, relation_weight = stack_consistency(
                 unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(), **stack_options)
         side = np.where(stack_flips, -side, side)  # relative to the final normals
+        if noisy_walls and np.mean(side != 0) >= NOISY_WALL_SHARE:
+            # Noisy walls: a point that the side rule puts on the other face takes that face's
+            # sign where no stack relation speaks, however near the mid-surface (the growth
+            # and the regions leave such points as propagation had them).
+            weak = (side < 0) & (relation_weight < RELATION_WEIGHT_MIN)
+            out = np.where(weak[:, None], -out, out)
+            side = np.where(weak, -side, side)
+            wall_flips = wall_flips ^ weak
     conf = None
     if confidence:
         with clock("confidence"):
