@@ -597,9 +597,11 @@ NOISY_SHEET_SMOOTHING = 2
 #: (own-sheet normals more than 30 degrees off 22% -> 4%); fins one spacing apart 0.62 (kept:
 #: wide planes mix their 16 sheets, 0.50); slabs 1.5 spacings apart 0.77 (kept). With four
 #: passes a synthetic stack of four noisy sheets one spacing apart reaches 0.60 (12% off)
-#: against the wide normals' 0.69 (none off): hence 0.7.
+#: against the wide normals' 0.69 (none off): hence 0.7. The margin: trays 2 spacings thick
+#: gain 0.06 from wide normals that mix their walls and bottom (22% off against 7%), the slabs
+#: 0.10 and the synthetic stack 0.09.
 NOISY_STACK_SURE = 0.7
-NOISY_WIDE_MARGIN = 0.05
+NOISY_WIDE_MARGIN = 0.08
 NOISY_STACK_ACROSS = 0.45
 NOISY_STACK_GAIN = 0.15
 
