@@ -369,6 +369,8 @@ def test_orient_gets_a_noisy_stack_one_spacing_apart(monkeypatch):
 
     right, stats = outward()
     assert right > 0.95 and stats["noisy_stack"] and stats["stack_flips"] > 0
+    first = dipole_rs.orient(points, network=False)
+    assert np.array_equal(first, dipole_rs.orient(points, network=False))  # deterministic
     monkeypatch.setattr(dipole_rs.stacks, "NOISY_STACK_NOISE", 10.0)  # the measured noise: the pass is skipped
     assert outward()[0] < right - 0.2
     monkeypatch.undo()

@@ -51,7 +51,7 @@ from . import _core, hints
 from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
 from .refine import _graph, _noise
 
-__all__ = ["across_share", "sheet_normals", "stack_consistency"]
+__all__ = ["across_share", "sheet_normals", "stack_consistency", "wide_sheet_normals"]
 
 #: The relations' defaults (`stack_consistency`, `across_share`): least ``|n_i . n_j|`` of related
 #: points; in point spacings, the same-sheet band, where the face across may begin and end, and
