@@ -51,9 +51,9 @@ def test_wall_and_stack_evidence_move_the_confidence():
     weight = np.array([0.0, 24.0, 24.0, 0.0, 0.0])
     clean = _by_thin_walls(conf, side, agreement, weight, noisy=False)
     assert np.allclose(clean, [0.95, 1.0, 0.0, 0.9, 0.95])
-    # Noisy: every point the side rule speaks on is capped by its distance from the mid-surface.
+    # Noisy: where the side rule is the evidence, its distance from the mid-surface caps it.
     noisy = _by_thin_walls(conf, side, agreement, weight, noisy=True)
-    assert np.allclose(noisy, [0.95, 0.5 + 0.5 * 0.4 / 0.9, 0.0, 0.5 + 0.5 * 0.1 / 0.9, 0.95])
+    assert np.allclose(noisy, [0.95, 1.0, 0.0, 0.5 + 0.5 * 0.1 / 0.9, 0.95])
     # Few relations: the side rule speaks.
     assert np.isclose(_by_thin_walls(conf[1:2], side[1:2], agreement[1:2], np.array([2.0]), noisy=False)[0], 0.47 * 0.6)
 

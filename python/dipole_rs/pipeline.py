@@ -525,12 +525,14 @@ def _by_thin_walls(conf, side, agreement, relation_weight, noisy):
     * lowered where it says the sign is wrong: a face the wall rule could not fix (three
       sheets, a gap it took for a wall) can still have a firm field behind it;
     * raised to ``1/2 + e/2`` where it backs the sign by more than `WALL_BACKING`;
-    * on a `noisy` cloud, capped at ``1/2 + 1/2 |side| / 0.9`` where the side rule speaks:
-      a point near a wall's mid-surface may have been sampled on either face (plates one
-      spacing thick at 0.3% noise: about 5% of the points lie past the mid-surface).
+    * on a `noisy` cloud, capped at ``1/2 + 1/2 |side| / 0.9`` where the side rule is the
+      evidence (it speaks and no stack relations do): a point near a wall's mid-surface may
+      have been sampled on either face (plates one spacing thick at 0.3% noise: about 5% of
+      the points lie past the mid-surface). In a stack, the middle faces' side says nothing.
 
     On the bench's clouds (bench/confidence.py) these took the points at 0.9 and above from
-    99.19% to 99.47% right and the share of the wrong points in the bottom 5% from 0.26 to 0.51."""
+    99.19% to 99.54% right and the share of the wrong points in the bottom 5% from 0.26 to 0.54
+    (capping the stacks' points too: 0.50)."""
     evidence = _wall_evidence(side, agreement, relation_weight)
     conf = conf * (1.0 - np.clip(-evidence, 0.0, 1.0))
     conf = np.where(evidence > WALL_BACKING, np.maximum(conf, 0.5 + 0.5 * np.clip(evidence, 0.0, 1.0)), conf)
@@ -538,7 +540,8 @@ def _by_thin_walls(conf, side, agreement, relation_weight, noisy):
         from .thin import SIDE_RELIABILITY
 
         near = np.minimum(1.0, np.abs(side) / SIDE_RELIABILITY)
-        conf = np.where(side != 0, np.minimum(conf, 0.5 + 0.5 * near), conf)
+        by_side = (side != 0) & (relation_weight < RELATION_WEIGHT_MIN)
+        conf = np.where(by_side, np.minimum(conf, 0.5 + 0.5 * near), conf)
     return conf
 
 
