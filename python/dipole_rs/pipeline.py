@@ -773,11 +773,13 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         side = np.where(stack_flips, -side, side)  # relative to the final normals
         if noisy_walls and np.mean(side != 0) >= NOISY_WALL_SHARE:
             # Noisy walls: a point that the side rule puts on the other face takes that face's
-            # sign where no stack relation speaks, however near the mid-surface (the growth
-            # and the regions leave such points as propagation had them).
-            weak = (side < 0) & (relation_weight < RELATION_WEIGHT_MIN)
+            # sign, however near the mid-surface, where no stack relation speaks or where its
+            # relations too say the sign is wrong (the growth and the regions leave such
+            # points as propagation had them).
+            weak = (side < 0) & ((relation_weight < RELATION_WEIGHT_MIN) | (agreement < 0))
             out = np.where(weak[:, None], -out, out)
             side = np.where(weak, -side, side)
+            agreement = np.where(weak, -agreement, agreement)  # its partners keep their signs
             wall_flips = wall_flips ^ weak
     conf = None
     if confidence:
