@@ -79,7 +79,7 @@ def _parser():
     network.add_argument("--no-network", action="store_true",
                          help="the network-free rule only (faster, no model)")
     parser.add_argument("--no-refine", action="store_true",
-                        help="skip the winding-number refinement after propagation")
+                        help="skip the winding-number refinement after propagation and the winding-slope test after the thin-wall stages")
     parser.add_argument("--no-thin-walls", action="store_true",
                         help="skip the thin-wall rule (faces of walls one or two spacings thick)")
     parser.add_argument("--k", type=int, default=None, metavar="K",

@@ -70,7 +70,9 @@ class Orientation:
     stats : dict
         Counts from the stages: ``points``, ``oriented_points`` (representatives on large
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
-        ``global_flip``, ``mean_winding``; and ``implied_hint`` when an open cloud without
+        ``global_flip``, ``mean_winding``, ``refine_flips``, ``wall_flips``, ``stack_flips``,
+        ``slope_flips`` (points each of those stages flipped), ``sheet_normals``,
+        ``noisy_stack``; and ``implied_hint`` when an open cloud without
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
         ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
         sensor (`hints.check_visibility`: too many points hidden behind others from it), with
@@ -264,7 +266,9 @@ def orient_detailed(
         After propagation, flip the pieces of a closed cloud that keep its winding number off
         the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never
         a point a hint is certain about (default True; open clouds, whose mean winding number
-        is at most 0.25, are left as they are).
+        is at most 0.25, are left as they are); and, after the thin-wall stages, flip each
+        point whose normal points up the slope of the whole cloud's winding number
+        (`dipole_rs.refine.winding_slope`; not where a hint decides).
     thin_walls : bool, optional
         Then flip the face of a thin wall (one or two spacings thick) that took its other
         face's sign, where the side of the local mid-surface says so (`dipole_rs.thin`): each
@@ -608,6 +612,19 @@ NOISY_WIDE_MARGIN = 0.08
 NOISY_STACK_ACROSS = 0.45
 NOISY_STACK_GAIN = 0.15
 
+#: Neighbours among which `refine.winding_slope` looks for other sheets (at most the cloud's k).
+SLOPE_NEIGHBOURS = 20
+#: ... and the opening angle of its tree: the bench's clouds came out the same at 0.8 as at 0.5
+#: (to 0.0001 per set), at about two thirds of the time.
+SLOPE_THETA = 0.8
+#: Confidence is capped at ``1/2 + 1/2 * margin / SLOPE_SURE_MARGIN`` by the winding slope's
+#: margin (`refine.winding_slope`: the winding number behind a point less the one ahead), and a
+#: sign the slope set takes that value. On the bench's clouds (bench/confidence.py, pooled)
+#: 0.15 took the points at 0.9 and above from 99.54% to 99.58% right and the share of the wrong
+#: points in the bottom 5% from 0.514 to 0.531, with 83% of the points at 0.9 and above
+#: instead of 84% (0.2: 99.60% and 0.535, with 81%).
+SLOPE_SURE_MARGIN = 0.15
+
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
 NO_NESTING = (-1e300, 1e300)
@@ -781,6 +798,18 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             side = np.where(weak, -side, side)
             agreement = np.where(weak, -agreement, agreement)  # its partners keep their signs
             wall_flips = wall_flips ^ weak
+    slope_flips = None
+    if refine and prior is None:
+        # Last, the pointwise test against the winding number of the whole oriented cloud:
+        # single points and narrow strips (the sides and edges of thin parts) that the stages
+        # above left facing inward. Not where a hint decides (an open view's winding number
+        # is the hint's business).
+        from .refine import winding_slope
+
+        with clock("winding slope"):
+            out, slope_flips, slope_margin = winding_slope(
+                unit_points, out, areas=cloud.areas, neighbours=cloud.knn[:, :SLOPE_NEIGHBOURS + 1],
+                theta=SLOPE_THETA, return_margin=True)
     conf = None
     if confidence:
         with clock("confidence"):
@@ -793,6 +822,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 conf = _with_hints(conf, prior * np.sign(np.einsum("ij,ij->i", out, coherent)))
             if side is not None:  # a guessed (implied) hint does not outweigh a wall's side
                 conf = _by_thin_walls(conf, side, agreement, relation_weight, noisy_walls)
+            if slope_flips is not None:
+                # A sign that the winding number's slope barely backs is not sure; one that it
+                # set has its margin alone to go by.
+                by_slope = 0.5 + 0.5 * np.clip(slope_margin / SLOPE_SURE_MARGIN, 0.0, 1.0)
+                conf = np.where(slope_flips, by_slope, np.minimum(conf, by_slope))
     stats = {
         "k": int(cloud.k),
         "oriented_points": len(points),
@@ -807,6 +841,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "sheet_normals": bool(sheets),
         "noisy_stack": bool(noisy_stack),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
+        "slope_flips": 0 if slope_flips is None else int(slope_flips.sum()),
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}

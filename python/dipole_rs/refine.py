@@ -42,7 +42,7 @@ import numpy as np
 from . import _core
 from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
 
-__all__ = ["refine"]
+__all__ = ["refine", "winding_slope"]
 
 #: A cloud whose median on-surface winding number is under this is treated as open and left
 #: alone: closed clouds measured 0.37-0.52 (1k to 10k points, noise up to 0.6%), open sheets
@@ -227,6 +227,134 @@ def refine(
         signs[kept] *= -1
         flips[kept] ^= True
     return (unit * signs[:, None]).astype(np.float32), flips
+
+
+#: `winding_slope`: the step along each normal, in spacings, where no other sheet is near; the
+#: share of the distance to the nearest other sheet that the step takes where one is (so the
+#: step stays within a wall or a gap), and the shortest step.
+SLOPE_STEP = 1.0
+SLOPE_GAP_SHARE = 0.45
+SLOPE_MIN_STEP = 0.3
+#: A neighbour lies on another sheet when it is this many spacings off the point's tangent
+#: plane and its normal within `SLOPE_PARALLEL` of parallel (|cos|).
+SLOPE_SHEET_GAP = 0.7
+SLOPE_PARALLEL = 0.8
+
+
+def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
+                  return_margin=False):
+    """Flip the points whose normal points up the winding number's slope.
+
+    The generalised winding number ``w`` of an oriented cloud falls from about 1 inside to 0
+    outside across the surface, so an outward normal points down its slope. Each point's
+    sign is tested by ``w`` a step in front of the point and a step behind it (along its
+    normal): where it is higher in front, the normal points inward and is flipped. The step
+    is one spacing, or 0.45 of the distance to the nearest other sheet among the point's
+    neighbours (a neighbour at least 0.7 spacings off its tangent plane, within 37 degrees
+    of parallel), at least 0.3 spacings: a step must not reach across a wall or a gap one or
+    two spacings wide. One pass, all points tested against the same field.
+
+    Unlike `refine`, which moves whole pieces towards the on-surface level of a closed cloud,
+    this is a pointwise test that also holds on open surfaces: it mends the single points and
+    narrow strips that propagation leaves wrong (the sides of thin parts and their edges,
+    sparse detail). On the bench's clouds (``bench/accuracy.py``, 10k points, 1k for
+    sparse-1k), after every other stage: clean 0.9967 -> 0.9970, 0.3% noise 0.9922 ->
+    0.9931, 0.6% 0.9910 -> 0.9918, sparse 0.9867 -> 0.9889, thin walls 0.9818 -> 0.9856
+    (combs two spacings thick 0.956 -> 0.972, fins 0.946 -> 0.964).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    normals : (n, 3) array_like of float
+        Oriented normals (normalised here; zero rows are an error).
+    areas : (n,) array_like of float, optional
+        Area each point stands for (>= 0), as in `refine`.
+    neighbours : (n, m) array_like of int, optional
+        A kNN graph to reuse (each point's nearest neighbours, itself first); built from `k`
+        when omitted.
+    k : int, optional
+        Neighbours searched for the other sheets (>= 2), when `neighbours` is not given.
+    softening : float, optional
+        Plummer softening of the winding number, in spacings (the square root of the median
+        area).
+    theta : float, optional
+        Opening angle of the Barnes-Hut tree, in [0, 1).
+    protect : (n,) array_like of bool, optional
+        Points that keep their sign.
+    return_margin : bool, optional
+        Also return each point's margin.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        Unit normals, the flipped points negated.
+    flips : (n,) bool
+    margin : (n,) float64
+        Only with ``return_margin=True``: the winding number (of the cloud as given) behind
+        each point less the one ahead of it, along its returned normal (>= 0 but at protected
+        points; near 0 the test could barely tell).
+
+    Examples
+    --------
+    A sphere with 30 scattered points turned inward:
+
+    >>> import numpy as np
+    >>> from dipole_rs.refine import winding_slope
+    >>> i = np.arange(2000) + 0.5
+    >>> z = 1 - 2 * i / 2000
+    >>> t = np.pi * (3 - 5 ** 0.5) * i
+    >>> outward = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
+    >>> wrong = np.zeros(2000, dtype=bool); wrong[::67] = True
+    >>> fixed, flips = winding_slope(outward, np.where(wrong[:, None], -outward, outward))
+    >>> bool(np.array_equal(flips, wrong)), bool(np.all(np.einsum("ij,ij->i", fixed, outward) > 0))
+    (True, True)
+    """
+    points = as_rows(points, "points")
+    n = len(points)
+    unit = unit_rows(normals, n)
+    k = positive_int(k, "k", minimum=2)
+    softening = non_negative_float(softening, "softening")
+    theta = non_negative_float(theta, "theta", below=1.0)
+    if areas is not None:
+        areas = as_vector(areas, "areas", n)
+        if (areas < 0).any():
+            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
+    if neighbours is not None:
+        neighbours = _graph(neighbours, n)
+    protected = np.zeros(n, dtype=bool)
+    if protect is not None:
+        protected = np.asarray(protect)
+        if protected.dtype != np.bool_ or protected.shape != (n,):
+            raise ValueError(f"protect must be a boolean array of shape ({n},), got {protected.dtype} {protected.shape}")
+    if not isinstance(return_margin, (bool, np.bool_)):
+        raise TypeError(f"return_margin must be True or False, got {return_margin!r:.60}")
+    flips = np.zeros(n, dtype=bool)
+
+    def result(normals, flips, margin):
+        return (normals, flips, margin) if return_margin else (normals, flips)
+
+    if n < 4:
+        return result(unit, flips, np.zeros(n))
+    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
+    if areas is None:
+        far = points[neighbours[:, -1]]
+        areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
+    spacing = float(np.sqrt(np.median(areas)))
+    if not spacing > 0:
+        return result(unit, flips, np.zeros(n))
+    near = neighbours[:, 1:]
+    height = np.abs(np.einsum("ij,ikj->ik", unit, points[near] - points[:, None, :])) / spacing
+    parallel = np.abs(np.einsum("ij,ikj->ik", unit, unit[near])) >= SLOPE_PARALLEL
+    nearest_sheet = np.where(parallel & (height > SLOPE_SHEET_GAP), height, np.inf).min(axis=1)
+    step = np.clip(SLOPE_GAP_SHARE * nearest_sheet, SLOPE_MIN_STEP, SLOPE_STEP) * spacing
+    offsets = step[:, None] * unit
+    soft = softening * spacing
+    # One tree for both query sets.
+    level = _core.winding_number(np.concatenate([points + offsets, points - offsets]), points, unit, areas,
+                                 theta=theta, softening=soft)
+    margin = level[n:] - level[:n]
+    flips = (margin < 0) & ~protected
+    return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
 
 
 #: Automatic softening: this many times the noise (`_noise`), clipped to this range, in

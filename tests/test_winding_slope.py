@@ -1,0 +1,182 @@
+"""dipole_rs.refine.winding_slope: the pointwise test against the winding number's slope."""
+
+import numpy as np
+import pytest
+
+import dipole_rs
+from dipole_rs import refine as refine_module
+from dipole_rs.refine import winding_slope
+
+
+def fibonacci_sphere(n=3000):
+    i = np.arange(n) + 0.5
+    z = 1 - 2 * i / n
+    t = np.pi * (3 - 5 ** 0.5) * i
+    points = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
+    return points, points.copy()
+
+
+def slab(gap_spacings=1.5, side=40, seed=0):
+    """Two square sheets of a box ``gap_spacings`` point spacings thick, each facing away from
+    the other (a wall; the rim is left open), with a little jitter."""
+    rng = np.random.default_rng(seed)
+    g = np.stack(np.meshgrid(np.arange(side, dtype=float), np.arange(side, dtype=float)), axis=-1).reshape(-1, 2)
+    top = np.c_[g, np.full(len(g), gap_spacings / 2)]
+    bottom = np.c_[g, np.full(len(g), -gap_spacings / 2)]
+    points = np.vstack([top, bottom]) + rng.normal(0, 0.02, (2 * len(g), 3))
+    normals = np.vstack([np.tile([0.0, 0, 1], (len(g), 1)), np.tile([0.0, 0, -1], (len(g), 1))])
+    return points, normals
+
+
+def test_scattered_wrong_points_on_a_sphere_are_flipped():
+    points, outward = fibonacci_sphere()
+    wrong = np.zeros(len(points), dtype=bool)
+    wrong[::37] = True
+    fixed, flips = winding_slope(points, np.where(wrong[:, None], -outward, outward))
+    assert np.array_equal(flips, wrong)
+    assert np.allclose(fixed, outward)
+
+
+def test_right_normals_are_left_alone():
+    points, outward = fibonacci_sphere()
+    fixed, flips = winding_slope(points, outward * 3.0)  # lengths are ignored
+    assert not flips.any() and np.allclose(fixed, outward)
+
+
+def test_works_on_an_open_sheet():
+    # A single open sheet: the winding number is about 1/2 on it and falls along the normal.
+    rng = np.random.default_rng(1)
+    points = np.c_[rng.uniform(0, 40, (3000, 2)), rng.normal(0, 0.02, 3000)]
+    up = np.tile([0.0, 0, 1], (3000, 1))
+    wrong = rng.random(3000) < 0.03
+    interior = np.all((points[:, :2] > 3) & (points[:, :2] < 37), axis=1)
+    fixed, flips = winding_slope(points, np.where(wrong[:, None], -up, up))
+    assert np.array_equal(flips[interior], wrong[interior])
+
+
+def test_the_step_stays_inside_a_thin_wall():
+    # Faces 1.5 spacings apart: a fixed step of a spacing would reach past the mid-surface
+    # from points whose normals are right; the step shortened by the other sheet does not.
+    points, normals = slab(1.5)
+    wrong = np.zeros(len(points), dtype=bool)
+    wrong[::29] = True
+    _, flips = winding_slope(points, np.where(wrong[:, None], -normals, normals))
+    inner = np.all((points[:, :2] > 4) & (points[:, :2] < 35), axis=1)
+    assert np.array_equal(flips[inner], wrong[inner])
+
+
+def two_slabs():
+    """Two slabs one spacing thick, one spacing apart (four sheets at z = 0, 1, 2, 3)."""
+    lower, lower_normals = slab(1.0, seed=1)
+    upper, upper_normals = slab(1.0, seed=2)
+    return np.vstack([lower + [0, 0, 0.5], upper + [0, 0, 2.5]]), np.vstack([lower_normals, upper_normals])
+
+
+@pytest.mark.parametrize("fixed_step", [False, True])
+def test_the_step_stays_inside_a_stack(monkeypatch, fixed_step):
+    # A face of the lower slab facing the gap: a step of 1.5 spacings ahead lands inside the
+    # upper slab (winding number about 1), one behind lands above the lower slab's other face
+    # (about 0), so right points would be flipped. The step shortened by the nearest other
+    # sheet (one spacing away) stays in the gap and in the slab.
+    points, normals = two_slabs()
+    if fixed_step:
+        monkeypatch.setattr(refine_module, "SLOPE_GAP_SHARE", 100.0)
+        monkeypatch.setattr(refine_module, "SLOPE_STEP", 1.5)
+    _, flips = winding_slope(points, normals)
+    inner = np.all((points[:, :2] > 4) & (points[:, :2] < 35), axis=1)
+    if fixed_step:
+        assert flips[inner].mean() > 0.2
+    else:
+        assert not flips[inner].any()
+
+
+def test_protected_points_keep_their_sign():
+    points, outward = fibonacci_sphere()
+    wrong = np.zeros(len(points), dtype=bool)
+    wrong[::37] = True
+    protect = wrong.copy()
+    protect[::74] = False
+    fixed, flips = winding_slope(points, np.where(wrong[:, None], -outward, outward), protect=protect)
+    assert np.array_equal(flips, wrong & ~protect)
+
+
+def test_a_given_graph_and_areas_are_used_like_the_built_ones():
+    points, outward = fibonacci_sphere(2000)
+    normals = outward.copy()
+    normals[::41] *= -1
+    from dipole_rs import _core
+
+    graph = _core.knn(points, 20)
+    far = points[graph[:, -1]]
+    areas = np.pi * np.sum((far - points) ** 2, axis=1) / 20
+    a = winding_slope(points, normals)
+    b = winding_slope(points, normals, neighbours=graph, areas=areas)
+    assert np.array_equal(a[1], b[1]) and np.array_equal(a[0], b[0])
+
+
+def test_tiny_clouds_pass_through():
+    fixed, flips = winding_slope(np.eye(3), np.eye(3))
+    assert not flips.any() and np.allclose(fixed, np.eye(3))
+
+
+def test_orient_runs_it_without_hints_and_not_with_one():
+    points, outward = fibonacci_sphere(3000)
+    result = dipole_rs.orient_detailed(points, network=False)
+    assert "winding slope" in result.timings and result.stats["slope_flips"] >= 0
+    hinted = dipole_rs.orient_detailed(points, network=False, viewpoint=[0.0, 0.0, 0.0])
+    assert "winding slope" not in hinted.timings and hinted.stats["slope_flips"] == 0
+    unrefined = dipole_rs.orient_detailed(points, network=False, refine=False)
+    assert "winding slope" not in unrefined.timings
+
+
+@pytest.mark.parametrize(
+    "kwargs, error, name",
+    [
+        (dict(points="abc"), TypeError, "points"),
+        (dict(points=np.zeros((10, 2))), ValueError, "points"),
+        (dict(normals=np.zeros((10, 3))), ValueError, "normals"),
+        (dict(normals=np.full((10, 3), np.nan)), ValueError, "normals"),
+        (dict(areas=-np.ones(10)), ValueError, "areas"),
+        (dict(areas=np.ones(9)), ValueError, "areas"),
+        (dict(k=1), ValueError, "k"),
+        (dict(k=2.5), TypeError, "k"),
+        (dict(neighbours=np.zeros((9, 3), dtype=int)), ValueError, "neighbours"),
+        (dict(softening=-1.0), ValueError, "softening"),
+        (dict(theta=1.0), ValueError, "theta"),
+        (dict(protect=np.ones(9, dtype=bool)), ValueError, "protect"),
+        (dict(protect=np.ones(10)), ValueError, "protect"),
+    ],
+)
+def test_bad_input_names_the_argument(kwargs, error, name):
+    rng = np.random.default_rng(0)
+    args = dict(points=rng.normal(size=(10, 3)), normals=rng.normal(size=(10, 3)))
+    args.update(kwargs)
+    points, normals = args.pop("points"), args.pop("normals")
+    with pytest.raises(error, match=name):
+        winding_slope(points, normals, **args)
+
+
+def test_margin_is_that_of_the_returned_signs():
+    points, outward = fibonacci_sphere()
+    wrong = np.zeros(len(points), dtype=bool)
+    wrong[::37] = True
+    fixed, flips, margin = winding_slope(points, np.where(wrong[:, None], -outward, outward), return_margin=True)
+    assert margin.shape == (len(points),) and margin.dtype == np.float64
+    assert np.all(margin > 0)  # every returned sign is backed by the slope
+    # Taken in the field of the given signs: with the wrong points mended it is firmer.
+    again, no_flips, firmer = winding_slope(points, fixed, return_margin=True)
+    assert not no_flips.any() and np.allclose(again, fixed) and np.all(firmer > margin)
+    with pytest.raises(TypeError, match="return_margin"):
+        winding_slope(points, outward, return_margin=1)
+
+
+def test_the_slope_margin_caps_the_confidence(monkeypatch):
+    from dipole_rs import pipeline
+
+    points, _ = fibonacci_sphere(3000)
+    _, confidence = dipole_rs.orient(points, network=False, return_confidence=True)
+    assert np.mean(confidence >= 0.9) > 0.5
+    # A margin no sign reaches: the cap keeps every confidence near 1/2.
+    monkeypatch.setattr(pipeline, "SLOPE_SURE_MARGIN", 1e6)
+    _, capped = dipole_rs.orient(points, network=False, return_confidence=True)
+    assert capped.max() <= 0.5 + 1e-3 and np.all(capped <= confidence + 1e-6)
