@@ -259,8 +259,9 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     narrow strips that propagation leaves wrong (the sides of thin parts and their edges,
     sparse detail). On the bench's clouds (``bench/accuracy.py``, 10k points, 1k for
     sparse-1k), after every other stage: clean 0.9967 -> 0.9970, 0.3% noise 0.9922 ->
-    0.9931, 0.6% 0.9910 -> 0.9918, sparse 0.9867 -> 0.9889, thin walls 0.9818 -> 0.9856
-    (combs two spacings thick 0.956 -> 0.972, fins 0.946 -> 0.964).
+    0.9929, 0.6% 0.9910 -> 0.9915, sparse 0.9867 -> 0.9880, thin walls 0.9818 -> 0.9847
+    (combs two spacings thick 0.956 -> 0.972, fins 0.946 -> 0.964), noisy thin walls
+    0.9600 -> 0.9610.
 
     Parameters
     ----------
