@@ -163,20 +163,38 @@ def test_margin_is_that_of_the_returned_signs():
     fixed, flips, margin = winding_slope(points, np.where(wrong[:, None], -outward, outward), return_margin=True)
     assert margin.shape == (len(points),) and margin.dtype == np.float64
     assert np.all(margin > 0)  # every returned sign is backed by the slope
-    # Taken in the field of the given signs: with the wrong points mended it is firmer.
-    again, no_flips, firmer = winding_slope(points, fixed, return_margin=True)
-    assert not no_flips.any() and np.allclose(again, fixed) and np.all(firmer > margin)
+    # Only the points beside a sign change are tested; the smooth rest is not (inf).
+    tested = np.isfinite(margin)
+    assert tested[wrong].all() and 0.1 < tested.mean() < 0.9
+    # Taken in the field of the given signs: with the wrong points mended, nothing is left to test.
+    again, no_flips, after = winding_slope(points, fixed, return_margin=True)
+    assert not no_flips.any() and np.allclose(again, fixed) and np.isinf(after).all()
     with pytest.raises(TypeError, match="return_margin"):
         winding_slope(points, outward, return_margin=1)
 
 
+def test_smooth_points_are_not_tested():
+    # A region of 40 points turned inward: its inner points agree with all their neighbours,
+    # so only its rim (and the points beside it) are tested.
+    points, outward = fibonacci_sphere()
+    wrong = np.argsort(np.linalg.norm(points - outward[0], axis=1))[:40]
+    normals = outward.copy()
+    normals[wrong] *= -1
+    _, flips, margin = winding_slope(points, normals, return_margin=True)
+    assert np.isinf(margin[wrong]).any() and np.isfinite(margin[wrong]).any()
+    assert flips[wrong].any() and not flips[np.setdiff1d(np.arange(len(points)), wrong)].any()
+
+
 def test_the_slope_margin_caps_the_confidence(monkeypatch):
     from dipole_rs import pipeline
+    import trimesh
 
-    points, _ = fibonacci_sphere(3000)
+    # A box: the points along its edges (neighbours' normals 90 degrees apart) are tested.
+    points, _ = trimesh.sample.sample_surface_even(trimesh.creation.box(), 4000, seed=0)
     _, confidence = dipole_rs.orient(points, network=False, return_confidence=True)
-    assert np.mean(confidence >= 0.9) > 0.5
-    # A margin no sign reaches: the cap keeps every confidence near 1/2.
+    # A margin no sign reaches: every tested point's confidence drops to 1/2, the rest keep theirs.
     monkeypatch.setattr(pipeline, "SLOPE_SURE_MARGIN", 1e6)
     _, capped = dipole_rs.orient(points, network=False, return_confidence=True)
-    assert capped.max() <= 0.5 + 1e-3 and np.all(capped <= confidence + 1e-6)
+    assert np.all(capped <= confidence + 1e-6)
+    lowered = capped < confidence - 1e-6
+    assert 0.01 < lowered.mean() < 0.9 and capped[lowered].max() <= 0.5 + 1e-3

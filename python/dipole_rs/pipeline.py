@@ -619,10 +619,11 @@ SLOPE_NEIGHBOURS = 20
 SLOPE_THETA = 0.8
 #: Confidence is capped at ``1/2 + 1/2 * margin / SLOPE_SURE_MARGIN`` by the winding slope's
 #: margin (`refine.winding_slope`: the winding number behind a point less the one ahead), and a
-#: sign the slope set takes that value. On the bench's clouds (bench/confidence.py, pooled)
-#: 0.15 took the points at 0.9 and above from 99.54% to 99.58% right and the share of the wrong
-#: points in the bottom 5% from 0.514 to 0.531, with 83% of the points at 0.9 and above
-#: instead of 84% (0.2: 99.60% and 0.535, with 81%).
+#: sign the slope set takes that value. On the bench's clouds (bench/confidence.py, pooled,
+#: every point tested) 0.15 took the points at 0.9 and above from 99.54% to 99.58% right and the
+#: share of the wrong points in the bottom 5% from 0.514 to 0.531, with 83% of the points at 0.9
+#: and above instead of 84% (0.2: 99.60% and 0.535, with 81%). With the smooth points untested
+#: (and uncapped): 99.67%, 0.549 and 83%.
 SLOPE_SURE_MARGIN = 0.15
 
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
@@ -762,8 +763,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor), nor on a
     # height field that is one sheet (terrain) rather than a thin part seen from both sides.
-    if thin_walls and (prior is None or (implied is not None and implied[0] == "up"
-                                         and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)):
+    undecided = prior is None or (implied is not None and implied[0] == "up"
+                                  and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
+    if thin_walls and undecided:
         from .thin import DEFAULT_K, NOISY_WALL_SHARE, wall_faces
 
         with clock("thin walls"):
@@ -799,11 +801,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             agreement = np.where(weak, -agreement, agreement)  # its partners keep their signs
             wall_flips = wall_flips ^ weak
     slope_flips = None
-    if refine and prior is None:
+    if refine and undecided:
         # Last, the pointwise test against the winding number of the whole oriented cloud:
         # single points and narrow strips (the sides and edges of thin parts) that the stages
         # above left facing inward. Not where a hint decides (an open view's winding number
-        # is the hint's business).
+        # is the hint's business), as for the thin walls.
         from .refine import winding_slope
 
         with clock("winding slope"):

@@ -33,6 +33,11 @@ What it cannot see: a wrong patch on a smooth, convex stretch of surface lowers 
 everywhere about equally (on a sphere exactly so), so it stands out only where the rest of
 the surface is far from it: protrusions (ears, legs, tails, handles), tube segments, thin
 parts. That is where propagation's errors are; the rest it already gets right.
+
+`winding_slope` is the pointwise counterpart, run last (after the thin-wall stages): each point
+whose normal points up the slope of ``w`` (higher a step ahead than a step behind) is flipped.
+It needs no on-surface level, so it holds on open surfaces too, and it mends what pieces do
+not: single points and strips a spacing or two wide (the sides of thin parts, their edges).
 """
 
 from __future__ import annotations
@@ -239,6 +244,13 @@ SLOPE_MIN_STEP = 0.3
 #: plane and its normal within `SLOPE_PARALLEL` of parallel (|cos|).
 SLOPE_SHEET_GAP = 0.7
 SLOPE_PARALLEL = 0.8
+#: Points whose neighbours' normals all lie within 60 degrees of their own (``cos >``
+#: `SLOPE_SMOOTH`) are not tested: a smooth, consistently signed stretch of surface. None of
+#: them flipped on the bench's clouds (bench/accuracy.py), and they are 80-85% of a mesh's
+#: points (about half of a thin-walled shape's).
+SLOPE_SMOOTH = 0.5
+#: Rows of the neighbour tests per block (bounds the temporaries: block x k x 3 floats).
+_SLOPE_BLOCK = 8192
 
 
 def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
@@ -252,16 +264,18 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     is one spacing, or 0.45 of the distance to the nearest other sheet among the point's
     neighbours (a neighbour at least 0.7 spacings off its tangent plane, within 37 degrees
     of parallel), at least 0.3 spacings: a step must not reach across a wall or a gap one or
-    two spacings wide. One pass, all points tested against the same field.
+    two spacings wide. One pass, all points tested against the same field; points whose
+    neighbours' normals all lie within 60 degrees of their own are not tested (a smooth stretch
+    of surface, consistently signed: 80-85% of a mesh's points).
 
     Unlike `refine`, which moves whole pieces towards the on-surface level of a closed cloud,
     this is a pointwise test that also holds on open surfaces: it mends the single points and
     narrow strips that propagation leaves wrong (the sides of thin parts and their edges,
     sparse detail). On the bench's clouds (``bench/accuracy.py``, 10k points, 1k for
     sparse-1k), after every other stage: clean 0.9967 -> 0.9970, 0.3% noise 0.9922 ->
-    0.9929, 0.6% 0.9910 -> 0.9915, sparse 0.9867 -> 0.9880, thin walls 0.9818 -> 0.9847
-    (combs two spacings thick 0.956 -> 0.972, fins 0.946 -> 0.964), noisy thin walls
-    0.9600 -> 0.9610.
+    0.9929, 0.6% 0.9910 -> 0.9915, sparse 0.9867 -> 0.9880, thin walls 0.9818 -> 0.9855
+    (combs two spacings thick 0.956 -> 0.972, fins 0.946 -> 0.963), noisy thin walls
+    0.9600 -> 0.9611.
 
     Parameters
     ----------
@@ -292,8 +306,8 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     flips : (n,) bool
     margin : (n,) float64
         Only with ``return_margin=True``: the winding number (of the cloud as given) behind
-        each point less the one ahead of it, along its returned normal (>= 0 but at protected
-        points; near 0 the test could barely tell).
+        each tested point less the one ahead of it, along its returned normal (>= 0; near 0 the
+        test could barely tell); ``inf`` where a point was not tested (smooth or protected).
 
     Examples
     --------
@@ -335,26 +349,38 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
         return (normals, flips, margin) if return_margin else (normals, flips)
 
     if n < 4:
-        return result(unit, flips, np.zeros(n))
+        return result(unit, flips, np.full(n, np.inf))
     neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
     if areas is None:
         far = points[neighbours[:, -1]]
         areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
     spacing = float(np.sqrt(np.median(areas)))
     if not spacing > 0:
-        return result(unit, flips, np.zeros(n))
-    near = neighbours[:, 1:]
-    height = np.abs(np.einsum("ij,ikj->ik", unit, points[near] - points[:, None, :])) / spacing
-    parallel = np.abs(np.einsum("ij,ikj->ik", unit, unit[near])) >= SLOPE_PARALLEL
-    nearest_sheet = np.where(parallel & (height > SLOPE_SHEET_GAP), height, np.inf).min(axis=1)
-    step = np.clip(SLOPE_GAP_SHARE * nearest_sheet, SLOPE_MIN_STEP, SLOPE_STEP) * spacing
-    offsets = step[:, None] * unit
-    soft = softening * spacing
-    # One tree for both query sets.
-    level = _core.winding_number(np.concatenate([points + offsets, points - offsets]), points, unit, areas,
-                                 theta=theta, softening=soft)
-    margin = level[n:] - level[:n]
-    flips = (margin < 0) & ~protected
+        return result(unit, flips, np.full(n, np.inf))
+    # Per block of rows (bounded temporaries): the nearest other sheet, and whether the point
+    # is tested at all.
+    nearest_sheet = np.full(n, np.inf)
+    tested = np.zeros(n, dtype=bool)
+    for start in range(0, n, _SLOPE_BLOCK):
+        rows = slice(start, min(n, start + _SLOPE_BLOCK))
+        near = neighbours[rows, 1:]
+        dots = np.einsum("ij,ikj->ik", unit[rows], unit[near])
+        height = np.abs(np.einsum("ij,ikj->ik", unit[rows], points[near] - points[rows, None, :])) / spacing
+        nearest_sheet[rows] = np.where((np.abs(dots) >= SLOPE_PARALLEL) & (height > SLOPE_SHEET_GAP), height,
+                                       np.inf).min(axis=1)
+        tested[rows] = ~(dots > SLOPE_SMOOTH).all(axis=1)
+    tested &= ~protected
+    candidates = np.flatnonzero(tested)
+    margin = np.full(n, np.inf)
+    if len(candidates):
+        step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[candidates], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
+        offsets = step[:, None] * unit[candidates]
+        # One tree for both query sets.
+        level = _core.winding_number(
+            np.concatenate([points[candidates] + offsets, points[candidates] - offsets]), points, unit, areas,
+            theta=theta, softening=softening * spacing)
+        margin[candidates] = level[len(candidates):] - level[:len(candidates)]
+    flips = margin < 0
     return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
 
 
