@@ -166,12 +166,7 @@ def refine(
     softening = None if softening is None else non_negative_float(softening, "softening")
     theta = non_negative_float(theta, "theta", below=1.0)
     closed_level = non_negative_float(closed_level, "closed_level")
-    if areas is not None:
-        areas = as_vector(areas, "areas", n)
-        if (areas < 0).any():
-            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
-    if neighbours is not None:
-        neighbours = _graph(neighbours, n)
+    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
     protected = np.zeros(n, dtype=bool)
     if confidence is not None:
         protected = as_vector(confidence, "confidence", n) >= protect
@@ -181,9 +176,7 @@ def refine(
         return unit.astype(np.float32), flips
 
     neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
-    if areas is None:
-        far = points[neighbours[:, -1]]
-        areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
+    areas = _knn_areas(points, neighbours) if areas is None else areas
     spacing = float(np.sqrt(np.median(areas)))
     if softening is None:
         softening = float(np.clip(SOFTENING_PER_NOISE * _noise(points, unit, neighbours), *SOFTENING_RANGE))
@@ -330,12 +323,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     k = positive_int(k, "k", minimum=2)
     softening = non_negative_float(softening, "softening")
     theta = non_negative_float(theta, "theta", below=1.0)
-    if areas is not None:
-        areas = as_vector(areas, "areas", n)
-        if (areas < 0).any():
-            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
-    if neighbours is not None:
-        neighbours = _graph(neighbours, n)
+    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
     protected = np.zeros(n, dtype=bool)
     if protect is not None:
         protected = np.asarray(protect)
@@ -351,9 +339,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     if n < 4:
         return result(unit, flips, np.full(n, np.inf))
     neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
-    if areas is None:
-        far = points[neighbours[:, -1]]
-        areas = np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
+    areas = _knn_areas(points, neighbours) if areas is None else areas
     spacing = float(np.sqrt(np.median(areas)))
     if not spacing > 0:
         return result(unit, flips, np.full(n, np.inf))
@@ -427,6 +413,21 @@ def _opens_a_seam(piece, neighbours, points, oriented):
     across = np.abs(np.einsum("ij,ij->i", offset, oriented[src])) > 0.5 * np.linalg.norm(offset, axis=1)
     same_sheet = (np.abs(dots) > 0.5) & ~across
     return not np.any(same_sheet & (dots < 0)) and bool(np.any(same_sheet & (dots > 0)))
+
+
+def _checked_areas_and_graph(areas, neighbours, n):
+    """`areas` as (n,) float64 >= 0 and `neighbours` as a graph (`_graph`), each None if not given."""
+    if areas is not None:
+        areas = as_vector(areas, "areas", n)
+        if (areas < 0).any():
+            raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
+    return areas, None if neighbours is None else _graph(neighbours, n)
+
+
+def _knn_areas(points, neighbours):
+    """``pi r_k^2 / k`` per point, from the farthest of its `neighbours` (itself first)."""
+    far = points[neighbours[:, -1]]
+    return np.pi * np.sum((far - points) ** 2, axis=1) / neighbours.shape[1]
 
 
 def _graph(neighbours, n):
