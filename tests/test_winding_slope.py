@@ -190,7 +190,7 @@ def test_the_slope_margin_caps_the_confidence(monkeypatch):
     import trimesh
 
     # A box: the points along its edges (neighbours' normals 90 degrees apart) are tested.
-    points, _ = trimesh.sample.sample_surface_even(trimesh.creation.box(), 4000, seed=0)
+    points, _ = trimesh.sample.sample_surface(trimesh.creation.box(), 4000, seed=0)
     _, confidence = dipole_rs.orient(points, network=False, return_confidence=True)
     # A margin no sign reaches: every tested point's confidence drops to 1/2, the rest keep theirs.
     monkeypatch.setattr(pipeline, "SLOPE_SURE_MARGIN", 1e6)
