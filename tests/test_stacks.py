@@ -388,3 +388,11 @@ def test_stack_consistency_takes_a_given_noise():
     assert np.mean(np.einsum("ij,ij->i", fixed, truth) > 0) > 0.99
     with pytest.raises(ValueError, match="noise"):
         stack_consistency(points, given, noise=-1.0)
+
+
+def test_a_noisy_cloud_too_small_for_wide_normals_is_oriented():
+    # 61-200 points of noise: the noisy-stack probe runs (more than 60 points), and the wide
+    # normals (200 neighbours) must not be tried (found by tests/test_properties.py).
+    points = np.random.default_rng(0).uniform(-0.5, 0.5, (82, 3))
+    normals = dipole_rs.orient(points, network=False, k=5, patch_size=5, max_points=0)
+    assert normals.shape == (82, 3) and np.all(np.isfinite(normals))

@@ -662,7 +662,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # (`stacks.sheet_normals`).
     if normals is None and thin_walls and len(points) > STACKED_NEIGHBOURS and (
             cloud.k > STACKED_MIN_K or _noise(points, cloud.normals, cloud.knn) >= CLEAN_NOISE):
-        from .stacks import across_share, sheet_normals, wide_sheet_normals
+        from .stacks import WIDE_NEIGHBOURS, across_share, sheet_normals, wide_sheet_normals
 
         with clock("sheet normals"):
             exact = False  # exact sheets (the tight test): a clean stack, or scan lines that the jets fit
@@ -690,7 +690,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                                              passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS),
                                              smoothing=NOISY_SHEET_SMOOTHING)
                     stacked = across_share(points, sheet, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
-                    if stacked < NOISY_STACK_SURE:
+                    if stacked < NOISY_STACK_SURE and len(points) > WIDE_NEIGHBOURS:
                         # A flat stack as deep as the neighbourhood is wide: wider planes.
                         wide = wide_sheet_normals(points, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS))
                         wide_share = across_share(points, wide, k=STACKED_NEIGHBOURS, neighbours=stack_knn())
