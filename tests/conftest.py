@@ -21,6 +21,17 @@ def sphere():
     return fibonacci_sphere(4000)
 
 
+def raises_naming_the_argument(fn, kwargs, error, name):
+    """``fn(points, normals, **options)`` on 10 random points and normals, with `kwargs` replacing
+    any of them, raises `error` with a message that names `name`."""
+    rng = np.random.default_rng(0)
+    args = dict(points=rng.normal(size=(10, 3)), normals=rng.normal(size=(10, 3)))
+    args.update(kwargs)
+    points, normals = args.pop("points"), args.pop("normals")
+    with pytest.raises(error, match=name):
+        fn(points, normals, **args)
+
+
 def mesh_path(name):
     matches = sorted(MESHES.glob(name + ".*"))
     assert matches, f"no mesh {name} in {MESHES}"

@@ -5,6 +5,8 @@ import pytest
 
 from dipole_rs.refine import refine
 
+from conftest import raises_naming_the_argument
+
 
 def torus(n_around=120, n_tube=40, major=1.0, minor=0.35):
     """A grid of points on a torus, with outward normals and each point's angle around it."""
@@ -184,9 +186,4 @@ def test_tiny_clouds_pass_through():
     ],
 )
 def test_bad_input_names_the_argument(kwargs, error, name):
-    rng = np.random.default_rng(0)
-    args = dict(points=rng.normal(size=(10, 3)), normals=rng.normal(size=(10, 3)))
-    args.update(kwargs)
-    points, normals = args.pop("points"), args.pop("normals")
-    with pytest.raises(error, match=name):
-        refine(points, normals, **args)
+    raises_naming_the_argument(refine, kwargs, error, name)

@@ -7,13 +7,7 @@ import dipole_rs
 from dipole_rs import refine as refine_module
 from dipole_rs.refine import winding_slope
 
-
-def fibonacci_sphere(n=3000):
-    i = np.arange(n) + 0.5
-    z = 1 - 2 * i / n
-    t = np.pi * (3 - 5 ** 0.5) * i
-    points = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
-    return points, points.copy()
+from conftest import fibonacci_sphere, raises_naming_the_argument
 
 
 def slab(gap_spacings=1.5, side=40, seed=0):
@@ -29,7 +23,7 @@ def slab(gap_spacings=1.5, side=40, seed=0):
 
 
 def test_scattered_wrong_points_on_a_sphere_are_flipped():
-    points, outward = fibonacci_sphere()
+    points, outward = fibonacci_sphere(3000)
     wrong = np.zeros(len(points), dtype=bool)
     wrong[::37] = True
     fixed, flips = winding_slope(points, np.where(wrong[:, None], -outward, outward))
@@ -38,7 +32,7 @@ def test_scattered_wrong_points_on_a_sphere_are_flipped():
 
 
 def test_right_normals_are_left_alone():
-    points, outward = fibonacci_sphere()
+    points, outward = fibonacci_sphere(3000)
     fixed, flips = winding_slope(points, outward * 3.0)  # lengths are ignored
     assert not flips.any() and np.allclose(fixed, outward)
 
@@ -91,7 +85,7 @@ def test_the_step_stays_inside_a_stack(monkeypatch, fixed_step):
 
 
 def test_protected_points_keep_their_sign():
-    points, outward = fibonacci_sphere()
+    points, outward = fibonacci_sphere(3000)
     wrong = np.zeros(len(points), dtype=bool)
     wrong[::37] = True
     protect = wrong.copy()
@@ -148,16 +142,11 @@ def test_orient_runs_it_without_hints_and_not_with_one():
     ],
 )
 def test_bad_input_names_the_argument(kwargs, error, name):
-    rng = np.random.default_rng(0)
-    args = dict(points=rng.normal(size=(10, 3)), normals=rng.normal(size=(10, 3)))
-    args.update(kwargs)
-    points, normals = args.pop("points"), args.pop("normals")
-    with pytest.raises(error, match=name):
-        winding_slope(points, normals, **args)
+    raises_naming_the_argument(winding_slope, kwargs, error, name)
 
 
 def test_margin_is_that_of_the_returned_signs():
-    points, outward = fibonacci_sphere()
+    points, outward = fibonacci_sphere(3000)
     wrong = np.zeros(len(points), dtype=bool)
     wrong[::37] = True
     fixed, flips, margin = winding_slope(points, np.where(wrong[:, None], -outward, outward), return_margin=True)
@@ -176,7 +165,7 @@ def test_margin_is_that_of_the_returned_signs():
 def test_smooth_points_are_not_tested():
     # A region of 40 points turned inward: its inner points agree with all their neighbours,
     # so only its rim (and the points beside it) are tested.
-    points, outward = fibonacci_sphere()
+    points, outward = fibonacci_sphere(3000)
     wrong = np.argsort(np.linalg.norm(points - outward[0], axis=1))[:40]
     normals = outward.copy()
     normals[wrong] *= -1

@@ -747,6 +747,10 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             coherent, net_conf, prior, diffusion_passes=diffusion_passes, measure_agreement=confidence, **options
         )
     out = result["normals"]
+    # The graph and the areas serve refine, the thin walls and the winding slope (each
+    # attribute read is a copy).
+    graph = cloud.knn if refine or thin_walls else None
+    areas = cloud.areas if refine else None
     refined = None
     # Open clouds have no on-surface level to refine towards (refine would find that out
     # itself, after a winding-number pass over every point).
@@ -755,7 +759,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
 
         with clock("refine"):
             out, refined = refine_signs(
-                unit_points, out, areas=cloud.areas, neighbours=cloud.knn,
+                unit_points, out, areas=areas, neighbours=graph,
                 confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN,
             )
             out = out.astype(np.float64)
@@ -763,7 +767,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor), nor on a
     # height field that is one sheet (terrain) rather than a thin part seen from both sides.
-    undecided = prior is None or (implied is not None and implied[0] == "up"
+    undecided = prior is None or ((thin_walls or refine) and implied is not None and implied[0] == "up"
                                   and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
     if thin_walls and undecided:
         from .thin import DEFAULT_K, NOISY_WALL_SHARE, wall_faces
@@ -771,7 +775,6 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         with clock("thin walls"):
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
             # clouds: auto_k picks 35-60).
-            graph = cloud.knn
             noisy_walls = _noise(unit_points, out, graph) >= CLEAN_NOISE
             out, wall_flips, side = wall_faces(unit_points, out, graph if cloud.k >= DEFAULT_K else None,
                                                noisy=noisy_walls)
@@ -810,7 +813,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
 
         with clock("winding slope"):
             out, slope_flips, slope_margin = winding_slope(
-                unit_points, out, areas=cloud.areas, neighbours=cloud.knn[:, :SLOPE_NEIGHBOURS + 1],
+                unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1],
                 theta=SLOPE_THETA, return_margin=True)
     conf = None
     if confidence:
