@@ -177,6 +177,33 @@ def test_deterministic_and_planar_untouched():
     np.testing.assert_allclose(np.maximum(alone, 1 - alone), pure[:300], atol=1e-5)
 
 
+def test_batches_keep_padding_bounded_and_predictions_unchanged(monkeypatch):
+    # Patches of 12 to 400 points: padding all of them to 400 in one batch would run the
+    # members on 3-4 times the real points; the runner splits them by size instead.
+    rng = np.random.default_rng(11)
+    patches = []
+    for count in (12, 15, 40, 44, 90, 95, 180, 400, 13, 41):
+        pts, true = _bent_sheet(rng, count=count)
+        normals = _centroid_oriented_with_flips(pts, true, rng, 0.1)
+        patches.append(patch_features(pts, normals, mst_hints(pts, normals, np.zeros(count, dtype=np.int64))))
+    fresh = PatchEnsemble(network.default_models_dir())
+    shapes = []
+    run = PatchEnsemble.run_padded
+
+    def spy(self, feats, knn, mask):
+        shapes.append((feats.shape, float(mask.sum())))
+        return run(self, feats, knn, mask)
+
+    monkeypatch.setattr(PatchEnsemble, "run_padded", spy)
+    together = fresh.predict(patches)
+    assert len(shapes) > 1
+    for (batch, width, _), real in shapes:
+        assert batch * width <= 1.25 * real or batch == 1  # network._MAX_PADDING
+    alone = [fresh.predict([patch])[0] for patch in patches]
+    for a, b in zip(together, alone):
+        np.testing.assert_allclose(a, b, atol=1e-5)
+
+
 def test_large_patch_is_subsampled_and_transferred(ensemble):
     rng = np.random.default_rng(8)
     m = ensemble.patch_limit + 700

@@ -13,6 +13,15 @@ global context at every stage, so that the receptive field is the whole patch:
 
 Everything is masked: padded points never reach real points (no real point has a padded
 neighbour, pooling ignores them), so predictions do not depend on the batch composition.
+
+The forward passes are written for inference speed (the exported graph runs them as written),
+in forms equal to the plain ones: the edge convolution's ``max_j relu(a_i + b_j)`` is
+``relu(a_i + max_j b_j)`` (relu and adding ``a_i`` are monotone, so even the rounding is the
+same), which takes the add and the relu off the (B, N, k, C) edges; the first edge layer's
+linear map of the 19 concatenated edge features is split into what depends on the point, on
+the neighbour and on the pair (`pair_features`), so only 5 pair features are made per edge;
+the second edge layer's bias is added after the max; a linear layer of a point's features
+next to the patch's pooled ones applies its pooled part once a patch (`_linear_of_pair`).
 """
 
 from __future__ import annotations
@@ -25,6 +34,56 @@ from torch import nn
 POINT_FEATURES = 7
 #: Features per edge in the first layer.
 EDGE_FEATURES = 19
+
+
+#: Columns of the first edge layer's weight that `pair_features` feed (the rest are linear in
+#: the point's or the neighbour's own features).
+_PAIR_COLUMNS = [12, 13, 14, 15, 18]
+
+
+def edge_features(feats, idx):
+    """The 19 features of every edge (the first edge layer's input, as the plain form
+    concatenates them): (B, N, 7), (B, N, k) -> (B, N, k, 19).
+
+    x_i, n_i, d = x_j - x_i, n_j (3 each), n_i.n_j, n_i.d, n_j.d, |d|, h_i, h_j, h_i h_j.
+    """
+    x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
+    xj = gather_neighbors(x, idx)
+    nj = gather_neighbors(n, idx)
+    hj = gather_neighbors(hint, idx)
+    hi = hint.unsqueeze(2).expand_as(hj)
+    d = xj - x.unsqueeze(2)
+    ni = n.unsqueeze(2).expand_as(nj)
+    return torch.cat(
+        [
+            x.unsqueeze(2).expand_as(xj), ni, d, nj,
+            (ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
+            d.norm(dim=-1, keepdim=True), hi, hj, hi * hj,
+        ],
+        dim=-1,
+    )
+
+
+def pair_features(x, n, hint, idx):
+    """The edge features that depend on both ends (columns `_PAIR_COLUMNS` of
+    `edge_features`): n_i.n_j, n_i.d, n_j.d, |d|, h_i h_j -> (B, N, k, 5)."""
+    xj = gather_neighbors(x, idx)
+    nj = gather_neighbors(n, idx)
+    hj = gather_neighbors(hint, idx)
+    d = xj - x.unsqueeze(2)
+    ni = n.unsqueeze(2)
+    return torch.cat(
+        [(ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
+         d.norm(dim=-1, keepdim=True), hint.unsqueeze(2) * hj],
+        dim=-1,
+    )
+
+
+def _linear_of_pair(linear, h, g):
+    """``linear`` of every point's features ``h`` (B, N, C) next to the patch's ``g`` (B, G):
+    the same map as ``linear(cat([h, g expanded], -1))``, the pooled part applied once a patch."""
+    c = h.shape[-1]
+    return h @ linear.weight[:, :c].T + (g @ linear.weight[:, c:].T + linear.bias).unsqueeze(1)
 
 
 def gather_neighbors(h, idx):
@@ -59,13 +118,13 @@ class EdgeStage(nn.Module):
         self.act = nn.GELU()
 
     def forward(self, h, idx, mask):
-        a = self.self_lin(h) - self.nbr_lin(h)  # A h_i - B h_i
-        bj = gather_neighbors(self.nbr_lin(h), idx)  # B h_j
-        e = torch.relu(a.unsqueeze(2) + bj).max(dim=2).values
+        b = self.nbr_lin(h)
+        a = self.self_lin(h) - b  # A h_i - B h_i
+        # max_j relu(a_i + B h_j) == relu(a_i + max_j B h_j): a_i and relu are monotone.
+        e = torch.relu(a + gather_neighbors(b, idx).max(dim=2).values)
         e = self.norm(e)
         g = self.global_lin(masked_pool(e, mask))
-        z = torch.cat([e, g.unsqueeze(1).expand_as(e)], dim=-1)
-        return self.norm2(e + self.point(z))
+        return self.norm2(e + self.point[2](self.point[1](_linear_of_pair(self.point[0], e, g))))
 
 
 class PatchNet(nn.Module):
@@ -85,29 +144,23 @@ class PatchNet(nn.Module):
 
     def forward(self, feats, knn, mask):
         idx = knn[:, :, : self.k]
+        first, second = self.edge0[0], self.edge0[2]
+        # The first edge layer on the 19 features of `edge_features`, as point + neighbour +
+        # pair terms (see the module notes); the same linear map.
+        w = first.weight  # (width, 19)
         x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
-        xj = gather_neighbors(x, idx)
-        nj = gather_neighbors(n, idx)
-        hj = gather_neighbors(hint, idx)
-        hi = hint.unsqueeze(2).expand_as(hj)
-        d = xj - x.unsqueeze(2)
-        ni = n.unsqueeze(2).expand_as(nj)
-        edge = torch.cat(
-            [
-                x.unsqueeze(2).expand_as(xj), ni, d, nj,
-                (ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
-                d.norm(dim=-1, keepdim=True), hi, hj, hi * hj,
-            ],
-            dim=-1,
-        )
-        h = self.norm0(self.edge0(edge).max(dim=2).values)
+        point_part = x @ (w[:, 0:3] - w[:, 6:9]).T + n @ w[:, 3:6].T + hint @ w[:, 16:17].T + first.bias
+        neighbour_part = x @ w[:, 6:9].T + n @ w[:, 9:12].T + hint @ w[:, 17:18].T
+        pair = pair_features(x, n, hint, idx)
+        pre = point_part.unsqueeze(2) + gather_neighbors(neighbour_part, idx) + pair @ w[:, _PAIR_COLUMNS].T
+        h = self.norm0((torch.relu(pre) @ second.weight.T).max(dim=2).values + second.bias)
         feats_all = [h]
         for stage in self.stages:
             h = stage(h, idx, mask)
             feats_all.append(h)
         f = self.fuse(torch.cat(feats_all, dim=-1))
         g = masked_pool(f, mask)
-        return self.head(torch.cat([f, g.unsqueeze(1).expand(-1, f.shape[1], -1)], dim=-1))
+        return self.head[1:](_linear_of_pair(self.head[0], f, g))
 
 
 def count_parameters(model):

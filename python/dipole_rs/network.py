@@ -52,6 +52,11 @@ DEFAULT_MAX_POINTS = 1536
 N_FEATURES = 7
 #: Points per padded batch (batch size times padded patch size) the runner aims for.
 _POINTS_PER_BATCH = 32768
+#: A batch closes before its padded points would exceed this multiple of its real points:
+#: every padded point costs as much as a real one (the members ran about twice as fast on a
+#: 10k-point noisy cow, whose 50 patches of 8-201 points had been padded to 3 times their
+#: points in one batch), while each extra batch costs little (one call per member).
+_MAX_PADDING = 1.25
 
 
 def default_models_dir() -> Path:
@@ -335,13 +340,16 @@ class PatchEnsemble:
         while start < len(order):
             batch = [order[start]]
             width = len(inputs[order[start]])
+            real = width
             while start + len(batch) < len(order) and len(batch) < self.batch_size:
                 nxt = order[start + len(batch)]
                 new_width = len(inputs[nxt])
-                if (len(batch) + 1) * new_width > _POINTS_PER_BATCH:
+                padded = (len(batch) + 1) * new_width
+                if padded > _POINTS_PER_BATCH or padded > _MAX_PADDING * (real + new_width):
                     break
                 batch.append(nxt)
                 width = new_width
+                real += new_width
             feats = np.zeros((len(batch), width, N_FEATURES), dtype=np.float32)
             knn = np.broadcast_to(np.arange(width, dtype=np.int64)[None, :, None], (len(batch), width, self.max_k)).copy()
             mask = np.zeros((len(batch), width), dtype=np.float32)
