@@ -302,8 +302,66 @@ pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &Fi
     Ok(two as f64 / queries.len() as f64)
 }
 
+/// Pieces of the points in `mask` connected through neighbour edges whose normals are within
+/// `|n_i . n_j| >= parallel` (either end's row makes the edge): `(n,)` labels `0..` numbered
+/// by each piece's smallest index, -1 outside `mask` and for pieces of fewer than `minimum`
+/// points. `neighbours` row-major, `m` columns (the point itself need not be among them).
+pub fn parallel_components(mask: &[bool], neighbours: &[i64], m: usize, unit: &[Vec3], parallel: f64, minimum: usize) -> Result<Vec<i64>> {
+    let n = mask.len();
+    if unit.len() != n || neighbours.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "parallel_components: {} normals and {} neighbour entries for {n} points and {m} columns",
+            unit.len(),
+            neighbours.len()
+        )));
+    }
+    if let Some(&bad) = neighbours.iter().find(|&&j| j < 0 || j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("neighbours holds {bad}, outside 0..{n}")));
+    }
+    let mut sets = crate::patches::UnionFind::new(n);
+    for i in (0..n).filter(|&i| mask[i]) {
+        for &j in &neighbours[i * m..(i + 1) * m] {
+            let j = j as usize;
+            if mask[j] && dot(unit[i], unit[j]).abs() >= parallel {
+                sets.union(i as u32, j as u32);
+            }
+        }
+    }
+    // Each root is its piece's smallest index (the union keeps the smaller root).
+    let roots: Vec<u32> = (0..n as u32).map(|i| sets.find(i)).collect();
+    let mut size = vec![0usize; n];
+    for i in (0..n).filter(|&i| mask[i]) {
+        size[roots[i] as usize] += 1;
+    }
+    let mut label = vec![-1i64; n];
+    let mut next = 0;
+    for i in (0..n).filter(|&i| mask[i] && roots[i] as usize == i && size[i] >= minimum) {
+        label[i] = next;
+        next += 1;
+    }
+    Ok((0..n).map(|i| if mask[i] { label[roots[i] as usize] } else { -1 }).collect())
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn parallel_components_join_parallel_neighbours_and_drop_small_pieces() {
+        // A chain 0-1-2-3 of parallel normals, 4 tilted away from 3, 5-6 a pair, 7 outside the mask.
+        let up = [0.0, 0.0, 1.0];
+        let side = [1.0, 0.0, 0.0];
+        let unit = [up, up, [0.0, 0.0, -1.0], up, side, side, side, up];
+        let mask = [true, true, true, true, true, true, true, false];
+        // One neighbour a row (the next point), so edges go one way only.
+        let neighbours: Vec<i64> = vec![1, 2, 3, 4, 5, 6, 5, 0];
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1).unwrap();
+        // 2 is anti-parallel (|cos| counts); 3-4 is not parallel; 4-5-6 are; 7 is masked out.
+        assert_eq!(labels, vec![0, 0, 0, 0, 1, 1, 1, -1]);
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 4).unwrap();
+        assert_eq!(labels, vec![0, 0, 0, 0, -1, -1, -1, -1]);
+        assert!(super::parallel_components(&mask, &neighbours, 1, &unit[..7], 0.7, 1).is_err());
+        assert!(super::parallel_components(&mask, &[1, 2, 3, 4, 5, 6, 5, 8], 1, &unit, 0.7, 1).is_err());
+    }
+
     use super::*;
     use crate::knn::{knn_graph, PointIndex};
 

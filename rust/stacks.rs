@@ -492,6 +492,59 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
         .collect()
 }
 
+/// Own-sheet smoothing: `passes` times, every unit normal is replaced by the normalised sum of
+/// itself and the (sign-aligned) normals of its neighbours on its own sheet: those within
+/// `band` times its 4th-neighbour distance of its tangent plane and with `|n_i . n_j| >=
+/// parallel`. A neighbour on the next sheet of a stack (a spacing or more off the plane) does
+/// not count. `knn` row-major, `m` columns, the point itself first.
+pub fn own_sheet_smoothing(
+    points: &[Vec3],
+    normals: &[Vec3],
+    knn: &[i64],
+    m: usize,
+    band: f64,
+    parallel: f64,
+    passes: usize,
+) -> Result<Vec<Vec3>> {
+    let n = points.len();
+    if m < 2 || knn.len() != n * m || normals.len() != n {
+        return Err(DipoleError::InvalidArgument(format!(
+            "own_sheet_smoothing: {} normals and knn of {} entries for {n} points and {m} columns (at least 2)",
+            normals.len(),
+            knn.len()
+        )));
+    }
+    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
+        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
+    }
+    let width: Vec<f64> = (0..n)
+        .map(|i| band * norm(sub(points[knn[i * m + 4.min(m - 1)] as usize], points[i])))
+        .collect();
+    let mut unit = normals.to_vec();
+    for _ in 0..passes {
+        unit = (0..n)
+            .into_par_iter()
+            .map(|i| {
+                let own = unit[i];
+                let mut sum = own;
+                for &j in &knn[i * m + 1..(i + 1) * m] {
+                    let j = j as usize;
+                    let height = dot(sub(points[j], points[i]), own).abs();
+                    let cos = dot(unit[j], own);
+                    if height < width[i] && cos.abs() >= parallel {
+                        let s = cos.signum();
+                        sum = [sum[0] + s * unit[j][0], sum[1] + s * unit[j][1], sum[2] + s * unit[j][2]];
+                    }
+                }
+                // The point's own normal keeps the sum non-zero (aligned terms only add to it).
+                let length = norm(sum);
+                [sum[0] / length, sum[1] / length, sum[2] / length]
+            })
+            .collect();
+    }
+    Ok(unit)
+}
+
 /// Per point, the weighted share of its relations that the signs of `unit` keep, as a value
 /// in [-1, 1] (1: all kept, -1: all broken), and the total weight; 0 and 0 without relations.
 pub fn agreement(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_weight: f64) -> (Vec<f64>, Vec<f64>) {
@@ -511,6 +564,60 @@ pub fn agreement(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]], across_w
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn own_sheet_smoothing_averages_along_a_sheet_but_not_across_the_next() {
+        // Two parallel grids one step apart, each normal tilted by a different amount: the
+        // smoothing brings each sheet's normals towards its mean and leaves the other out.
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        for (sheet, z) in [0.0, 1.0].iter().enumerate() {
+            for a in 0..12 {
+                for b in 0..12 {
+                    points.push([a as f64 * 0.5, b as f64 * 0.5, *z]);
+                    let tilt = 0.3 * (((a * 7 + b * 3 + sheet) % 5) as f64 - 2.0) / 2.0;
+                    let sign = if (a + b) % 2 == 0 { 1.0 } else { -1.0 }; // signs do not matter
+                    let v = [tilt, 0.0, 1.0];
+                    let l = norm(v);
+                    normals.push([sign * v[0] / l, sign * v[1] / l, sign * v[2] / l]);
+                }
+            }
+        }
+        let n = points.len();
+        let m = 13;
+        let mut knn = Vec::with_capacity(n * m);
+        for i in 0..n {
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&a, &b| norm(sub(points[a], points[i])).total_cmp(&norm(sub(points[b], points[i]))).then(a.cmp(&b)));
+            knn.extend(order[..m].iter().map(|&j| j as i64));
+        }
+        let off = |u: &[Vec3]| u.iter().map(|v| 1.0 - v[2].abs()).sum::<f64>() / u.len() as f64;
+        let smoothed = own_sheet_smoothing(&points, &normals, &knn, m, 0.6, 0.8, 2).unwrap();
+        assert!(off(&smoothed) < 0.5 * off(&normals), "{} -> {}", off(&normals), off(&smoothed));
+        // Signs are kept: each smoothed normal lies on its input's side.
+        assert!(smoothed.iter().zip(&normals).all(|(a, b)| dot(*a, *b) > 0.0));
+        // With no band (no neighbour is on the sheet), nothing changes.
+        let same = own_sheet_smoothing(&points, &normals, &knn, m, 0.0, 0.8, 2).unwrap();
+        assert!(same.iter().zip(&normals).all(|(a, b)| norm(sub(*a, *b)) < 1e-12));
+        // The next sheet, half a step away (among the nearest neighbours) and tilted by 30
+        // degrees (parallel enough to count), does not reach the flat sheet's normals.
+        let stacked: Vec<Vec3> = points.iter().map(|p| [p[0], p[1], 0.5 * p[2]]).collect();
+        let tilted: Vec<Vec3> = stacked.iter().map(|p| if p[2] > 0.0 { [0.5, 0.0, 0.866] } else { [0.0, 0.0, 1.0] }).collect();
+        let mut near = Vec::with_capacity(n * m);
+        for i in 0..n {
+            let mut order: Vec<usize> = (0..n).collect();
+            order.sort_by(|&a, &b| norm(sub(stacked[a], stacked[i])).total_cmp(&norm(sub(stacked[b], stacked[i]))).then(a.cmp(&b)));
+            near.extend(order[..m].iter().map(|&j| j as i64));
+        }
+        assert!((0..n).any(|i| near[i * m + 1..(i + 1) * m].iter().any(|&j| (stacked[j as usize][2] > 0.0) != (stacked[i][2] > 0.0))));
+        let kept = own_sheet_smoothing(&stacked, &tilted, &near, m, 0.6, 0.8, 2).unwrap();
+        let flat = (0..n).filter(|&i| stacked[i][2] == 0.0);
+        assert!(flat.map(|i| norm(sub(kept[i], tilted[i]))).all(|d| d < 1e-9));
+        assert!(own_sheet_smoothing(&points, &normals, &knn[..n * m - 1], m, 0.6, 0.8, 1).is_err());
+        let mut bad = knn.clone();
+        bad[5] = n as i64;
+        assert!(own_sheet_smoothing(&points, &normals, &bad, m, 0.6, 0.8, 1).is_err());
+    }
+
     use super::*;
 
     fn stack(flip_sheet: Option<usize>) -> (Vec<Vec3>, Vec<Vec3>) {

@@ -396,3 +396,30 @@ def test_a_noisy_cloud_too_small_for_wide_normals_is_oriented():
     points = np.random.default_rng(0).uniform(-0.5, 0.5, (82, 3))
     normals = dipole_rs.orient(points, network=False, k=5, patch_size=5, max_points=0)
     assert normals.shape == (82, 3) and np.all(np.isfinite(normals))
+
+
+def test_own_sheet_smoothing_is_the_sum_over_each_points_own_sheet():
+    # The Rust smoothing against its definition in numpy: each normal plus its sign-aligned
+    # neighbours' within 0.6 4th-neighbour distances of its plane and |cos| >= 0.8, normalised.
+    from dipole_rs import _core
+    from dipole_rs.stacks import SMOOTHING_BAND, SMOOTHING_PARALLEL, _own_sheet_smoothing
+
+    rng = np.random.default_rng(4)
+    g = np.arange(0.0, 12.0)
+    x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    points = np.vstack([np.c_[x, y, np.full_like(x, z)] for z in (0.0, 1.0)]) + rng.normal(0, 0.05, (288, 3))
+    normals = np.c_[rng.normal(0, 0.3, (288, 2)), np.ones(288)] * rng.choice([-1.0, 1.0], (288, 1))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    knn = np.ascontiguousarray(_core.knn(points, 13), dtype=np.int64)
+    expected = normals.copy()
+    width = np.linalg.norm(points[knn[:, 4]] - points, axis=1) * SMOOTHING_BAND
+    for _ in range(2):
+        near = knn[:, 1:]
+        height = np.abs(np.einsum("ijk,ik->ij", points[near] - points[:, None], expected))
+        dots = np.einsum("ijk,ik->ij", expected[near], expected)
+        same = (height < width[:, None]) & (np.abs(dots) >= SMOOTHING_PARALLEL)
+        summed = expected + np.einsum("ij,ijk->ik", np.where(same, np.sign(dots), 0.0), expected[near])
+        expected = summed / np.linalg.norm(summed, axis=1, keepdims=True)
+    got = _own_sheet_smoothing(points, normals, knn, 2)
+    np.testing.assert_allclose(got, expected, atol=1e-12)
+    assert np.mean(np.abs(got[:, 2])) > np.mean(np.abs(normals[:, 2]))  # smoother than the input

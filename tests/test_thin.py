@@ -305,6 +305,39 @@ def test_components_of_a_mask():
     assert np.all(thin._components(mask, knn[:, 1:], normals, 0.7, 5)[30:] == -1)
 
 
+def test_components_match_a_breadth_first_search():
+    # Random points, normals and mask: the pieces (edges either way, |cos| >= 0.7), numbered
+    # by their smallest index, those under the minimum dropped.
+    rng = np.random.default_rng(3)
+    points = rng.random((400, 3))
+    normals = rng.normal(size=(400, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    mask = rng.random(400) < 0.8
+    neighbours = _core.knn(points, 7)[:, 1:]
+    adjacent = [set() for _ in range(400)]
+    for i in np.flatnonzero(mask):
+        for j in neighbours[i]:
+            if mask[j] and abs(normals[i] @ normals[j]) >= 0.7:
+                adjacent[i].add(j)
+                adjacent[j].add(i)
+    expected = np.full(400, -1)
+    seen, label = set(), 0
+    for start in np.flatnonzero(mask):
+        if start in seen:
+            continue
+        piece, todo = {start}, [start]
+        while todo:
+            for j in adjacent[todo.pop()] - piece:
+                piece.add(j)
+                todo.append(j)
+        seen |= piece
+        if len(piece) >= 3:
+            expected[list(piece)] = label
+            label += 1
+    np.testing.assert_array_equal(thin._components(mask, neighbours, normals, 0.7, 3), expected)
+    assert label > 3 and np.any(mask & (expected < 0))
+
+
 def test_wall_faces_bad_input():
     points, truth = _plate(n=2000)
     with pytest.raises(ValueError, match="strong"):

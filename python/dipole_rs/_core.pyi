@@ -28,6 +28,8 @@ def across_share(
 def sheet_normals(
     points: F64, knn: I64, *, band: float, reference: Optional[F64] = None, passes: int = 0,
 ) -> Tuple[F64, F64, F64]: ...
+def own_sheet_smoothing(points: F64, normals: F64, knn: I64, *, band: float, parallel: float, passes: int) -> F64:
+    """(n, 3) unit normals after `passes` of averaging over each point's own sheet."""
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""
@@ -138,6 +140,11 @@ def side_evidence(
     """(n,) thin-wall side evidence before `reliability` (`dipole_rs.thin.side_evidence` validates
     and scales it): points (n, 3) centred, unit (n, 3) unit normals, valid (n,) bool, knn (n, m)
     uint32 with m >= k, each row the point itself first."""
+def parallel_components(
+    mask: npt.NDArray[np.bool_], neighbours: I64, unit: F64, *, parallel: float, minimum: int,
+) -> I64:
+    """(n,) labels 0.. of the `mask` pieces joined by neighbour edges with ``|n_i . n_j| >=
+    parallel``, by smallest index; -1 outside `mask` and for pieces under `minimum` points."""
 def two_sheet_share(
     points: F64, unit: F64, *, every: int, k: int, min_separation: float, min_gap: float, min_share: float,
     max_lateral: float,

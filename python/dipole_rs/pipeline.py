@@ -686,6 +686,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 # and the stack shows itself in the faces across gaps that those planes have
                 # and the jets' have not. The first planes' faces across decide whether to look.
                 if across_share(points, first, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_PROBE:
+                    from .thin import NOISY_WALL_K
+
+                    # Noisy sheets are likely noisy walls too: one search serves both (the
+                    # noisy wall rule's neighbours are the wider).
+                    stack_knn(max(NOISY_STACK_NEIGHBOURS, NOISY_WALL_K - 1))
                     sheet, _ = sheet_normals(points, k=NOISY_STACK_NEIGHBOURS, band=STACKED_FIT_BAND,
                                              passes=NOISY_SHEET_PASSES, neighbours=stack_knn(NOISY_STACK_NEIGHBOURS),
                                              smoothing=NOISY_SHEET_SMOOTHING)
@@ -770,14 +775,23 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     undecided = prior is None or ((thin_walls or refine) and implied is not None and implied[0] == "up"
                                   and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
     if thin_walls and undecided:
-        from .thin import DEFAULT_K, NOISY_WALL_SHARE, wall_faces
+        from .thin import DEFAULT_K, NOISY_WALL_K, NOISY_WALL_SHARE, wall_faces
 
         with clock("thin walls"):
             # The cloud's own graph serves where it has the neighbours the rule needs (noisy
             # clouds: auto_k picks 35-60).
             noisy_walls = _noise(unit_points, out, graph) >= CLEAN_NOISE
-            out, wall_flips, side = wall_faces(unit_points, out, graph if cloud.k >= DEFAULT_K else None,
-                                               noisy=noisy_walls)
+            # A search made for the stacks serves where it is wide enough for the rule (on noisy
+            # walls, its wider rerun's); else the cloud's graph; else one search serves the rule
+            # and the stacks.
+            wide_enough = NOISY_WALL_K if noisy_walls else DEFAULT_K
+            if found and found[0].shape[1] >= wide_enough:
+                wall_graph = found[0]
+            elif cloud.k >= DEFAULT_K:
+                wall_graph = graph
+            else:
+                wall_graph = stack_knn(max(DEFAULT_K - 1, STACKED_NEIGHBOURS))
+            out, wall_flips, side = wall_faces(unit_points, out, wall_graph, noisy=noisy_walls)
         from .stacks import stack_consistency
 
         with clock("stacks"):

@@ -557,25 +557,12 @@ def _own_sheet_smoothing(points, normals, knn, passes):
     """(n, 3) unit `normals`, each replaced `passes` times by the sum of itself and the normals
     (sign-aligned) of its neighbours on its own sheet: within `SMOOTHING_BAND` 4th-neighbour
     distances of its tangent plane and within `SMOOTHING_PARALLEL` of parallel. A neighbour on
-    the next sheet of a stack (a spacing or more off the plane) does not count."""
-    unit = np.array(normals, dtype=np.float64)
-    n = len(points)
-    width = np.linalg.norm(points[knn[:, min(4, knn.shape[1] - 1)]] - points, axis=1) * SMOOTHING_BAND
-    for _ in range(passes):
-        new = np.empty_like(unit)
-        for start in range(0, n, _SMOOTHING_CHUNK):
-            rows = slice(start, min(n, start + _SMOOTHING_CHUNK))
-            near = knn[rows, 1:]
-            offsets = points[near] - points[rows, None, :]
-            height = np.abs(np.einsum("ijk,ik->ij", offsets, unit[rows]))
-            dots = np.einsum("ijk,ik->ij", unit[near], unit[rows])
-            same = (height < width[rows, None]) & (np.abs(dots) >= SMOOTHING_PARALLEL)
-            new[rows] = unit[rows] + np.einsum("ij,ijk->ik", np.where(same, np.sign(dots), 0.0), unit[near])
-        unit = new / np.linalg.norm(new, axis=1, keepdims=True)  # the point's own normal keeps it non-zero
-    return unit
-
-
-_SMOOTHING_CHUNK = 50_000
+    the next sheet of a stack (a spacing or more off the plane) does not count (Rust,
+    `rust/stacks.rs`)."""
+    return _core.own_sheet_smoothing(np.ascontiguousarray(points, dtype=np.float64),
+                                     np.ascontiguousarray(normals, dtype=np.float64),
+                                     np.ascontiguousarray(knn, dtype=np.int64),
+                                     band=SMOOTHING_BAND, parallel=SMOOTHING_PARALLEL, passes=int(passes))
 
 
 def _neighbours(points, k, given):

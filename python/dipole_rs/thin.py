@@ -552,36 +552,16 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
 def _components(mask, neighbours, normals, parallel, minimum):
     """(n,) int64 labels 0.. of the pieces of `mask` connected through kNN edges whose normals
     are within ``|n_i . n_j| >= parallel``, -1 outside `mask` and for pieces under `minimum`
-    points (labels of the kept pieces are consecutive)."""
-    n = len(mask)
-    labels = np.full(n, -1, dtype=np.int64)
-    idx = np.flatnonzero(mask)
-    if len(idx) < minimum:
-        return labels
-    nb = neighbours[idx]
-    keep = mask[nb] & (np.abs(np.einsum("ij,ikj->ik", normals[idx], normals[nb])) >= parallel)
-    # Minimum-label propagation over the edges both ways (a pull along each point's kept
-    # neighbours, a push back along them), with pointer jumping.
-    pull = np.where(keep, nb, idx[:, None])
-    back_from, back_to = np.repeat(idx, keep.sum(axis=1)), nb[keep]
-    lab = np.arange(n, dtype=np.int64)
-    while True:
-        new = lab.copy()
-        new[idx] = np.minimum(lab[idx], lab[pull].min(axis=1))
-        np.minimum.at(new, back_to, lab[back_from])
-        while True:  # pointer jumping to the current roots
-            jumped = new[new]
-            if np.array_equal(jumped, new):
-                break
-            new = jumped
-        if np.array_equal(new, lab):
-            break
-        lab = new
-    roots, piece, size = np.unique(lab[idx], return_inverse=True, return_counts=True)
-    kept = size >= minimum
-    renumber = np.where(kept, np.cumsum(kept) - 1, -1)
-    labels[idx] = renumber[piece]
-    return labels
+    points (labels of the kept pieces are consecutive, by each piece's smallest index; union-find
+    in Rust, `rust/side.rs`)."""
+    from . import _core
+
+    if np.count_nonzero(mask) < minimum:
+        return np.full(len(mask), -1, dtype=np.int64)
+    return _core.parallel_components(np.ascontiguousarray(mask, dtype=bool),
+                                     np.ascontiguousarray(neighbours, dtype=np.int64),
+                                     np.ascontiguousarray(normals, dtype=np.float64),
+                                     parallel=float(parallel), minimum=int(minimum))
 
 
 def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
@@ -659,11 +639,13 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
     if thickness <= 0:
         return out, flipped
     half = 0.5 * thickness
-    # Heights of every point over its neighbours along their normals, and the normals' dot
-    # products, for the signs as they are now; a flip only changes signs (`sign`).
-    height = np.einsum("ikj,ikj->ik", out[neighbours], points[:, None, :] - points[neighbours])
-    aligned = np.einsum("ij,ikj->ik", out, out[neighbours])
-    parallel = np.abs(aligned) >= GROW_PARALLEL
+    # Heights of a point over its neighbours along their normals, and the normals' dot
+    # products, for the signs as they are now (a flip only changes signs, `sign`): made for a
+    # point when it first has trusted neighbours enough to vote (on a cloud without thin walls,
+    # few do).
+    height = np.empty(neighbours.shape)
+    aligned = np.empty(neighbours.shape)
+    measured = np.zeros(len(points), dtype=bool)
     sign = np.ones(len(points))
     open_ = np.abs(evidence) < strong
     cand = np.flatnonzero(open_)
@@ -674,11 +656,18 @@ def _grow(points, out, flipped, evidence, neighbours, strong):
         cand, nb, usable = cand[ok], nb[ok], usable[ok]
         if not len(cand):
             break
+        new = cand[~measured[cand]]
+        if len(new):
+            near = neighbours[new]
+            height[new] = np.einsum("ikj,ikj->ik", out[near], points[new][:, None, :] - points[near])
+            aligned[new] = np.einsum("ij,ikj->ik", out[new], out[near])
+            measured[new] = True
         d = height[cand] * sign[nb]
         dot = aligned[cand] * sign[nb] * sign[cand][:, None]
         same = d > -half
         other = (d <= -half) & (d > -3.0 * half)
-        weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel[cand] & (same | other))
+        parallel = np.abs(aligned[cand]) >= GROW_PARALLEL
+        weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel & (same | other))
         total = weight.sum(axis=1)
         vote = (dot * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum((np.abs(dot) * weight).sum(axis=1), 1e-12)
         decided = (np.abs(vote) >= 0.5) & (total >= 2.0) & ((weight * other).sum(axis=1) >= 1.0) & ((weight * same).sum(axis=1) >= 1.0)

@@ -75,8 +75,33 @@ fn two_sheet_share(
     run_detached(py, |_| side::two_sheet_share(points, unit, every, &params))
 }
 
+/// (n,) int64 piece labels of the `mask` points connected through near-parallel neighbour
+/// edges (see `side::parallel_components`): `neighbours` (n, m) int64, `unit` (n, 3).
+#[pyfunction]
+#[pyo3(signature = (mask, neighbours, unit, *, parallel, minimum))]
+fn parallel_components<'py>(
+    py: Python<'py>,
+    mask: PyReadonlyArray1<'py, bool>,
+    neighbours: PyReadonlyArray2<'py, i64>,
+    unit: PyReadonlyArray2<'py, f64>,
+    parallel: f64,
+    minimum: usize,
+) -> PyResult<Bound<'py, PyArray1<i64>>> {
+    let unit = rows(&unit, "unit")?;
+    let mask = vector(&mask, "mask", unit.len())?;
+    let shape = neighbours.shape();
+    if shape[0] != unit.len() {
+        return Err(PyValueError::new_err(format!("neighbours must have {} rows, got shape {shape:?}", unit.len())));
+    }
+    let m = shape[1];
+    let neighbours = neighbours.as_slice().map_err(|_| PyValueError::new_err("neighbours must be C-contiguous"))?;
+    let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum))?;
+    Ok(out.into_pyarray(py))
+}
+
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(side_evidence, m)?)?;
     m.add_function(wrap_pyfunction!(two_sheet_share, m)?)?;
+    m.add_function(wrap_pyfunction!(parallel_components, m)?)?;
     Ok(())
 }

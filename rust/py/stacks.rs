@@ -7,8 +7,8 @@ use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached};
 use crate::stacks::{
-    across_share as across_share_core, sheet_normals as fit_sheet_normals, stack_flips as stack_flips_core, RelationParams,
-    RoundParams,
+    across_share as across_share_core, own_sheet_smoothing as smooth_own_sheets, sheet_normals as fit_sheet_normals,
+    stack_flips as stack_flips_core, RelationParams, RoundParams,
 };
 
 /// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, (n,) or (0,) int64 tree
@@ -78,6 +78,27 @@ fn sheet_normals<'py>(
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
 
+/// (n, 3) float64 unit normals after `passes` of own-sheet smoothing (see
+/// `stacks::own_sheet_smoothing`): `normals` (n, 3) unit, `knn` (n, m) int64 with the point
+/// itself first.
+#[pyfunction]
+#[pyo3(signature = (points, normals, knn, *, band, parallel, passes))]
+fn own_sheet_smoothing<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    normals: PyReadonlyArray2<'py, f64>,
+    knn: PyReadonlyArray2<'py, i64>,
+    band: f64,
+    parallel: f64,
+    passes: usize,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let points = rows(&points, "points")?;
+    let normals = rows(&normals, "normals")?;
+    let (knn, m) = knn_rows(&knn, points.len())?;
+    let out = run_detached(py, |_| smooth_own_sheets(points, normals, knn, m, band, parallel, passes))?;
+    Ok(rows_to_py(py, out))
+}
+
 /// Share of the points with an across relation under the directions of `unit` (see
 /// `stacks::across_share`); the relation options as for `stack_flips`.
 #[pyfunction]
@@ -116,5 +137,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(stack_flips, m)?)?;
     m.add_function(wrap_pyfunction!(across_share, m)?)?;
     m.add_function(wrap_pyfunction!(sheet_normals, m)?)?;
+    m.add_function(wrap_pyfunction!(own_sheet_smoothing, m)?)?;
     Ok(())
 }
