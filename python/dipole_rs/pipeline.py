@@ -71,7 +71,8 @@ class Orientation:
         Counts from the stages: ``points``, ``oriented_points`` (representatives on large
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
         ``global_flip``, ``mean_winding``, ``refine_flips``, ``wall_flips``, ``stack_flips``,
-        ``slope_flips`` (points each of those stages flipped), ``sheet_normals``,
+        ``slope_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
+        `refine.winding_gradient` turned to the winding number's slope), ``sheet_normals``,
         ``noisy_stack``; and ``implied_hint`` when an open cloud without
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
         ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
@@ -80,7 +81,8 @@ class Orientation:
     timings : dict
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``probe`` (no hint given:
         does the cloud imply one), ``network``, ``propagation``, ``refine``, ``thin walls``,
-        ``transfer``, ``confidence``), in the order they ran.
+        ``stacks``, ``winding slope``, ``winding gradient``, ``transfer``, ``confidence``), in
+        the order they ran.
     """
 
     normals: np.ndarray
@@ -625,6 +627,15 @@ SLOPE_THETA = 0.8
 #: and above instead of 84% (0.2: 99.60% and 0.535, with 81%). With the smooth points untested
 #: (and uncapped): 99.67%, 0.549 and 83%.
 SLOPE_SURE_MARGIN = 0.15
+#: Confidence of a normal that `refine.winding_gradient` turned: ``1/2 + GRADIENT_CONFIDENCE_SPAN
+#: * min(strength / GRADIENT_SURE_STRENGTH, 1)`` of the field's strength. On the bench's clouds
+#: 71% of the turned normals were right where the strength was under 0.12, 88% at 0.12-0.18,
+#: 92% at 0.18-0.23, 95% at 0.23-0.29, 98% above.
+GRADIENT_SURE_STRENGTH = 0.3
+GRADIENT_CONFIDENCE_SPAN = 0.39
+#: A kept normal's confidence is capped at ``1/2 + 1/2 * (c - a) / (1 - a)`` of the cosine c
+#: between it and the field, a = `refine.GRADIENT_AGREEMENT` (0.85): 1/2 where the field
+#: barely left it as it is.
 
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
@@ -817,18 +828,27 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             side = np.where(weak, -side, side)
             agreement = np.where(weak, -agreement, agreement)  # its partners keep their signs
             wall_flips = wall_flips ^ weak
-    slope_flips = None
+    slope_flips = turned = None
     if refine and undecided:
         # Last, the pointwise test against the winding number of the whole oriented cloud:
         # single points and narrow strips (the sides and edges of thin parts) that the stages
         # above left facing inward. Not where a hint decides (an open view's winding number
         # is the hint's business), as for the thin walls.
-        from .refine import winding_slope
+        from .refine import GRADIENT_AGREEMENT, winding_gradient, winding_slope
 
         with clock("winding slope"):
             out, slope_flips, slope_margin = winding_slope(
                 unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1],
                 theta=SLOPE_THETA, return_margin=True)
+        # Then the normals that lie far off the winding number's slope (the sides of thin
+        # parts, which their fits gave a face's normal) turn to follow it; not given normals
+        # (only their signs are chosen) nor the representatives of a large cloud (only their
+        # signs reach the other points).
+        if normals is None:
+            with clock("winding gradient"):
+                out, turned, field_strength, field_cosine = winding_gradient(
+                    unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1], theta=SLOPE_THETA,
+                    return_field=True)
     conf = None
     if confidence:
         with clock("confidence"):
@@ -846,6 +866,15 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 # set has its margin alone to go by.
                 by_slope = 0.5 + 0.5 * np.clip(slope_margin / SLOPE_SURE_MARGIN, 0.0, 1.0)
                 conf = np.where(slope_flips, by_slope, np.minimum(conf, by_slope))
+                # A turned normal has the field's strength to go by (below 0.9: even the
+                # strongest fields' turns were right 98% of the time); a kept one that the
+                # field backs only loosely is not sure.
+                if turned is not None:
+                    strength = np.nan_to_num(field_strength)
+                    by_field = 0.5 + GRADIENT_CONFIDENCE_SPAN * np.clip(strength / GRADIENT_SURE_STRENGTH, 0.0, 1.0)
+                    backed = 0.5 + 0.5 * np.clip((np.nan_to_num(field_cosine, nan=1.0) - GRADIENT_AGREEMENT)
+                                                 / (1.0 - GRADIENT_AGREEMENT), 0.0, 1.0)
+                    conf = np.where(turned, by_field, np.minimum(conf, backed))
     stats = {
         "k": int(cloud.k),
         "oriented_points": len(points),
@@ -861,6 +890,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "noisy_stack": bool(noisy_stack),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
         "slope_flips": 0 if slope_flips is None else int(slope_flips.sum()),
+        "gradient_turns": 0 if turned is None else int(turned.sum()),
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}

@@ -47,7 +47,7 @@ import numpy as np
 from . import _core
 from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
 
-__all__ = ["refine", "winding_slope"]
+__all__ = ["refine", "winding_slope", "winding_gradient"]
 
 #: A cloud whose median on-surface winding number is under this is treated as open and left
 #: alone: closed clouds measured 0.37-0.52 (1k to 10k points, noise up to 0.6%), open sheets
@@ -324,11 +324,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     softening = non_negative_float(softening, "softening")
     theta = non_negative_float(theta, "theta", below=1.0)
     areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
-    protected = np.zeros(n, dtype=bool)
-    if protect is not None:
-        protected = np.asarray(protect)
-        if protected.dtype != np.bool_ or protected.shape != (n,):
-            raise ValueError(f"protect must be a boolean array of shape ({n},), got {protected.dtype} {protected.shape}")
+    protected = _protect_mask(protect, n)
     if not isinstance(return_margin, (bool, np.bool_)):
         raise TypeError(f"return_margin must be True or False, got {return_margin!r:.60}")
     flips = np.zeros(n, dtype=bool)
@@ -370,12 +366,172 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
 
 
+#: `winding_gradient`: a tested point takes the field's direction where it lies further than
+#: this (cosine; 0.85 is 32 degrees) from its normal's line. Measured on the bench's clouds
+#: (``bench/accuracy.py``'s, applied to `orient`'s output before the stage), share outward: at
+#: 0.5 (60 degrees) clean 0.9970 -> 0.9971, thin walls 0.9855 -> 0.9885, noisy thin walls
+#: 0.9611 -> 0.9623; at 0.7 0.9972, 0.9886, 0.9630; at 0.85 0.9973, 0.9903, 0.9652; at 0.95
+#: 0.9973, 0.9924, 0.9717, but the directions of noisy thin walls then got worse on average
+#: (points more than 30 degrees off 7.9% -> 10.5%; at 0.85 8.8%, within 0.03 degrees of the
+#: mean angle).
+GRADIENT_AGREEMENT = 0.85
+
+
+def winding_gradient(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
+                     agreement=GRADIENT_AGREEMENT, return_field=False):
+    """Turn the normals that lie far off the winding number's slope to follow it.
+
+    The generalised winding number ``w`` of an oriented cloud falls from about 1 inside to 0
+    outside across the surface, so its steepest descent, ``E = -grad w`` (the dipole field
+    of the cloud with the points' areas as weights), points outward. Where a point's normal
+    line lies more than ``arccos(agreement)`` from E's direction at the point, the normal
+    estimated from its neighbours is likely wrong in direction, not only in sign: the sides
+    of a thin part one or two spacings thick (a comb's teeth, a plate's rim) are sampled
+    by a strip or two of points whose neighbourhoods are mostly the faces, so their fits
+    return a face's normal, 80-90 degrees off and with a sign nothing can tell. There the
+    normal becomes E's direction: sign and direction both from the whole cloud, the principle
+    of iterated winding-number methods (WNNC) applied once, to the points that need it. The
+    points are tested as `winding_slope` tests them (not those whose neighbours' normals all
+    lie within 60 degrees of their own); the field is evaluated with a softening of one spacing,
+    at each tested point itself.
+
+    On the bench's clouds (``bench/accuracy.py``, 10k points, 1k for sparse-1k), as the last
+    stage of `orient`, share outward: clean 0.9970 -> 0.9973, 0.3% noise 0.9929 -> 0.9938,
+    0.6% 0.9915 -> 0.9924, sparse 0.9880 -> 0.9913, thin shapes 0.9970 -> 0.9995 (0.3% noise
+    0.9966 -> 0.9980), thin walls 0.9855 -> 0.9903, noisy thin walls 0.9611 -> 0.9648. It
+    changed 0.3-2.6% of the points; their mean angle from the true normal's line fell on
+    every set (sparse 32.6 -> 26.9 degrees, thin walls 56.4 -> 40.9, noisy ones 47.9 -> 45.6),
+    and the mean over all points with it, but for noisy thin walls (10.79 -> 10.82 degrees).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    normals : (n, 3) array_like of float
+        Oriented normals (normalised here; zero rows are an error).
+    areas : (n,) array_like of float, optional
+        Area each point stands for (>= 0), as in `refine`.
+    neighbours : (n, m) array_like of int, optional
+        A kNN graph to reuse (each point's nearest neighbours, itself first); built from `k`
+        when omitted.
+    k : int, optional
+        Neighbours of the smoothness test (>= 2), when `neighbours` is not given.
+    softening : float, optional
+        Plummer softening of the field, in spacings (the square root of the median area).
+    theta : float, optional
+        Opening angle of the Barnes-Hut tree, in [0, 1).
+    protect : (n,) array_like of bool, optional
+        Points that keep their normal.
+    agreement : float, optional
+        Least ``|cos|`` between a normal and the field's direction for the normal to stay,
+        in [0, 1].
+    return_field : bool, optional
+        Also return the field's strength and its agreement with the normal at each tested
+        point.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        Unit normals, the turned ones along the field.
+    turned : (n,) bool
+    strength : (n,) float64
+        Only with ``return_field=True``: ``|E|`` times the spacing (scale-free; across a
+        closed surface ``w`` falls by 1 over a few spacings, so about 0.1-0.5), NaN where a
+        point was not tested. The stronger the field, the surer its direction: on the bench's
+        clouds 71% of the turned normals under 0.12 pointed outward, 98% of those over 0.29.
+    cosine : (n,) float64
+        Only with ``return_field=True``: the cosine between the field and the given normal
+        (its sign included), NaN where a point was not tested. The further a kept normal lies
+        from the field, the less sure its sign: on the bench's clouds 16% of the kept normals
+        at 0.8-0.9 pointed inward, 10% at 0.9-0.95, 4.4% at 0.95-0.98, 0.6% above.
+
+    Examples
+    --------
+    A plate 2 x 2 x 0.1 sampled every 0.05 whose two narrow sides got normals along the faces
+    with arbitrary signs (as fits over the faces give them): the field turns them outward and
+    leaves the faces alone.
+
+    >>> import numpy as np
+    >>> from dipole_rs.refine import winding_gradient
+    >>> g = np.linspace(-1, 1, 41)
+    >>> x, y = [a.ravel() for a in np.meshgrid(g, g)]
+    >>> faces = [np.c_[x, y, np.full_like(x, z)] for z in (0.05, -0.05)]
+    >>> t = g[1:-1]
+    >>> sides = np.vstack([np.c_[np.full_like(t, s), t, np.zeros_like(t)] for s in (-1.0, 1.0)])
+    >>> along_faces = np.c_[np.zeros((78, 2)), np.where(np.arange(78) % 2 == 0, 1.0, -1.0)]
+    >>> normals = np.vstack([np.tile([0, 0, 1.0], (len(x), 1)), np.tile([0, 0, -1.0], (len(x), 1)), along_faces])
+    >>> fixed, turned = winding_gradient(np.vstack(faces + [sides]), normals)
+    >>> bool(np.all(fixed[-78:, 0] * sides[:, 0] > 0.5)), bool(turned[:2 * len(x)].any())
+    (True, False)
+    """
+    points = as_rows(points, "points")
+    n = len(points)
+    unit = unit_rows(normals, n)
+    k = positive_int(k, "k", minimum=2)
+    softening = non_negative_float(softening, "softening")
+    theta = non_negative_float(theta, "theta", below=1.0)
+    agreement = non_negative_float(agreement, "agreement")
+    if agreement > 1:
+        raise ValueError(f"agreement must lie in [0, 1], got {agreement}")
+    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
+    protected = _protect_mask(protect, n)
+    if not isinstance(return_field, (bool, np.bool_)):
+        raise TypeError(f"return_field must be True or False, got {return_field!r:.60}")
+    turned = np.zeros(n, dtype=bool)
+    measured, cosine = np.full(n, np.nan), np.full(n, np.nan)
+
+    def result(normals):
+        return (normals, turned, measured, cosine) if return_field else (normals, turned)
+
+    if n < 4:
+        return result(unit)
+    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
+    areas = _knn_areas(points, neighbours) if areas is None else areas
+    spacing = float(np.sqrt(np.median(areas)))
+    if not spacing > 0:
+        return result(unit)
+    tested = np.zeros(n, dtype=bool)
+    for start in range(0, n, _SLOPE_BLOCK):
+        rows = slice(start, min(n, start + _SLOPE_BLOCK))
+        tested[rows] = ~(np.einsum("ij,ikj->ik", unit[rows], unit[neighbours[rows, 1:]]) > SLOPE_SMOOTH).all(axis=1)
+    candidates = np.flatnonzero(tested & ~protected)
+    if not len(candidates):
+        return result(unit)
+    field = _core.dipole_field(np.ascontiguousarray(points[candidates]), points, unit, areas, theta=theta,
+                               softening=softening * spacing)
+    # Scaled per row before the norm: near-coincident points (a spacing of 1e-300) make the
+    # field overflow; such rows are left as they are.
+    largest = np.max(np.abs(field), axis=1)
+    usable = np.isfinite(largest) & (largest > 0)
+    direction = field / np.where(usable, largest, 1.0)[:, None]
+    length = np.linalg.norm(direction, axis=1)
+    direction /= np.where(usable, length, 1.0)[:, None]
+    along = np.where(usable, np.einsum("ij,ij->i", direction, unit[candidates]), 1.0)
+    off = usable & (np.abs(along) < agreement)
+    turned[candidates[off]] = True
+    with np.errstate(over="ignore"):
+        measured[candidates] = np.where(usable, largest * length * spacing, 0.0)
+    cosine[candidates] = along
+    out = unit.copy()
+    out[candidates[off]] = direction[off]
+    return result(out)
+
+
 #: Automatic softening: this many times the noise (`_noise`), clipped to this range, in
 #: spacings. Clean clouds measured best at 0.5 (1k and 10k points), 0.3% noise at 1, 0.6% at 2.
 SOFTENING_PER_NOISE = 4.0
 #: Residual charges ``|w_i - m|`` under this are left out of the Coulomb field (speed).
 COULOMB_FLOOR = 0.05
 SOFTENING_RANGE = (0.5, 2.0)
+
+
+def _protect_mask(protect, n):
+    """(n,) bool: `protect` checked, or all False when None."""
+    if protect is None:
+        return np.zeros(n, dtype=bool)
+    protected = np.asarray(protect)
+    if protected.dtype != np.bool_ or protected.shape != (n,):
+        raise ValueError(f"protect must be a boolean array of shape ({n},), got {protected.dtype} {protected.shape}")
+    return protected
 
 
 def _noise(points, unit, neighbours, sample=2000):
