@@ -334,10 +334,8 @@ pub fn parallel_components(mask: &[bool], neighbours: &[i64], m: usize, unit: &[
         size[roots[i] as usize] += 1;
     }
     let mut label = vec![-1i64; n];
-    let mut next = 0;
-    for i in (0..n).filter(|&i| mask[i] && roots[i] as usize == i && size[i] >= minimum) {
-        label[i] = next;
-        next += 1;
+    for (next, i) in (0..n).filter(|&i| mask[i] && roots[i] as usize == i && size[i] >= minimum).enumerate() {
+        label[i] = next as i64;
     }
     Ok((0..n).map(|i| if mask[i] { label[roots[i] as usize] } else { -1 }).collect())
 }

@@ -68,6 +68,16 @@ fn rows<'a>(array: &'a PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<&'a [[
     Ok(flat.as_chunks::<3>().0)
 }
 
+/// An (n, m) array of `n` rows as a row-major slice and its width `m` (neighbour lists).
+fn table<'a, T: numpy::Element>(array: &'a PyReadonlyArray2<'_, T>, name: &str, n: usize) -> PyResult<(&'a [T], usize)> {
+    let shape = array.shape();
+    if shape[0] != n {
+        return Err(PyValueError::new_err(format!("{name} must have {n} rows, got shape {shape:?}")));
+    }
+    let flat = array.as_slice().map_err(|_| PyValueError::new_err(format!("{name} must be C-contiguous")))?;
+    Ok((flat, shape[1]))
+}
+
 fn vector<'a, T: numpy::Element>(array: &'a PyReadonlyArray1<'_, T>, name: &str, len: usize) -> PyResult<&'a [T]> {
     let slice = array.as_slice().map_err(|_| PyValueError::new_err(format!("{name} must be contiguous")))?;
     if slice.len() != len {

@@ -1,11 +1,10 @@
 //! Bindings for the thin-wall side evidence (`dipole_rs.thin.side_evidence` validates and
 //! scales; this runs the per-point fits and votes).
 
-use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::exceptions::PyValueError;
+use numpy::{IntoPyArray, PyArray1, PyReadonlyArray1, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use super::{rows, run_detached, vector};
+use super::{rows, run_detached, table, vector};
 use crate::side::{self, FitParams, SideParams};
 
 /// (n,) float64 side evidence before `reliability` (see `side::side_evidence`): `unit` unit
@@ -34,12 +33,7 @@ fn side_evidence<'py>(
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
     let valid = vector(&valid, "valid", points.len())?;
-    let shape = knn.shape();
-    if shape[0] != points.len() {
-        return Err(PyValueError::new_err(format!("knn must have {} rows, got shape {shape:?}", points.len())));
-    }
-    let m = shape[1];
-    let knn = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
+    let (knn, m) = table(&knn, "knn", points.len())?;
     let params = SideParams {
         fit: FitParams { k, min_separation, min_gap, min_share, max_lateral },
         full_margin,
@@ -89,12 +83,7 @@ fn parallel_components<'py>(
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
     let unit = rows(&unit, "unit")?;
     let mask = vector(&mask, "mask", unit.len())?;
-    let shape = neighbours.shape();
-    if shape[0] != unit.len() {
-        return Err(PyValueError::new_err(format!("neighbours must have {} rows, got shape {shape:?}", unit.len())));
-    }
-    let m = shape[1];
-    let neighbours = neighbours.as_slice().map_err(|_| PyValueError::new_err("neighbours must be C-contiguous"))?;
+    let (neighbours, m) = table(&neighbours, "neighbours", unit.len())?;
     let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum))?;
     Ok(out.into_pyarray(py))
 }

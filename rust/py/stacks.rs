@@ -1,11 +1,10 @@
 //! Bindings for the stacked-sheet pass (`dipole_rs.stacks.stack_consistency` validates, measures
 //! the noise and turns the cloud outward; this builds the relations and runs the flip rounds).
 
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2, PyUntypedArrayMethods};
-use pyo3::exceptions::PyValueError;
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray2};
 use pyo3::prelude::*;
 
-use super::{rows, rows_to_py, run_detached};
+use super::{rows, rows_to_py, run_detached, table};
 use crate::stacks::{
     across_share as across_share_core, own_sheet_smoothing as smooth_own_sheets, sheet_normals as fit_sheet_normals,
     stack_flips as stack_flips_core, RelationParams, RoundParams,
@@ -47,7 +46,7 @@ fn stack_flips<'py>(
 ) -> PyResult<StackFlips<'py>> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
-    let (knn, m) = knn_rows(&knn, points.len())?;
+    let (knn, m) = table(&knn, "knn", points.len())?;
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
     let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds, clean };
     let (out, share, weight, trees) =
@@ -73,7 +72,7 @@ fn sheet_normals<'py>(
         Some(r) => Some(rows(r, "reference")?),
         None => None,
     };
-    let (knn, m) = knn_rows(&knn, points.len())?;
+    let (knn, m) = table(&knn, "knn", points.len())?;
     let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference, passes))?;
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
@@ -94,7 +93,7 @@ fn own_sheet_smoothing<'py>(
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
-    let (knn, m) = knn_rows(&knn, points.len())?;
+    let (knn, m) = table(&knn, "knn", points.len())?;
     let out = run_detached(py, |_| smooth_own_sheets(points, normals, knn, m, band, parallel, passes))?;
     Ok(rows_to_py(py, out))
 }
@@ -118,19 +117,9 @@ fn across_share<'py>(
 ) -> PyResult<f64> {
     let points = rows(&points, "points")?;
     let unit = rows(&unit, "unit")?;
-    let (knn, m) = knn_rows(&knn, points.len())?;
+    let (knn, m) = table(&knn, "knn", points.len())?;
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
     run_detached(py, |_| across_share_core(points, unit, knn, m, &rp))
-}
-
-/// The (n, m) int64 kNN array as a row-major slice and its width `m`.
-fn knn_rows<'a>(knn: &'a PyReadonlyArray2<'_, i64>, n: usize) -> PyResult<(&'a [i64], usize)> {
-    let shape = knn.shape();
-    if shape[0] != n {
-        return Err(PyValueError::new_err(format!("knn must have {n} rows, got shape {shape:?}")));
-    }
-    let flat = knn.as_slice().map_err(|_| PyValueError::new_err("knn must be C-contiguous"))?;
-    Ok((flat, shape[1]))
 }
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
