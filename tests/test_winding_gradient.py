@@ -157,3 +157,46 @@ def test_orient_turns_the_sides_of_a_thin_solid():
 )
 def test_bad_input_names_the_argument(kwargs, error, name):
     raises_naming_the_argument(winding_gradient, kwargs, error, name)
+
+
+def test_turn_normals_false_keeps_every_estimated_direction():
+    # The board of the test above: with turn_normals=False no stage turns a normal, and each
+    # output is +-(the normal orient estimates), as with the stage on where it turned nothing.
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=[4.0, 1.0, 0.06])
+    points, _ = trimesh.sample.sample_surface(mesh, 8000, seed=3)
+    kept = dipole_rs.orient_detailed(points, network=False, turn_normals=False)
+    turned = dipole_rs.orient_detailed(points, network=False)
+    assert "winding gradient" not in kept.timings and kept.stats["gradient_turns"] == 0
+    assert turned.stats["gradient_turns"] > 0
+    same_line = np.abs(np.einsum("ij,ij->i", kept.normals, turned.normals)) > 1 - 1e-5
+    assert (~same_line).sum() == turned.stats["gradient_turns"]
+    with pytest.raises(TypeError, match="turn_normals"):
+        dipole_rs.orient(points, turn_normals="no")
+
+
+def test_the_cli_and_reconstruct_pass_turn_normals(tmp_path, monkeypatch):
+    from dipole_rs import cli, pipeline
+    from dipole_rs.io import write_point_cloud
+
+    points, outward = fibonacci_sphere(2000)
+    path = tmp_path / "sphere.ply"
+    write_point_cloud(path, points, None)
+    seen = []
+    real = pipeline.orient_detailed
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs.get("turn_normals"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(dipole_rs, "orient_detailed", spy)
+    monkeypatch.setattr(pipeline, "orient_detailed", spy)
+    assert cli.main([str(path), "--no-network", "--keep-directions", "--quiet"]) == 0
+    assert cli.main([str(path), "--no-network", "-o", str(tmp_path / "b.ply"), "--quiet"]) == 0
+    assert seen[:2] == [False, True]
+    pytest.importorskip("pymeshlab")
+    dipole_rs.reconstruct(points, depth=5, orient_options={"network": False})
+    assert seen[-1] is False
+    dipole_rs.reconstruct(points, depth=5, orient_options={"network": False, "turn_normals": True})
+    assert seen[-1] is True

@@ -82,6 +82,9 @@ def _parser():
                         help="skip the winding-number refinement after propagation and the winding-slope test after the thin-wall stages")
     parser.add_argument("--no-thin-walls", action="store_true",
                         help="skip the thin-wall rule (faces of walls one or two spacings thick)")
+    parser.add_argument("--keep-directions", action="store_true",
+                        help="choose signs only: do not turn estimated normals that lie far off the winding "
+                             "number's slope (the sides of thin parts) to its direction")
     parser.add_argument("--k", type=int, default=None, metavar="K",
                         help="neighbours for normals, patches and areas (default: library's)")
     parser.add_argument("--normals", choices=("jet", "pca", "keep"), default="jet",
@@ -461,7 +464,7 @@ def _run(args, progress):
 
     normals = None
     kwargs = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
-              "progress": progress}
+              "turn_normals": not args.keep_directions, "progress": progress}
     if args.normals == "keep":
         normals = cloud.normals
         if normals is None:
@@ -548,7 +551,8 @@ def _write_report(path, args, source, target, cloud, result, progress):
         "input": {"path": str(source), "format": cloud.format, "points": len(cloud.points)},
         "output": {"path": str(target), "mesh": args.mesh, "preview": args.preview,
                    "confidence_property": CONFIDENCE_PROPERTY if args.confidence else None},
-        "options": {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls, "k": args.k, "normals": args.normals,
+        "options": {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
+                    "turn_normals": not args.keep_directions, "k": args.k, "normals": args.normals,
                     "threads": args.threads, "reference": args.reference,
                     "no_hints": args.no_hints},
         "k": result.k,

@@ -71,7 +71,7 @@ SPACING_SAMPLE = 50_000
 MIN_SHARED = 10
 #: Options of `orient_detailed` a tile may be given (the rest are per point or per cloud).
 TILE_OPTIONS = ("viewpoint", "up", "network", "k", "method", "grid", "patch_size", "min_patch_size",
-                "softening", "diffusion_passes", "refine", "thin_walls", "max_points")
+                "softening", "diffusion_passes", "refine", "thin_walls", "turn_normals", "max_points")
 
 _ID_BITS = 40  # a point's id: (part index << 40) | row in its part
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -1111,7 +1111,7 @@ def run_cli(args, progress, error):
     if not out_dir.is_dir():
         raise error(f"--out-dir does not exist: {out_dir}")
     options = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
-               "method": args.normals}
+               "turn_normals": not args.keep_directions, "method": args.normals}
     if args.k is not None:
         options["k"] = args.k
     said = []

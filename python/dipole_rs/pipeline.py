@@ -111,6 +111,7 @@ def orient(
     diffusion_passes=1,
     refine=True,
     thin_walls=True,
+    turn_normals=True,
     max_points=None,
     progress=None,
 ):
@@ -139,10 +140,11 @@ def orient(
         Points whose given `normals` sign is trusted: they keep it and anchor the rest.
     return_confidence : bool, optional
         Also return each point's confidence in its sign.
-    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, max_points, progress
+    network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, max_points, progress
         See `orient_detailed`: the network ensemble (default on), neighbours (None: `auto_k`),
         the normal estimator ("jet" or "pca"), the patch grid and sizes, dipole softening,
-        diffusion passes, the winding-number refinement and the thin-wall rule (default on),
+        diffusion passes, the winding-number refinement, the thin-wall rule and the turning of
+        normals far off the winding number's slope (default on),
         the representative count for large clouds (None: a fifth of the points, 100 000 to
         200 000) and a ``progress(stage, fraction)`` callback.
 
@@ -189,7 +191,7 @@ def orient(
         points, normals, viewpoint=viewpoint, up=up, known=known, confidence=bool(return_confidence),
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
-        max_points=max_points, progress=progress,
+        turn_normals=turn_normals, max_points=max_points, progress=progress,
     )
     return (result.normals, result.confidence) if return_confidence else result.normals
 
@@ -212,6 +214,7 @@ def orient_detailed(
     diffusion_passes=1,
     refine=True,
     thin_walls=True,
+    turn_normals=True,
     max_points=None,
     progress=None,
     reference=None,
@@ -280,6 +283,13 @@ def orient_detailed(
         given by the caller decides, nor on a single view its geometry shows, nor on a height
         field that is one sheet (terrain). Bench (10k points): walls sets 84.8% -> 90.0%,
         noisy 73.2% -> 87.0%, the mesh sets level or better.
+    turn_normals : bool, optional
+        With `refine`, last, a normal estimated here whose line lies more than 32 degrees off
+        the winding number's steepest descent takes that direction (`dipole_rs.refine.winding_gradient`:
+        the sides of parts one or two spacings thick, whose fits return a face's normal).
+        Default True; False keeps every estimated direction and chooses signs only (given
+        `normals` always keep theirs). `dipole_rs.reconstruct` orients with False: it refits
+        the directions for the surface itself, and the turned ones made the meshes 0.1% worse.
     max_points : int, optional
         Clouds larger than this are oriented through about `max_points` well-spread
         representatives: their orientation is computed in full, then every other point takes
@@ -312,10 +322,12 @@ def orient_detailed(
     k = None if k is None else positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
-    for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine"), (thin_walls, "thin_walls")):
+    for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine"), (thin_walls, "thin_walls"),
+                       (turn_normals, "turn_normals")):
         if not isinstance(flag, (bool, np.bool_)):
             raise TypeError(f"{name} must be True or False, got {flag!r}")
     network, confidence, refine, thin_walls = bool(network), bool(confidence), bool(refine), bool(thin_walls)
+    turn_normals = bool(turn_normals)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     max_points = auto_max_points(n) if max_points is None else positive_int(max_points, "max_points", minimum=0)
@@ -349,7 +361,7 @@ def orient_detailed(
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
-        confidence=confidence,
+        turn_normals=turn_normals, confidence=confidence,
     )
     # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
     def evidence(rows, subset=slice(None), trusted=None):
@@ -642,7 +654,7 @@ GRADIENT_CONFIDENCE_SPAN = 0.39
 NO_NESTING = (-1e300, 1e300)
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, confidence, nesting=True, sample=None):
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, confidence, nesting=True, sample=None):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
     and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
     pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
@@ -844,7 +856,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         # parts, which their fits gave a face's normal) turn to follow it; not given normals
         # (only their signs are chosen) nor the representatives of a large cloud (only their
         # signs reach the other points).
-        if normals is None:
+        if turn_normals and normals is None:
             with clock("winding gradient"):
                 out, turned, field_strength, field_cosine = winding_gradient(
                     unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1], theta=SLOPE_THETA,

@@ -607,7 +607,8 @@ def reconstruct(
         normals from `dipole_rs.orient` (the CLI's ``--mesh`` does), False to keep estimated
         directions as they are.
     orient_options : dict, optional
-        Keyword arguments for `dipole_rs.orient` when `normals` is None (``k``, ``network``).
+        Keyword arguments for `dipole_rs.orient` when `normals` is None (``k``, ``network``);
+        ``turn_normals`` is False unless given (the directions are refitted here).
     denoise : bool, optional
         Move the points onto a smooth surface before Poisson (`denoise_points`: each onto its
         quadratic jet over those of its `refit_k` nearest neighbours whose normal, the one
@@ -691,7 +692,10 @@ def reconstruct(
     if normals is None:
         from .pipeline import orient
 
-        normals = orient(points, **(orient_options or {}))
+        # Signs only (the directions are refitted for the surface): the normals that orient
+        # turns to the winding number's slope made the bench's meshes worse (mean ratio to the
+        # true normals' 1.1144 -> 1.1155, Open3D's better on 2 noisy clouds instead of 1).
+        normals = orient(points, **{"turn_normals": False, **(orient_options or {})})
     normals = unit_rows(normals, len(points))
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
