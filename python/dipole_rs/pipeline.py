@@ -957,7 +957,7 @@ def _full_resolution(points, out, conf, reps, budget, evidence, options):
         oriented, sub_conf, _ = _orient_all(
             sub_points, sub_out, evidence=lambda rows: evidence(rows, region, trusted=(~sub_low, sub_out)),
             clock=_Stages(lambda stage, fraction: None, {}),
-            **{**options, "refine": False, "thin_walls": False, "confidence": True, "grid": grid},
+            **{**options, "refine": False, "thin_walls": False, "turn_normals": False, "confidence": True, "grid": grid},
             nesting=False,
         )
     except _core.DipoleRsError as exc:
