@@ -7,11 +7,13 @@ weight and density trim; on a noisy cloud the points are first moved onto jets o
 whose normals agree with theirs, `denoise_points`, whatever the normals), is run with these sets of
 normals:
 
-* (a) dipole-rs: `dipole_rs.orient` with its defaults (network on), reconstructed as
-  `dipole_rs.reconstruct(points)` and the CLI's ``--mesh`` do it (``refit_normals=True``: the
-  directions are refitted with jets over the neighbours whose normals agree: quadratic ones
+* (a) dipole-rs: `dipole_rs.orient` with its defaults (network on) but ``turn_normals=False``
+  (signs only), reconstructed as `dipole_rs.reconstruct(points)` does it (``refit_normals=True``:
+  the directions are refitted with jets over the neighbours whose normals agree: quadratic ones
   over 2.5 times the neighbours on a noisy cloud, cubic ones over 1.25 times on a clean one,
-  the signs kept),
+  the signs kept). The CLI's ``--mesh`` reconstructs from the normals it writes, whose
+  directions the winding-gradient stage turned where they lay far off the winding number's
+  slope: with those, the mean ratio to (b) was 1.1155 instead of 1.1144 (2026-12-22),
 * (a') dipole-rs's normals with every sign set by the truth (refitted as in (a)): what (a) would reach with a
   perfect orientation, so (a) - (a') is the orientation's share of the gap and (a') - (b) is
   the share of normal estimation (jets on noisy points against exact face normals),
@@ -175,7 +177,7 @@ def evaluate(args):
                    "held_out": name in common.HELD_OUT}
             chamfer_seed = common.stable_seed(name, cond, "chamfer", base=args.seed)
 
-            oriented, seconds = common.timed(dipole_rs.orient, points)
+            oriented, seconds = common.timed(dipole_rs.orient, points, turn_normals=False)
             row["dipole"] = run_case(points, oriented, truth, chamfer_seed, args.threads, refit_normals=True)
             row["dipole"]["orient_seconds"] = seconds
             row["dipole"]["outward"] = common.outward(oriented, true_normals)
@@ -324,8 +326,8 @@ def markdown(rows, summary, args, env):
              "no refit). Chamfer distance: "
              f"{CHAMFER_SAMPLES // 1000}k uniform samples on each surface, mean exact distance to the other surface "
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
-             "(a) `dipole_rs.orient` defaults (network on), reconstructed with `refit_normals=True` (as "
-             "`reconstruct(points)` and `--mesh` do: the directions refitted with jets over the neighbours whose "
+             "(a) `dipole_rs.orient` defaults (network on) with `turn_normals=False` (signs only), reconstructed "
+             "with `refit_normals=True` (as `reconstruct(points)` does: the directions refitted with jets over the neighbours whose "
              "normals are within 32 degrees: quadratic jets over 2.5x `auto_k` of them on a noisy cloud, cubic "
              "ones over 1.25x on a clean one, the signs kept); (a') the same normals, each sign set to agree with the "
              "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
