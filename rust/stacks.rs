@@ -466,29 +466,36 @@ const SHEET_AGREEMENT: f64 = 0.906;
 fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals: &[Vec3]) -> Vec<Vec3> {
     (0..points.len())
         .into_par_iter()
-        .map(|i| {
-            let row = &knn[i * m + 1..(i + 1) * m];
-            let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
-            let h = band * norm(offsets[3.min(offsets.len() - 1)]);
-            let mut best = (normals[i], -1i64);
-            // Candidates: its own normal and those of its nearest neighbours (the most likely
-            // on its sheet; all 30 found the same planes at three times the cost).
-            let nearest = row.iter().take(SHEET_CANDIDATES).map(|&j| normals[j as usize]);
-            for c in std::iter::once(normals[i]).chain(nearest) {
-                let count = row
-                    .iter()
-                    .zip(&offsets)
-                    .filter(|(&j, &o)| dot(c, o).abs() < h && dot(c, normals[j as usize]).abs() > SHEET_AGREEMENT)
-                    .count() as i64;
-                if count > best.1 {
-                    best = (c, count);
+        .map_init(
+            || (Vec::with_capacity(m), Vec::with_capacity(m)),
+            |(offsets, near_normals): &mut (Vec<Vec3>, Vec<Vec3>), i| {
+                let row = &knn[i * m + 1..(i + 1) * m];
+                // The row's offsets and normals gathered once (each candidate reads them all).
+                offsets.clear();
+                offsets.extend(row.iter().map(|&j| sub(points[j as usize], points[i])));
+                near_normals.clear();
+                near_normals.extend(row.iter().map(|&j| normals[j as usize]));
+                let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+                let mut best = (normals[i], -1i64);
+                // Candidates: its own normal and those of its nearest neighbours (the most likely
+                // on its sheet; all 30 found the same planes at three times the cost).
+                let nearest = near_normals.iter().take(SHEET_CANDIDATES).copied();
+                for c in std::iter::once(normals[i]).chain(nearest) {
+                    let count = offsets
+                        .iter()
+                        .zip(near_normals.iter())
+                        .filter(|&(&o, &n)| dot(c, o).abs() < h && dot(c, n).abs() > SHEET_AGREEMENT)
+                        .count() as i64;
+                    if count > best.1 {
+                        best = (c, count);
+                    }
                 }
-            }
-            let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
-            let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
-            let (_, vectors) = sym_eigen3(scatter);
-            vectors[0]
-        })
+                let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
+                let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
+                let (_, vectors) = sym_eigen3(scatter);
+                vectors[0]
+            },
+        )
         .collect()
 }
 
