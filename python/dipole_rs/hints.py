@@ -217,7 +217,12 @@ def _irregularity(neighbours, distance, inner):
     the first of them."""
     nearest = np.maximum(distance, 1e-12)
     local = np.median(nearest[neighbours], axis=1)
-    return float(np.median(np.abs(np.log(nearest / local))[inner])) if inner.any() else np.inf
+    if not inner.any():
+        return np.inf
+    # A ratio that under- or overflows (raw coordinates near the float limits) counts as
+    # infinitely irregular, which is what its log says.
+    with np.errstate(divide="ignore", over="ignore"):
+        return float(np.median(np.abs(np.log(nearest / local))[inner]))
 
 
 def _spatial_irregularity(points, seed):
