@@ -116,9 +116,15 @@ def prior(points, normals, *, viewpoint=None, up=None, known=None, known_normals
     unit = unit_rows(normals)
     evidence = np.zeros(len(points))
     if viewpoint is not None:
-        ray = np.asarray(viewpoint, dtype=np.float64) - points
-        distance = np.linalg.norm(ray, axis=1)
-        cos = np.einsum("ij,ij->i", unit, ray) / np.where(distance > 0, distance, np.inf)
+        with np.errstate(over="ignore", invalid="ignore"):
+            ray = np.asarray(viewpoint, dtype=np.float64) - points
+            # Scaled per row before the norm (coordinates near the float limits would overflow
+            # its squares); a ray that overflowed gives no evidence.
+            largest = np.max(np.abs(ray), axis=1)
+            usable = np.isfinite(largest) & (largest > 0)
+            ray = ray / np.where(usable, largest, 1.0)[:, None]
+            distance = np.linalg.norm(ray, axis=1)
+            cos = np.where(usable, np.einsum("ij,ij->i", unit, ray) / np.where(usable, distance, 1.0), 0.0)
         evidence += _ramp(cos, VIEW_RAMP)
     if up is not None:
         evidence += _ramp(unit @ up, UP_RAMP)
