@@ -7,6 +7,17 @@ use kiddo::immutable::float::kdtree::ImmutableKdTree;
 use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 
+use crate::error::{DipoleError, Result};
+
+/// Checks that every entry of a neighbour table (`name`, as the error says it) indexes one of
+/// `n` points.
+pub fn check_indices(indices: &[i64], n: usize, name: &str) -> Result<()> {
+    match indices.iter().find(|&&j| j < 0 || j as usize >= n) {
+        Some(&bad) => Err(DipoleError::InvalidArgument(format!("{name} holds {bad}, outside 0..{n}"))),
+        None => Ok(()),
+    }
+}
+
 pub struct PointIndex {
     /// Leaves of 16 points: about 10% less CPU than 32 for 20-50 neighbours at 1M points
     /// (process time of jet normals, k = 20 and 50), 64 no better.

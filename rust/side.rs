@@ -10,6 +10,7 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
+use crate::knn::check_indices;
 use crate::linalg::{cross, dot, norm, solve_dense, sub, Vec3};
 
 /// Nearest neighbours (the point itself first) whose mid-surfaces judge a point's side.
@@ -315,9 +316,7 @@ pub fn parallel_components(mask: &[bool], neighbours: &[i64], m: usize, unit: &[
             neighbours.len()
         )));
     }
-    if let Some(&bad) = neighbours.iter().find(|&&j| j < 0 || j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("neighbours holds {bad}, outside 0..{n}")));
-    }
+    check_indices(neighbours, n, "neighbours")?;
     let mut sets = crate::patches::UnionFind::new(n);
     for i in (0..n).filter(|&i| mask[i]) {
         for &j in &neighbours[i * m..(i + 1) * m] {

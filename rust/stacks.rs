@@ -5,6 +5,7 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
+use crate::knn::check_indices;
 use crate::linalg::{centroid_and_scatter, cross, dot, norm, sub, sym_eigen3, Vec3};
 use crate::patches::{number_in_order, UnionFind};
 
@@ -49,9 +50,7 @@ pub fn relations(
             knn.len()
         )));
     }
-    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
-    }
+    check_indices(knn, n, "knn")?;
     let s = p.spacing;
     let per_point: Vec<(Vec<[u32; 2]>, Vec<[u32; 2]>)> = (0..n)
         .into_par_iter()
@@ -400,9 +399,7 @@ pub fn sheet_normals(
             SHEET_CANDIDATES + 1
         )));
     }
-    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
-    }
+    check_indices(knn, n, "knn")?;
     if reference.is_some_and(|r| r.len() != n) {
         return Err(DipoleError::InvalidArgument(format!("reference must have {n} rows")));
     }
@@ -521,9 +518,7 @@ pub fn own_sheet_smoothing(
             knn.len()
         )));
     }
-    if let Some(&bad) = knn.iter().find(|&&j| j < 0 || j as usize >= n) {
-        return Err(DipoleError::InvalidArgument(format!("knn holds {bad}, outside 0..{n}")));
-    }
+    check_indices(knn, n, "knn")?;
     let width: Vec<f64> = (0..n)
         .map(|i| band * norm(sub(points[knn[i * m + 4.min(m - 1)] as usize], points[i])))
         .collect();
