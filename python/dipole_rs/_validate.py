@@ -123,6 +123,15 @@ def unit_rows(normals, n, name="normals"):
     return normals / length[:, None] if n else normals
 
 
+def scaled_rows(vectors):
+    """(m, 3) float rows each divided by its largest absolute component, so that their norms
+    do not overflow (rows near the float limits), with those largest components and whether
+    each row is usable (finite and not zero; the others are left as they are)."""
+    largest = np.max(np.abs(vectors), axis=1)
+    usable = np.isfinite(largest) & (largest > 0)
+    return vectors / np.where(usable, largest, 1.0)[:, None], largest, usable
+
+
 def positive_int(value, name, *, minimum=1, maximum=MAX_INT):
     """``value`` as an int in ``[minimum, maximum]`` (bools and floats are refused)."""
     if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import as_rows
+from ._validate import as_rows, scaled_rows
 
 #: ``(start, full)`` |cos| between normal and hint direction: no evidence below ``start``,
 #: certain from ``full`` on, linear between.
@@ -117,12 +117,9 @@ def prior(points, normals, *, viewpoint=None, up=None, known=None, known_normals
     evidence = np.zeros(len(points))
     if viewpoint is not None:
         with np.errstate(over="ignore", invalid="ignore"):
-            ray = np.asarray(viewpoint, dtype=np.float64) - points
             # Scaled per row before the norm (coordinates near the float limits would overflow
             # its squares); a ray that overflowed gives no evidence.
-            largest = np.max(np.abs(ray), axis=1)
-            usable = np.isfinite(largest) & (largest > 0)
-            ray = ray / np.where(usable, largest, 1.0)[:, None]
+            ray, _, usable = scaled_rows(np.asarray(viewpoint, dtype=np.float64) - points)
             distance = np.linalg.norm(ray, axis=1)
             cos = np.where(usable, np.einsum("ij,ij->i", unit, ray) / np.where(usable, distance, 1.0), 0.0)
         evidence += _ramp(cos, VIEW_RAMP)

@@ -45,7 +45,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core
-from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
+from ._validate import as_rows, as_vector, non_negative_float, positive_int, scaled_rows, unit_rows
 
 __all__ = ["refine", "winding_slope", "winding_gradient"]
 
@@ -175,9 +175,7 @@ def refine(
     if n < 4 or iterations == 0:
         return unit.astype(np.float32), flips
 
-    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
-    areas = _knn_areas(points, neighbours) if areas is None else areas
-    spacing = float(np.sqrt(np.median(areas)))
+    neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if softening is None:
         softening = float(np.clip(SOFTENING_PER_NOISE * _noise(points, unit, neighbours), *SOFTENING_RANGE))
     soft = softening * spacing
@@ -334,23 +332,18 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
 
     if n < 4:
         return result(unit, flips, np.full(n, np.inf))
-    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
-    areas = _knn_areas(points, neighbours) if areas is None else areas
-    spacing = float(np.sqrt(np.median(areas)))
+    neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit, flips, np.full(n, np.inf))
     # Per block of rows (bounded temporaries): the nearest other sheet, and whether the point
     # is tested at all.
     nearest_sheet = np.full(n, np.inf)
     tested = np.zeros(n, dtype=bool)
-    for start in range(0, n, _SLOPE_BLOCK):
-        rows = slice(start, min(n, start + _SLOPE_BLOCK))
-        near = neighbours[rows, 1:]
-        dots = np.einsum("ij,ikj->ik", unit[rows], unit[near])
+    for rows, near, dots in _neighbour_dots(unit, neighbours):
         height = np.abs(np.einsum("ij,ikj->ik", unit[rows], points[near] - points[rows, None, :])) / spacing
         nearest_sheet[rows] = np.where((np.abs(dots) >= SLOPE_PARALLEL) & (height > SLOPE_SHEET_GAP), height,
                                        np.inf).min(axis=1)
-        tested[rows] = ~(dots > SLOPE_SMOOTH).all(axis=1)
+        tested[rows] = _rough(dots)
     tested &= ~protected
     candidates = np.flatnonzero(tested)
     margin = np.full(n, np.inf)
@@ -484,15 +477,12 @@ def winding_gradient(points, normals, *, areas=None, neighbours=None, k=20, soft
 
     if n < 4:
         return result(unit)
-    neighbours = _core.knn(points, min(k, n)) if neighbours is None else neighbours
-    areas = _knn_areas(points, neighbours) if areas is None else areas
-    spacing = float(np.sqrt(np.median(areas)))
+    neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit)
     tested = np.zeros(n, dtype=bool)
-    for start in range(0, n, _SLOPE_BLOCK):
-        rows = slice(start, min(n, start + _SLOPE_BLOCK))
-        tested[rows] = ~(np.einsum("ij,ikj->ik", unit[rows], unit[neighbours[rows, 1:]]) > SLOPE_SMOOTH).all(axis=1)
+    for rows, _, dots in _neighbour_dots(unit, neighbours):
+        tested[rows] = _rough(dots)
     candidates = np.flatnonzero(tested & ~protected)
     if not len(candidates):
         return result(unit)
@@ -500,9 +490,7 @@ def winding_gradient(points, normals, *, areas=None, neighbours=None, k=20, soft
                                softening=softening * spacing)
     # Scaled per row before the norm: near-coincident points (a spacing of 1e-300) make the
     # field overflow; such rows are left as they are.
-    largest = np.max(np.abs(field), axis=1)
-    usable = np.isfinite(largest) & (largest > 0)
-    direction = field / np.where(usable, largest, 1.0)[:, None]
+    direction, largest, usable = scaled_rows(field)
     length = np.linalg.norm(direction, axis=1)
     direction /= np.where(usable, length, 1.0)[:, None]
     along = np.where(usable, np.einsum("ij,ij->i", direction, unit[candidates]), 1.0)
@@ -578,6 +566,31 @@ def _checked_areas_and_graph(areas, neighbours, n):
         if (areas < 0).any():
             raise ValueError(f"areas must be >= 0; index {int(np.argmax(areas < 0))} is {areas[areas < 0][0]}")
     return areas, None if neighbours is None else _graph(neighbours, n)
+
+
+def _graph_areas_spacing(points, neighbours, areas, k):
+    """The kNN graph (`neighbours`, or `k` nearest searched), the areas (`areas`, or from that
+    graph) and the spacing they imply, the square root of the median area."""
+    if neighbours is None:
+        neighbours = _core.knn(points, min(k, len(points)))
+    areas = _knn_areas(points, neighbours) if areas is None else areas
+    return neighbours, areas, float(np.sqrt(np.median(areas)))
+
+
+def _neighbour_dots(unit, neighbours):
+    """Per block of `_SLOPE_BLOCK` rows (bounded temporaries): the rows, their neighbours
+    (the graph's columns after the point itself) and the dot products of each row's normal
+    with theirs."""
+    for start in range(0, len(unit), _SLOPE_BLOCK):
+        rows = slice(start, min(len(unit), start + _SLOPE_BLOCK))
+        near = neighbours[rows, 1:]
+        yield rows, near, np.einsum("ij,ikj->ik", unit[rows], unit[near])
+
+
+def _rough(dots):
+    """Rows the winding-number tests test: not every neighbour's normal within 60 degrees of
+    the point's (`SLOPE_SMOOTH`)."""
+    return ~(dots > SLOPE_SMOOTH).all(axis=1)
 
 
 def _knn_areas(points, neighbours):
