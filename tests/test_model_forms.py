@@ -17,7 +17,27 @@ sys.path.insert(0, str(TRAINING))
 
 import export  # noqa: E402
 import model as model_module  # noqa: E402
-from model import EdgeStage, PatchNet, edge_features, gather_neighbors, masked_pool  # noqa: E402
+from model import EdgeStage, PatchNet, gather_neighbors, masked_pool  # noqa: E402
+
+
+def edge_features(feats, idx):
+    """The 19 features of every edge, concatenated as the plain form of the first edge layer
+    takes them (`model.EDGE_FEATURES`): (B, N, 7), (B, N, k) -> (B, N, k, 19)."""
+    x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
+    xj = gather_neighbors(x, idx)
+    nj = gather_neighbors(n, idx)
+    hj = gather_neighbors(hint, idx)
+    hi = hint.unsqueeze(2).expand_as(hj)
+    d = xj - x.unsqueeze(2)
+    ni = n.unsqueeze(2).expand_as(nj)
+    return torch.cat(
+        [
+            x.unsqueeze(2).expand_as(xj), ni, d, nj,
+            (ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
+            d.norm(dim=-1, keepdim=True), hi, hj, hi * hj,
+        ],
+        dim=-1,
+    )
 
 
 def _plain_stage(stage, h, idx, mask):

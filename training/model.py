@@ -32,7 +32,8 @@ from torch import nn
 
 #: Inputs per point: xyz, normal, hint (see dipole_rs.network.patch_features).
 POINT_FEATURES = 7
-#: Features per edge in the first layer.
+#: Features per edge in the first layer, in the columns of its weight: x_i, n_i, d = x_j - x_i,
+#: n_j (3 each), n_i.n_j, n_i.d, n_j.d, |d|, h_i, h_j, h_i h_j.
 EDGE_FEATURES = 19
 
 
@@ -41,32 +42,9 @@ EDGE_FEATURES = 19
 _PAIR_COLUMNS = [12, 13, 14, 15, 18]
 
 
-def edge_features(feats, idx):
-    """The 19 features of every edge (the first edge layer's input, as the plain form
-    concatenates them): (B, N, 7), (B, N, k) -> (B, N, k, 19).
-
-    x_i, n_i, d = x_j - x_i, n_j (3 each), n_i.n_j, n_i.d, n_j.d, |d|, h_i, h_j, h_i h_j.
-    """
-    x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
-    xj = gather_neighbors(x, idx)
-    nj = gather_neighbors(n, idx)
-    hj = gather_neighbors(hint, idx)
-    hi = hint.unsqueeze(2).expand_as(hj)
-    d = xj - x.unsqueeze(2)
-    ni = n.unsqueeze(2).expand_as(nj)
-    return torch.cat(
-        [
-            x.unsqueeze(2).expand_as(xj), ni, d, nj,
-            (ni * nj).sum(-1, keepdim=True), (ni * d).sum(-1, keepdim=True), (nj * d).sum(-1, keepdim=True),
-            d.norm(dim=-1, keepdim=True), hi, hj, hi * hj,
-        ],
-        dim=-1,
-    )
-
-
 def pair_features(x, n, hint, idx):
-    """The edge features that depend on both ends (columns `_PAIR_COLUMNS` of
-    `edge_features`): n_i.n_j, n_i.d, n_j.d, |d|, h_i h_j -> (B, N, k, 5)."""
+    """The edge features that depend on both ends (columns `_PAIR_COLUMNS` of the 19):
+    n_i.n_j, n_i.d, n_j.d, |d|, h_i h_j -> (B, N, k, 5)."""
     xj = gather_neighbors(x, idx)
     nj = gather_neighbors(n, idx)
     hj = gather_neighbors(hint, idx)
@@ -145,8 +123,8 @@ class PatchNet(nn.Module):
     def forward(self, feats, knn, mask):
         idx = knn[:, :, : self.k]
         first, second = self.edge0[0], self.edge0[2]
-        # The first edge layer on the 19 features of `edge_features`, as point + neighbour +
-        # pair terms (see the module notes); the same linear map.
+        # The first edge layer on the 19 edge features (`EDGE_FEATURES`), as point +
+        # neighbour + pair terms (see the module notes); the same linear map.
         w = first.weight  # (width, 19)
         x, n, hint = feats[..., :3], feats[..., 3:6], feats[..., 6:7]
         point_part = x @ (w[:, 0:3] - w[:, 6:9]).T + n @ w[:, 3:6].T + hint @ w[:, 16:17].T + first.bias
