@@ -125,6 +125,36 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches })
 }
 
+/// [`prepare`] again with other (given) normals on the same points: the kNN graph, areas and
+/// spacing of `prep` serve as they are (they depend on the points alone); the patches and the
+/// reference orientation are redone.
+pub fn with_normals(prep: &Prepared, normals: &[Vec3], patch: PatchParams) -> Result<Prepared> {
+    if normals.len() != prep.points.len() {
+        return Err(DipoleError::InvalidArgument(format!(
+            "normals has {} rows but the cloud has {} points",
+            normals.len(),
+            prep.points.len()
+        )));
+    }
+    if patch.min_size == 0 {
+        return Err(DipoleError::InvalidArgument("min_patch_size must be at least 1".into()));
+    }
+    // The unit cube is a translation and one scale: directions carry over unchanged.
+    let raw_normals = unit_normals(normals)?;
+    let patches = voxel_patches(&prep.points, &raw_normals, prep.k, &prep.knn, patch)?;
+    let reference = coherence::orient_from_reference(&prep.points, &raw_normals, &patches);
+    Ok(Prepared {
+        cube: prep.cube,
+        points: prep.points.clone(),
+        normals: reference,
+        areas: prep.areas.clone(),
+        spacing: prep.spacing,
+        k: prep.k,
+        knn: prep.knn.clone(),
+        patches,
+    })
+}
+
 /// Areas bigger than this many times the median are capped: an isolated outlier would
 /// otherwise outweigh the whole surface (a tenfold density change is a tenfold area change).
 const AREA_CAP: f64 = 100.0;
@@ -194,4 +224,39 @@ pub fn orient(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel:
     let coherent = coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
     cancel.check()?;
     Ok(propagate_prepared(&prep, &coherent, None, opts, cancel)?.normals)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::error::NeverCancel;
+
+    #[test]
+    fn with_normals_is_prepare_with_those_normals_without_the_search() {
+        let mut s = 3u64;
+        let mut next = || {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let points: Vec<Vec3> = (0..900)
+            .map(|_| {
+                let (z, t) = (2.0 * next() - 1.0, 6.283 * next());
+                let r = (1.0 - z * z).sqrt();
+                [r * t.cos(), r * t.sin(), z]
+            })
+            .collect();
+        let normals: Vec<Vec3> = (0..900).map(|_| [next() - 0.5, next() - 0.5, next() - 0.5]).collect();
+        let opts = Options { k: 12, ..Options::default() };
+        let first = prepare(&points, None, &opts, &NeverCancel).unwrap();
+        let direct = prepare(&points, Some(&normals), &opts, &NeverCancel).unwrap();
+        let again = with_normals(&first, &normals, opts.patch).unwrap();
+        assert_eq!(again.knn, direct.knn);
+        assert_eq!(again.areas, direct.areas);
+        assert_eq!(again.normals, direct.normals);
+        assert_eq!(again.patches.labels, direct.patches.labels);
+        assert_eq!(again.patches.planar, direct.patches.planar);
+        assert!(with_normals(&first, &normals[1..], opts.patch).is_err());
+        let zero = vec![[0.0; 3]; 900];
+        assert!(with_normals(&first, &zero, opts.patch).is_err());
+    }
 }

@@ -5,7 +5,8 @@
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
-use crate::knn::check_indices;
+use crate::jet::{normal_at, NormalMethod};
+use crate::knn::{by_distance_then_index, check_indices, PointIndex};
 use crate::linalg::{centroid_and_scatter, cross, dot, norm, sub, sym_eigen3, Vec3};
 use crate::patches::{number_in_order, UnionFind};
 
@@ -408,8 +409,10 @@ pub fn sheet_normals(
         .map(|i| {
             let row = &knn[i * m + 1..(i + 1) * m];
             let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
+            let mut columns = Columns::with_capacity(offsets.len());
+            columns.fill(offsets.iter().copied());
             let h = band * norm(offsets[3.min(offsets.len() - 1)]);
-            let held = |c: Vec3| offsets.iter().filter(|&&o| dot(c, o).abs() < h).count();
+            let held = |c: Vec3| columns.count_within(c, h);
             let reference_share = reference.map_or(0.0, |r| held(r[i]) as f64 / offsets.len() as f64);
             let mut best = ([0.0, 0.0, 1.0], -1i64);
             for a in 0..SHEET_CANDIDATES {
@@ -464,30 +467,25 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
     (0..points.len())
         .into_par_iter()
         .map_init(
-            || (Vec::with_capacity(m), Vec::with_capacity(m)),
-            |(offsets, near_normals): &mut (Vec<Vec3>, Vec<Vec3>), i| {
+            || (Columns::with_capacity(m), Columns::with_capacity(m)),
+            |(offsets, near_normals): &mut (Columns, Columns), i| {
                 let row = &knn[i * m + 1..(i + 1) * m];
-                // The row's offsets and normals gathered once (each candidate reads them all).
-                offsets.clear();
-                offsets.extend(row.iter().map(|&j| sub(points[j as usize], points[i])));
-                near_normals.clear();
-                near_normals.extend(row.iter().map(|&j| normals[j as usize]));
-                let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+                // The row's offsets and normals gathered once, as columns (each candidate reads
+                // them all, in a loop the compiler vectorises).
+                offsets.fill(row.iter().map(|&j| sub(points[j as usize], points[i])));
+                near_normals.fill(row.iter().map(|&j| normals[j as usize]));
+                let h = band * norm(offsets.get(3.min(offsets.len() - 1)));
                 let mut best = (normals[i], -1i64);
                 // Candidates: its own normal and those of its nearest neighbours (the most likely
                 // on its sheet; all 30 found the same planes at three times the cost).
-                let nearest = near_normals.iter().take(SHEET_CANDIDATES).copied();
+                let nearest = (0..SHEET_CANDIDATES.min(near_normals.len())).map(|a| near_normals.get(a));
                 for c in std::iter::once(normals[i]).chain(nearest) {
-                    let count = offsets
-                        .iter()
-                        .zip(near_normals.iter())
-                        .filter(|&(&o, &n)| dot(c, o).abs() < h && dot(c, n).abs() > SHEET_AGREEMENT)
-                        .count() as i64;
+                    let count = offsets.count_agreeing(c, h, near_normals, SHEET_AGREEMENT) as i64;
                     if count > best.1 {
                         best = (c, count);
                     }
                 }
-                let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
+                let near = offsets.iter().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
                 let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
                 let (_, vectors) = sym_eigen3(scatter);
                 vectors[0]
@@ -495,6 +493,103 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
         )
         .collect()
 }
+
+/// Vectors stored as three coordinate columns, so that counts over them vectorise.
+struct Columns {
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
+}
+
+impl Columns {
+    fn with_capacity(m: usize) -> Self {
+        Self { x: Vec::with_capacity(m), y: Vec::with_capacity(m), z: Vec::with_capacity(m) }
+    }
+
+    fn fill(&mut self, vectors: impl Iterator<Item = Vec3>) {
+        self.x.clear();
+        self.y.clear();
+        self.z.clear();
+        for v in vectors {
+            self.x.push(v[0]);
+            self.y.push(v[1]);
+            self.z.push(v[2]);
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.x.len()
+    }
+
+    fn get(&self, a: usize) -> Vec3 {
+        [self.x[a], self.y[a], self.z[a]]
+    }
+
+    fn iter(&self) -> impl Iterator<Item = Vec3> + Clone + '_ {
+        (0..self.len()).map(|a| self.get(a))
+    }
+
+    /// How many vectors `o` have `|c . o| < h` (the same sums as `dot`, term for term).
+    fn count_within(&self, c: Vec3, h: f64) -> usize {
+        let mut count = 0;
+        for ((x, y), z) in self.x.iter().zip(&self.y).zip(&self.z) {
+            count += usize::from((c[0] * x + c[1] * y + c[2] * z).abs() < h);
+        }
+        count
+    }
+
+    /// How many vectors `o` have `|c . o| < h` while the matching vector `n` of `normals` has
+    /// `|c . n| > agreement`.
+    fn count_agreeing(&self, c: Vec3, h: f64, normals: &Columns, agreement: f64) -> usize {
+        let mut count = 0;
+        for a in 0..self.len().min(normals.len()) {
+            let height = (c[0] * self.x[a] + c[1] * self.y[a] + c[2] * self.z[a]).abs();
+            let along = (c[0] * normals.x[a] + c[1] * normals.y[a] + c[2] * normals.z[a]).abs();
+            count += usize::from((height < h) & (along > agreement));
+        }
+        count
+    }
+}
+
+/// Unoriented PCA normals over each point's `k` nearest points (itself included), as
+/// `jet::estimate_normals` with `NormalMethod::Pca` gives them (up to the order of the sums),
+/// for wide neighbourhoods (`k` = 200 for `dipole_rs.stacks.wide_sheet_normals`). The search
+/// is a radius search per point from the distance to the last neighbour of its row of `guide`
+/// (`m` columns, the point itself first), scaled as on a surface: no heap and no sort, which
+/// take most of a kNN search's time at this k.
+pub fn wide_normals(points: &[Vec3], guide: &[i64], m: usize, k: usize) -> Result<Vec<Vec3>> {
+    let n = points.len();
+    if m < 2 || guide.len() != n * m || k < 3 {
+        return Err(DipoleError::InvalidArgument(format!(
+            "wide_normals: guide of {} entries for {n} points and {m} columns (at least 2), k = {k} (at least 3)",
+            guide.len()
+        )));
+    }
+    check_indices(guide, n, "guide")?;
+    let index = PointIndex::new(points);
+    // On a surface the k-th distance grows as sqrt(k); a little over it, so that one search
+    // usually holds k points.
+    let scale = RADIUS_MARGIN * k as f64 / m as f64;
+    Ok(crate::knn::map_in_spatial_order(
+        points,
+        || (Vec::with_capacity(2 * k), Vec::with_capacity(k)),
+        |(found, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
+            let far = sub(points[guide[i * m + m - 1] as usize], points[i]);
+            index.nearest_unordered(&points[i], k, scale * dot(far, far), found);
+            // `normal_at` reads its finer scale from the nearest half.
+            let half = found.len() / 2;
+            if half > 0 && half < found.len() {
+                found.select_nth_unstable_by(half - 1, by_distance_then_index);
+            }
+            local.clear();
+            local.extend(found.iter().map(|&(_, j)| points[j as usize]));
+            normal_at(points[i], local, NormalMethod::Pca)
+        },
+    ))
+}
+
+/// [`wide_normals`]' first radius, in squared k-th distances as a surface would give them.
+const RADIUS_MARGIN: f64 = 1.3;
 
 /// Own-sheet smoothing: `passes` times, every unit normal is replaced by the normalised sum of
 /// itself and the (sign-aligned) normals of its neighbours on its own sheet: those within
@@ -647,6 +742,31 @@ mod tests {
             out.extend(d[..m].iter().map(|&(_, j)| j as i64));
         }
         out
+    }
+
+    #[test]
+    fn wide_normals_are_the_pca_normals_of_the_k_nearest() {
+        use crate::jet::estimate_normals;
+        // A jittered stack: no ties at the k-th distance.
+        let (mut points, _) = stack(None);
+        let mut s = 7u64;
+        for p in &mut points {
+            for c in p.iter_mut() {
+                s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                *c += 0.05 * ((s >> 11) as f64 / (1u64 << 53) as f64 - 0.5);
+            }
+        }
+        let index = PointIndex::new(&points);
+        let expected = estimate_normals(&points, &index, 60, NormalMethod::Pca).unwrap().normals;
+        for m in [5, 20] {
+            let guide = brute_knn(&points, m);
+            let wide = wide_normals(&points, &guide, m, 60).unwrap();
+            for (a, b) in wide.iter().zip(&expected) {
+                assert!(dot(*a, *b).abs() > 1.0 - 1e-9, "{a:?} against {b:?}");
+            }
+        }
+        assert!(wide_normals(&points, &[0, 1], 2, 60).is_err());
+        assert!(wide_normals(&points, &vec![points.len() as i64; points.len() * 2], 2, 60).is_err());
     }
 
     #[test]

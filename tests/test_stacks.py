@@ -355,6 +355,41 @@ def test_wide_sheet_normals_follow_a_flat_stack_deeper_than_a_neighbourhood():
         dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn[:, :10])
 
 
+def test_wide_normals_are_the_pca_normals_of_the_wide_neighbourhood():
+    # The radius search (guided by a narrower table) finds each point's 200 nearest, as the
+    # kd-tree's kNN search does: the same PCA normals (estimate_normals returns float32).
+    points, _ = _noisy_stack(sheets=4, per_sheet=600, gap=1.0, noise=0.2)
+    expected = dipole_rs.estimate_normals(points, k=200, method="pca").astype(np.float64)
+    for columns in (11, 41, 81):
+        wide = _core.wide_normals(points, _core.knn(points, columns), k=200)
+        assert wide.shape == points.shape and wide.dtype == np.float64
+        assert np.allclose(np.abs(np.einsum("ij,ij->i", wide, expected)), 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="guide"):
+        _core.wide_normals(points, _core.knn(points, 41)[:-1], k=200)
+    with pytest.raises(ValueError, match="guide"):
+        _core.wide_normals(points, np.full((len(points), 3), len(points), dtype=np.int64), k=200)
+
+
+def test_a_prepared_cloud_takes_other_normals_without_a_new_search():
+    # The noisy-stack path re-prepares the cloud with its sheet normals: `with_normals` keeps
+    # the graph and areas and redoes what depends on the normals, as `prepare` with them would.
+    points, _ = _noisy_stack(sheets=3, per_sheet=700, gap=2.0, noise=0.1)
+    sheet, _ = dipole_rs.stacks.sheet_normals(points, k=30)
+    cloud = _core.prepare(points, None, k=0, method="jet", grid=0, min_patch_size=30, patch_size=60)
+    direct = _core.prepare(points, sheet, k=cloud.k, method="jet", grid=0, min_patch_size=30, patch_size=60)
+    again = cloud.with_normals(sheet, grid=0, min_patch_size=30, patch_size=60)
+    for name in ("points", "normals", "labels", "planar", "areas", "knn"):
+        assert np.array_equal(getattr(again, name), getattr(direct, name)), name
+    assert again.spacing == direct.spacing and again.k == direct.k
+    assert not np.array_equal(again.labels, cloud.labels) or not np.array_equal(again.normals, cloud.normals)
+    with pytest.raises(ValueError, match="rows"):
+        cloud.with_normals(sheet[:-1])
+    with pytest.raises(ValueError, match="min_patch_size"):
+        cloud.with_normals(sheet, min_patch_size=0)
+    with pytest.raises(ValueError):
+        cloud.with_normals(np.zeros_like(sheet))
+
+
 def test_orient_gets_a_noisy_stack_one_spacing_apart(monkeypatch):
     # The slabs of bench/accuracy.py's walls-noisy set: the pass needs the wide normals and the
     # capped noise (measured, the next sheets' points make it 0.3-0.36: bands that lose the

@@ -30,6 +30,10 @@ def sheet_normals(
 ) -> Tuple[F64, F64, F64]: ...
 def own_sheet_smoothing(points: F64, normals: F64, knn: I64, *, band: float, parallel: float, passes: int) -> F64:
     """(n, 3) unit normals after `passes` of averaging over each point's own sheet."""
+def wide_normals(points: F64, guide: I64, *, k: int) -> F64:
+    """(n, 3) unit PCA normals over each point's `k` nearest points (as `estimate_normals`
+    with method "pca"), found by radius searches from the last column of `guide` (n, m) (a
+    kNN table, each row the point itself first)."""
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""
@@ -45,6 +49,10 @@ class PreparedCloud:
     k: int  # neighbours per point (k = 0 given to prepare picks it with auto_k)
     knn: npt.NDArray[np.uint32]  # (n, k), each row the point itself first
     def __len__(self) -> int: ...
+    def with_normals(self, normals: F64, *, grid: int = 0, min_patch_size: int = 100, patch_size: int = 200) -> "PreparedCloud":
+        """The same cloud with other unoriented normals, (n, 3) in input coordinates: the kNN
+        graph, areas and spacing kept, the voxel patches and reference orientation redone (as
+        `prepare(points, normals, k=self.k, ...)` without its search)."""
     def coherent_patches(self) -> F64:
         """The network-free coherent start (MST inside each non-planar patch): (n, 3)."""
     def probe_enclosure(self, normals: F64, confidence: Optional[F64] = None, *, softening: float, near_factor: float = 2.0) -> float:

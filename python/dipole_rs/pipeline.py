@@ -727,8 +727,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                     noisy_stack = sheets = (stacked >= NOISY_STACK_ACROSS and stacked - across_share(
                         points, cloud.normals, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_GAIN)
             if sheets:
-                cloud = _core.prepare(points, sheet, k=cloud.k, method=method, grid=grid,
-                                      min_patch_size=min_patch_size, patch_size=patch_size)
+                cloud = cloud.with_normals(sheet, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):

@@ -534,8 +534,6 @@ def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=Non
     -------
     (n, 3) float64
     """
-    from .pipeline import estimate_normals
-
     points = as_rows(points, "points")
     k = positive_int(k, "k", minimum=9)
     smoothing = positive_int(smoothing, "smoothing", minimum=0)
@@ -549,7 +547,10 @@ def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=Non
             raise ValueError(f"neighbours must have shape ({len(points)}, m) with m >= {SMOOTHING_NEIGHBOURS + 1}, "
                              f"got {rows.shape}")
         knn = _neighbours(points, SMOOTHING_NEIGHBOURS, rows[:, :SMOOTHING_NEIGHBOURS + 1])
-    normals = estimate_normals(points, k=k, method="pca").astype(np.float64)
+    # The PCA of `estimate_normals(points, k, "pca")`, by radius searches that the smoothing's
+    # neighbours guide (Rust, `rust/stacks.rs`): a third of the time at k = 200.
+    guide = knn if neighbours is None else _neighbours(points, rows.shape[1] - 1, rows)
+    normals = _core.wide_normals(np.ascontiguousarray(points, dtype=np.float64), guide, k=k)
     return _own_sheet_smoothing(points, normals, knn, smoothing) if smoothing else normals
 
 

@@ -13,6 +13,7 @@ use super::{rows, rows_to_py, run_detached, to_pyerr, vector};
 use crate::coherence;
 use crate::error::DipoleError;
 use crate::linalg::Vec3;
+use crate::patches::PatchParams;
 use crate::pipeline::{self, Prepared};
 use crate::propagate::{self, Interactions, MakeEvaluator, PropagationParams, Propagated};
 
@@ -208,6 +209,17 @@ impl PreparedCloud {
         let k = self.prep.k.max(1);
         let n = self.prep.knn.len() / k;
         Array2::from_shape_vec((n, k), self.prep.knn.clone()).expect("n * k").into_pyarray(py)
+    }
+
+    /// The same cloud with other unoriented normals, (n, 3) float64 in input coordinates: the
+    /// kNN graph, areas and spacing are kept, the voxel patches and reference orientation
+    /// redone (as `prepare(points, normals, k=self.k, ...)` would, without its search).
+    #[pyo3(signature = (normals, *, grid=0, min_patch_size=100, patch_size=200))]
+    fn with_normals(&self, py: Python<'_>, normals: PyReadonlyArray2<'_, f64>, grid: usize, min_patch_size: usize, patch_size: usize) -> PyResult<Self> {
+        let normals = rows(&normals, "normals")?;
+        let patch = PatchParams { grid, min_size: min_patch_size, target_size: patch_size };
+        let prep = run_detached(py, |_| pipeline::with_normals(&self.prep, normals, patch))?;
+        Ok(Self::new(prep))
     }
 
     /// The network-free coherent start: MST propagation inside each non-planar patch, on the

@@ -7,8 +7,9 @@ use pyo3::prelude::*;
 use super::{rows, rows_to_py, run_detached, table};
 use crate::stacks::{
     across_share as across_share_core, own_sheet_smoothing as smooth_own_sheets, sheet_normals as fit_sheet_normals,
-    stack_flips as stack_flips_core, RelationParams, RoundParams,
+    stack_flips as stack_flips_core, wide_normals as wide_normals_core, RelationParams, RoundParams,
 };
+use crate::normalize::UnitCube;
 
 /// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, (n,) or (0,) int64 tree
 /// labels)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
@@ -98,6 +99,21 @@ fn own_sheet_smoothing<'py>(
     Ok(rows_to_py(py, out))
 }
 
+/// (n, 3) float64 unit PCA normals over each point's `k` nearest points, searched by radius
+/// from the rows of `guide` (n, m) int64, the point itself first (see `stacks::wide_normals`).
+#[pyfunction]
+#[pyo3(signature = (points, guide, *, k))]
+fn wide_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, guide: PyReadonlyArray2<'py, i64>, k: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+    let points = rows(&points, "points")?;
+    let (guide, m) = table(&guide, "guide", points.len())?;
+    let out = run_detached(py, |_| {
+        // In the unit cube, as the kNN searches (a similarity: the guide's distances scale with it).
+        let unit = UnitCube::fit(points)?.apply(points);
+        wide_normals_core(&unit, guide, m, k)
+    })?;
+    Ok(rows_to_py(py, out))
+}
+
 /// Share of the points with an across relation under the directions of `unit` (see
 /// `stacks::across_share`); the relation options as for `stack_flips`.
 #[pyfunction]
@@ -127,5 +143,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(across_share, m)?)?;
     m.add_function(wrap_pyfunction!(sheet_normals, m)?)?;
     m.add_function(wrap_pyfunction!(own_sheet_smoothing, m)?)?;
+    m.add_function(wrap_pyfunction!(wide_normals, m)?)?;
     Ok(())
 }
