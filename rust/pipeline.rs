@@ -187,14 +187,14 @@ pub fn point_areas(points: &[Vec3], k: usize, knn: &[u32]) -> Vec<f64> {
 /// The direct evaluator below this many sources, the tree above.
 pub const DIRECT_LIMIT: usize = 4096;
 
-/// Evaluators for propagation: exact sums for small clouds, the Barnes-Hut tree (default
-/// opening angle) above [`DIRECT_LIMIT`] sources.
+/// Evaluators for propagation: exact sums for small clouds, the Barnes-Hut tree (opening angle
+/// [`propagate::PROPAGATION_THETA`]) above [`DIRECT_LIMIT`] sources.
 pub fn default_evaluator(softening: f64) -> impl Fn(Dipoles<'_>) -> Box<dyn FieldEvaluator + '_> + Sync {
     move |sources| {
         if sources.len() <= DIRECT_LIMIT {
             Box::new(DirectEvaluator::new(sources, softening))
         } else {
-            Box::new(DipoleTree::new(sources, TreeParams { softening, ..TreeParams::default() }))
+            Box::new(DipoleTree::new(sources, TreeParams { theta: propagate::PROPAGATION_THETA, softening, ..TreeParams::default() }))
         }
     }
 }

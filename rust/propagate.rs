@@ -125,7 +125,7 @@ fn near_energies(
             let src_weights: Vec<f64> = members.iter().map(|&i| weights[i as usize]).collect();
             let tree = DipoleTree::new(
                 Dipoles::new(&src_points, &src_normals, &src_weights),
-                TreeParams { softening, ..TreeParams::default() },
+                TreeParams { theta: PROPAGATION_THETA, softening, ..TreeParams::default() },
             );
             group
                 .iter()
@@ -383,6 +383,14 @@ fn outward_sign(points: &[Vec3], normals: &[Vec3], weights: &[f64], mean_winding
 pub const WINDING_BAND: (f64, f64) = (-0.25, 1.0);
 /// Neighbours within this |cos| of the tangent plane count as the same sheet.
 const SAME_SHEET_COS: f64 = 0.5;
+/// Opening angle of the trees behind propagation (interactions, diffusion, winding numbers,
+/// nesting): 0.7 rather than the tree's default 0.5, which is about three times as accurate
+/// (errors near 1e-3 of a unit winding number) at about 1.4 times the cost. The signs these
+/// stages choose need far less: on the 120 clouds of bench/accuracy.py every condition's mean
+/// outward share came out the same to within 0.0002, and the stage 25% faster (79 -> 58 ms on
+/// 10k-point meshes).
+pub const PROPAGATION_THETA: f64 = 0.7;
+
 /// Rounds of the nesting pass.
 const NESTING_PASSES: usize = 4;
 
@@ -773,7 +781,7 @@ fn add_flip_winding(winding: &mut [f64], points: &[Vec3], normals: &[Vec3], area
     let src_points: Vec<Vec3> = flipped.iter().map(|&i| points[i]).collect();
     let src_normals: Vec<Vec3> = flipped.iter().map(|&i| normals[i]).collect();
     let src_areas: Vec<f64> = flipped.iter().map(|&i| areas[i]).collect();
-    let tree = DipoleTree::new(Dipoles::new(&src_points, &src_normals, &src_areas), TreeParams { softening, ..TreeParams::default() });
+    let tree = DipoleTree::new(Dipoles::new(&src_points, &src_normals, &src_areas), TreeParams { theta: PROPAGATION_THETA, softening, ..TreeParams::default() });
     let queries: Vec<Vec3> = at.iter().map(|&i| points[i]).collect();
     let change = tree.potential(&queries);
     for (&i, c) in at.iter().zip(change) {
