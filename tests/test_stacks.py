@@ -355,6 +355,32 @@ def test_wide_sheet_normals_follow_a_flat_stack_deeper_than_a_neighbourhood():
         dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn[:, :10])
 
 
+def test_the_network_is_not_run_on_own_sheet_normals(monkeypatch):
+    # The ensemble learned jet normals of single surfaces: where sheet normals replace the
+    # jets it is not run, and the result is the network-free one; elsewhere it runs.
+    import dipole_rs.network as network
+
+    calls = []
+    real = network.coherent_patches
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(network, "coherent_patches", counting)
+    points, _ = _noisy_stack()
+    stacked = dipole_rs.orient_detailed(points)
+    assert stacked.stats["sheet_normals"] and not stacked.stats["network"] and not calls
+    assert "network" not in stacked.timings
+    assert np.array_equal(stacked.normals, dipole_rs.orient_detailed(points, network=False).normals)
+    rng = np.random.default_rng(16)
+    v = rng.normal(size=(6000, 3))
+    sphere = v / np.linalg.norm(v, axis=1, keepdims=True) * (1 + 0.3 * np.abs(v[:, :1]))
+    single = dipole_rs.orient_detailed(sphere)
+    assert not single.stats["sheet_normals"] and single.stats["network"] and calls
+    assert not dipole_rs.orient_detailed(sphere, network=False).stats["network"]
+
+
 def test_wide_normals_are_the_pca_normals_of_the_wide_neighbourhood():
     # The radius search (guided by a narrower table) finds each point's 200 nearest, as the
     # kd-tree's kNN search does: the same PCA normals (estimate_normals returns float32).

@@ -73,7 +73,8 @@ class Orientation:
         ``global_flip``, ``mean_winding``, ``refine_flips``, ``wall_flips``, ``stack_flips``,
         ``slope_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
         `refine.winding_gradient` turned to the winding number's slope), ``sheet_normals``,
-        ``noisy_stack``; and ``implied_hint`` when an open cloud without
+        ``noisy_stack``, ``network`` (whether the ensemble ran: not where own-sheet normals
+        replaced the jets); and ``implied_hint`` when an open cloud without
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
         ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
         sensor (`hints.check_visibility`: too many points hidden behind others from it), with
@@ -728,6 +729,13 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                         points, cloud.normals, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_GAIN)
             if sheets:
                 cloud = cloud.with_normals(sheet, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size)
+    # The ensemble learned patches of jet normals on single surfaces: where own-sheet normals
+    # replaced the jets (stacked sheets, a wall's two faces), its patches are outside what it
+    # saw, and the stack and wall passes decide those signs. Measured on bench/accuracy.py's
+    # walls / walls-noisy / thin-noisy sets, the network changed their mean outward share by at
+    # most 0.0002 (0.9903 / 0.9648 / 0.9980 with it, 0.9903 / 0.9650 / 0.9980 without) and
+    # cost 0.07-0.25 s a 10k cloud.
+    network = network and not sheets
     # Each attribute read is a fresh copy: the ones several stages use are read once.
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):
@@ -899,6 +907,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "wall_flips": 0 if side is None else int(wall_flips.sum()),
         "sheet_normals": bool(sheets),
         "noisy_stack": bool(noisy_stack),
+        "network": bool(network),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
         "slope_flips": 0 if slope_flips is None else int(slope_flips.sum()),
         "gradient_turns": 0 if turned is None else int(turned.sum()),
