@@ -28,6 +28,10 @@ pub struct Options {
     pub softening: f64,
     pub diffusion_passes: usize,
     pub near_factor: f64,
+    /// Neighbours [`prepare`] searches when more than `k` (0: `k`): the graph keeps the first
+    /// `k` of each row and [`Prepared::searched`] the whole rows, for later stages that need
+    /// more (one search instead of two).
+    pub search_k: usize,
 }
 
 impl Default for Options {
@@ -39,6 +43,7 @@ impl Default for Options {
             softening: 1.0,
             diffusion_passes: 1,
             near_factor: 2.0,
+            search_k: 0,
         }
     }
 }
@@ -75,6 +80,8 @@ pub struct Prepared {
     pub k: usize,
     pub knn: Vec<u32>,
     pub patches: Patches,
+    /// The wider search of [`Options::search_k`], `(columns, rows)`, when it was wider than `k`.
+    pub searched: Option<(usize, Vec<u32>)>,
 }
 
 /// Unit normals from user input: finite and non-zero, or an error naming the first bad one.
@@ -110,8 +117,16 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     cancel.check()?;
     let index = PointIndex::new(&unit);
     let wanted = if opts.k == AUTO_K { jet::auto_k(&unit, &index) } else { opts.k };
-    let (k, knn) = knn_graph(&unit, &index, wanted);
+    let (width, rows) = knn_graph(&unit, &index, wanted.max(opts.search_k));
     drop(index);
+    // The graph is the nearest `wanted` of each row (rows are sorted, the point itself first).
+    let k = wanted.min(width);
+    let (knn, searched) = if width > k {
+        let knn = rows.chunks(width).flat_map(|row| row[..k].iter().copied()).collect();
+        (knn, Some((width, rows)))
+    } else {
+        (rows, None)
+    };
     cancel.check()?;
     let raw_normals = match normals {
         Some(n) => unit_normals(n)?,
@@ -122,7 +137,7 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     let spacing = (areas.iter().sum::<f64>() / areas.len() as f64).sqrt();
     let patches = voxel_patches(&unit, &raw_normals, k, &knn, opts.patch)?;
     let reference = coherence::orient_from_reference(&unit, &raw_normals, &patches);
-    Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches })
+    Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches, searched })
 }
 
 /// [`prepare`] again with other (given) normals on the same points: the kNN graph, areas and
@@ -152,6 +167,7 @@ pub fn with_normals(prep: &Prepared, normals: &[Vec3], patch: PatchParams) -> Re
         k: prep.k,
         knn: prep.knn.clone(),
         patches,
+        searched: prep.searched.clone(),
     })
 }
 
@@ -256,6 +272,14 @@ mod tests {
         assert_eq!(again.patches.labels, direct.patches.labels);
         assert_eq!(again.patches.planar, direct.patches.planar);
         assert!(with_normals(&first, &normals[1..], opts.patch).is_err());
+        // A wider search leaves the graph as it was and keeps the whole rows.
+        let wide = prepare(&points, None, &Options { search_k: 31, ..opts }, &NeverCancel).unwrap();
+        assert_eq!((wide.k, &wide.knn, &wide.normals), (first.k, &first.knn, &first.normals));
+        let (width, rows) = wide.searched.as_ref().unwrap();
+        assert_eq!(*width, 31);
+        let (_, direct) = knn_graph(&first.points, &PointIndex::new(&first.points), 31);
+        assert_eq!(rows, &direct);
+        assert!(prepare(&points, None, &Options { search_k: 5, ..opts }, &NeverCancel).unwrap().searched.is_none());
         let zero = vec![[0.0; 3]; 900];
         assert!(with_normals(&first, &zero, opts.patch).is_err());
     }

@@ -416,6 +416,25 @@ def test_a_prepared_cloud_takes_other_normals_without_a_new_search():
         cloud.with_normals(np.zeros_like(sheet))
 
 
+def test_prepare_searches_the_wider_rows_the_thin_wall_stages_need(monkeypatch):
+    # One search serves the graph (its first k columns) and the wall rule's 40 neighbours.
+    points, _ = _noisy_stack(sheets=3, per_sheet=700, gap=2.0, noise=0.1)
+    plain = _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60)
+    wide = _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60, search_k=40)
+    assert plain.searched is None and wide.searched.shape == (len(points), 40)
+    assert np.array_equal(wide.knn, plain.knn) and np.array_equal(wide.searched[:, :20], wide.knn)
+    assert np.array_equal(wide.normals, plain.normals) and np.array_equal(wide.labels, plain.labels)
+    unit = wide.points
+    assert np.array_equal(np.sort(wide.searched, axis=1), np.sort(_core.knn(unit, 40), axis=1))
+    assert _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60, search_k=12).searched is None
+    # The thin-wall stages then make no search of their own where the graph is narrower.
+    calls = []
+    real = _core.knn
+    monkeypatch.setattr(_core, "knn", lambda *a: calls.append(a[1]) or real(*a))
+    dipole_rs.orient(points, network=False, k=20)
+    assert 40 not in calls
+
+
 def test_orient_gets_a_noisy_stack_one_spacing_apart(monkeypatch):
     # The slabs of bench/accuracy.py's walls-noisy set: the pass needs the wide normals and the
     # capped noise (measured, the next sheets' points make it 0.3-0.36: bands that lose the

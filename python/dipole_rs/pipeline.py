@@ -660,21 +660,33 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
     pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
     its representatives (for `hints.implied`); None: the points are the whole cloud."""
+    from .thin import DEFAULT_K as WALL_K
+
     with clock("prepare"):
+        # The thin walls and stacks need `WALL_K` neighbours (the wall rule) or
+        # `STACKED_NEIGHBOURS` and the point itself: prepare's search finds them beside the
+        # graph's k (one search instead of two where k is smaller).
         cloud = _core.prepare(
-            points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size
+            points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size,
+            search_k=max(WALL_K, STACKED_NEIGHBOURS + 1) if thin_walls else 0,
         )
+        searched = cloud.searched
     sheets = noisy_stack = False
     found = []
 
     def stack_knn(width=STACKED_NEIGHBOURS):
         # The stacked-sheet steps share one neighbour search, made when the first needs it (as
-        # wide as the widest asks for); the cloud's own graph serves where it is wide enough.
+        # wide as the widest asks for); prepare's rows or the cloud's graph serve where they are
+        # wide enough.
         if len(points) <= width:
             return None
         if not found or found[0].shape[1] < width + 1:
-            found[:] = [np.ascontiguousarray(cloud.knn[:, :width + 1], dtype=np.int64) if cloud.k >= width + 1
-                        else _core.knn(points, width + 1)]
+            if cloud.k >= width + 1:
+                found[:] = [np.ascontiguousarray(cloud.knn[:, :width + 1], dtype=np.int64)]
+            elif searched is not None and searched.shape[1] >= width + 1:
+                found[:] = [np.ascontiguousarray(searched[:, :width + 1], dtype=np.int64)]
+            else:
+                found[:] = [_core.knn(points, width + 1)]
         return np.ascontiguousarray(found[0][:, :width + 1])
 
     from .refine import _noise
@@ -790,12 +802,12 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Open clouds have no on-surface level to refine towards (refine would find that out
     # itself, after a winding-number pass over every point).
     if refine and abs(result["mean_winding"]) > OPEN_WINDING:
-        from .refine import refine as refine_signs
+        from .refine import STAGE_THETA, refine as refine_signs
 
         with clock("refine"):
             out, refined = refine_signs(
                 unit_points, out, areas=areas, neighbours=graph,
-                confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN,
+                confidence=None if prior is None else np.abs(prior), protect=hints.CERTAIN, theta=STAGE_THETA,
             )
             out = out.astype(np.float64)
     side = None

@@ -49,7 +49,7 @@ import numpy as np
 
 from . import _core, hints
 from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
-from .refine import _graph, _noise
+from .refine import STAGE_THETA, _graph, _noise
 
 __all__ = ["across_share", "sheet_normals", "stack_consistency", "wide_sheet_normals"]
 
@@ -261,7 +261,7 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     if flips.any():
         if winding is None:
             areas = np.full(n, spacing**2)  # each point stands for a spacing squared
-            winding = _core.winding_number(points, points, out, areas, theta=0.5, softening=spacing)
+            winding = _core.winding_number(points, points, out, areas, theta=STAGE_THETA, softening=spacing)
         if float(np.mean(winding)) < -OUTWARD_WINDING:
             out = -out
             flips = ~flips
@@ -388,7 +388,7 @@ def _outward_trees(points, out, trees, knn, spacing, undecided=None):
         rest[m] = False
 
     def field(m):
-        return _core.winding_number(points, points[m], out[m], areas[m], theta=0.5, softening=spacing)
+        return _core.winding_number(points, points[m], out[m], areas[m], theta=STAGE_THETA, softening=spacing)
 
     fields = np.stack([field(m) for m in members])
     excess = fields.sum(axis=0) + (field(rest) if rest.any() else 0.0) - 0.5

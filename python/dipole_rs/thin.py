@@ -567,6 +567,7 @@ def _components(mask, neighbours, normals, parallel, minimum):
 def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
     """Step 1 of `wall_faces`: each region as a wall or a gap, by the winding number."""
     from . import _core
+    from .refine import STAGE_THETA
 
     n = len(points)
     # Areas of the 20 nearest neighbours' disc and a softening of one spacing (the pipeline's).
@@ -575,7 +576,7 @@ def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
     softening = float(np.sqrt(np.mean(areas)))
 
     def winding(queries, normals):
-        return _core.winding_number(np.ascontiguousarray(points[queries]), points, normals, areas, theta=0.5, softening=softening)
+        return _core.winding_number(np.ascontiguousarray(points[queries]), points, normals, areas, theta=STAGE_THETA, softening=softening)
 
     inside = region >= 0
     decisive = inside & (np.abs(evidence) >= REGION_EVIDENCE)

@@ -222,6 +222,15 @@ impl PreparedCloud {
         Ok(Self::new(prep))
     }
 
+    /// (n, m) uint32 or None: the rows of the wider search `prepare(search_k=m)` made, each the
+    /// point itself first (the graph `knn` is their first `k` columns); None when `m <= k`.
+    #[getter]
+    fn searched<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<u32>>> {
+        self.prep.searched.as_ref().map(|(width, rows)| {
+            Array2::from_shape_vec((rows.len() / width, *width), rows.clone()).expect("n * width").into_pyarray(py)
+        })
+    }
+
     /// The network-free coherent start: MST propagation inside each non-planar patch, on the
     /// shared graph. Returns (n, 3) float64.
     fn coherent_patches<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f64>>> {
