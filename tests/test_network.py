@@ -119,6 +119,28 @@ def test_canonical_patch_is_invariant_to_rigid_motion_and_scale():
     np.testing.assert_allclose(np.linalg.norm(a[:, 3:], axis=1), 1, atol=1e-5)
 
 
+def test_all_patches_at_once_are_each_patch_alone():
+    # coherent_patches frames every patch in one pass: the same as one patch at a time (and
+    # as the PCA frame's definition: axes by decreasing variance, a right-handed frame, the
+    # first two signed by the third moment).
+    from dipole_rs.network import _canonical_patches
+
+    rng = np.random.default_rng(5)
+    patches = [_corner_patch(rng, count=int(c)) for c in (30, 300, 57, 12)]
+    points = np.concatenate([p for p, _ in patches])
+    normals = np.concatenate([n for _, n in patches])
+    bounds = np.concatenate([[0], np.cumsum([len(p) for p, _ in patches])])
+    together = _canonical_patches(points, normals, bounds)
+    for (p, n), a, b in zip(patches, bounds[:-1], bounds[1:]):
+        alone = canonical_patch(p, n)
+        np.testing.assert_allclose(together[a:b], alone, atol=1e-6)
+        x = alone[:, :3].astype(np.float64)
+        variance = np.var(x, axis=0)
+        assert variance[0] >= variance[1] >= variance[2]
+        assert np.sum(x[:, 0] ** 3) >= 0 and np.sum(x[:, 1] ** 3) >= 0
+        np.testing.assert_allclose(np.abs(np.cov(x.T, bias=True) - np.diag(variance)).max(), 0, atol=1e-5)
+
+
 def test_patch_knn_self_first_and_sorted():
     rng = np.random.default_rng(0)
     x = rng.random((200, 3))

@@ -92,18 +92,43 @@ def canonical_patch(points, normals) -> np.ndarray:
     n = np.asarray(normals, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or n.shape != p.shape:
         raise ValueError(f"points and normals must both be (m, 3), got {p.shape} and {n.shape}")
-    m = len(p)
-    if m == 0:
+    if len(p) == 0:
         return np.zeros((0, 6), dtype=np.float32)
-    x = p - p.mean(axis=0)
-    rotation = _pca_frame(x)
-    y = x @ rotation
-    rms = float(np.sqrt(np.mean(np.einsum("ij,ij->i", y, y))))
-    if not np.isfinite(rms) or rms <= 1e-12:
-        rms = 1.0
-    out = np.empty((m, 6), dtype=np.float32)
-    out[:, :3] = y / rms
-    out[:, 3:] = n @ rotation
+    return _canonical_patches(p, n, np.array([0, len(p)]))
+
+
+def _canonical_patches(points, normals, bounds):
+    """`canonical_patch` of every patch at once: patch i is rows ``bounds[i]:bounds[i + 1]`` of
+    (N, 3) float64 `points` and `normals` (each at least one row). Returns (N, 6) float32."""
+    sizes = np.diff(bounds)
+    starts = bounds[:-1]
+    of_row = np.repeat(np.arange(len(sizes)), sizes)
+
+    def per_patch(values):  # sums over each patch's rows
+        return np.add.reduceat(values, starts, axis=0)
+
+    x = points - (per_patch(points) / sizes[:, None])[of_row]
+    cov = per_patch(x[:, :, None] * x[:, None, :]) / sizes[:, None, None]
+    _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues
+    axes = vectors[:, :, ::-1].copy()  # largest variance first
+    # eigh's signs are arbitrary: fix each of the first two axes by the third moment.
+    for j in range(2):
+        t = np.einsum("ij,ij->i", x, axes[of_row, :, j])
+        skew = per_patch(t**3)
+        scale = per_patch(np.abs(t) ** 3)
+        scale = np.where(scale == 0, 1.0, scale)
+        # Symmetric along this axis: fall back on the largest component being positive.
+        largest = axes[np.arange(len(sizes)), np.argmax(np.abs(axes[:, :, j]), axis=1), j]
+        flip = np.where(np.abs(skew) <= 1e-9 * scale, largest < 0, skew < 0)
+        axes[flip, :, j] *= -1.0
+    axes[:, :, 2] = np.cross(axes[:, :, 0], axes[:, :, 1])
+    rotation = axes[of_row]
+    y = np.einsum("ij,ijk->ik", x, rotation)
+    rms = np.sqrt(per_patch(np.einsum("ij,ij->i", y, y)) / sizes)
+    rms = np.where(np.isfinite(rms) & (rms > 1e-12), rms, 1.0)
+    out = np.empty((len(points), 6), dtype=np.float32)
+    out[:, :3] = y / rms[of_row, None]
+    out[:, 3:] = np.einsum("ij,ijk->ik", normals, rotation)
     return out
 
 
@@ -155,26 +180,6 @@ def mst_hints(points, normals, labels, k: int = 20, knn=None) -> np.ndarray:
         return np.zeros(0, dtype=np.float32)
     coherent = _core.coherent_patches(points, normals, np.ascontiguousarray(labels, dtype=np.int64), k=int(k), knn=knn)
     return np.where(np.einsum("ij,ij->i", coherent, normals) >= 0, 1.0, -1.0).astype(np.float32)
-
-
-def _pca_frame(x):
-    cov = x.T @ x / max(len(x), 1)
-    _, vectors = np.linalg.eigh(cov)  # ascending eigenvalues
-    axes = vectors[:, ::-1].copy()  # largest variance first
-    # eigh's signs are arbitrary: fix each of the first two axes by the third moment.
-    for j in range(2):
-        t = x @ axes[:, j]
-        skew = float(np.sum(t**3))
-        scale = float(np.sum(np.abs(t) ** 3)) or 1.0
-        if abs(skew) <= 1e-9 * scale:
-            # Symmetric along this axis: fall back on the largest component being positive.
-            flip = axes[np.argmax(np.abs(axes[:, j])), j] < 0
-        else:
-            flip = skew < 0
-        if flip:
-            axes[:, j] = -axes[:, j]
-    axes[:, 2] = np.cross(axes[:, 0], axes[:, 1])
-    return axes
 
 
 def patch_knn(xyz, k: int) -> np.ndarray:
@@ -470,7 +475,7 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, 
         if rule.shape != (n, 3):
             raise ValueError(f"rule must have shape ({n}, 3), got {rule.shape}")
         hints = np.where(np.einsum("ij,ij->i", rule, normals) >= 0, 1.0, -1.0).astype(np.float32)
-    members, patches = [], []
+    members = []
     for pid in range(len(planar)):
         idx = order[bounds[pid] : bounds[pid + 1]]
         if planar[pid] or len(idx) == 0:
@@ -479,9 +484,14 @@ def coherent_patches(points, normals, labels, planar, *, k: int = 20, knn=None, 
             normals[idx[hints[idx] < 0]] *= -1.0
             continue
         members.append(idx)
-        patches.append(patch_features(points[idx], normals[idx], hints[idx]))
-    if not patches:
+    if not members:
         return normals, confidence
+    # Every patch's `patch_features`, in one pass over all of them.
+    rows = np.concatenate(members)
+    edges = np.concatenate([[0], np.cumsum([len(idx) for idx in members])])
+    features = np.concatenate([_canonical_patches(points[rows], normals[rows], edges),
+                               hints[rows, None].astype(np.float32)], axis=1)
+    patches = [features[a:b] for a, b in zip(edges[:-1], edges[1:])]
     directory = str(Path(models_dir).resolve()) if models_dir is not None else str(default_models_dir())
     ensemble = _cached_ensemble(directory, int(batch_size))
     for idx, prob in zip(members, ensemble.predict(patches)):
