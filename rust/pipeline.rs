@@ -142,7 +142,7 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
 
 /// [`prepare`] again with other (given) normals on the same points: the kNN graph, areas and
 /// spacing of `prep` serve as they are (they depend on the points alone); the patches and the
-/// reference orientation are redone.
+/// reference orientation are redone. The wider search's rows stay with `prep`.
 pub fn with_normals(prep: &Prepared, normals: &[Vec3], patch: PatchParams) -> Result<Prepared> {
     if normals.len() != prep.points.len() {
         return Err(DipoleError::InvalidArgument(format!(
@@ -167,7 +167,7 @@ pub fn with_normals(prep: &Prepared, normals: &[Vec3], patch: PatchParams) -> Re
         k: prep.k,
         knn: prep.knn.clone(),
         patches,
-        searched: prep.searched.clone(),
+        searched: None,
     })
 }
 

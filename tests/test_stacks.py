@@ -421,12 +421,13 @@ def test_prepare_searches_the_wider_rows_the_thin_wall_stages_need(monkeypatch):
     points, _ = _noisy_stack(sheets=3, per_sheet=700, gap=2.0, noise=0.1)
     plain = _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60)
     wide = _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60, search_k=40)
-    assert plain.searched is None and wide.searched.shape == (len(points), 40)
-    assert np.array_equal(wide.knn, plain.knn) and np.array_equal(wide.searched[:, :20], wide.knn)
+    rows = wide.take_searched()
+    assert plain.take_searched() is None and rows.shape == (len(points), 40) and rows.dtype == np.uint32
+    assert wide.take_searched() is None  # handed over once
+    assert np.array_equal(wide.knn, plain.knn) and np.array_equal(rows[:, :20], wide.knn)
     assert np.array_equal(wide.normals, plain.normals) and np.array_equal(wide.labels, plain.labels)
-    unit = wide.points
-    assert np.array_equal(np.sort(wide.searched, axis=1), np.sort(_core.knn(unit, 40), axis=1))
-    assert _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60, search_k=12).searched is None
+    assert np.array_equal(np.sort(rows, axis=1), np.sort(_core.knn(wide.points, 40), axis=1))
+    assert _core.prepare(points, None, k=20, min_patch_size=30, patch_size=60, search_k=12).take_searched() is None
     # The thin-wall stages then make no search of their own where the graph is narrower.
     calls = []
     real = _core.knn

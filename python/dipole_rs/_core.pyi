@@ -48,8 +48,11 @@ class PreparedCloud:
     extent: float  # bounding box's longest side
     k: int  # neighbours per point (k = 0 given to prepare picks it with auto_k)
     knn: npt.NDArray[np.uint32]  # (n, k), each row the point itself first
-    searched: Optional[npt.NDArray[np.uint32]]  # (n, search_k) rows of prepare's wider search, or None
     def __len__(self) -> int: ...
+    def take_searched(self) -> Optional[npt.NDArray[np.uint32]]:
+        """The (n, search_k) rows of prepare's wider search (each the point itself first; `knn`
+        is their first k columns), handed over once without a copy; None afterwards and when
+        search_k <= k."""
     def with_normals(self, normals: F64, *, grid: int = 0, min_patch_size: int = 100, patch_size: int = 200) -> "PreparedCloud":
         """The same cloud with other unoriented normals, (n, 3) in input coordinates: the kNN
         graph, areas and spacing kept, the voxel patches and reference orientation redone (as
@@ -89,7 +92,7 @@ def prepare(
 ) -> PreparedCloud:
     """Normalise, kNN (k = 0 picks k with auto_k on the same kd-tree), normals, voxel patches
     and the reference orientation. `search_k` > k searches that many neighbours: the graph
-    keeps the first k of each row, `PreparedCloud.searched` the whole rows."""
+    keeps the first k of each row, `PreparedCloud.take_searched` the whole rows."""
 
 def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20, knn: Optional[npt.NDArray[np.uint32]] = None) -> F64:
     """`knn`: the (n, k) graph `prepare` returned (built from `k` when not given)."""

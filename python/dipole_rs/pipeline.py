@@ -243,8 +243,9 @@ def orient_detailed(
         Make patches coherent with the shipped network ensemble (the paper's method, default).
         The ensemble refines the network-free rule (minimum-spanning-tree propagation inside
         each patch): where it is at least 90% sure it decides, and its confidence weights the
-        point's dipole. False uses the rule alone: about twice as fast,
-        and it needs no model.
+        point's dipole. It is not run where own-sheet normals replaced the jets (stacked
+        sheets, thin walls: patches unlike those it learned). False uses the rule alone: about
+        a quarter less time on a 10k-point mesh cloud, and it needs no model.
     k : int, optional
         Neighbours for normal estimation, patch connectivity and point areas (>= 3). None
         (default) picks it from the cloud's noise: 20 on clean and mildly noisy clouds (fewer
@@ -670,7 +671,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size,
             search_k=max(WALL_K, STACKED_NEIGHBOURS + 1) if thin_walls else 0,
         )
-        searched = cloud.searched
+    # Prepare's wider rows, taken from the cloud (no copy) and kept as int64 once a stage needs them.
+    spare = [cloud.take_searched()]
     sheets = noisy_stack = False
     found = []
 
@@ -683,8 +685,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         if not found or found[0].shape[1] < width + 1:
             if cloud.k >= width + 1:
                 found[:] = [np.ascontiguousarray(cloud.knn[:, :width + 1], dtype=np.int64)]
-            elif searched is not None and searched.shape[1] >= width + 1:
-                found[:] = [np.ascontiguousarray(searched[:, :width + 1], dtype=np.int64)]
+            elif spare[0] is not None and spare[0].shape[1] >= width + 1:
+                found[:] = [np.ascontiguousarray(spare[0], dtype=np.int64)]
+                spare[0] = None
             else:
                 found[:] = [_core.knn(points, width + 1)]
         return np.ascontiguousarray(found[0][:, :width + 1])

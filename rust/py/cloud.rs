@@ -32,11 +32,14 @@ struct Cached {
 pub struct PreparedCloud {
     prep: Prepared,
     cached: Mutex<Option<Cached>>,
+    /// `prep.searched`, moved here so that `take_searched` can hand it over without a copy.
+    searched: Mutex<Option<(usize, Vec<u32>)>>,
 }
 
 impl PreparedCloud {
-    pub fn new(prep: Prepared) -> Self {
-        Self { prep, cached: Mutex::new(None) }
+    pub fn new(mut prep: Prepared) -> Self {
+        let searched = Mutex::new(prep.searched.take());
+        Self { prep, cached: Mutex::new(None), searched }
     }
 
     /// Interactions for `normals`/`confidence`, built once per distinct input (and kept when
@@ -223,11 +226,13 @@ impl PreparedCloud {
     }
 
     /// (n, m) uint32 or None: the rows of the wider search `prepare(search_k=m)` made, each the
-    /// point itself first (the graph `knn` is their first `k` columns); None when `m <= k`.
-    #[getter]
-    fn searched<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<u32>>> {
-        self.prep.searched.as_ref().map(|(width, rows)| {
-            Array2::from_shape_vec((rows.len() / width, *width), rows.clone()).expect("n * width").into_pyarray(py)
+    /// point itself first (the graph `knn` is their first `k` columns), handed over without a
+    /// copy: the first call returns them, later ones None (as when `m <= k`). On a large
+    /// cloud they are tens of MiB, which the cloud then no longer holds.
+    fn take_searched<'py>(&self, py: Python<'py>) -> Option<Bound<'py, PyArray2<u32>>> {
+        let taken = self.searched.lock().unwrap_or_else(|poisoned| poisoned.into_inner()).take();
+        taken.map(|(width, rows)| {
+            Array2::from_shape_vec((rows.len() / width, width), rows).expect("n * width").into_pyarray(py)
         })
     }
 
