@@ -57,9 +57,7 @@ impl PointIndex {
         out.extend(found.into_iter().map(|nb| (nb.distance, nb.item)));
         out.sort_unstable_by(by_distance_then_index);
     }
-}
 
-impl PointIndex {
     /// The `k` nearest points to `query` as `(squared distance, index)` in no particular order
     /// (the same set as [`PointIndex::nearest`], ties at the k-th distance broken by index), by
     /// radius searches from `radius2`, a guess at the k-th squared distance that is grown until

@@ -135,9 +135,16 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     cancel.check()?;
     let areas = point_areas(&unit, k, &knn);
     let spacing = (areas.iter().sum::<f64>() / areas.len() as f64).sqrt();
-    let patches = voxel_patches(&unit, &raw_normals, k, &knn, opts.patch)?;
-    let reference = coherence::orient_from_reference(&unit, &raw_normals, &patches);
+    let (patches, reference) = patches_and_reference(&unit, &raw_normals, k, &knn, opts.patch)?;
     Ok(Prepared { cube, points: unit, normals: reference, areas, spacing, k, knn, patches, searched })
+}
+
+/// The voxel patches of unoriented `raw_normals` on the graph, and the normals each patch's
+/// reference rule orients (what [`prepare`] and [`with_normals`] do once the normals exist).
+fn patches_and_reference(unit: &[Vec3], raw_normals: &[Vec3], k: usize, knn: &[u32], patch: PatchParams) -> Result<(Patches, Vec<Vec3>)> {
+    let patches = voxel_patches(unit, raw_normals, k, knn, patch)?;
+    let reference = coherence::orient_from_reference(unit, raw_normals, &patches);
+    Ok((patches, reference))
 }
 
 /// [`prepare`] again with other (given) normals on the same points: the kNN graph, areas and
@@ -151,13 +158,9 @@ pub fn with_normals(prep: &Prepared, normals: &[Vec3], patch: PatchParams) -> Re
             prep.points.len()
         )));
     }
-    if patch.min_size == 0 {
-        return Err(DipoleError::InvalidArgument("min_patch_size must be at least 1".into()));
-    }
     // The unit cube is a translation and one scale: directions carry over unchanged.
     let raw_normals = unit_normals(normals)?;
-    let patches = voxel_patches(&prep.points, &raw_normals, prep.k, &prep.knn, patch)?;
-    let reference = coherence::orient_from_reference(&prep.points, &raw_normals, &patches);
+    let (patches, reference) = patches_and_reference(&prep.points, &raw_normals, prep.k, &prep.knn, patch)?;
     Ok(Prepared {
         cube: prep.cube,
         points: prep.points.clone(),
