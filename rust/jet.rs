@@ -57,10 +57,10 @@ pub fn estimate_normals_at(
     }
     let normals = crate::knn::map_in_spatial_order(
         order,
-        || (Vec::with_capacity(k), Vec::with_capacity(k)),
-        |(nbrs, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
+        || (crate::knn::NearbyQueries::default(), Vec::with_capacity(k)),
+        |(run, local): &mut (crate::knn::NearbyQueries, Vec<Vec3>), i| {
             let p = at(i);
-            index.nearest(&p, k, nbrs);
+            let nbrs = run.nearest(index, &p, k);
             local.clear();
             local.extend(nbrs.iter().map(|&(_, j)| at(j as usize)));
             normal_at(p, local, method)

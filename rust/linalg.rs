@@ -62,16 +62,18 @@ pub fn centroid_and_scatter(points: impl Iterator<Item = Vec3> + Clone) -> (Vec3
         return ([0.0; 3], [[0.0; 3]; 3]);
     }
     c = scale(c, 1.0 / count as f64);
-    let mut m = [[0.0; 3]; 3];
+    // The six distinct entries (the same products and sums as all nine: d_i d_j = d_j d_i).
+    let mut s = [0.0; 6];
     for p in points {
         let d = sub(p, c);
-        for i in 0..3 {
-            for j in 0..3 {
-                m[i][j] += d[i] * d[j];
-            }
-        }
+        s[0] += d[0] * d[0];
+        s[1] += d[0] * d[1];
+        s[2] += d[0] * d[2];
+        s[3] += d[1] * d[1];
+        s[4] += d[1] * d[2];
+        s[5] += d[2] * d[2];
     }
-    (c, m)
+    (c, [[s[0], s[1], s[2]], [s[1], s[3], s[4]], [s[2], s[4], s[5]]])
 }
 
 /// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations.

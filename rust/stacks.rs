@@ -432,9 +432,11 @@ pub fn sheet_normals(
             if best.1 < 0 {
                 return ([0.0, 0.0, 1.0], 0.0, reference_share);
             }
-            // PCA over the point (the origin of the offsets) and the neighbours near the best plane.
-            let near = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
-            let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
+            // PCA over the point (the origin of the offsets) and the neighbours near the best plane
+            // (gathered once: the scatter reads them twice).
+            let mut near: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
+            near.push([0.0, 0.0, 0.0]);
+            let (_, scatter) = centroid_and_scatter(near.iter().copied());
             let (_, vectors) = sym_eigen3(scatter);
             (vectors[0], best.1 as f64 / offsets.len() as f64, reference_share)
         })
@@ -467,8 +469,8 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
     (0..points.len())
         .into_par_iter()
         .map_init(
-            || (Columns::with_capacity(m), Columns::with_capacity(m)),
-            |(offsets, near_normals): &mut (Columns, Columns), i| {
+            || (Columns::with_capacity(m), Columns::with_capacity(m), Vec::with_capacity(m)),
+            |(offsets, near_normals, near): &mut (Columns, Columns, Vec<Vec3>), i| {
                 let row = &knn[i * m + 1..(i + 1) * m];
                 // The row's offsets and normals gathered once, as columns (each candidate reads
                 // them all, in a loop the compiler vectorises).
@@ -485,8 +487,10 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
                         best = (c, count);
                     }
                 }
-                let near = offsets.iter().filter(|&o| dot(best.0, o).abs() < 2.0 * h);
-                let (_, scatter) = centroid_and_scatter(near.chain(std::iter::once([0.0, 0.0, 0.0])));
+                near.clear();
+                near.extend(offsets.iter().filter(|&o| dot(best.0, o).abs() < 2.0 * h));
+                near.push([0.0, 0.0, 0.0]);
+                let (_, scatter) = centroid_and_scatter(near.iter().copied());
                 let (_, vectors) = sym_eigen3(scatter);
                 vectors[0]
             },
@@ -506,14 +510,15 @@ impl Columns {
         Self { x: Vec::with_capacity(m), y: Vec::with_capacity(m), z: Vec::with_capacity(m) }
     }
 
-    fn fill(&mut self, vectors: impl Iterator<Item = Vec3>) {
-        self.x.clear();
-        self.y.clear();
-        self.z.clear();
-        for v in vectors {
-            self.x.push(v[0]);
-            self.y.push(v[1]);
-            self.z.push(v[2]);
+    fn fill(&mut self, vectors: impl ExactSizeIterator<Item = Vec3>) {
+        let n = vectors.len();
+        for c in [&mut self.x, &mut self.y, &mut self.z] {
+            c.clear();
+            c.resize(n, 0.0);
+        }
+        let columns = self.x.iter_mut().zip(self.y.iter_mut()).zip(self.z.iter_mut());
+        for (((x, y), z), v) in columns.zip(vectors) {
+            (*x, *y, *z) = (v[0], v[1], v[2]);
         }
     }
 

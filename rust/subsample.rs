@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::knn::PointIndex;
+use crate::knn::{NearbyQueries, PointIndex};
 use crate::linalg::{dot, Vec3};
 
 fn cell_keys(points: &[Vec3], cell: f64) -> Vec<(u64, u32)> {
@@ -74,9 +74,9 @@ pub fn transfer_with_confidence(
     let eps = 1e-12 * bounding_extent(rep_points).max(f64::MIN_POSITIVE);
     let mut out = vec![[0.0; 3]; points.len()];
     let mut confidence = vec![0.0; points.len()];
-    let vote = |buf: &mut Vec<(f64, u32)>, i: usize| {
+    let vote = |run: &mut NearbyQueries, i: usize| {
         let (p, n) = (points[i], normals[i]);
-        index.nearest(&p, k.max(1), buf);
+        let buf = run.nearest(&index, &p, k.max(1));
         let terms = buf.iter().map(|&(d2, r)| (dot(n, rep_normals[r as usize]) / (d2.sqrt() + eps), r as usize));
         let vote: f64 = terms.clone().map(|(t, _)| t).sum();
         let sign = if vote < 0.0 { -1.0 } else { 1.0 };
@@ -90,7 +90,7 @@ pub fn transfer_with_confidence(
         let confidence = if total > 0.0 { agree / total } else { 0.0 };
         ([sign * n[0], sign * n[1], sign * n[2]], confidence)
     };
-    crate::knn::for_each_in_spatial_order(points, Vec::new, vote, |i, (n, c)| {
+    crate::knn::for_each_in_spatial_order(points, NearbyQueries::default, vote, |i, (n, c)| {
         out[i] = n;
         confidence[i] = c;
     });
@@ -124,9 +124,9 @@ pub fn reference_evidence(
     max_distance: f64,
 ) -> Vec<f64> {
     let index = PointIndex::new(ref_points);
-    crate::knn::map_in_spatial_order(points, Vec::new, |buf, i| {
+    crate::knn::map_in_spatial_order(points, NearbyQueries::default, |run, i| {
         let (p, n) = (points[i], normals[i]);
-        index.nearest(&p, k.max(1), buf);
+        let buf = run.nearest(&index, &p, k.max(1));
         let (mut vote, mut total, mut nearest) = (0.0, 0.0, f64::INFINITY);
         for &(d2, r) in buf.iter() {
             let d = d2.sqrt();
