@@ -210,30 +210,59 @@ fn check_relations(n: usize, same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<(
 
 /// [`sheet_pieces`] on relations already checked.
 fn pieces_of(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Vec<i64> {
+    const NONE: u32 = u32::MAX;
     let n = unit.len();
     let mut sets = UnionFind::new(n);
-    // Per root, the points its piece must not join (the across partners of its points).
-    let mut apart: Vec<Vec<u32>> = vec![Vec::new(); n];
+    // Each point's across partners (a CSR table: the rounds call this often, so no list per point).
+    let mut start = vec![0usize; n + 1];
     for e in across {
-        apart[e[0] as usize].push(e[1]);
-        apart[e[1] as usize].push(e[0]);
+        start[e[0] as usize + 1] += 1;
+        start[e[1] as usize + 1] += 1;
     }
+    for i in 0..n {
+        start[i + 1] += start[i];
+    }
+    let mut partners = vec![0u32; start[n]];
+    let mut filled = start[..n].to_vec();
+    for e in across {
+        for (from, to) in [(e[0], e[1]), (e[1], e[0])] {
+            partners[filled[from as usize]] = to;
+            filled[from as usize] += 1;
+        }
+    }
+    // Per root: its points that have partners (a linked list) and their number of partners.
+    let mut degree: Vec<usize> = (0..n).map(|i| start[i + 1] - start[i]).collect();
+    let mut head: Vec<u32> = (0..n as u32).map(|i| if degree[i as usize] > 0 { i } else { NONE }).collect();
+    let mut tail = head.clone();
+    let mut next = vec![NONE; n];
     for e in same.iter().filter(|e| kept(unit, e, true)) {
         let (a, b) = (sets.find(e[0]), sets.find(e[1]));
         if a == b {
             continue;
         }
-        let (small, large) = if apart[a as usize].len() <= apart[b as usize].len() { (a, b) } else { (b, a) };
-        let list = std::mem::take(&mut apart[small as usize]);
-        if list.iter().any(|&x| sets.find(x) == large) {
-            apart[small as usize] = list;
+        // Whether an across pair would join: scanned from the side with fewer partners.
+        let (small, large) = if degree[a as usize] <= degree[b as usize] { (a, b) } else { (b, a) };
+        let mut member = head[small as usize];
+        let mut apart = false;
+        while member != NONE && !apart {
+            let m = member as usize;
+            apart = partners[start[m]..start[m + 1]].iter().any(|&x| sets.find(x) == large);
+            member = next[m];
+        }
+        if apart {
             continue;
         }
-        // The join keeps the smaller root; the merged list goes with it.
-        let mut merged = std::mem::take(&mut apart[large as usize]);
-        merged.extend(list);
         sets.union(a, b);
-        apart[a.min(b) as usize] = merged;
+        let (root, other) = (a.min(b) as usize, a.max(b) as usize);
+        if head[other] != NONE {
+            if head[root] == NONE {
+                head[root] = head[other];
+            } else {
+                next[tail[root] as usize] = head[other];
+            }
+            tail[root] = tail[other];
+        }
+        degree[root] += degree[other];
     }
     number_in_order((0..n as u32).map(|i| sets.find(i)), n)
 }

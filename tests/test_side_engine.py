@@ -85,8 +85,8 @@ def test_two_sheet_share_tells_a_plate_from_a_terrain():
     up = np.tile([0.0, 0.0, 1.0], (len(wall), 1))
     terrain = _terrain()
     normals = dipole_rs.estimate_normals(terrain).astype(np.float64)
-    assert pipeline._two_sheet_share(wall, up) > 5 * pipeline.HEIGHT_FIELD_WALL_SHARE
-    assert pipeline._two_sheet_share(terrain, normals) < pipeline.HEIGHT_FIELD_WALL_SHARE / 2
+    assert thin.two_sheet_share(wall, up) > 5 * pipeline.HEIGHT_FIELD_WALL_SHARE
+    assert thin.two_sheet_share(terrain, normals) < pipeline.HEIGHT_FIELD_WALL_SHARE / 2
 
 
 def test_a_terrain_skips_the_thin_wall_stage_and_faces_up():

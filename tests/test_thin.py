@@ -274,6 +274,38 @@ def test_noisy_options_speak_on_most_of_a_noisy_plate_one_spacing_thick():
         thin.wall_faces(points, both_up, noisy="yes")
 
 
+def test_a_clearly_two_sheet_noisy_cloud_skips_the_default_pass(monkeypatch):
+    # A noisy plate 1.5 spacings thick: the sampled two-sheet share is clear, so wall_faces goes
+    # straight to the noisy pass, with the result the default pass would have led to; the noisy
+    # sphere's sample is not clear.
+    n = 8000
+    points, truth = _plate(walls=1.5, n=n, noise=0.003, seed=5)
+    both_up = np.where(truth[:, 2:3] >= 0, truth, -truth)
+    assert thin.two_sheet_share(points, both_up) >= thin.CLEAR_WALL_SHARE
+    assert np.mean(thin.side_evidence(points, both_up) != 0) >= thin.NOISY_WALL_SHARE
+    calls = []
+    original = thin.side_evidence
+
+    def counted(*args, **kwargs):
+        calls.append(kwargs.get("k", thin.DEFAULT_K))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(thin, "side_evidence", counted)
+    fast = thin.wall_faces(points, both_up, noisy=True)
+    assert calls == [thin.NOISY_WALL_K]
+    monkeypatch.setattr(thin, "CLEAR_WALL_SHARE", 2.0)  # never clear: both passes
+    slow = thin.wall_faces(points, both_up, noisy=True)
+    assert calls[1:] == [thin.DEFAULT_K, thin.NOISY_WALL_K]
+    assert all(np.array_equal(a, b) for a, b in zip(fast, slow))
+    sphere, normals = _sphere(n)
+    sphere = sphere + np.random.default_rng(4).normal(scale=0.3 * np.sqrt(np.pi / n), size=sphere.shape)
+    assert thin.two_sheet_share(sphere, normals) < thin.CLEAR_WALL_SHARE
+    with pytest.raises(ValueError, match="normals has"):
+        thin.two_sheet_share(points, both_up[:10])
+    with pytest.raises(ValueError, match="every"):
+        thin.two_sheet_share(points, both_up, every=0)
+
+
 def test_orient_uses_the_noisy_wall_steps(monkeypatch):
     # A noisy plate one spacing thick: the wider side rule and the flips of the points it puts
     # on the other face (`orient` on a noisy cloud whose walls the rule sees) against neither.

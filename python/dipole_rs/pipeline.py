@@ -456,29 +456,10 @@ HINT_DECIDED_SHARE = 0.8
 
 
 #: A height field (implied ``up``) in which at least this share of a sample of neighbourhoods
-#: is two-sheet (`_two_sheet_share`) is a thin part seen from both sides (a plate, a sheet, a
+#: is two-sheet (`thin.two_sheet_share`) is a thin part seen from both sides (a plate, a sheet, a
 #: comb: 3-94% on the bench's wall shapes), not a terrain (autzen 0.8%): only then do its
 #: faces go through the thin-wall stage.
 HEIGHT_FIELD_WALL_SHARE = 0.02
-#: Every this many points are sampled for it.
-TWO_SHEET_SAMPLE_EVERY = 16
-
-
-def _two_sheet_share(points, normals):
-    """Share of two-sheet neighbourhoods (the first pass of `thin.side_evidence`, its default
-    thresholds) among every `TWO_SHEET_SAMPLE_EVERY`-th point; `normals` (n, 3) unit."""
-    import inspect
-
-    from .thin import DEFAULT_K, side_evidence
-
-    defaults = inspect.signature(side_evidence).parameters
-    return _core.two_sheet_share(
-        np.ascontiguousarray(points - points.mean(axis=0)), np.ascontiguousarray(normals, dtype=np.float64),
-        every=TWO_SHEET_SAMPLE_EVERY, k=DEFAULT_K,
-        **{name: float(defaults[name].default) for name in ("min_separation", "min_gap", "min_share", "max_lateral")},
-    )
-
-
 def _hint_decided(evidence, labels, patch_count):
     """(P,) bool: patches that `HINT_DECIDED_SHARE` of certain hint evidence decides, or None."""
     if evidence is None:
@@ -817,8 +798,10 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor), nor on a
     # height field that is one sheet (terrain) rather than a thin part seen from both sides.
+    from .thin import two_sheet_share
+
     undecided = prior is None or ((thin_walls or refine) and implied is not None and implied[0] == "up"
-                                  and _two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
+                                  and two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
     if thin_walls and undecided:
         from .thin import DEFAULT_K, NOISY_WALL_K, NOISY_WALL_SHARE, wall_faces
 

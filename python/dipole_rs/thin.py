@@ -46,7 +46,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["side_evidence", "wall_faces", "DEFAULT_K"]
+__all__ = ["side_evidence", "wall_faces", "two_sheet_share", "DEFAULT_K"]
 
 #: `side_evidence`'s largest magnitude by default: below `hints.CERTAIN`, so that propagation
 #: can still overrule it.
@@ -398,6 +398,14 @@ def _knn(knn, n, k):
 NOISY_WALL_K = 80
 NOISY_WALL_SHARE = 0.03
 NOISY_SIDE_OPTIONS = {"loose_separation": 2.5, "max_kurtosis": 2.3}
+#: ... and where at least this share of a sample of neighbourhoods is two-sheet
+#: (`two_sheet_share`), the default rule's pass is skipped: it would speak on far more than
+#: `NOISY_WALL_SHARE` (bench/accuracy.py's noisy thin and wall sets: a sampled share of 0.1 or
+#: more came with 0.35-0.99 of the points given evidence; the noisy meshes' samples are at most
+#: 0.013, with at most 0.007).
+CLEAR_WALL_SHARE = 0.1
+#: Every this many points are sampled for `two_sheet_share`.
+TWO_SHEET_SAMPLE_EVERY = 16
 #: Side evidence at least this strong counts in `wall_faces` (the rule is about 99% right there).
 WALL_EVIDENCE = 0.6
 #: A face is flipped when at least this share of its neighbours with strong evidence agree with it.
@@ -426,6 +434,41 @@ GROW_SHARE = 0.1
 #: (noisy normals of a wall one spacing thick scatter by tens of degrees); each counts by its
 #: normal's dot product with the candidate's.
 GROW_PARALLEL = 0.3
+
+
+def two_sheet_share(points, normals, *, every=TWO_SHEET_SAMPLE_EVERY):
+    """Share of two-sheet neighbourhoods (the first steps of `side_evidence`, its default
+    thresholds, `DEFAULT_K` neighbours) among every `every`-th point: a cheap look at whether a
+    cloud has thin walls.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+    normals : (n, 3) float
+        Unit normals (signs do not matter).
+    every : int, optional
+        Sample every this many points (>= 1).
+
+    Returns
+    -------
+    float
+        In [0, 1]; 0 for clouds of at most `DEFAULT_K` points.
+    """
+    from . import _core
+
+    points = _rows(points, "points")
+    normals = _rows(normals, "normals")
+    if len(normals) != len(points):
+        raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    return _core.two_sheet_share(
+        np.ascontiguousarray(points - points.mean(axis=0)), np.ascontiguousarray(normals, dtype=np.float64),
+        every=_int(every, "every", 1), k=DEFAULT_K, **_SPLIT_DEFAULTS,
+    )
+
+
+#: `side_evidence`'s defaults for a clear two-sheet split.
+_SPLIT_DEFAULTS = {name: float(side_evidence.__kwdefaults__[name])
+                   for name in ("min_separation", "min_gap", "min_share", "max_lateral")}
 
 
 def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, share=WALL_AGREEING_SHARE, grow=True,
@@ -521,8 +564,10 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
         from . import _core
 
         knn = _core.knn(np.ascontiguousarray(points), min(k, n))
-    evidence = side_evidence(points, normals, knn, k=k)
-    if noisy and n >= NOISY_WALL_K and np.mean(evidence != 0) >= NOISY_WALL_SHARE:
+    # A noisy cloud whose sample is clearly two-sheet goes straight to the noisy walls' pass.
+    clear = noisy and n >= NOISY_WALL_K and two_sheet_share(points, normals) >= CLEAR_WALL_SHARE
+    evidence = None if clear else side_evidence(points, normals, knn, k=k)
+    if clear or (noisy and n >= NOISY_WALL_K and np.mean(evidence != 0) >= NOISY_WALL_SHARE):
         wide = knn if knn is not None and np.shape(knn)[1] >= NOISY_WALL_K else None
         evidence = side_evidence(points, normals, wide, k=NOISY_WALL_K, **NOISY_SIDE_OPTIONS)
     out = np.array(normals, dtype=np.float64)
