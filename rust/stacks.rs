@@ -117,12 +117,41 @@ fn kept(unit: &[Vec3], e: &[u32; 2], same_sheet: bool) -> bool {
     (dot(unit[e[0] as usize], unit[e[1] as usize]) > 0.0) == same_sheet
 }
 
+/// The sign of each relation's dot product under `unit`: 1, -1, or 0 (zero or NaN, which no
+/// flip changes).
+fn dot_signs(unit: &[Vec3], relations: &[[u32; 2]]) -> Vec<i8> {
+    relations
+        .iter()
+        .map(|e| {
+            let d = dot(unit[e[0] as usize], unit[e[1] as usize]);
+            if d > 0.0 {
+                1
+            } else if d < 0.0 {
+                -1
+            } else {
+                0
+            }
+        })
+        .collect()
+}
+
+/// Whether a relation's dot product is positive once the points marked in `flipped` have their
+/// signs turned (negation is exact, so this is `dot > 0` on the turned vectors).
+fn positive_after(sign: i8, e: &[u32; 2], flipped: &[bool]) -> bool {
+    sign != 0 && ((sign > 0) != (flipped[e[0] as usize] != flipped[e[1] as usize]))
+}
+
 /// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
 pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
     check_relations(unit.len(), same, across)?;
+    // The rounds track which points they turned, and each relation's dot product's sign is read
+    // once: a round's work is then lookups, not dot products.
+    let (same_signs, across_signs) = (dot_signs(unit, same), dot_signs(unit, across));
+    let mut flipped = vec![false; unit.len()];
     let mut rounds = 0;
     for _ in 0..p.max_rounds {
-        let labels = pieces_of(unit, same, if p.clean { across } else { &[] });
+        let joins = |i: usize| positive_after(same_signs[i], &same[i], &flipped);
+        let labels = pieces_with(unit.len(), same, if p.clean { across } else { &[] }, joins);
         let pieces = labels.iter().max().map_or(0, |&l| l as usize + 1);
         let mut score = vec![0.0f64; pieces];
         let mut total = vec![0.0f64; pieces];
@@ -132,12 +161,14 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         }
         // Relations between pieces: (piece a, piece b) for the independence test.
         let mut between: Vec<[u32; 2]> = Vec::new();
-        for (e, same_sheet, weight) in weighted(same, across, p.across_weight) {
+        let relations = same.iter().zip(&same_signs).map(|(e, &s)| (e, s, true, 1.0));
+        let relations = relations.chain(across.iter().zip(&across_signs).map(|(e, &s)| (e, s, false, p.across_weight)));
+        for (e, sign, same_sheet, weight) in relations {
             let (a, b) = (labels[e[0] as usize] as usize, labels[e[1] as usize] as usize);
             if a == b {
                 continue;
             }
-            let signed = if kept(unit, e, same_sheet) { weight } else { -weight };
+            let signed = if positive_after(sign, e, &flipped) == same_sheet { weight } else { -weight };
             score[a] += signed;
             score[b] += signed;
             total[a] += weight;
@@ -178,12 +209,13 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
                 blocked[d as usize] = true;
             }
         }
-        for (v, &l) in unit.iter_mut().zip(&labels) {
-            if flip[l as usize] {
-                *v = [-v[0], -v[1], -v[2]];
-            }
+        for (f, &l) in flipped.iter_mut().zip(&labels) {
+            *f ^= flip[l as usize];
         }
         rounds += 1;
+    }
+    for (v, _) in unit.iter_mut().zip(&flipped).filter(|(_, &f)| f) {
+        *v = [-v[0], -v[1], -v[2]];
     }
     Ok(rounds)
 }
@@ -210,8 +242,13 @@ fn check_relations(n: usize, same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<(
 
 /// [`sheet_pieces`] on relations already checked.
 fn pieces_of(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Vec<i64> {
+    pieces_with(unit.len(), same, across, |i| kept(unit, &same[i], true))
+}
+
+/// The pieces of `n` points whose same-sheet relations `joins` (by index into `same`) says
+/// agree in sign, as [`sheet_pieces`].
+fn pieces_with(n: usize, same: &[[u32; 2]], across: &[[u32; 2]], joins: impl Fn(usize) -> bool) -> Vec<i64> {
     const NONE: u32 = u32::MAX;
-    let n = unit.len();
     let mut sets = UnionFind::new(n);
     // Each point's across partners (a CSR table: the rounds call this often, so no list per point).
     let mut start = vec![0usize; n + 1];
@@ -235,7 +272,10 @@ fn pieces_of(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Vec<i64> 
     let mut head: Vec<u32> = (0..n as u32).map(|i| if degree[i as usize] > 0 { i } else { NONE }).collect();
     let mut tail = head.clone();
     let mut next = vec![NONE; n];
-    for e in same.iter().filter(|e| kept(unit, e, true)) {
+    for (i, e) in same.iter().enumerate() {
+        if !joins(i) {
+            continue;
+        }
         let (a, b) = (sets.find(e[0]), sets.find(e[1]));
         if a == b {
             continue;
