@@ -52,55 +52,66 @@ pub fn relations(
         )));
     }
     check_indices(knn, n, "knn")?;
-    let s = p.spacing;
-    let per_point: Vec<(Vec<[u32; 2]>, Vec<[u32; 2]>)> = (0..n)
+    // Each thread appends its points' relations to its own lists; joined in point order.
+    let empty = || (Vec::new(), Vec::new());
+    let (same, across) = (0..n)
         .into_par_iter()
-        .map(|i| {
-            let row = &knn[i * m + 1..(i + 1) * m];
-            let ni = unit[i];
-            let mut same = Vec::new();
-            // Nearest face across on each side: (offset, index), and whether a point lies in
-            // the gap on that side.
-            let mut nearest = [(f64::INFINITY, 0u32); 2];
-            let mut in_gap = [false; 2];
-            for &j in row {
-                let j = j as usize;
-                let o = sub(points[j], points[i]);
-                let along = dot(ni, o);
-                let aside = (dot(o, o) - along * along).max(0.0).sqrt();
-                let parallel = dot(ni, unit[j]).abs() >= p.parallel;
-                let side = usize::from(along < 0.0);
-                let depth = along.abs();
-                if parallel && depth < p.same_sheet * s && aside < 2.5 * s {
-                    same.push([i as u32, j as u32]);
-                }
-                if aside < p.lateral * s {
-                    if depth > p.same_sheet * s && depth < p.gap * s {
-                        in_gap[side] = true;
-                    }
-                    if parallel && depth >= p.gap * s && depth < p.reach * s && depth < nearest[side].0 {
-                        nearest[side] = (depth, j as u32);
-                    }
-                }
-            }
-            let mut across = Vec::new();
-            if same.len() >= 3 {
-                for side in 0..2 {
-                    if nearest[side].0.is_finite() && !in_gap[side] {
-                        across.push([i as u32, nearest[side].1]);
-                    }
-                }
-            }
+        .fold(empty, |(mut same, mut across), i| {
+            point_relations(points, unit, &knn[i * m + 1..(i + 1) * m], i, p, &mut same, &mut across);
             (same, across)
         })
-        .collect();
-    let mut same = Vec::new();
-    let mut across = Vec::new();
-    for (s, a) in per_point {
-        same.extend(s);
-        across.extend(a);
-    }
+        .reduce(empty, |(mut same, mut across), (more_same, more_across)| {
+            same.extend(more_same);
+            across.extend(more_across);
+            (same, across)
+        });
     Ok((same, across))
+}
+
+/// Appends point `i`'s same-sheet and across pairs (see [`relations`]) from its neighbours `row`.
+fn point_relations(
+    points: &[Vec3],
+    unit: &[Vec3],
+    row: &[i64],
+    i: usize,
+    p: &RelationParams,
+    same: &mut Vec<[u32; 2]>,
+    across: &mut Vec<[u32; 2]>,
+) {
+    let s = p.spacing;
+    let ni = unit[i];
+    let before = same.len();
+    // Nearest face across on each side: (offset, index), and whether a point lies in the gap
+    // on that side.
+    let mut nearest = [(f64::INFINITY, 0u32); 2];
+    let mut in_gap = [false; 2];
+    for &j in row {
+        let j = j as usize;
+        let o = sub(points[j], points[i]);
+        let along = dot(ni, o);
+        let aside = (dot(o, o) - along * along).max(0.0).sqrt();
+        let parallel = dot(ni, unit[j]).abs() >= p.parallel;
+        let side = usize::from(along < 0.0);
+        let depth = along.abs();
+        if parallel && depth < p.same_sheet * s && aside < 2.5 * s {
+            same.push([i as u32, j as u32]);
+        }
+        if aside < p.lateral * s {
+            if depth > p.same_sheet * s && depth < p.gap * s {
+                in_gap[side] = true;
+            }
+            if parallel && depth >= p.gap * s && depth < p.reach * s && depth < nearest[side].0 {
+                nearest[side] = (depth, j as u32);
+            }
+        }
+    }
+    if same.len() - before >= 3 {
+        for side in 0..2 {
+            if nearest[side].0.is_finite() && !in_gap[side] {
+                across.push([i as u32, nearest[side].1]);
+            }
+        }
+    }
 }
 
 /// Every relation with whether it is same-sheet and its weight (1, or `across_weight`).
@@ -435,12 +446,30 @@ pub fn stack_flips(
 /// [`relations`]) under the directions of `unit`: most points of a stack of sheets whose
 /// directions are right, few of a single surface.
 pub fn across_share(points: &[Vec3], unit: &[Vec3], knn: &[i64], m: usize, p: &RelationParams) -> Result<f64> {
-    let (_, across) = relations(points, unit, knn, m, p)?;
-    let mut has = vec![false; points.len()];
-    for e in &across {
-        has[e[0] as usize] = true;
+    let n = points.len();
+    if unit.len() != n || m == 0 || knn.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "across_share: {n} points, {} normals, knn of {} entries for {m} columns",
+            unit.len(),
+            knn.len()
+        )));
     }
-    Ok(has.iter().filter(|&&h| h).count() as f64 / points.len().max(1) as f64)
+    check_indices(knn, n, "knn")?;
+    // Only whether each point has an across pair counts: no lists kept.
+    let with_across = (0..n)
+        .into_par_iter()
+        .map_init(
+            || (Vec::new(), Vec::new()),
+            |(same, across), i| {
+                same.clear();
+                across.clear();
+                point_relations(points, unit, &knn[i * m + 1..(i + 1) * m], i, p, same, across);
+                !across.is_empty()
+            },
+        )
+        .filter(|&has| has)
+        .count();
+    Ok(with_across as f64 / n.max(1) as f64)
 }
 
 /// Candidate planes come from pairs of this many nearest neighbours.
