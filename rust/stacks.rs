@@ -660,11 +660,17 @@ impl Columns {
 /// is a radius search per point from the distance to the last neighbour of its row of `guide`
 /// (`m` columns, the point itself first), scaled as on a surface: no heap and no sort, which
 /// take most of a kNN search's time at this k.
-pub fn wide_normals(points: &[Vec3], guide: &[i64], m: usize, k: usize) -> Result<Vec<Vec3>> {
+///
+/// With `every > 1` the fits are made at the points whose index is a multiple of `every` (a
+/// sample), and every point takes the normal of the first sample point in its row of `guide`
+/// (itself where it has none): neighbourhoods of `k` points that overlap nearly whole have
+/// nearly one normal, at `1 / every` of the cost.
+pub fn wide_normals(points: &[Vec3], guide: &[i64], m: usize, k: usize, every: usize) -> Result<Vec<Vec3>> {
     let n = points.len();
-    if m < 2 || guide.len() != n * m || k < 3 {
+    if m < 2 || guide.len() != n * m || k < 3 || every == 0 {
         return Err(DipoleError::InvalidArgument(format!(
-            "wide_normals: guide of {} entries for {n} points and {m} columns (at least 2), k = {k} (at least 3)",
+            "wide_normals: guide of {} entries for {n} points and {m} columns (at least 2), k = {k} (at least 3), \
+             every = {every} (at least 1)",
             guide.len()
         )));
     }
@@ -673,22 +679,36 @@ pub fn wide_normals(points: &[Vec3], guide: &[i64], m: usize, k: usize) -> Resul
     // On a surface the k-th distance grows as sqrt(k); a little over it, so that one search
     // usually holds k points.
     let scale = RADIUS_MARGIN * k as f64 / m as f64;
-    Ok(crate::knn::map_in_spatial_order(
-        points,
-        || (Vec::with_capacity(2 * k), Vec::with_capacity(k)),
-        |(found, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i| {
-            let far = sub(points[guide[i * m + m - 1] as usize], points[i]);
-            index.nearest_unordered(&points[i], k, scale * dot(far, far), found);
-            // `normal_at` reads its finer scale from the nearest half.
-            let half = found.len() / 2;
-            if half > 0 && half < found.len() {
-                found.select_nth_unstable_by(half - 1, by_distance_then_index);
-            }
-            local.clear();
-            local.extend(found.iter().map(|&(_, j)| points[j as usize]));
-            normal_at(points[i], local, NormalMethod::Pca)
-        },
-    ))
+    let fit = |(found, local): &mut (Vec<(f64, u32)>, Vec<Vec3>), i: usize| {
+        let far = sub(points[guide[i * m + m - 1] as usize], points[i]);
+        index.nearest_unordered(&points[i], k, scale * dot(far, far), found);
+        // `normal_at` reads its finer scale from the nearest half.
+        let half = found.len() / 2;
+        if half > 0 && half < found.len() {
+            found.select_nth_unstable_by(half - 1, by_distance_then_index);
+        }
+        local.clear();
+        local.extend(found.iter().map(|&(_, j)| points[j as usize]));
+        normal_at(points[i], local, NormalMethod::Pca)
+    };
+    let init = || (Vec::with_capacity(2 * k), Vec::with_capacity(k));
+    if every == 1 {
+        return Ok(crate::knn::map_in_spatial_order(points, init, fit));
+    }
+    let source: Vec<usize> = (0..n)
+        .map(|i| guide[i * m..(i + 1) * m].iter().map(|&j| j as usize).find(|j| j % every == 0).unwrap_or(i))
+        .collect();
+    let mut fitted = vec![false; n];
+    for &s in &source {
+        fitted[s] = true;
+    }
+    let at: Vec<usize> = (0..n).filter(|&i| fitted[i]).collect();
+    let mut normal = vec![[0.0; 3]; n];
+    let normals: Vec<Vec3> = at.par_iter().map_init(init, |state, &i| fit(state, i)).collect();
+    for (&i, v) in at.iter().zip(normals) {
+        normal[i] = v;
+    }
+    Ok(source.iter().map(|&s| normal[s]).collect())
 }
 
 /// [`wide_normals`]' first radius, in squared k-th distances as a surface would give them.
@@ -863,13 +883,22 @@ mod tests {
         let expected = estimate_normals(&points, &index, 60, NormalMethod::Pca).unwrap().normals;
         for m in [5, 20] {
             let guide = brute_knn(&points, m);
-            let wide = wide_normals(&points, &guide, m, 60).unwrap();
+            let wide = wide_normals(&points, &guide, m, 60, 1).unwrap();
             for (a, b) in wide.iter().zip(&expected) {
                 assert!(dot(*a, *b).abs() > 1.0 - 1e-9, "{a:?} against {b:?}");
             }
+            // Sampled: each point has the normal of the first point of its row whose index is
+            // a multiple of 3 (itself where none is).
+            let sampled = wide_normals(&points, &guide, m, 60, 3).unwrap();
+            for (i, v) in sampled.iter().enumerate() {
+                let row = &guide[i * m..(i + 1) * m];
+                let source = row.iter().map(|&j| j as usize).find(|j| j % 3 == 0).unwrap_or(i);
+                assert!(dot(*v, expected[source]).abs() > 1.0 - 1e-9, "point {i}");
+            }
         }
-        assert!(wide_normals(&points, &[0, 1], 2, 60).is_err());
-        assert!(wide_normals(&points, &vec![points.len() as i64; points.len() * 2], 2, 60).is_err());
+        assert!(wide_normals(&points, &[0, 1], 2, 60, 1).is_err());
+        assert!(wide_normals(&points, &vec![points.len() as i64; points.len() * 2], 2, 60, 1).is_err());
+        assert!(wide_normals(&points, &brute_knn(&points, 5), 5, 60, 0).is_err());
     }
 
     #[test]

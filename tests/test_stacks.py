@@ -349,6 +349,10 @@ def test_wide_sheet_normals_follow_a_flat_stack_deeper_than_a_neighbourhood():
     assert off(wide) < 0.02 and off(sheet) > 0.1
     knn = _core.knn(points, 41)
     assert np.array_equal(dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn), wide)
+    # A plane per point (every=1) follows the stack as well as one every few points.
+    assert off(dipole_rs.stacks.wide_sheet_normals(points, every=1)) < 0.02
+    with pytest.raises(ValueError, match="every"):
+        dipole_rs.stacks.wide_sheet_normals(points, every=0)
     with pytest.raises(ValueError, match="needs more than"):
         dipole_rs.stacks.wide_sheet_normals(points[:150])
     with pytest.raises(ValueError, match="neighbours"):

@@ -30,10 +30,12 @@ def sheet_normals(
 ) -> Tuple[F64, F64, F64]: ...
 def own_sheet_smoothing(points: F64, normals: F64, knn: I64, *, band: float, parallel: float, passes: int) -> F64:
     """(n, 3) unit normals after `passes` of averaging over each point's own sheet."""
-def wide_normals(points: F64, guide: I64, *, k: int) -> F64:
+def wide_normals(points: F64, guide: I64, *, k: int, every: int = 1) -> F64:
     """(n, 3) unit PCA normals over each point's `k` nearest points (as `estimate_normals`
     with method "pca"), found by radius searches from the last column of `guide` (n, m) (a
-    kNN table, each row the point itself first)."""
+    kNN table, each row the point itself first). With `every` > 1, fitted only at the points
+    whose index is a multiple of it: each point takes the normal of the first such point in its
+    row of `guide` (itself where there is none)."""
 class PreparedCloud:
     """A cloud after `prepare`, kept on the Rust side: the stages run as its methods on its
     kNN graph and patches. Each attribute read returns a fresh numpy copy."""

@@ -505,11 +505,16 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
 SMOOTHING_NEIGHBOURS = 40
 #: `wide_sheet_normals`: neighbours of its PCA planes.
 WIDE_NEIGHBOURS = 200
+#: ... fitted at every this many points (neighbourhoods of 200 points a few apart are nearly
+#: one): bench/accuracy.py's noisy wall set at seeds 0 and 1, where the wide planes are chosen
+#: (slabs one spacing apart), 0.9604 / 0.9576 outward with a plane per point, 0.9587 / 0.9577
+#: with one every 4 points, the other clouds unchanged; a quarter of the fits' time.
+WIDE_SAMPLE_EVERY = 4
 SMOOTHING_BAND = 0.6
 SMOOTHING_PARALLEL = 0.8
 
 
-def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=None):
+def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=None, every=WIDE_SAMPLE_EVERY):
     """Unoriented normals of flat stacks thicker than a neighbourhood is wide: PCA over `k`
     neighbours, then `smoothing` passes over each point's own sheet (as `sheet_normals`).
 
@@ -529,6 +534,10 @@ def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=Non
     neighbours : (n, m + 1) array_like of int, optional
         At least `SMOOTHING_NEIGHBOURS` nearest neighbours of each point, itself first, for the
         smoothing (searched when omitted).
+    every : int, optional
+        The PCA planes are fitted at every `every`-th point (by index; >= 1): each point starts
+        from the plane of the first such point among its `neighbours` (itself where there is
+        none), and the smoothing makes the normals its own sheet's.
 
     Returns
     -------
@@ -537,6 +546,7 @@ def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=Non
     points = as_rows(points, "points")
     k = positive_int(k, "k", minimum=9)
     smoothing = positive_int(smoothing, "smoothing", minimum=0)
+    every = positive_int(every, "every", minimum=1)
     if len(points) <= k:
         raise ValueError(f"points has {len(points)} rows; wide_sheet_normals needs more than k = {k}")
     if neighbours is None:
@@ -550,7 +560,7 @@ def wide_sheet_normals(points, *, k=WIDE_NEIGHBOURS, smoothing=2, neighbours=Non
     # The PCA of `estimate_normals(points, k, "pca")`, by radius searches that the smoothing's
     # neighbours guide (Rust, `rust/stacks.rs`): a third of the time at k = 200.
     guide = knn if neighbours is None else _neighbours(points, rows.shape[1] - 1, rows)
-    normals = _core.wide_normals(np.ascontiguousarray(points, dtype=np.float64), guide, k=k)
+    normals = _core.wide_normals(np.ascontiguousarray(points, dtype=np.float64), guide, k=k, every=every)
     return _own_sheet_smoothing(points, normals, knn, smoothing) if smoothing else normals
 
 

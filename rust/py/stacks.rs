@@ -100,16 +100,24 @@ fn own_sheet_smoothing<'py>(
 }
 
 /// (n, 3) float64 unit PCA normals over each point's `k` nearest points, searched by radius
-/// from the rows of `guide` (n, m) int64, the point itself first (see `stacks::wide_normals`).
+/// from the rows of `guide` (n, m) int64, the point itself first; with `every > 1` fitted at
+/// the points whose index is a multiple of it and taken from the first in each row (see
+/// `stacks::wide_normals`).
 #[pyfunction]
-#[pyo3(signature = (points, guide, *, k))]
-fn wide_normals<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, guide: PyReadonlyArray2<'py, i64>, k: usize) -> PyResult<Bound<'py, PyArray2<f64>>> {
+#[pyo3(signature = (points, guide, *, k, every = 1))]
+fn wide_normals<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    guide: PyReadonlyArray2<'py, i64>,
+    k: usize,
+    every: usize,
+) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let points = rows(&points, "points")?;
     let (guide, m) = table(&guide, "guide", points.len())?;
     let out = run_detached(py, |_| {
         // In the unit cube, as the kNN searches (a similarity: the guide's distances scale with it).
         let unit = UnitCube::fit(points)?.apply(points);
-        wide_normals_core(&unit, guide, m, k)
+        wide_normals_core(&unit, guide, m, k, every)
     })?;
     Ok(rows_to_py(py, out))
 }
