@@ -32,6 +32,11 @@ pub struct Options {
     /// `k` of each row and [`Prepared::searched`] the whole rows, for later stages that need
     /// more (one search instead of two).
     pub search_k: usize,
+    /// Where the graph's `k` (given or picked) is above `noisy_k`, [`prepare`] searches
+    /// `noisy_search_k` neighbours instead of `search_k` (0: never): auto_k grows with noise,
+    /// and noisy clouds' later stages need wider rows.
+    pub noisy_k: usize,
+    pub noisy_search_k: usize,
 }
 
 impl Default for Options {
@@ -44,6 +49,8 @@ impl Default for Options {
             diffusion_passes: 1,
             near_factor: 2.0,
             search_k: 0,
+            noisy_k: 0,
+            noisy_search_k: 0,
         }
     }
 }
@@ -117,7 +124,8 @@ pub fn prepare(points: &[Vec3], normals: Option<&[Vec3]>, opts: &Options, cancel
     cancel.check()?;
     let index = PointIndex::new(&unit);
     let wanted = if opts.k == AUTO_K { jet::auto_k(&unit, &index) } else { opts.k };
-    let (width, rows) = knn_graph(&unit, &index, wanted.max(opts.search_k));
+    let search_k = if opts.noisy_search_k > 0 && wanted > opts.noisy_k { opts.noisy_search_k } else { opts.search_k };
+    let (width, rows) = knn_graph(&unit, &index, wanted.max(search_k));
     drop(index);
     // The graph is the nearest `wanted` of each row (rows are sorted, the point itself first).
     let k = wanted.min(width);
@@ -283,6 +291,11 @@ mod tests {
         let (_, direct) = knn_graph(&first.points, &PointIndex::new(&first.points), 31);
         assert_eq!(rows, &direct);
         assert!(prepare(&points, None, &Options { search_k: 5, ..opts }, &NeverCancel).unwrap().searched.is_none());
+        // A graph's k above `noisy_k` searches `noisy_search_k` instead of `search_k`.
+        let noisy = Options { search_k: 20, noisy_k: 11, noisy_search_k: 31, ..opts };
+        assert_eq!(prepare(&points, None, &noisy, &NeverCancel).unwrap().searched.unwrap(), (31, direct.clone()));
+        let clean = Options { noisy_k: 12, ..noisy };
+        assert_eq!(prepare(&points, None, &clean, &NeverCancel).unwrap().searched.unwrap().0, 20);
         let zero = vec![[0.0; 3]; 900];
         assert!(with_normals(&first, &zero, opts.patch).is_err());
     }

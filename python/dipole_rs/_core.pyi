@@ -91,10 +91,13 @@ def prepare(
     min_patch_size: int = 100,
     patch_size: int = 200,
     search_k: int = 0,
+    noisy_k: int = 0,
+    noisy_search_k: int = 0,
 ) -> PreparedCloud:
     """Normalise, kNN (k = 0 picks k with auto_k on the same kd-tree), normals, voxel patches
     and the reference orientation. `search_k` > k searches that many neighbours: the graph
-    keeps the first k of each row, `PreparedCloud.take_searched` the whole rows."""
+    keeps the first k of each row, `PreparedCloud.take_searched` the whole rows. Where the
+    graph's k is above `noisy_k`, `noisy_search_k` (when > 0) takes `search_k`'s place."""
 
 def coherent_patches(points: F64, normals: F64, labels: I64, *, k: int = 20, knn: Optional[npt.NDArray[np.uint32]] = None) -> F64:
     """`knn`: the (n, k) graph `prepare` returned (built from `k` when not given)."""

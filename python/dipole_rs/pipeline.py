@@ -642,15 +642,18 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
     pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
     its representatives (for `hints.implied`); None: the points are the whole cloud."""
-    from .thin import DEFAULT_K as WALL_K
+    from .thin import DEFAULT_K as WALL_K, NOISY_WALL_K
 
     with clock("prepare"):
         # The thin walls and stacks need `WALL_K` neighbours (the wall rule) or
         # `STACKED_NEIGHBOURS` and the point itself: prepare's search finds them beside the
-        # graph's k (one search instead of two where k is smaller).
+        # graph's k (one search instead of two where k is smaller). A noisy cloud (auto_k above
+        # `STACKED_MIN_K`) gets the noisy wall rule's: with noisy sheets or walls the stages need
+        # them (a third more search than at its k, against a second search of that width).
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size,
             search_k=max(WALL_K, STACKED_NEIGHBOURS + 1) if thin_walls else 0,
+            noisy_k=STACKED_MIN_K, noisy_search_k=NOISY_WALL_K if thin_walls else 0,
         )
     # Prepare's wider rows, taken from the cloud (no copy) and kept as int64 once a stage needs them.
     spare = [cloud.take_searched()]
@@ -706,8 +709,6 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 # and the stack shows itself in the faces across gaps that those planes have
                 # and the jets' have not. The first planes' faces across decide whether to look.
                 if across_share(points, first, k=STACKED_NEIGHBOURS, neighbours=stack_knn()) >= NOISY_STACK_PROBE:
-                    from .thin import NOISY_WALL_K
-
                     # Noisy sheets are likely noisy walls too: one search serves both (the
                     # noisy wall rule's neighbours are the wider).
                     stack_knn(max(NOISY_STACK_NEIGHBOURS, NOISY_WALL_K - 1))

@@ -32,7 +32,7 @@ fn options(k: usize, method: &str, grid: usize, min_patch_size: usize, patch_siz
 /// Normalise, kNN, normals, voxel patches and the reference orientation: a `PreparedCloud`
 /// that the later stages run on.
 #[pyfunction]
-#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100, patch_size=200, search_k=0))]
+#[pyo3(signature = (points, normals=None, *, k=20, method="jet", grid=0, min_patch_size=100, patch_size=200, search_k=0, noisy_k=0, noisy_search_k=0))]
 #[allow(clippy::too_many_arguments)]
 fn prepare(
     py: Python<'_>,
@@ -44,8 +44,10 @@ fn prepare(
     min_patch_size: usize,
     patch_size: usize,
     search_k: usize,
+    noisy_k: usize,
+    noisy_search_k: usize,
 ) -> PyResult<PreparedCloud> {
-    let opts = Options { search_k, ..options(k, method, grid, min_patch_size, patch_size, 1.0, 1)? };
+    let opts = Options { search_k, noisy_k, noisy_search_k, ..options(k, method, grid, min_patch_size, patch_size, 1.0, 1)? };
     let points = rows(&points, "points")?;
     let normals = normals.as_ref().map(|n| rows(n, "normals")).transpose()?;
     let prep = run_detached(py, |cancel| pipeline::prepare(points, normals, &opts, cancel))?;
