@@ -303,6 +303,118 @@ pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &Fi
     Ok(two as f64 / queries.len() as f64)
 }
 
+/// Thresholds of [`grow_signs`] (`dipole_rs.thin.wall_faces`' growth step).
+#[derive(Clone, Copy, Debug)]
+pub struct GrowParams {
+    /// Least number of trusted points with an opposite trusted neighbour for the step to run.
+    pub min_region: usize,
+    pub passes: usize,
+    /// Least share of a point's neighbours that are trusted for it to vote.
+    pub share: f64,
+    /// Least `|n_i . n_j|` of a neighbour that counts.
+    pub parallel: f64,
+}
+
+/// Signs by position from trusted neighbours, for the points not yet decided on noisy walls
+/// (step 3 of `dipole_rs.thin.wall_faces`, whose docstring states the rule): `trusted` the
+/// seeds, `open` the points that may take a sign, `neighbours` row-major with `m` columns (the
+/// point itself not among them). Returns which points turn, or None where the step does not
+/// apply (too few seeds with an opposite face beside them, or no positive thickness).
+pub fn grow_signs(
+    points: &[Vec3],
+    normals: &[Vec3],
+    trusted: &[bool],
+    open: &[bool],
+    neighbours: &[i64],
+    m: usize,
+    params: &GrowParams,
+) -> Result<Option<Vec<bool>>> {
+    let n = points.len();
+    if normals.len() != n || trusted.len() != n || open.len() != n || m == 0 || neighbours.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "grow_signs: {n} points, {} normals, {} trusted, {} open and {} neighbour entries for {m} columns",
+            normals.len(),
+            trusted.len(),
+            open.len(),
+            neighbours.len()
+        )));
+    }
+    check_indices(neighbours, n, "neighbours")?;
+    let row = |i: usize| neighbours[i * m..(i + 1) * m].iter().map(|&j| j as usize);
+    // The wall's thickness: how far behind a trusted point its trusted neighbours of opposite
+    // normal lie (their median).
+    let mut behind: Vec<f64> = (0..n)
+        .filter(|&i| trusted[i])
+        .flat_map(|i| {
+            row(i).filter(move |&j| trusted[j] && dot(normals[i], normals[j]) < -0.8).map(move |j| -dot(normals[i], sub(points[j], points[i])))
+        })
+        .collect();
+    if behind.len() < params.min_region {
+        return Ok(None);
+    }
+    behind.sort_unstable_by(f64::total_cmp);
+    let mid = behind.len() / 2;
+    let thickness = if behind.len() % 2 == 1 { behind[mid] } else { 0.5 * (behind[mid - 1] + behind[mid]) };
+    if !(thickness > 0.0) {
+        return Ok(None);
+    }
+    let half = 0.5 * thickness;
+    let mut trusted = trusted.to_vec();
+    let mut open = open.to_vec();
+    let mut sign = vec![1.0f64; n];
+    let mut candidates: Vec<usize> = (0..n).filter(|&i| open[i]).collect();
+    for _ in 0..params.passes {
+        candidates.retain(|&i| row(i).filter(|&j| trusted[j]).count() as f64 / m as f64 >= params.share);
+        if candidates.is_empty() {
+            break;
+        }
+        // Each candidate's vote on the signs as they are at the start of the pass.
+        let votes: Vec<Option<bool>> = candidates
+            .par_iter()
+            .map(|&i| {
+                let (mut total, mut signed, mut magnitude, mut on_other, mut on_same) = (0.0, 0.0, 0.0, 0.0, 0.0);
+                for j in row(i) {
+                    let height = dot(normals[j], sub(points[i], points[j])) * sign[j];
+                    let aligned = dot(normals[i], normals[j]);
+                    let along = aligned * sign[j] * sign[i];
+                    let same = height > -half;
+                    let other = height <= -half && height > -3.0 * half;
+                    let counted = trusted[j] && aligned.abs() >= params.parallel && (same || other);
+                    let w = if counted { ((height + half).abs() / half).clamp(0.0, 1.0) } else { 0.0 };
+                    total += w;
+                    signed += along * if same { 1.0 } else { -1.0 } * w;
+                    magnitude += along.abs() * w;
+                    if other {
+                        on_other += w;
+                    }
+                    if same {
+                        on_same += w;
+                    }
+                }
+                let vote = signed / magnitude.max(1e-12);
+                let decided = vote.abs() >= 0.5 && total >= 2.0 && on_other >= 1.0 && on_same >= 1.0;
+                decided.then_some(vote < 0.0)
+            })
+            .collect();
+        let decided: Vec<(usize, bool)> = candidates.iter().zip(&votes).filter_map(|(&i, v)| v.map(|turn| (i, turn))).collect();
+        if decided.is_empty() {
+            break;
+        }
+        let mut changed = vec![false; n];
+        for &(i, turn) in &decided {
+            if turn {
+                sign[i] = -sign[i];
+            }
+            trusted[i] = true;
+            open[i] = false;
+            changed[i] = true;
+        }
+        // Only points beside the newly decided ones can change their vote.
+        candidates = (0..n).filter(|&i| open[i] && row(i).any(|j| changed[j])).collect();
+    }
+    Ok(Some(sign.iter().map(|&s| s < 0.0).collect()))
+}
+
 /// Pieces of the points in `mask` connected through neighbour edges whose normals are within
 /// `|n_i . n_j| >= parallel` (either end's row makes the edge): `(n,)` labels `0..` numbered
 /// by each piece's smallest index, -1 outside `mask` and for pieces of fewer than `minimum`

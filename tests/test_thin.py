@@ -393,3 +393,102 @@ def test_orient_gets_both_faces_of_a_thin_plate():
     assert off.stats["wall_flips"] == 0 and "thin walls" not in off.timings
     with pytest.raises(TypeError, match="thin_walls"):
         dipole_rs.orient(points, thin_walls="yes")
+
+
+def test_growth_turns_the_points_the_numpy_rule_turned():
+    # The growth step runs in Rust (`side::grow_signs`); the numpy rule it replaced, on a noisy
+    # plate one spacing thick with both faces up, turns the same points.
+    # The faces as the regions leave them (the truth), with half the points the side rule is
+    # unsure of turned the wrong way.
+    points, truth = _plate(walls=1.0, n=8000, noise=0.003, seed=3)
+    neighbours = _core.knn(np.ascontiguousarray(points), thin.NOISY_WALL_K)
+    evidence = thin.side_evidence(points, truth, neighbours, k=thin.NOISY_WALL_K, **thin.NOISY_SIDE_OPTIONS)
+    unsure = np.abs(evidence) < thin.WALL_EVIDENCE
+    wrong = unsure & (np.random.default_rng(1).random(len(points)) < 0.5)
+    given = np.where(wrong[:, None], -truth, truth)
+    evidence = np.where(wrong, -evidence, evidence)
+    rows = neighbours[:, 1:thin.GROW_K + 1]
+    expected = _grow_by_numpy(points, given, evidence, rows, thin.WALL_EVIDENCE)
+    assert expected is not None and expected.sum() > 0.5 * wrong.sum()
+    out, flipped = thin._grow(points, given.copy(), np.zeros(len(points), dtype=bool), evidence, rows,
+                              thin.WALL_EVIDENCE)
+    assert np.array_equal(flipped, expected)
+    assert np.array_equal(out, np.where(expected[:, None], -given, given))
+    both_up = given
+    # Where no seed has an opposite face beside it, nothing turns.
+    single = thin._grow(points[truth[:, 2] > 0], both_up[truth[:, 2] > 0], np.zeros(int((truth[:, 2] > 0).sum()), bool),
+                        np.ones(int((truth[:, 2] > 0).sum())), _core.knn(np.ascontiguousarray(points[truth[:, 2] > 0]), 21)[:, 1:],
+                        thin.WALL_EVIDENCE)
+    assert not single[1].any()
+    with pytest.raises(ValueError, match="trusted"):
+        _core.grow_signs(points, both_up, np.ones(5, bool), np.ones(len(points), bool), rows, min_region=20, passes=1,
+                         share=0.1, parallel=0.3)
+
+
+def _grow_by_numpy(points, out, evidence, neighbours, strong):
+    """The growth step of `thin.wall_faces` as it was written in numpy (the reference of the
+    Rust one): the points it turns, or None."""
+    from dipole_rs.thin import (GROW_PARALLEL, GROW_PASSES, GROW_SHARE, MIN_REGION, REGION_PARALLEL,
+                                _components)
+
+    trusted = evidence >= strong
+    seeds = _components(trusted, neighbours, out, REGION_PARALLEL, MIN_REGION)
+    trusted = seeds >= 0
+    if trusted.sum() < MIN_REGION:
+        return None
+    t_idx = np.flatnonzero(trusted)
+    t_nb = neighbours[t_idx]
+    opposite = trusted[t_nb] & (np.einsum("ij,ikj->ik", out[t_idx], out[t_nb]) < -0.8)
+    if opposite.sum() < MIN_REGION:
+        return None
+    # Thickness: how far behind a trusted point its trusted neighbours of opposite normal lie.
+    behind = -np.einsum("ij,ikj->ik", out[t_idx], points[t_nb] - points[t_idx][:, None, :])
+    thickness = float(np.median(behind[opposite]))
+    if thickness <= 0:
+        return None
+    half = 0.5 * thickness
+    # Heights of a point over its neighbours along their normals, and the normals' dot
+    # products, for the signs as they are now (a flip only changes signs, `sign`): made for a
+    # point when it first has trusted neighbours enough to vote (on a cloud without thin walls,
+    # few do).
+    height = np.empty(neighbours.shape)
+    aligned = np.empty(neighbours.shape)
+    measured = np.zeros(len(points), dtype=bool)
+    sign = np.ones(len(points))
+    open_ = np.abs(evidence) < strong
+    cand = np.flatnonzero(open_)
+    for _ in range(GROW_PASSES):
+        nb = neighbours[cand]
+        usable = trusted[nb]
+        ok = usable.mean(axis=1) >= GROW_SHARE
+        cand, nb, usable = cand[ok], nb[ok], usable[ok]
+        if not len(cand):
+            break
+        new = cand[~measured[cand]]
+        if len(new):
+            near = neighbours[new]
+            height[new] = np.einsum("ikj,ikj->ik", out[near], points[new][:, None, :] - points[near])
+            aligned[new] = np.einsum("ij,ikj->ik", out[new], out[near])
+            measured[new] = True
+        d = height[cand] * sign[nb]
+        dot = aligned[cand] * sign[nb] * sign[cand][:, None]
+        same = d > -half
+        other = (d <= -half) & (d > -3.0 * half)
+        parallel = np.abs(aligned[cand]) >= GROW_PARALLEL
+        weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel & (same | other))
+        total = weight.sum(axis=1)
+        vote = (dot * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum((np.abs(dot) * weight).sum(axis=1), 1e-12)
+        decided = (np.abs(vote) >= 0.5) & (total >= 2.0) & ((weight * other).sum(axis=1) >= 1.0) & ((weight * same).sum(axis=1) >= 1.0)
+        if not decided.any():
+            break
+        turn = cand[decided & (vote < 0)]
+        sign[turn] *= -1.0
+        now = cand[decided]
+        trusted[now] = True
+        open_[now] = False
+        # Only points beside the newly decided ones can change their vote.
+        changed = np.zeros(len(points), dtype=bool)
+        changed[now] = True
+        rest = np.flatnonzero(open_)
+        cand = rest[changed[neighbours[rest]].any(axis=1)]
+    return sign < 0

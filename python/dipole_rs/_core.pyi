@@ -159,6 +159,11 @@ def side_evidence(
     """(n,) thin-wall side evidence before `reliability` (`dipole_rs.thin.side_evidence` validates
     and scales it): points (n, 3) centred, unit (n, 3) unit normals, valid (n,) bool, knn (n, m)
     uint32 with m >= k, each row the point itself first."""
+def grow_signs(points: F64, normals: F64, trusted: npt.NDArray[np.bool_], open: npt.NDArray[np.bool_], neighbours: I64, *,
+               min_region: int, passes: int, share: float, parallel: float) -> Optional[npt.NDArray[np.bool_]]:
+    """(n,) bool: the points the growth step of `thin.wall_faces` turns (signs by position from
+    the `trusted` neighbours, for the `open` points), or None where it does not apply."""
+
 def parallel_components(
     mask: npt.NDArray[np.bool_], neighbours: I64, unit: F64, *, parallel: float, minimum: int,
 ) -> I64:

@@ -668,68 +668,21 @@ def _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule):
 
 
 def _grow(points, out, flipped, evidence, neighbours, strong):
-    """Step 3 of `wall_faces`: signs by position from trusted neighbours on noisy walls."""
+    """Step 3 of `wall_faces`: signs by position from trusted neighbours on noisy walls (Rust,
+    `side::grow_signs`)."""
+    from . import _core
+
     trusted = evidence >= strong
     seeds = _components(trusted, neighbours, out, REGION_PARALLEL, MIN_REGION)
     trusted = seeds >= 0
     if trusted.sum() < MIN_REGION:
         return out, flipped
-    t_idx = np.flatnonzero(trusted)
-    t_nb = neighbours[t_idx]
-    opposite = trusted[t_nb] & (np.einsum("ij,ikj->ik", out[t_idx], out[t_nb]) < -0.8)
-    if opposite.sum() < MIN_REGION:
+    turned = _core.grow_signs(
+        np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(out, dtype=np.float64), trusted,
+        np.abs(evidence) < strong, np.ascontiguousarray(neighbours, dtype=np.int64),
+        min_region=MIN_REGION, passes=GROW_PASSES, share=GROW_SHARE, parallel=GROW_PARALLEL)
+    if turned is None:
         return out, flipped
-    # Thickness: how far behind a trusted point its trusted neighbours of opposite normal lie.
-    behind = -np.einsum("ij,ikj->ik", out[t_idx], points[t_nb] - points[t_idx][:, None, :])
-    thickness = float(np.median(behind[opposite]))
-    if thickness <= 0:
-        return out, flipped
-    half = 0.5 * thickness
-    # Heights of a point over its neighbours along their normals, and the normals' dot
-    # products, for the signs as they are now (a flip only changes signs, `sign`): made for a
-    # point when it first has trusted neighbours enough to vote (on a cloud without thin walls,
-    # few do).
-    height = np.empty(neighbours.shape)
-    aligned = np.empty(neighbours.shape)
-    measured = np.zeros(len(points), dtype=bool)
-    sign = np.ones(len(points))
-    open_ = np.abs(evidence) < strong
-    cand = np.flatnonzero(open_)
-    for _ in range(GROW_PASSES):
-        nb = neighbours[cand]
-        usable = trusted[nb]
-        ok = usable.mean(axis=1) >= GROW_SHARE
-        cand, nb, usable = cand[ok], nb[ok], usable[ok]
-        if not len(cand):
-            break
-        new = cand[~measured[cand]]
-        if len(new):
-            near = neighbours[new]
-            height[new] = np.einsum("ikj,ikj->ik", out[near], points[new][:, None, :] - points[near])
-            aligned[new] = np.einsum("ij,ikj->ik", out[new], out[near])
-            measured[new] = True
-        d = height[cand] * sign[nb]
-        dot = aligned[cand] * sign[nb] * sign[cand][:, None]
-        same = d > -half
-        other = (d <= -half) & (d > -3.0 * half)
-        parallel = np.abs(aligned[cand]) >= GROW_PARALLEL
-        weight = np.clip(np.abs(d + half) / half, 0.0, 1.0) * (usable & parallel & (same | other))
-        total = weight.sum(axis=1)
-        vote = (dot * np.where(same, 1.0, -1.0) * weight).sum(axis=1) / np.maximum((np.abs(dot) * weight).sum(axis=1), 1e-12)
-        decided = (np.abs(vote) >= 0.5) & (total >= 2.0) & ((weight * other).sum(axis=1) >= 1.0) & ((weight * same).sum(axis=1) >= 1.0)
-        if not decided.any():
-            break
-        turn = cand[decided & (vote < 0)]
-        sign[turn] *= -1.0
-        now = cand[decided]
-        trusted[now] = True
-        open_[now] = False
-        # Only points beside the newly decided ones can change their vote.
-        changed = np.zeros(len(points), dtype=bool)
-        changed[now] = True
-        rest = np.flatnonzero(open_)
-        cand = rest[changed[neighbours[rest]].any(axis=1)]
-    turned = sign < 0
     out[turned] *= -1.0
     flipped ^= turned
     return out, flipped

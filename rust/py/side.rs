@@ -69,6 +69,33 @@ fn two_sheet_share(
     run_detached(py, |_| side::two_sheet_share(points, unit, every, &params))
 }
 
+/// (n,) bool: the points the growth step of `thin.wall_faces` turns, or None where it does not
+/// apply (see `side::grow_signs`): `trusted` and `open` (n,) bool, `neighbours` (n, m) int64.
+#[pyfunction]
+#[pyo3(signature = (points, normals, trusted, open, neighbours, *, min_region, passes, share, parallel))]
+#[allow(clippy::too_many_arguments)]
+fn grow_signs<'py>(
+    py: Python<'py>,
+    points: PyReadonlyArray2<'py, f64>,
+    normals: PyReadonlyArray2<'py, f64>,
+    trusted: PyReadonlyArray1<'py, bool>,
+    open: PyReadonlyArray1<'py, bool>,
+    neighbours: PyReadonlyArray2<'py, i64>,
+    min_region: usize,
+    passes: usize,
+    share: f64,
+    parallel: f64,
+) -> PyResult<Option<Bound<'py, PyArray1<bool>>>> {
+    let points = rows(&points, "points")?;
+    let normals = rows(&normals, "normals")?;
+    let trusted = vector(&trusted, "trusted", points.len())?;
+    let open = vector(&open, "open", points.len())?;
+    let (neighbours, m) = table(&neighbours, "neighbours", points.len())?;
+    let params = side::GrowParams { min_region, passes, share, parallel };
+    let out = run_detached(py, |_| side::grow_signs(points, normals, trusted, open, neighbours, m, &params))?;
+    Ok(out.map(|turned| turned.into_pyarray(py)))
+}
+
 /// (n,) int64 piece labels of the `mask` points connected through near-parallel neighbour
 /// edges (see `side::parallel_components`): `neighbours` (n, m) int64, `unit` (n, 3).
 #[pyfunction]
@@ -92,5 +119,6 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(side_evidence, m)?)?;
     m.add_function(wrap_pyfunction!(two_sheet_share, m)?)?;
     m.add_function(wrap_pyfunction!(parallel_components, m)?)?;
+    m.add_function(wrap_pyfunction!(grow_signs, m)?)?;
     Ok(())
 }
