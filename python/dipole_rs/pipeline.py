@@ -74,7 +74,7 @@ class Orientation:
         ``slope_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
         `refine.winding_gradient` turned to the winding number's slope), ``sheet_normals``,
         ``noisy_stack``, ``network`` (whether the ensemble ran: not where own-sheet normals
-        replaced the jets); and ``implied_hint`` when an open cloud without
+        replaced the jets, nor on a cloud that is mostly thin walls); and ``implied_hint`` when an open cloud without
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
         ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
         sensor (`hints.check_visibility`: too many points hidden behind others from it), with
@@ -244,7 +244,9 @@ def orient_detailed(
         The ensemble refines the network-free rule (minimum-spanning-tree propagation inside
         each patch): where it is at least 90% sure it decides, and its confidence weights the
         point's dipole. It is not run where own-sheet normals replaced the jets (stacked
-        sheets, thin walls: patches unlike those it learned). False uses the rule alone: about
+        sheets, thin walls: patches unlike those it learned), nor, with `thin_walls`, on a
+        cloud whose neighbourhoods are mostly two-sheet (the wall stages decide its faces).
+        False uses the rule alone: about
         a quarter less time on a 10k-point mesh cloud, and it needs no model.
     k : int, optional
         Neighbours for normal estimation, patch connectivity and point areas (>= 3). None
@@ -567,6 +569,13 @@ def _with_hints(conf, evidence):
 #: 0.41). The jets' own planes must also hold fewer neighbours than the sheets' within
 #: `STACKED_BAND` (stacks: 0.46-0.92 of it; airborne scan lines, where auto_k is 37-60 and the
 #: jets fit: 1.04-1.2 of it, though their tight shares pass).
+#: A cloud whose sampled two-sheet share (`thin.two_sheet_share` of the jets) is at least this
+#: is mostly thin walls: the network is not run (with the thin-wall stages on). On
+#: bench/accuracy.py's clouds the share is 0-0.032 on the 10k mesh clouds (0-0.16 at 1k points),
+#: 0.14-0.55 on the thin shapes and 0.03-0.96 on the wall set; where it was 0.1 or more the
+#: network changed no cloud's outward share by more than 0.003 (fins two spacings apart: 0.9917
+#: without it, 0.9888 with it; slabs: 0.9982 and 0.9987), and it cost 0.02-0.16 s a 10k cloud.
+WALLED_SHARE = 0.1
 STACKED_MIN_K = 20
 STACKED_SHARE = 0.3
 STACKED_NEIGHBOURS = 30
@@ -642,7 +651,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
     pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
     its representatives (for `hints.implied`); None: the points are the whole cloud."""
-    from .thin import DEFAULT_K as WALL_K, NOISY_WALL_K
+    from .thin import DEFAULT_K as WALL_K, NOISY_WALL_K, two_sheet_share
 
     with clock("prepare"):
         # The thin walls and stacks need `WALL_K` neighbours (the wall rule) or
@@ -731,8 +740,10 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # saw, and the stack and wall passes decide those signs. Measured on bench/accuracy.py's
     # walls / walls-noisy / thin-noisy sets, the network changed their mean outward share by at
     # most 0.0002 (0.9903 / 0.9648 / 0.9980 with it, 0.9903 / 0.9650 / 0.9980 without) and
-    # cost 0.07-0.25 s a 10k cloud.
-    network = network and not sheets
+    # cost 0.07-0.25 s a 10k cloud. The same holds where the jets stay but most of the cloud is
+    # thin walls (`WALLED_SHARE` of a sample two-sheet): the wall stages decide their faces.
+    network = network and not sheets and not (
+        thin_walls and len(points) > WALL_K and two_sheet_share(cloud.points, cloud.normals) >= WALLED_SHARE)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):
@@ -799,8 +810,6 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # Thin walls, where no hint decides their faces: not where the user gave one, nor on a
     # single view that its geometry shows (every face it holds faces the sensor), nor on a
     # height field that is one sheet (terrain) rather than a thin part seen from both sides.
-    from .thin import two_sheet_share
-
     undecided = prior is None or ((thin_walls or refine) and implied is not None and implied[0] == "up"
                                   and two_sheet_share(unit_points, out) >= HEIGHT_FIELD_WALL_SHARE)
     if thin_walls and undecided:
