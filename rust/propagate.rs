@@ -551,10 +551,14 @@ pub fn propagate(
 /// Most points the probe's mean winding number is taken over (an even stride through the
 /// cloud): its error is far below the [`ENCLOSING_WINDING`]-sized margins it is compared with.
 pub const PROBE_SAMPLE: usize = 20_000;
+/// ... and the probe's (an even stride: a mean of values in [0, 1] whose thresholds lie 0.1
+/// or more from where closed and open clouds put it; on bench/accuracy.py's clouds and the
+/// real captures every decision it makes was the same over 20,000).
+pub const PROBE_QUERIES: usize = 4_000;
 
 /// A quick look at how much the cloud encloses: the greedy loop without a prior, then the
 /// area-weighted mean of `min(|w|, 1)`, `w` the winding number, over at most
-/// [`PROBE_SAMPLE`] evenly strided points (no diffusion, nesting or global sign). About 1/2
+/// [`PROBE_QUERIES`] evenly strided points (no diffusion, nesting or global sign). About 1/2
 /// for closed surfaces, near 0 for an open one (a terrain, a single view). Taking `|w|` per
 /// point keeps a separate object that the greedy loop turned inside out (-1/2 at its points,
 /// which nesting would fix later) from cancelling the others; the cap keeps a few
@@ -572,7 +576,7 @@ pub fn probe_enclosure(
     let (seeds, _) = seed_patches(areas, None, patches);
     let (patch_sign, _) = greedy_signs(&interactions.inter, &seeds, cancel)?;
     let normals = signed_by_patch(normals, &patches.labels, &patch_sign);
-    let sample = strided_sample(points.len(), PROBE_SAMPLE);
+    let sample = strided_sample(points.len(), PROBE_QUERIES);
     let queries: Vec<Vec3> = sample.iter().map(|&i| points[i]).collect();
     let winding = make(Dipoles::new(points, &normals, areas)).potential(&queries);
     let (mut sum, mut total) = (0.0, 0.0);
