@@ -489,6 +489,7 @@ pub fn sheet_normals(
     band: f64,
     reference: Option<&[Vec3]>,
     passes: usize,
+    refit: bool,
 ) -> Result<(Vec<Vec3>, Vec<f64>, Vec<f64>)> {
     let n = points.len();
     if m < SHEET_CANDIDATES + 1 || knn.len() != n * m {
@@ -530,13 +531,17 @@ pub fn sheet_normals(
             if best.1 < 0 {
                 return ([0.0, 0.0, 1.0], 0.0, reference_share);
             }
+            let share = best.1 as f64 / offsets.len() as f64;
+            if !refit {
+                return (best.0, share, reference_share);
+            }
             // PCA over the point (the origin of the offsets) and the neighbours near the best plane
             // (gathered once: the scatter reads them twice).
             let mut near: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
             near.push([0.0, 0.0, 0.0]);
             let (_, scatter) = centroid_and_scatter(near.iter().copied());
             let (_, vectors) = sym_eigen3(scatter);
-            (vectors[0], best.1 as f64 / offsets.len() as f64, reference_share)
+            (vectors[0], share, reference_share)
         })
         .collect();
     let mut normals = Vec::with_capacity(n);
@@ -925,13 +930,16 @@ mod tests {
         let (points, truth) = stack(None);
         let points: Vec<Vec3> = points.iter().map(|p| [0.5 * p[0], 0.5 * p[1], p[2] / 1.5]).collect();
         let knn = brute_knn(&points, 31);
-        let (normals, share, truth_share) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth), 2).unwrap();
+        let (normals, share, truth_share) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth), 2, true).unwrap();
         assert!(truth_share.iter().zip(&share).all(|(t, s)| t >= s));
+        // Without the refit, the shares are the same.
+        let (_, unrefitted, _) = sheet_normals(&points, &knn, 31, 0.2, Some(&truth), 0, false).unwrap();
+        assert_eq!(unrefitted, share);
         let right = normals.iter().zip(&truth).filter(|(n, t)| dot(**n, **t).abs() > 0.99).count();
         assert!(right as f64 >= 0.99 * points.len() as f64, "{right} of {} right", points.len());
         assert!(share.iter().all(|&s| s > 0.2 && s <= 1.0));
-        assert!(sheet_normals(&points, &knn[..30], 31, 0.2, None, 0).is_err());
-        assert!(sheet_normals(&points, &knn, 31, 0.2, Some(&truth[..5]), 0).is_err());
+        assert!(sheet_normals(&points, &knn[..30], 31, 0.2, None, 0, true).is_err());
+        assert!(sheet_normals(&points, &knn, 31, 0.2, Some(&truth[..5]), 0, true).is_err());
     }
 
     #[test]

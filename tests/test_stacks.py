@@ -136,7 +136,8 @@ def test_orient_uses_sheet_normals_on_a_clean_tight_stack_only():
 
 @pytest.mark.parametrize("kwargs, error, match", [(dict(k=5), ValueError, "k"), (dict(band=0.0), ValueError, "band"),
                                                   (dict(k=9.5), TypeError, "k"), (dict(passes=-1), ValueError, "passes"),
-                                                  (dict(passes=1.5), TypeError, "passes")])
+                                                  (dict(passes=1.5), TypeError, "passes"),
+                                                  (dict(refit="no"), TypeError, "refit")])
 def test_sheet_normals_names_bad_options(kwargs, error, match):
     points, _ = _slabs(n_side=10)
     with pytest.raises(error, match=match):
@@ -150,6 +151,11 @@ def test_sheet_normals_score_a_reference():
     _, share, truth_share = dipole_rs.stacks.sheet_normals(points, reference=truth)
     _, _, jet_share = dipole_rs.stacks.sheet_normals(points, reference=dipole_rs.estimate_normals(points, k=40))
     assert truth_share.mean() >= 0.9 * share.mean() > jet_share.mean()
+    # The shares alone (no PCA refit of the planes) are the same.
+    planes, unrefitted, truth_again = dipole_rs.stacks.sheet_normals(points, reference=truth, passes=0, refit=False)
+    first, refitted, _ = dipole_rs.stacks.sheet_normals(points, reference=truth, passes=0)
+    assert np.array_equal(unrefitted, refitted) and np.array_equal(truth_again, truth_share)
+    assert not np.array_equal(planes, first) and np.allclose(np.linalg.norm(planes, axis=1), 1.0)
     with pytest.raises(ValueError, match="reference has"):
         dipole_rs.stacks.sheet_normals(points, reference=truth[:-1])
 

@@ -26,7 +26,7 @@ def across_share(
     reach: float, lateral: float,
 ) -> float: ...
 def sheet_normals(
-    points: F64, knn: I64, *, band: float, reference: Optional[F64] = None, passes: int = 0,
+    points: F64, knn: I64, *, band: float, reference: Optional[F64] = None, passes: int = 0, refit: bool = True,
 ) -> Tuple[F64, F64, F64]: ...
 def own_sheet_smoothing(points: F64, normals: F64, knn: I64, *, band: float, parallel: float, passes: int) -> F64:
     """(n, 3) unit normals after `passes` of averaging over each point's own sheet."""

@@ -700,7 +700,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             exact = False  # exact sheets (the tight test): a clean stack, or scan lines that the jets fit
             if cloud.k > STACKED_MIN_K:
                 _, tight = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_TIGHT_BAND, passes=0,
-                                         neighbours=stack_knn())
+                                         neighbours=stack_knn(), refit=False)
                 first, share, jet_share = sheet_normals(points, k=STACKED_NEIGHBOURS, band=STACKED_BAND, passes=0,
                                                         reference=cloud.normals, neighbours=stack_knn())
                 exact = float(np.mean(tight)) >= STACKED_SHARE

@@ -410,7 +410,8 @@ def _outward_trees(points, out, trees, knn, spacing, undecided=None):
     return out, excess + 0.5
 
 
-def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None, smoothing=0):
+def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES, neighbours=None, smoothing=0,
+                  refit=True):
     """Unoriented normals that follow each point's own sheet, for sheets stacked closer than a
     neighbourhood.
 
@@ -441,6 +442,10 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
         As for `stack_consistency`.
     smoothing : int, optional
         Averaging passes over each point's own sheet after the fit (>= 0; default 0).
+    refit : bool, optional
+        Refit the first fit's planes by PCA (False: each point keeps the plane through it and two
+        neighbours, about half the time; the shares are the same, for callers that want only
+        them).
 
     Returns
     -------
@@ -490,8 +495,10 @@ def sheet_normals(points, *, k=30, band=0.2, reference=None, passes=SHEET_PASSES
             raise ValueError(f"reference has {len(reference)} rows but points has {len(points)}")
     knn = _neighbours(points, k, neighbours)
     unit = None if reference is None else np.ascontiguousarray(hints.unit_rows(reference))  # zero rows stay zero
+    if not isinstance(refit, (bool, np.bool_)):
+        raise TypeError(f"refit must be True or False, got {refit!r:.60}")
     normals, share, reference_share = _core.sheet_normals(np.ascontiguousarray(points), knn, band=band, reference=unit,
-                                                         passes=passes)
+                                                         passes=passes, refit=bool(refit))
     if smoothing:
         normals = _own_sheet_smoothing(points, normals, knn[:, :SMOOTHING_NEIGHBOURS + 1], smoothing)
     return (normals, share) if reference is None else (normals, share, reference_share)

@@ -57,9 +57,10 @@ fn stack_flips<'py>(
 
 /// `((n, 3) float64 own-sheet normals, (n,) share of neighbours on the sheet, (n,) share on
 /// the planes of `reference`)` (see `stacks::sheet_normals`): `knn` (n, m) int64 with the point
-/// itself first, `reference` (n, 3) unit normals or None, `passes` consistency passes.
+/// itself first, `reference` (n, 3) unit normals or None, `passes` consistency passes; without
+/// `refit` the first fit's planes are not refitted by PCA (the shares are the same).
 #[pyfunction]
-#[pyo3(signature = (points, knn, *, band, reference=None, passes=0))]
+#[pyo3(signature = (points, knn, *, band, reference=None, passes=0, refit=true))]
 fn sheet_normals<'py>(
     py: Python<'py>,
     points: PyReadonlyArray2<'py, f64>,
@@ -67,6 +68,7 @@ fn sheet_normals<'py>(
     band: f64,
     reference: Option<PyReadonlyArray2<'py, f64>>,
     passes: usize,
+    refit: bool,
 ) -> PyResult<(Bound<'py, PyArray2<f64>>, Bound<'py, PyArray1<f64>>, Bound<'py, PyArray1<f64>>)> {
     let points = rows(&points, "points")?;
     let reference = match &reference {
@@ -74,7 +76,7 @@ fn sheet_normals<'py>(
         None => None,
     };
     let (knn, m) = table(&knn, "knn", points.len())?;
-    let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference, passes))?;
+    let (normals, share, reference_share) = run_detached(py, |_| fit_sheet_normals(points, knn, m, band, reference, passes, refit))?;
     Ok((rows_to_py(py, normals), share.into_pyarray(py), reference_share.into_pyarray(py)))
 }
 
