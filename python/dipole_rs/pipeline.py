@@ -576,6 +576,11 @@ def _with_hints(conf, evidence):
 #: network changed no cloud's outward share by more than 0.003 (fins two spacings apart: 0.9917
 #: without it, 0.9888 with it; slabs: 0.9982 and 0.9987), and it cost 0.02-0.16 s a 10k cloud.
 WALLED_SHARE = 0.1
+#: Clouds of up to this many points (representatives) get the noisy wall rule's rows from
+#: prepare's search when auto_k finds them noisy: at most about 50 MB of rows. The 1M-point
+#: scaling run (200k representatives at k > 20, single surfaces that never use them) peaked at
+#: 658 MiB with them for every size, 488 MiB without.
+NOISY_SEARCH_MAX_POINTS = 50_000
 STACKED_MIN_K = 20
 STACKED_SHARE = 0.3
 STACKED_NEIGHBOURS = 30
@@ -658,11 +663,14 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         # `STACKED_NEIGHBOURS` and the point itself: prepare's search finds them beside the
         # graph's k (one search instead of two where k is smaller). A noisy cloud (auto_k above
         # `STACKED_MIN_K`) gets the noisy wall rule's: with noisy sheets or walls the stages need
-        # them (a third more search than at its k, against a second search of that width).
+        # them (a third more search than at its k, against a second search of that width), on
+        # clouds of up to `NOISY_SEARCH_MAX_POINTS` (on larger ones the rows would cost more
+        # memory than the search time they save).
         cloud = _core.prepare(
             points, normals, k=k, method=method, grid=grid, min_patch_size=min_patch_size, patch_size=patch_size,
             search_k=max(WALL_K, STACKED_NEIGHBOURS + 1) if thin_walls else 0,
-            noisy_k=STACKED_MIN_K, noisy_search_k=NOISY_WALL_K if thin_walls else 0,
+            noisy_k=STACKED_MIN_K,
+            noisy_search_k=NOISY_WALL_K if thin_walls and len(points) <= NOISY_SEARCH_MAX_POINTS else 0,
         )
     # Prepare's wider rows, taken from the cloud (no copy) and kept as int64 once a stage needs them.
     spare = [cloud.take_searched()]
