@@ -44,14 +44,7 @@ pub fn relations(
     p: &RelationParams,
 ) -> Result<(Vec<[u32; 2]>, Vec<[u32; 2]>)> {
     let n = points.len();
-    if unit.len() != n || m == 0 || knn.len() != n * m {
-        return Err(DipoleError::InvalidArgument(format!(
-            "relations: {n} points, {} normals, knn of {} entries for {m} columns",
-            unit.len(),
-            knn.len()
-        )));
-    }
-    check_indices(knn, n, "knn")?;
+    check_relation_inputs("relations", n, unit, knn, m)?;
     // Each thread appends its points' relations to its own lists; joined in point order.
     let empty = || (Vec::new(), Vec::new());
     let (same, across) = (0..n)
@@ -66,6 +59,19 @@ pub fn relations(
             (same, across)
         });
     Ok((same, across))
+}
+
+/// The inputs of [`relations`] and [`across_share`]: a normal per point and `m` neighbour
+/// columns of indices into the `n` points.
+fn check_relation_inputs(what: &str, n: usize, unit: &[Vec3], knn: &[i64], m: usize) -> Result<()> {
+    if unit.len() != n || m == 0 || knn.len() != n * m {
+        return Err(DipoleError::InvalidArgument(format!(
+            "{what}: {n} points, {} normals, knn of {} entries for {m} columns",
+            unit.len(),
+            knn.len()
+        )));
+    }
+    check_indices(knn, n, "knn")
 }
 
 /// Appends point `i`'s same-sheet and across pairs (see [`relations`]) from its neighbours `row`.
@@ -447,14 +453,7 @@ pub fn stack_flips(
 /// directions are right, few of a single surface.
 pub fn across_share(points: &[Vec3], unit: &[Vec3], knn: &[i64], m: usize, p: &RelationParams) -> Result<f64> {
     let n = points.len();
-    if unit.len() != n || m == 0 || knn.len() != n * m {
-        return Err(DipoleError::InvalidArgument(format!(
-            "across_share: {n} points, {} normals, knn of {} entries for {m} columns",
-            unit.len(),
-            knn.len()
-        )));
-    }
-    check_indices(knn, n, "knn")?;
+    check_relation_inputs("across_share", n, unit, knn, m)?;
     // Only whether each point has an across pair counts: no lists kept.
     let with_across = (0..n)
         .into_par_iter()

@@ -21,6 +21,23 @@ def sphere():
     return fibonacci_sphere(4000)
 
 
+@pytest.fixture
+def network_calls(monkeypatch):
+    """A list that gets an entry each time the pipeline runs the network
+    (`dipole_rs.network.coherent_patches`, which still runs)."""
+    import dipole_rs.network as network
+
+    calls = []
+    real = network.coherent_patches
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(network, "coherent_patches", counting)
+    return calls
+
+
 def raises_naming_the_argument(fn, kwargs, error, name):
     """``fn(points, normals, **options)`` on 10 random points and normals, with `kwargs` replacing
     any of them, raises `error` with a message that names `name`."""

@@ -365,19 +365,10 @@ def test_wide_sheet_normals_follow_a_flat_stack_deeper_than_a_neighbourhood():
         dipole_rs.stacks.wide_sheet_normals(points, neighbours=knn[:, :10])
 
 
-def test_the_network_is_not_run_on_own_sheet_normals(monkeypatch):
+def test_the_network_is_not_run_on_own_sheet_normals(network_calls):
     # The ensemble learned jet normals of single surfaces: where sheet normals replace the
     # jets it is not run, and the result is the network-free one; elsewhere it runs.
-    import dipole_rs.network as network
-
-    calls = []
-    real = network.coherent_patches
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(network, "coherent_patches", counting)
+    calls = network_calls
     points, _ = _noisy_stack()
     stacked = dipole_rs.orient_detailed(points)
     assert stacked.stats["sheet_normals"] and not stacked.stats["network"] and not calls

@@ -395,22 +395,14 @@ def test_orient_gets_both_faces_of_a_thin_plate():
         dipole_rs.orient(points, thin_walls="yes")
 
 
-def test_the_network_is_not_run_on_a_cloud_of_thin_walls(monkeypatch):
+def test_the_network_is_not_run_on_a_cloud_of_thin_walls(network_calls):
     # A plate two spacings thick keeps its jets (no sheet normals on a clean cloud at k = 20),
     # but most of its neighbourhoods are two-sheet: the wall stages decide its faces, and the
     # network is not run (the result is the network-free one); without the thin-wall stages,
     # or on a single surface, it runs.
     import dipole_rs
-    import dipole_rs.network as network
 
-    calls = []
-    real = network.coherent_patches
-
-    def counting(*args, **kwargs):
-        calls.append(1)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(network, "coherent_patches", counting)
+    calls = network_calls
     points, truth = _plate(walls=2.0, n=6000)
     normals = dipole_rs.estimate_normals(points).astype(np.float64)
     assert thin.two_sheet_share(points, normals) >= dipole_rs.pipeline.WALLED_SHARE
