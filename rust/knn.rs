@@ -85,8 +85,22 @@ impl PointIndex {
             }
             r2 *= 4.0;
         }
-        // A guess of zero (duplicates) or one far too small: the heap search.
+        // A guess of zero (duplicates) or one far too small: the heap search finds the k-th
+        // distance, and the ball of that radius (its boundary included: every point tied there)
+        // gives the nearest k by index as above. The heap's own choice among tied points
+        // depends on the traversal, which would make a row depend on where a parallel split
+        // put its query.
         self.nearest(query, k, out);
+        let Some(&(kth, _)) = out.last() else { return };
+        let found = self.tree.within_unsorted::<SquaredEuclidean>(query, kth);
+        if found.len() >= k {
+            out.clear();
+            out.extend(found.into_iter().map(|nb| (nb.distance, nb.item)));
+            if out.len() > k {
+                out.select_nth_unstable_by(k - 1, by_distance_then_index);
+                out.truncate(k);
+            }
+        }
     }
 }
 
@@ -329,6 +343,23 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    #[test]
+    fn graph_rows_do_not_depend_on_the_threads() {
+        // A grid: ties at the k-th distance everywhere. Each parallel split starts its own run of
+        // nearby queries; the rows must not depend on where the splits fall.
+        let pts: Vec<[f64; 3]> =
+            (0..30).flat_map(|i| (0..30).map(move |j| [i as f64, j as f64, ((i * j) % 3) as f64 * 0.5])).collect();
+        let index = PointIndex::new(&pts);
+        let graph = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| knn_graph(&pts, &index, 13))
+        };
+        let one = graph(1);
+        for threads in [2, 3, 7] {
+            assert_eq!(graph(threads), one, "{threads} threads");
         }
     }
 
