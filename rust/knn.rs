@@ -8,6 +8,7 @@ use kiddo::SquaredEuclidean;
 use rayon::prelude::*;
 
 use crate::error::{DipoleError, Result};
+use crate::linalg::{norm, sub};
 
 /// Checks that every entry of a neighbour table (`name`, as the error says it) indexes one of
 /// `n` points.
@@ -74,13 +75,7 @@ impl PointIndex {
             if !(r2 > 0.0 && r2.is_finite()) {
                 break;
             }
-            let found = self.tree.within_unsorted::<SquaredEuclidean>(query, r2);
-            if found.len() >= k {
-                out.extend(found.into_iter().map(|nb| (nb.distance, nb.item)));
-                if out.len() > k {
-                    out.select_nth_unstable_by(k - 1, by_distance_then_index);
-                    out.truncate(k);
-                }
+            if self.nearest_in_ball(query, k, r2, out) {
                 return;
             }
             r2 *= 4.0;
@@ -91,16 +86,26 @@ impl PointIndex {
         // depends on the traversal, which would make a row depend on where a parallel split
         // put its query.
         self.nearest(query, k, out);
-        let Some(&(kth, _)) = out.last() else { return };
-        let found = self.tree.within_unsorted::<SquaredEuclidean>(query, kth);
-        if found.len() >= k {
-            out.clear();
-            out.extend(found.into_iter().map(|nb| (nb.distance, nb.item)));
-            if out.len() > k {
-                out.select_nth_unstable_by(k - 1, by_distance_then_index);
-                out.truncate(k);
-            }
+        if let Some(&(kth, _)) = out.last() {
+            self.nearest_in_ball(query, k, kth, out);
         }
+    }
+
+    /// Whether the ball of squared radius `radius2` around `query` (its boundary included)
+    /// holds `k` points; if so, `out` gets the nearest `k` of them (ties by index), unordered,
+    /// and otherwise stays as it was.
+    fn nearest_in_ball(&self, query: &[f64; 3], k: usize, radius2: f64, out: &mut Vec<(f64, u32)>) -> bool {
+        let found = self.tree.within_unsorted::<SquaredEuclidean>(query, radius2);
+        if found.len() < k {
+            return false;
+        }
+        out.clear();
+        out.extend(found.into_iter().map(|nb| (nb.distance, nb.item)));
+        if out.len() > k {
+            out.select_nth_unstable_by(k - 1, by_distance_then_index);
+            out.truncate(k);
+        }
+        true
     }
 }
 
@@ -164,7 +169,7 @@ impl NearbyQueries {
     pub fn nearest(&mut self, index: &PointIndex, query: &[f64; 3], k: usize) -> &[(f64, u32)] {
         let guess = match self.last {
             Some((q, r2)) => {
-                let (r, d) = (r2.sqrt(), dist2(&q, query).sqrt());
+                let (r, d) = (r2.sqrt(), norm(sub(q, *query)));
                 // A far jump (between Morton cells): the last radius, grown as needed.
                 if d <= r { (r + d) * (r + d) } else { r2 }
             }
@@ -175,10 +180,6 @@ impl NearbyQueries {
         self.last = self.found.last().map(|nb| (*query, nb.0));
         &self.found
     }
-}
-
-fn dist2(a: &[f64; 3], b: &[f64; 3]) -> f64 {
-    (0..3).map(|x| (a[x] - b[x]) * (a[x] - b[x])).sum()
 }
 
 /// Results computed (in Morton order) before they are handed back in input order: bounds the

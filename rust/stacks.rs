@@ -164,11 +164,13 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
     // The rounds track which points they turned, and each relation's dot product's sign is read
     // once: a round's work is then lookups, not dot products.
     let (same_signs, across_signs) = (dot_signs(unit, same), dot_signs(unit, across));
+    // The pieces keep across pairs apart on a clean cloud only; the partners do not change.
+    let apart = AcrossPartners::new(unit.len(), if p.clean { across } else { &[] });
     let mut flipped = vec![false; unit.len()];
     let mut rounds = 0;
     for _ in 0..p.max_rounds {
         let joins = |i: usize| positive_after(same_signs[i], &same[i], &flipped);
-        let labels = pieces_with(unit.len(), same, if p.clean { across } else { &[] }, joins);
+        let labels = pieces_with(unit.len(), same, &apart, joins);
         let pieces = labels.iter().max().map_or(0, |&l| l as usize + 1);
         let mut score = vec![0.0f64; pieces];
         let mut total = vec![0.0f64; pieces];
@@ -178,9 +180,8 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         }
         // Relations between pieces: (piece a, piece b) for the independence test.
         let mut between: Vec<[u32; 2]> = Vec::new();
-        let relations = same.iter().zip(&same_signs).map(|(e, &s)| (e, s, true, 1.0));
-        let relations = relations.chain(across.iter().zip(&across_signs).map(|(e, &s)| (e, s, false, p.across_weight)));
-        for (e, sign, same_sheet, weight) in relations {
+        let signs = same_signs.iter().chain(&across_signs);
+        for ((e, same_sheet, weight), &sign) in weighted(same, across, p.across_weight).zip(signs) {
             let (a, b) = (labels[e[0] as usize] as usize, labels[e[1] as usize] as usize);
             if a == b {
                 continue;
@@ -259,31 +260,43 @@ fn check_relations(n: usize, same: &[[u32; 2]], across: &[[u32; 2]]) -> Result<(
 
 /// [`sheet_pieces`] on relations already checked.
 fn pieces_of(unit: &[Vec3], same: &[[u32; 2]], across: &[[u32; 2]]) -> Vec<i64> {
-    pieces_with(unit.len(), same, across, |i| kept(unit, &same[i], true))
+    pieces_with(unit.len(), same, &AcrossPartners::new(unit.len(), across), |i| kept(unit, &same[i], true))
+}
+
+/// Each point's across partners, as a CSR table (`partners[start[i]..start[i + 1]]`).
+struct AcrossPartners {
+    start: Vec<usize>,
+    partners: Vec<u32>,
+}
+
+impl AcrossPartners {
+    fn new(n: usize, across: &[[u32; 2]]) -> Self {
+        let mut start = vec![0usize; n + 1];
+        for e in across {
+            start[e[0] as usize + 1] += 1;
+            start[e[1] as usize + 1] += 1;
+        }
+        for i in 0..n {
+            start[i + 1] += start[i];
+        }
+        let mut partners = vec![0u32; start[n]];
+        let mut filled = start[..n].to_vec();
+        for e in across {
+            for (from, to) in [(e[0], e[1]), (e[1], e[0])] {
+                partners[filled[from as usize]] = to;
+                filled[from as usize] += 1;
+            }
+        }
+        Self { start, partners }
+    }
 }
 
 /// The pieces of `n` points whose same-sheet relations `joins` (by index into `same`) says
 /// agree in sign, as [`sheet_pieces`].
-fn pieces_with(n: usize, same: &[[u32; 2]], across: &[[u32; 2]], joins: impl Fn(usize) -> bool) -> Vec<i64> {
+fn pieces_with(n: usize, same: &[[u32; 2]], apart: &AcrossPartners, joins: impl Fn(usize) -> bool) -> Vec<i64> {
     const NONE: u32 = u32::MAX;
     let mut sets = UnionFind::new(n);
-    // Each point's across partners (a CSR table: the rounds call this often, so no list per point).
-    let mut start = vec![0usize; n + 1];
-    for e in across {
-        start[e[0] as usize + 1] += 1;
-        start[e[1] as usize + 1] += 1;
-    }
-    for i in 0..n {
-        start[i + 1] += start[i];
-    }
-    let mut partners = vec![0u32; start[n]];
-    let mut filled = start[..n].to_vec();
-    for e in across {
-        for (from, to) in [(e[0], e[1]), (e[1], e[0])] {
-            partners[filled[from as usize]] = to;
-            filled[from as usize] += 1;
-        }
-    }
+    let (start, partners) = (&apart.start, &apart.partners);
     // Per root: its points that have partners (a linked list) and their number of partners.
     let mut degree: Vec<usize> = (0..n).map(|i| start[i + 1] - start[i]).collect();
     let mut head: Vec<u32> = (0..n as u32).map(|i| if degree[i as usize] > 0 { i } else { NONE }).collect();

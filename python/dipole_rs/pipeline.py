@@ -462,6 +462,8 @@ HINT_DECIDED_SHARE = 0.8
 #: comb: 3-94% on the bench's wall shapes), not a terrain (autzen 0.8%): only then do its
 #: faces go through the thin-wall stage.
 HEIGHT_FIELD_WALL_SHARE = 0.02
+
+
 def _hint_decided(evidence, labels, patch_count):
     """(P,) bool: patches that `HINT_DECIDED_SHARE` of certain hint evidence decides, or None."""
     if evidence is None:
@@ -559,16 +561,6 @@ def _with_hints(conf, evidence):
     return np.where(backing >= hints.CERTAIN, 1.0, conf * (1.0 - 0.5 * against))
 
 
-#: `auto_k` above this (the jets' neighbourhoods look noisy) on a cloud whose own-sheet planes
-#: hold at least `STACKED_SHARE` of `STACKED_NEIGHBOURS` neighbours within `STACKED_TIGHT_BAND`
-#: (clean: exact sheets, not noise) means sheets stacked closer than a neighbourhood: the
-#: own-sheet normals replace the jets. Measured (10k points; the share within the tight band):
-#: clean walls of 1-1.5 spacings (bench walls) auto_k 31-57, share 0.38-0.59; the same at 0.3%
-#: noise 0.17-0.20, noisy meshes 0.17-0.19 (0.3% and 0.6%), depth frames 0.45-0.52. Within
-#: `STACKED_BAND` the shares overlapped (clean fins one spacing apart 0.41, noisy meshes up to
-#: 0.41). The jets' own planes must also hold fewer neighbours than the sheets' within
-#: `STACKED_BAND` (stacks: 0.46-0.92 of it; airborne scan lines, where auto_k is 37-60 and the
-#: jets fit: 1.04-1.2 of it, though their tight shares pass).
 #: A cloud whose sampled two-sheet share (`thin.two_sheet_share` of the jets) is at least this
 #: is mostly thin walls: the network is not run (with the thin-wall stages on). On
 #: bench/accuracy.py's clouds the share is 0-0.032 on the 10k mesh clouds (0-0.16 at 1k points),
@@ -581,6 +573,16 @@ WALLED_SHARE = 0.1
 #: scaling run (200k representatives at k > 20, single surfaces that never use them) peaked at
 #: 658 MiB with them for every size, 488 MiB without.
 NOISY_SEARCH_MAX_POINTS = 50_000
+#: `auto_k` above this (the jets' neighbourhoods look noisy) on a cloud whose own-sheet planes
+#: hold at least `STACKED_SHARE` of `STACKED_NEIGHBOURS` neighbours within `STACKED_TIGHT_BAND`
+#: (clean: exact sheets, not noise) means sheets stacked closer than a neighbourhood: the
+#: own-sheet normals replace the jets. Measured (10k points; the share within the tight band):
+#: clean walls of 1-1.5 spacings (bench walls) auto_k 31-57, share 0.38-0.59; the same at 0.3%
+#: noise 0.17-0.20, noisy meshes 0.17-0.19 (0.3% and 0.6%), depth frames 0.45-0.52. Within
+#: `STACKED_BAND` the shares overlapped (clean fins one spacing apart 0.41, noisy meshes up to
+#: 0.41). The jets' own planes must also hold fewer neighbours than the sheets' within
+#: `STACKED_BAND` (stacks: 0.46-0.92 of it; airborne scan lines, where auto_k is 37-60 and the
+#: jets fit: 1.04-1.2 of it, though their tight shares pass).
 STACKED_MIN_K = 20
 STACKED_SHARE = 0.3
 STACKED_NEIGHBOURS = 30
@@ -751,7 +753,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     # cost 0.07-0.25 s a 10k cloud. The same holds where the jets stay but most of the cloud is
     # thin walls (`WALLED_SHARE` of a sample two-sheet): the wall stages decide their faces.
     network = network and not sheets and not (
-        thin_walls and len(points) > WALL_K and two_sheet_share(cloud.points, cloud.normals) >= WALLED_SHARE)
+        thin_walls and two_sheet_share(cloud.points, cloud.normals) >= WALLED_SHARE)
     # Each attribute read is a fresh copy: the ones several stages use are read once.
     unit_points, labels = cloud.points, cloud.labels
     with clock("coherence"):

@@ -565,9 +565,10 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
 
         knn = _core.knn(np.ascontiguousarray(points), min(k, n))
     # A noisy cloud whose sample is clearly two-sheet goes straight to the noisy walls' pass.
-    clear = noisy and n >= NOISY_WALL_K and two_sheet_share(points, normals) >= CLEAR_WALL_SHARE
+    noisy_pass = noisy and n >= NOISY_WALL_K
+    clear = noisy_pass and two_sheet_share(points, normals) >= CLEAR_WALL_SHARE
     evidence = None if clear else side_evidence(points, normals, knn, k=k)
-    if clear or (noisy and n >= NOISY_WALL_K and np.mean(evidence != 0) >= NOISY_WALL_SHARE):
+    if clear or (noisy_pass and np.mean(evidence != 0) >= NOISY_WALL_SHARE):
         wide = knn if knn is not None and np.shape(knn)[1] >= NOISY_WALL_K else None
         evidence = side_evidence(points, normals, wide, k=NOISY_WALL_K, **NOISY_SIDE_OPTIONS)
     out = np.array(normals, dtype=np.float64)
