@@ -14,6 +14,7 @@ pub mod patches;
 pub mod pipeline;
 pub mod propagate;
 pub mod side;
+pub mod slope;
 pub mod stacks;
 pub mod subsample;
 

@@ -169,6 +169,13 @@ def parallel_components(
 ) -> I64:
     """(n,) labels 0.. of the `mask` pieces joined by neighbour edges with ``|n_i . n_j| >=
     parallel``, by smallest index; -1 outside `mask` and for pieces under `minimum` points."""
+def slope_rows(
+    points: F64, unit: F64, neighbours: I64, *, spacing: float, smooth: float, parallel: float, sheet_gap: float,
+) -> Tuple[npt.NDArray[np.bool_], F64]:
+    """The winding slope's neighbour tests: (n,) bool, the points with a neighbour (after the
+    first column, the point itself) whose normal has a cosine of at most `smooth` with theirs,
+    and (n,) distances in spacings to the nearest neighbour off the tangent plane by more than
+    `sheet_gap` with ``|cos| >= parallel`` (inf where none)."""
 def two_sheet_share(
     points: F64, unit: F64, *, every: int, k: int, min_separation: float, min_gap: float, min_share: float,
     max_lateral: float,

@@ -240,8 +240,6 @@ SLOPE_PARALLEL = 0.8
 #: them flipped on the bench's clouds (bench/accuracy.py), and they are 80-85% of a mesh's
 #: points (about half of a thin-walled shape's).
 SLOPE_SMOOTH = 0.5
-#: Rows of the neighbour tests per block (bounds the temporaries: block x k x 3 floats).
-_SLOPE_BLOCK = 8192
 
 
 def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
@@ -335,15 +333,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit, flips, np.full(n, np.inf))
-    # Per block of rows (bounded temporaries): the nearest other sheet, and whether the point
-    # is tested at all.
-    nearest_sheet = np.full(n, np.inf)
-    tested = np.zeros(n, dtype=bool)
-    for rows, near, dots in _neighbour_dots(unit, neighbours):
-        height = np.abs(np.einsum("ij,ikj->ik", unit[rows], points[near] - points[rows, None, :])) / spacing
-        nearest_sheet[rows] = np.where((np.abs(dots) >= SLOPE_PARALLEL) & (height > SLOPE_SHEET_GAP), height,
-                                       np.inf).min(axis=1)
-        tested[rows] = _rough(dots)
+    tested, nearest_sheet = _slope_rows(points, unit, neighbours, spacing)
     tested &= ~protected
     candidates = np.flatnonzero(tested)
     margin = np.full(n, np.inf)
@@ -486,9 +476,7 @@ def winding_gradient(points, normals, *, areas=None, neighbours=None, k=20, soft
     neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit)
-    tested = np.zeros(n, dtype=bool)
-    for rows, _, dots in _neighbour_dots(unit, neighbours):
-        tested[rows] = _rough(dots)
+    tested = _slope_rows(points, unit, neighbours, spacing)[0]
     candidates = np.flatnonzero(tested & ~protected)
     if not len(candidates):
         return result(unit)
@@ -583,20 +571,14 @@ def _graph_areas_spacing(points, neighbours, areas, k):
     return neighbours, areas, float(np.sqrt(np.median(areas)))
 
 
-def _neighbour_dots(unit, neighbours):
-    """Per block of `_SLOPE_BLOCK` rows (bounded temporaries): the rows, their neighbours
-    (the graph's columns after the point itself) and the dot products of each row's normal
-    with theirs."""
-    for start in range(0, len(unit), _SLOPE_BLOCK):
-        rows = slice(start, min(len(unit), start + _SLOPE_BLOCK))
-        near = neighbours[rows, 1:]
-        yield rows, near, np.einsum("ij,ikj->ik", unit[rows], unit[near])
-
-
-def _rough(dots):
-    """Rows the winding-number tests test: not every neighbour's normal within 60 degrees of
-    the point's (`SLOPE_SMOOTH`)."""
-    return ~(dots > SLOPE_SMOOTH).all(axis=1)
+def _slope_rows(points, unit, neighbours, spacing):
+    """The points the winding-number tests test (rough ones: not every neighbour's normal
+    within 60 degrees of their own, `SLOPE_SMOOTH`) and the distance from each to the nearest
+    other sheet among its neighbours (`SLOPE_PARALLEL`, `SLOPE_SHEET_GAP`), in spacings (inf
+    where none); `spacing` > 0."""
+    return _core.slope_rows(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(unit, dtype=np.float64),
+                            np.ascontiguousarray(neighbours, dtype=np.int64), spacing=spacing, smooth=SLOPE_SMOOTH,
+                            parallel=SLOPE_PARALLEL, sheet_gap=SLOPE_SHEET_GAP)
 
 
 def _knn_areas(points, neighbours):

@@ -17,6 +17,7 @@ mod normals;
 mod pipeline;
 mod scale;
 mod side;
+mod slope;
 mod stacks;
 
 pyo3::create_exception!(_core, DipoleRsError, PyValueError, "A point cloud that cannot be oriented as given.");
@@ -99,6 +100,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     field::register(m)?;
     scale::register(m)?;
     side::register(m)?;
+    slope::register(m)?;
     stacks::register(m)?;
     Ok(())
 }
