@@ -517,44 +517,47 @@ pub fn sheet_normals(
     }
     let fits: Vec<(Vec3, f64, f64)> = (0..n)
         .into_par_iter()
-        .map(|i| {
-            let row = &knn[i * m + 1..(i + 1) * m];
-            let offsets: Vec<Vec3> = row.iter().map(|&j| sub(points[j as usize], points[i])).collect();
-            let mut columns = Columns::with_capacity(offsets.len());
-            columns.fill(offsets.iter().copied());
-            let h = band * norm(offsets[3.min(offsets.len() - 1)]);
-            let held = |c: Vec3| columns.count_within(c, h);
-            let reference_share = reference.map_or(0.0, |r| held(r[i]) as f64 / offsets.len() as f64);
-            let mut best = ([0.0, 0.0, 1.0], -1i64);
-            for a in 0..SHEET_CANDIDATES {
-                for b in a + 1..SHEET_CANDIDATES {
-                    let c = cross(offsets[a], offsets[b]);
-                    let length = norm(c);
-                    if !(length > 0.3 * norm(offsets[a]) * norm(offsets[b])) {
-                        continue; // nearly collinear: no plane
-                    }
-                    let c = [c[0] / length, c[1] / length, c[2] / length];
-                    let count = held(c) as i64;
-                    if count > best.1 {
-                        best = (c, count);
+        .map_init(
+            || (Vec::with_capacity(m), Columns::with_capacity(m), Vec::with_capacity(m)),
+            |(offsets, columns, near): &mut (Vec<Vec3>, Columns, Vec<Vec3>), i| {
+                let row = &knn[i * m + 1..(i + 1) * m];
+                offsets.clear();
+                offsets.extend(row.iter().map(|&j| sub(points[j as usize], points[i])));
+                columns.fill(offsets.iter().copied());
+                let h = band * norm(offsets[3.min(offsets.len() - 1)]);
+                let held = |c: Vec3| columns.count_within(c, h);
+                let reference_share = reference.map_or(0.0, |r| held(r[i]) as f64 / offsets.len() as f64);
+                let mut best = ([0.0, 0.0, 1.0], -1i64);
+                for a in 0..SHEET_CANDIDATES {
+                    for b in a + 1..SHEET_CANDIDATES {
+                        let c = cross(offsets[a], offsets[b]);
+                        let length = norm(c);
+                        if !(length > 0.3 * norm(offsets[a]) * norm(offsets[b])) {
+                            continue; // nearly collinear: no plane
+                        }
+                        let c = [c[0] / length, c[1] / length, c[2] / length];
+                        let count = held(c) as i64;
+                        if count > best.1 {
+                            best = (c, count);
+                        }
                     }
                 }
-            }
-            if best.1 < 0 {
-                return ([0.0, 0.0, 1.0], 0.0, reference_share);
-            }
-            let share = best.1 as f64 / offsets.len() as f64;
-            if !refit {
-                return (best.0, share, reference_share);
-            }
-            // PCA over the point (the origin of the offsets) and the neighbours near the best plane
-            // (gathered once: the scatter reads them twice).
-            let mut near: Vec<Vec3> = offsets.iter().copied().filter(|&o| dot(best.0, o).abs() < 2.0 * h).collect();
-            near.push([0.0, 0.0, 0.0]);
-            let (_, scatter) = centroid_and_scatter(near.iter().copied());
-            let (_, vectors) = sym_eigen3(scatter);
-            (vectors[0], share, reference_share)
-        })
+                if best.1 < 0 {
+                    return ([0.0, 0.0, 1.0], 0.0, reference_share);
+                }
+                let share = best.1 as f64 / offsets.len() as f64;
+                if !refit {
+                    return (best.0, share, reference_share);
+                }
+                // PCA over the point (the origin of the offsets) and the neighbours near the best plane
+                // (gathered once: the scatter reads them twice).
+                columns.within_into(best.0, 2.0 * h, near);
+                near.push([0.0, 0.0, 0.0]);
+                let (_, scatter) = centroid_and_scatter(near.iter().copied());
+                let (_, vectors) = sym_eigen3(scatter);
+                (vectors[0], share, reference_share)
+            },
+        )
         .collect();
     let mut normals = Vec::with_capacity(n);
     let mut share = Vec::with_capacity(n);
@@ -602,8 +605,7 @@ fn consistent_sheets(points: &[Vec3], knn: &[i64], m: usize, band: f64, normals:
                         best = (c, count);
                     }
                 }
-                near.clear();
-                near.extend(offsets.iter().filter(|&o| dot(best.0, o).abs() < 2.0 * h));
+                offsets.within_into(best.0, 2.0 * h, near);
                 near.push([0.0, 0.0, 0.0]);
                 let (_, scatter) = centroid_and_scatter(near.iter().copied());
                 let (_, vectors) = sym_eigen3(scatter);
@@ -649,6 +651,19 @@ impl Columns {
         (0..self.len()).map(|a| self.get(a))
     }
 
+    /// The vectors `o` with `|c . o| < limit` (the same sums as `dot`), in order, into `out`.
+    fn within_into(&self, c: Vec3, limit: f64, out: &mut Vec<Vec3>) {
+        // Every vector is written and only the kept ones advance: no pushes, no branches.
+        out.clear();
+        out.resize(self.len(), [0.0; 3]);
+        let mut kept = 0;
+        for ((x, y), z) in self.x.iter().zip(&self.y).zip(&self.z) {
+            out[kept] = [*x, *y, *z];
+            kept += usize::from((c[0] * x + c[1] * y + c[2] * z).abs() < limit);
+        }
+        out.truncate(kept);
+    }
+
     /// How many vectors `o` have `|c . o| < h` (the same sums as `dot`, term for term).
     fn count_within(&self, c: Vec3, h: f64) -> usize {
         let mut count = 0;
@@ -662,9 +677,12 @@ impl Columns {
     /// `|c . n| > agreement`.
     fn count_agreeing(&self, c: Vec3, h: f64, normals: &Columns, agreement: f64) -> usize {
         let mut count = 0;
-        for a in 0..self.len().min(normals.len()) {
-            let height = (c[0] * self.x[a] + c[1] * self.y[a] + c[2] * self.z[a]).abs();
-            let along = (c[0] * normals.x[a] + c[1] * normals.y[a] + c[2] * normals.z[a]).abs();
+        // Zipped slices rather than indices: no bounds checks, so the loop vectorises.
+        let offsets = self.x.iter().zip(&self.y).zip(&self.z);
+        let along = normals.x.iter().zip(&normals.y).zip(&normals.z);
+        for (((x, y), z), ((nx, ny), nz)) in offsets.zip(along) {
+            let height = (c[0] * x + c[1] * y + c[2] * z).abs();
+            let along = (c[0] * nx + c[1] * ny + c[2] * nz).abs();
             count += usize::from((height < h) & (along > agreement));
         }
         count
