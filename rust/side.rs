@@ -59,7 +59,33 @@ fn basis(u: f64, v: f64) -> [f64; 6] {
     [1.0, u, v, u * u, u * v, v * v]
 }
 
-fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) -> Fit {
+/// Per-thread buffers of [`fit`] (one neighbourhood at a time).
+#[derive(Default)]
+struct Scratch {
+    local: Vec<[f64; 3]>,
+    resid: Vec<f64>,
+    sorted: Vec<f64>,
+    keys: Vec<u64>,
+    in_high: Vec<bool>,
+}
+
+/// `x` as an integer whose order is `f64::total_cmp`'s (its definition: negative values have
+/// all bits but the sign's flipped).
+fn total_order_key(x: f64) -> u64 {
+    let bits = x.to_bits();
+    if bits >> 63 == 1 {
+        !bits
+    } else {
+        bits | 1 << 63
+    }
+}
+
+fn from_total_order_key(key: u64) -> f64 {
+    f64::from_bits(if key >> 63 == 1 { key & !(1 << 63) } else { !key })
+}
+
+fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams, scratch: &mut Scratch) -> Fit {
+    let Scratch { local, resid, sorted, keys, in_high } = scratch;
     let k = row.len();
     let helper = if unit[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
     let e1 = cross(unit, helper);
@@ -71,24 +97,28 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
     let radius = norm(sub(points[row[k - 1] as usize], centre));
     let radius = if radius > 0.0 { radius } else { 1.0 };
     let frame = [e1, e2, unit].map(|e| e.map(|c| c / radius));
-    let local: Vec<[f64; 3]> = row
-        .iter()
-        .map(|&j| {
-            let o = sub(points[j as usize], centre);
-            [dot(o, frame[0]), dot(o, frame[1]), dot(o, frame[2])]
-        })
-        .collect();
-    // Quadric fit (least squares, a little ridge for degenerate neighbourhoods).
+    local.clear();
+    local.extend(row.iter().map(|&j| {
+        let o = sub(points[j as usize], centre);
+        [dot(o, frame[0]), dot(o, frame[1]), dot(o, frame[2])]
+    }));
+    // Quadric fit (least squares, a little ridge for degenerate neighbourhoods). The upper
+    // triangle only, then mirrored: b_r b_c = b_c b_r, summed in the same order.
     let ridge = 1e-6 * k as f64;
     let mut gram = [[0.0; 6]; 6];
     let mut rhs = [0.0; 6];
-    for l in &local {
+    for l in local.iter() {
         let b = basis(l[0], l[1]);
         for r in 0..6 {
             rhs[r] += b[r] * l[2];
-            for c in 0..6 {
+            for c in r..6 {
                 gram[r][c] += b[r] * b[c];
             }
+        }
+    }
+    for r in 1..6 {
+        for c in 0..r {
+            gram[r][c] = gram[c][r];
         }
     }
     for (r, row) in gram.iter_mut().enumerate() {
@@ -97,11 +127,17 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
     let Some(coef1) = solve_dense(gram, rhs) else {
         return Fit { frame, spread: 1e-12, ..Fit::default() };
     };
-    let resid: Vec<f64> = local.iter().map(|l| l[2] - dot6(coef1, basis(l[0], l[1]))).collect();
+    resid.clear();
+    resid.extend(local.iter().map(|l| l[2] - dot6(coef1, basis(l[0], l[1]))));
     // Otsu split of the sorted residuals: the lower cluster's size with the least
-    // within-cluster sum of squares, each cluster at least `least` points.
-    let mut sorted = resid.clone();
-    sorted.sort_by(f64::total_cmp);
+    // within-cluster sum of squares, each cluster at least `least` points. Sorted as integer
+    // keys in `total_cmp`'s order (about twice as fast as by the comparison; values it ties are
+    // equal bit for bit, so an unstable sort gives the same sequence).
+    keys.clear();
+    keys.extend(resid.iter().map(|r| total_order_key(*r)));
+    keys.sort_unstable();
+    sorted.clear();
+    sorted.extend(keys.iter().map(|&key| from_total_order_key(key)));
     let (total1, total2) = sorted.iter().fold((0.0, 0.0), |(a, b), &r| (a + r, b + r * r));
     let least = ((p.min_share * k as f64).ceil() as usize).max(1);
     let (mut c1, mut c2) = (0.0, 0.0);
@@ -123,7 +159,8 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
     let mean_low = low_sum / split as f64;
     let mean_high = (total1 - low_sum) / (k - split) as f64;
     let mid = 0.5 * (mean_low + mean_high);
-    let in_high: Vec<bool> = resid.iter().map(|&r| r > mid).collect();
+    in_high.clear();
+    in_high.extend(resid.iter().map(|&r| r > mid));
     // Refit as two parallel sheets: one quadric, an offset for the high cluster.
     let mut gram7 = [[0.0; 7]; 7];
     let mut rhs7 = [0.0; 7];
@@ -131,7 +168,7 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
         gram7[r][..6].copy_from_slice(&gram[r]);
         rhs7[r] = rhs[r];
     }
-    for (l, &high) in local.iter().zip(&in_high) {
+    for (l, &high) in local.iter().zip(in_high.iter()) {
         if high {
             let b = basis(l[0], l[1]);
             for r in 0..6 {
@@ -150,7 +187,7 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
     let gap = coef2[6];
     let sq: f64 = local
         .iter()
-        .zip(&in_high)
+        .zip(in_high.iter())
         .map(|(l, &high)| {
             let e = l[2] - dot6(sheet, basis(l[0], l[1])) - if high { gap } else { 0.0 };
             e * e
@@ -165,7 +202,7 @@ fn fit(points: &[Vec3], unit: Vec3, centre: Vec3, row: &[u32], p: &FitParams) ->
     // Spacing from the own sheet's density: its points fill a disc of the neighbourhood radius.
     let spacing = (std::f64::consts::PI / own_count.max(1) as f64).sqrt();
     let (mut lu, mut lv) = (0.0, 0.0);
-    for (l, &high) in local.iter().zip(&in_high) {
+    for (l, &high) in local.iter().zip(in_high.iter()) {
         let w = if high == own_high { 1.0 / own_count.max(1) as f64 } else { -1.0 / other_count.max(1) as f64 };
         lu += w * l[0];
         lv += w * l[1];
@@ -210,7 +247,10 @@ pub fn side_evidence(points: &[Vec3], unit: &[Vec3], valid: &[bool], knn: &[u32]
     }
     let row = |i: usize| &knn[i * m..i * m + k];
     // Pass 1: each point's neighbourhood, two-sheet or not, and its mid-surface.
-    let fits: Vec<Fit> = (0..n).into_par_iter().map(|i| fit(points, unit[i], points[i], row(i), &params.fit)).collect();
+    let fits: Vec<Fit> = (0..n)
+        .into_par_iter()
+        .map_init(Scratch::default, |scratch, i| fit(points, unit[i], points[i], row(i), &params.fit, scratch))
+        .collect();
     let voters = k.min(VOTERS);
     let two_sheet: Vec<bool> = (0..n)
         .into_par_iter()
@@ -289,13 +329,14 @@ pub fn two_sheet_share(points: &[Vec3], unit: &[Vec3], every: usize, params: &Fi
     let two = queries
         .par_iter()
         .map_init(
-            || (Vec::new(), Vec::new()),
-            |(buf, row): &mut (Vec<(f64, u32)>, Vec<u32>), &i| {
+            || (Vec::new(), Vec::new(), Scratch::default()),
+            |(buf, row, scratch): &mut (Vec<(f64, u32)>, Vec<u32>, Scratch), &i| {
                 index.nearest(&points[i], params.k, buf);
                 row.clear();
                 row.push(i as u32);
                 row.extend(buf.iter().map(|nb| nb.1).filter(|&j| j as usize != i).take(params.k - 1));
-                row.len() == params.k && fit(points, unit[i], points[i], row, params).separation >= params.min_separation
+                row.len() == params.k
+                    && fit(points, unit[i], points[i], row, params, scratch).separation >= params.min_separation
             },
         )
         .filter(|&two| two)
@@ -524,6 +565,16 @@ mod tests {
         let (m, knn) = knn_graph(top, &index, 40);
         let side = side_evidence(top, &unit[..n / 2], &valid[..n / 2], &knn, m, &params(40)).unwrap();
         assert!(side.iter().all(|&s| s == 0.0));
+    }
+
+    #[test]
+    fn total_order_keys_sort_as_total_cmp_and_round_trip() {
+        let mut values = vec![3.5, -0.0, 0.0, -1e-300, f64::INFINITY, -2.0, 1e-310, f64::NEG_INFINITY, f64::NAN, -f64::NAN, 7.0];
+        let mut keys: Vec<u64> = values.iter().map(|&x| total_order_key(x)).collect();
+        keys.sort_unstable();
+        values.sort_by(f64::total_cmp);
+        let back: Vec<u64> = keys.iter().map(|&k| from_total_order_key(k).to_bits()).collect();
+        assert_eq!(back, values.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
     }
 
     #[test]
