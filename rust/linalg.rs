@@ -80,50 +80,49 @@ pub fn centroid_and_scatter(points: impl Iterator<Item = Vec3> + Clone) -> (Vec3
 ///
 /// Returns eigenvalues in ascending order and the matching unit eigenvectors (`vectors[i]`).
 /// Jacobi is slower than a closed form but accurate for nearly degenerate spectra (flat
-/// neighbourhoods), which is exactly where normals come from.
+/// neighbourhoods), which is exactly where normals come from. Each rotation updates only the
+/// six distinct entries (the symmetric form of Numerical Recipes' `jacobi`: the rotated pair's
+/// entry becomes exactly zero), about a third of the work of rotating the full matrix.
 pub fn sym_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [Vec3; 3]) {
-    let mut a = m;
+    let mut d = [m[0][0], m[1][1], m[2][2]];
+    // The upper triangle: off[0] = (0, 1), off[1] = (0, 2), off[2] = (1, 2).
+    let mut off = [m[0][1], m[0][2], m[1][2]];
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    // (p, q, the third index r, the entries (p, q), (r, p) and (r, q) in `off`)
+    const PAIRS: [(usize, usize, usize, usize, usize, usize); 3] = [(0, 1, 2, 0, 1, 2), (0, 2, 1, 1, 0, 2), (1, 2, 0, 2, 0, 1)];
     for _sweep in 0..32 {
-        let off = a[0][1].abs() + a[0][2].abs() + a[1][2].abs();
-        let diag = a[0][0].abs() + a[1][1].abs() + a[2][2].abs();
-        if off <= 1e-15 * diag || off == 0.0 {
+        let sum_off = off[0].abs() + off[1].abs() + off[2].abs();
+        let diag = d[0].abs() + d[1].abs() + d[2].abs();
+        if sum_off <= 1e-15 * diag || sum_off == 0.0 {
             break;
         }
-        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
-            if a[p][q] == 0.0 {
+        for (p, q, _r, pq, rp, rq) in PAIRS {
+            let apq = off[pq];
+            if apq == 0.0 {
                 continue;
             }
-            let theta = (a[q][q] - a[p][p]) / (2.0 * a[p][q]);
-            let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
-            let t = if theta == 0.0 { 1.0 } else { t };
+            let theta = (d[q] - d[p]) / (2.0 * apq);
+            let t = if theta == 0.0 { 1.0 } else { theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt()) };
             let c = 1.0 / (t * t + 1.0).sqrt();
             let s = t * c;
-            // A <- J^T A J
-            for k in 0..3 {
-                let akp = a[k][p];
-                let akq = a[k][q];
-                a[k][p] = c * akp - s * akq;
-                a[k][q] = s * akp + c * akq;
-            }
-            for k in 0..3 {
-                let apk = a[p][k];
-                let aqk = a[q][k];
-                a[p][k] = c * apk - s * aqk;
-                a[q][k] = s * apk + c * aqk;
-            }
+            let tau = s / (1.0 + c);
+            d[p] -= t * apq;
+            d[q] += t * apq;
+            off[pq] = 0.0;
+            let (arp, arq) = (off[rp], off[rq]);
+            off[rp] = arp - s * (arq + tau * arp);
+            off[rq] = arq + s * (arp - tau * arq);
             // V <- V J (columns are eigenvectors)
             for row in v.iter_mut() {
-                let vp = row[p];
-                let vq = row[q];
-                row[p] = c * vp - s * vq;
-                row[q] = s * vp + c * vq;
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = vp - s * (vq + tau * vp);
+                row[q] = vq + s * (vp - tau * vq);
             }
         }
     }
     let mut order = [0usize, 1, 2];
-    order.sort_by(|&i, &j| a[i][i].total_cmp(&a[j][j]));
-    let values = [a[order[0]][order[0]], a[order[1]][order[1]], a[order[2]][order[2]]];
+    order.sort_by(|&i, &j| d[i].total_cmp(&d[j]));
+    let values = order.map(|i| d[i]);
     let vectors = order.map(|i| [v[0][i], v[1][i], v[2][i]]);
     (values, vectors)
 }
@@ -190,6 +189,42 @@ mod tests {
             assert!((norm(v) - 1.0).abs() < 1e-12);
         }
         assert!(vals[0] <= vals[1] && vals[1] <= vals[2]);
+    }
+
+    #[test]
+    fn eigen_decomposes_scatters_flat_and_degenerate_ones_included() {
+        // Scatters of points on planes (one eigenvalue near 0), lines and isotropic clouds, from
+        // a fixed pseudo-random sequence: A v = lambda v, orthonormal vectors, ascending values.
+        let mut state = 0x2545f4914f6cdd1du64;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        for case in 0..3000 {
+            let squash = [[1.0, 1.0, 1e-9], [1.0, 1e-7, 1e-7], [1.0, 1.0, 1.0]][case % 3];
+            let points: Vec<Vec3> = (0..20).map(|_| [next() * squash[0], next() * squash[1], next() * squash[2]]).collect();
+            let angle = next() * 6.0;
+            let (c, s) = (angle.cos(), angle.sin());
+            let turned: Vec<Vec3> = points.iter().map(|p| [c * p[0] - s * p[2], p[1], s * p[0] + c * p[2]]).collect();
+            let (_, m) = centroid_and_scatter(turned.iter().copied());
+            let (vals, vecs) = sym_eigen3(m);
+            let scale = vals[2].abs().max(1e-300);
+            for (lambda, v) in vals.iter().zip(vecs) {
+                for i in 0..3 {
+                    let av = m[i][0] * v[0] + m[i][1] * v[1] + m[i][2] * v[2];
+                    assert!((av - lambda * v[i]).abs() <= 1e-12 * scale, "case {case}");
+                }
+            }
+            for a in 0..3 {
+                for b in 0..3 {
+                    let expected = if a == b { 1.0 } else { 0.0 };
+                    assert!((dot(vecs[a], vecs[b]) - expected).abs() < 1e-12, "case {case}");
+                }
+            }
+            assert!(vals[0] <= vals[1] && vals[1] <= vals[2]);
+        }
     }
 
     #[test]
