@@ -350,10 +350,11 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
 
 
 #: Opening angle of the winding-number trees inside the pipeline's stages (`refine` as the
-#: pipeline calls it, the thin walls' regions, the stacks' trees): 0.7 rather than the public
+#: pipeline calls it, the thin walls' regions, the stacks' trees): 0.8 rather than the public
 #: functions' 0.5. Only the signs of point sets depend on them; with these and propagation's
-#: trees at 0.7 every condition of bench/accuracy.py kept its mean outward share within 0.0002.
-STAGE_THETA = 0.7
+#: trees at 0.7 every condition of bench/accuracy.py kept its mean outward share within 0.0002,
+#: and from 0.7 to 0.8 every set kept it to 4 decimals (one cloud of 120 moved, by 0.0002).
+STAGE_THETA = 0.8
 
 #: `winding_gradient`: a tested point takes the field's direction where it lies further than
 #: this (cosine; 0.85 is 32 degrees) from its normal's line. Measured on the bench's clouds
