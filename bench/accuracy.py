@@ -73,7 +73,12 @@ def parse_args(argv=None):
     ap.add_argument("--no-open3d", action="store_true", help="skip the Open3D column")
     ap.add_argument("--no-side-rule", action="store_true", help="skip the thin-wall side rule's columns")
     ap.add_argument("--name", help="result file stem (default accuracy, or accuracy-quick with --quick)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="calls per method and cloud; the time shown is the fastest (default 3; the machines "
+                         "these run on are shared, and a single call's time swings by tens of percent)")
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats must be at least 1, got {args.repeats}")
     if args.quick:
         args.meshes = args.meshes or ",".join(QUICK_MESHES)
         args.conditions = args.conditions or ",".join(QUICK_CONDITIONS)
@@ -121,15 +126,23 @@ def clouds(args):
                 yield "shape", name, cond, shape.mesh, p, q, extra
 
 
-def run_method(fn, points, truth, mesh=None):
-    """Time one method; with a multi-component ``mesh``, also score each component."""
+def run_method(fn, points, truth, mesh=None, repeats=1):
+    """Time one method, the fastest of `repeats` calls (the first call's normals are scored,
+    and whether every call returned them is recorded); with a multi-component ``mesh``, also
+    score each component."""
     try:
         normals, seconds = common.timed(fn, points)
+        same = True
+        for _ in range(repeats - 1):
+            again, more = common.timed(fn, points)
+            seconds = min(seconds, more)
+            same = same and np.array_equal(again, normals)
     except Exception as exc:  # noqa: BLE001 - a crash is a result
         first = (str(exc).strip().splitlines() or [""])[0]
         return {"error": f"{type(exc).__name__}: {first[:160]}"}
     score = common.outward(normals, truth)
-    out = {"outward": score, "sign_free": common.sign_free(score), "seconds": seconds}
+    out = {"outward": score, "sign_free": common.sign_free(score), "seconds": seconds, "calls": repeats,
+           "same_every_call": bool(same)}
     if mesh is not None and mesh.body_count > 1:
         out["components"] = common.component_scores(mesh, points, normals, truth)
     return out
@@ -177,11 +190,12 @@ def evaluate(args):
                "held_out": name in common.HELD_OUT, "components": int(mesh.body_count), **extra}
         k = args.k if args.k is not None else dipole_rs.auto_k(p)
         row["k"] = k
-        row["dipole"] = run_method(lambda x: common.dipole_orient(x, k=args.k), p, q, mesh)
+        repeats = args.repeats
+        row["dipole"] = run_method(lambda x: common.dipole_orient(x, k=args.k), p, q, mesh, repeats)
         if use_network:
-            row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh)
+            row["network"] = run_method(lambda x: common.dipole_orient(x, network=True, k=args.k), p, q, mesh, repeats)
         if not args.no_open3d:
-            row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=k, knn=k), p, q)
+            row["open3d"] = run_method(lambda x: common.open3d_orient(x, k=k, knn=k), p, q, repeats=repeats)
         if not args.no_side_rule:
             row["side"] = side_rule(p, q, k)
         primary = row["network" if use_network else "dipole"]
@@ -331,7 +345,8 @@ def report(args, rows, use_network, network_reason, env):
               "dipole-rs columns: share of points whose normal points outward (dot with the true face "
               "normal > 0). Open3D (PCA normals + Hoppe MST, `orient_normals_consistent_tangent_plane`) "
               "cannot tell inside from outside, so it is scored sign-free, `max(outward, 1 - outward)`; its "
-              "time covers normal estimation and orientation. Times are wall clock, single run each. "
+              "time covers normal estimation and orientation. Times are wall clock, the fastest of "
+              f"{args.repeats} calls of each method on each cloud (the machine is shared: a single call's time swings). "
               "Side rule: `dipole_rs.thin.side_evidence` alone on the unoriented jet normals (the evidence "
               "`orient`'s thin-wall stage starts from), the share of points it gives evidence for and the share of those it gets right, "
               f"in all and where |evidence| >= {STRONG_SIDE:g} (mean rows: mean coverage, accuracy pooled over the covered points). "
@@ -347,6 +362,11 @@ def report(args, rows, use_network, network_reason, env):
     flip_text = (f"Clouds flipped as a whole by the dipole-rs {primary_name}: "
                  + ", ".join(f"{r['name']} ({r['condition']}, outward {r[primary]['outward']:.4f})" for r in flipped) + "."
                  if flipped else f"No cloud was flipped as a whole by the dipole-rs {primary_name}.")
+    if args.repeats > 1:
+        varied = [f"{r['name']} ({r['condition']}, {key})" for r in rows for key in ("dipole", "network")
+                  if r.get(key, {}).get("same_every_call") is False]
+        flip_text += (f" dipole-rs returned the same normals in all {args.repeats} calls on every cloud (deterministic)."
+                      if not varied else " dipole-rs's normals **differed between calls** on: " + ", ".join(varied) + ".")
     comp = [r for r in rows if r["flipped_components"]]
     if comp:
         flip_text += (" Clouds with a whole connected component (of the source mesh, >= 2% of the points) "
