@@ -187,3 +187,37 @@ def test_the_slope_margin_caps_the_confidence(monkeypatch):
     assert np.all(capped <= confidence + 1e-6)
     lowered = capped < confidence - 1e-6
     assert 0.01 < lowered.mean() < 0.9 and capped[lowered].max() <= 0.5 + 1e-3
+
+
+def test_the_neighbour_tests_are_the_numpy_rule():
+    # `_core.slope_rows` against the rule it replaced, written out in numpy: rough where some
+    # neighbour's normal has a cosine of at most SLOPE_SMOOTH (NaN counts as rough), and the
+    # nearest neighbour at least SLOPE_SHEET_GAP spacings off the tangent plane with |cos| >=
+    # SLOPE_PARALLEL. A slab with random normals on a few points gives every case.
+    from dipole_rs import _core
+
+    points, normals = slab(2.5)
+    rng = np.random.default_rng(4)
+    normals = normals.copy()
+    noisy = rng.choice(len(points), 300, replace=False)
+    normals[noisy] = rng.normal(size=(300, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    neighbours = _core.knn(points, 21)
+    spacing = 1.0
+    rough, nearest = _core.slope_rows(points, normals, neighbours, spacing=spacing, smooth=refine_module.SLOPE_SMOOTH,
+                                      parallel=refine_module.SLOPE_PARALLEL, sheet_gap=refine_module.SLOPE_SHEET_GAP)
+    near = neighbours[:, 1:]
+    dots = np.einsum("ij,ikj->ik", normals, normals[near])
+    height = np.abs(np.einsum("ij,ikj->ik", normals, points[near] - points[:, None, :])) / spacing
+    expected_nearest = np.where((np.abs(dots) >= refine_module.SLOPE_PARALLEL) & (height > refine_module.SLOPE_SHEET_GAP),
+                                height, np.inf).min(axis=1)
+    np.testing.assert_array_equal(rough, ~(dots > refine_module.SLOPE_SMOOTH).all(axis=1))
+    np.testing.assert_allclose(nearest, expected_nearest, rtol=1e-12)
+    assert 0 < rough.mean() < 1 and 0 < np.isfinite(nearest).mean() < 1
+    nan = normals.copy()
+    nan[0] = np.nan
+    assert _core.slope_rows(points, nan, neighbours, spacing=1.0, smooth=0.5, parallel=0.8, sheet_gap=0.7)[0][0]
+    with pytest.raises(ValueError, match="spacing"):
+        _core.slope_rows(points, normals, neighbours, spacing=0.0, smooth=0.5, parallel=0.8, sheet_gap=0.7)
+    with pytest.raises(ValueError, match="neighbours"):
+        _core.slope_rows(points, normals, neighbours[:-1], spacing=1.0, smooth=0.5, parallel=0.8, sheet_gap=0.7)
