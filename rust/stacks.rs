@@ -206,10 +206,20 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         candidates.sort_by(|&x, &y| {
             percent(y).cmp(&percent(x)).then(score[x].total_cmp(&score[y])).then(x.cmp(&y))
         });
-        let mut neighbours: Vec<Vec<u32>> = vec![Vec::new(); pieces];
+        // The pieces next to each candidate (only a chosen candidate's neighbours are blocked,
+        // so no other piece needs its list).
+        let mut slot = vec![u32::MAX; pieces];
+        for (k, &c) in candidates.iter().enumerate() {
+            slot[c] = k as u32;
+        }
+        let mut neighbours: Vec<Vec<u32>> = vec![Vec::new(); candidates.len()];
         for &[a, b] in &between {
-            neighbours[a as usize].push(b);
-            neighbours[b as usize].push(a);
+            if slot[a as usize] != u32::MAX {
+                neighbours[slot[a as usize] as usize].push(b);
+            }
+            if slot[b as usize] != u32::MAX {
+                neighbours[slot[b as usize] as usize].push(a);
+            }
         }
         let mut blocked = vec![false; pieces];
         let mut flip = vec![false; pieces];
@@ -223,7 +233,7 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
             if chosen == p.per_round {
                 break;
             }
-            for &d in &neighbours[c] {
+            for &d in &neighbours[slot[c] as usize] {
                 blocked[d as usize] = true;
             }
         }
