@@ -69,8 +69,8 @@ struct Scratch {
     in_high: Vec<bool>,
 }
 
-/// `x` as an integer whose order is `f64::total_cmp`'s (its definition: negative values have
-/// all bits but the sign's flipped).
+/// `x` as an unsigned integer whose order is `f64::total_cmp`'s: a negative value (sign bit
+/// set, NaNs included) with every bit flipped, any other with the sign bit set.
 fn total_order_key(x: f64) -> u64 {
     let bits = x.to_bits();
     if bits >> 63 == 1 {
