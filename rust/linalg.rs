@@ -88,15 +88,15 @@ pub fn sym_eigen3(m: [[f64; 3]; 3]) -> ([f64; 3], [Vec3; 3]) {
     // The upper triangle: off[0] = (0, 1), off[1] = (0, 2), off[2] = (1, 2).
     let mut off = [m[0][1], m[0][2], m[1][2]];
     let mut v = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
-    // (p, q, the third index r, the entries (p, q), (r, p) and (r, q) in `off`)
-    const PAIRS: [(usize, usize, usize, usize, usize, usize); 3] = [(0, 1, 2, 0, 1, 2), (0, 2, 1, 1, 0, 2), (1, 2, 0, 2, 0, 1)];
+    // (p, q, and where `off` holds the entries (p, q), (r, p) and (r, q), r the third index)
+    const PAIRS: [(usize, usize, usize, usize, usize); 3] = [(0, 1, 0, 1, 2), (0, 2, 1, 0, 2), (1, 2, 2, 0, 1)];
     for _sweep in 0..32 {
         let sum_off = off[0].abs() + off[1].abs() + off[2].abs();
         let diag = d[0].abs() + d[1].abs() + d[2].abs();
         if sum_off <= 1e-15 * diag || sum_off == 0.0 {
             break;
         }
-        for (p, q, _r, pq, rp, rq) in PAIRS {
+        for (p, q, pq, rp, rq) in PAIRS {
             let apq = off[pq];
             if apq == 0.0 {
                 continue;

@@ -528,21 +528,20 @@ pub fn sheet_normals(
     let fits: Vec<(Vec3, f64, f64)> = (0..n)
         .into_par_iter()
         .map_init(
-            || (Vec::with_capacity(m), Columns::with_capacity(m), Vec::with_capacity(m)),
-            |(offsets, columns, near): &mut (Vec<Vec3>, Columns, Vec<Vec3>), i| {
+            || (Columns::with_capacity(m), Vec::with_capacity(m)),
+            |(offsets, near): &mut (Columns, Vec<Vec3>), i| {
                 let row = &knn[i * m + 1..(i + 1) * m];
-                offsets.clear();
-                offsets.extend(row.iter().map(|&j| sub(points[j as usize], points[i])));
-                columns.fill(offsets.iter().copied());
-                let h = band * norm(offsets[3.min(offsets.len() - 1)]);
-                let held = |c: Vec3| columns.count_within(c, h);
+                offsets.fill(row.iter().map(|&j| sub(points[j as usize], points[i])));
+                let h = band * norm(offsets.get(3.min(offsets.len() - 1)));
+                let held = |c: Vec3| offsets.count_within(c, h);
                 let reference_share = reference.map_or(0.0, |r| held(r[i]) as f64 / offsets.len() as f64);
                 let mut best = ([0.0, 0.0, 1.0], -1i64);
                 for a in 0..SHEET_CANDIDATES {
                     for b in a + 1..SHEET_CANDIDATES {
-                        let c = cross(offsets[a], offsets[b]);
+                        let (oa, ob) = (offsets.get(a), offsets.get(b));
+                        let c = cross(oa, ob);
                         let length = norm(c);
-                        if !(length > 0.3 * norm(offsets[a]) * norm(offsets[b])) {
+                        if !(length > 0.3 * norm(oa) * norm(ob)) {
                             continue; // nearly collinear: no plane
                         }
                         let c = [c[0] / length, c[1] / length, c[2] / length];
@@ -561,7 +560,7 @@ pub fn sheet_normals(
                 }
                 // PCA over the point (the origin of the offsets) and the neighbours near the best plane
                 // (gathered once: the scatter reads them twice).
-                columns.within_into(best.0, 2.0 * h, near);
+                offsets.within_into(best.0, 2.0 * h, near);
                 near.push([0.0, 0.0, 0.0]);
                 let (_, scatter) = centroid_and_scatter(near.iter().copied());
                 let (_, vectors) = sym_eigen3(scatter);
@@ -655,10 +654,6 @@ impl Columns {
 
     fn get(&self, a: usize) -> Vec3 {
         [self.x[a], self.y[a], self.z[a]]
-    }
-
-    fn iter(&self) -> impl Iterator<Item = Vec3> + Clone + '_ {
-        (0..self.len()).map(|a| self.get(a))
     }
 
     /// The vectors `o` with `|c . o| < limit` (the same sums as `dot`), in order, into `out`.
