@@ -3,8 +3,8 @@
 For every mesh and condition a seeded cloud is sampled (as in `accuracy.py`: clean; 0.3% and
 0.6% Gaussian noise of the bounding-box diagonal with a tenfold density change), and the same
 reconstruction, `dipole_rs.reconstruct` (PyMeshLab's screened Poisson, default depth, screening
-weight and density trim; on a noisy cloud the points are first moved onto jets over the neighbours
-whose normals agree with theirs, `denoise_points`, whatever the normals), is run with these sets of
+weight and density trim; on a noisy cloud the points are first moved onto jets over their neighbours,
+weighted by how well their normals agree, `denoise_points`, whatever the normals), is run with these sets of
 normals:
 
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on) but ``turn_normals=False``
@@ -320,7 +320,8 @@ def markdown(rows, summary, args, env):
              "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
              "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
              "Poisson, depth from the point count, on a noisy cloud the points first moved onto quadratic jets "
-             "over the 2.5x `auto_k` neighbours whose normals (those Poisson gets) agree within 32 degrees, "
+             "over the 2.5x `auto_k` neighbours, each weighted by how far its normal (the one Poisson gets) turns "
+             "from the point's, `exp(-(angle / 25 degrees)^2)`, none from the far side; "
              "screening weight from the noise left in the points, density trim 1.25 levels below the median); "
              "the weight-4 columns are the previous defaults (screening weight 4, the points as sampled, "
              "no refit). Chamfer distance: "

@@ -142,12 +142,47 @@ def test_denoised_points_keep_to_their_faces():
     # near an edge too (the other face's points disagree); every neighbour rounds it
     near_edge = (np.sort(1 - np.abs(np.clip(points, -1, 1)), axis=1)[:, 1] < 0.1)
     assert near_edge.sum() > 300
-    rounded = denoise_points(points, truth, k, agreement=-1)
+    rounded = denoise_points(points, truth, k, agreement=-1, angle_scale=None)
     assert off_surface(moved)[near_edge].mean() < 0.5 * off_surface(rounded)[near_edge].mean()
     # only the directions choose the neighbours: a flipped normal keeps the point's own fit
     np.testing.assert_allclose(denoise_points(points, -truth, k), moved, atol=1e-12)
     small, small_normals = fibonacci_sphere(8)  # fewer than 10 points: left as they are
     np.testing.assert_array_equal(denoise_points(small, small_normals, 5), small)
+    # the former hard cut at 32 degrees, unweighted, is still there on request
+    hard = denoise_points(points, truth, k, agreement=0.85, angle_scale=None)
+    assert off_surface(hard).mean() < 0.35 * off_surface(points).mean()
+
+
+def _noisy_torus(n=8000, tube=0.25, sigma=0.025, seed=0):
+    """Points on a torus (axis z, centre circle of radius 1, tube radius ``tube``), spread by
+    area, Gaussian noise, the true normals, and a function giving points' distance to it."""
+    rng = np.random.default_rng(seed)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 4 * n))
+    keep = rng.uniform(0, 1 + tube, 4 * n) < 1 + tube * np.cos(v)  # area element
+    u, v = u[keep][:n], v[keep][:n]
+    normals = np.c_[np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)]
+    points = np.c_[np.cos(u), np.sin(u), np.zeros(n)] + tube * normals
+
+    def off_surface(p):
+        around = np.arctan2(p[:, 1], p[:, 0])
+        return np.abs(np.linalg.norm(p - np.c_[np.cos(around), np.sin(around), np.zeros(len(p))], axis=1) - tube)
+
+    return points + rng.normal(scale=sigma, size=points.shape), normals, off_surface
+
+
+def test_denoising_weights_neighbours_by_their_normals_angle():
+    # a thin tube: 120 neighbours span about 50 degrees of it, so which neighbours a fit takes
+    # matters. Normals estimated from the noisy points carry their noise: a hard cut at 32
+    # degrees by them keeps more of it than the angle weighting does
+    points, truth, off_surface = _noisy_torus()
+    k = 120
+    estimated = refit_directions(points, truth, k)  # directions from the points, sides from the truth
+    weighted = off_surface(denoise_points(points, estimated, k)).mean()
+    hard = off_surface(denoise_points(points, estimated, k, agreement=0.85, angle_scale=None)).mean()
+    assert weighted < 0.25 * off_surface(points).mean()
+    assert weighted < 0.9 * hard
+    # and nearly as well as with the true normals
+    assert weighted < 1.15 * off_surface(denoise_points(points, truth, k)).mean()
 
 
 @pytest.mark.parametrize(
@@ -157,6 +192,9 @@ def test_denoised_points_keep_to_their_faces():
         ({"k": 2}, ValueError, "k must be >= 3"),
         ({"agreement": -2.0}, ValueError, "agreement must be a cosine"),
         ({"agreement": True}, TypeError, "agreement must be a number"),
+        ({"angle_scale": 0.0}, ValueError, "angle_scale must be positive"),
+        ({"angle_scale": -5.0}, ValueError, "angle_scale must be a finite number >= 0"),
+        ({"angle_scale": "25"}, TypeError, "angle_scale must be a number"),
     ],
 )
 def test_denoise_bad_arguments(kwargs, error, message):

@@ -74,6 +74,31 @@ points moved onto the refit's own jets (whose neighbours agree by the normals as
 refitted ones: 1.8% and 1.1% higher). The true normals gain from
 the moved points about as much as estimated ones do, so they are moved whatever the normals' origin.
 
+The fits of `denoise_points` no longer cut their neighbours at 32 degrees: each neighbour on
+the point's side is weighted by ``exp(-(angle / 25 degrees)^2)`` for the angle between the two
+normals (``DENOISE_ANGLE_SCALE``). Measured on the 16 noisy clouds with dipole-rs's refitted
+normals, every sign set from the truth (so that orientation errors do not blur it): the hard
+cut left the points much farther from the truth than the same cut by the true normals did
+(Poisson with dipole-rs's normals on the points moved by the true normals' cut: 1.064 times
+the true normals' distance on homer and spot at 0.6% noise, against 1.232 on their own), and
+the excess lay mostly at strongly curved parts (legs, ears; the 5% of points farthest off held
+all of it). The cause is the selection: normals estimated from the points tilt with the
+points' own noise, and a neighbour joins a fit when its normal tilts as the point's does, so
+the fit keeps the bump it should remove. The true normals with 15 degrees of random error as
+the cut's normals did nearly as well as the exact ones (1.068), and so did dipole-rs's with random
+error added (1.149), which pointed to a soft selection. Gaussian weights by the angle (scale
+20, 25, 30, 35 degrees) lowered the mean Chamfer distance with dipole-rs's normals by 3.8%,
+4.1%, 3.7% and 2.4% (spot at 0.6% noise by 9%, homer by 6%; fandisk, with its sharp edges,
+within 0.6%), with the true normals by 3.5% and 2.4% at 20 and 25 degrees (less from 30
+on); 25 is the best for estimated normals. The ratio of the two distances fell from 1.129 to
+1.110. Left out: the same weights in the refit of the normals themselves (within 0.2% on
+homer, spot, fandisk and cow at 0.6% noise, and 2-4% worse on the clean clouds, which are not
+denoised). On homer and spot at 0.6% noise: a mean-shift of the point's own normal towards
+its neighbours' before the cut (no gain); a cut by normals fitted over 2 or 4 times the
+neighbours, or by normals fitted again over the moved points (1-2% worse); leaving in place
+the points whose fit kept under 30-50% of the neighbours (within 0.5%). On bumpy-cube, cow and
+fandisk: the screening weight halved or doubled after the new denoising (within 1%).
+
 Measured and left out for the noisy clouds' normals, on 8 of them (homer, cow, cheburashka and
 fandisk at 0.3% and 0.6% noise), against the refit alone: a bilateral filter of the refitted
 normals (a Gaussian over the neighbour distance times one over the angle, 20 neighbours, two
@@ -151,6 +176,11 @@ REFIT_DEGREES = (2, 3)
 #: A neighbour joins a point's refit only when their given normals agree this well (cosine;
 #: 0.85 is 32 degrees): fits stop at sharp edges and at the far side of thin parts.
 REFIT_AGREEMENT = 0.85
+#: `denoise_points`' weighting of its neighbours by how far their normals turn from the point's:
+#: ``exp(-(angle / 25 degrees)^2)`` (0.85 at 10 degrees, 0.24 at 30, 0.04 at 45), and none
+#: from the far side (an angle over 90 degrees: the other side of a thin part). See the module
+#: notes for what a hard cut at 32 degrees, which this replaced, cost.
+DENOISE_ANGLE_SCALE, DENOISE_AGREEMENT = 25.0, 0.0
 #: Fewest agreeing neighbours (the point included) of a refit; with fewer, or a degenerate
 #: fit, the given direction is kept.
 _REFIT_MIN_NEIGHBOURS = 10
@@ -362,9 +392,10 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, degree, feet=False)
 
 
-def _fit_jets(points, normals, k, agreement, degree, feet):
+def _fit_jets(points, normals, k, agreement, degree, feet, angle_scale=None):
     """`refit_directions` (``feet`` False) or `denoise_points` (True) for validated ``(n, 3)``
-    points and unit normals."""
+    points and unit normals; ``angle_scale`` (degrees) weights the agreeing neighbours as
+    `denoise_points` does (None: all alike)."""
     n = len(points)
     if n < _REFIT_MIN_NEIGHBOURS:
         return (points if feet else normals).copy()
@@ -380,32 +411,45 @@ def _fit_jets(points, normals, k, agreement, degree, feet):
         for start in range(0, len(rows), _REFIT_BLOCK):
             block = rows[start:start + _REFIT_BLOCK]
             out[block] = _agreeing_jets(local, normals, neighbours[start:start + _REFIT_BLOCK], local[block],
-                                        normals[block], agreement, degree, feet)
+                                        normals[block], agreement, degree, feet, angle_scale)
     return out * scale + centre if feet else out
 
 
-def denoise_points(points, normals, k, *, agreement=REFIT_AGREEMENT):
-    """The points moved onto a smooth surface: each onto its quadratic jet over the neighbours
-    whose normal agrees with its own (an MLS projection that stops at sharp edges).
+def denoise_points(points, normals, k, *, agreement=DENOISE_AGREEMENT, angle_scale=DENOISE_ANGLE_SCALE):
+    """The points moved onto a smooth surface: each onto its quadratic jet over its neighbours,
+    weighted by how well their normals agree with its own (an MLS projection that stops at
+    sharp edges and at the far side of thin parts).
 
-    The jets are those of `refit_directions` (degree 2): fitted to those of each point's ``k``
-    nearest neighbours (itself included) whose normal has a cosine of at least ``agreement``
-    with its own, as a height over their PCA plane; the point moves along that plane's normal
-    to the jet's height at it. Only the normals' directions matter (the agreement is signed:
-    the far side of a thin part, with opposite normals, is left out). Where fewer than 10
-    neighbours agree, or the fit is degenerate, the point stays where it is. `reconstruct`
-    does this on noisy clouds (`denoise`), whatever the normals' origin.
+    Each point's jet is fitted, as a height over the PCA plane of the neighbourhood, to those of
+    its ``k`` nearest neighbours (itself included) whose normal has a cosine of at least
+    ``agreement`` with its own (0, the default: the same side), each weighted by
+    ``exp(-(angle / angle_scale)^2)`` for the angle between the two normals (25 degrees, the
+    default: 0.85 at 10 degrees, 0.24 at 30, 0.04 at 45); the point moves along that plane's
+    normal to the jet's height at it. Only the normals' directions matter (the agreement is
+    signed). Where the weights sum to less than 10, or the fit is degenerate, the point stays
+    where it is. `reconstruct` does this on noisy clouds (`denoise`), whatever the normals'
+    origin.
+
+    A hard cut at 32 degrees (``agreement=0.85, angle_scale=None``, this function's former
+    default) selects neighbours by normals that carry the points' own noise when they are
+    estimated from them, and keeps the noise it should remove: on the 16 noisy clouds of
+    ``bench/reconstruct.py`` the weighting lowered the Chamfer distance with dipole-rs's
+    (refitted, sign-corrected) normals by 4.1% on average (spot at 0.6% noise 9%), with the
+    true normals by 2.4% (see the module notes).
 
     Parameters
     ----------
     points : (n, 3) array_like of float
     normals : (n, 3) array_like of float
-        Oriented normals (they choose each fit's neighbours); zero rows are an error.
+        Oriented normals (they weight each fit's neighbours); zero rows are an error.
     k : int
         Neighbours considered for each fit (3 to n).
     agreement : float, optional
-        Least cosine between two normals for one point to join the other's fit (0.85, the
-        default, is 32 degrees; -1 uses every neighbour).
+        Least cosine between two normals for one point to join the other's fit (0, the
+        default, leaves out only the far side; 0.85 is 32 degrees; -1 uses every neighbour).
+    angle_scale : float or None, optional
+        Angle in degrees (> 0) over which a neighbour's weight falls by ``1/e``; None weighs
+        every agreeing neighbour alike.
 
     Returns
     -------
@@ -416,7 +460,11 @@ def denoise_points(points, normals, k, *, agreement=REFIT_AGREEMENT):
         raise TypeError("denoise_points needs normals (their agreement chooses each fit's neighbours)")
     k = positive_int(k, "k", minimum=3, maximum=max(len(points), 3))
     agreement = _cosine(agreement, "agreement")
-    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, 2, feet=True)
+    if angle_scale is not None:
+        angle_scale = non_negative_float(angle_scale, "angle_scale")
+        if not angle_scale > 0:
+            raise ValueError(f"angle_scale must be positive (degrees) or None, got {angle_scale}")
+    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, 2, feet=True, angle_scale=angle_scale)
 
 
 def _cosine(value, name):
@@ -497,25 +545,32 @@ def _determined(gram, size, rows):
     return rows
 
 
-def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree, feet=False):
+def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree, feet=False, angle_scale=None):
     """`refit_directions` for one block: ``neighbours`` (m, k) indices, ``centres`` and
     ``given`` (m, 3) the block's points and unit normals. With ``feet``, `denoise_points`'s
     instead: the points moved onto their jets (along the PCA normal, to the jet's height at
-    the point), those without a usable fit where they are."""
+    the point), those without a usable fit where they are. ``angle_scale`` (degrees, or None)
+    weights each agreeing neighbour by ``exp(-(angle / angle_scale)^2)``; the counts are then
+    the weights' sums."""
     near = points[neighbours]  # (m, k, 3)
-    mask = np.einsum("mkj,mj->mk", normals[neighbours], given) >= agreement
+    cosines = np.einsum("mkj,mj->mk", normals[neighbours], given)
+    mask = cosines >= agreement
     mask[:, 0] = True  # the point itself
     weight = mask.astype(np.float64)
+    if angle_scale is not None:
+        weight *= np.exp(-(np.arccos(np.clip(cosines, -1.0, 1.0)) / math.radians(angle_scale)) ** 2)
+        weight[:, 0] = 1.0
     count = weight.sum(axis=1)
     centroid = np.einsum("mk,mkj->mj", weight, near) / count[:, None]
-    spread = (near - centroid[:, None]) * weight[..., None]
+    # sqrt: the weights enter the scatter matrix once (they are 0 or 1 without angle_scale)
+    spread = (near - centroid[:, None]) * np.sqrt(weight)[..., None]
     _, frames = np.linalg.eigh(np.einsum("mki,mkj->mij", spread, spread))  # ascending eigenvalues
     plane_normal, minor, major = frames[:, :, 0], frames[:, :, 1], frames[:, :, 2]
     offset = near - centres[:, None]  # the jet is centred on the point
     x = np.einsum("mki,mi->mk", offset, major)
     y = np.einsum("mki,mi->mk", offset, minor)
     z = np.einsum("mki,mi->mk", offset, plane_normal)
-    radius = np.sqrt(np.max((x * x + y * y) * weight, axis=1))
+    radius = np.sqrt(np.max((x * x + y * y) * mask, axis=1))
     safe = np.where(radius > 0, radius, 1.0)[:, None]
     x, y = x / safe, y / safe
     # Monomials by degree (1, x, y, x^2, xy, y^2, then the cubics): the quadratic fit's Gram
@@ -710,7 +765,8 @@ def reconstruct(
     if surface_k is not None:
         normals = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False)
     denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
-    samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, REFIT_AGREEMENT, 2, feet=True)
+    samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
+                                                          angle_scale=DENOISE_ANGLE_SCALE)
     local = (samples - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
