@@ -97,7 +97,19 @@ denoised). On homer and spot at 0.6% noise: a mean-shift of the point's own norm
 its neighbours' before the cut (no gain); a cut by normals fitted over 2 or 4 times the
 neighbours, or by normals fitted again over the moved points (1-2% worse); leaving in place
 the points whose fit kept under 30-50% of the neighbours (within 0.5%). On bumpy-cube, cow and
-fandisk: the screening weight halved or doubled after the new denoising (within 1%).
+fandisk: the screening weight halved or doubled after the new denoising (within 1%). On the 16
+noisy clouds: cubic jets for the projection (0.4% lower on average, but 2-3% higher on fandisk
+and lilium; the ratio 1.110 -> 1.108). On homer, spot, cow, fandisk and cheburashka at both
+noise levels (10 clouds), against the adopted defaults: the projection over 3.5 or 5 times
+the k (0.2% and 4% worse); the normals fitted again over the moved points, over 1 or 2.5
+times the k (within 0.3%); Poisson given PCA normals over the k or 2.5 times the k (4% and
+10% worse: fandisk 11-28%; PCA over the k is 2% better on homer at 0.6% noise, which is why
+Open3D's normals beat dipole-rs's there), the orientation's own jets over the k (4% worse;
+homer 2% better), their mean with the refitted ones (0.6% worse), the refit with the
+projection's angle weights (Gaussian of 25 or 35 degrees, alone or within the 32-degree cut;
+all within 1.3%); for the refit's signs, a vote of the 10 or 20 nearest neighbours where the
+refitted direction turned more than 60 or 45 degrees from the given one (as many wrong signs
+as before: they come in patches).
 
 Measured and left out for the noisy clouds' normals, on 8 of them (homer, cow, cheburashka and
 fandisk at 0.3% and 0.6% noise), against the refit alone: a bilateral filter of the refitted
@@ -666,13 +678,14 @@ def reconstruct(
         ``turn_normals`` is False unless given (the directions are refitted here).
     denoise : bool, optional
         Move the points onto a smooth surface before Poisson (`denoise_points`: each onto its
-        quadratic jet over those of its `refit_k` nearest neighbours whose normal, the one
-        Poisson gets, is within 32 degrees of its own) and pick the default screening weight
-        from the noise left in them. None (default) does it on a noisy cloud (as `refit_k`
-        judges it: `dipole_rs.auto_k` above its clean value) and not on a clean one, whatever
-        the normals' origin (given, refitted or oriented here); True or False forces it. On the
-        benchmark's noisy clouds it lowered the Chamfer distance by about 6% with dipole-rs's
-        normals and 5% with the true ones (see the module notes).
+        quadratic jet over its `refit_k` nearest neighbours on its side, each weighted by
+        ``exp(-(angle / 25 degrees)^2)`` for the angle between its normal, the one Poisson
+        gets, and the point's) and pick the default screening weight from the noise left in
+        them. None (default) does it on a noisy cloud (as `refit_k` judges it:
+        `dipole_rs.auto_k` above its clean value) and not on a clean one, whatever the normals'
+        origin (given, refitted or oriented here); True or False forces it. On the benchmark's
+        noisy clouds it lowered the Chamfer distance by about 10% with dipole-rs's normals and
+        7% with the true ones (see the module notes).
 
     Returns
     -------
