@@ -109,7 +109,13 @@ homer 2% better), their mean with the refitted ones (0.6% worse), the refit with
 projection's angle weights (Gaussian of 25 or 35 degrees, alone or within the 32-degree cut;
 all within 1.3%); for the refit's signs, a vote of the 10 or 20 nearest neighbours where the
 refitted direction turned more than 60 or 45 degrees from the given one (as many wrong signs
-as before: they come in patches).
+as before: they come in patches). On homer, spot and fandisk at 0.6% noise: the projection's
+weights taken from the normals of a first Poisson surface (depth 7 or 8) instead of the refitted
+ones (within 0.1%), or from the larger of the normals' angle and the turn of the normal that
+the point's first jet predicts at the neighbour, fitted again (within 0.1%; the predicted turn
+alone: 15% worse). What still separates the moved points from those the true normals move
+(Poisson with dipole-rs's normals on the true normals' points: 1.056 times the true normals'
+distance on these three, against 1.180 on their own) is not found by any of these.
 
 Measured and left out for the noisy clouds' normals, on 8 of them (homer, cow, cheburashka and
 fandisk at 0.3% and 0.6% noise), against the refit alone: a bilateral filter of the refitted
