@@ -457,10 +457,19 @@ pub fn grow_signs(
 }
 
 /// Pieces of the points in `mask` connected through neighbour edges whose normals are within
-/// `|n_i . n_j| >= parallel` (either end's row makes the edge): `(n,)` labels `0..` numbered
-/// by each piece's smallest index, -1 outside `mask` and for pieces of fewer than `minimum`
-/// points. `neighbours` row-major, `m` columns (the point itself need not be among them).
-pub fn parallel_components(mask: &[bool], neighbours: &[i64], m: usize, unit: &[Vec3], parallel: f64, minimum: usize) -> Result<Vec<i64>> {
+/// `|n_i . n_j| >= parallel` (`signed`: `n_i . n_j >= parallel`, so that opposite normals part
+/// the pieces; either end's row makes the edge): `(n,)` labels `0..` numbered by each piece's
+/// smallest index, -1 outside `mask` and for pieces of fewer than `minimum` points.
+/// `neighbours` row-major, `m` columns (the point itself need not be among them).
+pub fn parallel_components(
+    mask: &[bool],
+    neighbours: &[i64],
+    m: usize,
+    unit: &[Vec3],
+    parallel: f64,
+    minimum: usize,
+    signed: bool,
+) -> Result<Vec<i64>> {
     let n = mask.len();
     if unit.len() != n || neighbours.len() != n * m {
         return Err(DipoleError::InvalidArgument(format!(
@@ -474,7 +483,8 @@ pub fn parallel_components(mask: &[bool], neighbours: &[i64], m: usize, unit: &[
     for i in (0..n).filter(|&i| mask[i]) {
         for &j in &neighbours[i * m..(i + 1) * m] {
             let j = j as usize;
-            if mask[j] && dot(unit[i], unit[j]).abs() >= parallel {
+            let cosine = dot(unit[i], unit[j]);
+            if mask[j] && (if signed { cosine } else { cosine.abs() }) >= parallel {
                 sets.union(i as u32, j as u32);
             }
         }
@@ -503,13 +513,16 @@ mod tests {
         let mask = [true, true, true, true, true, true, true, false];
         // One neighbour a row (the next point), so edges go one way only.
         let neighbours: Vec<i64> = vec![1, 2, 3, 4, 5, 6, 5, 0];
-        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1).unwrap();
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, false).unwrap();
         // 2 is anti-parallel (|cos| counts); 3-4 is not parallel; 4-5-6 are; 7 is masked out.
         assert_eq!(labels, vec![0, 0, 0, 0, 1, 1, 1, -1]);
-        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 4).unwrap();
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 4, false).unwrap();
         assert_eq!(labels, vec![0, 0, 0, 0, -1, -1, -1, -1]);
-        assert!(super::parallel_components(&mask, &neighbours, 1, &unit[..7], 0.7, 1).is_err());
-        assert!(super::parallel_components(&mask, &[1, 2, 3, 4, 5, 6, 5, 8], 1, &unit, 0.7, 1).is_err());
+        // Signed: the anti-parallel 2 parts 0-1 from 3 (and is a piece of its own).
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, true).unwrap();
+        assert_eq!(labels, vec![0, 0, 1, 2, 3, 3, 3, -1]);
+        assert!(super::parallel_components(&mask, &neighbours, 1, &unit[..7], 0.7, 1, false).is_err());
+        assert!(super::parallel_components(&mask, &[1, 2, 3, 4, 5, 6, 5, 8], 1, &unit, 0.7, 1, false).is_err());
     }
 
     use super::*;

@@ -165,10 +165,11 @@ def grow_signs(points: F64, normals: F64, trusted: npt.NDArray[np.bool_], open: 
     the `trusted` neighbours, for the `open` points), or None where it does not apply."""
 
 def parallel_components(
-    mask: npt.NDArray[np.bool_], neighbours: I64, unit: F64, *, parallel: float, minimum: int,
+    mask: npt.NDArray[np.bool_], neighbours: I64, unit: F64, *, parallel: float, minimum: int, signed: bool = False,
 ) -> I64:
     """(n,) labels 0.. of the `mask` pieces joined by neighbour edges with ``|n_i . n_j| >=
-    parallel``, by smallest index; -1 outside `mask` and for pieces under `minimum` points."""
+    parallel`` (`signed`: ``n_i . n_j >= parallel``), by smallest index; -1 outside `mask` and
+    for pieces under `minimum` points."""
 def slope_rows(
     points: F64, unit: F64, neighbours: I64, *, spacing: float, smooth: float, parallel: float, sheet_gap: float,
 ) -> Tuple[npt.NDArray[np.bool_], F64]:

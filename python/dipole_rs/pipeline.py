@@ -71,7 +71,7 @@ class Orientation:
         Counts from the stages: ``points``, ``oriented_points`` (representatives on large
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
         ``global_flip``, ``mean_winding``, ``refine_flips``, ``wall_flips``, ``stack_flips``,
-        ``slope_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
+        ``slope_flips``, ``island_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
         `refine.winding_gradient` turned to the winding number's slope), ``sheet_normals``,
         ``noisy_stack``, ``network`` (whether the ensemble ran: not where own-sheet normals
         replaced the jets, nor on a cloud that is mostly thin walls); and ``implied_hint`` when an open cloud without
@@ -82,8 +82,8 @@ class Orientation:
     timings : dict
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``probe`` (no hint given:
         does the cloud imply one), ``network``, ``propagation``, ``refine``, ``thin walls``,
-        ``stacks``, ``winding slope``, ``winding gradient``, ``transfer``, ``confidence``), in
-        the order they ran.
+        ``stacks``, ``winding slope``, ``winding islands``, ``winding gradient``, ``transfer``,
+        ``confidence``), in the order they ran.
     """
 
     normals: np.ndarray
@@ -865,18 +865,24 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             side = np.where(weak, -side, side)
             agreement = np.where(weak, -agreement, agreement)  # its partners keep their signs
             wall_flips = wall_flips ^ weak
-    slope_flips = turned = None
+    slope_flips = island_flips = turned = None
     if refine and undecided:
         # Last, the pointwise test against the winding number of the whole oriented cloud:
         # single points and narrow strips (the sides and edges of thin parts) that the stages
         # above left facing inward. Not where a hint decides (an open view's winding number
         # is the hint's business), as for the thin walls.
-        from .refine import GRADIENT_AGREEMENT, winding_gradient, winding_slope
+        from .refine import GRADIENT_AGREEMENT, ISLAND_NEIGHBOURS, winding_gradient, winding_islands, winding_slope
 
         with clock("winding slope"):
             out, slope_flips, slope_margin = winding_slope(
                 unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1],
                 theta=SLOPE_THETA, return_margin=True)
+        # Then the regions of a few points to a few dozen that the surface around them
+        # contradicts, each against the winding number of the cloud without it.
+        with clock("winding islands"):
+            out, island_flips, island_margin = winding_islands(
+                unit_points, out, areas=areas, theta=SLOPE_THETA, return_margin=True,
+                neighbours=graph[:, :SLOPE_NEIGHBOURS + 1] if graph.shape[1] > ISLAND_NEIGHBOURS else None)
         # Then the normals that lie far off the winding number's slope (the sides of thin
         # parts, which their fits gave a face's normal) turn to follow it; not given normals
         # (only their signs are chosen) nor the representatives of a large cloud (only their
@@ -903,6 +909,9 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 # set has its margin alone to go by.
                 by_slope = 0.5 + 0.5 * np.clip(slope_margin / SLOPE_SURE_MARGIN, 0.0, 1.0)
                 conf = np.where(slope_flips, by_slope, np.minimum(conf, by_slope))
+                # The islands likewise, by their mean margin.
+                by_island = 0.5 + 0.5 * np.clip(island_margin / SLOPE_SURE_MARGIN, 0.0, 1.0)
+                conf = np.where(island_flips, by_island, np.minimum(conf, by_island))
                 # A turned normal has the field's strength to go by (below 0.9: even the
                 # strongest fields' turns were right 98% of the time); a kept one that the
                 # field backs only loosely is not sure.
@@ -928,6 +937,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "network": bool(network),
         "stack_flips": 0 if side is None else int(stack_flips.sum()),
         "slope_flips": 0 if slope_flips is None else int(slope_flips.sum()),
+        "island_flips": 0 if island_flips is None else int(island_flips.sum()),
         "gradient_turns": 0 if turned is None else int(turned.sum()),
     }
     if implied is not None:

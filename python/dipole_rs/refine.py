@@ -349,6 +349,151 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
 
 
+#: `winding_islands`: islands are the pieces joined by kNN edges (the first `ISLAND_NEIGHBOURS`
+#: of each point's row) whose normals agree within 60 degrees (``cos >=`` `ISLAND_AGREEMENT`),
+#: so that a region signed against the surface around it parts from it; the pieces of at most
+#: `ISLAND_SHARE` of the points are tested, and one flips when the winding number of the rest
+#: of the cloud, a step behind its points less a step ahead, is below ``-ISLAND_MARGIN`` on
+#: average (its normals point up the rest's slope).
+ISLAND_NEIGHBOURS = 10
+ISLAND_AGREEMENT = 0.5
+ISLAND_SHARE = 0.02
+ISLAND_MARGIN = 0.05
+
+
+def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
+                    return_margin=False):
+    """Flip the small regions whose normals point up the winding number of the rest of the cloud.
+
+    `winding_slope` tests points against the winding number of the whole oriented cloud, and
+    does not test those whose neighbours all agree with them: a region of a few dozen points
+    signed against the surface around it keeps its inner points untested, and at its rim its
+    own dipoles, a spacing away, outweigh the rest of the cloud. Here the cloud is cut into
+    islands, the pieces joined by kNN edges whose normals agree within 60 degrees (the first
+    10 neighbours of each point), so that such a region parts from the surface around it;
+    each island of at most 2% of the points is tested against the winding number ``w`` of the
+    cloud *without it* (the whole cloud's less its own dipoles', which is linear in them): a
+    step behind each of its points (along the normal) less a step ahead, averaged over the
+    island. Where that falls below -0.05 the island's normals point up the rest's slope and
+    flip together. The step is `winding_slope`'s (one spacing, less near another sheet). A
+    correctly signed island passes: the rest of the surface around the hole it leaves still
+    has the level fall outward across it.
+
+    On the clouds of ``bench/reconstruct.py`` (8 meshes, 15k points, clean and 0.3% / 0.6%
+    noise), after `orient`'s other stages: 1766 wrong points -> 1600 (bumpy-cube at 0.3%
+    noise 14 -> 0, homer 114 -> 70, cheburashka 138 -> 74; see the module notes of
+    `dipole_rs.pipeline` for the orientation benchmark).
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+    normals : (n, 3) array_like of float
+        Oriented normals (normalised here; zero rows are an error).
+    areas : (n,) array_like of float, optional
+        Area each point stands for (>= 0), as in `refine`.
+    neighbours : (n, m) array_like of int, optional
+        A kNN graph to reuse (each point's nearest neighbours, itself first; m >= 11); built
+        from `k` when omitted.
+    k : int, optional
+        Neighbours searched when `neighbours` is not given (>= 11).
+    softening : float, optional
+        Plummer softening of the winding number, in spacings (the square root of the median
+        area).
+    theta : float, optional
+        Opening angle of the Barnes-Hut tree, in [0, 1).
+    protect : (n,) array_like of bool, optional
+        Points that keep their sign; an island holding one is not flipped.
+    return_margin : bool, optional
+        Also return each point's margin.
+
+    Returns
+    -------
+    normals : (n, 3) float64
+        Unit normals, the flipped islands negated.
+    flips : (n,) bool
+    margin : (n,) float64
+        Only with ``return_margin=True``: the mean over each tested point's island of the rest's
+        winding number behind less ahead, along the returned normals (``inf`` where a point was
+        not tested: its piece is larger than 2% of the cloud).
+
+    Examples
+    --------
+    A sphere with a cap of 40 points turned inward:
+
+    >>> import numpy as np
+    >>> from dipole_rs.refine import winding_islands
+    >>> i = np.arange(4000) + 0.5
+    >>> z = 1 - 2 * i / 4000
+    >>> t = np.pi * (3 - 5 ** 0.5) * i
+    >>> outward = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
+    >>> cap = z > 0.98
+    >>> int(cap.sum())
+    40
+    >>> fixed, flips = winding_islands(outward, np.where(cap[:, None], -outward, outward))
+    >>> bool(np.array_equal(flips, cap)), bool(np.all(np.einsum("ij,ij->i", fixed, outward) > 0))
+    (True, True)
+    """
+    points = as_rows(points, "points")
+    n = len(points)
+    unit = unit_rows(normals, n)
+    k = positive_int(k, "k", minimum=ISLAND_NEIGHBOURS + 1)
+    softening = non_negative_float(softening, "softening")
+    theta = non_negative_float(theta, "theta", below=1.0)
+    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
+    if neighbours is not None and neighbours.shape[1] < ISLAND_NEIGHBOURS + 1:
+        raise ValueError(f"neighbours needs at least {ISLAND_NEIGHBOURS + 1} columns (the point itself first), "
+                         f"got {neighbours.shape[1]}")
+    protected = _protect_mask(protect, n)
+    if not isinstance(return_margin, (bool, np.bool_)):
+        raise TypeError(f"return_margin must be True or False, got {return_margin!r:.60}")
+    flips = np.zeros(n, dtype=bool)
+    margin = np.full(n, np.inf)
+
+    def result(normals, flips, margin):
+        return (normals, flips, margin) if return_margin else (normals, flips)
+
+    if n <= ISLAND_NEIGHBOURS:
+        return result(unit, flips, margin)
+    neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
+    if not spacing > 0:
+        return result(unit, flips, margin)
+    label = _core.parallel_components(np.ones(n, dtype=bool), np.ascontiguousarray(neighbours[:, 1:ISLAND_NEIGHBOURS + 1]),
+                                      unit, parallel=ISLAND_AGREEMENT, minimum=1, signed=True)
+    size = np.bincount(label)
+    tested = np.flatnonzero(size[label] <= ISLAND_SHARE * n)
+    if not len(tested):
+        return result(unit, flips, margin)
+    _, nearest_sheet = _slope_rows(points, unit, neighbours, spacing)
+    step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[tested], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
+    offsets = step[:, None] * unit[tested]
+    ahead, behind = points[tested] + offsets, points[tested] - offsets
+    level = _core.winding_number(np.concatenate([ahead, behind]), points, unit, areas, theta=theta,
+                                 softening=softening * spacing)
+    # Less each island's own dipoles: a lone point's in closed form (its dipole on its own
+    # axis), a larger island's by a tree over its points.
+    eps2 = (softening * spacing) ** 2
+    own = np.where(size[label[tested]] == 1, areas[tested] * step / (4 * np.pi * (step * step + eps2) ** 1.5), 0.0)
+    own_ahead, own_behind = -own, own.copy()
+    islands = label[tested]
+    order = np.argsort(islands, kind="stable")
+    cuts = np.flatnonzero(np.diff(islands[order])) + 1
+    for rows in np.split(order, cuts):
+        if len(rows) == 1:
+            continue
+        members = tested[rows]
+        own_level = _core.winding_number(np.concatenate([ahead[rows], behind[rows]]), points[members], unit[members],
+                                         areas[members], theta=theta, softening=softening * spacing)
+        own_ahead[rows], own_behind[rows] = own_level[:len(rows)], own_level[len(rows):]
+    point_margin = (level[len(tested):] - own_behind) - (level[:len(tested)] - own_ahead)
+    island_margin = np.bincount(islands, weights=point_margin, minlength=len(size)) / np.maximum(size, 1)
+    held = np.zeros(len(size), dtype=bool)
+    held[label[protected]] = True
+    flip_island = (island_margin < -ISLAND_MARGIN) & ~held
+    flips[tested] = flip_island[islands]
+    margin[tested] = np.abs(island_margin[islands]) * np.where(flips[tested] | (island_margin[islands] >= 0), 1.0, -1.0)
+    return result(np.where(flips[:, None], -unit, unit), flips, margin)
+
+
 #: Opening angle of the winding-number trees inside the pipeline's stages (`refine` as the
 #: pipeline calls it, the thin walls' regions, the stacks' trees): 0.8 rather than the public
 #: functions' 0.5. Only the signs of point sets depend on them; with these and propagation's

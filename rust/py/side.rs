@@ -97,9 +97,10 @@ fn grow_signs<'py>(
 }
 
 /// (n,) int64 piece labels of the `mask` points connected through near-parallel neighbour
-/// edges (see `side::parallel_components`): `neighbours` (n, m) int64, `unit` (n, 3).
+/// edges (`signed`: agreeing ones; see `side::parallel_components`): `neighbours` (n, m)
+/// int64, `unit` (n, 3).
 #[pyfunction]
-#[pyo3(signature = (mask, neighbours, unit, *, parallel, minimum))]
+#[pyo3(signature = (mask, neighbours, unit, *, parallel, minimum, signed = false))]
 fn parallel_components<'py>(
     py: Python<'py>,
     mask: PyReadonlyArray1<'py, bool>,
@@ -107,11 +108,12 @@ fn parallel_components<'py>(
     unit: PyReadonlyArray2<'py, f64>,
     parallel: f64,
     minimum: usize,
+    signed: bool,
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
     let unit = rows(&unit, "unit")?;
     let mask = vector(&mask, "mask", unit.len())?;
     let (neighbours, m) = table(&neighbours, "neighbours", unit.len())?;
-    let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum))?;
+    let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum, signed))?;
     Ok(out.into_pyarray(py))
 }
 
