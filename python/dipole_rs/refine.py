@@ -379,10 +379,15 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     correctly signed island passes: the rest of the surface around the hole it leaves still
     has the level fall outward across it.
 
-    On the clouds of ``bench/reconstruct.py`` (8 meshes, 15k points, clean and 0.3% / 0.6%
-    noise), after `orient`'s other stages: 1766 wrong points -> 1600 (bumpy-cube at 0.3%
-    noise 14 -> 0, homer 114 -> 70, cheburashka 138 -> 74; see the module notes of
-    `dipole_rs.pipeline` for the orientation benchmark).
+    As the stage after `winding_slope` in `orient` (``bench/accuracy.py``, 10k points, share
+    outward): noisy-0.3 0.9939 -> 0.9946 (7 of 15 clouds better, none worse), thin-noisy
+    0.9980 -> 0.9984, walls 0.9903 -> 0.9930 (19 of 24 better, none worse), walls-noisy
+    0.9649 -> 0.9652, clean and noisy-0.6 within 0.0001; one cloud lost 0.001 or more
+    (sparse-1k cow, 0.001). On the clouds of ``bench/reconstruct.py`` (8 meshes, 15k points,
+    clean and 0.3% / 0.6% noise): 1766 wrong points -> 1602 (homer at 0.3% noise 114 -> 72,
+    cheburashka 138 -> 74); an island margin of -0.03 or -0.08 instead of -0.05, islands of up
+    to 1% or 5% of the points, or agreement within 45 or 73 degrees changed that total by at
+    most 20.
 
     Parameters
     ----------
