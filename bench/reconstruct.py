@@ -19,6 +19,10 @@ normals:
   the share of normal estimation (jets on noisy points against exact face normals),
 * (b) the true normals (the mesh's face normals at the samples): the best any orientation
   can do with this reconstruction,
+* (b~) the mesh's smooth normals: its vertex normals interpolated over the face at each
+  sample's nearest surface point. The meshes are coarse (5.8k-12k faces for 15k points,
+  adjacent faces 5-11 degrees apart on the organic ones), so the face normals carry facets that a
+  smooth fit to the points cannot see; (a)/(b~) shows how much of (a)/(b) that is,
 * (c) Open3D: PCA normals + Hoppe MST (`orient_normals_consistent_tangent_plane`), with the
   k that dipole-rs picks for the cloud (`auto_k`) for both, as in `accuracy.py`. The MST
   cannot tell inside from outside (its global sign is arbitrary), so Open3D's normals are
@@ -121,6 +125,19 @@ class TrueSurface:
         self.scene = _scene(mesh.vertices, mesh.faces)
         self.samples = _surface_samples(mesh, CHAMFER_SAMPLES, seed)
 
+    def smooth_normals(self, points, face_normals):
+        """(n, 3) the mesh's vertex normals interpolated (barycentric) at the nearest surface
+        point of each of `points`, on the side of `face_normals`."""
+        import open3d as o3d
+
+        nearest = self.scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+        faces = np.asarray(self.mesh.faces)[nearest["primitive_ids"].numpy().astype(np.int64)]
+        uv = nearest["primitive_uvs"].numpy().astype(np.float64)
+        weights = np.c_[1.0 - uv.sum(axis=1), uv]
+        normals = np.einsum("ik,ikj->ij", weights, np.asarray(self.mesh.vertex_normals)[faces])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        return normals * np.where(np.einsum("ij,ij->i", normals, face_normals) < 0, -1.0, 1.0)[:, None]
+
     def chamfer(self, reconstruction, seed):
         """``(symmetric, reconstruction -> truth, truth -> reconstruction)``, each a mean
         distance relative to the true bounding-box diagonal."""
@@ -185,6 +202,8 @@ def evaluate(args):
             row["dipole_signs_fixed"] = run_case(points, oriented * signs[:, None], truth, chamfer_seed, args.threads,
                                                  refit_normals=True)
             row["truth"] = run_case(points, true_normals, truth, chamfer_seed, args.threads)
+            row["truth_smooth"] = run_case(points, truth.smooth_normals(points, true_normals), truth, chamfer_seed,
+                                           args.threads)
             row["dipole_fixed_weight"] = run_case(points, oriented, truth, chamfer_seed, args.threads,
                                                   point_weight=FIXED_POINT_WEIGHT, denoise=False)
             row["truth_fixed_weight"] = run_case(points, true_normals, truth, chamfer_seed, args.threads,
@@ -204,6 +223,8 @@ def evaluate(args):
             row["open3d"] = best
             if "chamfer" in row["dipole"] and "chamfer" in row["truth"]:
                 row["ratio_truth"] = row["dipole"]["chamfer"] / row["truth"]["chamfer"]
+            if "chamfer" in row["dipole"] and "chamfer" in row["truth_smooth"]:
+                row["ratio_smooth_truth"] = row["dipole"]["chamfer"] / row["truth_smooth"]["chamfer"]
             if "chamfer" in row["dipole_signs_fixed"] and "chamfer" in row["truth"]:
                 row["ratio_signs_fixed_truth"] = row["dipole_signs_fixed"]["chamfer"] / row["truth"]["chamfer"]
             if "chamfer" in row["dipole"] and "chamfer" in row["open3d"]:
@@ -222,7 +243,7 @@ def _c(result):
 
 def _progress_line(row):
     return (f"{row['name']:>12s} {row['condition']:<10s} k={row['k']:<3d} dipole {_c(row['dipole'])} "
-            f"signs-fixed {_c(row['dipole_signs_fixed'])} truth {_c(row['truth'])} open3d {_c(row['open3d'])} (x1e-3 of the diagonal) "
+            f"signs-fixed {_c(row['dipole_signs_fixed'])} truth {_c(row['truth'])} smooth truth {_c(row['truth_smooth'])} open3d {_c(row['open3d'])} (x1e-3 of the diagonal) "
             f"ratio {fmt(row.get('ratio_truth'), 3)} (weight {fmt(row['dipole'].get('point_weight'), 2)}); "
             f"weight {FIXED_POINT_WEIGHT:g}: dipole {_c(row['dipole_fixed_weight'])} truth {_c(row['truth_fixed_weight'])} "
             f"ratio {fmt(row.get('ratio_truth_fixed_weight'), 3)}")
@@ -231,6 +252,7 @@ def _progress_line(row):
 def summarise(rows):
     ratios = [r["ratio_truth"] for r in rows if "ratio_truth" in r]
     fixed_ratios = [r["ratio_signs_fixed_truth"] for r in rows if "ratio_signs_fixed_truth" in r]
+    smooth_ratios = [r["ratio_smooth_truth"] for r in rows if "ratio_smooth_truth" in r]
     fixed_weight_ratios = [r["ratio_truth_fixed_weight"] for r in rows if "ratio_truth_fixed_weight" in r]
     dipole_chamfers = [r["dipole"]["chamfer"] for r in rows if "chamfer" in r["dipole"]]
     dipole_fixed_weight_chamfers = [r["dipole_fixed_weight"]["chamfer"] for r in rows
@@ -244,6 +266,8 @@ def summarise(rows):
             by_condition[cond] = {
                 "dipole": float(np.mean([r["dipole"]["chamfer"] for r in sub])),
                 "truth": float(np.mean([r["truth"]["chamfer"] for r in sub])),
+                "truth_smooth": float(np.mean([r["truth_smooth"]["chamfer"] for r in sub if "chamfer" in r["truth_smooth"]])),
+                "ratio_smooth_truth": float(np.mean([r["ratio_smooth_truth"] for r in sub if "ratio_smooth_truth" in r])),
                 "signs_fixed": float(np.mean([r["dipole_signs_fixed"]["chamfer"] for r in sub
                                               if "chamfer" in r["dipole_signs_fixed"]])),
                 "open3d": float(np.mean([r["open3d"]["chamfer"] for r in sub if "chamfer" in r["open3d"]])),
@@ -259,6 +283,7 @@ def summarise(rows):
         "mean_ratio_truth": float(np.mean(ratios)) if ratios else None,
         "max_ratio_truth": float(np.max(ratios)) if ratios else None,
         "mean_ratio_signs_fixed_truth": float(np.mean(fixed_ratios)) if fixed_ratios else None,
+        "mean_ratio_smooth_truth": float(np.mean(smooth_ratios)) if smooth_ratios else None,
         "mean_ratio_truth_fixed_weight": float(np.mean(fixed_weight_ratios)) if fixed_weight_ratios else None,
         "mean_dipole_chamfer": float(np.mean(dipole_chamfers)) if dipole_chamfers else None,
         "mean_dipole_chamfer_fixed_weight": (float(np.mean(dipole_fixed_weight_chamfers))
@@ -273,7 +298,8 @@ def summarise(rows):
     }
 
 
-COND_HEADERS = ["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(c) Open3D", "(a)/(b)",
+COND_HEADERS = ["", "(a) dipole-rs", "(a') signs fixed", "(b) truth", "(b~) smooth truth", "(c) Open3D", "(a)/(b)",
+                "(a)/(b~)",
                 f"(a) weight {FIXED_POINT_WEIGHT:g}", f"(b) weight {FIXED_POINT_WEIGHT:g}",
                 f"(a)/(b) weight {FIXED_POINT_WEIGHT:g}"]
 
@@ -283,22 +309,22 @@ def _milli(x):
 
 
 def markdown(rows, summary, args, env):
-    headers = ["mesh", "condition", "k", "(a) dipole-rs normals", "(a') signs fixed", "(b) true normals", "(c) Open3D normals + MST",
-               "(a)/(b)", "(a)/(c)", "screening weight", f"(a) weight {FIXED_POINT_WEIGHT:g}",
+    headers = ["mesh", "condition", "k", "(a) dipole-rs normals", "(a') signs fixed", "(b) true normals",
+               "(b~) smooth true normals", "(c) Open3D normals + MST", "(a)/(b)", "(a)/(b~)", "(a)/(c)", "screening weight", f"(a) weight {FIXED_POINT_WEIGHT:g}",
                f"(b) weight {FIXED_POINT_WEIGHT:g}", "dipole-rs outward", "Poisson time (a)"]
     table = []
     for r in rows:
         name = r["name"] + (" †" if r["held_out"] else "") + ("" if r["closed"] else " (open)")
         table.append([name, r["condition"], r["k"], _c(r["dipole"]), _c(r["dipole_signs_fixed"]), _c(r["truth"]),
-                      _c(r["open3d"]),
-                      fmt(r.get("ratio_truth"), 3), fmt(r.get("ratio_open3d"), 3),
+                      _c(r["truth_smooth"]), _c(r["open3d"]),
+                      fmt(r.get("ratio_truth"), 3), fmt(r.get("ratio_smooth_truth"), 3), fmt(r.get("ratio_open3d"), 3),
                       fmt(r["dipole"].get("point_weight"), 2), _c(r["dipole_fixed_weight"]), _c(r["truth_fixed_weight"]),
                       fmt(r["dipole"].get("outward"), 4), fmt_seconds(r["dipole"].get("poisson_seconds"))])
     cond_table = []
     for cond, s in summary["by_condition"].items():
         cond_table.append([f"**mean {cond}**", fmt(s["dipole"] * 1e3, 3), fmt(s["signs_fixed"] * 1e3, 3),
-                           fmt(s["truth"] * 1e3, 3),
-                           fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3),
+                           fmt(s["truth"] * 1e3, 3), fmt(s["truth_smooth"] * 1e3, 3),
+                           fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3), fmt(s["ratio_smooth_truth"], 3),
                            fmt(s["dipole_fixed_weight"] * 1e3, 3), fmt(s["truth_fixed_weight"] * 1e3, 3),
                            fmt(s["ratio_truth_fixed_weight"], 3)])
     ratio_line = (f"Mean (a)/(b) over the {summary['clouds']} clouds: **{fmt(summary['mean_ratio_truth'], 3)}** "
@@ -306,7 +332,9 @@ def markdown(rows, summary, args, env):
                   f"worst cloud {fmt(summary['max_ratio_truth'], 3)}); with dipole-rs's normals but every sign "
                   f"set from the truth (a') it is {fmt(summary['mean_ratio_signs_fixed_truth'], 3)}: that much of the "
                   "gap is normal estimation (smooth jets on noisy points against exact face normals), not "
-                  "orientation. dipole-rs beats Open3D's pipeline on "
+                  "orientation. Against the meshes' smooth normals (b~), their vertex normals interpolated over "
+                  f"each face, (a)/(b~) is {fmt(summary['mean_ratio_smooth_truth'], 3)}: the face normals of (b) "
+                  "carry the facets of these coarse meshes, which no smooth fit to the points sees. dipole-rs beats Open3D's pipeline on "
                   f"**{summary['noisy_better_than_open3d']} of {summary['noisy_clouds']}** noisy clouds (target: all; "
                   f"{'met' if summary['target_open3d_met'] else 'missed: ' + ', '.join(summary['noisy_not_better'])}). "
                   f"The screening weight chosen from the noise (`default_point_weight`), the refit of "
@@ -331,7 +359,9 @@ def markdown(rows, summary, args, env):
              "with `refit_normals=True` (as `reconstruct(points)` does: the directions refitted with jets over the neighbours whose "
              "normals are within 32 degrees: quadratic jets over 2.5x `auto_k` of them on a noisy cloud, cubic "
              "ones over 1.25x on a clean one, the signs kept); (a') the same normals, each sign set to agree with the "
-             "true normal; (b) the mesh's face normals at the samples; (c) Open3D "
+             "true normal; (b) the mesh's face normals at the samples; (b~) its vertex normals (trimesh's, "
+             "from the faces around each vertex) interpolated at each sample's nearest surface point, on the side "
+             "of the face normal; (c) Open3D "
              "PCA normals + `orient_normals_consistent_tangent_plane`, both with the k dipole-rs picks (`auto_k`): "
              "the MST's global sign is arbitrary, so both signs were reconstructed and the better mesh is shown. "
              "† held-out mesh (never used in training); (open): the true mesh is not closed.")
