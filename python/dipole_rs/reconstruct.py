@@ -116,6 +116,28 @@ the point's first jet predicts at the neighbour, fitted again (within 0.1%; the 
 alone: 15% worse). What still separates the moved points from those the true normals move
 (Poisson with dipole-rs's normals on the true normals' points: 1.056 times the true normals'
 distance on these three, against 1.180 on their own) is not found by any of these.
+On homer, spot, cow, fandisk and cheburashka at both noise levels (10 clouds, every sign set
+from the truth), measured and left out: a Gaussian weight by distance in the projection,
+``exp(-d^2 / (h r)^2)`` for the distance d and the farthest neighbour's r, over 2.5 or 4 times
+the k (h = 0.35-0.7 over 2.5 times: 2-13% worse; h = 0.7 over 4 times: 1.9% better with
+dipole-rs's normals, but 2.6% with the true ones and with Open3D's (homer at 0.6% noise 1.430
+against dipole-rs's 1.472; spot 1.179 against 1.195), so both targets of the bench move away;
+h = 0.6-1.0 over 4-6 times: within 0.5% of that); the projection's weights taken from PCA
+normals over the k (2.3% worse; homer at 0.6% noise 1.5% better, fandisk 6% worse), from those
+where they lie within 20 or 30 degrees of the refitted ones (1.1% and 1.5% worse), from the
+mean of the two (0.7% worse) or from quadratic jets over the k (1.3% worse); the normals for
+Poisson from a weighted plane fit (PCA within the 32-degree cut) over 1, 1.5 or 2.5 times the
+k (within 0.3%; homer at 0.6% noise 1.9% better with the fit over the k, spot and
+cheburashka 1-2% worse).
+
+What the true normals of ``bench/reconstruct.py`` hold that no fit to the points can: they are
+the meshes' face normals, and the meshes are coarse (5.8k-12k faces for 15k points; adjacent
+faces 5-11 degrees apart on spot, cow and homer). With the meshes' smooth normals instead (their
+vertex normals interpolated over each face at the sample) the clean clouds' reconstructions
+were 0-10% worse than with the face normals (spot 0.153 against 0.141, cow 0.308 against
+0.279), and dipole-rs's refitted normals with every sign fixed came out at 0.990 times the
+smooth normals' distance on average (1.044 times the face normals'): on a clean cloud what
+remains of the ratio to the true normals is the facets. The bench reports that column, (b~).
 
 Measured and left out for the noisy clouds' normals, on 8 of them (homer, cow, cheburashka and
 fandisk at 0.3% and 0.6% noise), against the refit alone: a bilateral filter of the refitted
