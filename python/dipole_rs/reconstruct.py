@@ -129,6 +129,12 @@ mean of the two (0.7% worse) or from quadratic jets over the k (1.3% worse); the
 Poisson from a weighted plane fit (PCA within the 32-degree cut) over 1, 1.5 or 2.5 times the
 k (within 0.3%; homer at 0.6% noise 1.9% better with the fit over the k, spot and
 cheburashka 1-2% worse).
+Remeasured with the angle-weighted projection (its neighbours kept at 2.5 times the k), on the
+16 noisy clouds with the orientation's own signs: the refit over 2, 3 or 3.5 times the k
+(0.3% worse, 0.1% better, within 0.05%) and its agreement within 26 or 37 degrees instead of 32
+(cos 0.9: 0.7% worse; cos 0.8: within 0.05%, homer at 0.6% noise 1.7% better, cheburashka at
+0.3% 1.7% worse); none adopted: such changes are below what 16 clouds tell apart from fitting
+them.
 
 What the true normals of ``bench/reconstruct.py`` hold that no fit to the points can: they are
 the meshes' face normals, and the meshes are coarse (5.8k-12k faces for 15k points; adjacent
