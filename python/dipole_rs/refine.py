@@ -313,16 +313,10 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     >>> bool(np.array_equal(flips, wrong)), bool(np.all(np.einsum("ij,ij->i", fixed, outward) > 0))
     (True, True)
     """
-    points = as_rows(points, "points")
+    points, unit, k, softening, theta, areas, neighbours, protected = _winding_stage_inputs(
+        points, normals, areas, neighbours, k, softening, theta, protect, min_k=2)
     n = len(points)
-    unit = unit_rows(normals, n)
-    k = positive_int(k, "k", minimum=2)
-    softening = non_negative_float(softening, "softening")
-    theta = non_negative_float(theta, "theta", below=1.0)
-    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
-    protected = _protect_mask(protect, n)
-    if not isinstance(return_margin, (bool, np.bool_)):
-        raise TypeError(f"return_margin must be True or False, got {return_margin!r:.60}")
+    _check_flag(return_margin, "return_margin")
     flips = np.zeros(n, dtype=bool)
 
     def result(normals, flips, margin):
@@ -338,12 +332,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     candidates = np.flatnonzero(tested)
     margin = np.full(n, np.inf)
     if len(candidates):
-        step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[candidates], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
-        offsets = step[:, None] * unit[candidates]
-        # One tree for both query sets.
-        level = _core.winding_number(
-            np.concatenate([points[candidates] + offsets, points[candidates] - offsets]), points, unit, areas,
-            theta=theta, softening=softening * spacing)
+        level, _ = _ahead_and_behind(points, unit, areas, candidates, nearest_sheet, spacing, theta, softening)
         margin[candidates] = level[len(candidates):] - level[:len(candidates)]
     flips = margin < 0
     return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
@@ -438,19 +427,13 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     >>> bool(np.array_equal(flips, cap)), bool(np.all(np.einsum("ij,ij->i", fixed, outward) > 0))
     (True, True)
     """
-    points = as_rows(points, "points")
+    points, unit, k, softening, theta, areas, neighbours, protected = _winding_stage_inputs(
+        points, normals, areas, neighbours, k, softening, theta, protect, min_k=ISLAND_NEIGHBOURS + 1)
     n = len(points)
-    unit = unit_rows(normals, n)
-    k = positive_int(k, "k", minimum=ISLAND_NEIGHBOURS + 1)
-    softening = non_negative_float(softening, "softening")
-    theta = non_negative_float(theta, "theta", below=1.0)
-    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
     if neighbours is not None and neighbours.shape[1] < ISLAND_NEIGHBOURS + 1:
         raise ValueError(f"neighbours needs at least {ISLAND_NEIGHBOURS + 1} columns (the point itself first), "
                          f"got {neighbours.shape[1]}")
-    protected = _protect_mask(protect, n)
-    if not isinstance(return_margin, (bool, np.bool_)):
-        raise TypeError(f"return_margin must be True or False, got {return_margin!r:.60}")
+    _check_flag(return_margin, "return_margin")
     flips = np.zeros(n, dtype=bool)
     margin = np.full(n, np.inf)
 
@@ -469,11 +452,9 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     if not len(tested):
         return result(unit, flips, margin)
     _, nearest_sheet = _slope_rows(points, unit, neighbours, spacing)
-    step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[tested], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
-    offsets = step[:, None] * unit[tested]
-    ahead, behind = points[tested] + offsets, points[tested] - offsets
-    level = _core.winding_number(np.concatenate([ahead, behind]), points, unit, areas, theta=theta,
-                                 softening=softening * spacing)
+    level, step = _ahead_and_behind(points, unit, areas, tested, nearest_sheet, spacing, theta, softening)
+    ahead = points[tested] + step[:, None] * unit[tested]
+    behind = points[tested] - step[:, None] * unit[tested]
     # Less each island's own dipoles: a lone point's in closed form (its dipole on its own
     # axis), a larger island's by a tree over its points.
     eps2 = (softening * spacing) ** 2
@@ -603,19 +584,13 @@ def winding_gradient(points, normals, *, areas=None, neighbours=None, k=20, soft
     >>> bool(np.all(fixed[-78:, 0] * sides[:, 0] > 0.5)), bool(turned[:2 * len(x)].any())
     (True, False)
     """
-    points = as_rows(points, "points")
+    points, unit, k, softening, theta, areas, neighbours, protected = _winding_stage_inputs(
+        points, normals, areas, neighbours, k, softening, theta, protect, min_k=2)
     n = len(points)
-    unit = unit_rows(normals, n)
-    k = positive_int(k, "k", minimum=2)
-    softening = non_negative_float(softening, "softening")
-    theta = non_negative_float(theta, "theta", below=1.0)
     agreement = non_negative_float(agreement, "agreement")
     if agreement > 1:
         raise ValueError(f"agreement must lie in [0, 1], got {agreement}")
-    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
-    protected = _protect_mask(protect, n)
-    if not isinstance(return_field, (bool, np.bool_)):
-        raise TypeError(f"return_field must be True or False, got {return_field!r:.60}")
+    _check_flag(return_field, "return_field")
     turned = np.zeros(n, dtype=bool)
     measured, cosine = np.full(n, np.nan), np.full(n, np.nan)
 
@@ -655,6 +630,37 @@ SOFTENING_PER_NOISE = 4.0
 #: Residual charges ``|w_i - m|`` under this are left out of the Coulomb field (speed).
 COULOMB_FLOOR = 0.05
 SOFTENING_RANGE = (0.5, 2.0)
+
+
+def _ahead_and_behind(points, unit, areas, rows, nearest_sheet, spacing, theta, softening):
+    """The winding number of the cloud a step ahead of each of the points `rows` (along its
+    normal), then a step behind each (one tree for both: ``(2 m,)``), and the steps ``(m,)``:
+    one spacing, or `SLOPE_GAP_SHARE` of the distance to the nearest other sheet, at least
+    `SLOPE_MIN_STEP` spacings."""
+    step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[rows], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
+    offsets = step[:, None] * unit[rows]
+    level = _core.winding_number(np.concatenate([points[rows] + offsets, points[rows] - offsets]), points, unit,
+                                 areas, theta=theta, softening=softening * spacing)
+    return level, step
+
+
+def _winding_stage_inputs(points, normals, areas, neighbours, k, softening, theta, protect, min_k):
+    """The arguments the winding-number stages (`winding_slope`, `winding_islands`,
+    `winding_gradient`) share, checked: ``(points, unit normals, k, softening, theta, areas,
+    neighbours, protected)``, the last three None or arrays (`_checked_areas_and_graph`)."""
+    points = as_rows(points, "points")
+    n = len(points)
+    unit = unit_rows(normals, n)
+    k = positive_int(k, "k", minimum=min_k)
+    softening = non_negative_float(softening, "softening")
+    theta = non_negative_float(theta, "theta", below=1.0)
+    areas, neighbours = _checked_areas_and_graph(areas, neighbours, n)
+    return points, unit, k, softening, theta, areas, neighbours, _protect_mask(protect, n)
+
+
+def _check_flag(value, name):
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r:.60}")
 
 
 def _protect_mask(protect, n):
