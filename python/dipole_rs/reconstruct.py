@@ -135,6 +135,10 @@ Remeasured with the angle-weighted projection (its neighbours kept at 2.5 times 
 (cos 0.9: 0.7% worse; cos 0.8: within 0.05%, homer at 0.6% noise 1.7% better, cheburashka at
 0.3% 1.7% worse); none adopted: such changes are below what 16 clouds tell apart from fitting
 them.
+The orientation's last sign tests (`refine.winding_islands`, then `refine.winding_slope`)
+run again on the refitted normals, whose directions at the rims of thin parts differ from the
+orientation's: 2% fewer points facing inward over the 24 clouds, the Chamfer distance within
+0.2% (8 noisy clouds of cow, homer, cheburashka and fandisk).
 
 What the true normals of ``bench/reconstruct.py`` hold that no fit to the points can: they are
 the meshes' face normals, and the meshes are coarse (5.8k-12k faces for 15k points; adjacent
