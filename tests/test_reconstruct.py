@@ -197,6 +197,25 @@ def test_refit_k_and_degree():
             function(noisy[:, :2])
 
 
+def test_noise_below_auto_ks_growth_still_counts_as_noisy():
+    # 0.018 of a radius-1 sphere of 3000 points is ~0.22 spacings: auto_k has not grown (it
+    # does from ~0.27), but the noise decides the refit and the denoising.
+    points, normals = _noisy_sphere(0.018)
+    assert dipole_rs.auto_k(points) == 20
+    assert reconstruct_module.noise_in_spacings(points) >= reconstruct_module.NOISY_NOISE
+    assert reconstruct_module.refit_k(points) == 50 and reconstruct_module.refit_degree(points) == 2
+    default = dipole_rs.reconstruct(points, normals, depth=6)
+    assert default.metadata["denoise_k"] == 50
+    raw = dipole_rs.reconstruct(points, normals, depth=6, denoise=False)
+
+    def error(mesh):
+        return np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).mean()
+
+    assert error(default) < error(raw)
+    barely, _ = _noisy_sphere(0.005)  # ~0.06 spacings: clean settings
+    assert reconstruct_module.refit_degree(barely) == 3
+
+
 def test_refit_normals_keeps_signs_and_smooths_directions():
     points, truth = _noisy_sphere(0.03)
     k = dipole_rs.auto_k(points)

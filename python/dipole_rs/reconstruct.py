@@ -179,6 +179,20 @@ the cubic refit: dipole-rs's fell by 0-19%, 6.6% on average, the true normals' b
 so their ratio rose from 1.062 to 1.072); depth 7 or 9 instead of 8 on the noisy clouds: within
 2% either way.
 
+Which clouds get the noisy settings (the quadratic refit over 2.5 times the k, the denoising)
+was first decided by `dipole_rs.auto_k` alone (above its clean value), which grows only from
+about 0.27 spacings of noise: clouds at 0.1-0.25% noise of the diagonal (0.11-0.27 spacings)
+were treated as clean. Measured on 7 meshes (homer, cow, teapot, spot, fandisk, 3holes at
+0.05-0.25% noise with the tenfold density change, 15k points), the noisy settings against the
+clean ones: from 0.15 spacings on better on every cloud with dipole-rs's normals (0.68-0.99
+times the distance; 3holes at 0.25% noise 0.706, teapot at 0.15% 0.682, cow at 0.154 spacings
+0.992) and with the true ones (0.75-1.00); below that better on all but cow (0.067-0.137
+spacings: 0.71-0.96, cow at 0.097 and 0.126 spacings 1.22 and 1.09 times, its ears and legs
+rounded). So a cloud measuring 0.15 spacings or more (`NOISY_NOISE`) is noisy too; the clouds
+of ``bench/reconstruct.py`` measure under 0.05 or over 0.27 and keep their settings. On 3holes
+at 0.3% noise (0.268 spacings, auto_k 20) the distance with dipole-rs's normals fell from
+0.966 to 0.678.
+
 Measured for the noisy clouds' refit and left out, each on 12 noisy clouds (6 meshes, 0.3% and
 0.6% noise) against the ratio of 1.196 of the adopted refit: Gaussian weights over 4 times the
 k (1.198); Tukey reweighting by the jet's residuals, two passes (1.207); 3.5 or 5 times the k
@@ -243,6 +257,11 @@ _REFIT_BLOCK = 4096
 #: with its margin): bounds the kNN array at about leaf x k x 8 bytes (31 MB at k = 120)
 #: instead of n x k x 8 (1 GB at a million points).
 _KNN_LEAF = 32768
+#: A cloud whose `noise_in_spacings` measures at least this is noisy for the refit and the
+#: denoising even where `dipole_rs.auto_k` stays at its clean value (it grows from about 0.27
+#: spacings on). Clean clouds measure 0.002-0.05; see the module notes for what the noisy
+#: settings gained from 0.15 on (and cost below it on cow).
+NOISY_NOISE = 0.15
 #: Neighbours of the noise estimate, and at most this many points sampled for it (as in the
 #: core's `auto_k`, so both see the same noise).
 _NOISE_K, _NOISE_SAMPLE = 10, 20_000
@@ -348,7 +367,8 @@ def refit_k(points):
 
     ``round(2.5 * k)`` on a noisy cloud and ``round(1.25 * k)`` on a clean one, for
     ``k = dipole_rs.auto_k(points)`` (a cloud is noisy when k is above its clean value,
-    ``clip(n // 100, 10, 20)``: k grows with the noise), at least 10 and at most the point
+    ``clip(n // 100, 10, 20)``: k grows with the noise, or when `noise_in_spacings` measures
+    0.15 or more, where k has not grown yet), at least 10 and at most the point
     count. Each fit uses only the neighbours whose given normal agrees with the point's (see
     `reconstruct`'s `refit_normals`), so the wider noisy neighbourhoods stop at sharp edges.
 
@@ -366,7 +386,8 @@ def refit_k(points):
 def refit_degree(points):
     """Jet degree `reconstruct` refits estimated normals with: 2 on a noisy cloud, 3 on a clean one.
 
-    The cloud is noisy as `refit_k` judges it (`dipole_rs.auto_k` above its clean value). On a
+    The cloud is noisy as `refit_k` judges it (`dipole_rs.auto_k` above its clean value, or
+    `noise_in_spacings` at least 0.15). On a
     noisy cloud a cubic fits the noise (worse directions over 2.5-6 times the neighbours than
     the quadratic); on a clean one it follows changing curvature that the quadratic rounds.
 
@@ -383,12 +404,13 @@ def refit_degree(points):
 
 def _refit_settings(points):
     """``(k, degree, noisy)`` for validated ``(n, 3)`` points: `refit_k`, `refit_degree`, and
-    whether the cloud is noisy (`dipole_rs.auto_k` above its clean value)."""
+    whether the cloud is noisy (`dipole_rs.auto_k` above its clean value, or
+    `noise_in_spacings` at least `NOISY_NOISE`)."""
     from .pipeline import auto_k
 
     k = auto_k(points)
     clean_k = int(np.clip(len(points) // 100, 10, 20))
-    noisy = k > clean_k
+    noisy = k > clean_k or noise_in_spacings(points) >= NOISY_NOISE
     scale = NOISY_REFIT_SCALE if noisy else CLEAN_REFIT_SCALE
     degree = NOISY_REFIT_DEGREE if noisy else CLEAN_REFIT_DEGREE
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy
@@ -720,7 +742,8 @@ def reconstruct(
         ``exp(-(angle / 25 degrees)^2)`` for the angle between its normal, the one Poisson
         gets, and the point's) and pick the default screening weight from the noise left in
         them. None (default) does it on a noisy cloud (as `refit_k` judges it:
-        `dipole_rs.auto_k` above its clean value) and not on a clean one, whatever the normals'
+        `dipole_rs.auto_k` above its clean value, or `noise_in_spacings` at least 0.15) and not
+        on a clean one, whatever the normals'
         origin (given, refitted or oriented here); True or False forces it. On the benchmark's
         noisy clouds it lowered the Chamfer distance by about 10% with dipole-rs's normals and
         7% with the true ones (see the module notes).
