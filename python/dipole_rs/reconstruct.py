@@ -366,10 +366,10 @@ def refit_k(points):
     """Neighbours `reconstruct` refits estimated normals with.
 
     ``round(2.5 * k)`` on a noisy cloud and ``round(1.25 * k)`` on a clean one, for
-    ``k = dipole_rs.auto_k(points)`` (a cloud is noisy when k is above its clean value,
-    ``clip(n // 100, 10, 20)``: k grows with the noise, or when `noise_in_spacings` measures
-    0.15 or more, where k has not grown yet), at least 10 and at most the point
-    count. Each fit uses only the neighbours whose given normal agrees with the point's (see
+    ``k = dipole_rs.auto_k(points)``, at least 10 and at most the point count. A cloud is
+    noisy when k is above its clean value, ``clip(n // 100, 10, 20)`` (k grows with the
+    noise), or when `noise_in_spacings` measures 0.15 or more (where k has not grown yet).
+    Each fit uses only the neighbours whose given normal agrees with the point's (see
     `reconstruct`'s `refit_normals`), so the wider noisy neighbourhoods stop at sharp edges.
 
     Parameters
@@ -743,8 +743,8 @@ def reconstruct(
         gets, and the point's) and pick the default screening weight from the noise left in
         them. None (default) does it on a noisy cloud (as `refit_k` judges it:
         `dipole_rs.auto_k` above its clean value, or `noise_in_spacings` at least 0.15) and not
-        on a clean one, whatever the normals'
-        origin (given, refitted or oriented here); True or False forces it. On the benchmark's
+        on a clean one, whatever the normals' origin (given, refitted or oriented here); True
+        or False forces it. On the benchmark's
         noisy clouds it lowered the Chamfer distance by about 10% with dipole-rs's normals and
         7% with the true ones (see the module notes).
 
