@@ -40,6 +40,8 @@ mesh's bounding-box diagonal.
 
     python bench/reconstruct.py              # 8 meshes x 3 conditions, 15k points
     python bench/reconstruct.py --quick      # 3 meshes x 2 conditions, 5k points
+    python bench/reconstruct.py --conditions noisy-0.15 --name reconstruct-low-noise
+                                             # 8 meshes at 0.15% noise (not in the targets)
 """
 
 from __future__ import annotations
@@ -61,6 +63,11 @@ MESHES = ("bumpy-cube", "cow", "fandisk", "homer", "spot", "cheburashka", "face"
 QUICK_MESHES = ("cow", "face", "fandisk")
 CONDITIONS = ("clean", "noisy-0.3", "noisy-0.6")
 QUICK_CONDITIONS = ("clean", "noisy-0.6")
+#: Conditions run only when asked for (``--conditions``), outside the default set and its
+#: targets: ``name -> (noise, density ratio)``. 0.15% noise measures 0.18-0.22 spacings, where
+#: `dipole_rs.auto_k` has not grown yet and `reconstruct.NOISY_NOISE` decides.
+EXTRA_CONDITIONS = {"noisy-0.15": (0.0015, 10.0)}
+ALL_CONDITIONS = {**common.CONDITIONS, **EXTRA_CONDITIONS}
 CHAMFER_SAMPLES = 50_000
 TARGET_RATIO = 1.10
 #: The screening weight of the "old settings" columns (PoissonRecon's default).
@@ -70,7 +77,8 @@ FIXED_POINT_WEIGHT = 4.0
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--meshes", help=f"comma-separated mesh stems (default: {','.join(MESHES)})")
-    ap.add_argument("--conditions", help=f"comma-separated, from {','.join(CONDITIONS)} (default: all)")
+    ap.add_argument("--conditions", help=f"comma-separated, from {','.join(ALL_CONDITIONS)} "
+                                         f"(default: {','.join(CONDITIONS)})")
     ap.add_argument("--n", type=int, default=15_000, help="points per cloud (default 15000)")
     ap.add_argument("--threads", type=int, default=1,
                     help="PoissonRecon threads (default 1: steadier times on a shared machine)")
@@ -87,9 +95,9 @@ def parse_args(argv=None):
             args.n = 5_000
     args.meshes = args.meshes.split(",") if args.meshes else list(MESHES)
     args.conditions = args.conditions.split(",") if args.conditions else list(CONDITIONS)
-    bad = [c for c in args.conditions if c not in common.CONDITIONS]
+    bad = [c for c in args.conditions if c not in ALL_CONDITIONS]
     if bad:
-        ap.error(f"unknown conditions {bad}; choose from {list(common.CONDITIONS)}")
+        ap.error(f"unknown conditions {bad}; choose from {list(ALL_CONDITIONS)}")
     args.name = args.name or ("reconstruct-quick" if args.quick else "reconstruct")
     return args
 
@@ -186,7 +194,7 @@ def evaluate(args):
         mesh = common.load_mesh(name)
         truth = TrueSurface(mesh, common.stable_seed(name, "truth-samples", base=args.seed))
         for cond in args.conditions:
-            noise, density = common.CONDITIONS[cond]
+            noise, density = ALL_CONDITIONS[cond]
             seed = common.stable_seed(name, cond, args.n, base=args.seed)
             points, true_normals = common.cloud(mesh, args.n, noise, density, seed)
             k = dipole_rs.auto_k(points)
@@ -260,7 +268,7 @@ def summarise(rows):
     noisy = [r for r in rows if r["condition"] != "clean"]
     noisy_better = [r for r in noisy if r.get("ratio_open3d", np.inf) < 1]
     by_condition = {}
-    for cond in CONDITIONS:
+    for cond in dict.fromkeys(r["condition"] for r in rows):
         sub = [r for r in rows if r["condition"] == cond and "ratio_truth" in r]
         if sub:
             by_condition[cond] = {
@@ -346,7 +354,7 @@ def markdown(rows, summary, args, env):
                   "more from less screening on noisy clouds than estimated ones).")
     notes = (f"{args.n} points per cloud, seeded (base seed {args.seed}); conditions as in `bench/accuracy.py` "
              "(clean; noisy-0.3 / noisy-0.6: Gaussian noise of 0.3% / 0.6% of the diagonal and a tenfold density "
-             "change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
+             "change; noisy-0.15, run only when asked for: 0.15%, the same density change). The same reconstruction for every column: `dipole_rs.reconstruct` (PyMeshLab screened "
              "Poisson, depth from the point count, on a noisy cloud the points first moved onto quadratic jets "
              "over the 2.5x `auto_k` neighbours, each weighted by how far its normal (the one Poisson gets) turns "
              "from the point's, `exp(-(angle / 25 degrees)^2)`, none from the far side; "

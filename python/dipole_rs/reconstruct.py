@@ -191,7 +191,10 @@ spacings: 0.71-0.96, cow at 0.097 and 0.126 spacings 1.22 and 1.09 times, its ea
 rounded). So a cloud measuring 0.15 spacings or more (`NOISY_NOISE`) is noisy too; the clouds
 of ``bench/reconstruct.py`` measure under 0.05 or over 0.27 and keep their settings. On 3holes
 at 0.3% noise (0.268 spacings, auto_k 20) the distance with dipole-rs's normals fell from
-0.966 to 0.678.
+0.966 to 0.678. On the bench's meshes at 0.15% noise (``bench/reconstruct.py --conditions
+noisy-0.15``, 0.18-0.22 spacings, auto_k 20 on all 8): dipole-rs's mean distance 0.684 ->
+0.523, the true normals' 0.562 -> 0.469, the ratio of the two 1.217 -> 1.105; better than
+Open3D's pipeline (whose normals get the same denoising) on 7 of 8 clouds instead of 4.
 
 Measured for the noisy clouds' refit and left out, each on 12 noisy clouds (6 meshes, 0.3% and
 0.6% noise) against the ratio of 1.196 of the adopted refit: Gaussian weights over 4 times the
