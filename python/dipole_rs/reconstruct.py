@@ -406,17 +406,19 @@ def refit_degree(points):
 
 
 def _refit_settings(points):
-    """``(k, degree, noisy)`` for validated ``(n, 3)`` points: `refit_k`, `refit_degree`, and
+    """``(k, degree, noisy, noise)`` for validated ``(n, 3)`` points: `refit_k`, `refit_degree`,
     whether the cloud is noisy (`dipole_rs.auto_k` above its clean value, or
-    `noise_in_spacings` at least `NOISY_NOISE`)."""
+    `noise_in_spacings` at least `NOISY_NOISE`), and the `noise_in_spacings` measured for that
+    (None where k alone decided)."""
     from .pipeline import auto_k
 
     k = auto_k(points)
     clean_k = int(np.clip(len(points) // 100, 10, 20))
-    noisy = k > clean_k or noise_in_spacings(points) >= NOISY_NOISE
+    noise = None if k > clean_k else noise_in_spacings(points)
+    noisy = noise is None or noise >= NOISY_NOISE
     scale = NOISY_REFIT_SCALE if noisy else CLEAN_REFIT_SCALE
     degree = NOISY_REFIT_DEGREE if noisy else CLEAN_REFIT_DEGREE
-    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy
+    return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy, noise
 
 
 def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2):
@@ -848,7 +850,9 @@ def reconstruct(
     if depth is None:
         depth = default_depth(len(points))
     if point_weight is None:
-        point_weight = default_point_weight(samples)
+        # The points as given were measured already where the settings were chosen.
+        measured = settings[3] if settings is not None and samples is points else None
+        point_weight = default_point_weight(samples) if measured is None else _point_weight_for_noise(measured)
 
     mesh_set = pymeshlab.MeshSet()
     mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=local, v_normals_matrix=normals))

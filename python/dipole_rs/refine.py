@@ -332,7 +332,7 @@ def winding_slope(points, normals, *, areas=None, neighbours=None, k=20, softeni
     candidates = np.flatnonzero(tested)
     margin = np.full(n, np.inf)
     if len(candidates):
-        level, _ = _ahead_and_behind(points, unit, areas, candidates, nearest_sheet, spacing, theta, softening)
+        level, _, _ = _ahead_and_behind(points, unit, areas, candidates, nearest_sheet, spacing, theta, softening)
         margin[candidates] = level[len(candidates):] - level[:len(candidates)]
     flips = margin < 0
     return result(np.where(flips[:, None], -unit, unit), flips, np.where(flips, -margin, margin))
@@ -452,9 +452,8 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     if not len(tested):
         return result(unit, flips, margin)
     _, nearest_sheet = _slope_rows(points, unit, neighbours, spacing)
-    level, step = _ahead_and_behind(points, unit, areas, tested, nearest_sheet, spacing, theta, softening)
-    ahead = points[tested] + step[:, None] * unit[tested]
-    behind = points[tested] - step[:, None] * unit[tested]
+    level, step, queries = _ahead_and_behind(points, unit, areas, tested, nearest_sheet, spacing, theta, softening)
+    ahead, behind = queries[:len(tested)], queries[len(tested):]
     # Less each island's own dipoles: a lone point's in closed form (its dipole on its own
     # axis), a larger island's by a tree over its points.
     eps2 = (softening * spacing) ** 2
@@ -634,14 +633,14 @@ SOFTENING_RANGE = (0.5, 2.0)
 
 def _ahead_and_behind(points, unit, areas, rows, nearest_sheet, spacing, theta, softening):
     """The winding number of the cloud a step ahead of each of the points `rows` (along its
-    normal), then a step behind each (one tree for both: ``(2 m,)``), and the steps ``(m,)``:
-    one spacing, or `SLOPE_GAP_SHARE` of the distance to the nearest other sheet, at least
-    `SLOPE_MIN_STEP` spacings."""
+    normal), then a step behind each (one tree for both: ``(2 m,)``), the steps ``(m,)`` (one
+    spacing, or `SLOPE_GAP_SHARE` of the distance to the nearest other sheet, at least
+    `SLOPE_MIN_STEP` spacings) and the query points, ahead then behind ``(2 m, 3)``."""
     step = np.clip(SLOPE_GAP_SHARE * nearest_sheet[rows], SLOPE_MIN_STEP, SLOPE_STEP) * spacing
     offsets = step[:, None] * unit[rows]
-    level = _core.winding_number(np.concatenate([points[rows] + offsets, points[rows] - offsets]), points, unit,
-                                 areas, theta=theta, softening=softening * spacing)
-    return level, step
+    queries = np.concatenate([points[rows] + offsets, points[rows] - offsets])
+    level = _core.winding_number(queries, points, unit, areas, theta=theta, softening=softening * spacing)
+    return level, step, queries
 
 
 def _winding_stage_inputs(points, normals, areas, neighbours, k, softening, theta, protect, min_k):
