@@ -13,6 +13,7 @@ pub mod normalize;
 pub mod patches;
 pub mod pipeline;
 pub mod propagate;
+pub mod refit;
 pub mod side;
 pub mod slope;
 pub mod stacks;

@@ -109,20 +109,79 @@ def test_cubic_jets_follow_changing_curvature():
                                   refit_directions(points, truth, 14))
 
 
-def test_neighbours_by_region_are_the_whole_clouds(monkeypatch):
+def _reference_jets(points, normals, k, agreement, degree, feet, angle_scale=None):
+    """The fits written out in numpy, point by point (the implementation before the core's):
+    weighted PCA frame, weighted least-squares jet over the agreeing neighbours, its normal at
+    the point or the point moved onto it."""
     from dipole_rs import _core
 
-    points, truth = _noisy_cube(n=5000)
-    whole = refit_directions(points, truth, 40)
-    monkeypatch.setattr(reconstruct_module, "_KNN_LEAF", 600)  # sixteen regions
-    np.testing.assert_array_equal(refit_directions(points, truth, 40), whole)
-    seen = np.zeros(len(points), dtype=int)
-    expected = _core.knn(points, 40)
-    for rows, neighbours in reconstruct_module._knn_by_region(points, 40, 600):
-        assert len(rows) <= 600
-        seen[rows] += 1
-        np.testing.assert_array_equal(neighbours, expected[rows])
-    assert np.all(seen == 1)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    scale, centre = float(np.max(hi - lo)), (lo + hi) / 2
+    local = (points - centre) / scale
+    out = (local if feet else normals).copy()
+    for i, row in enumerate(_core.knn(local, k)):
+        cosines = normals[row] @ normals[i]
+        mask = cosines >= agreement
+        mask[0] = True
+        weight = mask.astype(float)
+        if angle_scale is not None:
+            weight *= np.exp(-(np.arccos(np.clip(cosines, -1, 1)) / np.radians(angle_scale)) ** 2)
+            weight[0] = 1.0
+        near = local[row]
+        centroid = weight @ near / weight.sum()
+        spread = (near - centroid) * np.sqrt(weight)[:, None]
+        _, frame = np.linalg.eigh(spread.T @ spread)
+        offset = near - local[i]
+        x, y, z = offset @ frame[:, 2], offset @ frame[:, 1], offset @ frame[:, 0]
+        radius = np.sqrt(np.max((x * x + y * y) * mask))
+        if weight.sum() < 10 or radius == 0:
+            continue
+        x, y = x / radius, y / radius
+        columns = [np.ones_like(x), x, y, x * x, x * y, y * y]
+        if degree == 3 and weight.sum() >= 15:
+            columns += [x ** 3, x * x * y, x * y * y, y ** 3]
+        basis = np.stack(columns, axis=1)
+        gram = basis.T @ (weight[:, None] * basis)
+        eigenvalues = np.linalg.eigvalsh(gram)
+        if not eigenvalues[0] > 1e-6 * eigenvalues[-1]:
+            continue
+        coefficients = np.linalg.solve(gram, basis.T @ (weight * z))
+        if feet:
+            out[i] = local[i] + coefficients[0] * frame[:, 0]
+        else:
+            fitted = frame[:, 0] - coefficients[1] / radius * frame[:, 2] - coefficients[2] / radius * frame[:, 1]
+            fitted /= np.linalg.norm(fitted)
+            out[i] = fitted if fitted @ normals[i] >= 0 else -fitted
+    return out * scale + centre if feet else out
+
+
+@pytest.mark.parametrize("degree, feet, angle_scale", [(2, False, None), (3, False, None), (2, True, 25.0)])
+def test_core_fits_are_the_written_out_ones(degree, feet, angle_scale):
+    points, truth = _noisy_cube(n=1500, sigma=0.02)
+    rng = np.random.default_rng(1)
+    tilted = truth + rng.normal(scale=0.1, size=truth.shape)  # normals that disagree a little
+    tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
+    agreement = 0.0 if feet else reconstruct_module.REFIT_AGREEMENT
+    expected = _reference_jets(points, tilted, 40, agreement, degree, feet, angle_scale)
+    if feet:
+        got = denoise_points(points, tilted, 40, agreement=agreement, angle_scale=angle_scale)
+        assert np.abs(got - points).max() > 1e-3  # they moved
+    else:
+        got = refit_directions(points, tilted, 40, agreement=agreement, degree=degree)
+        assert np.median(_angles(got, truth)) < 0.75 * np.median(_angles(tilted, truth))
+    np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_fits_are_deterministic_and_keep_unfitted_points_exactly():
+    points, truth = _noisy_cube(n=3000)
+    first = denoise_points(points, truth, 30)
+    np.testing.assert_array_equal(denoise_points(points, truth, 30), first)
+    np.testing.assert_array_equal(refit_directions(points, truth, 30, degree=3),
+                                  refit_directions(points, truth, 30, degree=3))
+    line = np.c_[np.linspace(0, 1, 40), np.zeros(40), np.zeros(40)]  # no plane: no fit
+    up = np.tile([0.0, 0.0, 1.0], (40, 1))
+    np.testing.assert_array_equal(denoise_points(line, up, 20), line)
+    np.testing.assert_array_equal(refit_directions(line, up, 20), up)
 
 
 def test_denoised_points_keep_to_their_faces():

@@ -248,18 +248,9 @@ REFIT_AGREEMENT = 0.85
 #: from the far side (an angle over 90 degrees: the other side of a thin part). See the module
 #: notes for what a hard cut at 32 degrees, which this replaced, cost.
 DENOISE_ANGLE_SCALE, DENOISE_AGREEMENT = 25.0, 0.0
-#: Fewest agreeing neighbours (the point included) of a refit; with fewer, or a degenerate
-#: fit, the given direction is kept.
+#: Fewest neighbours of a refit (`refit_k` gives at least this many); the core's fits keep the
+#: given direction where fewer agree (``rust/refit.rs``: 15 for a cubic).
 _REFIT_MIN_NEIGHBOURS = 10
-#: A cubic fit needs this many agreeing neighbours (1.5 times its 10 coefficients); a point with
-#: fewer gets the quadratic fit.
-_CUBIC_MIN_NEIGHBOURS = 15
-#: Points refitted per block (bounds the temporaries: block x k x 10 floats).
-_REFIT_BLOCK = 4096
-#: Most points whose neighbour lists are held at once (a leaf of a median split of the cloud,
-#: with its margin): bounds the kNN array at about leaf x k x 8 bytes (31 MB at k = 120)
-#: instead of n x k x 8 (1 GB at a million points).
-_KNN_LEAF = 32768
 #: A cloud whose `noise_in_spacings` measures at least this is noisy for the refit and the
 #: denoising even where `dipole_rs.auto_k` stays at its clean value (it grows from about 0.27
 #: spacings on). Clean clouds measure 0.002-0.05; see the module notes for what the noisy
@@ -432,9 +423,8 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     (opposite normals). Where fewer than 10 neighbours agree, or the fit is degenerate, the
     given normal is kept; a cubic fit with fewer than 15 agreeing neighbours is a quadratic one.
 
-    The neighbour lists are found a region at a time (leaves of a median split of the cloud,
-    32 768 points each, with a margin that holds their neighbours), so memory stays bounded
-    on large clouds; the result is the same as with one list for the whole cloud.
+    The fits run in parallel in the core, each point's neighbours found as it is fitted, so
+    memory stays at the size of the output on large clouds.
 
     Parameters
     ----------
@@ -472,24 +462,15 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
 def _fit_jets(points, normals, k, agreement, degree, feet, angle_scale=None):
     """`refit_directions` (``feet`` False) or `denoise_points` (True) for validated ``(n, 3)``
     points and unit normals; ``angle_scale`` (degrees) weights the agreeing neighbours as
-    `denoise_points` does (None: all alike)."""
-    n = len(points)
-    if n < _REFIT_MIN_NEIGHBOURS:
-        return (points if feet else normals).copy()
-    # Fit in a centred unit frame (scale-free tolerances, no cancellation far from the origin).
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    scale = float(np.max(hi - lo))
-    if not scale > 0:
-        return (points if feet else normals).copy()
-    centre = (lo + hi) / 2
-    local = (points - centre) / scale
-    out = local.copy() if feet else normals.copy()
-    for rows, neighbours in _knn_by_region(local, k, _KNN_LEAF):
-        for start in range(0, len(rows), _REFIT_BLOCK):
-            block = rows[start:start + _REFIT_BLOCK]
-            out[block] = _agreeing_jets(local, normals, neighbours[start:start + _REFIT_BLOCK], local[block],
-                                        normals[block], agreement, degree, feet, angle_scale)
-    return out * scale + centre if feet else out
+    `denoise_points` does (None: all alike). The fits run in the core, one point at a time
+    (no neighbour table is held: memory stays at the output's size)."""
+    from . import _core
+
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    return _core.agreeing_jets(points, normals, int(min(k, max(len(points), 3))), agreement=float(agreement),
+                               degree=int(degree), angle_scale=None if angle_scale is None else float(angle_scale),
+                               feet=bool(feet))
 
 
 def denoise_points(points, normals, k, *, agreement=DENOISE_AGREEMENT, angle_scale=DENOISE_ANGLE_SCALE):
@@ -551,132 +532,6 @@ def _cosine(value, name):
     if not -1.0 <= value <= 1.0:
         raise ValueError(f"{name} must be a cosine in [-1, 1], got {value}")
     return value
-
-
-def _knn_by_region(points, k, leaf_size):
-    """``(rows, neighbours)`` pairs covering every point once: ``rows`` (m,) indices and
-    ``neighbours`` (m, k) intp their k nearest points of the whole cloud, each point first.
-
-    A cloud of at most ``leaf_size`` points is one pair. A larger one is split at the median
-    of its widest axis until the leaves hold at most ``leaf_size`` points; a leaf's lists are
-    found among the points of its box and are exact for the points whose k-th neighbour lies
-    nearer than the box's side; the others are found again among the points of a box grown by
-    their largest k-th distance, which holds every nearer point.
-    """
-    from . import _core
-
-    if len(points) <= leaf_size:
-        yield np.arange(len(points)), _core.knn(points, k).astype(np.intp, copy=False)
-        return
-    for rows in _median_leaves(points, np.arange(len(points)), leaf_size):
-        yield rows, _leaf_knn(points, rows, k, 0.0)
-
-
-def _median_leaves(points, rows, leaf_size):
-    """Index arrays of the leaves of a median split of ``points[rows]`` (deterministic order)."""
-    pending = [rows]
-    while pending:
-        rows = pending.pop()
-        if len(rows) <= leaf_size:
-            yield rows
-            continue
-        subset = points[rows]
-        axis = int(np.argmax(np.ptp(subset, axis=0)))
-        order = np.argsort(subset[:, axis], kind="stable")
-        half = len(rows) // 2
-        pending.append(rows[order[half:]])
-        pending.append(rows[order[:half]])
-
-
-def _leaf_knn(points, rows, k, margin):
-    """The k nearest points of the cloud for each of ``rows``, found among the points within
-    ``margin`` of the box of ``points[rows]`` (grown where that cannot hold them)."""
-    from . import _core
-
-    inner = points[rows]
-    lo, hi = inner.min(axis=0) - margin, inner.max(axis=0) + margin
-    candidates = np.flatnonzero(np.all((points >= lo) & (points <= hi), axis=1))
-    if len(candidates) < k:  # a box too small to hold k points: the whole cloud's
-        candidates = np.arange(len(points))
-    found = candidates[_core.knn(points[candidates], k)[np.searchsorted(candidates, rows)]]
-    if len(candidates) == len(points):
-        return found
-    # A list is exact when the ball through its k-th neighbour lies inside the box: no point
-    # outside can be nearer.
-    kth = np.linalg.norm(points[found[:, -1]] - inner, axis=1)
-    room = np.minimum((inner - lo).min(axis=1), (hi - inner).min(axis=1))
-    short = kth > room
-    if short.any():
-        # Their true k-th distance is at most the one found: a box grown by the largest holds them.
-        found[short] = _leaf_knn(points, rows[short], k, float(kth[short].max()))
-    return found
-
-
-def _determined(gram, size, rows):
-    """``rows`` (m,) bool narrowed to the fits whose leading ``size`` x ``size`` Gram block is
-    far from singular: points on a line or two scan lines leave the jet undetermined."""
-    rows = rows.copy()
-    if rows.any():
-        eigenvalues = np.linalg.eigvalsh(gram[rows, :size, :size])
-        rows[rows] = eigenvalues[:, 0] > 1e-6 * eigenvalues[:, -1]
-    return rows
-
-
-def _agreeing_jets(points, normals, neighbours, centres, given, agreement, degree, feet=False, angle_scale=None):
-    """`refit_directions` for one block: ``neighbours`` (m, k) indices, ``centres`` and
-    ``given`` (m, 3) the block's points and unit normals. With ``feet``, `denoise_points`'s
-    instead: the points moved onto their jets (along the PCA normal, to the jet's height at
-    the point), those without a usable fit where they are. ``angle_scale`` (degrees, or None)
-    weights each agreeing neighbour by ``exp(-(angle / angle_scale)^2)``; the counts are then
-    the weights' sums."""
-    near = points[neighbours]  # (m, k, 3)
-    cosines = np.einsum("mkj,mj->mk", normals[neighbours], given)
-    mask = cosines >= agreement
-    mask[:, 0] = True  # the point itself
-    weight = mask.astype(np.float64)
-    if angle_scale is not None:
-        weight *= np.exp(-(np.arccos(np.clip(cosines, -1.0, 1.0)) / math.radians(angle_scale)) ** 2)
-        weight[:, 0] = 1.0
-    count = weight.sum(axis=1)
-    centroid = np.einsum("mk,mkj->mj", weight, near) / count[:, None]
-    # sqrt: the weights enter the scatter matrix once (they are 0 or 1 without angle_scale)
-    spread = (near - centroid[:, None]) * np.sqrt(weight)[..., None]
-    _, frames = np.linalg.eigh(np.einsum("mki,mkj->mij", spread, spread))  # ascending eigenvalues
-    plane_normal, minor, major = frames[:, :, 0], frames[:, :, 1], frames[:, :, 2]
-    offset = near - centres[:, None]  # the jet is centred on the point
-    x = np.einsum("mki,mi->mk", offset, major)
-    y = np.einsum("mki,mi->mk", offset, minor)
-    z = np.einsum("mki,mi->mk", offset, plane_normal)
-    radius = np.sqrt(np.max((x * x + y * y) * mask, axis=1))
-    safe = np.where(radius > 0, radius, 1.0)[:, None]
-    x, y = x / safe, y / safe
-    # Monomials by degree (1, x, y, x^2, xy, y^2, then the cubics): the quadratic fit's Gram
-    # matrix is the leading 6 x 6 block of the cubic's.
-    columns = [np.ones_like(x), x, y, x * x, x * y, y * y]
-    if degree == 3:
-        columns += [x * x * x, x * x * y, x * y * y, y * y * y]
-    basis = np.stack(columns, axis=-1)  # (m, k, 6 or 10)
-    gram = np.einsum("mk,mka,mkb->mab", weight, basis, basis)
-    rhs = np.einsum("mk,mka,mk->ma", weight, basis, z)
-    enough = (count >= _REFIT_MIN_NEIGHBOURS) & (radius > 0)
-    cubic = _determined(gram, 10, enough & (count >= _CUBIC_MIN_NEIGHBOURS)) if degree == 3 else None
-    quadratic = _determined(gram, 6, enough if cubic is None else enough & ~cubic)
-    usable = quadratic if cubic is None else quadratic | cubic
-    slopes = np.zeros((len(neighbours), 2))
-    heights = np.zeros(len(neighbours))
-    for fit, size in ((quadratic, 6), (cubic, 10)):
-        if fit is not None and fit.any():
-            coefficients = np.linalg.solve(gram[fit, :size, :size], rhs[fit, :size, None])[..., 0]
-            slopes[fit] = coefficients[:, 1:3]  # the x and y coefficients: the slopes at the point
-            heights[fit] = coefficients[:, 0]  # the jet's height at the point
-    if feet:
-        return centres + np.where(usable, heights, 0.0)[:, None] * plane_normal
-    slope_x = slopes[:, 0] / safe[:, 0]
-    slope_y = slopes[:, 1] / safe[:, 0]
-    fitted = plane_normal - slope_x[:, None] * major - slope_y[:, None] * minor
-    fitted /= np.linalg.norm(fitted, axis=1, keepdims=True)
-    fitted *= np.where(np.einsum("ij,ij->i", fitted, given) < 0, -1.0, 1.0)[:, None]
-    return np.where(usable[:, None], fitted, given)
 
 
 def reconstruct(

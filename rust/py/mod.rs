@@ -15,6 +15,7 @@ mod cloud;
 mod field;
 mod normals;
 mod pipeline;
+mod refit;
 mod scale;
 mod side;
 mod slope;
@@ -97,6 +98,7 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("DipoleRsError", m.py().get_type::<DipoleRsError>())?;
     normals::register(m)?;
     pipeline::register(m)?;
+    refit::register(m)?;
     field::register(m)?;
     scale::register(m)?;
     side::register(m)?;
