@@ -38,6 +38,21 @@ parts. That is where propagation's errors are; the rest it already gets right.
 whose normal points up the slope of ``w`` (higher a step ahead than a step behind) is flipped.
 It needs no on-surface level, so it holds on open surfaces too, and it mends what pieces do
 not: single points and strips a spacing or two wide (the sides of thin parts, their edges).
+
+What the last tests leave (the 24 clouds of ``bench/reconstruct.py``, 15k points, 1605 wrong
+signs): mostly surfaces a spacing or so from another one, where the winding number of the
+rest of the cloud does not tell the sides apart. Cheburashka's legs meet in a slit about a
+spacing wide (most of its 55 wrong points on the clean cloud); cow's tail passes through its
+body (the mesh intersects itself: 43 of the 162 wrong points of the clean cloud lie inside the
+solid, most of the rest at the junction: surface that no scan could see, whose face normals
+need not point out of the object). Measured and left out: islands also cut where two neighbours lie off each
+other's tangent plane by more than 0.3 or 0.5 spacings, so that such sheets part (with
+agreement within 60, 37 or 26 degrees: 1579-1583 wrong signs; the wrong regions part from the
+surface, but the rest's winding number passes them, a margin of +0.05 at their median); a
+pointwise slope test with each point's own sheet (its 30 or 50 nearest neighbours within 0.5
+spacings of its tangent plane) taken out of the winding number (1592-1596: 27 fixed, 14
+broken): the other sheet's softened dipoles, a spacing away, outweigh the hole left in the
+point's own.
 """
 
 from __future__ import annotations
