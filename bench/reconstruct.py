@@ -217,18 +217,22 @@ def evaluate(args):
             row["truth_fixed_weight"] = run_case(points, true_normals, truth, chamfer_seed, args.threads,
                                                  point_weight=FIXED_POINT_WEIGHT, denoise=False)
 
-            open3d_normals, seconds = common.timed(common.open3d_orient, points, k=k, knn=k)
-            plus = run_case(points, open3d_normals, truth, chamfer_seed, args.threads)
-            minus = run_case(points, -open3d_normals, truth, chamfer_seed, args.threads)
-            candidates = [(r, s) for r, s in ((plus, 1), (minus, -1)) if "chamfer" in r]
-            if candidates:
-                best, sign = min(candidates, key=lambda t: t[0]["chamfer"])
-                best = dict(best, sign=sign, other_sign_chamfer=(minus if sign == 1 else plus).get("chamfer"))
+            try:
+                open3d_normals, seconds = common.timed(common.open3d_orient, points, k=k, knn=k)
+            except Exception as exc:  # noqa: BLE001 - a failure is a result (Qhull refuses flat clouds)
+                row["open3d"] = {"error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:160]}"}
             else:
-                best = plus
-            best["orient_seconds"] = seconds
-            best["outward"] = common.outward(open3d_normals * best.get("sign", 1), true_normals)
-            row["open3d"] = best
+                plus = run_case(points, open3d_normals, truth, chamfer_seed, args.threads)
+                minus = run_case(points, -open3d_normals, truth, chamfer_seed, args.threads)
+                candidates = [(r, s) for r, s in ((plus, 1), (minus, -1)) if "chamfer" in r]
+                if candidates:
+                    best, sign = min(candidates, key=lambda t: t[0]["chamfer"])
+                    best = dict(best, sign=sign, other_sign_chamfer=(minus if sign == 1 else plus).get("chamfer"))
+                else:
+                    best = plus
+                best["orient_seconds"] = seconds
+                best["outward"] = common.outward(open3d_normals * best.get("sign", 1), true_normals)
+                row["open3d"] = best
             if "chamfer" in row["dipole"] and "chamfer" in row["truth"]:
                 row["ratio_truth"] = row["dipole"]["chamfer"] / row["truth"]["chamfer"]
             if "chamfer" in row["dipole"] and "chamfer" in row["truth_smooth"]:
@@ -266,7 +270,9 @@ def summarise(rows):
     dipole_fixed_weight_chamfers = [r["dipole_fixed_weight"]["chamfer"] for r in rows
                                     if "chamfer" in r["dipole_fixed_weight"]]
     noisy = [r for r in rows if r["condition"] != "clean"]
-    noisy_better = [r for r in noisy if r.get("ratio_open3d", np.inf) < 1]
+    # Open3D's failure (its MST's Qhull refuses some flat clouds) where dipole-rs has a surface counts as better.
+    noisy_better = [r for r in noisy if r.get("ratio_open3d", np.inf) < 1
+                    or ("chamfer" in r["dipole"] and "error" in r["open3d"])]
     by_condition = {}
     for cond in dict.fromkeys(r["condition"] for r in rows):
         sub = [r for r in rows if r["condition"] == cond and "ratio_truth" in r]
