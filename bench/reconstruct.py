@@ -10,7 +10,8 @@ normals:
 * (a) dipole-rs: `dipole_rs.orient` with its defaults (network on) but ``turn_normals=False``
   (signs only), reconstructed as `dipole_rs.reconstruct(points)` does it (``refit_normals=True``:
   the directions are refitted with jets over the neighbours whose normals agree: quadratic ones
-  over 2.5 times the neighbours on a noisy cloud, cubic ones over 1.25 times on a clean one,
+  over 2.5 times the neighbours on a noisy cloud (the plane where an F test finds the curvature
+  terms not significant), cubic ones over 1.25 times on a clean one,
   the signs kept). The CLI's ``--mesh`` reconstructs from the normals it writes, whose
   directions the winding-gradient stage turned where they lay far off the winding number's
   slope: with those, the mean ratio to (b) was 1.1155 instead of 1.1144 (2026-12-22),
@@ -341,7 +342,8 @@ def markdown(rows, summary, args, env):
                            fmt(s["open3d"] * 1e3, 3), fmt(s["ratio_truth"], 3), fmt(s["ratio_smooth_truth"], 3),
                            fmt(s["dipole_fixed_weight"] * 1e3, 3), fmt(s["truth_fixed_weight"] * 1e3, 3),
                            fmt(s["ratio_truth_fixed_weight"], 3)])
-    ratio_line = (f"Mean (a)/(b) over the {summary['clouds']} clouds: **{fmt(summary['mean_ratio_truth'], 3)}** "
+    # Four decimals: the mean lies within a thousandth of the target.
+    ratio_line = (f"Mean (a)/(b) over the {summary['clouds']} clouds: **{fmt(summary['mean_ratio_truth'], 4)}** "
                   f"(target at most {TARGET_RATIO:.2f}: {'met' if summary['target_ratio_met'] else 'missed'}; "
                   f"worst cloud {fmt(summary['max_ratio_truth'], 3)}); with dipole-rs's normals but every sign "
                   f"set from the truth (a') it is {fmt(summary['mean_ratio_signs_fixed_truth'], 3)}: that much of the "
@@ -371,7 +373,8 @@ def markdown(rows, summary, args, env):
              "both ways, averaged, in thousandths of the true mesh's bounding-box diagonal (lower is better). "
              "(a) `dipole_rs.orient` defaults (network on) with `turn_normals=False` (signs only), reconstructed "
              "with `refit_normals=True` (as `reconstruct(points)` does: the directions refitted with jets over the neighbours whose "
-             "normals are within 32 degrees: quadratic jets over 2.5x `auto_k` of them on a noisy cloud, cubic "
+             "normals are within 32 degrees: quadratic jets over 2.5x `auto_k` of them on a noisy cloud (the plane "
+             "where an F test finds their curvature terms not significant), cubic "
              "ones over 1.25x on a clean one, the signs kept); (a') the same normals, each sign set to agree with the "
              "true normal; (b) the mesh's face normals at the samples; (b~) its vertex normals (trimesh's, "
              "from the faces around each vertex) interpolated at each sample's nearest surface point, on the side "

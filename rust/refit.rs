@@ -42,6 +42,9 @@ pub struct JetParams {
     /// Each agreeing neighbour weighted by `exp(-(angle / scale)^2)` for the angle (degrees)
     /// between the two normals; `None` weighs them alike.
     pub angle_scale: Option<f64>,
+    /// Degree 2: a fit falls back to the plane where an F test of the quadratic terms stays
+    /// below this value (degree 3 ignores it).
+    pub plane_test: Option<f64>,
 }
 
 impl JetParams {
@@ -191,9 +194,21 @@ fn fit_point(points: &[Vec3], normals: &[Vec3], i: usize, neighbours: &[u32], pa
     let coefficients = if params.degree == 3 && count >= CUBIC_MIN_NEIGHBOURS {
         fit_height::<10>(&local, &weights, radius).or_else(|| fit_height::<6>(&local, &weights, radius))
     } else {
-        fit_height::<6>(&local, &weights, radius)
+        let quadratic = fit_height::<6>(&local, &weights, radius);
+        match (quadratic, params.plane_test) {
+            // Degree 2 only: a cubic's quadratic fallback has 10-14 neighbours, too few for
+            // the test's large-sample level.
+            (Some(q), Some(critical)) if params.degree == 2 && count > 6.0 => {
+                // The plane where the quadratic terms do not fit significantly better (F test).
+                match fit_height::<3>(&local, &weights, radius) {
+                    Some(plane) if ((plane.3 - q.3) / 3.0) < critical * (q.3 / (count - 6.0)).max(0.0) => Some(plane),
+                    _ => Some(q),
+                }
+            }
+            (q, _) => q,
+        }
     };
-    let Some((height, slope_x, slope_y)) = coefficients else { return keep };
+    let Some((height, slope_x, slope_y, _)) = coefficients else { return keep };
     match output {
         JetOutput::Feet => plane_normal.map(|v| height * v),
         JetOutput::Normals => {
@@ -211,9 +226,10 @@ fn fit_point(points: &[Vec3], normals: &[Vec3], i: usize, neighbours: &[u32], pa
 /// The weighted least-squares jet of degree 2 (`N` = 6 monomials) or 3 (`N` = 10) through the
 /// `local` offsets `(x, y, z)` (x, y scaled by `radius`): `(height at the point, dz/dx,
 /// dz/dy)` in the frame's units, or None where the fit is undetermined.
-fn fit_height<const N: usize>(local: &[Vec3], weights: &[(f64, bool)], radius: f64) -> Option<(f64, f64, f64)> {
+fn fit_height<const N: usize>(local: &[Vec3], weights: &[(f64, bool)], radius: f64) -> Option<(f64, f64, f64, f64)> {
     let mut gram = [[0.0; N]; N];
     let mut rhs = [0.0; N];
+    let mut squares = 0.0;
     for (d, &(weight, _)) in local.iter().zip(weights) {
         if weight == 0.0 {
             continue;
@@ -227,6 +243,7 @@ fn fit_height<const N: usize>(local: &[Vec3], weights: &[(f64, bool)], radius: f
             }
             rhs[r] += wr * d[2];
         }
+        squares += weight * d[2] * d[2];
     }
     for r in 0..N {
         for c in 0..r {
@@ -237,7 +254,9 @@ fn fit_height<const N: usize>(local: &[Vec3], weights: &[(f64, bool)], radius: f
         return None;
     }
     let a = solve_cholesky(gram, rhs)?;
-    Some((a[0], a[1] / radius, a[2] / radius))
+    // The weighted residual sum of squares of a least-squares fit: z'Wz - a'(B'Wz).
+    let residual = squares - (0..N).map(|r| a[r] * rhs[r]).sum::<f64>();
+    Some((a[0], a[1] / radius, a[2] / radius, residual))
 }
 
 /// Whether the smallest eigenvalue of the symmetric positive semi-definite `gram` exceeds
@@ -320,7 +339,7 @@ mod tests {
     }
 
     fn params(k: usize, degree: usize) -> JetParams {
-        JetParams { k, agreement: 0.85, degree, angle_scale: None }
+        JetParams { k, agreement: 0.85, degree, angle_scale: None, plane_test: None }
     }
 
     #[test]
@@ -375,6 +394,36 @@ mod tests {
         let everyone = JetParams { agreement: -1.0, ..params(40, 2) };
         let feet = agreeing_jets(&points, &normals, &everyone, JetOutput::Feet).unwrap();
         assert!(feet.iter().zip(&points).any(|(f, p)| (f[2] - p[2]).abs() > 1e-3));
+    }
+
+    #[test]
+    fn a_noisy_plane_gets_the_planes_normals_at_its_border() {
+        let mut seed = 7u64;
+        let mut noise = || {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((seed >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.03
+        };
+        let mut points = Vec::new();
+        for i in 0..60 {
+            for j in 0..60 {
+                points.push([i as f64 / 30.0, j as f64 / 30.0, noise()]);
+            }
+        }
+        let up = vec![[0.0, 0.0, 1.0]; points.len()];
+        let error = |plane_test| {
+            let p = JetParams { plane_test, ..params(60, 2) };
+            let fitted = agreeing_jets(&points, &up, &p, JetOutput::Normals).unwrap();
+            // The mean angle off the plane's normal over the border rows (one-sided fits).
+            let border: Vec<f64> = fitted
+                .iter()
+                .zip(&points)
+                .filter(|(_, q)| q[0] < 0.1 || q[0] > 1.86)
+                .map(|(n, _)| n[2].abs().min(1.0).acos())
+                .collect();
+            border.iter().sum::<f64>() / border.len() as f64
+        };
+        let (tested, quadratic) = (error(Some(2.6)), error(None));
+        assert!(tested < 0.8 * quadratic, "plane test {tested}, quadratic {quadratic}");
     }
 
     #[test]

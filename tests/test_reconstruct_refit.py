@@ -104,14 +104,16 @@ def test_cubic_jets_follow_changing_curvature():
     np.testing.assert_allclose(np.linalg.norm(cubic, axis=1), 1.0, atol=1e-12)
     assert np.all(np.einsum("ij,ij->i", cubic, truth) > 0)
     assert np.median(_angles(cubic, truth)[inner]) < 0.5 * np.median(_angles(quadratic, truth)[inner])
-    # with fewer than 15 agreeing neighbours a cubic fit is the quadratic one
+    # with fewer than 15 agreeing neighbours a cubic fit is the quadratic one (without the
+    # plane test, which degree 3 does not take)
     np.testing.assert_array_equal(refit_directions(points, truth, 14, degree=3),
-                                  refit_directions(points, truth, 14))
+                                  refit_directions(points, truth, 14, plane_test=None))
 
 
-def _reference_jets(points, normals, k, agreement, degree, feet, angle_scale=None):
+def _reference_jets(points, normals, k, agreement, degree, feet, angle_scale=None, plane_test=None):
     """The fits written out in numpy, point by point (the implementation before the core's):
-    weighted PCA frame, weighted least-squares jet over the agreeing neighbours, its normal at
+    weighted PCA frame, weighted least-squares jet over the agreeing neighbours (the plane's
+    where an F test of a quadratic's curvature terms stays under ``plane_test``), its normal at
     the point or the point moved onto it."""
     from dipole_rs import _core
 
@@ -146,6 +148,12 @@ def _reference_jets(points, normals, k, agreement, degree, feet, angle_scale=Non
         if not eigenvalues[0] > 1e-6 * eigenvalues[-1]:
             continue
         coefficients = np.linalg.solve(gram, basis.T @ (weight * z))
+        if plane_test is not None and degree == 2:
+            plane = np.linalg.solve(gram[:3, :3], basis[:, :3].T @ (weight * z))
+            rss_quadratic = weight @ (z - basis @ coefficients) ** 2
+            rss_plane = weight @ (z - basis[:, :3] @ plane) ** 2
+            if (rss_plane - rss_quadratic) / 3 < plane_test * rss_quadratic / (weight.sum() - 6):
+                coefficients = plane
         if feet:
             out[i] = local[i] + coefficients[0] * frame[:, 0]
         else:
@@ -162,7 +170,8 @@ def test_core_fits_are_the_written_out_ones(degree, feet, angle_scale):
     tilted = truth + rng.normal(scale=0.1, size=truth.shape)  # normals that disagree a little
     tilted /= np.linalg.norm(tilted, axis=1, keepdims=True)
     agreement = 0.0 if feet else reconstruct_module.REFIT_AGREEMENT
-    expected = _reference_jets(points, tilted, 40, agreement, degree, feet, angle_scale)
+    plane_test = None if feet else reconstruct_module.REFIT_PLANE_F
+    expected = _reference_jets(points, tilted, 40, agreement, degree, feet, angle_scale, plane_test)
     if feet:
         got = denoise_points(points, tilted, 40, agreement=agreement, angle_scale=angle_scale)
         assert np.abs(got - points).max() > 1e-3  # they moved
@@ -170,6 +179,29 @@ def test_core_fits_are_the_written_out_ones(degree, feet, angle_scale):
         got = refit_directions(points, tilted, 40, agreement=agreement, degree=degree)
         assert np.median(_angles(got, truth)) < 0.75 * np.median(_angles(tilted, truth))
     np.testing.assert_allclose(got, expected, atol=1e-9)
+
+
+def test_flat_noisy_stretches_get_the_planes_normal():
+    rng = np.random.default_rng(3)
+    flat = np.c_[rng.uniform(-1, 1, (4000, 2)), rng.normal(scale=0.01, size=4000)]
+    up = np.tile([0.0, 0.0, 1.0], (4000, 1))
+    tested = refit_directions(flat, up, 60)
+    quadratic = refit_directions(flat, up, 60, plane_test=None)
+    border = np.any(np.abs(flat[:, :2]) > 0.9, axis=1)  # one-sided neighbourhoods
+    # most fits fall back to the plane; where the neighbourhood is one-sided the quadratic's
+    # slope at the point bends to the noise (2.6 degrees off against 1.5)
+    assert np.mean(np.abs(tested - quadratic).max(axis=1) > 1e-12) > 0.8
+    assert np.median(_angles(tested, up)[border]) < 0.7 * np.median(_angles(quadratic, up)[border])
+    assert np.median(_angles(tested, up)[~border]) <= np.median(_angles(quadratic, up)[~border])
+    # on a curved surface the curvature terms are significant and the quadratic mostly stays
+    # (where the curvature vanishes, along the waves' inflections, the plane serves as well)
+    points, truth = _clean_waves()
+    noisy = points + np.random.default_rng(4).normal(scale=0.002, size=points.shape)
+    kept, bent = refit_directions(noisy, truth, 40), refit_directions(noisy, truth, 40, plane_test=None)
+    assert np.mean(np.abs(kept - bent).max(axis=1) > 1e-12) < 0.1
+    assert np.median(_angles(kept, truth)) < 1.02 * np.median(_angles(bent, truth))
+    with pytest.raises(ValueError, match="plane_test"):
+        refit_directions(flat, up, 60, plane_test=-1.0)
 
 
 def test_fits_are_deterministic_and_keep_unfitted_points_exactly():

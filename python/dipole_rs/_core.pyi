@@ -172,11 +172,14 @@ def parallel_components(
     for pieces under `minimum` points."""
 def agreeing_jets(
     points: F64, normals: F64, k: int, *, agreement: float, degree: int, angle_scale: Optional[float], feet: bool,
+    plane_test: Optional[float] = None,
 ) -> F64:
     """(n, 3): each point's jet (degree 2 or 3) over its `k` nearest neighbours whose unit
     `normals` have a cosine of at least `agreement` with its own (weighted by
     ``exp(-(angle / angle_scale)^2)`` when `angle_scale`, degrees, is given): its normal on the
-    given one's side, or with `feet` the point moved onto the jet; unchanged without a fit."""
+    given one's side, or with `feet` the point moved onto the jet; unchanged without a fit.
+    `plane_test` (degree 2): the plane's fit where the F statistic of the curvature terms is
+    below it."""
 def slope_rows(
     points: F64, unit: F64, neighbours: I64, *, spacing: float, smooth: float, parallel: float, sheet_gap: float,
 ) -> Tuple[npt.NDArray[np.bool_], F64]:

@@ -209,6 +209,22 @@ the points' own noise at scales above the fit's radius, which such normals follo
 normals do not (Poisson then reproduces it, as the positions agree with it); the excess
 distance is spread over the whole surface (its median as much as its 99th percentile), not
 concentrated at edges.
+
+A quadratic refit whose curvature terms do not fit its neighbours significantly better than
+a plane (an F test of the three terms at the 5% level, ``REFIT_PLANE_F`` = 2.6) gives the
+plane's normal (`refit_directions`' ``plane_test``): where the neighbourhood is one-sided (a
+rim, a density change) the quadratic's slope at the point bends to the noise. On the 30 noisy
+clouds of ``bench/reconstruct.py``'s default set and of its other 7 meshes (the test also in the
+cubic refit's quadratic fallbacks then), with the
+orientation's signs: the Chamfer distance 0.23% lower on average (fandisk at 0.3% and 0.6%
+noise 0.9% and 1.7%, screwdriver at 0.6% 1.1%, alligator, a flat sheet, at 0.6% 5.7% lower,
+at 0.3% 1.5% higher; 1 cloud more than 1% worse, 3 more than 1% better). Levels of 1.5 and 8
+instead of 2.6: 0.03% lower and 0.01% higher on average. The same test for the denoising's
+projection (onto the plane where its curvature is not significant): 9% worse (the plane's
+height at a point is its neighbours' mean, which flattens every curve). The clean clouds' cubic
+refits do not take the test: their quadratic fallbacks (10-14 agreeing neighbours, at edges)
+are too few for its level, and with it the 8 clean clouds' mean ratio to the true normals
+rose from 1.0573 to 1.0580 (cow 0.7% worse, fandisk 0.4% better).
 """
 
 from __future__ import annotations
@@ -238,6 +254,9 @@ NOISY_REFIT_SCALE, CLEAN_REFIT_SCALE = 2.5, 1.25
 #: Jet degrees of the refit: quadratic on a noisy cloud (higher degrees fit the noise), cubic
 #: on a clean one (less bias where the curvature changes).
 NOISY_REFIT_DEGREE, CLEAN_REFIT_DEGREE = 2, 3
+#: `refit_directions`' F test of a quadratic fit's curvature terms against the plane's: below
+#: this (the 5% level of F(3, m) for large m) the plane's normal is taken. See the module notes.
+REFIT_PLANE_F = 2.6
 #: Jet degrees `refit_directions` fits.
 REFIT_DEGREES = (2, 3)
 #: A neighbour joins a point's refit only when their given normals agree this well (cosine;
@@ -412,7 +431,7 @@ def _refit_settings(points):
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy, noise
 
 
-def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2):
+def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2, plane_test=REFIT_PLANE_F):
     """Normals fitted again, each over only the neighbours whose given normal agrees with its own.
 
     For every point, a jet (height function of degree ``degree`` over the PCA plane of the
@@ -422,6 +441,9 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     at a sharp edge (the other face's normals disagree) and at the far side of a thin part
     (opposite normals). Where fewer than 10 neighbours agree, or the fit is degenerate, the
     given normal is kept; a cubic fit with fewer than 15 agreeing neighbours is a quadratic one.
+    With ``degree=2``, a fit whose curvature terms do not fit the neighbours significantly
+    better than a plane (an F test of the three terms, ``plane_test``) gives the plane's normal
+    instead: where a noisy neighbourhood is one-sided the quadratic's slope bends to the noise.
 
     The fits run in parallel in the core, each point's neighbours found as it is fitted, so
     memory stays at the size of the output on large clouds.
@@ -440,6 +462,12 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     degree : int, optional
         Jet degree, 2 (default: quadratic, for noisy clouds) or 3 (cubic, for clean ones; see
         `refit_degree`).
+    plane_test : float or None, optional
+        The F statistic of the quadratic terms, ``((RSS_plane - RSS_quadratic) / 3) /
+        (RSS_quadratic / (m - 6))`` over the ``m`` agreeing neighbours, below which a quadratic
+        fit gives the plane's normal (2.6, the default, is the 5% level for large m); None
+        always keeps the quadratic. Degree 3 ignores it (its quadratic fallback has too few
+        neighbours for that level).
 
     Returns
     -------
@@ -456,21 +484,24 @@ def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2)
     if int(degree) not in REFIT_DEGREES:
         raise ValueError(f"degree must be one of {REFIT_DEGREES}, got {degree}")
     degree = int(degree)
-    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, degree, feet=False)
+    if plane_test is not None:
+        plane_test = non_negative_float(plane_test, "plane_test")
+    return _fit_jets(points, unit_rows(normals, len(points)), k, agreement, degree, feet=False, plane_test=plane_test)
 
 
-def _fit_jets(points, normals, k, agreement, degree, feet, angle_scale=None):
+def _fit_jets(points, normals, k, agreement, degree, feet, angle_scale=None, plane_test=None):
     """`refit_directions` (``feet`` False) or `denoise_points` (True) for validated ``(n, 3)``
     points and unit normals; ``angle_scale`` (degrees) weights the agreeing neighbours as
-    `denoise_points` does (None: all alike). The fits run in the core, one point at a time
-    (no neighbour table is held: memory stays at the output's size)."""
+    `denoise_points` does (None: all alike); ``plane_test`` as in `refit_directions`. The fits
+    run in the core, one point at a time (no neighbour table is held: memory stays at the
+    output's size)."""
     from . import _core
 
     points = np.ascontiguousarray(points, dtype=np.float64)
     normals = np.ascontiguousarray(normals, dtype=np.float64)
     return _core.agreeing_jets(points, normals, int(min(k, max(len(points), 3))), agreement=float(agreement),
                                degree=int(degree), angle_scale=None if angle_scale is None else float(angle_scale),
-                               feet=bool(feet))
+                               feet=bool(feet), plane_test=plane_test)
 
 
 def denoise_points(points, normals, k, *, agreement=DENOISE_AGREEMENT, angle_scale=DENOISE_ANGLE_SCALE):
@@ -697,7 +728,8 @@ def reconstruct(
     settings = _refit_settings(points) if refit_normals or denoise is not False else None
     surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
     if surface_k is not None:
-        normals = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False)
+        normals = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
+                            plane_test=REFIT_PLANE_F)
     denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
     samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
                                                           angle_scale=DENOISE_ANGLE_SCALE)

@@ -10,7 +10,7 @@ use crate::refit::{self, JetOutput, JetParams};
 /// agree with its own (cosine >= `agreement`, weighted by the angle's Gaussian of
 /// `angle_scale` degrees when given), its normal (`feet` false) or its foot (`feet` true).
 #[pyfunction]
-#[pyo3(signature = (points, normals, k, *, agreement, degree, angle_scale, feet))]
+#[pyo3(signature = (points, normals, k, *, agreement, degree, angle_scale, feet, plane_test=None))]
 #[allow(clippy::too_many_arguments)]
 fn agreeing_jets<'py>(
     py: Python<'py>,
@@ -21,10 +21,11 @@ fn agreeing_jets<'py>(
     degree: usize,
     angle_scale: Option<f64>,
     feet: bool,
+    plane_test: Option<f64>,
 ) -> PyResult<Bound<'py, PyArray2<f64>>> {
     let points = rows(&points, "points")?;
     let normals = rows(&normals, "normals")?;
-    let params = JetParams { k, agreement, degree, angle_scale };
+    let params = JetParams { k, agreement, degree, angle_scale, plane_test };
     let output = if feet { JetOutput::Feet } else { JetOutput::Normals };
     let fitted = run_detached(py, |_| refit::agreeing_jets(points, normals, &params, output))?;
     Ok(rows_to_py(py, fitted))
