@@ -616,7 +616,8 @@ def reconstruct(
         keeping only their signs (`refit_directions`): each point's jet uses those of its
         `refit_k` nearest neighbours whose given normal is within 32 degrees of its own, so
         fits stop at sharp edges and at the far side of thin parts; quadratic jets over 2.5
-        times `dipole_rs.auto_k` on a noisy cloud, cubic ones over 1.25 times on a clean one
+        times `dipole_rs.auto_k` on a noisy cloud (the plane's normal where an F test finds
+        their curvature terms not significant), cubic ones over 1.25 times on a clean one
         (`refit_degree`). On the benchmark's clouds (``bench/reconstruct.py``) the quadratic
         refit lowered the Chamfer distance by about 8% on noisy clouds against plain jets over
         1.5 times the neighbours, and the cubic one on clean clouds brought it from 1.088 to
