@@ -81,21 +81,17 @@ pub fn agreeing_jets(points: &[Vec3], normals: &[Vec3], params: &JetParams, outp
     }
     let n = points.len();
     params.check(n)?;
+    let unchanged = || match output {
+        JetOutput::Normals => normals.to_vec(),
+        JetOutput::Feet => points.to_vec(),
+    };
     if (n as f64) < MIN_NEIGHBOURS {
-        return Ok(match output {
-            JetOutput::Normals => normals.to_vec(),
-            JetOutput::Feet => points.to_vec(),
-        });
+        return Ok(unchanged());
     }
     let cube = match UnitCube::fit(points) {
         Ok(cube) => cube,
         // All points coincide: no plane to fit, everything stays as given.
-        Err(DipoleError::Degenerate(_)) => {
-            return Ok(match output {
-                JetOutput::Normals => normals.to_vec(),
-                JetOutput::Feet => points.to_vec(),
-            })
-        }
+        Err(DipoleError::Degenerate(_)) => return Ok(unchanged()),
         Err(err) => return Err(err),
     };
     let local = cube.apply(points);
@@ -191,20 +187,21 @@ fn fit_point(points: &[Vec3], normals: &[Vec3], i: usize, neighbours: &[u32], pa
     if !(count >= MIN_NEIGHBOURS && radius > 0.0) {
         return keep;
     }
+    // One system per point: the quadratic's is the leading 6 x 6 block of the cubic's, the
+    // plane's the leading 3 x 3 block of either.
     let coefficients = if params.degree == 3 && count >= CUBIC_MIN_NEIGHBOURS {
-        fit_height::<10>(&local, &weights, radius).or_else(|| fit_height::<6>(&local, &weights, radius))
+        let system = JetSystem::<10>::new(&local, &weights, radius);
+        system.fit::<10>().or_else(|| system.fit::<6>())
     } else {
-        let quadratic = fit_height::<6>(&local, &weights, radius);
-        match (quadratic, params.plane_test) {
+        let system = JetSystem::<6>::new(&local, &weights, radius);
+        match (system.fit::<6>(), params.plane_test) {
             // Degree 2 only: a cubic's quadratic fallback has 10-14 neighbours, too few for
-            // the test's large-sample level.
-            (Some(q), Some(critical)) if params.degree == 2 && count > 6.0 => {
-                // The plane where the quadratic terms do not fit significantly better (F test).
-                match fit_height::<3>(&local, &weights, radius) {
-                    Some(plane) if ((plane.3 - q.3) / 3.0) < critical * (q.3 / (count - 6.0)).max(0.0) => Some(plane),
-                    _ => Some(q),
-                }
-            }
+            // the test's large-sample level. The plane where the quadratic terms do not fit
+            // significantly better (F test; count >= MIN_NEIGHBOURS > 6 here).
+            (Some(q), Some(critical)) if params.degree == 2 => match system.fit::<3>() {
+                Some(plane) if ((plane.3 - q.3) / 3.0) < critical * (q.3 / (count - 6.0)).max(0.0) => Some(plane),
+                _ => Some(q),
+            },
             (q, _) => q,
         }
     };
@@ -223,40 +220,59 @@ fn fit_point(points: &[Vec3], normals: &[Vec3], i: usize, neighbours: &[u32], pa
     }
 }
 
-/// The weighted least-squares jet of degree 2 (`N` = 6 monomials) or 3 (`N` = 10) through the
-/// `local` offsets `(x, y, z)` (x, y scaled by `radius`): `(height at the point, dz/dx,
-/// dz/dy)` in the frame's units, or None where the fit is undetermined.
-fn fit_height<const N: usize>(local: &[Vec3], weights: &[(f64, bool)], radius: f64) -> Option<(f64, f64, f64, f64)> {
-    let mut gram = [[0.0; N]; N];
-    let mut rhs = [0.0; N];
-    let mut squares = 0.0;
-    for (d, &(weight, _)) in local.iter().zip(weights) {
-        if weight == 0.0 {
-            continue;
-        }
-        let (x, y) = (d[0] / radius, d[1] / radius);
-        let monomials = [1.0, x, y, x * x, x * y, y * y, x * x * x, x * x * y, x * y * y, y * y * y];
-        for r in 0..N {
-            let wr = weight * monomials[r];
-            for c in r..N {
-                gram[r][c] += wr * monomials[c];
+/// The weighted least-squares system of a jet over `N` monomials (1, x, y, then the
+/// quadratic and the cubic ones) through the `local` offsets `(x, y, z)`, x and y scaled by
+/// `radius`: the Gram matrix, the right-hand side and the weighted sum of squares of z.
+struct JetSystem<const N: usize> {
+    gram: [[f64; N]; N],
+    rhs: [f64; N],
+    squares: f64,
+    radius: f64,
+}
+
+impl<const N: usize> JetSystem<N> {
+    fn new(local: &[Vec3], weights: &[(f64, bool)], radius: f64) -> Self {
+        let mut gram = [[0.0; N]; N];
+        let mut rhs = [0.0; N];
+        let mut squares = 0.0;
+        for (d, &(weight, _)) in local.iter().zip(weights) {
+            if weight == 0.0 {
+                continue;
             }
-            rhs[r] += wr * d[2];
+            let (x, y) = (d[0] / radius, d[1] / radius);
+            let monomials = [1.0, x, y, x * x, x * y, y * y, x * x * x, x * x * y, x * y * y, y * y * y];
+            for r in 0..N {
+                let wr = weight * monomials[r];
+                for c in r..N {
+                    gram[r][c] += wr * monomials[c];
+                }
+                rhs[r] += wr * d[2];
+            }
+            squares += weight * d[2] * d[2];
         }
-        squares += weight * d[2] * d[2];
-    }
-    for r in 0..N {
-        for c in 0..r {
-            gram[r][c] = gram[c][r];
+        for r in 0..N {
+            for c in 0..r {
+                gram[r][c] = gram[c][r];
+            }
         }
+        Self { gram, rhs, squares, radius }
     }
-    if !well_determined(&gram) {
-        return None;
+
+    /// The fit over the first `M` monomials (3: the plane, 6: the quadratic, 10: the cubic; at
+    /// most `N`): `(height at the point, dz/dx, dz/dy, weighted residual sum of squares)` in
+    /// the frame's units, or None where it is undetermined.
+    fn fit<const M: usize>(&self) -> Option<(f64, f64, f64, f64)> {
+        debug_assert!(M <= N);
+        let gram: [[f64; M]; M] = std::array::from_fn(|r| std::array::from_fn(|c| self.gram[r][c]));
+        let rhs: [f64; M] = std::array::from_fn(|r| self.rhs[r]);
+        if !well_determined(&gram) {
+            return None;
+        }
+        let a = solve_cholesky(gram, rhs)?;
+        // The residual sum of squares of a least-squares fit: z'Wz - a'(B'Wz).
+        let residual = self.squares - (0..M).map(|r| a[r] * rhs[r]).sum::<f64>();
+        Some((a[0], a[1] / self.radius, a[2] / self.radius, residual))
     }
-    let a = solve_cholesky(gram, rhs)?;
-    // The weighted residual sum of squares of a least-squares fit: z'Wz - a'(B'Wz).
-    let residual = squares - (0..N).map(|r| a[r] * rhs[r]).sum::<f64>();
-    Some((a[0], a[1] / radius, a[2] / radius, residual))
 }
 
 /// Whether the smallest eigenvalue of the symmetric positive semi-definite `gram` exceeds

@@ -499,7 +499,7 @@ def _fit_jets(points, normals, k, agreement, degree, feet, angle_scale=None, pla
 
     points = np.ascontiguousarray(points, dtype=np.float64)
     normals = np.ascontiguousarray(normals, dtype=np.float64)
-    return _core.agreeing_jets(points, normals, int(min(k, max(len(points), 3))), agreement=float(agreement),
+    return _core.agreeing_jets(points, normals, int(k), agreement=float(agreement),
                                degree=int(degree), angle_scale=None if angle_scale is None else float(angle_scale),
                                feet=bool(feet), plane_test=plane_test)
 
