@@ -225,6 +225,36 @@ height at a point is its neighbours' mean, which flattens every curve). The clea
 refits do not take the test: their quadratic fallbacks (10-14 agreeing neighbours, at edges)
 are too few for its level, and with it the 8 clean clouds' mean ratio to the true normals
 rose from 1.0573 to 1.0580 (cow 0.7% worse, fandisk 0.4% better).
+
+Where Open3D's pipeline still wins (homer at 0.6% noise: 1.022 times its distance), the loss
+splits into signs, directions and points. With every sign set from the truth, Poisson with
+each kind of normals on the points that each kind's denoising gives (dipole-rs's refit,
+Open3D's PCA over the k, the true normals; rows: whose points): on dipole-rs's points 1.465,
+1.434, 1.353; on Open3D's 1.444, 1.437, 1.346; on the true normals' 1.296, 1.291, 1.202. So
+PCA directions beat the refit's on every set of points there, and dipole-rs's 0.8% wrong signs
+cost 1.7% (Open3D's 1.0% cost it 1.5%). On dipole-rs's points the PCA normals were also better
+on spot and cow at 0.6% noise (1.3% and 2.7%), worse on fandisk and cheburashka (0.8% and
+1.7%), although the refit's angle to the true normals is the smaller at nearly every point
+(homer: 8.8 against 10.2 degrees at the median). The exception is the 3% of points where the
+two disagree by more than 30 degrees: there PCA is nearer the truth (homer 38.5 against 44.3
+degrees, spot 26.8 against 43.3) and the refit had few agreeing neighbours (median 29 of 120
+against 96), its point's given normal being 26-38 degrees off: the cut keeps the neighbours
+tilted as that normal is. Measured and left out, on homer, spot, cow, fandisk and cheburashka
+at 0.3% and 0.6% noise (10 clouds, the orientation's signs, mean ratio to the adopted refit):
+PCA over the k without a cut for Poisson, the refit's points kept (1.0069; 0.6% noise on
+homer, spot and cow 1.8%, 1.2% and 2.4% better, cheburashka 2% worse at both levels, fandisk 5% at 0.3%),
+within the 32-degree cut (1.0041), over 1.5 times the k (1.0091), over the moved points
+(1.0055); quadratic jets over the k (1.0050); the PCA normal where it lies more than 30
+degrees from the refitted one (0.9980, homer 0.8% better; also for the denoising: 1.0065),
+more than 20 (1.0186 with the denoising), or within 15 (1.0035); an agreement of 46 or 60
+degrees (cos 0.7: 0.9995, cos 0.5: 1.0019; also for the denoising: 1.0077 and 1.0397, homer and
+spot at 0.6% noise 2.2-3% better, fandisk 4-17% worse); the cut centred on the mean of the agreeing
+neighbours' normals instead of the point's own, once or three times (8 of the clouds; worse on
+the smooth shapes: homer 0.6-4%); per point the widest of the fits over 1, 1.6 and 2.5 times the k whose
+normal lies within 1.5-2.5 standard errors of every narrower one (Lepski's rule; within 1.2%
+on every cloud, homer 0-0.8% better); the signs flipped where they disagree with the normal of
+the first surface's nearest vertex, reconstructed again up to three times (homer 120 -> 143
+wrong signs, cow 496 -> 491; within 0.4%).
 """
 
 from __future__ import annotations
