@@ -227,14 +227,18 @@ are too few for its level, and with it the 8 clean clouds' mean ratio to the tru
 rose from 1.0573 to 1.0580 (cow 0.7% worse, fandisk 0.4% better).
 
 Where Open3D's pipeline still wins (homer at 0.6% noise: 1.022 times its distance), the loss
-splits into signs, directions and points. With every sign set from the truth, Poisson with
-each kind of normals on the points that each kind's denoising gives (dipole-rs's refit,
-Open3D's PCA over the k, the true normals; rows: whose points): on dipole-rs's points 1.465,
-1.434, 1.353; on Open3D's 1.444, 1.437, 1.346; on the true normals' 1.296, 1.291, 1.202. So
-PCA directions beat the refit's on every set of points there, and dipole-rs's 0.8% wrong signs
-cost 1.7% (Open3D's 1.0% cost it 1.5%). On dipole-rs's points the PCA normals were also better
-on spot and cow at 0.6% noise (1.3% and 2.7%), worse on fandisk and cheburashka (0.8% and
-1.7%), although the refit's angle to the true normals is the smaller at nearly every point
+splits into signs, directions and points (``bench/reconstruct_split.py``). With every sign set
+from the truth, Poisson with each kind of normals (dipole-rs's refit, Open3D's PCA over the k,
+the true normals) on the points that each kind's denoising gives: on dipole-rs's points 1.465,
+1.434, 1.353; on Open3D's 1.444, 1.437, 1.346; on the true normals' 1.296, 1.291, 1.202. Over
+the 16 noisy clouds, against dipole-rs's normals on its own points: Open3D's normals there
+1.005 (better on 5: bumpy-cube, cow, homer and spot at 0.6% noise, cow at 0.3%), the true
+normals 0.947; dipole-rs's normals on the true normals' points 0.950, on Open3D's 1.018; the
+true normals on their own points 0.904. The points and the directions each hold about half of
+what separates dipole-rs from the true normals. On homer PCA directions beat the refit's on
+every set of points, and dipole-rs's 0.8% wrong signs cost 1.7% (Open3D's 1.0% cost it 1.5%).
+At 0.6% noise the PCA normals on dipole-rs's points were also better on spot and cow (1.3% and
+2.7%), worse on fandisk and cheburashka (0.8% and 1.7%), although the refit's angle to the true normals is the smaller at nearly every point
 (homer: 8.8 against 10.2 degrees at the median). The exception is the 3% of points where the
 two disagree by more than 30 degrees: there PCA is nearer the truth (homer 38.5 against 44.3
 degrees, spot 26.8 against 43.3) and the refit had few agreeing neighbours (median 29 of 120
