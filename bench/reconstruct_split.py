@@ -80,42 +80,61 @@ def evaluate(args):
             seed = common.stable_seed(name, cond, "chamfer", base=args.seed)
             k, surface_k = dipole_rs.auto_k(points), refit_k(points)
             oriented = dipole_rs.orient(points, turn_normals=False)
-            open3d = common.open3d_orient(points, k=k, knn=k)
+            try:
+                open3d = common.open3d_orient(points, k=k, knn=k)
+            except Exception as exc:  # noqa: BLE001 - Open3D's MST (Qhull) refuses some flat clouds
+                print(f"{name:>12s} {cond:<10s} Open3D failed ({type(exc).__name__}): its columns are left out", flush=True)
+                open3d = None
+            kinds = KINDS if open3d is not None else tuple(k for k in KINDS if k != "open3d")
             # Each kind's normals as `reconstruct` hands them to Poisson, every sign true.
             normals = {
                 "dipole-rs": refit_directions(points, _true_signs(oriented, true_normals), surface_k,
                                               degree=refit_degree(points)),
-                "open3d": _true_signs(open3d, true_normals),
+                "open3d": None if open3d is None else _true_signs(open3d, true_normals),
                 "truth": true_normals,
             }
-            samples = {kind: denoise_points(points, n, surface_k) for kind, n in normals.items()}
-            grid = {by: {kind: _chamfer(samples[by], normals[kind], truth, seed, refit_normals=False, denoise=False)
+            samples = {kind: denoise_points(points, normals[kind], surface_k) for kind in kinds}
+            grid = {by: {kind: (_chamfer(samples[by], normals[kind], truth, seed, refit_normals=False, denoise=False)
+                                if kind in kinds and by in kinds else None)
                          for kind in KINDS} for by in KINDS}
             own = {"dipole-rs": _chamfer(points, oriented, truth, seed, refit_normals=True),
-                   "open3d": min(_chamfer(points, s * open3d, truth, seed) for s in (1.0, -1.0))}
-            wrong = {"dipole-rs": float(np.mean(np.einsum("ij,ij->i", oriented, true_normals) < 0))}
-            agree = np.mean(np.einsum("ij,ij->i", open3d, true_normals) > 0)
-            wrong["open3d"] = float(min(agree, 1 - agree))
+                   "open3d": None if open3d is None else min(_chamfer(points, s * open3d, truth, seed)
+                                                             for s in (1.0, -1.0))}
+            wrong = {"dipole-rs": float(np.mean(np.einsum("ij,ij->i", oriented, true_normals) < 0)), "open3d": None}
+            if open3d is not None:
+                agree = np.mean(np.einsum("ij,ij->i", open3d, true_normals) > 0)
+                wrong["open3d"] = float(min(agree, 1 - agree))
             row = {"name": name, "condition": cond, "k": k, "grid": grid, "own_signs": own, "wrong_signs": wrong}
             rows.append(row)
             print(f"{name:>12s} {cond:<10s} " + " | ".join(
-                f"points by {by}: " + " ".join(f"{kind} {grid[by][kind] * 1e3:.4f}" for kind in KINDS) for by in KINDS)
-                + f" | own signs: dipole-rs {own['dipole-rs'] * 1e3:.4f} open3d {own['open3d'] * 1e3:.4f}", flush=True)
+                f"points by {by}: " + " ".join(f"{kind} {_milli(grid[by][kind])}" for kind in KINDS) for by in KINDS)
+                + f" | own signs: dipole-rs {_milli(own['dipole-rs'])} open3d {_milli(own['open3d'])}", flush=True)
     return rows
 
 
+def _milli(x):
+    return "—" if x is None else f"{x * 1e3:.4f}"
+
+
+def _percent(x):
+    return "—" if x is None else f"{100 * x:.2f}%"
+
+
 def summarise(rows):
-    def mean_ratio(by, kind, base_by="dipole-rs", base_kind="dipole-rs"):
-        return float(np.mean([r["grid"][by][kind] / r["grid"][base_by][base_kind] for r in rows]))
+    def mean_ratio(by, kind):
+        ratios = [r["grid"][by][kind] / r["grid"]["dipole-rs"]["dipole-rs"] for r in rows if r["grid"][by][kind] is not None]
+        return float(np.mean(ratios)) if ratios else None
 
     return {
         "clouds": len(rows),
         # ratios to dipole-rs's normals on dipole-rs's points, every sign true
         "mean_ratio": {f"{kind} normals on {by} points": mean_ratio(by, kind) for by in KINDS for kind in KINDS},
         "open3d_normals_better_on_dipole_points": [
-            f"{r['name']} {r['condition']}" for r in rows if r["grid"]["dipole-rs"]["open3d"] < r["grid"]["dipole-rs"]["dipole-rs"]],
+            f"{r['name']} {r['condition']}" for r in rows
+            if r["grid"]["dipole-rs"]["open3d"] is not None and r["grid"]["dipole-rs"]["open3d"] < r["grid"]["dipole-rs"]["dipole-rs"]],
         "own_signs_open3d_better": [
-            f"{r['name']} {r['condition']}" for r in rows if r["own_signs"]["open3d"] < r["own_signs"]["dipole-rs"]],
+            f"{r['name']} {r['condition']}" for r in rows
+            if r["own_signs"]["open3d"] is not None and r["own_signs"]["open3d"] < r["own_signs"]["dipole-rs"]],
     }
 
 
@@ -125,22 +144,24 @@ def markdown(rows, summary, env):
              "Symmetric Chamfer distance to the true mesh, x1e-3 of its diagonal (`bench/reconstruct_split.py`; "
              "15k points). Rows of each cloud: whose normals weighted the denoising (whose points); columns: "
              "whose normals Poisson gets. Every sign true, except in the last two columns "
-             "(dipole-rs's orientation, Open3D's MST with its better global sign).", "",
+             "(dipole-rs's orientation, Open3D's MST with its better global sign). — where Open3D's MST "
+             "failed (its Qhull refuses some flat clouds); the mean ratios are over the clouds it oriented.", "",
              "| mesh | condition | points by | dipole-rs normals | Open3D normals | true normals "
              "| own signs: dipole-rs | own signs: Open3D | wrong signs: dipole-rs | wrong signs: Open3D |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for i, by in enumerate(KINDS):
-            cells = [f"{r['grid'][by][kind] * 1e3:.4f}" for kind in KINDS]
-            tail = ([f"{r['own_signs'][k] * 1e3:.4f}" for k in ("dipole-rs", "open3d")]
-                    + [f"{100 * r['wrong_signs'][k]:.2f}%" for k in ("dipole-rs", "open3d")]) if i == 0 else [""] * 4
+            cells = [_milli(r["grid"][by][kind]) for kind in KINDS]
+            tail = ([_milli(r["own_signs"][k]) for k in ("dipole-rs", "open3d")]
+                    + [_percent(r["wrong_signs"][k]) for k in ("dipole-rs", "open3d")]) if i == 0 else [""] * 4
             lines.append(f"| {r['name'] if i == 0 else ''} | {r['condition'] if i == 0 else ''} | {by} | "
                          + " | ".join(cells + tail) + " |")
     lines += ["", "Mean ratio to dipole-rs's normals on dipole-rs's points (every sign true):", "",
               "| points by | dipole-rs normals | Open3D normals | true normals |", "|---|---|---|---|"]
     for by in KINDS:
         lines.append(f"| {by} | " + " | ".join(
-            f"{summary['mean_ratio'][f'{kind} normals on {by} points']:.4f}" for kind in KINDS) + " |")
+            "—" if (x := summary["mean_ratio"][f"{kind} normals on {by} points"]) is None else f"{x:.4f}"
+            for kind in KINDS) + " |")
     lines += ["", f"Open3D's normals better than dipole-rs's on dipole-rs's points: "
               f"{', '.join(summary['open3d_normals_better_on_dipole_points']) or 'none'}.",
               f"With their own signs, Open3D's pipeline better: {', '.join(summary['own_signs_open3d_better']) or 'none'}."]
