@@ -242,6 +242,36 @@ def test_refit_normals_keeps_signs_and_smooths_directions():
     assert clean_mesh.metadata["refit_k"] == 25 and clean_mesh.metadata["refit_degree"] == 3
 
 
+def test_very_noisy_clouds_give_poisson_normals_refitted_over_a_wider_cut():
+    R = reconstruct_module
+    points, truth = _noisy_sphere(0.05)  # 0.40 spacings: as 0.6% noise on the bench's clouds
+    assert R.noise_in_spacings(points) >= R.WIDE_REFIT_NOISE
+    k = R.refit_k(points)
+    estimated = dipole_rs.estimate_normals(points, k=dipole_rs.auto_k(points)).astype(np.float64)
+    estimated *= np.where(np.einsum("ij,ij->i", estimated, truth) < 0, -1.0, 1.0)[:, None]
+    mesh = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=True)
+    assert mesh.metadata["refit_agreement"] == R.WIDE_REFIT_AGREEMENT
+    # the points are denoised by the 32-degree refit, Poisson gets the 46-degree one
+    narrow = R.refit_directions(points, estimated, k)
+    wide = R.refit_directions(points, estimated, k, agreement=R.WIDE_REFIT_AGREEMENT)
+    assert np.abs(wide - narrow).max() > 1e-3
+    samples = R.denoise_points(points, narrow, k)
+    by_hand = dipole_rs.reconstruct(samples, wide, depth=6, refit_normals=False, denoise=False)
+    # (the same surface up to rounding: the unit frame follows the bounds of the points given)
+    np.testing.assert_array_equal(mesh.faces, by_hand.faces)
+    np.testing.assert_allclose(mesh.vertices, by_hand.vertices, atol=1e-9)
+    assert mesh.metadata["poisson_point_weight"] == by_hand.metadata["poisson_point_weight"]
+    # less noise, a clean cloud or normals used as given: the 32-degree refit alone
+    milder, _ = _noisy_sphere(0.03)
+    assert R.NOISY_NOISE <= R.noise_in_spacings(milder) < R.WIDE_REFIT_NOISE
+    milder_mesh = dipole_rs.reconstruct(milder, truth, depth=6, refit_normals=True)
+    assert milder_mesh.metadata["refit_agreement"] == R.REFIT_AGREEMENT
+    clean, clean_normals = fibonacci_sphere(3000)
+    assert dipole_rs.reconstruct(clean, clean_normals, depth=6, refit_normals=True).metadata[
+        "refit_agreement"] == R.REFIT_AGREEMENT
+    assert dipole_rs.reconstruct(points, estimated, depth=6).metadata["refit_agreement"] is None
+
+
 def test_orienting_itself_refits_a_noisy_cloud():
     points, _ = _noisy_sphere(0.03)
     mesh = dipole_rs.reconstruct(points, depth=6, orient_options={"network": False})

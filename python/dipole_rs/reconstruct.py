@@ -226,6 +226,19 @@ refits do not take the test: their quadratic fallbacks (10-14 agreeing neighbour
 are too few for its level, and with it the 8 clean clouds' mean ratio to the true normals
 rose from 1.0573 to 1.0580 (cow 0.7% worse, fandisk 0.4% better).
 
+On the noisiest clouds Poisson gets normals refitted over a wider cut, 46 degrees
+(``WIDE_REFIT_AGREEMENT`` = 0.7) instead of 32, where `noise_in_spacings` measures at least
+0.38 (``WIDE_REFIT_NOISE``), while the denoising still weighs its neighbours by the 32-degree
+refit. With such noise the given normals (the orientation's jets over the k) turn further, and
+the 32-degree cut keeps the neighbours whose normals turn as the point's does (see below: where
+it keeps few, the refit inherits the point's error). Measured on the 30 noisy clouds of both
+mesh sets with the orientation's signs, the refit for Poisson alone changed: at 0.6% noise (0.39-0.45
+spacings) within 46 degrees lower on all 15 clouds (mean 0.990 of the distance; screwdriver
+0.972, alligator 0.961, homer 0.992), within 60 degrees on 14 (0.988; cow 0.2% higher); at 0.3%
+noise (0.27-0.43 spacings) 0.1% and 0.4% higher on average, lower on 6 of 15 (the two that measure
+0.38 or more, arm and alligator, 1.3% and 0.3% lower). The same wider cut also for the
+denoising's weights was 4-6% worse on fandisk (its weights then cross the sharp edges).
+
 Where Open3D's pipeline still wins (homer at 0.6% noise: 1.022 times its distance), the loss
 splits into signs, directions and points (``bench/reconstruct_split.py``). With every sign set
 from the truth, Poisson with each kind of normals (dipole-rs's refit, Open3D's PCA over the k,
@@ -251,8 +264,9 @@ within the 32-degree cut (1.0041), over 1.5 times the k (1.0091), over the moved
 (1.0055); quadratic jets over the k (1.0050); the PCA normal where it lies more than 30
 degrees from the refitted one (0.9980, homer 0.8% better; also for the denoising: 1.0065),
 more than 20 (1.0186 with the denoising), or within 15 (1.0035); an agreement of 46 or 60
-degrees (cos 0.7: 0.9995, cos 0.5: 1.0019; also for the denoising: 1.0077 and 1.0397, homer and
-spot at 0.6% noise 2.2-3% better, fandisk 4-17% worse); the cut centred on the mean of the agreeing
+degrees at both noise levels (cos 0.7: 0.9995, lower at 0.6% noise and higher at 0.3% on all 10;
+cos 0.5: 1.0019; hence the wider cut above, at 0.38 spacings of noise or more; also for the
+denoising: 1.0077 and 1.0397, homer and spot at 0.6% noise 2.2-3% better, fandisk 4-17% worse); the cut centred on the mean of the agreeing
 neighbours' normals instead of the point's own, once or three times (8 of the clouds; worse on
 the smooth shapes: homer 0.6-4%); per point the widest of the fits over 1, 1.6 and 2.5 times the k whose
 normal lies within 1.5-2.5 standard errors of every narrower one (Lepski's rule; within 1.2%
@@ -296,6 +310,13 @@ REFIT_DEGREES = (2, 3)
 #: A neighbour joins a point's refit only when their given normals agree this well (cosine;
 #: 0.85 is 32 degrees): fits stop at sharp edges and at the far side of thin parts.
 REFIT_AGREEMENT = 0.85
+#: On a cloud whose `noise_in_spacings` measures at least ``WIDE_REFIT_NOISE`` (0.6% noise of
+#: the diagonal measures 0.39-0.45 on the bench's 15k-point clouds, 0.3% 0.27-0.43), the
+#: normals Poisson gets are refitted over the neighbours within ``WIDE_REFIT_AGREEMENT`` (0.7
+#: is 46 degrees) instead: the given normals turn further with such noise, and the 32-degree
+#: cut keeps the neighbours that turn as the point's does. The denoising still weighs its
+#: neighbours by the 32-degree refit (see the module notes).
+WIDE_REFIT_NOISE, WIDE_REFIT_AGREEMENT = 0.38, 0.7
 #: `denoise_points`' weighting of its neighbours by how far their normals turn from the point's:
 #: ``exp(-(angle / 25 degrees)^2)`` (0.85 at 10 degrees, 0.24 at 30, 0.04 at 45), and none
 #: from the far side (an angle over 90 degrees: the other side of a thin part). See the module
@@ -463,6 +484,16 @@ def _refit_settings(points):
     scale = NOISY_REFIT_SCALE if noisy else CLEAN_REFIT_SCALE
     degree = NOISY_REFIT_DEGREE if noisy else CLEAN_REFIT_DEGREE
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy, noise
+
+
+def _surface_agreement(points, settings):
+    """The agreement (cosine) of the refit that gives Poisson its normals, for validated points
+    and their `_refit_settings`: `WIDE_REFIT_AGREEMENT` on a noisy cloud measuring at least
+    `WIDE_REFIT_NOISE` spacings, `REFIT_AGREEMENT` otherwise."""
+    if not settings[2]:
+        return REFIT_AGREEMENT
+    noise = settings[3] if settings[3] is not None else noise_in_spacings(points)
+    return WIDE_REFIT_AGREEMENT if noise >= WIDE_REFIT_NOISE else REFIT_AGREEMENT
 
 
 def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2, plane_test=REFIT_PLANE_F):
@@ -652,7 +683,10 @@ def reconstruct(
         fits stop at sharp edges and at the far side of thin parts; quadratic jets over 2.5
         times `dipole_rs.auto_k` on a noisy cloud (the plane's normal where an F test finds
         their curvature terms not significant), cubic ones over 1.25 times on a clean one
-        (`refit_degree`). On the benchmark's clouds (``bench/reconstruct.py``) the quadratic
+        (`refit_degree`). On a cloud measuring at least 0.38 spacings of noise
+        (`noise_in_spacings`; ``WIDE_REFIT_NOISE``) Poisson gets normals refitted over the
+        neighbours within 46 degrees instead, while the denoising still weighs by the
+        32-degree ones (about 1% lower distances at 0.6% noise). On the benchmark's clouds (``bench/reconstruct.py``) the quadratic
         refit lowered the Chamfer distance by about 8% on noisy clouds against plain jets over
         1.5 times the neighbours, and the cubic one on clean clouds brought it from 1.088 to
         1.062 times the true normals' (see the module notes). None (default) refits when `normals` is None (the normals
@@ -682,9 +716,9 @@ def reconstruct(
         density of each vertex is in ``mesh.vertex_attributes["poisson_density"]``
         (``(m,)`` float64); the depth and screening weight used are in
         ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``, the
-        neighbours and jet degree the normals were refitted with in
-        ``mesh.metadata["refit_k"]`` and ``mesh.metadata["refit_degree"]`` (None: not
-        refitted), the neighbours the points were denoised with in
+        neighbours, jet degree and agreement (cosine) the normals Poisson got were refitted
+        with in ``mesh.metadata["refit_k"]``, ``mesh.metadata["refit_degree"]`` and
+        ``mesh.metadata["refit_agreement"]`` (None: not refitted), the neighbours the points were denoised with in
         ``mesh.metadata["denoise_k"]`` (None: not denoised).
 
     Raises
@@ -762,12 +796,19 @@ def reconstruct(
         raise DipoleRsError("reconstruct: all points coincide")
     settings = _refit_settings(points) if refit_normals or denoise is not False else None
     surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
+    surface_agreement = None
     if surface_k is not None:
-        normals = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
+        given = normals
+        normals = _fit_jets(points, given, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
                             plane_test=REFIT_PLANE_F)
+        surface_agreement = _surface_agreement(points, settings)
     denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
     samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
                                                           angle_scale=DENOISE_ANGLE_SCALE)
+    if surface_k is not None and surface_agreement != REFIT_AGREEMENT:
+        # Poisson's normals over the wider cut; the denoising above weighed by the 32-degree ones.
+        normals = _fit_jets(points, given, surface_k, surface_agreement, surface_degree, feet=False,
+                            plane_test=REFIT_PLANE_F)
     local = (samples - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
@@ -808,6 +849,7 @@ def reconstruct(
     mesh.metadata["poisson_point_weight"] = point_weight
     mesh.metadata["refit_k"] = surface_k
     mesh.metadata["refit_degree"] = surface_degree
+    mesh.metadata["refit_agreement"] = surface_agreement
     mesh.metadata["denoise_k"] = denoise_k
     return mesh
 
