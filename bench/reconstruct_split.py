@@ -7,10 +7,10 @@ and Open3D's. On a noisy cloud three things separate them, and this script takes
   dipole-rs's orientation and Open3D's MST, with its better global sign, as `reconstruct.py`
   does),
 * the **directions**: dipole-rs's refitted normals (`refit_directions`, as `reconstruct` refits
-  them), Open3D's PCA normals over the k dipole-rs picks (`auto_k`), the true normals,
+  them: within 32 degrees, or 46 on a cloud measuring 0.38 spacings of noise or more), Open3D's PCA normals over the k dipole-rs picks (`auto_k`), the true normals,
 * the **points**: a noisy cloud is moved onto a smooth surface before Poisson
   (`denoise_points`), and that projection weighs each neighbour by its normal, so each kind of
-  normals gives other points.
+  normals gives other points (dipole-rs's always by the 32-degree refit, as `reconstruct`).
 
 Every kind of normals is reconstructed on every kind of points (3 x 3), with the settings of
 `reconstruct` otherwise (its screening weight from the noise left in the points). The score is
@@ -37,6 +37,10 @@ import reconstruct as bench  # noqa: E402
 
 import dipole_rs  # noqa: E402  (the working tree's, after common)
 from dipole_rs.reconstruct import denoise_points, refit_degree, refit_directions, refit_k  # noqa: E402
+
+_reconstruct = sys.modules["dipole_rs.reconstruct"]  # (the package attribute is the function)
+REFIT_AGREEMENT = _reconstruct.REFIT_AGREEMENT
+_refit_settings, _surface_agreement = _reconstruct._refit_settings, _reconstruct._surface_agreement
 
 KINDS = ("dipole-rs", "open3d", "truth")
 CONDITIONS = ("noisy-0.3", "noisy-0.6")
@@ -87,13 +91,20 @@ def evaluate(args):
                 open3d = None
             kinds = KINDS if open3d is not None else tuple(k for k in KINDS if k != "open3d")
             # Each kind's normals as `reconstruct` hands them to Poisson, every sign true.
+            # dipole-rs's points are denoised by the 32-degree refit, and on the noisiest clouds
+            # Poisson gets the wider cut's (as `reconstruct` does); the others weigh by their own.
+            signed = _true_signs(oriented, true_normals)
+            weighing = refit_directions(points, signed, surface_k, degree=refit_degree(points))
+            agreement = _surface_agreement(points, _refit_settings(points))
             normals = {
-                "dipole-rs": refit_directions(points, _true_signs(oriented, true_normals), surface_k,
-                                              degree=refit_degree(points)),
+                "dipole-rs": (weighing if agreement == REFIT_AGREEMENT else
+                              refit_directions(points, signed, surface_k, degree=refit_degree(points),
+                                               agreement=agreement)),
                 "open3d": None if open3d is None else _true_signs(open3d, true_normals),
                 "truth": true_normals,
             }
-            samples = {kind: denoise_points(points, normals[kind], surface_k) for kind in kinds}
+            samples = {kind: denoise_points(points, weighing if kind == "dipole-rs" else normals[kind], surface_k)
+                       for kind in kinds}
             grid = {by: {kind: (_chamfer(samples[by], normals[kind], truth, seed, refit_normals=False, denoise=False)
                                 if kind in kinds and by in kinds else None)
                          for kind in KINDS} for by in KINDS}
