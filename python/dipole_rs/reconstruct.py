@@ -237,7 +237,9 @@ spacings) within 46 degrees lower on all 15 clouds (mean 0.990 of the distance; 
 0.972, alligator 0.961, homer 0.992), within 60 degrees on 14 (0.988; cow 0.2% higher); at 0.3%
 noise (0.27-0.43 spacings) 0.1% and 0.4% higher on average, lower on 6 of 15 (the two that measure
 0.38 or more, arm and alligator, 1.3% and 0.3% lower). The same wider cut also for the
-denoising's weights was 4-6% worse on fandisk (its weights then cross the sharp edges).
+denoising's weights was 4-6% worse on fandisk (its weights then cross the sharp edges). With
+the wider cut, the denoising's angle scale at 0.6% noise (15 clouds): 20, 30 or 35 degrees
+instead of 25 were 0.8%, 0.4% and 1.5% worse on average (lower on 5, 6 and 2 of the 15).
 
 Where Open3D's pipeline still wins (homer at 0.6% noise: 1.022 times its distance), the loss
 splits into signs, directions and points (``bench/reconstruct_split.py``). With every sign set
@@ -248,9 +250,13 @@ the 16 noisy clouds, against dipole-rs's normals on its own points: Open3D's nor
 1.005 (better on 5: bumpy-cube, cow, homer and spot at 0.6% noise, cow at 0.3%), the true
 normals 0.947; dipole-rs's normals on the true normals' points 0.950, on Open3D's 1.018; the
 true normals on their own points 0.904. The points and the directions each hold about half of
-what separates dipole-rs from the true normals. On homer PCA directions beat the refit's on
-every set of points, and dipole-rs's 0.8% wrong signs cost 1.7% (Open3D's 1.0% cost it 1.5%).
-At 0.6% noise the PCA normals on dipole-rs's points were also better on spot and cow (1.3% and
+what separates dipole-rs from the true normals. (With the wider cut above, adopted after this:
+dipole-rs's normals on its points 1.452 on homer, 1.438 on Open3D's, 1.287 on the true
+normals'; over the 16 clouds Open3D's normals on dipole-rs's points 1.008, better on 3: cow at
+both levels, homer at 0.6%; on the other 7 meshes' 14 noisy clouds 1.005, better on 3, from 6.)
+On homer PCA directions beat the refit's on every set of points, and dipole-rs's 0.8% wrong
+signs cost 1.7% (Open3D's 1.0% cost it 1.5%; with the wider cut, 1.9%, and with every sign
+true dipole-rs's 1.452 would beat Open3D's pipeline, 1.458). At 0.6% noise the PCA normals on dipole-rs's points were also better on spot and cow (1.3% and
 2.7%), worse on fandisk and cheburashka (0.8% and 1.7%), although the refit's angle to the true normals is the smaller at nearly every point
 (homer: 8.8 against 10.2 degrees at the median). The exception is the 3% of points where the
 two disagree by more than 30 degrees: there PCA is nearer the truth (homer 38.5 against 44.3
