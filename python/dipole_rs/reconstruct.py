@@ -278,7 +278,10 @@ the smooth shapes: homer 0.6-4%); per point the widest of the fits over 1, 1.6 a
 normal lies within 1.5-2.5 standard errors of every narrower one (Lepski's rule; within 1.2%
 on every cloud, homer 0-0.8% better); the signs flipped where they disagree with the normal of
 the first surface's nearest vertex, reconstructed again up to three times (homer 120 -> 143
-wrong signs, cow 496 -> 491; within 0.4%).
+wrong signs, cow 496 -> 491; within 0.4%). With the wider cut, on homer, cow and cheburashka at
+0.6% noise and homer at 0.3%: the points the denoising leaves where they are (their weights sum
+to under 10: 244-631 points, 14-20% of them wrong at 0.6% noise, though a third of homer's and a
+quarter of cow's wrong signs) left out of Poisson or flipped: 3.4-5.1% and 0.2-6.3% worse.
 """
 
 from __future__ import annotations
