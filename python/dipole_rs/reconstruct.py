@@ -805,19 +805,22 @@ def reconstruct(
         raise DipoleRsError("reconstruct: all points coincide")
     settings = _refit_settings(points) if refit_normals or denoise is not False else None
     surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
+    denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
+    weighing = normals  # the normals the denoising weighs its neighbours by
     surface_agreement = None
     if surface_k is not None:
-        given = normals
-        normals = _fit_jets(points, given, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
-                            plane_test=REFIT_PLANE_F)
+        if settings[2] and settings[3] is None:
+            # The wider cut's test needs the noise: measured once, the screening weight reuses it.
+            settings = (*settings[:3], noise_in_spacings(points))
         surface_agreement = _surface_agreement(points, settings)
-    denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
-    samples = points if denoise_k is None else _fit_jets(points, normals, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
+        # The denoising weighs by the 32-degree refit, whatever cut Poisson's normals get.
+        if denoise_k is not None or surface_agreement == REFIT_AGREEMENT:
+            weighing = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
+                                 plane_test=REFIT_PLANE_F)
+        normals = weighing if surface_agreement == REFIT_AGREEMENT else _fit_jets(
+            points, normals, surface_k, surface_agreement, surface_degree, feet=False, plane_test=REFIT_PLANE_F)
+    samples = points if denoise_k is None else _fit_jets(points, weighing, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
                                                           angle_scale=DENOISE_ANGLE_SCALE)
-    if surface_k is not None and surface_agreement != REFIT_AGREEMENT:
-        # Poisson's normals over the wider cut; the denoising above weighed by the 32-degree ones.
-        normals = _fit_jets(points, given, surface_k, surface_agreement, surface_degree, feet=False,
-                            plane_test=REFIT_PLANE_F)
     local = (samples - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
