@@ -111,10 +111,8 @@ def evaluate(args):
             own = {"dipole-rs": _chamfer(points, oriented, truth, seed, refit_normals=True),
                    "open3d": None if open3d is None else min(_chamfer(points, s * open3d, truth, seed)
                                                              for s in (1.0, -1.0))}
-            wrong = {"dipole-rs": float(np.mean(np.einsum("ij,ij->i", oriented, true_normals) < 0)), "open3d": None}
-            if open3d is not None:
-                agree = np.mean(np.einsum("ij,ij->i", open3d, true_normals) > 0)
-                wrong["open3d"] = float(min(agree, 1 - agree))
+            wrong = {"dipole-rs": 1.0 - common.outward(oriented, true_normals),
+                     "open3d": None if open3d is None else 1.0 - common.sign_free(common.outward(open3d, true_normals))}
             row = {"name": name, "condition": cond, "k": k, "grid": grid, "own_signs": own, "wrong_signs": wrong}
             rows.append(row)
             print(f"{name:>12s} {cond:<10s} " + " | ".join(
@@ -150,32 +148,30 @@ def summarise(rows):
 
 
 def markdown(rows, summary, env):
+    headers = ["mesh", "condition", "points by", "dipole-rs normals", "Open3D normals", "true normals",
+               "own signs: dipole-rs", "own signs: Open3D", "wrong signs: dipole-rs", "wrong signs: Open3D"]
+    table = []
+    for r in rows:
+        for i, by in enumerate(KINDS):
+            tail = ([_milli(r["own_signs"][k]) for k in ("dipole-rs", "open3d")]
+                    + [_percent(r["wrong_signs"][k]) for k in ("dipole-rs", "open3d")]) if i == 0 else [""] * 4
+            table.append([r["name"] if i == 0 else "", r["condition"] if i == 0 else "", by,
+                          *(_milli(r["grid"][by][kind]) for kind in KINDS), *tail])
+    means = [[by, *("—" if (x := summary["mean_ratio"][f"{kind} normals on {by} points"]) is None else f"{x:.4f}"
+                    for kind in KINDS)] for by in KINDS]
     lines = [common.environment_line(env), "",
              "# Reconstruction distance split into signs, directions and points", "",
              "Symmetric Chamfer distance to the true mesh, x1e-3 of its diagonal (`bench/reconstruct_split.py`; "
              "15k points). Rows of each cloud: whose normals weighted the denoising (whose points); columns: "
-             "whose normals Poisson gets. Every sign true, except in the last two columns "
-             "(dipole-rs's orientation, Open3D's MST with its better global sign). — where Open3D's MST "
+             "whose normals Poisson gets. Every sign true, except in the two \"own signs\" columns "
+             "(dipole-rs's orientation, Open3D's MST with its better global sign). A dash: Open3D's MST "
              "failed (its Qhull refuses some flat clouds); the mean ratios are over the clouds it oriented.", "",
-             "| mesh | condition | points by | dipole-rs normals | Open3D normals | true normals "
-             "| own signs: dipole-rs | own signs: Open3D | wrong signs: dipole-rs | wrong signs: Open3D |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        for i, by in enumerate(KINDS):
-            cells = [_milli(r["grid"][by][kind]) for kind in KINDS]
-            tail = ([_milli(r["own_signs"][k]) for k in ("dipole-rs", "open3d")]
-                    + [_percent(r["wrong_signs"][k]) for k in ("dipole-rs", "open3d")]) if i == 0 else [""] * 4
-            lines.append(f"| {r['name'] if i == 0 else ''} | {r['condition'] if i == 0 else ''} | {by} | "
-                         + " | ".join(cells + tail) + " |")
-    lines += ["", "Mean ratio to dipole-rs's normals on dipole-rs's points (every sign true):", "",
-              "| points by | dipole-rs normals | Open3D normals | true normals |", "|---|---|---|---|"]
-    for by in KINDS:
-        lines.append(f"| {by} | " + " | ".join(
-            "—" if (x := summary["mean_ratio"][f"{kind} normals on {by} points"]) is None else f"{x:.4f}"
-            for kind in KINDS) + " |")
-    lines += ["", f"Open3D's normals better than dipole-rs's on dipole-rs's points: "
-              f"{', '.join(summary['open3d_normals_better_on_dipole_points']) or 'none'}.",
-              f"With their own signs, Open3D's pipeline better: {', '.join(summary['own_signs_open3d_better']) or 'none'}."]
+             common.md_table(headers, table, ["l", "l", "l"] + ["r"] * 7), "",
+             "Mean ratio to dipole-rs's normals on dipole-rs's points (every sign true):", "",
+             common.md_table(["points by", "dipole-rs normals", "Open3D normals", "true normals"], means), "",
+             f"Open3D's normals better than dipole-rs's on dipole-rs's points: "
+             f"{', '.join(summary['open3d_normals_better_on_dipole_points']) or 'none'}.",
+             f"With their own signs, Open3D's pipeline better: {', '.join(summary['own_signs_open3d_better']) or 'none'}."]
     return "\n".join(lines) + "\n"
 
 
