@@ -61,6 +61,16 @@ def test_mesh_clouds_score_well(name, noise, density):
     assert score > 0.9, f"{name}: outward {score:.3f}"
 
 
+@pytest.mark.parametrize("network", [True, False])
+def test_a_wide_softening_does_not_make_a_closed_cloud_look_open(network):
+    # The open-cloud probe's thresholds hold at the default softening: probed at 10 spacings a
+    # closed sphere looked open and got an implied "up" hint, which turned half of it inward.
+    points, truth = fibonacci_sphere(3000)
+    result = dipole_rs.orient_detailed(points, softening=10.0, network=network)
+    assert "implied_hint" not in result.stats
+    assert outward_score(result.normals, truth) == 1.0
+
+
 def test_pca_and_jet_both_work(sphere):
     points, truth = sphere
     for method in ("jet", "pca"):

@@ -268,7 +268,9 @@ def orient_detailed(
         Patches with fewer points are merged into a neighbour. None (default): half of
         `patch_size`.
     softening : float, optional
-        Dipole softening length in units of the mean point spacing (>= 0).
+        Dipole softening length in units of the mean point spacing (>= 0). Wider softening
+        blurs the field over whole parts: on a clean 10k-point cow, 98.9% of the normals
+        came out outward at 1, 98.5% at 10, 95.5% at 20 and 58% at 50.
     diffusion_passes : int, optional
         Passes of the diffusion step after propagation (0 turns it off).
     refine : bool, optional
@@ -450,6 +452,9 @@ FRAME_WINDING = 0.35
 #: Near-field reach of the probe's interactions when they cannot serve the propagation (the
 #: propagation's default is 2).
 PROBE_NEAR_FACTOR = 1.0
+#: The probe's largest softening, in spacings (the default of `orient`'s ``softening``, at
+#: which `OPEN_WINDING` and `FRAME_WINDING` were measured).
+PROBE_SOFTENING = 1.0
 
 #: A patch in which at least this share of the points has a certain hint is decided by the
 #: hints: the network is not run on it (its points keep the hint's sign in propagation anyway,
@@ -772,7 +777,11 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
             # normals and weights): then a smaller near field does, at half the cost (measured:
             # the same enclosure to 0.015 on the real and simulated captures and mesh clouds).
             near = {"near_factor": PROBE_NEAR_FACTOR} if network else {}
-            enclosure = cloud.probe_enclosure(rule, None, **options, **near)
+            # Its thresholds were measured at the default softening: a wider one lowers every
+            # winding number (a closed sphere at 10 spacings probed as open, and the implied
+            # hint it then got turned half of it inward), so the probe softens by at most that.
+            probe_softening = min(options["softening"], PROBE_SOFTENING * cloud.spacing)
+            enclosure = cloud.probe_enclosure(rule, None, **{**options, "softening": probe_softening}, **near)
             if enclosure <= FRAME_WINDING:
                 implied = hints.implied(points, rule, labels, cloud.areas,
                                         sample=(points, rule) if sample is None else sample,
