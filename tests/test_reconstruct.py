@@ -88,6 +88,18 @@ def test_far_from_origin_keeps_detail(hemisphere):
     np.testing.assert_array_equal(far.faces, near.faces)
 
 
+@pytest.mark.parametrize("scale", [1e200, 1e-200])
+def test_extreme_scales_give_the_same_surface(scale):
+    # The refit and the denoising work in the centred unit frame too: at 1e200 their squared
+    # distances overflowed (numpy's eigensolver failed), at 1e-200 they vanished.
+    points, normals = _noisy_sphere(0.03)
+    unit = dipole_rs.reconstruct(points, normals, depth=6, refit_normals=True)
+    assert unit.metadata["denoise_k"] is not None and unit.metadata["refit_k"] is not None
+    scaled = dipole_rs.reconstruct(points * scale, normals, depth=6, refit_normals=True)
+    np.testing.assert_array_equal(scaled.faces, unit.faces)
+    np.testing.assert_allclose(scaled.vertices / scale, unit.vertices, atol=1e-9)
+
+
 def test_deterministic_and_accepts_objects(sphere, sphere_mesh):
     points, normals = sphere
 
@@ -123,6 +135,8 @@ def test_noise_in_spacings():
     assert 0.28 < levels[2] < 0.38 and dipole_rs.auto_k(_noisy_sphere(0.03)[0]) > 20
     points = _noisy_sphere(0.01)[0]
     assert noise(points * 1000 + 5) == pytest.approx(noise(points), rel=1e-6)  # scale-free
+    for scale in (1e200, 1e-200):  # its squared distances neither overflow nor vanish
+        assert noise(points * scale) == pytest.approx(noise(points), rel=1e-9)
     assert noise(clean[:9]) == 0.0 and noise(np.ones((50, 3))) == 0.0
     with pytest.raises(ValueError, match=r"points.*shape \(n, 3\)"):
         noise(clean[:, :2])
@@ -144,7 +158,8 @@ def test_point_weight_default_smooths_noise_and_keeps_detail(sphere_mesh):
     assert sphere_mesh.metadata["poisson_point_weight"] == 64.0  # a clean cloud: interpolated
     points, normals = _noisy_sphere(0.03)
     default = dipole_rs.reconstruct(points, normals, depth=6, denoise=False)  # the points as given
-    assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(points)
+    # (to rounding: reconstruct measures the noise in a centred unit frame)
+    assert default.metadata["poisson_point_weight"] == pytest.approx(reconstruct_module.default_point_weight(points), rel=1e-9)
     fixed = dipole_rs.reconstruct(points, normals, depth=6, point_weight=16, denoise=False)
     assert fixed.metadata["poisson_point_weight"] == 16.0
 
@@ -165,7 +180,7 @@ def test_noisy_clouds_are_denoised_before_poisson(sphere_mesh):
     assert default.metadata["denoise_k"] == k and default.metadata["refit_k"] is None
     samples = reconstruct_module.denoise_points(points, normals, k)
     # the screening weight follows the noise left in the points Poisson gets
-    assert default.metadata["poisson_point_weight"] == reconstruct_module.default_point_weight(samples)
+    assert default.metadata["poisson_point_weight"] == pytest.approx(reconstruct_module.default_point_weight(samples), rel=1e-9)
     assert default.metadata["poisson_point_weight"] > 4 * reconstruct_module.default_point_weight(points)
     raw = dipole_rs.reconstruct(points, normals, depth=6, denoise=False)
     assert raw.metadata["denoise_k"] is None

@@ -426,6 +426,10 @@ def noise_in_spacings(points):
     n = len(points)
     if n < _NOISE_K or not np.ptp(points, axis=0).max() > 0:  # too few, or all coincide
         return 0.0
+    # In the cloud's unit frame (the measure is scale-free): at 1e200 the squared distances
+    # would overflow, at 1e-200 vanish.
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    points = (points - (lo + hi) / 2) / (np.max(hi - lo) / 2)
     stride = max(-(-n // _NOISE_SAMPLE), 1)
     neighbours = points[_core.knn(points, _NOISE_K)[::stride]]  # (m, 10, 3), each point first
     centred = neighbours - neighbours.mean(axis=1, keepdims=True)
@@ -797,12 +801,14 @@ def reconstruct(
     normals = unit_rows(normals, len(points))
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
-    # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64.
+    # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64. The
+    # fits work in it too: at 1e200 their squared distances overflow, at 1e-200 they vanish.
     lo, hi = points.min(axis=0), points.max(axis=0)
     centre = (lo + hi) / 2
     scale = float(np.max(hi - lo)) / 2
     if not scale > 0:
         raise DipoleRsError("reconstruct: all points coincide")
+    points = (points - centre) / scale
     settings = _refit_settings(points) if refit_normals or denoise is not False else None
     surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
     denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
@@ -821,7 +827,6 @@ def reconstruct(
             points, normals, surface_k, surface_agreement, surface_degree, feet=False, plane_test=REFIT_PLANE_F)
     samples = points if denoise_k is None else _fit_jets(points, weighing, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
                                                           angle_scale=DENOISE_ANGLE_SCALE)
-    local = (samples - centre) / scale
     if depth is None:
         depth = default_depth(len(points))
     if point_weight is None:
@@ -830,7 +835,7 @@ def reconstruct(
         point_weight = default_point_weight(samples) if measured is None else _point_weight_for_noise(measured)
 
     mesh_set = pymeshlab.MeshSet()
-    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=local, v_normals_matrix=normals))
+    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=samples, v_normals_matrix=normals))
     try:
         mesh_set.generate_surface_reconstruction_screened_poisson(
             depth=depth, pointweight=point_weight, samplespernode=samples_per_node,
