@@ -153,6 +153,20 @@ def test_output_extension_chooses_the_format(tmp_path, fake_orient):
                                   read_point_cloud(source).points)
 
 
+@pytest.mark.parametrize("suffix", [".xyz", ".txt", ".asc"])
+def test_text_output_names_give_xyz_text(tmp_path, fake_orient, suffix):
+    # CloudCompare exports ASCII clouds as .txt or .asc: those names get text, not binary PLY.
+    source = tmp_path / "ball.ply"
+    write_point_cloud(source, np.random.default_rng(0).normal(size=(20, 3)), None)
+    target = tmp_path / f"o{suffix}"
+    assert cli.main([str(source), "--no-network", "-q", "-o", str(target)]) == 0
+    rows = np.loadtxt(target)
+    assert rows.shape == (20, 6)
+    np.testing.assert_allclose(rows[:, :3], read_point_cloud(source).points, rtol=1e-6)
+    np.testing.assert_array_equal(rows[:, 3:], np.tile([0, 0, 1], (20, 1)))
+    assert read_point_cloud(target).format == "xyz"
+
+
 def test_las_named_xyz_and_ply_input_unchanged(tmp_path, fake_orient, capsys):
     source = tmp_path / "tile.xyz"
     make_las(source, n=30)

@@ -69,7 +69,7 @@ def _parser():
     parser.add_argument("-o", "--output", metavar="OUTPUT",
                         help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
                              "in INPUT's format; PLY for PLY/XYZ input); its extension "
-                             "(.ply .xyz .las .laz .pcd .e57 .npy .npz) picks the format")
+                             "(.ply .xyz/.txt/.asc .las .laz .pcd .e57 .npy .npz) picks the format")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
     network = parser.add_mutually_exclusive_group()

@@ -33,7 +33,7 @@ _CHUNK_BYTES = 1 << 24  # text is tokenised in chunks of about this many bytes
 _CHUNK_ROWS = 1 << 20  # rows per write call
 
 #: Format name -> file extensions, the first one canonical.
-FORMATS = {"ply": (".ply",), "xyz": (".xyz",), "las": (".las",),
+FORMATS = {"ply": (".ply",), "xyz": (".xyz", ".txt", ".asc"), "las": (".las",),
            "laz": (".laz",), "pcd": (".pcd",), "e57": (".e57",), "npy": (".npy",),
            "npz": (".npz",)}
 _BY_EXTENSION = {ext: name for name, exts in FORMATS.items() for ext in exts}
@@ -148,7 +148,8 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     ``.ply`` (and any unknown extension): binary little-endian PLY (ascii with
     ``binary=False``): ``x y z`` (in `coord_dtype`), then `properties` in their order (any
     x, y, z, nx, ny, nz among them are dropped), then ``nx ny nz`` as float32.
-    ``.xyz``: lines ``x y z nx ny nz`` (``x y z`` without normals); properties are not written.
+    ``.xyz`` (and ``.txt``, ``.asc``, CloudCompare's ASCII names): lines ``x y z nx ny nz`` (``x y z``
+    without normals); properties are not written.
     ``.las``/``.laz``: every dimension and the header of `like` (when it was read from LAS/LAZ
     with as many points), the normals as float32 extra dimensions NormalX NormalY NormalZ,
     other new properties as extra dimensions.
