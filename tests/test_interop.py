@@ -142,6 +142,22 @@ def test_orient_open3d_orients_existing_normals(cloud):
     np.testing.assert_allclose(normals, truth, atol=1e-5)  # the given lines, now all outward
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_orient_open3d_tensor_cloud_in_place(cloud, dtype):
+    points, truth = cloud
+    pcd = FakeTensorPointCloud(points.astype(dtype))
+    assert orient_open3d(pcd, network=False) is pcd
+    stored = pcd.point["normals"]
+    assert isinstance(stored, FakeTensor)  # the positions' tensor type, in their dtype
+    normals = stored.numpy()
+    assert normals.shape == points.shape and normals.dtype == dtype
+    assert np.all(np.einsum("ij,ij->i", normals, truth) > 0)
+    # its own normals are oriented, not replaced
+    pcd = FakeTensorPointCloud(points.astype(dtype), -truth.astype(dtype))
+    orient_open3d(pcd, network=False)
+    np.testing.assert_allclose(pcd.point["normals"].numpy(), truth, atol=1e-5)
+
+
 def test_orient_open3d_refuses_other_objects(cloud):
     with pytest.raises(TypeError, match="open3d.geometry.PointCloud"):
         orient_open3d(cloud[0])

@@ -65,23 +65,29 @@ def _split(obj):
         normals = _to_numpy(obj.normals, ".normals", obj) if _has_normals(obj) else None
         return points, normals, f"{_type_name(obj)}.points"
     # Open3D tensor t.geometry.PointCloud: attributes live in a TensorMap `.point`.
-    point_map = getattr(obj, "point", None)
-    if point_map is not None and hasattr(point_map, "__contains__") and hasattr(point_map, "__getitem__") \
-            and not hasattr(obj, "vertices"):
-        try:
-            has_positions = "positions" in point_map
-        except Exception:  # noqa: BLE001
-            has_positions = False
-        if has_positions:
-            points = _to_numpy(point_map["positions"], '.point["positions"]', obj)
-            normals = None
-            if "normals" in point_map:
-                normals = _to_numpy(point_map["normals"], '.point["normals"]', obj)
-            return points, normals, f'{_type_name(obj)}.point["positions"]'
+    point_map = _tensor_point_map(obj)
+    if point_map is not None:
+        points = _to_numpy(point_map["positions"], '.point["positions"]', obj)
+        normals = None
+        if "normals" in point_map:
+            normals = _to_numpy(point_map["normals"], '.point["normals"]', obj)
+        return points, normals, f'{_type_name(obj)}.point["positions"]'
     # trimesh PointCloud / Trimesh (and other mesh types with vertices).
     if hasattr(obj, "vertices"):
         return _to_numpy(obj.vertices, ".vertices", obj), None, f"{_type_name(obj)}.vertices"
     return None
+
+
+def _tensor_point_map(obj):
+    """The TensorMap ``.point`` of an Open3D tensor cloud that holds ``"positions"``, else None."""
+    point_map = getattr(obj, "point", None)
+    if point_map is None or hasattr(obj, "vertices") or not (
+            hasattr(point_map, "__contains__") and hasattr(point_map, "__getitem__")):
+        return None
+    try:
+        return point_map if "positions" in point_map else None
+    except Exception:  # noqa: BLE001
+        return None
 
 
 def as_points_and_normals(obj, normals=None):
@@ -146,12 +152,14 @@ def orient_open3d(pcd, **kwargs):
     The cloud's existing normals (from ``estimate_normals``, say) are oriented when it has
     them (their sign is ignored); otherwise `dipole_rs.orient` estimates them. Open3D is not
     imported: the new normals are stored in the container type of ``pcd.points``
-    (``open3d.utility.Vector3dVector``).
+    (``open3d.utility.Vector3dVector``), or for a tensor cloud as ``pcd.point["normals"]``, a
+    tensor of the type and dtype of ``pcd.point["positions"]``.
 
     Parameters
     ----------
-    pcd : open3d.geometry.PointCloud
-        The cloud; its ``normals`` are replaced by ``(n, 3)`` float64 unit normals, outward.
+    pcd : open3d.geometry.PointCloud or open3d.t.geometry.PointCloud
+        The cloud; its normals are replaced by ``(n, 3)`` unit normals, outward (float64; a
+        tensor cloud's float32 unless its positions are float64).
     **kwargs
         Passed to `dipole_rs.orient` (``k``, ``network``, ...).
 
@@ -163,7 +171,8 @@ def orient_open3d(pcd, **kwargs):
     Raises
     ------
     TypeError
-        `pcd` is not an Open3D-style cloud (no ``points`` / ``normals`` attributes).
+        `pcd` is not an Open3D-style cloud (no ``points`` / ``normals`` attributes, nor a
+        ``point`` map with ``"positions"``).
     ValueError, DipoleRsError
         As for `dipole_rs.orient`.
 
@@ -190,14 +199,25 @@ def orient_open3d(pcd, **kwargs):
     >>> normals.shape, bool(np.all(np.sum(normals * sphere, axis=1) > 0))  # all outward
     ((2000, 3), True)
     """
-    if not (hasattr(pcd, "points") and hasattr(pcd, "normals")):
+    tensor_map = None if hasattr(pcd, "points") else _tensor_point_map(pcd)
+    if tensor_map is None and not (hasattr(pcd, "points") and hasattr(pcd, "normals")):
         raise TypeError(
-            f"orient_open3d needs an open3d.geometry.PointCloud (with .points and .normals), got {_type_name(pcd)}"
+            "orient_open3d needs an open3d.geometry.PointCloud (with .points and .normals) or an "
+            f'open3d.t.geometry.PointCloud (with .point["positions"]), got {_type_name(pcd)}'
         )
     from .pipeline import orient
 
     points, normals = as_points_and_normals(pcd)
     oriented = orient(points, normals, **kwargs)
+    if tensor_map is not None:
+        # A tensor cloud: normals of the positions' tensor type and dtype (float32 or float64).
+        positions = tensor_map["positions"]
+        dtype = np.float64 if _to_numpy(positions, '.point["positions"]', pcd).dtype == np.float64 else np.float32
+        try:
+            tensor_map["normals"] = type(positions)(np.ascontiguousarray(oriented, dtype=dtype))
+        except Exception as exc:  # noqa: BLE001 - a tensor type that cannot be built from numpy
+            raise TypeError(f"cannot store normals on {_type_name(pcd)}: {exc}") from None
+        return pcd
     values = np.ascontiguousarray(oriented, dtype=np.float64)
     container = type(pcd.points)
     try:
