@@ -12,6 +12,9 @@ and Open3D's. On a noisy cloud three things separate them, and this script takes
   (`denoise_points`), and that projection weighs each neighbour by its normal, so each kind of
   normals gives other points (dipole-rs's always by the 32-degree refit, as `reconstruct`).
 
+Each kind's samples and normals come from `dipole_rs.reconstruct.poisson_inputs`, the steps of
+`reconstruct` before Poisson, so this script follows whatever `reconstruct` does.
+
 Every kind of normals is reconstructed on every kind of points (3 x 3), with the settings of
 `reconstruct` otherwise (its screening weight from the noise left in the points). The score is
 `reconstruct.py`'s: the symmetric Chamfer distance to the true mesh, x1e-3 of its diagonal.
@@ -36,11 +39,7 @@ import common  # noqa: E402  (puts the working tree's python/ first on sys.path)
 import reconstruct as bench  # noqa: E402
 
 import dipole_rs  # noqa: E402  (the working tree's, after common)
-from dipole_rs.reconstruct import denoise_points, refit_degree, refit_directions, refit_k  # noqa: E402
-
-_reconstruct = sys.modules["dipole_rs.reconstruct"]  # (the package attribute is the function)
-REFIT_AGREEMENT = _reconstruct.REFIT_AGREEMENT
-_refit_settings, _surface_agreement = _reconstruct._refit_settings, _reconstruct._surface_agreement
+from dipole_rs.reconstruct import poisson_inputs  # noqa: E402
 
 KINDS = ("dipole-rs", "open3d", "truth")
 CONDITIONS = ("noisy-0.3", "noisy-0.6")
@@ -82,7 +81,7 @@ def evaluate(args):
             points, true_normals = common.cloud(mesh, args.n, noise, density,
                                                 common.stable_seed(name, cond, args.n, base=args.seed))
             seed = common.stable_seed(name, cond, "chamfer", base=args.seed)
-            k, surface_k = dipole_rs.auto_k(points), refit_k(points)
+            k = dipole_rs.auto_k(points)
             oriented = dipole_rs.orient(points, turn_normals=False)
             try:
                 open3d = common.open3d_orient(points, k=k, knn=k)
@@ -90,21 +89,16 @@ def evaluate(args):
                 print(f"{name:>12s} {cond:<10s} Open3D failed ({type(exc).__name__}): its columns are left out", flush=True)
                 open3d = None
             kinds = KINDS if open3d is not None else tuple(k for k in KINDS if k != "open3d")
-            # Each kind's normals as `reconstruct` hands them to Poisson, every sign true.
-            # dipole-rs's points are denoised by the 32-degree refit, and on the noisiest clouds
-            # Poisson gets the wider cut's (as `reconstruct` does); the others weigh by their own.
-            signed = _true_signs(oriented, true_normals)
-            weighing = refit_directions(points, signed, surface_k, degree=refit_degree(points))
-            agreement = _surface_agreement(points, _refit_settings(points))
-            normals = {
-                "dipole-rs": (weighing if agreement == REFIT_AGREEMENT else
-                              refit_directions(points, signed, surface_k, degree=refit_degree(points),
-                                               agreement=agreement)),
-                "open3d": None if open3d is None else _true_signs(open3d, true_normals),
-                "truth": true_normals,
-            }
-            samples = {kind: denoise_points(points, weighing if kind == "dipole-rs" else normals[kind], surface_k)
-                       for kind in kinds}
+            # Each kind's samples and normals as `reconstruct` hands them to Poisson
+            # (`poisson_inputs`), every sign true: dipole-rs's normals refitted (as `reconstruct`
+            # does with its own orientation), the others' as they are; each denoised by its own.
+            given = {"dipole-rs": _true_signs(oriented, true_normals),
+                     "open3d": None if open3d is None else _true_signs(open3d, true_normals),
+                     "truth": true_normals}
+            inputs = {kind: poisson_inputs(points, given[kind], refit_normals=kind == "dipole-rs", denoise=True)
+                      for kind in kinds}
+            samples = {kind: inputs[kind][0] for kind in kinds}
+            normals = {kind: inputs[kind][1] for kind in kinds}
             grid = {by: {kind: (_chamfer(samples[by], normals[kind], truth, seed, refit_normals=False, denoise=False)
                                 if kind in kinds and by in kinds else None)
                          for kind in KINDS} for by in KINDS}

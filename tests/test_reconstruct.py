@@ -287,6 +287,38 @@ def test_very_noisy_clouds_give_poisson_normals_refitted_over_a_wider_cut():
     assert dipole_rs.reconstruct(points, estimated, depth=6).metadata["refit_agreement"] is None
 
 
+def test_poisson_inputs_are_what_reconstruct_hands_poisson():
+    R = reconstruct_module
+    points, truth = _noisy_sphere(0.05)  # the wider cut's noise: two refits, one denoising
+    k = R.refit_k(points)
+    estimated = dipole_rs.estimate_normals(points, k=dipole_rs.auto_k(points)).astype(np.float64)
+    estimated *= np.where(np.einsum("ij,ij->i", estimated, truth) < 0, -1.0, 1.0)[:, None]
+    samples, normals, info = R.poisson_inputs(points, estimated, refit_normals=True)
+    assert samples.shape == normals.shape == points.shape
+    assert samples.dtype == normals.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1, atol=1e-12)
+    narrow = R.refit_directions(points, estimated, k)
+    np.testing.assert_allclose(samples, R.denoise_points(points, narrow, k), atol=1e-9)
+    np.testing.assert_allclose(normals, R.refit_directions(points, estimated, k, agreement=R.WIDE_REFIT_AGREEMENT),
+                               atol=1e-9)
+    mesh = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=True)
+    assert info == {key: mesh.metadata[key] for key in ("refit_k", "refit_degree", "refit_agreement", "denoise_k")}
+    by_hand = dipole_rs.reconstruct(samples, normals, depth=6, refit_normals=False, denoise=False)
+    np.testing.assert_array_equal(mesh.faces, by_hand.faces)
+    # given normals are kept as they are (only the points move); none: the cloud is oriented
+    kept_samples, kept, kept_info = R.poisson_inputs(points, truth)
+    np.testing.assert_allclose(kept, truth, atol=1e-12)
+    assert kept_info["refit_k"] is None and kept_info["denoise_k"] == k
+    _, oriented, oriented_info = R.poisson_inputs(points, orient_options={"network": False})
+    assert oriented_info["refit_k"] == k and np.mean(np.einsum("ij,ij->i", oriented, truth) > 0) > 0.99
+    with pytest.raises(ValueError, match="orient_options is only used"):
+        R.poisson_inputs(points, truth, orient_options={"k": 20})
+    with pytest.raises(TypeError, match="denoise must be"):
+        R.poisson_inputs(points, truth, denoise="yes")
+    with pytest.raises(DipoleRsError, match="at least 3 points"):
+        R.poisson_inputs(points[:2], truth[:2])
+
+
 def test_orienting_itself_refits_a_noisy_cloud():
     points, _ = _noisy_sphere(0.03)
     mesh = dipole_rs.reconstruct(points, depth=6, orient_options={"network": False})

@@ -293,7 +293,7 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 
-__all__ = ["reconstruct", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
+__all__ = ["reconstruct", "poisson_inputs", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
            "refit_degree", "refit_directions", "denoise_points"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
@@ -777,61 +777,17 @@ def reconstruct(
     if samples_per_node < 1:
         raise ValueError(f"samples_per_node must be >= 1, got {samples_per_node}")
     threads = 1 if threads is None else positive_int(threads, "threads", maximum=1024)
-    if orient_options is not None and not isinstance(orient_options, dict):
-        raise TypeError(f"orient_options must be a dict of dipole_rs.orient arguments, got {orient_options!r:.60}")
-    if refit_normals is not None and not isinstance(refit_normals, (bool, np.bool_)):
-        raise TypeError(f"refit_normals must be True, False or None, got {refit_normals!r:.60}")
-    if refit_normals is None:
-        refit_normals = normals is None
-    if denoise is not None and not isinstance(denoise, (bool, np.bool_)):
-        raise TypeError(f"denoise must be True, False or None, got {denoise!r:.60}")
-    if orient_options and normals is not None:
-        raise ValueError("orient_options is only used when normals is None (the cloud is oriented first)")
+    refit_normals = _surface_options(normals, refit_normals, denoise, orient_options)
     if len(points) < 3:
         raise DipoleRsError(f"reconstruct needs at least 3 points, got {len(points)}")
     pymeshlab = _pymeshlab()  # before the (slower) orientation, so a missing extra fails fast
-
-    if normals is None:
-        from .pipeline import orient
-
-        # Signs only (the directions are refitted for the surface): the normals that orient
-        # turns to the winding number's slope made the bench's meshes worse (mean ratio to the
-        # true normals' 1.1144 -> 1.1155, Open3D's better on 2 noisy clouds instead of 1).
-        normals = orient(points, **{"turn_normals": False, **(orient_options or {})})
-    normals = unit_rows(normals, len(points))
-
-    # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
-    # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64. The
-    # fits work in it too: at 1e200 their squared distances overflow, at 1e-200 they vanish.
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = (lo + hi) / 2
-    scale = float(np.max(hi - lo)) / 2
-    if not scale > 0:
-        raise DipoleRsError("reconstruct: all points coincide")
-    points = (points - centre) / scale
-    settings = _refit_settings(points) if refit_normals or denoise is not False else None
-    surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
-    denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
-    weighing = normals  # the normals the denoising weighs its neighbours by
-    surface_agreement = None
-    if surface_k is not None:
-        if settings[2] and settings[3] is None:
-            # The wider cut's test needs the noise: measured once, the screening weight reuses it.
-            settings = (*settings[:3], noise_in_spacings(points))
-        surface_agreement = _surface_agreement(points, settings)
-        # The denoising weighs by the 32-degree refit, whatever cut Poisson's normals get.
-        if denoise_k is not None or surface_agreement == REFIT_AGREEMENT:
-            weighing = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
-                                 plane_test=REFIT_PLANE_F)
-        normals = weighing if surface_agreement == REFIT_AGREEMENT else _fit_jets(
-            points, normals, surface_k, surface_agreement, surface_degree, feet=False, plane_test=REFIT_PLANE_F)
-    samples = points if denoise_k is None else _fit_jets(points, weighing, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
-                                                          angle_scale=DENOISE_ANGLE_SCALE)
+    # `samples` in the centred unit frame (see `_surface_inputs`), mapped back at the end.
+    samples, normals, info, measured, (centre, scale) = _surface_inputs(
+        points, normals, refit_normals, denoise, orient_options)
     if depth is None:
         depth = default_depth(len(points))
     if point_weight is None:
         # The points as given were measured already where the settings were chosen.
-        measured = settings[3] if settings is not None and samples is points else None
         point_weight = default_point_weight(samples) if measured is None else _point_weight_for_noise(measured)
 
     mesh_set = pymeshlab.MeshSet()
@@ -864,11 +820,138 @@ def reconstruct(
     mesh.vertex_attributes["poisson_density"] = density
     mesh.metadata["poisson_depth"] = depth
     mesh.metadata["poisson_point_weight"] = point_weight
-    mesh.metadata["refit_k"] = surface_k
-    mesh.metadata["refit_degree"] = surface_degree
-    mesh.metadata["refit_agreement"] = surface_agreement
-    mesh.metadata["denoise_k"] = denoise_k
+    mesh.metadata.update(info)
     return mesh
+
+
+def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, orient_options=None):
+    """The samples and normals `reconstruct` hands screened Poisson, for a Poisson of your own.
+
+    The same steps as `reconstruct` up to Poisson: the cloud is oriented when `normals` is
+    None, the normals refitted (`refit_directions`) and the points denoised (`denoise_points`)
+    where `reconstruct` would do it, with the same neighbours, degrees and cuts. Feed the
+    result to another implementation (Open3D's ``create_from_point_cloud_poisson``, say) to
+    get what dipole-rs's surfaces are built from.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud (or an Open3D / trimesh object, as for `reconstruct`).
+    normals : (n, 3) array_like of float, optional
+        Oriented normals; None (default) orients the cloud first.
+    refit_normals, denoise, orient_options
+        As for `reconstruct`.
+
+    Returns
+    -------
+    samples : (n, 3) float64
+        The points Poisson gets, in the input's coordinates: the input's own, or moved onto
+        their jets where the cloud is denoised.
+    normals : (n, 3) float64
+        Their unit normals, outward (refitted or as given).
+    info : dict
+        ``refit_k``, ``refit_degree``, ``refit_agreement`` and ``denoise_k`` as in
+        `reconstruct`'s ``mesh.metadata`` (None where a step did not run).
+
+    Raises
+    ------
+    TypeError, ValueError
+        Bad points, normals or options (the message names the argument).
+    DipoleRsError
+        Fewer than 3 points, or all points coincide.
+
+    Examples
+    --------
+    A noisy sphere with its true normals: denoised (the noise measure finds it noisy), the
+    normals as given:
+
+    >>> import numpy as np
+    >>> from dipole_rs.reconstruct import poisson_inputs
+    >>> i = np.arange(3000) + 0.5
+    >>> z = 1 - 2 * i / 3000
+    >>> t = np.pi * (3 - 5 ** 0.5) * i
+    >>> unit = np.c_[np.sqrt(1 - z * z) * np.cos(t), np.sqrt(1 - z * z) * np.sin(t), z]
+    >>> points = unit * (1 + 0.03 * np.random.default_rng(0).standard_normal(3000))[:, None]
+    >>> samples, normals, info = poisson_inputs(points, unit)
+    >>> info["denoise_k"] is not None, info["refit_k"] is None
+    (True, True)
+    >>> def off(p):
+    ...     return float(np.abs(np.linalg.norm(p, axis=1) - 1).mean())
+    >>> off(samples) < 0.5 * off(points)  # nearer the sphere than the points were
+    True
+    """
+    from ._core import DipoleRsError
+
+    points, normals = as_points_and_normals(points, normals)
+    refit_normals = _surface_options(normals, refit_normals, denoise, orient_options)
+    if len(points) < 3:
+        raise DipoleRsError(f"poisson_inputs needs at least 3 points, got {len(points)}")
+    samples, normals, info, _, (centre, scale) = _surface_inputs(points, normals, refit_normals, denoise,
+                                                                 orient_options)
+    return samples * scale + centre, normals, info
+
+
+def _surface_options(normals, refit_normals, denoise, orient_options):
+    """Checks `reconstruct`'s options for the surface's inputs; returns `refit_normals` with
+    None resolved (refit when the normals are to be oriented here)."""
+    if orient_options is not None and not isinstance(orient_options, dict):
+        raise TypeError(f"orient_options must be a dict of dipole_rs.orient arguments, got {orient_options!r:.60}")
+    if refit_normals is not None and not isinstance(refit_normals, (bool, np.bool_)):
+        raise TypeError(f"refit_normals must be True, False or None, got {refit_normals!r:.60}")
+    if denoise is not None and not isinstance(denoise, (bool, np.bool_)):
+        raise TypeError(f"denoise must be True, False or None, got {denoise!r:.60}")
+    if orient_options and normals is not None:
+        raise ValueError("orient_options is only used when normals is None (the cloud is oriented first)")
+    return normals is None if refit_normals is None else bool(refit_normals)
+
+
+def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
+    """What Poisson gets, for validated points (at least 3) and options: ``(samples, normals,
+    info, measured, (centre, scale))``, the samples in the centred unit frame ``(x - centre) /
+    scale``, `info` the metadata of the refit and the denoising, `measured` the noise of the
+    samples in spacings where it was measured already (else None)."""
+    from ._core import DipoleRsError
+
+    if normals is None:
+        from .pipeline import orient
+
+        # Signs only (the directions are refitted for the surface): the normals that orient
+        # turns to the winding number's slope made the bench's meshes worse (mean ratio to the
+        # true normals' 1.1144 -> 1.1155, Open3D's better on 2 noisy clouds instead of 1).
+        normals = orient(points, **{"turn_normals": False, **(orient_options or {})})
+    normals = unit_rows(normals, len(points))
+
+    # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
+    # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64. The
+    # fits work in it too: at 1e200 their squared distances overflow, at 1e-200 they vanish.
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    centre = (lo + hi) / 2
+    scale = float(np.max(hi - lo)) / 2
+    if not scale > 0:
+        raise DipoleRsError("all points coincide: there is no surface to reconstruct")
+    points = (points - centre) / scale
+    settings = _refit_settings(points) if refit_normals or denoise is not False else None
+    surface_k, surface_degree = settings[:2] if refit_normals else (None, None)
+    denoise_k = settings[0] if (settings[2] if denoise is None else denoise) else None
+    weighing = normals  # the normals the denoising weighs its neighbours by
+    surface_agreement = None
+    if surface_k is not None:
+        if settings[2] and settings[3] is None:
+            # The wider cut's test needs the noise: measured once, the screening weight reuses it.
+            settings = (*settings[:3], noise_in_spacings(points))
+        surface_agreement = _surface_agreement(points, settings)
+        # The denoising weighs by the 32-degree refit, whatever cut Poisson's normals get.
+        if denoise_k is not None or surface_agreement == REFIT_AGREEMENT:
+            weighing = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
+                                 plane_test=REFIT_PLANE_F)
+        normals = weighing if surface_agreement == REFIT_AGREEMENT else _fit_jets(
+            points, normals, surface_k, surface_agreement, surface_degree, feet=False, plane_test=REFIT_PLANE_F)
+    samples = points if denoise_k is None else _fit_jets(points, weighing, denoise_k, DENOISE_AGREEMENT, 2, feet=True,
+                                                          angle_scale=DENOISE_ANGLE_SCALE)
+    measured = settings[3] if settings is not None and samples is points else None
+    info = {"refit_k": surface_k, "refit_degree": surface_degree, "refit_agreement": surface_agreement,
+            "denoise_k": denoise_k}
+    return samples, normals, info, measured, (centre, scale)
 
 
 def _trim(vertices, faces, density, levels):
