@@ -282,6 +282,16 @@ wrong signs, cow 496 -> 491; within 0.4%). With the wider cut, on homer, cow and
 0.6% noise and homer at 0.3%: the points the denoising leaves where they are (their weights sum
 to under 10: 244-631 points, 14-20% of them wrong at 0.6% noise, though a third of homer's and a
 quarter of cow's wrong signs) left out of Poisson or flipped: 3.4-5.1% and 0.2-6.3% worse.
+Where homer's 120 wrong signs at 0.6% noise come from: the noise along the true normal is 1.09
+nearest-neighbour spacings (sd), so on its parts under 4 spacings thick (265 points; thickness
+along the true normal from each point's nearest mesh point) a point strays halfway to the other
+face often, and 57 of them (21%) are wrong; the other 63 lie on thicker parts (median 5.3
+spacings). They are set in propagation (122 wrong after it; the later stages fix 2, and
+`winding_gradient`, which `reconstruct` does not use, 12 more), and no option of `orient` moves
+them much (diffusion passes 0-2, softening 0.5-2, network off: 102-121). The noisy side rule
+finds no two-sheet neighbourhoods there (its evidence on homer is as often wrong as right), and
+the least confident points (under 0.6-0.7: 240-657 points) hold 63-90 of the wrong ones mixed
+with right ones (components of them 25-50% wrong), so no test by region separates them.
 """
 
 from __future__ import annotations
