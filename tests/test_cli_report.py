@@ -64,6 +64,16 @@ def test_confidence_property_is_written(ball, tmp_path):
     assert np.all((confidence >= 0) & (confidence <= 1)) and confidence.mean() > 0.9
 
 
+@pytest.mark.parametrize("name", ["out.xyz", "out.txt", "out.npy", "out.e57"])
+def test_confidence_into_a_format_without_properties_is_refused(ball, tmp_path, capsys, name):
+    # XYZ text, NPY and E57 have nowhere to put it: said before any work, nothing written.
+    out = tmp_path / name
+    assert cli.main([str(ball), "-o", str(out), "--no-network", "--confidence", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "--confidence" in err and "PLY, LAS/LAZ, PCD or NPZ" in err
+    assert not out.exists()
+
+
 def test_reference_orients_like_it(ball, tmp_path):
     points, truth = fibonacci_sphere(3000, radius=2.0)
     reference = tmp_path / "ref.ply"

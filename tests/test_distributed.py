@@ -180,6 +180,12 @@ def test_cli_several_inputs_need_out_dir(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main([str(files[0]), "--out-dir", str(tmp_path), "--mesh", "m.ply"]) == 2
     assert "--mesh" in capsys.readouterr().err
+    text = tmp_path / "tile.xyz"  # its output, text too, could not hold the confidence
+    text.write_text("0 0 0\n1 0 0\n0 1 0\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main([str(files[0]), str(text), "--out-dir", str(out), "--confidence"]) == 2
+    assert "--confidence" in capsys.readouterr().err and not any(out.iterdir())
 
 
 def test_bad_inputs(client, tmp_path):

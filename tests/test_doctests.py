@@ -5,7 +5,7 @@ import importlib
 
 import pytest
 
-MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop", "dipole_rs.stacks")
+MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop", "dipole_rs.stacks", "dipole_rs.io")
 
 
 @pytest.mark.parametrize("name", MODULES)

@@ -449,6 +449,7 @@ def _run(args, progress):
         raise CliError(f"output directory does not exist: {target.parent}")
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
+    _check_confidence_output(args, [target])
     _check_extras(args, source, target)
     if args.json is not None and not Path(args.json).parent.is_dir():
         raise CliError(f"--json directory does not exist: {Path(args.json).parent}")
@@ -566,6 +567,19 @@ def _write_report(path, args, source, target, cloud, result, progress):
     text = json.dumps(report, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
     progress.message(f"wrote a report to {path}")
+
+
+def _check_confidence_output(args, targets):
+    """With --confidence, fail before any work when an output's format has nowhere to put it."""
+    from dipole_rs.io import NO_PROPERTY_FORMATS, output_format
+
+    if not args.confidence:
+        return
+    for target in targets:
+        found = output_format(target)
+        if found in NO_PROPERTY_FORMATS:
+            raise CliError(f"--confidence: {target} would be {found.upper()}, which has no per-point property "
+                           "to hold it; write PLY, LAS/LAZ, PCD or NPZ")
 
 
 def _check_extras(args, source, target):

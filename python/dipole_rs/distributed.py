@@ -1110,6 +1110,9 @@ def run_cli(args, progress, error):
     out_dir = Path(args.out_dir)
     if not out_dir.is_dir():
         raise error(f"--out-dir does not exist: {out_dir}")
+    from .cli import _check_confidence_output
+
+    _check_confidence_output(args, [out_dir / p.name for p in inputs])
     options = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
                "turn_normals": not args.keep_directions, "method": args.normals}
     if args.k is not None:

@@ -27,7 +27,7 @@ from ._common import (PointCloud, PointCloudFormatError, _atomic_write, check_no
                       check_points, check_properties)
 
 __all__ = ["PointCloud", "PointCloudFormatError", "read_point_cloud", "write_point_cloud",
-           "FORMATS", "detect_format"]
+           "FORMATS", "detect_format", "output_format"]
 
 _CHUNK_BYTES = 1 << 24  # text is tokenised in chunks of about this many bytes
 _CHUNK_ROWS = 1 << 20  # rows per write call
@@ -141,6 +141,21 @@ def read_point_cloud(path):
     return readers[found](path)
 
 
+#: Formats `write_point_cloud` writes no per-point properties to (beyond coordinates and
+#: normals; E57 keeps intensity, colour and row/column only).
+NO_PROPERTY_FORMATS = ("xyz", "npy", "e57")
+
+
+def output_format(path):
+    """The format `write_point_cloud` writes to `path`: the key of `FORMATS` its extension
+    names, ``"ply"`` for any other.
+
+    >>> output_format("scan.LAZ"), output_format("cloud.txt"), output_format("out.bin")
+    ('laz', 'xyz', 'ply')
+    """
+    return _BY_EXTENSION.get(Path(os.fspath(path)).suffix.lower(), "ply")
+
+
 def write_point_cloud(path, points, normals, properties=None, *, binary=True, coord_dtype=None,
                       like=None, format=None, encoding=None):
     """Write a point cloud atomically, in the format the extension of `path` names.
@@ -196,7 +211,7 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     """
     path = Path(os.fspath(path))
     if format is None:
-        format = _BY_EXTENSION.get(path.suffix.lower(), "ply")
+        format = output_format(path)
     elif format not in FORMATS:
         raise ValueError(f"unknown format {format!r} (expected one of {', '.join(FORMATS)})")
     if format in ("ply", "xyz"):
