@@ -1,12 +1,13 @@
 """Real and simulated captures: dipole-rs with and without the sensor's hint, CloudCompare's MST
 and Open3D, in the same run; then a stage-by-stage diagnosis of dipole-rs without hints.
 
-    python bench/real.py            # the three captures of data/real + 5 simulated ones
+    python bench/real.py            # the three captures of data/real + 6 simulated ones
     python bench/real.py --quick    # the crops of data/real + small simulated ones (smoke run)
 
 Scoring follows data/real/README.md (`dipole_rs.captures.judged_score`): aerial captures are
 judged on points whose reference normal is within 45 degrees of vertical (truth: facing +z),
-RGB-D frames on points at most 70 degrees off the view ray (truth: facing the camera). The
+RGB-D frames and the terrestrial room scan on points at most 70 degrees off the view ray
+(truth: facing the sensor). The
 reference normals that choose the judged points are the same for every method: PCA normals of
 30 neighbours on real captures, the true normals on simulated ones (which are also scored
 against the truth on every non-outlier point, column `truth`).
@@ -66,7 +67,8 @@ def real_capture(stem):
 
 
 def simulated_captures(quick):
-    """2-3 depth frames of different table-top scenes and 2 airborne strips."""
+    """2-3 depth frames of different table-top scenes, a terrestrial scan of a room and 2
+    airborne strips."""
     out = []
     frames = [("sim frame A: spot, bumpy-cube, fandisk, cow", ("spot", "bumpy-cube", "fandisk", "cow"), 0),
               ("sim frame B: homer, cheburashka, arm", ("homer", "cheburashka", "arm"), 1),
@@ -77,6 +79,12 @@ def simulated_captures(quick):
         cap = captures.depth_frame(scene, camera, seed=seed)
         out.append(dict(name=label, source="simulated", kind="rgbd", points=cap.points, sensor=cap.sensor,
                         truth=cap.normals, outlier=cap.outlier, reference=cap.normals, records=None))
+    # A terrestrial scan from inside a furnished room, in the scanner's coordinates (closed:
+    # without its sensor the room's surfaces would face away from it).
+    room = captures.terrestrial_scan(captures.room_scene(seed=20), (0.3, -0.2, 1.5), step_deg=1.2 if quick else 0.4, seed=20)
+    out.append(dict(name="sim room scan, scanner coordinates", source="simulated", kind="rgbd", points=room.points,
+                    sensor=room.sensor, truth=room.normals, outlier=room.outlier, reference=room.normals, records=None,
+                    panorama=True))
     strips = [("sim strip, scanlines 2x denser along track", 2.0, 10), ("sim strip, scanlines 5x denser along track", 5.0, 11)]
     for label, anisotropy, seed in strips:
         scene = captures.airborne_scene(seed=seed, size=(60.0, 40.0) if quick else (160.0, 100.0),
@@ -106,6 +114,8 @@ def hint_of(entry):
 def recovered_hint(entry):
     """A hint recovered from the data alone: the frame's estimated camera centre, or the
     aircraft positions from the LAS scan records."""
+    if entry.get("panorama"):  # a camera-centre fit assumes one field of view
+        return None
     if entry["kind"] == "rgbd":
         return {"viewpoint": estimate_viewpoint(entry["points"], entry["reference_pca"])}
     rec = entry["records"]
@@ -300,15 +310,17 @@ def render(rows, stages, setup, info, quick):
     note = (
         f"{'Quick run (crops, small simulated captures). ' if quick else ''}"
         "Judged as data/real/README.md says: aerial points whose reference normal is within 45° of vertical must face +z, "
-        "RGB-D points at most 70° off the view ray must face the camera (reference normals: PCA of 30 neighbours on real "
+        "RGB-D points (and the terrestrial room scan's) at most 70° off the view ray must face the camera (the scanner; "
+        "reference normals: PCA of 30 neighbours on real "
         "captures, the truth on simulated ones; the same judged points for every method). `truth`: simulated captures "
         "scored against the true normals on every non-outlier point. Hint: `orient(points, viewpoint=PCD VIEWPOINT / "
         "simulated camera)` for RGB-D, `orient(points, up=(0, 0, 1))` for aerial. Recovered sensor: "
-        "`orient(points, viewpoint=...)` with the camera centre estimated from the frame by "
+        "`orient(points, viewpoint=...)` with the camera centre estimated from the frame (not for the room scan: the fit "
+        "assumes one field of view) by "
         "`dipole_rs.sensor.estimate_viewpoint`, or the aircraft positions recovered from GPS time, scan angle and scan "
         "direction by `dipole_rs.sensor.viewpoints_from_scanlines` (time includes the estimate). "
-        "No hint: `implied` names the hint the geometry implied (`hints.implied`: origin or fitted camera centre "
-        "= viewpoint, height field = up). "
+        "No hint: `implied` names the hint the geometry implied (`hints.scanned_from_origin`: a scan from inside in its "
+        "scanner's coordinates; `hints.implied`: origin or fitted camera centre = viewpoint, height field = up). "
         f"CloudCompare: `-OCTREE_NORMALS AUTO -ORIENT_NORMS_MST {CC_MST_NEIGHBOURS}` headless, its time is the whole "
         "process (start-up and text I/O included); its MST is not deterministic: the same input scored 0.54-0.96 "
         "(sim frame A) and 0.93-0.99 (milk) over four runs of this bench. Open3D: `estimate_normals` + `orient_normals_consistent_tangent_plane`"

@@ -119,3 +119,36 @@ def test_bad_arguments_are_named():
         C.airborne_scan(C.airborne_scene(seed=0, n_buildings=0, n_trees=0), max_scan_angle=90)
     with pytest.raises(ValueError, match="no mesh named"):
         C.tabletop_scene(objects=("no-such-mesh",), mesh_dir=MESHES)
+
+
+@pytest.fixture(scope="module")
+def room_scan():
+    return C.terrestrial_scan(C.room_scene(seed=0), (0.3, -0.2, 1.5), step_deg=2.0, seed=0)
+
+
+def test_room_scan_lies_on_a_lattice_of_rays_and_faces_the_scanner(room_scan):
+    scan = room_scan
+    assert len(scan) > 10_000 and np.array_equal(scan.sensor, np.zeros(3)) and scan.kind == "rgbd"
+    # every ray of the lattice hits something (the room is closed), each once
+    rows, columns = scan.pixel.T
+    assert len(np.unique(rows * 1000 + columns)) == len(scan) == 180 * 71
+    direction = scan.points / np.linalg.norm(scan.points, axis=1, keepdims=True)
+    azimuth = np.degrees(np.arctan2(direction[:, 1], direction[:, 0])) % 360
+    np.testing.assert_allclose(azimuth, columns * 2.0, atol=1e-6)  # the noise is along the rays
+    # the true normals face the scanner, the furniture is hit as well as the room
+    assert np.all(np.einsum("ij,ij->i", scan.normals, -scan.points) > 0)
+    assert set(np.unique(scan.labels)) >= {0, 1, 3, 4}
+    world = C.terrestrial_scan(C.room_scene(seed=0), (0.3, -0.2, 1.5), step_deg=2.0, seed=0, scanner_coordinates=False)
+    np.testing.assert_allclose(world.points - [0.3, -0.2, 1.5], scan.points, atol=1e-12)
+    np.testing.assert_array_equal(world.sensor, [0.3, -0.2, 1.5])
+
+
+def test_room_scan_is_deterministic_and_checks_its_arguments(room_scan):
+    again = C.terrestrial_scan(C.room_scene(seed=0), (0.3, -0.2, 1.5), step_deg=2.0, seed=0)
+    np.testing.assert_array_equal(again.points, room_scan.points)
+    with pytest.raises(ValueError, match="station"):
+        C.terrestrial_scan(C.room_scene(), (0.0, 0.0))
+    with pytest.raises(ValueError, match="step_deg"):
+        C.terrestrial_scan(C.room_scene(), (0.0, 0.0, 1.5), step_deg=0)
+    with pytest.raises(ValueError, match="size"):
+        C.room_scene(size=(1.0, 5.0, 2.8))

@@ -94,3 +94,54 @@ def test_a_height_field_seen_from_below_faces_its_camera_not_up(world_frame):
     result = dipole_rs.orient(points, network=False, viewpoint=centre)
     score = captures.judged_score(np.asarray(result, dtype=np.float64), truth, sensor, points, "rgbd")
     assert score["outward"] >= 0.97
+
+
+def latlong_ellipsoid(axes=(2.0, 1.0, 0.5), n_azimuth=120, n_elevation=60):
+    """An ellipsoid centred on the origin, sampled on a latitude-longitude grid: rays on a
+    lattice from the origin, spaced wider where the surface is farther, as a scan's."""
+    azimuth, elevation = np.meshgrid(np.linspace(0, 2 * np.pi, n_azimuth, endpoint=False),
+                                     np.linspace(-np.pi / 2, np.pi / 2, n_elevation + 2)[1:-1])
+    unit = np.c_[(np.cos(elevation) * np.cos(azimuth)).ravel(), (np.cos(elevation) * np.sin(azimuth)).ravel(),
+                 np.sin(elevation).ravel()]
+    normals = unit / np.asarray(axes)
+    return unit * np.asarray(axes), normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_a_room_scanned_from_inside_faces_its_scanner():
+    # In the scanner's coordinates a room scan is closed (its surfaces would face away from the
+    # scanner, outward of the room's air), but its rays, spacing and occlusion edges show it.
+    scan = captures.terrestrial_scan(captures.room_scene(seed=1), (-1.5, 1.0, 1.2), step_deg=2.0, seed=1)
+    result = dipole_rs.orient_detailed(scan.points)
+    assert result.stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    assert captures.judged_score(result.normals, scan.normals, scan.sensor, scan.points, "rgbd")["outward"] > 0.99
+    stats = hints.scan_statistics(scan.points, scan.normals, np.zeros(len(scan), int), np.ones(len(scan)))
+    assert stats["irregularity"] < hints.FRAME_IRREGULARITY and stats["density_slope"] > 1.0
+    assert stats["occlusion_edges"] > 5 * hints.SCAN_MIN_EDGES
+    # The tests are scale-free (millimetres, or coordinates near the float limits).
+    for scale in (1e3, 1e200, 1e-200):
+        assert dipole_rs.orient_detailed(scan.points * scale).stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    # Where the scanner is not the origin (the room's coordinates) nothing is implied.
+    world = captures.terrestrial_scan(captures.room_scene(seed=1), (-1.5, 1.0, 1.2), step_deg=2.0, seed=1,
+                                      scanner_coordinates=False)
+    assert "implied_hint" not in dipole_rs.orient_detailed(world.points).stats
+
+
+@pytest.mark.parametrize("axes", [(2.0, 1.0, 0.5), (1.3, 1.0, 1.0)])
+def test_an_ellipsoid_on_a_grid_of_rays_is_not_taken_for_a_scan(axes):
+    # It passes the lattice and spacing tests, but nothing in it hides anything else: it stays
+    # a closed object, facing outward.
+    points, truth = latlong_ellipsoid(axes)
+    stats = hints.scan_statistics(points, truth, np.zeros(len(points), int), np.ones(len(points)))
+    assert stats["irregularity"] < hints.FRAME_IRREGULARITY and stats["occlusion_edges"] == 0.0
+    result = dipole_rs.orient_detailed(points)
+    assert "implied_hint" not in result.stats
+    assert np.all(np.einsum("ij,ij->i", result.normals, truth) > 0)
+
+
+def test_mesh_clouds_centred_on_the_origin_are_not_scans():
+    for name in ("spot", "cow", "bumpy-cube"):
+        points, normals = sample_cloud(load_mesh(MESHES / f"{name}.obj" if (MESHES / f"{name}.obj").exists()
+                                                 else next(MESHES.glob(f"{name}.*"))), 5000, seed=3)
+        points -= (points.min(axis=0) + points.max(axis=0)) / 2
+        stats = hints.scan_statistics(points, normals, np.zeros(len(points), int), np.ones(len(points)))
+        assert stats["irregularity"] > hints.FRAME_IRREGULARITY

@@ -12,6 +12,8 @@ surface each ray hit) and the sensor position(s), so that orientation can be sco
   ``data/meshes`` on a table, a floor and a wall), from a `Camera`.
 - `airborne_scan`: one flight strip over an `airborne_scene` (procedural terrain, boxy
   buildings with flat or gabled roofs, trees).
+- `terrestrial_scan`: one panoramic scan from a tripod inside a `room_scene` (rays on a
+  lattice of azimuth and elevation, noise along them), in the scanner's coordinates.
 
 `judged_score` scores normals the way ``/work/shared/real/README.md`` scores real captures
 (only where the capture implies the side), and `truth_score` against the true normals.
@@ -36,6 +38,9 @@ __all__ = [
     "airborne_scene",
     "depth_frame",
     "airborne_scan",
+    "RoomScene",
+    "room_scene",
+    "terrestrial_scan",
     "judged_mask",
     "judged_score",
     "truth_score",
@@ -817,6 +822,166 @@ def airborne_scan(scene, *, seed=0, altitude=140.0, max_scan_angle=20.0, line_sp
                    outlier=np.zeros(int(inside.sum()), dtype=bool), labels=labels[inside],
                    gps_time=gps_time[inside], scan_angle=np.degrees(angle[inside]),
                    scan_direction=forward[inside].astype(np.uint8), line=line[inside].astype(np.int64))
+
+
+# --------------------------------------------------------------------------------------------
+# Terrestrial scans
+
+
+@dataclass
+class RoomScene:
+    """A furnished room, to be scanned from inside.
+
+    Attributes
+    ----------
+    mesh : trimesh.Trimesh
+        Every surface in one mesh, face normals towards the room's air (the walls, floor and
+        ceiling inward, the furniture outward).
+    face_object : (F,) int64
+        Object index of every face (0 the room's shell, then the furniture).
+    names : list of str
+        Name of each object index.
+    size : (3,) float64
+        The room's extent; its floor is at z = 0, centred on x = y = 0.
+    """
+
+    mesh: object
+    face_object: np.ndarray
+    names: list
+    size: np.ndarray
+
+
+def room_scene(*, seed=0, size=(7.0, 5.0, 2.8)):
+    """A room with a table, a cupboard, a pillar, a chair and a ball, placed by `seed`.
+
+    Parameters
+    ----------
+    seed : int, optional
+        Seed of the furniture's positions.
+    size : (3,) float, optional
+        Room extent in metres (x, y, height).
+
+    Returns
+    -------
+    RoomScene
+    """
+    import trimesh
+
+    sx, sy, sz = (float(v) for v in size)
+    if not (sx > 2 and sy > 2 and sz > 1.5):
+        raise ValueError(f"size must be at least (2, 2, 1.5) metres, got {tuple(size)}")
+    rng = np.random.default_rng(seed)
+
+    def box(extent, centre):
+        part = trimesh.creation.box(extents=extent)
+        part.apply_translation(centre)
+        return part
+
+    shell = box((sx, sy, sz), (0.0, 0.0, sz / 2))
+    shell.invert()  # faces into the room
+    tx, ty = rng.uniform(0.2, 0.35) * sx, rng.uniform(0.2, 0.35) * sy
+    table = trimesh.util.concatenate([box((1.6, 0.9, 0.05), (tx, ty, 0.75))] + [
+        box((0.06, 0.06, 0.72), (tx + dx * 0.72, ty + dy * 0.4, 0.36)) for dx in (-1, 1) for dy in (-1, 1)])
+    chair = trimesh.util.concatenate([box((0.45, 0.45, 0.05), (tx, ty - 0.8, 0.45)),
+                                      box((0.45, 0.05, 0.5), (tx, ty - 1.0, 0.72))] + [
+        box((0.04, 0.04, 0.43), (tx + dx * 0.2, ty - 0.8 + dy * 0.2, 0.215)) for dx in (-1, 1) for dy in (-1, 1)])
+    cupboard = box((0.6, 2.0, 2.0), (-sx / 2 + 0.32, rng.uniform(-0.2, 0.2) * sy, 1.0))
+    pillar = trimesh.creation.cylinder(radius=0.25, height=sz, sections=32)
+    pillar.apply_translation((-rng.uniform(0.15, 0.25) * sx, -rng.uniform(0.2, 0.3) * sy, sz / 2))
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.35)
+    ball.apply_translation((rng.uniform(0.25, 0.35) * sx, -rng.uniform(0.25, 0.35) * sy, 0.35))
+    parts = [shell, table, chair, cupboard, pillar, ball]
+    names = ["room", "table", "chair", "cupboard", "pillar", "ball"]
+    mesh = trimesh.util.concatenate(parts)
+    face_object = np.concatenate([np.full(len(part.faces), i, dtype=np.int64) for i, part in enumerate(parts)])
+    return RoomScene(mesh, face_object, names, np.array([sx, sy, sz]))
+
+
+def _cast_rays(origin, directions, vertices, faces, budget=4_000_000):
+    """Nearest hit of each ray from `origin` along `directions` (m, 3): ``(distance (m,),
+    face (m,))``, face -1 where nothing is hit. Moller-Trumbore against every triangle, in
+    chunks of rays of about `budget` ray-triangle pairs (the scenes here have hundreds)."""
+    v0 = vertices[faces[:, 0]]
+    e1, e2 = vertices[faces[:, 1]] - v0, vertices[faces[:, 2]] - v0
+    s = origin - v0
+    q = np.cross(s, e1)
+    e2q = np.einsum("tk,tk->t", e2, q)
+    distance = np.full(len(directions), np.inf)
+    face = np.full(len(directions), -1, dtype=np.int64)
+    step = max(1, budget // max(len(faces), 1))
+    for start in range(0, len(directions), step):
+        d = directions[start:start + step]
+        p = np.cross(d[:, None, :], e2[None, :, :])
+        det = np.einsum("ctk,tk->ct", p, e1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inverse = np.where(np.abs(det) > 1e-12, 1.0 / det, np.nan)
+            u = np.einsum("ctk,tk->ct", p, s) * inverse
+            v = (d @ q.T) * inverse
+            t = e2q[None, :] * inverse
+            hit = (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 1e-9)
+        t = np.where(hit, t, np.inf)
+        nearest = np.argmin(t, axis=1)
+        best = t[np.arange(len(d)), nearest]
+        distance[start:start + step] = best
+        face[start:start + step] = np.where(np.isfinite(best), nearest, -1)
+    return distance, face
+
+
+def terrestrial_scan(scene, station, *, step_deg=0.4, elevation_deg=(-60.0, 80.0), range_noise=0.002, seed=0,
+                     scanner_coordinates=True):
+    """One panoramic scan from a tripod: rays on a lattice of azimuth and elevation.
+
+    A terrestrial scanner turns through 360 degrees of azimuth and sweeps its beam over a
+    range of elevations in equal steps, measuring the range along each ray (noise along the
+    ray); the points are in its own coordinates (scanner at the origin) unless asked otherwise.
+
+    Parameters
+    ----------
+    scene : RoomScene or trimesh.Trimesh
+        What is scanned (face normals towards the air, as `room_scene` has them).
+    station : (3,) float
+        Scanner position in the scene.
+    step_deg : float, optional
+        Angular step in azimuth and elevation, degrees.
+    elevation_deg : (2,) float, optional
+        Lowest and highest elevation, degrees (the tripod hides the floor below it).
+    range_noise : float, optional
+        Standard deviation of the range, metres.
+    seed : int, optional
+    scanner_coordinates : bool, optional
+        Points relative to the scanner (True, as a scanner writes them) or in the scene.
+
+    Returns
+    -------
+    Capture
+        ``kind`` ``"rgbd"`` (judged as facing the sensor), ``sensor`` the scanner position in the
+        returned coordinates, ``labels`` the object hit (`RoomScene.face_object`; -1 for a bare
+        mesh), ``pixel`` each point's (elevation row, azimuth column) in the lattice.
+    """
+    mesh = getattr(scene, "mesh", scene)
+    station = np.asarray(station, dtype=np.float64)
+    if station.shape != (3,) or not np.all(np.isfinite(station)):
+        raise ValueError(f"station must be a finite (3,) position, got {station!r}")
+    low, high = (float(v) for v in elevation_deg)
+    if not (float(step_deg) > 0 and -90.0 <= low < high <= 90.0):
+        raise ValueError("step_deg must be positive and elevation_deg an increasing pair within [-90, 90]")
+    rng = np.random.default_rng(seed)
+    azimuth = np.radians(np.arange(0.0, 360.0, float(step_deg)))
+    elevation = np.radians(np.arange(low, high + 1e-9, float(step_deg)))
+    column, row = np.meshgrid(np.arange(len(azimuth)), np.arange(len(elevation)))
+    a, e = azimuth[column.ravel()], elevation[row.ravel()]
+    directions = np.c_[np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)]
+    distance, face = _cast_rays(station, directions, np.asarray(mesh.vertices, dtype=np.float64),
+                                np.asarray(mesh.faces, dtype=np.int64))
+    hit = face >= 0
+    ranges = distance[hit] + rng.normal(0.0, float(range_noise), int(hit.sum()))
+    points = directions[hit] * ranges[:, None] + (0.0 if scanner_coordinates else station)
+    normals = np.asarray(mesh.face_normals, dtype=np.float64)[face[hit]]
+    face_object = getattr(scene, "face_object", None)
+    labels = face_object[face[hit]] if face_object is not None else np.full(int(hit.sum()), -1, dtype=np.int64)
+    return Capture(points=points, normals=normals, sensor=np.zeros(3) if scanner_coordinates else station.copy(),
+                   kind="rgbd", outlier=np.zeros(len(points), dtype=bool), labels=labels,
+                   pixel=np.c_[row.ravel()[hit], column.ravel()[hit]].astype(np.int64))
 
 
 # --------------------------------------------------------------------------------------------

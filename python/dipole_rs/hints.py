@@ -247,6 +247,25 @@ def _spatial_irregularity(points, seed):
     return best
 
 
+def _angular_windows(direction, rng):
+    """Rows of `FRAME_WINDOWS` angular windows of `direction` (unit rows), each the
+    ``FRAME_WINDOW_POINTS / FRAME_WINDOWS`` nearest to a random one of them, so that every ray
+    in a window is complete, and which of those rows are inner (a window's outer fifth of
+    angle has neighbours outside it): ``(rows, inner)``."""
+    per_window = max(1, min(len(direction), FRAME_WINDOW_POINTS) // FRAME_WINDOWS)
+    seeds = direction[rng.choice(len(direction), size=min(FRAME_WINDOWS, len(direction)), replace=False)]
+    rows, interior = [], []
+    for s in seeds:
+        closeness = direction @ s
+        chosen = (np.argpartition(-closeness, per_window - 1)[:per_window] if per_window < len(direction)
+                  else np.arange(len(direction)))
+        rows.append(chosen)
+        edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
+        interior.append(chosen[np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge])
+    rows = np.unique(np.concatenate(rows))
+    return rows, np.isin(rows, np.concatenate(interior))
+
+
 def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     """The tests that tell a single-view frame in world coordinates, at its fitted centre.
 
@@ -320,21 +339,9 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
         return stats
     # Angular windows (all points around a few seed directions): every ray in them is
     # complete, so the occlusion and lattice tests see what they would on the whole cloud.
-    rng = np.random.default_rng(seed)
-    per_window = max(1, min(len(points), FRAME_WINDOW_POINTS) // FRAME_WINDOWS)
-    seeds = direction[rng.choice(len(points), size=min(FRAME_WINDOWS, len(points)), replace=False)]
-    rows, interior = [], []
-    for s in seeds:
-        closeness = direction @ s
-        chosen = np.argpartition(-closeness, per_window - 1)[:per_window] if per_window < len(points) else np.arange(len(points))
-        rows.append(chosen)
-        # the window's outer fifth has neighbours outside it: left out of the lattice test
-        edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
-        interior.append(chosen[np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge])
-    rows = np.unique(np.concatenate(rows))
+    rows, inner = _angular_windows(direction, np.random.default_rng(seed))
     if len(rows) < OCCLUSION_K + 2:
         return stats
-    inner = np.isin(rows, np.concatenate(interior))
     window_direction = np.ascontiguousarray(direction[rows])
     neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
     nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
@@ -348,6 +355,163 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     cos = -np.einsum("ij,ij->i", normals, direction)
     stats["agreement"], stats["coverage"] = _patch_agreement(cos, labels, areas)
     return stats
+
+
+#: A scan in its scanner's own coordinates, taken from inside what it saw (`scan_statistics`:
+#: a room or a street from a terrestrial scanner's tripod, a rotating LiDAR's frame): the
+#: origin is inside the cloud's bounds, the points lie on a lattice of rays from it
+#: (`FRAME_IRREGULARITY`, as a camera's pixels; 0.00 on the simulated rooms and streets,
+#: 0.35-0.40 from the centre of each accuracy-bench cloud) and their spacing grows with the
+#: range: the slope of log spacing on log range is at least `SCAN_DENSITY_SLOPE` with a
+#: correlation of at least `SCAN_DENSITY_CORRELATION` (1.2-2.1 and 0.6-0.9 on the simulated
+#: scans, -0.5-0.03 and under 0.02 in size on the accuracy-bench clouds, whose density does not
+#: follow the range from their centre). Both together, since a closed object centred on the
+#: origin would be turned inside out by a wrong hint.
+SCAN_DENSITY_SLOPE = 0.5
+SCAN_DENSITY_CORRELATION = 0.5
+#: ... and something in it hides something else: at least this share of an even sample of
+#: `SCAN_EDGE_SAMPLE` rays has a direction neighbour a fifth nearer (an occlusion edge; 1-2.4%
+#: on the simulated rooms). A convex or star-shaped surface sampled on a lattice of rays from
+#: its centre (an ellipsoid on a latitude-longitude grid, a scaled UV sphere's vertices) passes
+#: every other test, and has none.
+SCAN_MIN_EDGES = 0.002
+SCAN_EDGE_SAMPLE = 20_000
+#: Rays of the lattice test's first, single window.
+SCAN_PRETEST_POINTS = 500
+#: Points of each window whose spacing the density test measures (at least this far from the
+#: sensor, in the window's median range: nearer points' spacing is the noise).
+SCAN_MIN_RANGE = 0.05
+#: The spacing test looks at points seen at most this far off their normal (|cos| of the ray):
+#: grazing rays stretch the spacing for another reason than range.
+SCAN_MIN_INCIDENCE = 0.3
+
+
+def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
+    """The tests that tell a scan in its scanner's coordinates, seen from the origin inside it.
+
+    Parameters
+    ----------
+    points : (n, 3) float
+        The cloud (or its representatives), in the caller's coordinates.
+    normals : (n, 3) float
+        Unit normals, coherent within each patch (signs otherwise free).
+    labels : (n,) int
+        Patch of every point.
+    areas : (n,) float
+        Point areas (any common scale).
+    sample : tuple of (m, 3) float arrays, optional
+        ``(points, normals)`` with the capture's own density and rays (the whole cloud where
+        `points` are representatives, which keep neither). Default: `points`, `normals`.
+    seed : int, optional
+        Seed of the windows.
+
+    Returns
+    -------
+    dict or None
+        None when the origin is outside the cloud's bounds or there is too little to test;
+        else ``irregularity`` (of the rays' nearest-neighbour angles, as in
+        `frame_statistics`: of one window of `SCAN_PRETEST_POINTS` rays where that fails
+        already, else of all windows), then, as each test passes, ``density_slope`` and
+        ``density_correlation`` (log spacing on log range), ``hidden`` (share of the window
+        points behind others), ``occlusion_edges`` (share of an even sample of rays at an
+        occlusion edge), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
+        origin). Cheapest first: a statistic that already fails its threshold ends the tests.
+    """
+    from . import _core
+
+    lower, upper = points.min(axis=0), points.max(axis=0)
+    if np.any(lower >= 0.0) or np.any(upper <= 0.0):
+        return None
+    scan_points, scan_normals = (points, normals) if sample is None else sample
+    scan_points = as_rows(scan_points, "sample points")
+    scan_normals = as_rows(scan_normals, "sample normals")
+    # Every test is scale-free: in units of the farthest coordinate, so that neither 1e200 nor
+    # 1e-200 over- or underflows.
+    scale = float(np.abs(scan_points).max())
+    if not (scale > 0 and np.isfinite(scale)):
+        return None
+    scan_points = scan_points / scale
+    points = points / scale
+    depth = np.linalg.norm(scan_points, axis=1)
+    if len(scan_points) < OCCLUSION_K + 2 or not np.all(depth > 0):
+        return None
+    direction = scan_points / depth[:, None]
+    rng = np.random.default_rng(seed)
+    # A cheap first look: one window of `SCAN_PRETEST_POINTS` rays around a random one
+    # (random samples of a surface fail here, at a tenth of the whole test's cost).
+    count = min(len(scan_points), SCAN_PRETEST_POINTS)
+    closeness = direction @ direction[rng.integers(len(scan_points))]
+    chosen = np.argpartition(-closeness, count - 1)[:count] if count < len(scan_points) else np.arange(len(scan_points))
+    edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
+    pretest_direction = np.ascontiguousarray(direction[chosen])
+    pretest_neighbours = _core.knn(pretest_direction, OCCLUSION_K + 1)[:, 1:]
+    pretest = _irregularity(pretest_neighbours,
+                            np.linalg.norm(pretest_direction[pretest_neighbours[:, 0]] - pretest_direction, axis=1),
+                            np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge)
+    if not pretest <= FRAME_IRREGULARITY:  # (NaN too: coordinates near the float limits)
+        return {"irregularity": pretest}
+    # Angular windows, as in `frame_statistics`: the spacing and occlusion tests see the
+    # whole cloud's there too.
+    rows, inner = _angular_windows(direction, rng)
+    if len(rows) < OCCLUSION_K + 2:
+        return None
+    window_direction = np.ascontiguousarray(direction[rows])
+    neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
+    nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
+    stats = {"irregularity": _irregularity(neighbours, nearest, inner)}
+    if not stats["irregularity"] <= FRAME_IRREGULARITY:
+        return stats
+    # Spacing against range, in space, within the windows (their inner points' nearest
+    # neighbours are in them too).
+    window_points = np.ascontiguousarray(scan_points[rows])
+    spatial = _core.knn(window_points, 2)[:, 1]
+    spacing = np.linalg.norm(window_points[spatial] - window_points, axis=1)
+    window_depth = depth[rows]
+    incidence = np.abs(np.einsum("ij,ij->i", scan_normals[rows], window_direction))
+    measured = inner & (spacing > 0) & (incidence >= SCAN_MIN_INCIDENCE) & (
+        window_depth >= SCAN_MIN_RANGE * np.median(window_depth))
+    if measured.sum() < 3:
+        return stats
+    x, y = np.log(window_depth[measured]), np.log(spacing[measured])
+    spread = float(np.std(x))
+    if not spread > 0:
+        return stats
+    stats["density_slope"] = float(np.cov(x, y, bias=True)[0, 1] / spread**2)
+    stats["density_correlation"] = float(np.corrcoef(x, y)[0, 1])
+    if not (stats["density_slope"] >= SCAN_DENSITY_SLOPE and stats["density_correlation"] >= SCAN_DENSITY_CORRELATION):
+        return stats
+    stats["hidden"] = float((window_depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * window_depth[:, None]).any(axis=1).mean())
+    if not stats["hidden"] <= FRAME_HIDDEN:
+        return stats
+    # Occlusion edges at a coarse angular resolution, whatever the scan's own: an even sample
+    # of the rays and its direction neighbours.
+    rows = rng.choice(len(scan_points), size=min(len(scan_points), SCAN_EDGE_SAMPLE), replace=False)
+    sample_direction = np.ascontiguousarray(direction[rows])
+    around = _core.knn(sample_direction, OCCLUSION_K + 1)[:, 1:]
+    sample_depth = depth[rows]
+    stats["occlusion_edges"] = float((sample_depth[around] < (1.0 - OCCLUSION_DEPTH) * sample_depth[:, None]).any(axis=1).mean())
+    if not stats["occlusion_edges"] >= SCAN_MIN_EDGES:
+        return stats
+    ray = -points
+    distance = np.linalg.norm(ray, axis=1)
+    cos = np.einsum("ij,ij->i", normals, ray) / np.where(distance > 0, distance, np.inf)
+    stats["agreement"], stats["coverage"] = _patch_agreement(cos, labels, areas)
+    return stats
+
+
+def scanned_from_origin(points, normals, labels, areas, *, sample=None):
+    """``("viewpoint", origin)`` when the cloud is a scan in its scanner's coordinates seen
+    from inside (`scan_statistics` passes every test), else None. Unlike `implied`, it is
+    asked of closed clouds too: a room scanned from inside encloses its volume, and without
+    the hint its surfaces would face away from the scanner (outward of the room's air)."""
+    from ._core import DipoleRsError
+
+    try:
+        with np.errstate(over="ignore", invalid="ignore"):
+            stats = scan_statistics(points, normals, labels, areas, sample=sample)
+    except DipoleRsError:  # the rays of a window coincide (a cloud along a few rays): no scan
+        return None
+    return ("viewpoint", np.zeros(3)) if _is_frame(stats) else None
 
 
 def _is_frame(stats):

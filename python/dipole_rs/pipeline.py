@@ -155,7 +155,9 @@ def orient(
         Unit normals in input order. With hints, as the hints say. Without hints, on a
         closed surface they point outward; an open one that its geometry shows to be a
         single view faces that view (a frame in its sensor's coordinates: the origin; a
-        height field such as terrain: up, +z, as GIS tools have it; see `hints.implied`);
+        height field such as terrain: up, +z, as GIS tools have it; see `hints.implied`), and
+        so does a scan in its scanner's coordinates taken from inside, open or closed (a room
+        from a tripod: `hints.scanned_from_origin`);
         any other open surface faces the side where its winding number is lower (the convex
         side).
     confidence : (n,) float32
@@ -767,25 +769,31 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     implied = None
     prior = evidence(rule)
     if prior is None:
-        # An open cloud without hints may still carry its sensor in its geometry (a frame in
-        # camera coordinates, a terrain seen from above): then that is the hint. Probed on the
+        # A cloud without hints may still carry its sensor in its geometry (a frame in camera
+        # coordinates, a terrain seen from above, a room scanned from inside): then that is the hint. Probed on the
         # network-free patch signs, before the network, so that the network is not run on the
         # patches such a hint decides (on a terrain, nearly all); the probe's interactions
         # serve the propagation when the network is off.
         with clock("probe"):
-            # With the network on, the probe's interactions cannot serve the propagation (other
-            # normals and weights): then a smaller near field does, at half the cost (measured:
-            # the same enclosure to 0.015 on the real and simulated captures and mesh clouds).
-            near = {"near_factor": PROBE_NEAR_FACTOR} if network else {}
-            # Its thresholds were measured at the default softening: a wider one lowers every
-            # winding number (a closed sphere at 10 spacings probed as open, and the implied
-            # hint it then got turned half of it inward), so the probe softens by at most that.
-            probe_softening = min(options["softening"], PROBE_SOFTENING * cloud.spacing)
-            enclosure = cloud.probe_enclosure(rule, None, **{**options, "softening": probe_softening}, **near)
-            if enclosure <= FRAME_WINDING:
-                implied = hints.implied(points, rule, labels, cloud.areas,
-                                        sample=(points, rule) if sample is None else sample,
-                                        weak_tests=enclosure <= OPEN_WINDING)
+            # First a scan in its scanner's coordinates seen from inside, open (a street) or
+            # closed (a room, whose surfaces would otherwise face away from the scanner): its
+            # tests do not need the probe.
+            implied = hints.scanned_from_origin(points, rule, labels, cloud.areas,
+                                                sample=(points, rule) if sample is None else sample)
+            if implied is None:
+                # With the network on, the probe's interactions cannot serve the propagation (other
+                # normals and weights): then a smaller near field does, at half the cost (measured:
+                # the same enclosure to 0.015 on the real and simulated captures and mesh clouds).
+                near = {"near_factor": PROBE_NEAR_FACTOR} if network else {}
+                # Its thresholds were measured at the default softening: a wider one lowers every
+                # winding number (a closed sphere at 10 spacings probed as open, and the implied
+                # hint it then got turned half of it inward), so the probe softens by at most that.
+                probe_softening = min(options["softening"], PROBE_SOFTENING * cloud.spacing)
+                enclosure = cloud.probe_enclosure(rule, None, **{**options, "softening": probe_softening}, **near)
+                if enclosure <= FRAME_WINDING:
+                    implied = hints.implied(points, rule, labels, cloud.areas,
+                                            sample=(points, rule) if sample is None else sample,
+                                            weak_tests=enclosure <= OPEN_WINDING)
         if implied is not None:
             evidence = functools.partial(hints.prior, points, **{implied[0]: implied[1]})
             prior = evidence(rule)
