@@ -1,13 +1,13 @@
 """Real and simulated captures: dipole-rs with and without the sensor's hint, CloudCompare's MST
 and Open3D, in the same run; then a stage-by-stage diagnosis of dipole-rs without hints.
 
-    python bench/real.py            # the three captures of data/real + 6 simulated ones
+    python bench/real.py            # the three captures of data/real + 7 simulated ones
     python bench/real.py --quick    # the crops of data/real + small simulated ones (smoke run)
 
 Scoring follows data/real/README.md (`dipole_rs.captures.judged_score`): aerial captures are
 judged on points whose reference normal is within 45 degrees of vertical (truth: facing +z),
-RGB-D frames and the terrestrial room scan on points at most 70 degrees off the view ray
-(truth: facing the sensor). The
+RGB-D frames and the terrestrial scans (a room, a street) on points at most 70 degrees off the
+view ray (truth: facing the sensor). The
 reference normals that choose the judged points are the same for every method: PCA normals of
 30 neighbours on real captures, the true normals on simulated ones (which are also scored
 against the truth on every non-outlier point, column `truth`).
@@ -67,8 +67,8 @@ def real_capture(stem):
 
 
 def simulated_captures(quick):
-    """2-3 depth frames of different table-top scenes, a terrestrial scan of a room and 2
-    airborne strips."""
+    """2-3 depth frames of different table-top scenes, a terrestrial scan of a room, a rotating
+    LiDAR's frame of a street and 2 airborne strips."""
     out = []
     frames = [("sim frame A: spot, bumpy-cube, fandisk, cow", ("spot", "bumpy-cube", "fandisk", "cow"), 0),
               ("sim frame B: homer, cheburashka, arm", ("homer", "cheburashka", "arm"), 1),
@@ -85,6 +85,13 @@ def simulated_captures(quick):
     out.append(dict(name="sim room scan, scanner coordinates", source="simulated", kind="rgbd", points=room.points,
                     sensor=room.sensor, truth=room.normals, outlier=room.outlier, reference=room.normals, records=None,
                     panorama=True))
+    # A rotating LiDAR's frame of a street (40 degrees of elevation, open, no height field: the
+    # facades hold much of it), in the sensor's coordinates.
+    street = captures.terrestrial_scan(captures.street_scene(seed=21), (0.0, 0.0, 1.8), step_deg=1.0 if quick else 0.25,
+                                       elevation_deg=(-25.0, 15.0), range_noise=0.02, seed=21)
+    out.append(dict(name="sim street, rotating LiDAR, sensor coordinates", source="simulated", kind="rgbd",
+                    points=street.points, sensor=street.sensor, truth=street.normals, outlier=street.outlier,
+                    reference=street.normals, records=None, panorama=True))
     strips = [("sim strip, scanlines 2x denser along track", 2.0, 10), ("sim strip, scanlines 5x denser along track", 5.0, 11)]
     for label, anisotropy, seed in strips:
         scene = captures.airborne_scene(seed=seed, size=(60.0, 40.0) if quick else (160.0, 100.0),
@@ -310,13 +317,13 @@ def render(rows, stages, setup, info, quick):
     note = (
         f"{'Quick run (crops, small simulated captures). ' if quick else ''}"
         "Judged as data/real/README.md says: aerial points whose reference normal is within 45° of vertical must face +z, "
-        "RGB-D points (and the terrestrial room scan's) at most 70° off the view ray must face the camera (the scanner; "
+        "RGB-D points (and the terrestrial scans') at most 70° off the view ray must face the camera (the scanner; "
         "reference normals: PCA of 30 neighbours on real "
         "captures, the truth on simulated ones; the same judged points for every method). `truth`: simulated captures "
         "scored against the true normals on every non-outlier point. Hint: `orient(points, viewpoint=PCD VIEWPOINT / "
         "simulated camera)` for RGB-D, `orient(points, up=(0, 0, 1))` for aerial. Recovered sensor: "
-        "`orient(points, viewpoint=...)` with the camera centre estimated from the frame (not for the room scan: the fit "
-        "assumes one field of view) by "
+        "`orient(points, viewpoint=...)` with the camera centre estimated from the frame (not for the room and street scans: "
+        "the fit assumes one field of view) by "
         "`dipole_rs.sensor.estimate_viewpoint`, or the aircraft positions recovered from GPS time, scan angle and scan "
         "direction by `dipole_rs.sensor.viewpoints_from_scanlines` (time includes the estimate). "
         "No hint: `implied` names the hint the geometry implied (`hints.scanned_from_origin`: a scan from inside in its "

@@ -152,3 +152,14 @@ def test_room_scan_is_deterministic_and_checks_its_arguments(room_scan):
         C.terrestrial_scan(C.room_scene(), (0.0, 0.0, 1.5), step_deg=0)
     with pytest.raises(ValueError, match="size"):
         C.room_scene(size=(1.0, 5.0, 2.8))
+    with pytest.raises(ValueError, match="length and width"):
+        C.street_scene(width=2.0)
+
+
+def test_street_scene_has_its_parts_and_faces_the_air():
+    street = C.street_scene(seed=0)
+    assert street.names == ["ground", "buildings", "cars", "poles"]
+    assert set(np.unique(street.face_object)) == {0, 1, 2, 3}
+    scan = C.terrestrial_scan(street, (0.0, 0.0, 1.8), step_deg=2.0, elevation_deg=(-25.0, 15.0), seed=0)
+    assert set(np.unique(scan.labels)) == {0, 1, 2, 3}  # everything seen from the road
+    assert np.all(np.einsum("ij,ij->i", scan.normals, -scan.points) > 0)

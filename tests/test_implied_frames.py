@@ -145,3 +145,13 @@ def test_mesh_clouds_centred_on_the_origin_are_not_scans():
         points -= (points.min(axis=0) + points.max(axis=0)) / 2
         stats = hints.scan_statistics(points, normals, np.zeros(len(points), int), np.ones(len(points)))
         assert stats["irregularity"] > hints.FRAME_IRREGULARITY
+
+
+def test_a_street_scanned_by_a_rotating_lidar_faces_its_sensor():
+    # Open, but no height field (the facades hold much of it) and no frame: without the scan
+    # test its surfaces faced away from the sensor (0.8% of the judged points faced it).
+    scan = captures.terrestrial_scan(captures.street_scene(seed=0), (0.0, 0.0, 1.8), step_deg=1.0,
+                                     elevation_deg=(-25.0, 15.0), range_noise=0.02, seed=0)
+    result = dipole_rs.orient_detailed(scan.points)
+    assert result.stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    assert captures.judged_score(result.normals, scan.normals, scan.sensor, scan.points, "rgbd")["outward"] > 0.99

@@ -12,8 +12,9 @@ surface each ray hit) and the sensor position(s), so that orientation can be sco
   ``data/meshes`` on a table, a floor and a wall), from a `Camera`.
 - `airborne_scan`: one flight strip over an `airborne_scene` (procedural terrain, boxy
   buildings with flat or gabled roofs, trees).
-- `terrestrial_scan`: one panoramic scan from a tripod inside a `room_scene` (rays on a
-  lattice of azimuth and elevation, noise along them), in the scanner's coordinates.
+- `terrestrial_scan`: one panoramic scan from a tripod inside a `room_scene`, or of a
+  `street_scene` (rays on a lattice of azimuth and elevation, noise along them; a narrow band
+  of elevations is a rotating LiDAR's frame), in the scanner's coordinates.
 
 `judged_score` scores normals the way ``/work/shared/real/README.md`` scores real captures
 (only where the capture implies the side), and `truth_score` against the true normals.
@@ -40,6 +41,7 @@ __all__ = [
     "airborne_scan",
     "RoomScene",
     "room_scene",
+    "street_scene",
     "terrestrial_scan",
     "judged_mask",
     "judged_score",
@@ -830,7 +832,7 @@ def airborne_scan(scene, *, seed=0, altitude=140.0, max_scan_angle=20.0, line_sp
 
 @dataclass
 class RoomScene:
-    """A furnished room, to be scanned from inside.
+    """A furnished room (or a street, `street_scene`), to be scanned from inside.
 
     Attributes
     ----------
@@ -895,6 +897,58 @@ def room_scene(*, seed=0, size=(7.0, 5.0, 2.8)):
     mesh = trimesh.util.concatenate(parts)
     face_object = np.concatenate([np.full(len(part.faces), i, dtype=np.int64) for i, part in enumerate(parts)])
     return RoomScene(mesh, face_object, names, np.array([sx, sy, sz]))
+
+
+def street_scene(*, seed=0, length=120.0, width=24.0):
+    """A street: the road and pavements, buildings along both sides, parked cars and poles,
+    placed by `seed` (the scene of a rotating LiDAR on a car, or a tripod on the pavement).
+
+    Parameters
+    ----------
+    seed : int, optional
+    length, width : float, optional
+        Extent of the street along x and the distance between the building fronts, metres.
+
+    Returns
+    -------
+    RoomScene
+        Its ``names`` are ``ground``, ``buildings``, ``cars``, ``poles``; ``size`` the extent
+        (length, width between the fronts, the tallest building); the ground's top is z = 0.
+    """
+    import trimesh
+
+    if not (length > 10 and width > 6):
+        raise ValueError(f"length and width must be above 10 and 6 metres, got {length}, {width}")
+    rng = np.random.default_rng(seed)
+
+    def box(extent, centre):
+        part = trimesh.creation.box(extents=extent)
+        part.apply_translation(centre)
+        return part
+
+    ground = box((length, width + 20.0, 0.2), (0.0, 0.0, -0.1))
+    buildings, tallest = [], 0.0
+    for side in (-1, 1):
+        x = -length / 2
+        while x < length / 2 - 4:
+            frontage, height = rng.uniform(8, 16), rng.uniform(6, 18)
+            frontage = min(frontage, length / 2 - x)
+            buildings.append(box((frontage - 1.0, 10.0, height), (x + frontage / 2, side * (width / 2 + 5.0), height / 2)))
+            tallest = max(tallest, height)
+            x += frontage
+    cars = [box((4.2, 1.8, 1.5), (rng.uniform(-0.35, 0.35) * length, rng.choice([-1, 1]) * (width / 2 - 2.5), 0.75))
+            for _ in range(6)]
+    poles = []
+    for i in range(8):
+        pole = trimesh.creation.cylinder(radius=0.15, height=6.0, sections=16)
+        pole.apply_translation((-0.38 * length + i * 0.1 * length, rng.choice([-1, 1]) * (width / 2 - 0.8), 3.0))
+        poles.append(pole)
+    groups = [[ground], buildings, cars, poles]
+    parts = [part for group in groups for part in group]
+    face_object = np.concatenate([np.full(len(part.faces), g, dtype=np.int64)
+                                  for g, group in enumerate(groups) for part in group])
+    return RoomScene(trimesh.util.concatenate(parts), face_object, ["ground", "buildings", "cars", "poles"],
+                     np.array([length, width, tallest]))
 
 
 def _cast_rays(origin, directions, vertices, faces, budget=4_000_000):
