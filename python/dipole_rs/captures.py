@@ -853,6 +853,15 @@ class RoomScene:
     size: np.ndarray
 
 
+def _placed_box(extent, centre):
+    """A closed axis-aligned box (trimesh), outward, of `extent` around `centre`."""
+    import trimesh
+
+    part = trimesh.creation.box(extents=extent)
+    part.apply_translation(centre)
+    return part
+
+
 def room_scene(*, seed=0, size=(7.0, 5.0, 2.8)):
     """A room with a table, a cupboard, a pillar, a chair and a ball, placed by `seed`.
 
@@ -874,20 +883,15 @@ def room_scene(*, seed=0, size=(7.0, 5.0, 2.8)):
         raise ValueError(f"size must be at least (2, 2, 1.5) metres, got {tuple(size)}")
     rng = np.random.default_rng(seed)
 
-    def box(extent, centre):
-        part = trimesh.creation.box(extents=extent)
-        part.apply_translation(centre)
-        return part
-
-    shell = box((sx, sy, sz), (0.0, 0.0, sz / 2))
+    shell = _placed_box((sx, sy, sz), (0.0, 0.0, sz / 2))
     shell.invert()  # faces into the room
     tx, ty = rng.uniform(0.2, 0.35) * sx, rng.uniform(0.2, 0.35) * sy
-    table = trimesh.util.concatenate([box((1.6, 0.9, 0.05), (tx, ty, 0.75))] + [
-        box((0.06, 0.06, 0.72), (tx + dx * 0.72, ty + dy * 0.4, 0.36)) for dx in (-1, 1) for dy in (-1, 1)])
-    chair = trimesh.util.concatenate([box((0.45, 0.45, 0.05), (tx, ty - 0.8, 0.45)),
-                                      box((0.45, 0.05, 0.5), (tx, ty - 1.0, 0.72))] + [
-        box((0.04, 0.04, 0.43), (tx + dx * 0.2, ty - 0.8 + dy * 0.2, 0.215)) for dx in (-1, 1) for dy in (-1, 1)])
-    cupboard = box((0.6, 2.0, 2.0), (-sx / 2 + 0.32, rng.uniform(-0.2, 0.2) * sy, 1.0))
+    table = trimesh.util.concatenate([_placed_box((1.6, 0.9, 0.05), (tx, ty, 0.75))] + [
+        _placed_box((0.06, 0.06, 0.72), (tx + dx * 0.72, ty + dy * 0.4, 0.36)) for dx in (-1, 1) for dy in (-1, 1)])
+    chair = trimesh.util.concatenate([_placed_box((0.45, 0.45, 0.05), (tx, ty - 0.8, 0.45)),
+                                      _placed_box((0.45, 0.05, 0.5), (tx, ty - 1.0, 0.72))] + [
+        _placed_box((0.04, 0.04, 0.43), (tx + dx * 0.2, ty - 0.8 + dy * 0.2, 0.215)) for dx in (-1, 1) for dy in (-1, 1)])
+    cupboard = _placed_box((0.6, 2.0, 2.0), (-sx / 2 + 0.32, rng.uniform(-0.2, 0.2) * sy, 1.0))
     pillar = trimesh.creation.cylinder(radius=0.25, height=sz, sections=32)
     pillar.apply_translation((-rng.uniform(0.15, 0.25) * sx, -rng.uniform(0.2, 0.3) * sy, sz / 2))
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.35)
@@ -921,22 +925,17 @@ def street_scene(*, seed=0, length=120.0, width=24.0):
         raise ValueError(f"length and width must be above 10 and 6 metres, got {length}, {width}")
     rng = np.random.default_rng(seed)
 
-    def box(extent, centre):
-        part = trimesh.creation.box(extents=extent)
-        part.apply_translation(centre)
-        return part
-
-    ground = box((length, width + 20.0, 0.2), (0.0, 0.0, -0.1))
+    ground = _placed_box((length, width + 20.0, 0.2), (0.0, 0.0, -0.1))
     buildings, tallest = [], 0.0
     for side in (-1, 1):
         x = -length / 2
         while x < length / 2 - 4:
             frontage, height = rng.uniform(8, 16), rng.uniform(6, 18)
             frontage = min(frontage, length / 2 - x)
-            buildings.append(box((frontage - 1.0, 10.0, height), (x + frontage / 2, side * (width / 2 + 5.0), height / 2)))
+            buildings.append(_placed_box((frontage - 1.0, 10.0, height), (x + frontage / 2, side * (width / 2 + 5.0), height / 2)))
             tallest = max(tallest, height)
             x += frontage
-    cars = [box((4.2, 1.8, 1.5), (rng.uniform(-0.35, 0.35) * length, rng.choice([-1, 1]) * (width / 2 - 2.5), 0.75))
+    cars = [_placed_box((4.2, 1.8, 1.5), (rng.uniform(-0.35, 0.35) * length, rng.choice([-1, 1]) * (width / 2 - 2.5), 0.75))
             for _ in range(6)]
     poles = []
     for i in range(8):
