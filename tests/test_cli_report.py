@@ -150,3 +150,20 @@ def test_a_default_pcd_viewpoint_that_saw_nothing_is_ignored(tmp_path, capsys):
     assert "hint: viewpoint" in err and "hint ignored: viewpoint" in err
     oriented = read_point_cloud(tmp_path / "ball.oriented.pcd")
     assert np.mean(np.einsum("ij,ij->i", oriented.normals, truth) > 0) > 0.99
+
+
+def test_an_implied_hint_is_said_and_a_given_one_overrules_it(tmp_path, capsys):
+    from dipole_rs import captures
+
+    scan = captures.terrestrial_scan(captures.room_scene(seed=3), (0.3, -0.2, 1.5), step_deg=2.0, seed=3)
+    path = tmp_path / "room.ply"
+    write_point_cloud(path, scan.points, None)
+    out = tmp_path / "out.ply"
+    assert cli.main([str(path), "-o", str(out), "--no-network"]) == 0
+    err = capsys.readouterr().err
+    assert "hint implied by the cloud's geometry: viewpoint (0, 0, 0)" in err
+    oriented = read_point_cloud(out).normals
+    assert np.mean(np.einsum("ij,ij->i", oriented, scan.normals) > 0) > 0.99  # facing the scanner
+    # a viewpoint given: nothing is implied, and the given one decides
+    assert cli.main([str(path), "-o", str(out), "--no-network", "--viewpoint", "0", "0", "0"]) == 0
+    assert "hint implied" not in capsys.readouterr().err

@@ -499,6 +499,11 @@ def _run(args, progress):
         raise
     for name, reason in result.stats.get("ignored_hints", {}).items():
         progress.message(f"hint ignored: {name}: {reason}")
+    for name, value in result.stats.get("implied_hint", {}).items():
+        # What the geometry implied (a frame or a scan in its sensor's coordinates, a height
+        # field): said, so that a wrong guess can be overruled with --viewpoint or --up.
+        progress.message(f"hint implied by the cloud's geometry: {name} ({', '.join(f'{v:g}' for v in value)}); "
+                         "--viewpoint or --up overrule it")
     stale = {"nx", "ny", "nz", *cloud.normal_names}
     stale.add(CONFIDENCE_PROPERTY)
     properties = {name: values for name, values in cloud.properties.items()
