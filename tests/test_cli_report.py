@@ -167,3 +167,7 @@ def test_an_implied_hint_is_said_and_a_given_one_overrules_it(tmp_path, capsys):
     # a viewpoint given: nothing is implied, and the given one decides
     assert cli.main([str(path), "-o", str(out), "--no-network", "--viewpoint", "0", "0", "0"]) == 0
     assert "hint implied" not in capsys.readouterr().err
+    # --no-hints: none from the file, none implied either
+    assert cli.main([str(path), "-o", str(out), "--no-network", "--no-hints"]) == 0
+    assert "hint implied" not in capsys.readouterr().err
+    assert np.mean(np.einsum("ij,ij->i", read_point_cloud(out).normals, scan.normals) > 0) < 0.1  # inside out

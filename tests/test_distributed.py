@@ -221,3 +221,21 @@ def test_missing_dask_names_the_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "dask.distributed", None)
     with pytest.raises(ImportError, match=r'pip install "dipole-rs\[dask\]"'):
         D.orient_tiled(np.zeros((10, 3)))
+
+
+def test_cli_no_hints_implies_none_on_the_tiles(tmp_path, monkeypatch):
+    from dipole_rs.cli import main
+
+    _, files, _ = _terrain_tiles(tmp_path, n=4_000)
+    seen = {}
+
+    def orient_tiled(inputs, **kwargs):
+        seen.update(kwargs)
+        return None, {"points": 0, "tiles": 0, "timings": {"total": 0.0}, "points_per_second": 1.0}
+
+    monkeypatch.setattr(D, "orient_tiled", orient_tiled)
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main([str(f) for f in files] + ["--out-dir", str(out), "--no-hints", "-q"]) == 0
+    assert seen["implied_hints"] is False and "up" not in seen
+    assert "implied_hints" in D.TILE_OPTIONS

@@ -120,6 +120,12 @@ def test_a_room_scanned_from_inside_faces_its_scanner():
     # The tests are scale-free (millimetres, or coordinates near the float limits).
     for scale in (1e3, 1e200, 1e-200):
         assert dipole_rs.orient_detailed(scan.points * scale).stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+    # implied_hints=False: the winding number alone (the room's air is the enclosed volume).
+    refused = dipole_rs.orient_detailed(scan.points, implied_hints=False)
+    assert "implied_hint" not in refused.stats
+    assert captures.judged_score(refused.normals, scan.normals, scan.sensor, scan.points, "rgbd")["outward"] < 0.01
+    with pytest.raises(TypeError, match="implied_hints"):
+        dipole_rs.orient(scan.points, implied_hints="no")
     # Where the scanner is not the origin (the room's coordinates) nothing is implied.
     world = captures.terrestrial_scan(captures.room_scene(seed=1), (-1.5, 1.0, 1.2), step_deg=2.0, seed=1,
                                       scanner_coordinates=False)

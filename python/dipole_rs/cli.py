@@ -97,7 +97,7 @@ def _parser():
                              "0 0 1; replaces the file's)")
     parser.add_argument("--no-hints", action="store_true",
                         help="ignore the file's sensor context (PCD VIEWPOINT, E57 poses, "
-                             "+z up for LAS/LAZ)")
+                             "+z up for LAS/LAZ) and imply none from the cloud's geometry")
     parser.add_argument("--mesh", metavar="MESH",
                         help="also reconstruct a surface (screened Poisson, needs "
                              "dipole-rs[mesh]) and write it here (.ply, .obj, .off, .stl)")
@@ -389,6 +389,8 @@ def _hints(args, cloud):
                         "line(s)")
     if not all(np.all(np.isfinite(v)) for v in kwargs.values()):
         raise CliError("--viewpoint and --up must be finite numbers")
+    if args.no_hints:
+        kwargs["implied_hints"] = False  # nor one the geometry would imply
     if said:
         line = "hint: " + "; ".join(said)
         if from_file:

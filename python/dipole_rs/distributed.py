@@ -71,7 +71,7 @@ SPACING_SAMPLE = 50_000
 MIN_SHARED = 10
 #: Options of `orient_detailed` a tile may be given (the rest are per point or per cloud).
 TILE_OPTIONS = ("viewpoint", "up", "network", "k", "method", "grid", "patch_size", "min_patch_size",
-                "softening", "diffusion_passes", "refine", "thin_walls", "turn_normals", "max_points")
+                "softening", "diffusion_passes", "refine", "thin_walls", "turn_normals", "max_points", "implied_hints")
 
 _ID_BITS = 40  # a point's id: (part index << 40) | row in its part
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -1129,6 +1129,8 @@ def run_cli(args, progress, error):
     elif not args.no_hints and all(_is_las(p) for p in inputs):
         options["up"] = np.array([0.0, 0.0, 1.0])
         said.append("up (0, 0, 1) for LAS/LAZ (aerial data is seen from above; --no-hints ignores it)")
+    if args.no_hints:
+        options["implied_hints"] = False
     if said:
         progress.message("hint: " + "; ".join(said))
     client = None if address in (None, "local") else address

@@ -101,6 +101,7 @@ def orient(
     viewpoint=None,
     up=None,
     known=None,
+    implied_hints=True,
     return_confidence=False,
     network=True,
     k=None,
@@ -139,6 +140,11 @@ def orient(
         Surfaces within 72.5 degrees of it face it; walls get their sign from propagation.
     known : (n,) array_like of bool, optional
         Points whose given `normals` sign is trusted: they keep it and anchor the rest.
+    implied_hints : bool, optional
+        Without `viewpoint`, `up` or `known`, let the cloud's geometry imply a hint (default
+        True): a frame or a scan in its sensor's coordinates faces the origin, a height field
+        faces up (`hints.scanned_from_origin`, `hints.implied`; `Orientation.stats` names it).
+        False: never; the winding number and the dipole field alone decide.
     return_confidence : bool, optional
         Also return each point's confidence in its sign.
     network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, max_points, progress
@@ -191,7 +197,8 @@ def orient(
     if not isinstance(return_confidence, (bool, np.bool_)):
         raise TypeError(f"return_confidence must be True or False, got {return_confidence!r}")
     result = orient_detailed(
-        points, normals, viewpoint=viewpoint, up=up, known=known, confidence=bool(return_confidence),
+        points, normals, viewpoint=viewpoint, up=up, known=known, implied_hints=implied_hints,
+        confidence=bool(return_confidence),
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
         turn_normals=turn_normals, max_points=max_points, progress=progress,
@@ -206,6 +213,7 @@ def orient_detailed(
     viewpoint=None,
     up=None,
     known=None,
+    implied_hints=True,
     confidence=True,
     network=True,
     k=None,
@@ -227,7 +235,7 @@ def orient_detailed(
 
     Parameters
     ----------
-    points, normals, viewpoint, up, known
+    points, normals, viewpoint, up, known, implied_hints
         As in `orient`.
     reference : (reference_points, reference_normals) or point cloud, optional
         An oriented cloud (an earlier or denser scan, in the same coordinates) to be
@@ -331,10 +339,11 @@ def orient_detailed(
     method = choice(method, "method", METHODS)
     grid = positive_int(grid, "grid", minimum=0)
     for flag, name in ((network, "network"), (confidence, "confidence"), (refine, "refine"), (thin_walls, "thin_walls"),
-                       (turn_normals, "turn_normals")):
+                       (turn_normals, "turn_normals"), (implied_hints, "implied_hints")):
         if not isinstance(flag, (bool, np.bool_)):
             raise TypeError(f"{name} must be True or False, got {flag!r}")
     network, confidence, refine, thin_walls = bool(network), bool(confidence), bool(refine), bool(thin_walls)
+    implied_hints = bool(implied_hints)
     turn_normals = bool(turn_normals)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
@@ -369,7 +378,7 @@ def orient_detailed(
     options = dict(
         network=network, k=k, method=method, grid=grid, patch_size=patch_size, min_patch_size=min_patch_size,
         softening=softening, diffusion_passes=diffusion_passes, refine=refine, thin_walls=thin_walls,
-        turn_normals=turn_normals, confidence=confidence,
+        turn_normals=turn_normals, confidence=confidence, implied_hints=implied_hints,
     )
     # Hint evidence relative to any normals: `reference` holds evidence-signed unit vectors.
     def evidence(rows, subset=slice(None), trusted=None):
@@ -660,7 +669,7 @@ GRADIENT_CONFIDENCE_SPAN = 0.39
 NO_NESTING = (-1e300, 1e300)
 
 
-def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, confidence, nesting=True, sample=None):
+def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, patch_size, min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, confidence, implied_hints=True, nesting=True, sample=None):
     """Every stage on every point: (n, 3) float64 oriented normals, (n,) confidence or None,
     and the stage counts. ``nesting=False``: the points are a piece of a cloud (no nesting
     pass). `sample`: ``(points, normals)`` with the whole capture's density when `points` are
@@ -768,7 +777,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
     options = dict(softening=softening * cloud.spacing)
     implied = None
     prior = evidence(rule)
-    if prior is None:
+    if prior is None and implied_hints:
         # A cloud without hints may still carry its sensor in its geometry (a frame in camera
         # coordinates, a terrain seen from above, a room scanned from inside): then that is the hint. Probed on the
         # network-free patch signs, before the network, so that the network is not run on the
