@@ -161,3 +161,6 @@ def test_a_street_scanned_by_a_rotating_lidar_faces_its_sensor():
     result = dipole_rs.orient_detailed(scan.points)
     assert result.stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
     assert captures.judged_score(result.normals, scan.normals, scan.sensor, scan.points, "rgbd")["outward"] > 0.99
+    # Missing returns written as zeros (as LiDAR drivers do) are no rays: the scan still shows.
+    with_zeros = np.concatenate([scan.points, np.zeros((50, 3))])
+    assert dipole_rs.orient_detailed(with_zeros).stats["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}

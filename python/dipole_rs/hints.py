@@ -433,7 +433,11 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     scan_points = scan_points / scale
     points = points / scale
     depth = np.linalg.norm(scan_points, axis=1)
-    if len(scan_points) < OCCLUSION_K + 2 or not np.all(depth > 0):
+    if not np.all(depth > 0):
+        # Returns at the origin are no rays (a LiDAR writes its missing returns as zeros).
+        ray_rows = depth > 0
+        scan_points, scan_normals, depth = scan_points[ray_rows], scan_normals[ray_rows], depth[ray_rows]
+    if len(scan_points) < OCCLUSION_K + 2:
         return None
     direction = scan_points / depth[:, None]
     rng = np.random.default_rng(seed)
