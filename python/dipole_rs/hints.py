@@ -415,7 +415,8 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
         ``density_correlation`` (log spacing on log range), ``hidden`` (share of the window
         points behind others), ``occlusion_edges`` (share of an even sample of rays at an
         occlusion edge), ``agreement`` and ``coverage`` (`_patch_agreement` towards the
-        origin, each point weighted by the solid angle it fills). Cheapest first: a statistic that already fails its threshold ends the tests.
+        origin, each point weighted by the solid angle it fills). Cheapest first: a statistic
+        that already fails its threshold ends the tests.
     """
     from . import _core
 
