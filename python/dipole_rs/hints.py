@@ -228,6 +228,22 @@ def _irregularity(neighbours, distance, inner):
         return float(np.median(np.abs(np.log(nearest / local))[inner]))
 
 
+def _lattice_irregularity(directions, inner):
+    """`_irregularity` of the nearest-neighbour angles of unit `directions` (m, 3) over their
+    `inner` rows, and their `OCCLUSION_K` direction neighbours: ``(irregularity, neighbours)``."""
+    from . import _core
+
+    directions = np.ascontiguousarray(directions)
+    neighbours = _core.knn(directions, OCCLUSION_K + 1)[:, 1:]
+    nearest = np.linalg.norm(directions[neighbours[:, 0]] - directions, axis=1)
+    return _irregularity(neighbours, nearest, inner), neighbours
+
+
+def _hidden_rows(depth, neighbours):
+    """(m,) bool: the rows with a direction neighbour `OCCLUSION_DEPTH` nearer or more."""
+    return (depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * depth[:, None]).any(axis=1)
+
+
 def _spatial_irregularity(points, seed):
     """`_irregularity` of the 3-D nearest-neighbour distances in the most regular of a few
     windows of `points` (each the `FRAME_PRETEST_POINTS` nearest to a seeded point)."""
@@ -308,7 +324,6 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     viewing distance off (measured on the 300k frames: 0.6-1.4), so pass the whole cloud as
     `sample` there.
     """
-    from . import _core
     from .sensor import _fit_viewpoint
 
     fit_points, fit_normals = (points, normals) if sample is None else sample
@@ -342,14 +357,10 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     rows, inner = _angular_windows(direction, np.random.default_rng(seed))
     if len(rows) < OCCLUSION_K + 2:
         return stats
-    window_direction = np.ascontiguousarray(direction[rows])
-    neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
-    nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
-    stats["irregularity"] = _irregularity(neighbours, nearest, inner)
+    stats["irregularity"], neighbours = _lattice_irregularity(direction[rows], inner)
     if stats["irregularity"] > FRAME_IRREGULARITY:
         return stats
-    window_depth = depth[rows]
-    stats["hidden"] = float((window_depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * window_depth[:, None]).any(axis=1).mean())
+    stats["hidden"] = float(_hidden_rows(depth[rows], neighbours).mean())
     if stats["hidden"] > FRAME_HIDDEN:
         return stats
     cos = -np.einsum("ij,ij->i", normals, direction)
@@ -448,11 +459,7 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     closeness = direction @ direction[rng.integers(len(scan_points))]
     chosen = np.argpartition(-closeness, count - 1)[:count] if count < len(scan_points) else np.arange(len(scan_points))
     edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
-    pretest_direction = np.ascontiguousarray(direction[chosen])
-    pretest_neighbours = _core.knn(pretest_direction, OCCLUSION_K + 1)[:, 1:]
-    pretest = _irregularity(pretest_neighbours,
-                            np.linalg.norm(pretest_direction[pretest_neighbours[:, 0]] - pretest_direction, axis=1),
-                            np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge)
+    pretest, _ = _lattice_irregularity(direction[chosen], np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge)
     if not pretest <= FRAME_IRREGULARITY:  # (NaN too: coordinates near the float limits)
         return {"irregularity": pretest}
     # Angular windows, as in `frame_statistics`: the spacing and occlusion tests see the
@@ -460,10 +467,8 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     rows, inner = _angular_windows(direction, rng)
     if len(rows) < OCCLUSION_K + 2:
         return None
-    window_direction = np.ascontiguousarray(direction[rows])
-    neighbours = _core.knn(window_direction, OCCLUSION_K + 1)[:, 1:]
-    nearest = np.linalg.norm(window_direction[neighbours[:, 0]] - window_direction, axis=1)
-    stats = {"irregularity": _irregularity(neighbours, nearest, inner)}
+    irregularity, neighbours = _lattice_irregularity(direction[rows], inner)
+    stats = {"irregularity": irregularity}
     if not stats["irregularity"] <= FRAME_IRREGULARITY:
         return stats
     # Spacing against range, in space, within the windows (their inner points' nearest
@@ -472,7 +477,7 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     spatial = _core.knn(window_points, 2)[:, 1]
     spacing = np.linalg.norm(window_points[spatial] - window_points, axis=1)
     window_depth = depth[rows]
-    incidence = np.abs(np.einsum("ij,ij->i", scan_normals[rows], window_direction))
+    incidence = np.abs(np.einsum("ij,ij->i", scan_normals[rows], direction[rows]))
     measured = inner & (spacing > 0) & (incidence >= SCAN_MIN_INCIDENCE) & (
         window_depth >= SCAN_MIN_RANGE * np.median(window_depth))
     if measured.sum() < 3:
@@ -485,16 +490,13 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     stats["density_correlation"] = float(np.corrcoef(x, y)[0, 1])
     if not (stats["density_slope"] >= SCAN_DENSITY_SLOPE and stats["density_correlation"] >= SCAN_DENSITY_CORRELATION):
         return stats
-    stats["hidden"] = float((window_depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * window_depth[:, None]).any(axis=1).mean())
+    stats["hidden"] = float(_hidden_rows(window_depth, neighbours).mean())
     if not stats["hidden"] <= FRAME_HIDDEN:
         return stats
-    # Occlusion edges at a coarse angular resolution, whatever the scan's own: an even sample
-    # of the rays and its direction neighbours.
+    # Occlusion edges at a coarse angular resolution, whatever the scan's own: the share of an
+    # even sample of the rays hidden from the origin.
     rows = rng.choice(len(scan_points), size=min(len(scan_points), SCAN_EDGE_SAMPLE), replace=False)
-    sample_direction = np.ascontiguousarray(direction[rows])
-    around = _core.knn(sample_direction, OCCLUSION_K + 1)[:, 1:]
-    sample_depth = depth[rows]
-    stats["occlusion_edges"] = float((sample_depth[around] < (1.0 - OCCLUSION_DEPTH) * sample_depth[:, None]).any(axis=1).mean())
+    stats["occlusion_edges"] = hidden_share(scan_points[rows], np.zeros(3))
     if not stats["occlusion_edges"] >= SCAN_MIN_EDGES:
         return stats
     ray = -points
@@ -638,8 +640,7 @@ def hidden_share(points, viewpoint):
     direction = np.ascontiguousarray(offset[valid] / depth[valid, None])
     depth = depth[valid]
     neighbours = _core.knn(direction, OCCLUSION_K + 1)[:, 1:]
-    hidden = (depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * depth[:, None]).any(axis=1)
-    return float(hidden.mean())
+    return float(_hidden_rows(depth, neighbours).mean())
 
 
 def check_visibility(points, viewpoint):

@@ -783,12 +783,12 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         # network-free patch signs, before the network, so that the network is not run on the
         # patches such a hint decides (on a terrain, nearly all); the probe's interactions
         # serve the propagation when the network is off.
+        capture = (points, rule) if sample is None else sample  # the capture's own density and rays
         with clock("probe"):
             # First a scan in its scanner's coordinates seen from inside, open (a street) or
             # closed (a room, whose surfaces would otherwise face away from the scanner): its
             # tests do not need the probe.
-            implied = hints.scanned_from_origin(points, rule, labels, cloud.areas,
-                                                sample=(points, rule) if sample is None else sample)
+            implied = hints.scanned_from_origin(points, rule, labels, cloud.areas, sample=capture)
             if implied is None:
                 # With the network on, the probe's interactions cannot serve the propagation (other
                 # normals and weights): then a smaller near field does, at half the cost (measured:
@@ -800,8 +800,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 probe_softening = min(options["softening"], PROBE_SOFTENING * cloud.spacing)
                 enclosure = cloud.probe_enclosure(rule, None, **{**options, "softening": probe_softening}, **near)
                 if enclosure <= FRAME_WINDING:
-                    implied = hints.implied(points, rule, labels, cloud.areas,
-                                            sample=(points, rule) if sample is None else sample,
+                    implied = hints.implied(points, rule, labels, cloud.areas, sample=capture,
                                             weak_tests=enclosure <= OPEN_WINDING)
         if implied is not None:
             evidence = functools.partial(hints.prior, points, **{implied[0]: implied[1]})

@@ -438,8 +438,8 @@ def noise_in_spacings(points):
         return 0.0
     # In the cloud's unit frame (the measure is scale-free): at 1e200 the squared distances
     # would overflow, at 1e-200 vanish.
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    points = (points - (lo + hi) / 2) / (np.max(hi - lo) / 2)
+    centre, scale = _unit_frame(points)
+    points = (points - centre) / scale
     stride = max(-(-n // _NOISE_SAMPLE), 1)
     neighbours = points[_core.knn(points, _NOISE_K)[::stride]]  # (m, 10, 3), each point first
     centred = neighbours - neighbours.mean(axis=1, keepdims=True)
@@ -509,14 +509,12 @@ def _refit_settings(points):
     return int(min(max(round(scale * k), _REFIT_MIN_NEIGHBOURS), len(points))), degree, noisy, noise
 
 
-def _surface_agreement(points, settings):
-    """The agreement (cosine) of the refit that gives Poisson its normals, for validated points
-    and their `_refit_settings`: `WIDE_REFIT_AGREEMENT` on a noisy cloud measuring at least
-    `WIDE_REFIT_NOISE` spacings, `REFIT_AGREEMENT` otherwise."""
-    if not settings[2]:
-        return REFIT_AGREEMENT
-    noise = settings[3] if settings[3] is not None else noise_in_spacings(points)
-    return WIDE_REFIT_AGREEMENT if noise >= WIDE_REFIT_NOISE else REFIT_AGREEMENT
+def _surface_agreement(noisy, noise):
+    """The agreement (cosine) of the refit that gives Poisson its normals, for a cloud's
+    `_refit_settings` flag `noisy` and its `noise_in_spacings` (measured wherever `noisy`):
+    `WIDE_REFIT_AGREEMENT` on a noisy cloud measuring at least `WIDE_REFIT_NOISE` spacings,
+    `REFIT_AGREEMENT` otherwise."""
+    return WIDE_REFIT_AGREEMENT if noisy and noise >= WIDE_REFIT_NOISE else REFIT_AGREEMENT
 
 
 def refit_directions(points, normals, k, *, agreement=REFIT_AGREEMENT, degree=2, plane_test=REFIT_PLANE_F):
@@ -934,9 +932,7 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
     # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64. The
     # fits work in it too: at 1e200 their squared distances overflow, at 1e-200 they vanish.
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    centre = (lo + hi) / 2
-    scale = float(np.max(hi - lo)) / 2
+    centre, scale = _unit_frame(points)
     if not scale > 0:
         raise DipoleRsError("all points coincide: there is no surface to reconstruct")
     points = (points - centre) / scale
@@ -949,7 +945,7 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
         if settings[2] and settings[3] is None:
             # The wider cut's test needs the noise: measured once, the screening weight reuses it.
             settings = (*settings[:3], noise_in_spacings(points))
-        surface_agreement = _surface_agreement(points, settings)
+        surface_agreement = _surface_agreement(*settings[2:])
         # The denoising weighs by the 32-degree refit, whatever cut Poisson's normals get.
         if denoise_k is not None or surface_agreement == REFIT_AGREEMENT:
             weighing = _fit_jets(points, normals, surface_k, REFIT_AGREEMENT, surface_degree, feet=False,
@@ -962,6 +958,13 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
     info = {"refit_k": surface_k, "refit_degree": surface_degree, "refit_agreement": surface_agreement,
             "denoise_k": denoise_k}
     return samples, normals, info, measured, (centre, scale)
+
+
+def _unit_frame(points):
+    """``(centre (3,), scale)`` of the centred unit frame ``(x - centre) / scale`` of (n, 3)
+    points: the bounding box's centre and half its largest extent (0 where all coincide)."""
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    return (lo + hi) / 2, float(np.max(hi - lo)) / 2
 
 
 def _trim(vertices, faces, density, levels):
