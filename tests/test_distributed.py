@@ -85,7 +85,8 @@ def _flipping(monkeypatch, which):
             payload = dict(payload, normals=-payload["normals"])
             records = dict(summary["records"], normals=-summary["records"]["normals"])
             centroids, moments = summary["moments"]
-            summary = dict(summary, records=records, moments=(centroids, -moments))
+            summary = dict(summary, records=records, moments=(centroids, -moments),
+                           reference_agreement=-summary["reference_agreement"])
         return summary, payload
 
     monkeypatch.setattr(D, "_orient_tile", flipped)
@@ -121,8 +122,9 @@ def test_las_tiles_round_trip_and_isolated_tile_takes_the_field(client, tmp_path
     _flipping(monkeypatch, lambda tile: tile.part == island)
     out = tmp_path / "out"
     out.mkdir()
+    # No hint (the terrain's implied up would sign every group by the global sample instead).
     result, report = D.orient_tiled(folder, client=client, out_dir=out, confidence=True, return_report=True,
-                                    **OPTIONS)
+                                    implied_hints=False, **OPTIONS)
     assert result is None
     assert report["tiles"] == 4
     groups = {tuple(g["tiles"]): g for g in report["groups"]}
@@ -138,6 +140,20 @@ def test_las_tiles_round_trip_and_isolated_tile_takes_the_field(client, tmp_path
         conf = written.properties["orientation_confidence"]
         assert conf.shape == (len(truth),) and np.all((conf >= 0) & (conf <= 1))
     assert not any(p.name.startswith(".") or "tmp" in p.name for p in out.iterdir())
+
+
+def test_a_hinted_cloud_signs_its_groups_by_the_global_sample(client, tmp_path, monkeypatch):
+    # The terrain's global sample implies up: the island, come back flipped, is signed by its
+    # agreement with the sample near it.
+    _, files, truths = _terrain_tiles(tmp_path, n=30_000)
+    island = [f.name for f in files].index("island.las")
+    _flipping(monkeypatch, lambda tile: tile.part == island)
+    normals, report = D.orient_tiled([str(f) for f in files], client=client, return_report=True, **OPTIONS)
+    assert report["sample"]["stats"]["implied_hint"] == {"up": [0.0, 0.0, 1.0]}
+    assert {g["rule"] for g in report["groups"]} == {"sample"}
+    assert [g["flipped"] for g in report["groups"] if g["tiles"] == [island]] == [True]
+    for got, truth in zip(normals, truths):
+        assert agreement(got, truth) >= 0.999
 
 
 def test_file_source_without_out_dir_returns_per_file_normals(client, tmp_path):
@@ -239,3 +255,71 @@ def test_cli_no_hints_implies_none_on_the_tiles(tmp_path, monkeypatch):
     assert main([str(f) for f in files] + ["--out-dir", str(out), "--no-hints", "-q"]) == 0
     assert seen["implied_hints"] is False and "up" not in seen
     assert "implied_hints" in D.TILE_OPTIONS
+
+
+@pytest.fixture(scope="module")
+def shuffled_room_scan():
+    """A room scanned from inside, in the scanner's coordinates, its rows shuffled (as a cloud
+    re-sorted after the scan is: a sample of its rows then keeps no lattice of rays)."""
+    from dipole_rs import captures
+
+    scan = captures.terrestrial_scan(captures.room_scene(seed=1), (-1.5, 1.0, 1.2), step_deg=0.8, seed=1)
+    order = np.random.default_rng(1).permutation(len(scan.points))
+    return scan.points[order], scan.normals[order]
+
+
+def test_a_room_scanned_from_inside_faces_its_scanner_when_tiled(client, tmp_path, monkeypatch, shuffled_room_scan):
+    from dipole_rs.io import write_point_cloud
+
+    points, truth = shuffled_room_scan
+    # A sample of a tenth, as a large scan's global sample is a small share of it; the capture
+    # cones sized for this cloud.
+    monkeypatch.setattr(D, "GLOBAL_SAMPLE", 8_000)
+    monkeypatch.setattr(D, "CAPTURE_CONE_POINTS", 2_000)
+    write_point_cloud(tmp_path / "room.ply", points, None)
+    for source in (points, [tmp_path / "room.ply"]):
+        normals, report = D.orient_tiled(source, tile_size=20_000, client=client, return_report=True, **OPTIONS)
+        normals = normals if isinstance(normals, np.ndarray) else normals[0]
+        assert report["tiles"] == 4
+        assert report["sample"]["stats"]["implied_hint"] == {"viewpoint": [0.0, 0.0, 0.0]}
+        assert {g["rule"] for g in report["groups"]} == {"sample"}
+        assert agreement(normals, truth) >= 0.99
+    # Without the cones the sample alone shows no scan, and the winding number turns the room
+    # inside out (its air is what it encloses); a given viewpoint still turns it back.
+    monkeypatch.setattr(D, "_capture_cones", lambda *args: None)
+    normals, report = D.orient_tiled(points, tile_size=20_000, client=client, return_report=True, **OPTIONS)
+    assert "implied_hint" not in report["sample"]["stats"]
+    assert agreement(normals, truth) <= 0.01
+    normals = D.orient_tiled(points, tile_size=20_000, client=client, viewpoint=(0.0, 0.0, 0.0), **OPTIONS)
+    assert agreement(normals, truth) >= 0.99
+
+
+def test_capture_cones_only_where_a_scan_test_could_use_them(shuffled_room_scan, monkeypatch):
+    points, _ = shuffled_room_scan
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    axes, cos_min = D._capture_cones(lo, hi, len(points), 0.1, {})
+    assert axes.shape == (D.CAPTURE_CONES, 3)
+    np.testing.assert_allclose(np.linalg.norm(axes, axis=1), 1.0)
+    assert cos_min == pytest.approx(1 - 2 * D.CAPTURE_CONE_POINTS / len(points))
+    # the whole cloud in the sample, the origin outside the bounds, a hint given or refused
+    assert D._capture_cones(lo, hi, len(points), 1.0, {}) is None
+    assert D._capture_cones(lo + 10, hi + 10, len(points), 0.1, {}) is None
+    for options in ({"viewpoint": (0, 0, 0)}, {"up": (0, 0, 1)}, {"implied_hints": False}):
+        assert D._capture_cones(lo, hi, len(points), 0.1, options) is None
+    # Each cone keeps at most CAPTURE_CONE_MAX points, those nearest its axis, whatever the
+    # order of the parts.
+    cones = D._capture_cones(lo, hi, len(points), 0.1, {})
+    pieces = [D._in_cones(points[:30_000], cones), D._in_cones(points[30_000:], cones)]
+    total = sum(len(p[0]) for p in pieces)
+    assert 0 < total < len(points)
+    capture, normals = D._capture_of(pieces)
+    again, _ = D._capture_of(pieces[::-1])
+    np.testing.assert_array_equal(capture, again)
+    assert len(capture) == total and normals.shape == capture.shape
+    # a cone over its cap keeps the points nearest its axis: a narrower cone, at full density
+    monkeypatch.setattr(D, "CAPTURE_CONE_MAX", 100)
+    inside, cone, closeness = D._in_cones(points, cones)
+    capture, _ = D._capture_of([(inside, cone, closeness)])
+    expected = np.concatenate([inside[cone == c][np.argsort(-closeness[cone == c])[:100]] for c in np.unique(cone)])
+    assert len(capture) == len(expected) < len(inside)
+    assert {tuple(p) for p in capture} == {tuple(p) for p in expected}

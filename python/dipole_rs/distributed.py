@@ -20,7 +20,16 @@ The tiles' signs are then reconciled globally:
    made to face outward; an open one that is the largest group keeps the sign most of its
    points had in their own tiles (so an implied hint such as terrain facing +z carries over);
    any other open group (a tile that touches nothing) takes the sign the dipole field of the
-   groups already signed gives its dipoles, largest groups first.
+   groups already signed gives its dipoles, largest groups first. But where the cloud was
+   oriented by a hint (a viewpoint or up given, or one the global sample implied), every group
+   takes the sign of the global sample near its tiles (`_reference_agreement`): the sample was
+   oriented by the hint in one piece, and outward would turn a room scanned from inside
+   inside out.
+
+The global sample is random, and a random sample of a scan keeps no lattice of rays, which the
+test for a scan in its scanner's coordinates (`hints.scanned_from_origin`) needs: where the
+origin lies inside the cloud's bounds, the sample's orientation also sees every point within
+`CAPTURE_CONES` narrow cones from the origin (`_capture_cones`).
 
 Each point keeps its own (core) tile's normal times that tile's sign. Sources are an (n, 3)
 array, a list of point-cloud files or a directory of them; for files every worker reads the
@@ -65,6 +74,18 @@ FIELD_DECISIVE = 0.1
 GLOBAL_SAMPLE = 95_000  # under orient's default max_points, so it is oriented in full
 #: The reference points a tile gets: those within this many halos of its box.
 REFERENCE_MARGIN = 2.0
+#: A scan in its scanner's coordinates is told by its lattice of rays from the origin
+#: (`hints.scan_statistics`), which the random global sample does not keep: where the origin
+#: lies inside the cloud's bounds, the sample's orientation also gets, as the capture, every
+#: point within a few narrow cones from the origin (each cone as wide as would hold
+#: `CAPTURE_CONE_POINTS` of a full panorama of the cloud's points, at most `CAPTURE_CONE_MAX`
+#: nearest its axis), around `CAPTURE_CONES` directions spread over the sphere.
+CAPTURE_CONES = 16
+CAPTURE_CONE_POINTS = 8000
+CAPTURE_CONE_MAX = 24_000
+#: Core points per tile whose agreement with the global sample near them is measured (what a
+#: hinted cloud's groups of tiles are signed by).
+REFERENCE_CHECKS = 20_000
 #: Points sampled to measure the point spacing.
 SPACING_SAMPLE = 50_000
 #: Edges carried by fewer shared points are ignored (too little evidence).
@@ -347,8 +368,9 @@ def _strips(part, points, tiles, halo):
     return out
 
 
-def _file_strips(part, tiles, halo, rate, scratch):
-    """This part's halo strips (see `_strips`) and its share (ids, xyz) of the global sample.
+def _file_strips(part, tiles, halo, rate, scratch, cones=None):
+    """This part's halo strips (see `_strips`) and its share (ids, xyz) of the global sample
+    (with its points in the capture `cones`, when given: ``(ids, xyz, in_cones)``).
     With a `scratch` folder, the part's coordinates are also left there (raw float64) for its
     tiles, so that a compressed file is decoded once for the halos and once for the output
     rather than once more per tile."""
@@ -365,22 +387,84 @@ def _file_strips(part, tiles, halo, rate, scratch):
             path = os.path.join(scratch, f"strip-{part.index}-{tile_index}.npz")
             np.savez(path, ids=strip_ids, points=strip_points)
             strips[tile_index] = path
-    return strips, (ids[rows], points[rows])
+    sample = (ids[rows], points[rows]) if cones is None else (ids[rows], points[rows], _in_cones(points, cones))
+    return strips, sample
 
 
 def _scratch_xyz(scratch, part):
     return os.path.join(scratch, f"part-{part.index}.npy")
 
 
+def _capture_cones(lo, hi, n_points, sample_rate, options):
+    """``(axes (CAPTURE_CONES, 3), cos_min)`` of the capture cones (see `CAPTURE_CONES`), or
+    None where no scan test could use them: the sample is the whole cloud, the origin is
+    outside its bounds, or a hint is given or none may be implied."""
+    if sample_rate >= 1 or not options.get("implied_hints", True):
+        return None
+    if options.get("viewpoint") is not None or options.get("up") is not None:
+        return None
+    if np.any(np.asarray(lo) >= 0) or np.any(np.asarray(hi) <= 0):
+        return None
+    # A Fibonacci lattice: directions spread evenly over the sphere, the same every run.
+    i = np.arange(CAPTURE_CONES) + 0.5
+    z = 1 - 2 * i / CAPTURE_CONES
+    azimuth = np.pi * (1 + 5**0.5) * i
+    radius = np.sqrt(1 - z**2)
+    axes = np.stack([radius * np.cos(azimuth), radius * np.sin(azimuth), z], axis=1)
+    return axes, 1.0 - 2.0 * CAPTURE_CONE_POINTS / n_points
+
+
+def _in_cones(points, cones, chunk=1_000_000):
+    """The points within the capture cones: ``(points (m, 3), cone (m,), closeness (m,))``,
+    each point in the cone whose axis is nearest (closeness: the cosine to it)."""
+    axes, cos_min = cones
+    kept = []
+    for start in range(0, len(points), chunk):
+        part = points[start:start + chunk]
+        distance = np.linalg.norm(part, axis=1)
+        closeness = (part @ axes.T) / np.where(distance > 0, distance, np.inf)[:, None]
+        cone = np.argmax(closeness, axis=1)
+        best = closeness[np.arange(len(part)), cone]
+        rows = np.flatnonzero(best >= cos_min)
+        kept.append((part[rows], cone[rows], best[rows]))
+    return tuple(np.concatenate(column) for column in zip(*kept)) if kept else None
+
+
+def _capture_of(pieces):
+    """``(points, normals)`` of the capture cones' points from every part, each cone cut to
+    the `CAPTURE_CONE_MAX` points nearest its axis (a narrower cone, still at full density),
+    or None when too few for the scan test. The normals are jets over the capture alone
+    (unoriented: the tests weigh the rays by their incidence)."""
+    from . import _core
+
+    pieces = [p for p in pieces if p is not None and len(p[0])]
+    if not pieces:
+        return None
+    points, cone, closeness = (np.concatenate(column) for column in zip(*pieces))
+    # Nearest the axis first, then by coordinates: the same capture whatever the parts' order.
+    order = np.lexsort((points[:, 2], points[:, 1], points[:, 0], -closeness, cone))
+    points, cone = points[order], cone[order]
+    first = np.searchsorted(cone, cone, side="left")
+    keep = (np.arange(len(cone)) - first) < CAPTURE_CONE_MAX
+    points = np.ascontiguousarray(points[keep], dtype=np.float64)
+    if len(points) < 100:
+        return None
+    normals, _ = _core.estimate_normals_auto(points, 0, "jet")
+    return points, normals
+
+
 def _orient_sample(pieces, options):
     """Orient the global sample (about GLOBAL_SAMPLE points of the whole cloud) in one go:
-    (points, normals), the coarse reference every tile is made consistent with."""
-    from . import orient_detailed
+    (points, normals, stats), the coarse reference every tile is made consistent with. Each
+    piece is ``(ids, points)`` or ``(ids, points, cones)``, `cones` its points in the capture
+    cones (`_in_cones`), which the hints' scan test sees as the capture."""
+    from .pipeline import orient_detailed
 
     points = np.concatenate([p[1] for p in pieces])
     if len(points) < 3:
         return None
-    result = orient_detailed(points, confidence=False, **options)
+    capture = _capture_of([p[2] for p in pieces if len(p) > 2])
+    result = orient_detailed(points, confidence=False, **options, _capture=capture)
     return points, result.normals, result.stats
 
 
@@ -397,6 +481,11 @@ def _peak_rss_bytes():
     except OSError:
         pass
     return None
+
+
+def _unit(rows):
+    rows = np.asarray(rows, dtype=np.float64)
+    return rows / np.maximum(np.linalg.norm(rows, axis=1), 1e-300)[:, None]
 
 
 def _id_sample(ids, rate):
@@ -417,6 +506,20 @@ def _moments(points, normals, area):
     centroids = np.stack([np.bincount(inverse, points[:, d]) for d in range(3)], axis=1) / counts[:, None]
     moments = np.stack([np.bincount(inverse, normals[:, d].astype(np.float64)) for d in range(3)], axis=1) * area
     return centroids, moments
+
+
+def _reference_agreement(ids, points, normals, reference):
+    """How far a tile's oriented normals agree with the global sample near it: the sum of
+    `orient`'s reference evidence (positive: the same sign) over up to `REFERENCE_CHECKS` of
+    its points (by a hash of the id). 0 without a reference."""
+    if reference is None or len(points) == 0:
+        return 0.0
+    from .pipeline import _reference_vectors
+
+    rows = _id_sample(ids, min(1.0, REFERENCE_CHECKS / len(points)))
+    normals = _unit(normals[rows])
+    evidence = np.einsum("ij,ij->i", _reference_vectors(points[rows], normals, reference, None), normals)
+    return float(np.sum(evidence))
 
 
 def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, halo, rate, options, confidence, sample):
@@ -455,9 +558,10 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     }
     spacing = _spacing(core_points)
     centroids, moments = _moments(core_points, core_normals, _area_per_point(core_points))
+    agreement = _reference_agreement(core_ids, core_points, core_normals, tile_options.get("reference"))
     summary = {
         "tile": tile.index, "core": n_core, "halo": len(halo_points), "records": records,
-        "moments": (centroids, moments), "spacing": spacing, "k": result.k,
+        "moments": (centroids, moments), "spacing": spacing, "k": result.k, "reference_agreement": agreement,
         "stats": {key: value for key, value in result.stats.items() if key in ("implied_hint", "mean_winding", "global_flip")},
         "seconds": time.perf_counter() - start, "peak_rss": _peak_rss_bytes(),
     }
@@ -594,10 +698,18 @@ def _solve_signs(weight, count):
     return signs, groups
 
 
-def _group_signs(summaries, signs, groups):
-    """Flip whole groups: closed ones outward, the largest open one as its tiles had it, any
-    other open one as the field of the groups signed before it says. Returns the signs and
-    per-group decisions."""
+def _hinted(options, sample):
+    """Whether the cloud was oriented by a hint: a viewpoint or up given, or one that the global
+    sample's geometry implied (`orient`'s ``implied_hint``)."""
+    given = any(options.get(name) is not None for name in ("viewpoint", "up"))
+    return given or (sample is not None and "implied_hint" in sample[2])
+
+
+def _group_signs(summaries, signs, groups, hinted=False):
+    """Flip whole groups: where the cloud was `hinted`, as the global sample near their tiles
+    says; else closed ones outward, the largest open one as its tiles had it, any other open
+    one as the field of the groups signed before it says. Returns the signs and per-group
+    decisions."""
     from .field import dipole_field, winding_number
 
     by_tile = {s["tile"]: s for s in summaries}
@@ -633,7 +745,15 @@ def _group_signs(summaries, signs, groups):
         winding = winding_number(pos, pos, unit, areas=strength, softening=float(np.median(cell)))
         mean_winding = float(np.sum(winding * strength) / max(np.sum(strength), 1e-300))
         rule, flip = None, False
-        if abs(mean_winding) > CLOSED_WINDING:
+        sample_agreement = sum(signs[t] * by_tile[int(t)].get("reference_agreement", 0.0) for t in group
+                               if int(t) in by_tile)
+        if hinted and sample_agreement != 0:
+            # The global sample was oriented in one piece by the hint (with `orient`'s own
+            # checks: a viewpoint that would see too little is ignored): the group takes its
+            # sign. (Outward by the winding number would turn a room scanned from inside
+            # inside out.)
+            rule, flip = "sample", sample_agreement < 0
+        elif abs(mean_winding) > CLOSED_WINDING:
             rule, flip = "closed", mean_winding < 0
         elif rank > 0 and decided:
             other = np.concatenate([x[0] for x in decided]), np.concatenate([x[1] for x in decided])
@@ -936,11 +1056,14 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
 
     # --- orient the tiles
     sample_rate = min(1.0, GLOBAL_SAMPLE / max(points_total, 1))
+    cones = _capture_cones(np.min([p.lo for p in parts], axis=0), np.max([p.hi for p in parts], axis=0), points_total,
+                           sample_rate, options)
     if array is not None:
         part = parts[0]
         leaves = _leaves(part.tree, array[:, :2])
         sample_rows = _id_sample(_ids(0, np.arange(len(array))), sample_rate)
-        sample = client.submit(_orient_sample, [(None, array[sample_rows])], options, pure=False)
+        piece = (None, array[sample_rows]) + (() if cones is None else (_in_cones(array, cones),))
+        sample = client.submit(_orient_sample, [piece], options, pure=False)
 
         def submit(tile):
             core_rows = np.flatnonzero(leaves == tile.leaf)
@@ -949,7 +1072,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             return client.submit(_orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate,
                                  options, confidence, sample, pure=False)
     else:
-        strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, pure=False)
+        strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, cones, pure=False)
                          for p in parts}
         sample = client.submit(_orient_sample, [client.submit(_sample_of, f, pure=False) for f in strip_futures.values()],
                                options, pure=False)
@@ -1000,7 +1123,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
     # --- reconcile
     weight, count = _edges(summaries, n_tiles)
     signs, groups = _solve_signs(weight, count)
-    signs, decisions = _group_signs(summaries, signs, groups)
+    signs, decisions = _group_signs(summaries, signs, groups, _hinted(options, sample.result()))
     timings["reconcile"] = time.perf_counter() - phase
     phase = time.perf_counter()
 

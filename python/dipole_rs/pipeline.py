@@ -230,6 +230,7 @@ def orient_detailed(
     progress=None,
     reference=None,
     reference_distance=None,
+    _capture=None,
 ):
     """`orient`, returning an `Orientation` with confidences, counts and stage timings.
 
@@ -393,14 +394,16 @@ def orient_detailed(
             reference=None if reference_vectors is None else np.einsum("ij,ij->i", hints.unit_rows(rows), reference_vectors[subset]),
         )
 
+    # `_capture` (private, for `orient_tiled`): ``(points, normals)`` of the same capture at its
+    # full density where `points` is a random sample of it, for the scan and frame tests.
     if not large:
-        out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options)
+        out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options, sample=_capture)
     else:
         reps = _core.representatives(points, max_points)
         # Confidences always: the full-resolution pass needs them.
         rep_normals, rep_conf, stats = _orient_all(
             points[reps], normals[reps], evidence=lambda rows: evidence(rows, reps), clock=clock,
-            **{**options, "confidence": True}, sample=(points, normals),
+            **{**options, "confidence": True}, sample=(points, normals) if _capture is None else _capture,
         )
         with clock("transfer"):
             out, conf = _core.transfer_orientation(points, normals, reps, rep_normals, rep_conf.astype(np.float64))
