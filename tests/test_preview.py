@@ -149,6 +149,9 @@ def test_accepts_open3d_like_cloud(tmp_path, sphere):
         ({"views": "front"}, TypeError, "views must be a non-empty sequence"),
         ({"views": ()}, TypeError, "views must be a non-empty sequence"),
         ({"views": [(0, 0, 0)]}, ValueError, "must not be zero"),
+        ({"views": [("mine", (0, 0, 0))]}, ValueError, "must not be zero"),
+        ({"views": [("mine", (0, 0, 1), (0, 0, 2))]}, ValueError, "screen up must not lie along its direction"),
+        ({"views": [("mine", (0, 0, 1), (0, 1))]}, ValueError, "screen up"),
         ({"size": (100, 100)}, ValueError, "200-8000 pixels"),
         ({"size": "big"}, TypeError, "size must be"),
         ({"max_points": 0}, ValueError, "max_points must be >= 1"),
@@ -243,3 +246,39 @@ def test_degenerate_clouds_still_draw(tmp_path, points):
     assert info.drawn == len(points)
     pixels = _pixels(info.path)
     assert (~np.all(pixels > 0.97, axis=-1)).any()
+
+
+def test_cli_preview_of_a_frame_looks_from_its_sensor(tmp_path):
+    # An RGB-D frame (its VIEWPOINT the camera at the origin, looking along +z) faces its
+    # camera: the default views look along the axes, and from +z the frame is seen from behind.
+    from pathlib import Path
+
+    source = Path(__file__).resolve().parents[1] / "data" / "real" / "table_crop.pcd"
+    out = tmp_path / "frame.png"
+    assert main([str(source), "-o", str(tmp_path / "frame.ply"), "--no-network", "--preview", str(out), "-q"]) == 0
+    sensor = _pixels(out)
+    from dipole_rs.io import read_point_cloud
+
+    oriented = read_point_cloud(tmp_path / "frame.ply")
+    default = dipole_rs.render_preview(oriented.points, oriented.normals, tmp_path / "default.png")
+    behind = _pixels(default.path)
+    drawn = ~np.all(sensor > 0.97, axis=-1)
+    # From the sensor nearly everything drawn faces the camera; from the default views most faces away.
+    assert _near(sensor, FACING_AWAY)[drawn].mean() < 0.05
+    assert _near(behind, FACING_AWAY)[~np.all(behind > 0.97, axis=-1)].mean() > 0.3
+    from dipole_rs.preview import sensor_views
+
+    views = sensor_views(oriented.points, oriented.normals, viewpoint=(0.0, 0.0, 0.0))
+    assert [label for label, *_ in views] == ["sensor", "sensor, 40° left", "sensor, 40° right", "sensor, 40° up"]
+    ray = -oriented.points / np.linalg.norm(oriented.points, axis=1, keepdims=True)
+    expected = ray.mean(axis=0) / np.linalg.norm(ray.mean(axis=0))
+    np.testing.assert_allclose(views[0][1], expected, atol=1e-12)
+    for _, direction, screen_up in views[1:]:
+        assert np.degrees(np.arccos(np.clip(direction @ views[0][1], -1, 1))) == pytest.approx(40.0)
+        assert abs(direction @ screen_up) < 1e-12
+    # The frame is in camera coordinates (y down): screen up is -y, where its table top faces.
+    assert views[0][2][1] < -0.99
+    assert sensor_views(oriented.points, viewpoint=(0.0, 0.0, 0.0))[0][2][1] > 0.99  # (without normals: y up)
+    label, direction, _ = sensor_views(oriented.points, up=(0, 0, 2))[0]
+    assert label == "above" and direction == pytest.approx(np.array([0.0, 0.0, 1.0]))
+    assert sensor_views(oriented.points) == ["front", "side", "top", "oblique"]

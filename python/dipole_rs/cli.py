@@ -105,8 +105,9 @@ def _parser():
                         help=f"Poisson octree depth for --mesh ({MESH_DEPTHS[0]}-{MESH_DEPTHS[1]}; "
                              "default: from the point count)")
     parser.add_argument("--preview", metavar="PNG",
-                        help="also write a picture of the oriented cloud from several views "
-                             "(needs dipole-rs[preview])")
+                        help="also write a picture of the oriented cloud from several views: from "
+                             "its sensor and around it where a viewpoint or up oriented it, else along "
+                             "its axes (needs dipole-rs[preview])")
     parser.add_argument("--reference", metavar="REF",
                         help="an oriented cloud (with normals; any readable format) to be "
                              "consistent with: where it covers INPUT its normals decide, the "
@@ -517,7 +518,8 @@ def _run(args, progress):
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
-    _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence)
+    _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
+                  views=_preview_views(cloud.points, oriented, kwargs, result) if args.preview is not None else None)
     progress.close()
     if args.json is not None:
         _write_report(Path(args.json), args, source, target, cloud, result, progress)
@@ -616,8 +618,23 @@ def _check_extras(args, source, target):
         _matplotlib()
 
 
-def _write_extras(args, points, normals, progress, confidence=None):
-    """The --mesh and --preview outputs of an oriented cloud (each written atomically)."""
+def _preview_views(points, normals, kwargs, result):
+    """The --preview's views: from the sensor where a viewpoint oriented the cloud (given, from
+    the file or implied by its geometry), from above where an up did, else the default ones."""
+    from dipole_rs.preview import sensor_views
+
+    used = {name: kwargs[name] for name in ("viewpoint", "up") if kwargs.get(name) is not None}
+    used.update(result.stats.get("implied_hint", {}))
+    for name in result.stats.get("ignored_hints", {}):
+        used.pop(name, None)
+    if "viewpoint" in used:
+        return sensor_views(points, normals, viewpoint=used["viewpoint"])
+    return sensor_views(points, normals, up=used.get("up"))
+
+
+def _write_extras(args, points, normals, progress, confidence=None, views=None):
+    """The --mesh and --preview outputs of an oriented cloud (each written atomically);
+    `views`: the preview's (default: `render_preview`'s)."""
     if args.mesh is not None:
         import dipole_rs
         from dipole_rs.io import _atomic_write
@@ -636,7 +653,8 @@ def _write_extras(args, points, normals, progress, confidence=None):
         from dipole_rs.preview import render_preview
 
         progress("preview", 0.0)
-        render_preview(points, normals, args.preview, confidence=confidence)
+        render_preview(points, normals, args.preview, confidence=confidence,
+                       **({} if views is None else {"views": views}))
         progress("preview", 1.0)
         progress.message(f"wrote a preview to {args.preview}")
 

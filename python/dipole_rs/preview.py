@@ -2,10 +2,13 @@
 
 Each panel looks at the cloud from one direction (orthographic, painter's order: far points
 first, so the near side covers the far one). A point that faces the camera is drawn in a
-colour that encodes its normal direction (``0.55 + 0.45 n``: +x reddish, +y greenish, +z
-bluish), darkened by Lambert shading from a light at the camera; a point that faces away
-from the camera is drawn dark red. On a correctly oriented closed surface every panel is
-therefore bright and colourful, and an inward-facing region shows up as a dark red patch.
+colour that encodes its normal direction in cool hues only (`LIT_BASE` + `LIT_SPREAD` n: +x
+towards violet, +y towards green, +z towards blue; red stays below blue), darkened by Lambert
+shading from a light at the camera; a point that faces away from the camera is drawn dark
+red, a colour no facing point can take. On a correctly oriented closed surface every panel is
+therefore bright and cool, and an inward-facing region shows up as a dark red patch. (With
+the whole colour circle, normals facing down and towards the camera came out brick red, as a
+frame's table top does, and read as facing away.)
 Points whose confidence is below a threshold are drawn larger, in magenta.
 
 Needs matplotlib (``pip install "dipole-rs[preview]"``); it uses the Agg canvas directly, so no
@@ -23,7 +26,7 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_vector, non_negative_float, positive_int
 
-__all__ = ["render_preview", "Preview", "VIEWS"]
+__all__ = ["render_preview", "sensor_views", "Preview", "VIEWS"]
 
 #: View name -> (direction from the cloud towards the camera, screen-up direction), in the
 #: cloud's own axes (many meshes and scans are y-up).
@@ -39,6 +42,14 @@ VIEWS = {
 }
 DEFAULT_VIEWS = ("front", "side", "top", "oblique")
 
+#: Brightness of a point that faces the camera edge-on (1 when it faces it squarely): high
+#: enough that a floor seen at a grazing angle (a frame's table top) is not as dark as the
+#: facing-away colour.
+LIT_FLOOR = 0.4
+#: A facing point's colour before shading: ``LIT_BASE + LIT_SPREAD * normal`` per channel, so
+#: red (0.25-0.55) always stays below blue (0.65-1.0).
+LIT_BASE = np.array([0.40, 0.62, 0.83])
+LIT_SPREAD = np.array([0.15, 0.30, 0.17])
 #: Colours (RGB in [0, 1]).
 FACING_AWAY = (0.50, 0.04, 0.10)
 LOW_CONFIDENCE = (1.0, 0.0, 1.0)
@@ -86,6 +97,23 @@ def _matplotlib():
 
 def _view(name_or_direction):
     """``(label, unit direction to the camera, unit screen right, unit screen up)``."""
+    if (isinstance(name_or_direction, (tuple, list)) and len(name_or_direction) in (2, 3)
+            and isinstance(name_or_direction[0], str)):
+        label, direction = name_or_direction[:2]
+        direction = as_vector(direction, f"view {label!r} direction", 3)
+        if len(name_or_direction) == 2:
+            _, direction, right, screen_up = _view(direction)
+            return label, direction, right, screen_up
+        up = as_vector(name_or_direction[2], f"view {label!r} screen up", 3)
+        length = np.linalg.norm(direction)
+        if not length > 0:
+            raise ValueError("a view direction must not be zero")
+        direction = direction / length
+        right = np.cross(up, direction)
+        if not np.linalg.norm(right) > 1e-9:
+            raise ValueError(f"view {label!r}: its screen up must not lie along its direction")
+        right /= np.linalg.norm(right)
+        return label, direction, right, np.cross(direction, right)
     if isinstance(name_or_direction, str):
         if name_or_direction not in VIEWS:
             raise ValueError(f"unknown view {name_or_direction!r}; choose from {', '.join(VIEWS)} "
@@ -105,6 +133,77 @@ def _view(name_or_direction):
     right /= np.linalg.norm(right)
     screen_up = np.cross(direction, right)
     return label, direction, right, screen_up
+
+
+#: How far `sensor_views`' other three views turn from the sensor's (degrees): far enough to
+#: show depth, near enough that what faced the sensor still faces them.
+SENSOR_VIEW_TURN = 40.0
+
+
+def sensor_views(points, normals=None, *, viewpoint=None, up=None):
+    """Views of a cloud from the side its sensor saw it: for `render_preview`'s `views`.
+
+    A frame or a scan is seen from one side, and its normals face the sensor: the default
+    views look along the cloud's axes and may all see it from behind (an RGB-D frame in camera
+    coordinates, seen from +z, is all "faces away"). These look from the sensor instead, and
+    from three directions `SENSOR_VIEW_TURN` degrees off it (left, right, up). Screen up is
+    the side most of the oriented normals face, where they are given (a frame in camera
+    coordinates has y down, and its floors and table tops face up): so the frame is upright and
+    the third view looks down on them.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+        The cloud.
+    normals : (n, 3) array_like of float, optional
+        Its oriented normals.
+    viewpoint : (3,) or (n, 3) array_like of float, optional
+        The sensor position, or one per point: the view is along the mean of the unit
+        directions from the points to it.
+    up : (3,) array_like of float, optional
+        Where no viewpoint is given: the direction the surfaces face (aerial data: +z); the
+        view is from there.
+
+    Returns
+    -------
+    list of (str, (3,) float64, (3,) float64)
+        ``(label, direction from the cloud towards the camera, screen up)`` per view;
+        `DEFAULT_VIEWS` (as names) when neither is given or the directions cancel out.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from dipole_rs.preview import sensor_views
+    >>> frame = np.c_[np.random.default_rng(0).uniform(-1, 1, (500, 2)), np.full(500, 3.0)]
+    >>> views = sensor_views(frame, viewpoint=(0, 0, 0))
+    >>> [label for label, _ in views]
+    ['sensor', 'sensor, 40° left', 'sensor, 40° right', 'sensor, 40° up']
+    >>> bool(views[0][1][2] < -0.99)  # from the sensor: towards -z
+    True
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if viewpoint is not None:
+        rays = np.asarray(viewpoint, dtype=np.float64) - points
+        rays /= np.maximum(np.linalg.norm(rays, axis=1), 1e-300)[:, None]
+        towards, label = rays.mean(axis=0), "sensor"
+    elif up is not None:
+        towards, label = np.asarray(up, dtype=np.float64), "above"
+    else:
+        return list(DEFAULT_VIEWS)
+    length = float(np.linalg.norm(towards))
+    if not (length > 1e-6 and np.isfinite(length)):
+        return list(DEFAULT_VIEWS)
+    _, direction, right, screen_up = _view(towards / length)
+    if normals is not None and float(np.sum(np.asarray(normals, dtype=np.float64) @ screen_up)) < 0:
+        right, screen_up = -right, -screen_up
+    turn = np.radians(SENSOR_VIEW_TURN)
+    views = [(label, direction, screen_up)]
+    for name, side in (("left", -right), ("right", right), ("up", screen_up)):
+        tilted = np.cos(turn) * direction + np.sin(turn) * side
+        # The up view's own screen up stays in the plane of the turn.
+        tilted_up = screen_up if name != "up" else np.cos(turn) * screen_up - np.sin(turn) * direction
+        views.append((f"{label}, {SENSOR_VIEW_TURN:g}\N{DEGREE SIGN} {name}", tilted, tilted_up))
+    return views
 
 
 def _subsample(n, max_points, low):
@@ -191,8 +290,10 @@ def render_preview(
         Confidence below which a point is marked (0.5).
     views : sequence of str or of (3,) float, optional
         Names from `VIEWS` (``"front"`` +z, ``"side"`` +x, ``"top"`` +y, ``"oblique"``, ``"back"``,
-        ...) or directions from the cloud towards the camera. Default: front, side, top,
-        oblique, in a 2 x 2 grid.
+        ...), directions from the cloud towards the camera, or ``(label, direction)`` pairs or
+        ``(label, direction, screen up)`` triples (`sensor_views` gives the views from a
+        frame's or scan's sensor). Default: front,
+        side, top, oblique, in a 2 x 2 grid.
     size : (int, int), optional
         Image width and height in pixels (200-8000 each).
     max_points : int, optional
@@ -274,7 +375,7 @@ def render_preview(
     has_normal = length > 0
     nrm = nrm / np.where(has_normal, length, 1)[:, None]
     marked = low[chosen]
-    base_colour = 0.55 + 0.45 * nrm
+    base_colour = LIT_BASE + LIT_SPREAD * nrm
     spacing = _local_spacing(xyz)
 
     columns = 1 if len(parsed_views) == 1 else (2 if len(parsed_views) <= 4 else 3)
@@ -293,7 +394,7 @@ def render_preview(
         xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
         depth = xyz @ direction
         lambert = nrm @ direction
-        colours = np.where((lambert > 0)[:, None], base_colour * (0.25 + 0.75 * lambert)[:, None],
+        colours = np.where((lambert > 0)[:, None], base_colour * (LIT_FLOOR + (1 - LIT_FLOOR) * lambert)[:, None],
                            np.asarray(FACING_AWAY))
         colours[~has_normal] = NO_NORMAL
         pad = 0.04 * max(float(np.ptp(xy[:, 0])), float(np.ptp(xy[:, 1])), 1e-12)
