@@ -176,7 +176,7 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     >>> from dipole_rs.preview import sensor_views
     >>> frame = np.c_[np.random.default_rng(0).uniform(-1, 1, (500, 2)), np.full(500, 3.0)]
     >>> views = sensor_views(frame, viewpoint=(0, 0, 0))
-    >>> [label for label, _ in views]
+    >>> [label for label, *_ in views]
     ['sensor', 'sensor, 40° left', 'sensor, 40° right', 'sensor, 40° up']
     >>> bool(views[0][1][2] < -0.99)  # from the sensor: towards -z
     True
