@@ -42,6 +42,33 @@ def test_json_report(ball, tmp_path):
     assert "orientation_confidence" not in read_point_cloud(ball.with_name("ball.oriented.ply")).properties
 
 
+def test_json_report_describes_the_mesh_and_the_preview(ball, tmp_path):
+    pytest.importorskip("pymeshlab")
+    pytest.importorskip("matplotlib")
+    import trimesh
+
+    report_path, mesh_path, preview_path = tmp_path / "r.json", tmp_path / "ball.mesh.ply", tmp_path / "ball.png"
+    assert cli.main([str(ball), "--no-network", "--mesh", str(mesh_path), "--preview", str(preview_path),
+                     "--json", str(report_path), "-q"]) == 0
+    report = json.loads(report_path.read_text())
+    mesh = trimesh.load(mesh_path, process=False)
+    assert report["mesh"]["path"] == str(mesh_path)
+    assert (report["mesh"]["vertices"], report["mesh"]["faces"]) == (len(mesh.vertices), len(mesh.faces))
+    assert report["mesh"]["poisson_depth"] >= 2 and report["mesh"]["poisson_point_weight"] > 0
+    assert set(cli.MESH_REPORT) <= set(report["mesh"])
+    # No hint: the default views along the axes.
+    assert report["preview"] == {"path": str(preview_path), "views": ["front", "side", "top", "oblique"],
+                                 "cut_at": None, "drawn": 1500, "low_confidence": report["preview"]["low_confidence"]}
+    # A viewpoint oriented it, inside: the axis views, cut at it (the frame test of
+    # test_preview.py has the views from a camera).
+    assert cli.main([str(ball), "--no-network", "--viewpoint", "0", "0", "0", "--preview", str(preview_path),
+                     "--json", str(report_path), "-q"]) == 0
+    report = json.loads(report_path.read_text())
+    assert report["preview"]["views"] == ["front", "back", "side", "top"]
+    assert report["preview"]["cut_at"] == [0.0, 0.0, 0.0]
+    assert "mesh" not in report
+
+
 def test_json_report_names_the_hints(tmp_path):
     points, truth = fibonacci_sphere(1500)
     path = tmp_path / "ball.ply"

@@ -282,3 +282,26 @@ def test_cli_preview_of_a_frame_looks_from_its_sensor(tmp_path):
     label, direction, _ = sensor_views(oriented.points, up=(0, 0, 2))[0]
     assert label == "above" and direction == pytest.approx(np.array([0.0, 0.0, 1.0]))
     assert sensor_views(oriented.points) == ["front", "side", "top", "oblique"]
+
+
+def test_a_room_scanned_from_inside_is_seen_in_section(tmp_path):
+    # Seen from outside, a room's walls and ceiling, facing its scanner inside, all face away;
+    # cut at the scanner, each view shows the room's far half from inside.
+    from dipole_rs import captures
+    from dipole_rs.preview import SURROUNDED_VIEWS, sensor_views
+
+    scan = captures.terrestrial_scan(captures.room_scene(seed=2), (0.5, 0.3, 1.4), step_deg=1.5, seed=2)
+    views = sensor_views(scan.points, scan.normals, viewpoint=(0.0, 0.0, 0.0))
+    assert views == list(SURROUNDED_VIEWS)
+    cut = dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "cut.png", views=views, viewpoint=(0, 0, 0))
+    whole = dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "whole.png", views=views)
+    cut_pixels, whole_pixels = _pixels(cut.path), _pixels(whole.path)
+    for (name, box), (_, whole_box) in zip(cut.panels, whole.panels):
+        assert box == whole_box
+        inside, outside = _centre(cut_pixels, box, 0.6), _centre(whole_pixels, box, 0.6)
+        drawn_inside, drawn_outside = ~np.all(inside > 0.97, axis=-1), ~np.all(outside > 0.97, axis=-1)
+        assert _near(inside, FACING_AWAY)[drawn_inside].mean() < 0.05, name
+        assert _near(outside, FACING_AWAY)[drawn_outside].mean() > 0.5, name
+    for bad, message in (((0, 0), r"viewpoint must have shape \(3,\)"), ((0, np.nan, 0), "viewpoint: .*non-finite")):
+        with pytest.raises(ValueError, match=message):
+            dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "x.png", viewpoint=bad)

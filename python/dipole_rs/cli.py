@@ -518,11 +518,11 @@ def _run(args, progress):
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
-    _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
-                  views=_preview_views(cloud.points, oriented, kwargs, result) if args.preview is not None else None)
+    extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
+                  preview=_preview_options(cloud.points, oriented, kwargs, result) if args.preview is not None else None)
     progress.close()
     if args.json is not None:
-        _write_report(Path(args.json), args, source, target, cloud, result, progress)
+        _write_report(Path(args.json), args, source, target, cloud, result, progress, extras)
     progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
     return 0
 
@@ -547,8 +547,8 @@ def _confidence_summary(confidence):
     }
 
 
-def _write_report(path, args, source, target, cloud, result, progress):
-    """The --json report, written atomically."""
+def _write_report(path, args, source, target, cloud, result, progress, extras=None):
+    """The --json report, written atomically; `extras`: what `_write_extras` wrote."""
     import json
 
     import dipole_rs
@@ -572,6 +572,7 @@ def _write_report(path, args, source, target, cloud, result, progress):
                     "cli": {name: seconds for name, seconds in progress.timings},
                     "total": progress.clock() - progress.start},
         "confidence": _confidence_summary(result.confidence),
+        **(extras or {}),
     }
     text = json.dumps(report, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
@@ -618,9 +619,12 @@ def _check_extras(args, source, target):
         _matplotlib()
 
 
-def _preview_views(points, normals, kwargs, result):
-    """The --preview's views: from the sensor where a viewpoint oriented the cloud (given, from
-    the file or implied by its geometry), from above where an up did, else the default ones."""
+def _preview_options(points, normals, kwargs, result):
+    """The --preview's views (and its viewpoint, to cut them at): from the sensor where a
+    viewpoint oriented the cloud (given, from the file or implied by its geometry), from above
+    where an up did, else the default ones."""
+    import numpy as np
+
     from dipole_rs.preview import sensor_views
 
     used = {name: kwargs[name] for name in ("viewpoint", "up") if kwargs.get(name) is not None}
@@ -628,13 +632,21 @@ def _preview_views(points, normals, kwargs, result):
     for name in result.stats.get("ignored_hints", {}):
         used.pop(name, None)
     if "viewpoint" in used:
-        return sensor_views(points, normals, viewpoint=used["viewpoint"])
-    return sensor_views(points, normals, up=used.get("up"))
+        viewpoint = np.asarray(used["viewpoint"], dtype=np.float64)
+        return {"views": sensor_views(points, normals, viewpoint=viewpoint),
+                **({"viewpoint": viewpoint} if viewpoint.ndim == 1 else {})}
+    return {"views": sensor_views(points, normals, up=used.get("up"))}
 
 
-def _write_extras(args, points, normals, progress, confidence=None, views=None):
+#: `reconstruct`'s mesh metadata that the --json report repeats.
+MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k")
+
+
+def _write_extras(args, points, normals, progress, confidence=None, preview=None):
     """The --mesh and --preview outputs of an oriented cloud (each written atomically);
-    `views`: the preview's (default: `render_preview`'s)."""
+    `preview`: `render_preview` options (views, viewpoint). Returns what the --json report says
+    of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
+    written = {}
     if args.mesh is not None:
         import dipole_rs
         from dipole_rs.io import _atomic_write
@@ -649,14 +661,20 @@ def _write_extras(args, points, normals, progress, confidence=None, views=None):
         progress("mesh", 1.0)
         progress.message(f"wrote a mesh of {len(mesh.faces)} faces (Poisson depth "
                          f"{mesh.metadata['poisson_depth']}) to {path}")
+        written["mesh"] = {"path": str(path), "vertices": len(mesh.vertices), "faces": len(mesh.faces),
+                           **{name: mesh.metadata.get(name) for name in MESH_REPORT}}
     if args.preview is not None:
         from dipole_rs.preview import render_preview
 
         progress("preview", 0.0)
-        render_preview(points, normals, args.preview, confidence=confidence,
-                       **({} if views is None else {"views": views}))
+        info = render_preview(points, normals, args.preview, confidence=confidence, **(preview or {}))
         progress("preview", 1.0)
         progress.message(f"wrote a preview to {args.preview}")
+        cut = (preview or {}).get("viewpoint")
+        written["preview"] = {"path": str(info.path), "views": [label for label, _ in info.panels],
+                              "cut_at": None if cut is None else [float(v) for v in cut],
+                              "drawn": info.drawn, "low_confidence": info.low_confidence}
+    return written
 
 
 if __name__ == "__main__":

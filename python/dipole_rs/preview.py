@@ -140,6 +140,13 @@ def _view(name_or_direction):
 SENSOR_VIEW_TURN = 40.0
 
 
+#: `sensor_views`: below this length of the mean unit ray from the points to the viewpoint, the
+#: cloud surrounds its sensor (0 for a full panorama, about 0.9 for a camera's 60-degree view).
+SURROUNDED = 0.5
+#: `sensor_views` of a surrounded sensor.
+SURROUNDED_VIEWS = ("front", "back", "side", "top")
+
+
 def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     """Views of a cloud from the side its sensor saw it: for `render_preview`'s `views`.
 
@@ -168,7 +175,9 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     -------
     list of (str, (3,) float64, (3,) float64)
         ``(label, direction from the cloud towards the camera, screen up)`` per view;
-        `DEFAULT_VIEWS` (as names) when neither is given or the directions cancel out.
+        `DEFAULT_VIEWS` (as names) when neither is given; `SURROUNDED_VIEWS` when the cloud
+        surrounds the viewpoint (the mean unit ray to it is shorter than `SURROUNDED`: pass it
+        to `render_preview` then, which cuts each view at it).
 
     Examples
     --------
@@ -191,6 +200,12 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     else:
         return list(DEFAULT_VIEWS)
     length = float(np.linalg.norm(towards))
+    # A sensor the cloud surrounds (a room or street scanned from inside) has no one side to
+    # look from: views along the axes, which `render_preview(viewpoint=)` cuts at it (a scan in
+    # its scanner's coordinates is levelled, so one axis is up: both of its views, one along
+    # each other axis; no oblique one, whose cut would show walls and ceiling from behind).
+    if viewpoint is not None and not (length > SURROUNDED):
+        return list(SURROUNDED_VIEWS)
     if not (length > 1e-6 and np.isfinite(length)):
         return list(DEFAULT_VIEWS)
     _, direction, right, screen_up = _view(towards / length)
@@ -272,6 +287,7 @@ def render_preview(
     size=(1200, 1000),
     max_points=60_000,
     title=None,
+    viewpoint=None,
 ):
     """Write a PNG with several views of an oriented cloud, shaded by its normals.
 
@@ -301,6 +317,11 @@ def render_preview(
         kept first).
     title : str, optional
         First title line (default: ``"dipole-rs orientation preview"``); counts follow.
+    viewpoint : (3,) array_like of float, optional
+        The sensor's position: each view leaves out the points nearer its camera than the
+        viewpoint, so that a room scanned from inside is seen from inside, in section (its near
+        walls would hide the rest, seen from behind). A frame's camera lies in front of the
+        whole frame, and nothing is left out.
 
     Returns
     -------
@@ -366,10 +387,13 @@ def render_preview(
     max_points = positive_int(max_points, "max_points")
     if title is not None and not isinstance(title, str):
         raise TypeError(f"title must be a string, got {type(title).__name__}")
+    if viewpoint is not None:
+        viewpoint = as_vector(viewpoint, "viewpoint", 3)
     Figure, FigureCanvasAgg, Patch = _matplotlib()
 
     chosen = _subsample(n, max_points, low)
-    xyz = points[chosen] - (points.min(axis=0) + points.max(axis=0)) / 2  # float64: large offsets are fine
+    centre = (points.min(axis=0) + points.max(axis=0)) / 2
+    xyz = points[chosen] - centre  # float64: large offsets are fine
     nrm = normals[chosen]
     length = np.linalg.norm(nrm, axis=1)
     has_normal = length > 0
@@ -405,7 +429,12 @@ def render_preview(
         sizes = (np.clip(2 * radius * points_per_unit, 0.8, 40.0)) ** 2
         colours[marked] = LOW_CONFIDENCE
         sizes[marked] *= 2.5
-        shown = _visible(xy, depth, radius)
+        if viewpoint is None:
+            shown = _visible(xy, depth, radius)
+        else:
+            behind = depth <= (viewpoint - centre) @ direction
+            shown = np.zeros(len(xyz), dtype=bool)
+            shown[behind] = _visible(xy[behind], depth[behind], radius[behind] if np.ndim(radius) else radius)
         order = np.flatnonzero(shown)[np.argsort(depth[shown], kind="stable")]  # far first
         axes.scatter(xy[order, 0], xy[order, 1], s=sizes[order], c=colours[order], marker="o",
                      linewidths=0, rasterized=True)
