@@ -323,3 +323,7 @@ def test_capture_cones_only_where_a_scan_test_could_use_them(shuffled_room_scan,
     expected = np.concatenate([inside[cone == c][np.argsort(-closeness[cone == c])[:100]] for c in np.unique(cone)])
     assert len(capture) == len(expected) < len(inside)
     assert {tuple(p) for p in capture} == {tuple(p) for p in expected}
+    # too few points, or all coinciding: no capture (not an error of the cloud)
+    assert D._capture_of([(inside[:50], cone[:50], closeness[:50])]) is None
+    same = np.repeat(inside[:1], 500, axis=0)
+    assert D._capture_of([(same, np.zeros(500, np.int64), np.ones(500))]) is None

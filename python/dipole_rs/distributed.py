@@ -449,7 +449,10 @@ def _capture_of(pieces):
     points = np.ascontiguousarray(points[keep], dtype=np.float64)
     if len(points) < 100:
         return None
-    normals, _ = _core.estimate_normals_auto(points, 0, "jet")
+    try:
+        normals, _ = _core.estimate_normals_auto(points, 0, "jet")
+    except _core.DipoleRsError:  # (all coincide: no rays to test, not an error of the cloud)
+        return None
     return points, normals
 
 
