@@ -13,9 +13,10 @@ per core, one thread each):
   then oriented from and written to LAZ tiles through the local cluster; wall time, peak RSS
   of the whole process tree (client + scheduler + workers, sampled every 0.5 s), outward.
 
-Shapes: ``bumpy-cube`` (uniform samples with 0.03% noise, as bench/scaling.py) and
+Shapes: ``bumpy-cube`` (uniform samples with 0.03% noise, as bench/scaling.py),
 ``terrain`` (a synthetic height field, 4 points per m^2, z noise 2 cm, true normals from
-the gradient).
+the gradient) and ``room-scan`` (a room scanned from inside, `room_scan`: "outward" is then
+facing the scanner; no hint is given, the scan is found in the geometry).
 
     python bench/tiled.py --sizes 2000000,10000000 --halos 4,8,16 --memory-tiles 500000,1500000
     python bench/tiled.py --big 100000000 --big-tiles 100
@@ -71,8 +72,31 @@ def terrain_box(rng, n, x0, x1, y0, y1):
     return np.stack([x, y, h + rng.normal(0, TERRAIN_NOISE, n)], axis=1)
 
 
+def room_scan(n, seed=0):
+    """A room scanned from inside (`captures.terrestrial_scan`, about `n` rays: the step from
+    the lattice's 360 x 140 degrees), in the scanner's coordinates, its rows shuffled (as a
+    cloud re-sorted after the scan is: the tiled path's global sample then keeps no lattice of
+    rays). Normals: the true ones, facing the scanner."""
+    from dipole_rs import captures
+
+    step = float(np.sqrt(360.0 * 140.0 / n))
+    scan = captures.terrestrial_scan(captures.room_scene(seed=seed), (0.3, -0.2, 1.5), step_deg=step, seed=seed)
+    order = np.random.default_rng(seed).permutation(len(scan.points))
+    return scan.points[order], scan.normals[order].astype(np.float32)
+
+
 def cached(shape, n, seed=0):
     """Paths (points.npy, normals.npy) of a cached cloud."""
+    if shape == "room-scan":
+        common.CACHE.mkdir(parents=True, exist_ok=True)
+        pts, nrm = (common.CACHE / f"tiled-room-scan-n{n}-seed{seed}-points.npy",
+                    common.CACHE / f"tiled-room-scan-n{n}-seed{seed}-normals.npy")
+        if not (pts.exists() and nrm.exists()):
+            for path, arr in zip((pts, nrm), room_scan(n, seed)):
+                tmp = path.with_suffix(".tmp.npy")
+                np.save(tmp, arr)
+                tmp.replace(path)
+        return pts, nrm
     if shape != "terrain":
         return common.cached_cloud("scaling", shape, n, noise=0.0003, seed=seed)
     common.CACHE.mkdir(parents=True, exist_ok=True)
@@ -385,8 +409,11 @@ def publish(rows, env):
               "thread each, on this 2-core machine) against `dipole_rs.orient` in one process, both with the "
               "library's defaults (network on). Agreement: share of points whose normals have the same sign on both "
               "paths. Peak RSS: `VmHWM` of the process (the tiled path: its largest worker; the client also holds "
-              "the input array). Clouds: bumpy-cube samples with 0.03% noise (as bench/scaling.py) and a synthetic "
-              "terrain (height field, 4 points/m², 2 cm noise). The big run reads LAZ tiles of terrain and writes "
+              "the input array). Clouds: bumpy-cube samples with 0.03% noise (as bench/scaling.py), a synthetic "
+              "terrain (height field, 4 points/m², 2 cm noise) and a room scanned from inside (`captures."
+              "terrestrial_scan` of `captures.room_scene`, in the scanner's coordinates, its rows shuffled: "
+              "outward there means facing the scanner, and no hint is given; the tiled path finds the scan through "
+              "its global sample's capture cones). The big run reads LAZ tiles of terrain and writes "
               "oriented LAZ tiles (generation not timed); its peak RSS is the sum over the process tree, sampled "
               "every 0.5 s. Halo widths are in point spacings (the default is 16). The flipped-tiles table: every "
               "other tile is made to come back with its sign flipped (in-process workers), so only the halo "

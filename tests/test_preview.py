@@ -305,3 +305,32 @@ def test_a_room_scanned_from_inside_is_seen_in_section(tmp_path):
     for bad, message in (((0, 0), r"viewpoint must have shape \(3,\)"), ((0, np.nan, 0), "viewpoint: .*non-finite")):
         with pytest.raises(ValueError, match=message):
             dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "x.png", viewpoint=bad)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"points": np.zeros((0, 3))}, ValueError, "at least one point"),
+        ({"points": np.zeros((5, 2))}, ValueError, r"points must have shape \(n, 3\)"),
+        ({"normals": np.zeros((4, 3))}, ValueError, "normals has 4 rows but points has 5"),
+        ({"viewpoint": (0, 0)}, ValueError, r"viewpoint must have shape \(3,\)"),
+        ({"viewpoint": np.zeros((4, 3))}, ValueError, "viewpoint has 4 rows but points has 5"),
+        ({"viewpoint": (0, np.nan, 0)}, ValueError, "viewpoint: .*non-finite"),
+        ({"up": "z"}, TypeError, "up"),
+    ],
+)
+def test_sensor_views_bad_arguments(kwargs, error, message):
+    from dipole_rs.preview import sensor_views
+
+    arguments = {"points": np.eye(3)[[0, 1, 2, 0, 1]] + 2.0, **kwargs}
+    with pytest.raises(error, match=message):
+        sensor_views(arguments.pop("points"), arguments.pop("normals", None), **arguments)
+
+
+def test_sensor_views_of_per_point_viewpoints():
+    from dipole_rs.preview import sensor_views
+
+    points = np.c_[np.random.default_rng(0).uniform(-1, 1, (100, 2)), np.zeros(100)]
+    above = points + (0.0, 0.0, 5.0)  # each point seen from straight above it
+    label, direction, _ = sensor_views(points, viewpoint=above)[0]
+    assert label == "sensor" and direction == pytest.approx(np.array([0.0, 0.0, 1.0]))

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ._interop import as_points_and_normals
-from ._validate import as_vector, non_negative_float, positive_int
+from ._validate import as_rows, as_vector, non_negative_float, positive_int
 
 __all__ = ["render_preview", "sensor_views", "Preview", "VIEWS"]
 
@@ -190,13 +190,26 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     >>> bool(views[0][1][2] < -0.99)  # from the sensor: towards -z
     True
     """
-    points = np.asarray(points, dtype=np.float64)
+    points = as_rows(points, "points")
+    if len(points) == 0:
+        raise ValueError("sensor_views needs at least one point, got an empty cloud")
+    if normals is not None:
+        normals = as_rows(normals, "normals")
+        if len(normals) != len(points):
+            raise ValueError(f"normals has {len(normals)} rows but points has {len(points)}")
+    if up is not None:
+        up = as_vector(up, "up", 3)
     if viewpoint is not None:
-        rays = np.asarray(viewpoint, dtype=np.float64) - points
+        viewpoint = (as_vector(viewpoint, "viewpoint", 3) if np.ndim(viewpoint) == 1
+                     else as_rows(viewpoint, "viewpoint"))
+        if viewpoint.ndim == 2 and len(viewpoint) != len(points):
+            raise ValueError(f"viewpoint has {len(viewpoint)} rows but points has {len(points)}: give one "
+                             "position (3,) or one per point")
+        rays = viewpoint - points
         rays /= np.maximum(np.linalg.norm(rays, axis=1), 1e-300)[:, None]
         towards, label = rays.mean(axis=0), "sensor"
     elif up is not None:
-        towards, label = np.asarray(up, dtype=np.float64), "above"
+        towards, label = up, "above"
     else:
         return list(DEFAULT_VIEWS)
     length = float(np.linalg.norm(towards))
