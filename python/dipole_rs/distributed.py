@@ -79,7 +79,10 @@ REFERENCE_MARGIN = 2.0
 #: lies inside the cloud's bounds, the sample's orientation also gets, as the capture, every
 #: point within a few narrow cones from the origin (each cone as wide as would hold
 #: `CAPTURE_CONE_POINTS` of a full panorama of the cloud's points, at most `CAPTURE_CONE_MAX`
-#: nearest its axis), around `CAPTURE_CONES` directions spread over the sphere.
+#: nearest its axis), around `CAPTURE_CONES` directions spread over the sphere; the random
+#: sample itself is the even sample of rays its occlusion-edge test needs (in narrow cones at
+#: full density that test sees a finer angular resolution, and fewer edges: a shuffled 2M-point
+#: room scan measured 0.17% there, under the test's 0.2%, and 1.3% on the sample).
 CAPTURE_CONES = 16
 CAPTURE_CONE_POINTS = 8000
 CAPTURE_CONE_MAX = 24_000
@@ -467,6 +470,8 @@ def _orient_sample(pieces, options):
     if len(points) < 3:
         return None
     capture = _capture_of([p[2] for p in pieces if len(p) > 2])
+    # The sample itself, random, is the even sample of rays the occlusion-edge test needs.
+    capture = None if capture is None else (*capture, points)
     result = orient_detailed(points, confidence=False, **options, _capture=capture)
     return points, result.normals, result.stats
 

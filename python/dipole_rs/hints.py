@@ -326,7 +326,7 @@ def frame_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     """
     from .sensor import _fit_viewpoint
 
-    fit_points, fit_normals = (points, normals) if sample is None else sample
+    fit_points, fit_normals = (points, normals) if sample is None else sample[:2]
     fit_points = as_rows(fit_points, "sample points")
     if len(fit_points) < OCCLUSION_K + 2:
         return None
@@ -412,7 +412,11 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
         Point areas (any common scale).
     sample : tuple of (m, 3) float arrays, optional
         ``(points, normals)`` with the capture's own density and rays (the whole cloud where
-        `points` are representatives, which keep neither). Default: `points`, `normals`.
+        `points` are representatives, which keep neither). Default: `points`, `normals`. A
+        third array, ``(points, normals, even)``, is an even sample of all the capture's rays
+        for the occlusion-edge test, where the first two hold only some of its rays at full
+        density (`distributed.orient_tiled`'s capture cones: the test's share depends on the
+        angular resolution of its sample, finer in narrow cones).
     seed : int, optional
         Seed of the windows.
 
@@ -434,7 +438,8 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     lower, upper = points.min(axis=0), points.max(axis=0)
     if np.any(lower >= 0.0) or np.any(upper <= 0.0):
         return None
-    scan_points, scan_normals = (points, normals) if sample is None else sample
+    scan_points, scan_normals = (points, normals) if sample is None else sample[:2]
+    even = None if sample is None or len(sample) < 3 else as_rows(sample[2], "even sample")
     scan_points = as_rows(scan_points, "sample points")
     scan_normals = as_rows(scan_normals, "sample normals")
     # Every test is scale-free: in units of the farthest coordinate, so that neither 1e200 nor
@@ -495,8 +500,9 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
         return stats
     # Occlusion edges at a coarse angular resolution, whatever the scan's own: the share of an
     # even sample of the rays hidden from the origin.
-    rows = rng.choice(len(scan_points), size=min(len(scan_points), SCAN_EDGE_SAMPLE), replace=False)
-    stats["occlusion_edges"] = hidden_share(scan_points[rows], np.zeros(3))
+    rays = scan_points if even is None else even[np.linalg.norm(even, axis=1) > 0] / scale
+    rows = rng.choice(len(rays), size=min(len(rays), SCAN_EDGE_SAMPLE), replace=False)
+    stats["occlusion_edges"] = hidden_share(rays[rows], np.zeros(3)) if len(rows) > OCCLUSION_K else 0.0
     if not stats["occlusion_edges"] >= SCAN_MIN_EDGES:
         return stats
     ray = -points

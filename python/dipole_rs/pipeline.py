@@ -394,8 +394,9 @@ def orient_detailed(
             reference=None if reference_vectors is None else np.einsum("ij,ij->i", hints.unit_rows(rows), reference_vectors[subset]),
         )
 
-    # `_capture` (private, for `orient_tiled`): ``(points, normals)`` of the same capture at its
-    # full density where `points` is a random sample of it, for the scan and frame tests.
+    # `_capture` (private, for `orient_tiled`): ``(points, normals, even)``, some of the same
+    # capture at its full density where `points` is a random sample of it, and an even sample
+    # of all its rays, for the scan and frame tests (`hints.scan_statistics`).
     if not large:
         out, conf, stats = _orient_all(points, normals, evidence=evidence, clock=clock, **options, sample=_capture)
     else:
