@@ -327,3 +327,23 @@ def test_capture_cones_only_where_a_scan_test_could_use_them(shuffled_room_scan,
     assert D._capture_of([(inside[:50], cone[:50], closeness[:50])]) is None
     same = np.repeat(inside[:1], 500, axis=0)
     assert D._capture_of([(same, np.zeros(500, np.int64), np.ones(500))]) is None
+
+
+def test_the_scan_test_counts_occlusion_edges_on_the_even_sample(shuffled_room_scan, monkeypatch):
+    # Narrow cones at full density see a finer angular resolution than an even sample of the
+    # whole scan, and fewer occlusion edges: with the even sample as the third array, the
+    # test counts them there (what the whole cloud's test would).
+    from dipole_rs import hints
+
+    points, normals = shuffled_room_scan
+    monkeypatch.setattr(D, "CAPTURE_CONE_POINTS", 500)
+    cones = D._capture_cones(points.min(axis=0), points.max(axis=0), len(points), 0.1, {})
+    capture = D._capture_of([D._in_cones(points, cones)])
+    sample, sample_normals = points[::10], normals[::10]
+    labels, areas = np.zeros(len(sample), np.int64), np.ones(len(sample))
+    cones_only = hints.scan_statistics(sample, sample_normals, labels, areas, sample=capture)
+    with_even = hints.scan_statistics(sample, sample_normals, labels, areas, sample=(*capture, sample))
+    assert with_even["occlusion_edges"] == pytest.approx(hints.hidden_share(sample, np.zeros(3)), rel=0.02)
+    assert cones_only["occlusion_edges"] < 0.6 * with_even["occlusion_edges"]
+    assert {key: value for key, value in cones_only.items() if key != "occlusion_edges"} == {
+        key: value for key, value in with_even.items() if key != "occlusion_edges"}
