@@ -179,11 +179,27 @@ def test_cli_tiles_to_out_dir(tmp_path, capsys):
     _, files, truths = _terrain_tiles(tmp_path, n=20_000)
     out = tmp_path / "oriented"
     out.mkdir()
-    assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network"]) == 0
+    report_path = tmp_path / "report.json"
+    assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network", "--json",
+                                           str(report_path)]) == 0
     err = capsys.readouterr().err
     assert "4/4 tiles" in err and "points/s" in err and "up (0, 0, 1)" in err
     for path, truth in zip(files, truths):
         assert agreement(read_point_cloud(out / path.name).normals, truth) >= 0.999
+    import json
+
+    report = json.loads(report_path.read_text())
+    assert report["version"] == dipole_rs.__version__ and report["model_version"]
+    assert report["inputs"] == [str(f) for f in files]
+    assert report["output"] == {"out_dir": str(out), "confidence_property": None}
+    assert report["hints"] == {"up": [0.0, 0.0, 1.0]} and report["options"]["network"] is False
+    tiled = report["tiled"]
+    total = sum(len(t) for t in truths)
+    assert tiled["points"] == total and tiled["tiles"] == 4 and sum(tiled["core_points"]) == total
+    assert len(tiled["signs"]) == 4 and {g["rule"] for g in tiled["groups"]} == {"sample"}
+    assert tiled["timings"]["total"] > 0
+    assert main([str(files[0]), "--out-dir", str(out), "--json", str(tmp_path / "missing" / "r.json")]) == 2
+    assert "--json directory does not exist" in capsys.readouterr().err
 
 
 def test_cli_several_inputs_need_out_dir(tmp_path, capsys):

@@ -123,7 +123,8 @@ def _parser():
                              "ADDRESS: a local cluster on this machine)")
     parser.add_argument("--json", metavar="REPORT",
                         help="write a JSON report: input, options, k, hints, stage timings, "
-                             "counts, confidence summary, versions")
+                             "counts, confidence summary, versions (with --out-dir: the tiles, their "
+                             "signs and rules, hints, timings)")
     parser.add_argument("--threads", type=int, default=None, metavar="N",
                         help="worker threads (sets RAYON_NUM_THREADS)")
     parser.add_argument("--quiet", "-q", action="store_true", help="print nothing but errors")

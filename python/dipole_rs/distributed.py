@@ -1226,9 +1226,11 @@ def run_cli(args, progress, error):
     if args.out_dir is None:
         raise error("several inputs and --dask need --out-dir (one oriented file per input is written there)")
     for flag, value in (("-o/--output", args.output), ("--mesh", args.mesh), ("--preview", args.preview),
-                        ("--json", args.json), ("--reference", args.reference)):
+                        ("--reference", args.reference)):
         if value is not None:
             raise error(f"{flag} is not available with --out-dir (tiled orientation)")
+    if args.json is not None and not Path(args.json).parent.is_dir():
+        raise error(f"--json directory does not exist: {Path(args.json).parent}")
     if args.normals == "keep":
         raise error("--normals keep is not available with --out-dir (tiled orientation)")
     if args.k is not None and args.k < 3:
@@ -1271,4 +1273,41 @@ def run_cli(args, progress, error):
                              progress=lambda info: progress.message(info.line()), return_report=True, **options)
     progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
+    if args.json is not None:
+        _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report)
+        progress.message(f"wrote a report to {args.json}")
     return 0
+
+
+#: The `orient_tiled` report entries the CLI's --json repeats (the per-tile lists too).
+CLI_REPORT = ("points", "tiles", "tile_size", "halo", "spacing", "edges", "edge_agreement", "signs", "groups",
+              "core_points", "halo_points", "tile_seconds", "worker_peak_rss", "timings", "points_per_second")
+
+
+def _write_cli_report(path, inputs, out_dir, options, confidence, report):
+    """The tiled CLI's --json report, written atomically: version, inputs, options, hints (given
+    and implied by the global sample) and `orient_tiled`'s report."""
+    import json
+
+    from . import __version__
+    from ._version import model_version
+    from .cli import CONFIDENCE_PROPERTY
+    from .io import _atomic_write
+
+    def plain(value):
+        return value.tolist() if isinstance(value, np.ndarray) else value
+
+    sample = report.get("sample") or {}
+    body = {
+        "version": __version__,
+        "model_version": model_version(),
+        "inputs": [str(p) for p in inputs],
+        "output": {"out_dir": str(out_dir), "confidence_property": CONFIDENCE_PROPERTY if confidence else None},
+        "options": {name: plain(value) for name, value in options.items() if name not in ("viewpoint", "up")},
+        "hints": {name: plain(options[name]) for name in ("viewpoint", "up") if options.get(name) is not None},
+        "implied_hint": sample.get("stats", {}).get("implied_hint"),
+        "sample_points": sample.get("points"),
+        "tiled": {name: report[name] for name in CLI_REPORT if name in report},
+    }
+    text = json.dumps(body, indent=2, default=float) + "\n"
+    _atomic_write(path, lambda f: f.write(text.encode()))
