@@ -491,11 +491,6 @@ def _peak_rss_bytes():
     return None
 
 
-def _unit(rows):
-    rows = np.asarray(rows, dtype=np.float64)
-    return rows / np.maximum(np.linalg.norm(rows, axis=1), 1e-300)[:, None]
-
-
 def _id_sample(ids, rate):
     """Rows of `ids` kept at `rate` by a hash of the id (the same ids in every tile)."""
     if rate >= 1:
@@ -522,10 +517,11 @@ def _reference_agreement(ids, points, normals, reference):
     its points (by a hash of the id). 0 without a reference."""
     if reference is None or len(points) == 0:
         return 0.0
+    from .hints import unit_rows
     from .pipeline import _reference_vectors
 
     rows = _id_sample(ids, min(1.0, REFERENCE_CHECKS / len(points)))
-    normals = _unit(normals[rows])
+    normals = unit_rows(normals[rows])
     evidence = np.einsum("ij,ij->i", _reference_vectors(points[rows], normals, reference, None), normals)
     return float(np.sum(evidence))
 
