@@ -97,24 +97,13 @@ def _matplotlib():
 
 def _view(name_or_direction):
     """``(label, unit direction to the camera, unit screen right, unit screen up)``."""
+    up = None
     if (isinstance(name_or_direction, (tuple, list)) and len(name_or_direction) in (2, 3)
             and isinstance(name_or_direction[0], str)):
-        label, direction = name_or_direction[:2]
-        direction = as_vector(direction, f"view {label!r} direction", 3)
-        if len(name_or_direction) == 2:
-            _, direction, right, screen_up = _view(direction)
-            return label, direction, right, screen_up
-        up = as_vector(name_or_direction[2], f"view {label!r} screen up", 3)
-        length = np.linalg.norm(direction)
-        if not length > 0:
-            raise ValueError("a view direction must not be zero")
-        direction = direction / length
-        right = np.cross(up, direction)
-        if not np.linalg.norm(right) > 1e-9:
-            raise ValueError(f"view {label!r}: its screen up must not lie along its direction")
-        right /= np.linalg.norm(right)
-        return label, direction, right, np.cross(direction, right)
-    if isinstance(name_or_direction, str):
+        label, direction = name_or_direction[0], as_vector(name_or_direction[1], f"view {name_or_direction[0]!r} direction", 3)
+        if len(name_or_direction) == 3:
+            up = as_vector(name_or_direction[2], f"view {label!r} screen up", 3)
+    elif isinstance(name_or_direction, str):
         if name_or_direction not in VIEWS:
             raise ValueError(f"unknown view {name_or_direction!r}; choose from {', '.join(VIEWS)} "
                              "or give a direction (3 numbers)")
@@ -122,14 +111,17 @@ def _view(name_or_direction):
         label = name_or_direction
     else:
         direction = as_vector(name_or_direction, "view direction", 3)
-        up = (0.0, 1.0, 0.0) if abs(direction[1]) < 0.9 * np.linalg.norm(direction) else (0.0, 0.0, -1.0)
         label = "(" + ", ".join(f"{c:g}" for c in direction) + ")"
     direction = np.asarray(direction, dtype=np.float64)
     length = np.linalg.norm(direction)
     if not length > 0:
         raise ValueError("a view direction must not be zero")
     direction = direction / length
+    if up is None:
+        up = (0.0, 1.0, 0.0) if abs(direction[1]) < 0.9 else (0.0, 0.0, -1.0)
     right = np.cross(np.asarray(up, dtype=np.float64), direction)
+    if not np.linalg.norm(right) > 1e-9:
+        raise ValueError(f"view {label!r}: its screen up must not lie along its direction")
     right /= np.linalg.norm(right)
     screen_up = np.cross(direction, right)
     return label, direction, right, screen_up
