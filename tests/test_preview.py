@@ -334,3 +334,26 @@ def test_sensor_views_of_per_point_viewpoints():
     above = points + (0.0, 0.0, 5.0)  # each point seen from straight above it
     label, direction, _ = sensor_views(points, viewpoint=above)[0]
     assert label == "sensor" and direction == pytest.approx(np.array([0.0, 0.0, 1.0]))
+
+
+def test_sensor_views_stand_a_frame_upright_whatever_its_axes():
+    # A z-up frame seen horizontally (a floor facing +z, a wall facing the camera): screen up
+    # is +z, where the floor faces; seen from above (an up hint) north is up, as on a map.
+    from dipole_rs.preview import sensor_views
+
+    rng = np.random.default_rng(0)
+    floor = np.c_[rng.uniform(-3, 3, 400), rng.uniform(0, 5, 400), np.zeros(400)]
+    wall = np.c_[rng.uniform(-3, 3, 300), np.full(300, 5.0), rng.uniform(0, 3, 300)]
+    points = np.r_[floor, wall]
+    normals = np.r_[np.tile([0.0, 0.0, 1.0], (400, 1)), np.tile([0.0, -1.0, 0.0], (300, 1))]
+    label, direction, screen_up = sensor_views(points, normals, viewpoint=(0.0, -5.0, 1.5))[0]
+    assert label == "sensor" and direction[1] < -0.9
+    assert screen_up == pytest.approx(np.array([0.0, 0.0, 1.0]), abs=0.2)
+    # the same frame in camera coordinates (y down, z forward): screen up is -y
+    camera = points[:, [0, 2, 1]] * (1.0, -1.0, 1.0)
+    camera_normals = normals[:, [0, 2, 1]] * (1.0, -1.0, 1.0)
+    _, _, screen_up = sensor_views(camera, camera_normals, viewpoint=(0.0, -1.5, -5.0))[0]
+    assert screen_up == pytest.approx(np.array([0.0, -1.0, 0.0]), abs=0.2)
+    # from above: north up, whatever the normals
+    _, _, screen_up = sensor_views(floor, -np.tile([0.3, 0.3, -1.0], (400, 1)), up=(0, 0, 1))[0]
+    assert screen_up == pytest.approx(np.array([0.0, 1.0, 0.0]))

@@ -25,6 +25,7 @@ import numpy as np
 
 from ._interop import as_points_and_normals
 from ._validate import as_rows, as_vector, non_negative_float, positive_int
+from .hints import unit_rows
 
 __all__ = ["render_preview", "sensor_views", "Preview", "VIEWS"]
 
@@ -145,10 +146,11 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     A frame or a scan is seen from one side, and its normals face the sensor: the default
     views look along the cloud's axes and may all see it from behind (an RGB-D frame in camera
     coordinates, seen from +z, is all "faces away"). These look from the sensor instead, and
-    from three directions `SENSOR_VIEW_TURN` degrees off it (left, right, up). Screen up is
-    the side most of the oriented normals face, where they are given (a frame in camera
-    coordinates has y down, and its floors and table tops face up): so the frame is upright and
-    the third view looks down on them.
+    from three directions `SENSOR_VIEW_TURN` degrees off it (left, right, up). From a
+    viewpoint, screen up is the axis across the view that the oriented normals clearly face
+    most, where they are given (`_facing_axis`: floors and table tops face up, whether the
+    frame's coordinates have y down, as a camera's, or z up): so the frame is upright and the
+    third view looks down on them. From above, north (+y) is up, as on a map.
 
     Parameters
     ----------
@@ -213,9 +215,9 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         return list(SURROUNDED_VIEWS)
     if not (length > 1e-6 and np.isfinite(length)):
         return list(DEFAULT_VIEWS)
-    _, direction, right, screen_up = _view(towards / length)
-    if normals is not None and float(np.sum(np.asarray(normals, dtype=np.float64) @ screen_up)) < 0:
-        right, screen_up = -right, -screen_up
+    up_axis = None if normals is None or label != "sensor" else _facing_axis(towards / length, normals)
+    _, direction, right, screen_up = _view((label, towards / length) if up_axis is None
+                                           else (label, towards / length, up_axis))
     turn = np.radians(SENSOR_VIEW_TURN)
     views = [(label, direction, screen_up)]
     for name, side in (("left", -right), ("right", right), ("up", screen_up)):
@@ -224,6 +226,22 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         tilted_up = screen_up if name != "up" else np.cos(turn) * screen_up - np.sin(turn) * direction
         views.append((f"{label}, {SENSOR_VIEW_TURN:g}\N{DEGREE SIGN} {name}", tilted, tilted_up))
     return views
+
+
+#: `_facing_axis`: the least mean normal component along an axis that makes it screen up.
+FACING_AXIS_SHARE = 0.1
+
+
+def _facing_axis(direction, normals):
+    """The axis (+-x, +-y, +-z) across the view `direction` that the unit normals face most on
+    average, where they clearly do (beyond `FACING_AXIS_SHARE`: floors and table tops face up,
+    whether a frame's coordinates have y down or z up), else None."""
+    mean = unit_rows(normals).mean(axis=0)
+    best, score = None, FACING_AXIS_SHARE
+    for axis in np.vstack([np.eye(3), -np.eye(3)]):
+        if abs(axis @ direction) < 0.9 and mean @ axis > score:
+            best, score = axis, float(mean @ axis)
+    return best
 
 
 def _subsample(n, max_points, low):
