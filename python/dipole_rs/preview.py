@@ -51,6 +51,8 @@ LIT_FLOOR = 0.4
 #: red (0.25-0.55) always stays below blue (0.65-1.0).
 LIT_BASE = np.array([0.40, 0.62, 0.83])
 LIT_SPREAD = np.array([0.15, 0.30, 0.17])
+#: Widest splat, in median local spacings.
+SPLAT_SPACING_CAP = 3.0
 #: Colours (RGB in [0, 1]).
 FACING_AWAY = (0.50, 0.04, 0.10)
 LOW_CONFIDENCE = (1.0, 0.0, 1.0)
@@ -423,7 +425,10 @@ def render_preview(
     nrm = nrm / np.where(has_normal, length, 1)[:, None]
     marked = low[chosen]
     base_colour = LIT_BASE + LIT_SPREAD * nrm
+    # An isolated point (an outlier, a stray return) would get a splat as wide as its gap to
+    # the others: a few typical spacings at most.
     spacing = _local_spacing(xyz)
+    spacing = np.minimum(spacing, SPLAT_SPACING_CAP * np.median(spacing))
 
     columns = 1 if len(parsed_views) == 1 else (2 if len(parsed_views) <= 4 else 3)
     rows = -(-len(parsed_views) // columns)
