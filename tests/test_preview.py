@@ -357,3 +357,24 @@ def test_sensor_views_stand_a_frame_upright_whatever_its_axes():
     # from above: north up, whatever the normals
     _, _, screen_up = sensor_views(floor, -np.tile([0.3, 0.3, -1.0], (400, 1)), up=(0, 0, 1))[0]
     assert screen_up == pytest.approx(np.array([0.0, 1.0, 0.0]))
+
+
+def test_an_isolated_point_does_not_cover_the_picture(tmp_path, monkeypatch):
+    # A stray return far off a plane's corner, marked low-confidence: its splat is as wide as a
+    # few typical spacings, not as its gap to the plane.
+    import dipole_rs.preview as preview
+
+    side = np.linspace(-1, 1, 200)
+    plane = np.c_[np.repeat(side, 200), np.tile(side, 200), np.zeros(40_000)]
+    points = np.r_[plane, [[1.4, 1.4, 0.0]]]
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    confidence = np.r_[np.ones(40_000), 0.0]
+
+    def marked(name):
+        info = dipole_rs.render_preview(points, normals, tmp_path / name, confidence=confidence, views=("front",))
+        (_, (left, top, right, bottom)), = info.panels
+        return _near(_pixels(info.path)[top:bottom, left:right], LOW_CONFIDENCE).mean()
+
+    capped = marked("capped.png")
+    monkeypatch.setattr(preview, "SPLAT_SPACING_CAP", np.inf)
+    assert 0 < capped < 0.3 * marked("uncapped.png")
