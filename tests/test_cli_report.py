@@ -64,7 +64,7 @@ def test_json_report_describes_the_mesh_and_the_preview(ball, tmp_path):
     assert cli.main([str(ball), "--no-network", "--viewpoint", "0", "0", "0", "--preview", str(preview_path),
                      "--json", str(report_path), "-q"]) == 0
     report = json.loads(report_path.read_text())
-    assert report["preview"]["views"] == ["front", "back", "side", "top"]
+    assert report["preview"]["views"] == ["panorama", "front", "back", "side"]
     assert report["preview"]["cut_at"] == [0.0, 0.0, 0.0]
     assert "mesh" not in report
 

@@ -292,7 +292,8 @@ def test_a_room_scanned_from_inside_is_seen_in_section(tmp_path):
 
     scan = captures.terrestrial_scan(captures.room_scene(seed=2), (0.5, 0.3, 1.4), step_deg=1.5, seed=2)
     views = sensor_views(scan.points, scan.normals, viewpoint=(0.0, 0.0, 0.0))
-    assert views == list(SURROUNDED_VIEWS)
+    assert views == list(SURROUNDED_VIEWS) and views[0] == "panorama"
+    views = views[1:]  # the panorama: below
     cut = dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "cut.png", views=views, viewpoint=(0, 0, 0))
     whole = dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "whole.png", views=views)
     cut_pixels, whole_pixels = _pixels(cut.path), _pixels(whole.path)
@@ -305,6 +306,21 @@ def test_a_room_scanned_from_inside_is_seen_in_section(tmp_path):
     for bad, message in (((0, 0), r"viewpoint must have shape \(3,\)"), ((0, np.nan, 0), "viewpoint: .*non-finite")):
         with pytest.raises(ValueError, match=message):
             dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "x.png", viewpoint=bad)
+    # The panorama: what the scanner saw, all round; facing it is lit, inside out is dark red.
+    right = dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "p.png", views=("panorama",),
+                                     viewpoint=(0, 0, 0))
+    wrong = dipole_rs.render_preview(scan.points, -scan.normals, tmp_path / "q.png", views=("panorama",),
+                                     viewpoint=(0, 0, 0))
+    (_, box), = right.panels
+    (left, top, panel_right, bottom) = box
+    assert (panel_right - left) > 1.5 * (bottom - top)  # 360 by at most 180 degrees
+    lit, dark = _centre(_pixels(right.path), box, 0.8), _centre(_pixels(wrong.path), box, 0.8)
+    drawn = ~np.all(lit > 0.97, axis=-1)
+    assert drawn.mean() > 0.8  # the room fills it: every ray hit something
+    assert _near(lit, FACING_AWAY)[drawn].mean() < 0.02
+    assert _near(dark, FACING_AWAY)[~np.all(dark > 0.97, axis=-1)].mean() > 0.6
+    with pytest.raises(ValueError, match="'panorama' view looks from the sensor: pass viewpoint="):
+        dipole_rs.render_preview(scan.points, scan.normals, tmp_path / "x.png", views=("panorama",))
 
 
 @pytest.mark.parametrize(

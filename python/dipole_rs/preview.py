@@ -139,7 +139,7 @@ SENSOR_VIEW_TURN = 40.0
 #: cloud surrounds its sensor (0 for a full panorama, about 0.9 for a camera's 60-degree view).
 SURROUNDED = 0.5
 #: `sensor_views` of a surrounded sensor.
-SURROUNDED_VIEWS = ("front", "back", "side", "top")
+SURROUNDED_VIEWS = ("panorama", "front", "back", "side")
 
 
 def sensor_views(points, normals=None, *, viewpoint=None, up=None):
@@ -171,9 +171,10 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     -------
     list of (str, (3,) float64, (3,) float64)
         ``(label, direction from the cloud towards the camera, screen up)`` per view;
-        `DEFAULT_VIEWS` (as names) when neither is given; `SURROUNDED_VIEWS` when the cloud
-        surrounds the viewpoint (the mean unit ray to it is shorter than `SURROUNDED`: pass it
-        to `render_preview` then, which cuts each view at it).
+        `DEFAULT_VIEWS` (as names) when neither is given; `SURROUNDED_VIEWS` (names: the
+        panorama from the viewpoint and three axis views) when the cloud surrounds the
+        viewpoint (the mean unit ray to it is shorter than `SURROUNDED`): pass it to
+        `render_preview` then, which draws the panorama from it and cuts each other view at it.
 
     Examples
     --------
@@ -210,9 +211,10 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         return list(DEFAULT_VIEWS)
     length = float(np.linalg.norm(towards))
     # A sensor the cloud surrounds (a room or street scanned from inside) has no one side to
-    # look from: views along the axes, which `render_preview(viewpoint=)` cuts at it (a scan in
-    # its scanner's coordinates is levelled, so one axis is up: both of its views, one along
-    # each other axis; no oblique one, whose cut would show walls and ceiling from behind).
+    # look from: its panorama, and views along the axes, which `render_preview(viewpoint=)`
+    # cuts at it (a scan in its scanner's coordinates is levelled, so one axis is up: both of
+    # its views, and one across; no oblique one, whose cut would show walls and ceiling from
+    # behind).
     if viewpoint is not None and not (length > SURROUNDED):
         return list(SURROUNDED_VIEWS)
     if not (length > 1e-6 and np.isfinite(length)):
@@ -244,6 +246,27 @@ def _facing_axis(direction, normals):
         if abs(axis @ direction) < 0.9 and mean @ axis > score:
             best, score = axis, float(mean @ axis)
     return best
+
+
+#: The view name of `_panorama`: what a sensor the cloud surrounds saw, all round it.
+PANORAMA = "panorama"
+
+
+def _panorama(xyz, normals, viewpoint, spacing):
+    """The panorama from `viewpoint` (the cloud's frame): azimuth (turning right is rightwards)
+    and elevation above the xy plane, in degrees, as a levelled scanner's image is; depth the
+    negated range (far first), facing towards the viewpoint, splat radii by angle. Returns
+    ``(xy, depth, lambert, radius, keep)``, `keep` the points not at the viewpoint."""
+    offset = xyz - viewpoint
+    distance = np.linalg.norm(offset, axis=1)
+    keep = distance > 0
+    safe = np.where(keep, distance, 1.0)
+    ray = offset / safe[:, None]
+    azimuth = -np.degrees(np.arctan2(ray[:, 1], ray[:, 0]))
+    elevation = np.degrees(np.arcsin(np.clip(ray[:, 2], -1.0, 1.0)))
+    lambert = -np.einsum("ij,ij->i", normals, ray)
+    radius = np.degrees(0.6 * spacing / safe)
+    return np.stack([azimuth, elevation], axis=1), -distance, lambert, radius, keep
 
 
 def _subsample(n, max_points, low):
@@ -330,7 +353,9 @@ def render_preview(
     threshold : float, optional
         Confidence below which a point is marked (0.5).
     views : sequence of str or of (3,) float, optional
-        Names from `VIEWS` (``"front"`` +z, ``"side"`` +x, ``"top"`` +y, ``"oblique"``, ``"back"``,
+        ``"panorama"`` (with `viewpoint`: azimuth and elevation around it, z up, as a levelled
+        scanner sees; facing there is facing the viewpoint), names from `VIEWS` (``"front"`` +z,
+        ``"side"`` +x, ``"top"`` +y, ``"oblique"``, ``"back"``,
         ...), directions from the cloud towards the camera, or ``(label, direction)`` pairs or
         ``(label, direction, screen up)`` triples (`sensor_views` gives the views from a
         frame's or scan's sensor). Default: front,
@@ -402,7 +427,11 @@ def render_preview(
         raise TypeError(f"views must be a non-empty sequence of view names or directions, got {views!r:.60}")
     if len(views) > 12:
         raise ValueError(f"views: at most 12 panels, got {len(views)}")
-    parsed_views = [_view(v) for v in views]
+    if viewpoint is not None:
+        viewpoint = as_vector(viewpoint, "viewpoint", 3)
+    if any(isinstance(v, str) and v == PANORAMA for v in views) and viewpoint is None:
+        raise ValueError(f"the {PANORAMA!r} view looks from the sensor: pass viewpoint=")
+    parsed_views = [(PANORAMA, None, None, None) if isinstance(v, str) and v == PANORAMA else _view(v) for v in views]
     try:
         width, height = (positive_int(s, "size", minimum=200, maximum=8000) for s in size)
     except TypeError:
@@ -412,8 +441,6 @@ def render_preview(
     max_points = positive_int(max_points, "max_points")
     if title is not None and not isinstance(title, str):
         raise TypeError(f"title must be a string, got {type(title).__name__}")
-    if viewpoint is not None:
-        viewpoint = as_vector(viewpoint, "viewpoint", 3)
     Figure, FigureCanvasAgg, Patch = _matplotlib()
 
     chosen = _subsample(n, max_points, low)
@@ -443,26 +470,29 @@ def render_preview(
     axes_list = []
     for index, (label, direction, right, screen_up) in enumerate(parsed_views):
         axes = figure.add_subplot(grid[index // columns, index % columns])
-        xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
-        depth = xyz @ direction
-        lambert = nrm @ direction
+        if direction is None:  # the panorama: what the sensor saw, all round
+            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, viewpoint - centre, spacing)
+        else:
+            xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
+            depth = xyz @ direction
+            lambert = nrm @ direction
+            # A splat 1.2 local spacings wide (mean distance to 7 neighbours) closes the gaps.
+            radius = 0.6 * spacing
+            keep = None if viewpoint is None else depth <= (viewpoint - centre) @ direction
         colours = np.where((lambert > 0)[:, None], base_colour * (LIT_FLOOR + (1 - LIT_FLOOR) * lambert)[:, None],
                            np.asarray(FACING_AWAY))
         colours[~has_normal] = NO_NORMAL
         pad = 0.04 * max(float(np.ptp(xy[:, 0])), float(np.ptp(xy[:, 1])), 1e-12)
         span = max(float(np.ptp(xy[:, 0])), float(np.ptp(xy[:, 1]))) + 2 * pad
         points_per_unit = panel_px / max(span, 1e-12) * 72 / dpi
-        # A splat 1.2 local spacings wide (mean distance to 7 neighbours) closes the gaps.
-        radius = 0.6 * spacing
         sizes = (np.clip(2 * radius * points_per_unit, 0.8, 40.0)) ** 2
         colours[marked] = LOW_CONFIDENCE
         sizes[marked] *= 2.5
-        if viewpoint is None:
+        if keep is None:
             shown = _visible(xy, depth, radius)
         else:
-            behind = depth <= (viewpoint - centre) @ direction
             shown = np.zeros(len(xyz), dtype=bool)
-            shown[behind] = _visible(xy[behind], depth[behind], radius[behind] if np.ndim(radius) else radius)
+            shown[keep] = _visible(xy[keep], depth[keep], radius[keep] if np.ndim(radius) else radius)
         order = np.flatnonzero(shown)[np.argsort(depth[shown], kind="stable")]  # far first
         axes.scatter(xy[order, 0], xy[order, 1], s=sizes[order], c=colours[order], marker="o",
                      linewidths=0, rasterized=True)
