@@ -394,3 +394,14 @@ def test_an_isolated_point_does_not_cover_the_picture(tmp_path, monkeypatch):
     capped = marked("capped.png")
     monkeypatch.setattr(preview, "SPLAT_SPACING_CAP", np.inf)
     assert 0 < capped < 0.3 * marked("uncapped.png")
+
+
+def test_sensor_views_of_stations_inside():
+    # A room seen from inside by two stations (one viewpoint per point): no one position for a
+    # panorama or a cut, so the default views; one station given per point is one viewpoint.
+    from dipole_rs.preview import DEFAULT_VIEWS, SURROUNDED_VIEWS, sensor_views
+
+    points, _ = fibonacci_sphere(2000)
+    stations = np.where((points[:, 0] > 0)[:, None], [0.2, 0.0, 0.0], [-0.2, 0.0, 0.0])
+    assert sensor_views(points, viewpoint=stations) == list(DEFAULT_VIEWS)
+    assert sensor_views(points, viewpoint=np.zeros((2000, 3))) == list(SURROUNDED_VIEWS)

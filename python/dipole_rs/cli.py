@@ -634,6 +634,8 @@ def _preview_options(points, normals, kwargs, result):
         used.pop(name, None)
     if "viewpoint" in used:
         viewpoint = np.asarray(used["viewpoint"], dtype=np.float64)
+        if viewpoint.ndim == 2 and len(viewpoint) and np.all(viewpoint == viewpoint[0]):
+            viewpoint = viewpoint[0]  # one station's per-point copies
         return {"views": sensor_views(points, normals, viewpoint=viewpoint),
                 **({"viewpoint": viewpoint} if viewpoint.ndim == 1 else {})}
     return {"views": sensor_views(points, normals, up=used.get("up"))}

@@ -202,6 +202,8 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         if viewpoint.ndim == 2 and len(viewpoint) != len(points):
             raise ValueError(f"viewpoint has {len(viewpoint)} rows but points has {len(points)}: give one "
                              "position (3,) or one per point")
+        if viewpoint.ndim == 2 and np.all(viewpoint == viewpoint[0]):
+            viewpoint = viewpoint[0]  # one station
         rays = viewpoint - points
         rays /= np.maximum(np.linalg.norm(rays, axis=1), 1e-300)[:, None]
         towards, label = rays.mean(axis=0), "sensor"
@@ -216,7 +218,8 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     # its views, and one across; no oblique one, whose cut would show walls and ceiling from
     # behind).
     if viewpoint is not None and not (length > SURROUNDED):
-        return list(SURROUNDED_VIEWS)
+        # (Several stations, one per point: no one position to draw the panorama from or cut at.)
+        return list(SURROUNDED_VIEWS) if viewpoint.ndim == 1 else list(DEFAULT_VIEWS)
     if not (length > 1e-6 and np.isfinite(length)):
         return list(DEFAULT_VIEWS)
     up_axis = None if normals is None or label != "sensor" else _facing_axis(towards / length, normals)
