@@ -405,3 +405,20 @@ def test_sensor_views_of_stations_inside():
     stations = np.where((points[:, 0] > 0)[:, None], [0.2, 0.0, 0.0], [-0.2, 0.0, 0.0])
     assert sensor_views(points, viewpoint=stations) == list(DEFAULT_VIEWS)
     assert sensor_views(points, viewpoint=np.zeros((2000, 3))) == list(SURROUNDED_VIEWS)
+
+
+@pytest.mark.parametrize("scale", [1e200, 1e-200])
+def test_the_picture_does_not_depend_on_the_scale(tmp_path, sphere, scale):
+    import warnings
+
+    points, normals = sphere
+    views = ("panorama", "front", "oblique")
+    unit = dipole_rs.render_preview(points, normals, tmp_path / "unit.png", views=views, viewpoint=(0, 0, 0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow, no underflow
+        scaled = dipole_rs.render_preview(points * scale, normals, tmp_path / "scaled.png", views=views,
+                                          viewpoint=(0, 0, 0))
+    assert np.abs(_pixels(unit.path) - _pixels(scaled.path)).mean() < 0.002
+    # nothing left to draw in a panel (every point at the viewpoint) is an empty panel, not an error
+    dipole_rs.render_preview(np.zeros((5, 3)), normals[:5], tmp_path / "empty.png", views=("panorama",),
+                             viewpoint=(0, 0, 0))

@@ -449,6 +449,12 @@ def render_preview(
     chosen = _subsample(n, max_points, low)
     centre = (points.min(axis=0) + points.max(axis=0)) / 2
     xyz = points[chosen] - centre  # float64: large offsets are fine
+    # Every view is scale-free: drawn in units of the farthest coordinate, so that neither
+    # 1e200 nor 1e-200 over- or underflows.
+    scale = float(np.abs(xyz).max())
+    scale = scale if scale > 0 and np.isfinite(scale) else 1.0
+    xyz = xyz / scale
+    sensor = None if viewpoint is None else (viewpoint - centre) / scale
     nrm = normals[chosen]
     length = np.linalg.norm(nrm, axis=1)
     has_normal = length > 0
@@ -474,14 +480,14 @@ def render_preview(
     for index, (label, direction, right, screen_up) in enumerate(parsed_views):
         axes = figure.add_subplot(grid[index // columns, index % columns])
         if direction is None:  # the panorama: what the sensor saw, all round
-            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, viewpoint - centre, spacing)
+            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, sensor, spacing)
         else:
             xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
             depth = xyz @ direction
             lambert = nrm @ direction
             # A splat 1.2 local spacings wide (mean distance to 7 neighbours) closes the gaps.
             radius = 0.6 * spacing
-            keep = None if viewpoint is None else depth <= (viewpoint - centre) @ direction
+            keep = None if sensor is None else depth <= sensor @ direction
         colours = np.where((lambert > 0)[:, None], base_colour * (LIT_FLOOR + (1 - LIT_FLOOR) * lambert)[:, None],
                            np.asarray(FACING_AWAY))
         colours[~has_normal] = NO_NORMAL
@@ -495,7 +501,8 @@ def render_preview(
             shown = _visible(xy, depth, radius)
         else:
             shown = np.zeros(len(xyz), dtype=bool)
-            shown[keep] = _visible(xy[keep], depth[keep], radius[keep] if np.ndim(radius) else radius)
+            if keep.any():
+                shown[keep] = _visible(xy[keep], depth[keep], radius[keep] if np.ndim(radius) else radius)
         order = np.flatnonzero(shown)[np.argsort(depth[shown], kind="stable")]  # far first
         axes.scatter(xy[order, 0], xy[order, 1], s=sizes[order], c=colours[order], marker="o",
                      linewidths=0, rasterized=True)
