@@ -519,8 +519,8 @@ def _run(args, progress):
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
-    extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
-                  preview=_preview_options(cloud.points, oriented, kwargs, result) if args.preview is not None else None)
+    preview = None if args.preview is None else _preview_options(cloud.points, oriented, kwargs, result)
+    extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence, preview=preview)
     progress.close()
     if args.json is not None:
         _write_report(Path(args.json), args, source, target, cloud, result, progress, extras)
