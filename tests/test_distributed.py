@@ -363,3 +363,66 @@ def test_the_scan_test_counts_occlusion_edges_on_the_even_sample(shuffled_room_s
     assert cones_only["occlusion_edges"] < 0.6 * with_even["occlusion_edges"]
     assert {key: value for key, value in cones_only.items() if key != "occlusion_edges"} == {
         key: value for key, value in with_even.items() if key != "occlusion_edges"}
+
+
+def _write_pcd(path, points, viewpoint):
+    """A binary PCD of `points` whose VIEWPOINT is `viewpoint` (PCL's layout)."""
+    n = len(points)
+    header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\n"
+              f"COUNT 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT {' '.join(map(str, viewpoint))} 1 0 0 0\n"
+              f"POINTS {n}\nDATA binary\n")
+    path.write_bytes(header.encode() + np.ascontiguousarray(points, dtype="<f4").tobytes())
+
+
+def test_the_files_scan_positions_are_the_tiles_viewpoints(client, tmp_path):
+    # A room scanned from two stations, registered (world coordinates), one file per station
+    # with its VIEWPOINT: the geometry shows no sensor, so without the positions the winding
+    # number turns the closed room inside out.
+    from dipole_rs import captures
+    from dipole_rs.io import write_point_cloud
+
+    scene = captures.room_scene(seed=1)
+    files, truths = [], []
+    for name, station in (("a", (-1.5, 1.0, 1.2)), ("b", (1.8, -1.2, 1.6))):
+        scan = captures.terrestrial_scan(scene, station, step_deg=2.0, seed=1, scanner_coordinates=False)
+        _write_pcd(tmp_path / f"{name}.pcd", scan.points, station)
+        files.append(tmp_path / f"{name}.pcd")
+        truths.append(scan.normals)
+    normals, report = D.orient_tiled(files, tile_size=5_000, client=client, return_report=True, **OPTIONS)
+    assert report["file_viewpoints"] is True and report["tiles"] >= 4
+    assert {g["rule"] for g in report["groups"]} == {"sample"}
+    for got, truth in zip(normals, truths):
+        assert agreement(got, truth) >= 0.99
+    normals, report = D.orient_tiled(files, tile_size=5_000, client=client, return_report=True,
+                                     file_viewpoints=False, **OPTIONS)
+    assert report["file_viewpoints"] is False
+    assert max(agreement(got, truth) for got, truth in zip(normals, truths)) <= 0.05
+    # a file without positions among them: none are used (its points would have no viewpoint)
+    write_point_cloud(tmp_path / "c.ply", read_point_cloud(files[1]).points, None)
+    _, report = D.orient_tiled([files[0], tmp_path / "c.ply"], tile_size=5_000, client=client, return_report=True,
+                               **OPTIONS)
+    assert report["file_viewpoints"] is False
+    with pytest.raises(TypeError, match="file_viewpoints must be True or False"):
+        D.orient_tiled(files, client=client, file_viewpoints="yes")
+
+
+def test_cli_tiles_use_the_files_scan_positions(tmp_path, capsys):
+    import json
+
+    from dipole_rs import captures
+    from dipole_rs.cli import main
+
+    scan = captures.terrestrial_scan(captures.room_scene(seed=1), (-1.5, 1.0, 1.2), step_deg=2.0, seed=1,
+                                     scanner_coordinates=False)
+    _write_pcd(tmp_path / "a.pcd", scan.points, (-1.5, 1.0, 1.2))
+    out = tmp_path / "out"
+    out.mkdir()
+    for extra, used in (([], True), (["--no-hints"], False)):
+        report = tmp_path / "r.json"
+        assert main([str(tmp_path / "a.pcd"), "--out-dir", str(out), "--dask", "--no-network", "--json", str(report)]
+                    + extra) == 0
+        err = capsys.readouterr().err
+        assert ("viewpoints from the files' scan positions" in err) is used
+        assert json.loads(report.read_text())["file_viewpoints"] is used
+        facing = agreement(read_point_cloud(out / "a.pcd").normals, scan.normals)
+        assert facing >= 0.99 if used else facing <= 0.05

@@ -26,6 +26,10 @@ The tiles' signs are then reconciled globally:
    oriented by the hint in one piece, and outward would turn a room scanned from inside
    inside out.
 
+Where every input file carries scan positions (E57 scan poses, a PCD VIEWPOINT), each point's
+is its viewpoint (`file_viewpoints`): its rows travel as (x, y, z, viewpoint) through the
+strips, the sample and the tiles.
+
 The global sample is random, and a random sample of a scan keeps no lattice of rays, which the
 test for a scan in its scanner's coordinates (`hints.scanned_from_origin`) needs: where the
 origin lies inside the cloud's bounds, the sample's orientation also sees every point within
@@ -126,6 +130,7 @@ class Part:
     lo: np.ndarray  # (3,) bounds
     hi: np.ndarray
     tree: object = None  # xy median-split tree of the part's tiles; None: the part is one tile
+    viewpoints: bool = False  # its rows are (x, y, z, viewpoint x, y, z): the file's scan positions
 
 
 @dataclass
@@ -295,8 +300,10 @@ def _is_las(path):
         return f.read(4) == b"LASF"
 
 
-def _read_xyz(path):
-    """(n, 3) float64 coordinates of a point-cloud file (LAS/LAZ: only x, y, z are kept)."""
+def _read_xyz(path, viewpoints=False):
+    """(n, 3) float64 coordinates of a point-cloud file (LAS/LAZ: only x, y, z are kept); with
+    `viewpoints`, (n, 6): each point's scan position after them (E57 scan poses, a PCD
+    VIEWPOINT), where the file has them (else (n, 3) still)."""
     if _is_las(path):
         from .io.las import _laspy
 
@@ -316,11 +323,23 @@ def _read_xyz(path):
         return out
     from .io import read_point_cloud
 
-    return read_point_cloud(path).points
+    cloud = read_point_cloud(path)
+    return _with_viewpoints(cloud) if viewpoints else cloud.points
+
+
+def _with_viewpoints(cloud):
+    """A cloud's points, with each point's scan position as three more columns where the file
+    has one (E57 poses, a PCD VIEWPOINT)."""
+    positions = cloud.viewpoints if cloud.viewpoints is not None else cloud.viewpoint
+    if positions is None or len(cloud.points) == 0:
+        return cloud.points
+    positions = np.broadcast_to(np.asarray(positions, dtype=np.float64), cloud.points.shape)
+    return np.hstack([cloud.points, positions])
 
 
 def _scan_file(path):
-    """(count, lo (3,), hi (3,)) of a file: from the header for LAS/LAZ, else by reading it."""
+    """(count, lo (3,), hi (3,), has scan positions) of a file: from the header for LAS/LAZ,
+    else by reading it."""
     if _is_las(path):
         from .io.las import _laspy
 
@@ -328,15 +347,15 @@ def _scan_file(path):
         try:
             with laspy.open(path) as reader:
                 header = reader.header
-                return int(header.point_count), np.array(header.mins, float), np.array(header.maxs, float)
+                return int(header.point_count), np.array(header.mins, float), np.array(header.maxs, float), False
         except Exception as error:
             from .io import PointCloudFormatError
 
             raise PointCloudFormatError(path, f"unreadable LAS/LAZ header ({error})") from error
-    points = _read_xyz(path)
+    points = _read_xyz(path, viewpoints=True)
     if len(points) == 0:
-        return 0, np.zeros(3), np.zeros(3)
-    return len(points), points.min(axis=0), points.max(axis=0)
+        return 0, np.zeros(3), np.zeros(3), False
+    return len(points), points[:, :3].min(axis=0), points[:, :3].max(axis=0), points.shape[1] == 6
 
 
 def _split_file(path, target):
@@ -377,7 +396,7 @@ def _file_strips(part, tiles, halo, rate, scratch, cones=None):
     With a `scratch` folder, the part's coordinates are also left there (raw float64) for its
     tiles, so that a compressed file is decoded once for the halos and once for the output
     rather than once more per tile."""
-    points = _read_xyz(part.path)
+    points = _read_xyz(part.path, viewpoints=part.viewpoints)
     if len(points) != part.count:
         raise ValueError(f"{part.path} has {len(points)} points but its header says {part.count}")
     ids = _ids(part.index, np.arange(len(points)))
@@ -390,7 +409,7 @@ def _file_strips(part, tiles, halo, rate, scratch, cones=None):
             path = os.path.join(scratch, f"strip-{part.index}-{tile_index}.npz")
             np.savez(path, ids=strip_ids, points=strip_points)
             strips[tile_index] = path
-    sample = (ids[rows], points[rows]) if cones is None else (ids[rows], points[rows], _in_cones(points, cones))
+    sample = (ids[rows], points[rows]) if cones is None else (ids[rows], points[rows], _in_cones(points[:, :3], cones))
     return strips, sample
 
 
@@ -469,6 +488,9 @@ def _orient_sample(pieces, options):
     points = np.concatenate([p[1] for p in pieces])
     if len(points) < 3:
         return None
+    if points.shape[1] == 6:  # each point's scan position after its coordinates
+        options = {**options, "viewpoint": points[:, 3:]}
+        points = np.ascontiguousarray(points[:, :3])
     capture = _capture_of([p[2] for p in pieces if len(p) > 2])
     # The sample itself, random, is the even sample of rays the occlusion-edge test needs.
     capture = None if capture is None else (*capture, points)
@@ -532,6 +554,10 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     from . import orient_detailed
 
     start = time.perf_counter()
+    tile_viewpoints = None
+    if core_points.shape[1] == 6:  # each point's scan position after its coordinates
+        tile_viewpoints = np.concatenate([core_points[:, 3:], np.reshape(halo_points, (-1, 6))[:, 3:]])
+        core_points, halo_points = core_points[:, :3], np.reshape(halo_points, (-1, 6))[:, :3]
     n_core = len(core_points)
     if n_core == 0:
         summary = {"tile": tile.index, "core": 0, "halo": len(halo_points), "records": None, "moments": None,
@@ -542,6 +568,8 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     # A tile is one piece of a cloud: the 100 000 representatives the tiled bench was sized
     # for, not the larger count a whole large cloud gets (`auto_max_points`).
     tile_options.setdefault("max_points", 100_000)
+    if tile_viewpoints is not None:
+        tile_options["viewpoint"] = tile_viewpoints
     if sample is not None:
         near = _in_box(sample[0][:, :2], tile.lo, tile.hi, REFERENCE_MARGIN * halo)
         if np.count_nonzero(near) >= 3:
@@ -581,7 +609,8 @@ def _orient_array_tile(tile, core_rows, core_points, halo_ids, halo_points, halo
 
 def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample, scratch):
     cached = None if scratch is None else _scratch_xyz(scratch, part)
-    points = np.load(cached) if cached is not None and os.path.exists(cached) else _read_xyz(part.path)
+    points = (np.load(cached) if cached is not None and os.path.exists(cached)
+              else _read_xyz(part.path, viewpoints=part.viewpoints))
     if len(points) != part.count:
         raise ValueError(f"{part.path} changed while being oriented: {len(points)} points, {part.count} planned")
     rows = np.flatnonzero(_leaves(part.tree, points[:, :2]) == tile.leaf)
@@ -589,7 +618,7 @@ def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, 
     del points
     pieces = [_load_strip(piece) for piece in halo_pieces if piece is not None]
     halo_ids = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, np.int64)
-    halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, 3))
+    halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, core.shape[1]))
     summary, payload = _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate,
                                     options, confidence, sample)
     if scratch is not None:
@@ -702,10 +731,10 @@ def _solve_signs(weight, count):
     return signs, groups
 
 
-def _hinted(options, sample):
-    """Whether the cloud was oriented by a hint: a viewpoint or up given, or one that the global
-    sample's geometry implied (`orient`'s ``implied_hint``)."""
-    given = any(options.get(name) is not None for name in ("viewpoint", "up"))
+def _hinted(options, sample, file_viewpoints=False):
+    """Whether the cloud was oriented by a hint: a viewpoint or up given, the files' scan
+    positions, or one that the global sample's geometry implied (`orient`'s ``implied_hint``)."""
+    given = file_viewpoints or any(options.get(name) is not None for name in ("viewpoint", "up"))
     return given or (sample is not None and "implied_hint" in sample[2])
 
 
@@ -881,7 +910,7 @@ def _is_file_source(source):
 
 
 def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None, progress=None,
-                 confidence=False, return_report=False, **orient_options):
+                 confidence=False, return_report=False, file_viewpoints=True, **orient_options):
     """Orient a cloud tile by tile on Dask workers, with globally consistent signs.
 
     Parameters
@@ -912,7 +941,12 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         Also compute each point's confidence in its sign (see `orient_detailed`).
     return_report : bool, optional
         Also return a report dict: tiles, halo, spacing, signs and the rule that set them,
-        edges, worker peak RSS, seconds per phase.
+        edges, worker peak RSS, seconds per phase, whether the files' scan positions were used.
+    file_viewpoints : bool, optional
+        File sources whose every file carries scan positions (E57 scan poses, a PCD VIEWPOINT):
+        each point's is its viewpoint, as `dipole-rs-cli` uses them on one machine (a
+        registered multi-station scan in world coordinates shows no sensor in its geometry).
+        Default True; a given ``viewpoint`` overrules them; False ignores them.
     **orient_options
         Passed to `orient_detailed` for every tile: ``viewpoint`` (one position), ``up``,
         ``network``, ``k``, ``method``, ``grid``, ``patch_size``, ``min_patch_size``,
@@ -953,6 +987,8 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         raise TypeError(f"progress must be a callable progress(TiledProgress) or None, got {progress!r}")
     if not isinstance(confidence, (bool, np.bool_)):
         raise TypeError(f"confidence must be True or False, got {confidence!r}")
+    if not isinstance(file_viewpoints, (bool, np.bool_)):
+        raise TypeError(f"file_viewpoints must be True or False, got {file_viewpoints!r}")
     files = None
     array = None
     if _is_file_source(source):
@@ -985,7 +1021,7 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         raise TypeError(f"client must be a dask.distributed.Client, a scheduler address or None, got {type(client).__name__}")
     try:
         return _run(client, array, files, tile_size, halo, out_dir, progress, bool(confidence), return_report,
-                    orient_options, start)
+                    orient_options, start, bool(file_viewpoints))
     finally:
         if own_cluster is not None:
             client.close()
@@ -1001,23 +1037,24 @@ def _report_progress(progress, stage, done, total, points_done, points_total, st
                            points_done / max(now - stage_start, 1e-9)))
 
 
-def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start):
+def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
+         file_viewpoints):
     if out_dir is None:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
-                       options, start, None)
+                       options, start, None, file_viewpoints)
     import shutil
     import tempfile
 
     scratch = tempfile.mkdtemp(prefix=".dipole-rs-tiles-", dir=out_dir)
     try:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
-                       options, start, scratch)
+                       options, start, scratch, file_viewpoints)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
-            scratch):
+            scratch, file_viewpoints):
     distributed = _dask()
     timings = {}
     phase = time.perf_counter()
@@ -1029,10 +1066,16 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
         spacing = _spacing(array)
     else:
         scans = client.gather(client.map(_scan_file, [str(p) for p in files], pure=False))
-        parts = [Part(i, str(p), c, lo, hi) for i, (p, (c, lo, hi)) in enumerate(zip(files, scans))]
+        parts = [Part(i, str(p), c, lo, hi) for i, (p, (c, lo, hi, _)) in enumerate(zip(files, scans))]
         empty = [p.path for p in parts if p.count == 0]
         if empty:
             raise ValueError(f"{empty[0]} contains no points")
+        # The files' scan positions are every point's viewpoint where each file has them and no
+        # viewpoint is given (a file without them would leave its points without one).
+        use_positions = (file_viewpoints and options.get("viewpoint") is None
+                         and all(has for (_, _, _, has) in scans))
+        for part in parts:
+            part.viewpoints = use_positions
         big = [p for p in parts if p.count > tile_size]
         spacings = []
         if big:
@@ -1060,8 +1103,10 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
 
     # --- orient the tiles
     sample_rate = min(1.0, GLOBAL_SAMPLE / max(points_total, 1))
-    cones = _capture_cones(np.min([p.lo for p in parts], axis=0), np.max([p.hi for p in parts], axis=0), points_total,
-                           sample_rate, options)
+    positions = any(p.viewpoints for p in parts)
+    cones = None if positions else _capture_cones(np.min([p.lo for p in parts], axis=0),
+                                                  np.max([p.hi for p in parts], axis=0), points_total, sample_rate,
+                                                  options)
     if array is not None:
         part = parts[0]
         leaves = _leaves(part.tree, array[:, :2])
@@ -1127,7 +1172,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
     # --- reconcile
     weight, count = _edges(summaries, n_tiles)
     signs, groups = _solve_signs(weight, count)
-    signs, decisions = _group_signs(summaries, signs, groups, _hinted(options, sample.result()))
+    signs, decisions = _group_signs(summaries, signs, groups, _hinted(options, sample.result(), positions))
     timings["reconcile"] = time.perf_counter() - phase
     phase = time.perf_counter()
 
@@ -1175,6 +1220,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             "edge_agreement": _edge_agreement(weight, count, signs),
             "worker_peak_rss": max(peaks) if peaks else None, "timings": timings,
             "sample": None if sample.result() is None else {"points": len(sample.result()[0]), "stats": sample.result()[2]},
+            "file_viewpoints": positions,
             "points_per_second": points_total / max(timings["total"], 1e-9),
         }
         result.append(report)
@@ -1266,7 +1312,10 @@ def run_cli(args, progress, error):
     progress.message(f"tiled orientation of {len(inputs)} file(s) on "
                      f"{'a local Dask cluster' if client is None else client}")
     _, report = orient_tiled(inputs, client=client, out_dir=out_dir, confidence=bool(args.confidence),
-                             progress=lambda info: progress.message(info.line()), return_report=True, **options)
+                             progress=lambda info: progress.message(info.line()), return_report=True,
+                             file_viewpoints=not args.no_hints, **options)
+    if report.get("file_viewpoints"):
+        progress.message("hint: per-point viewpoints from the files' scan positions (--no-hints ignores them)")
     progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
     if args.json is not None:
@@ -1302,6 +1351,7 @@ def _write_cli_report(path, inputs, out_dir, options, confidence, report):
         "options": {name: plain(value) for name, value in options.items() if name not in ("viewpoint", "up")},
         "hints": {name: plain(options[name]) for name in ("viewpoint", "up") if options.get(name) is not None},
         "implied_hint": sample.get("stats", {}).get("implied_hint"),
+        "file_viewpoints": bool(report.get("file_viewpoints")),
         "sample_points": sample.get("points"),
         "tiled": {name: report[name] for name in CLI_REPORT if name in report},
     }
