@@ -426,3 +426,31 @@ def test_cli_tiles_use_the_files_scan_positions(tmp_path, capsys):
         assert json.loads(report.read_text())["file_viewpoints"] is used
         facing = agreement(read_point_cloud(out / "a.pcd").normals, scan.normals)
         assert facing >= 0.99 if used else facing <= 0.05
+
+
+def test_an_e57_of_two_stations_faces_them_tiled(client, tmp_path):
+    # One E57 file, two scans in their scanners' coordinates with their poses: split into
+    # tiles, every point is oriented towards its own station, and the E57 written back.
+    pye57 = pytest.importorskip("pye57")
+    from dipole_rs import captures
+
+    scene = captures.room_scene(seed=1)
+    path = tmp_path / "site.e57"
+    writer = pye57.E57(str(path), mode="w")
+    truths = []
+    for index, station in enumerate(((-1.5, 1.0, 1.2), (1.8, -1.2, 1.6))):
+        scan = captures.terrestrial_scan(scene, station, step_deg=2.0, seed=1)  # scanner coordinates
+        writer.write_scan_raw({"cartesianX": scan.points[:, 0], "cartesianY": scan.points[:, 1],
+                               "cartesianZ": scan.points[:, 2]}, name=f"station {index}",
+                              rotation=np.array([1.0, 0.0, 0.0, 0.0]), translation=np.asarray(station, float))
+        truths.append(scan.normals)
+    writer.close()
+    truth = np.concatenate(truths)
+    out = tmp_path / "out"
+    out.mkdir()
+    _, report = D.orient_tiled([path], tile_size=5_000, client=client, out_dir=out, return_report=True, **OPTIONS)
+    assert report["file_viewpoints"] is True and report["tiles"] >= 4
+    written = read_point_cloud(out / "site.e57")
+    assert written.format == "e57" and len(written.points) == len(truth)
+    np.testing.assert_array_equal(written.viewpoints, read_point_cloud(path).viewpoints)
+    assert agreement(written.normals, truth) >= 0.99
