@@ -212,6 +212,8 @@ def test_cli_several_inputs_need_out_dir(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main([str(files[0]), "--out-dir", str(tmp_path), "--mesh", "m.ply"]) == 2
     assert "--mesh" in capsys.readouterr().err
+    assert main([str(files[0]), "--out-dir", str(tmp_path), "--preview", str(tmp_path / "p.jpg")]) == 2
+    assert "--preview" in capsys.readouterr().err
     text = tmp_path / "tile.xyz"  # its output, text too, could not hold the confidence
     text.write_text("0 0 0\n1 0 0\n0 1 0\n")
     out = tmp_path / "out"
@@ -419,13 +421,26 @@ def test_cli_tiles_use_the_files_scan_positions(tmp_path, capsys):
     out.mkdir()
     for extra, used in (([], True), (["--no-hints"], False)):
         report = tmp_path / "r.json"
-        assert main([str(tmp_path / "a.pcd"), "--out-dir", str(out), "--dask", "--no-network", "--json", str(report)]
-                    + extra) == 0
+        assert main([str(tmp_path / "a.pcd"), "--out-dir", str(out), "--dask", "--no-network", "--json", str(report),
+                     "--preview", str(tmp_path / "a.png")] + extra) == 0
         err = capsys.readouterr().err
         assert ("viewpoints from the files' scan positions" in err) is used
-        assert json.loads(report.read_text())["file_viewpoints"] is used
+        written = json.loads(report.read_text())
+        assert written["file_viewpoints"] is used
         facing = agreement(read_point_cloud(out / "a.pcd").normals, scan.normals)
         assert facing >= 0.99 if used else facing <= 0.05
+        # The preview of the tiles' sample: the scanner's panorama and the cut axis views when
+        # its position oriented the room (one station: one viewpoint), the axis views if not.
+        preview = written["preview"]
+        assert preview["path"] == str(tmp_path / "a.png") and preview["drawn"] == len(scan.points)
+        if used:
+            assert preview["views"] == ["panorama", "front", "back", "side"] and preview["cut_at"] == [-1.5, 1.0, 1.2]
+        else:
+            assert preview["views"] == ["front", "side", "top", "oblique"] and preview["cut_at"] is None
+    from PIL import Image
+
+    with Image.open(tmp_path / "a.png") as image:
+        assert image.size == (1200, 1000)
 
 
 def test_an_e57_of_two_stations_faces_them_tiled(client, tmp_path):

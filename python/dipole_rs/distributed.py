@@ -90,6 +90,10 @@ REFERENCE_MARGIN = 2.0
 CAPTURE_CONES = 16
 CAPTURE_CONE_POINTS = 8000
 CAPTURE_CONE_MAX = 24_000
+#: Points of the whole cloud (spread over the tiles by a hash of the id) whose final normals
+#: the report's ``preview`` holds: a picture of a cloud larger than one machine (the CLI's
+#: ``--preview`` with ``--out-dir``).
+PREVIEW_POINTS = 60_000
 #: Core points per tile whose agreement with the global sample near them is measured (what a
 #: hinted cloud's groups of tiles are signed by).
 REFERENCE_CHECKS = 20_000
@@ -548,9 +552,12 @@ def _reference_agreement(ids, points, normals, reference):
     return float(np.sum(evidence))
 
 
-def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, halo, rate, options, confidence, sample):
+def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, halo, rate, options, confidence, sample,
+                 preview_rate=0.0):
     """Orient one tile (core + halo), consistently with the oriented global `sample`.
-    Returns (summary dict, payload dict)."""
+    Returns (summary dict, payload dict); the summary's ``preview`` holds `preview_rate` of
+    its core points (by a hash of the id), their normals, confidences and viewpoints (None
+    where it has none)."""
     from . import orient_detailed
 
     start = time.perf_counter()
@@ -591,9 +598,14 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     spacing = _spacing(core_points)
     centroids, moments = _moments(core_points, core_normals, _area_per_point(core_points))
     agreement = _reference_agreement(core_ids, core_points, core_normals, tile_options.get("reference"))
+    shown = _id_sample(core_ids, preview_rate) if preview_rate > 0 else np.zeros(0, np.int64)
+    preview = {"points": core_points[shown], "normals": np.asarray(core_normals[shown], np.float32),
+               "confidence": None if result.confidence is None else result.confidence[:n_core][shown],
+               "viewpoints": None if tile_viewpoints is None else tile_viewpoints[:n_core][shown]}
     summary = {
         "tile": tile.index, "core": n_core, "halo": len(halo_points), "records": records,
         "moments": (centroids, moments), "spacing": spacing, "k": result.k, "reference_agreement": agreement,
+        "preview": preview,
         "stats": {key: value for key, value in result.stats.items() if key in ("implied_hint", "mean_winding", "global_flip")},
         "seconds": time.perf_counter() - start, "peak_rss": _peak_rss_bytes(),
     }
@@ -602,12 +614,13 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     return summary, payload
 
 
-def _orient_array_tile(tile, core_rows, core_points, halo_ids, halo_points, halo, rate, options, confidence, sample):
+def _orient_array_tile(tile, core_rows, core_points, halo_ids, halo_points, halo, rate, options, confidence, sample,
+                       preview_rate=0.0):
     return _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, _ids(0, core_rows), halo, rate,
-                        options, confidence, sample)
+                        options, confidence, sample, preview_rate=preview_rate)
 
 
-def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample, scratch):
+def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, sample, scratch, preview_rate=0.0):
     cached = None if scratch is None else _scratch_xyz(scratch, part)
     points = (np.load(cached) if cached is not None and os.path.exists(cached)
               else _read_xyz(part.path, viewpoints=part.viewpoints))
@@ -620,7 +633,7 @@ def _orient_file_tile(tile, part, halo_pieces, halo, rate, options, confidence, 
     halo_ids = np.concatenate([p[0] for p in pieces]) if pieces else np.zeros(0, np.int64)
     halo_points = np.concatenate([p[1] for p in pieces]) if pieces else np.zeros((0, core.shape[1]))
     summary, payload = _orient_tile(tile, rows, core, halo_ids, halo_points, _ids(part.index, rows), halo, rate,
-                                    options, confidence, sample)
+                                    options, confidence, sample, preview_rate=preview_rate)
     if scratch is not None:
         # Spilled to the output folder until the file is written: a worker holds one tile at a time.
         path = os.path.join(scratch, f"tile-{tile.index}.npz")
@@ -1103,6 +1116,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
 
     # --- orient the tiles
     sample_rate = min(1.0, GLOBAL_SAMPLE / max(points_total, 1))
+    preview_rate = min(1.0, PREVIEW_POINTS / max(points_total, 1))
     positions = any(p.viewpoints for p in parts)
     cones = None if positions else _capture_cones(np.min([p.lo for p in parts], axis=0),
                                                   np.max([p.hi for p in parts], axis=0), points_total, sample_rate,
@@ -1119,7 +1133,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             halo_rows = np.flatnonzero(_in_box(array[:, :2], tile.lo, tile.hi, halo) & (leaves != tile.leaf))
             core_f, halo_f = client.scatter([array[core_rows], array[halo_rows]])
             return client.submit(_orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate,
-                                 options, confidence, sample, pure=False)
+                                 options, confidence, sample, preview_rate=preview_rate, pure=False)
     else:
         strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, cones, pure=False)
                          for p in parts}
@@ -1130,7 +1144,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
         def submit(tile):
             pieces = [client.submit(_pick, strip_futures[i], tile.index, pure=False) for i in touching[tile.index]]
             future = client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate, options, confidence,
-                                   sample, scratch, pure=False)
+                                   sample, scratch, preview_rate=preview_rate, pure=False)
             # A part's strips are released once its last tile is submitted.
             for i in touching[tile.index]:
                 waiting[i] -= 1
@@ -1221,10 +1235,29 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             "worker_peak_rss": max(peaks) if peaks else None, "timings": timings,
             "sample": None if sample.result() is None else {"points": len(sample.result()[0]), "stats": sample.result()[2]},
             "file_viewpoints": positions,
+            "preview": _preview_sample(summaries, signs),
             "points_per_second": points_total / max(timings["total"], 1e-9),
         }
         result.append(report)
     return result[0] if len(result) == 1 else tuple(result)
+
+
+def _preview_sample(summaries, signs):
+    """The tiles' preview points with their final signs: ``{"points", "normals", "confidence",
+    "viewpoints"}`` ((m, 3), (m, 3), (m,) or None, (m, 3) or None)."""
+    pieces = [(s["preview"], signs[s["tile"]]) for s in summaries if s.get("preview") is not None]
+    pieces = [(p, sign) for p, sign in pieces if len(p["points"])]
+    if not pieces:
+        return {"points": np.zeros((0, 3)), "normals": np.zeros((0, 3), np.float32), "confidence": None,
+                "viewpoints": None}
+
+    def column(name, signed=False):
+        if any(p[name] is None for p, _ in pieces):
+            return None
+        return np.concatenate([p[name] * (np.float32(sign) if signed else 1) for p, sign in pieces])
+
+    return {"points": column("points"), "normals": column("normals", signed=True), "confidence": column("confidence"),
+            "viewpoints": column("viewpoints")}
 
 
 def _edge_agreement(weight, count, signs):
@@ -1267,8 +1300,7 @@ def run_cli(args, progress, error):
         address = "local"
     if args.out_dir is None:
         raise error("several inputs and --dask need --out-dir (one oriented file per input is written there)")
-    for flag, value in (("-o/--output", args.output), ("--mesh", args.mesh), ("--preview", args.preview),
-                        ("--reference", args.reference)):
+    for flag, value in (("-o/--output", args.output), ("--mesh", args.mesh), ("--reference", args.reference)):
         if value is not None:
             raise error(f"{flag} is not available with --out-dir (tiled orientation)")
     if args.json is not None and not Path(args.json).parent.is_dir():
@@ -1285,9 +1317,11 @@ def run_cli(args, progress, error):
     out_dir = Path(args.out_dir)
     if not out_dir.is_dir():
         raise error(f"--out-dir does not exist: {out_dir}")
-    from .cli import _check_confidence_output
+    from .cli import _check_confidence_output, _check_extras
 
     _check_confidence_output(args, [out_dir / p.name for p in inputs])
+    for p in inputs:  # --preview: a PNG, its folder there, matplotlib installed, no input or output
+        _check_extras(args, p, out_dir / p.name)
     options = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
                "turn_normals": not args.keep_directions, "method": args.normals}
     if args.k is not None:
@@ -1318,10 +1352,36 @@ def run_cli(args, progress, error):
         progress.message("hint: per-point viewpoints from the files' scan positions (--no-hints ignores them)")
     progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
+    preview = None if args.preview is None else _write_preview(Path(args.preview), options, report, progress)
     if args.json is not None:
-        _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report)
+        _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report, preview)
         progress.message(f"wrote a report to {args.json}")
     return 0
+
+
+def _write_preview(path, options, report, progress):
+    """The tiled CLI's --preview: `render_preview` of the report's preview sample (about
+    `PREVIEW_POINTS` of the cloud with their final normals), seen as the single-machine CLI
+    sees a cloud (from the sensor where a viewpoint or up oriented it). Returns what the
+    --json report says of it."""
+    from types import SimpleNamespace
+
+    from .cli import _preview_options
+    from .preview import render_preview
+
+    shown = report["preview"]
+    used = {name: options[name] for name in ("viewpoint", "up") if options.get(name) is not None}
+    if "viewpoint" not in used and shown["viewpoints"] is not None:
+        used["viewpoint"] = shown["viewpoints"]
+    implied = (report.get("sample") or {}).get("stats", {}).get("implied_hint", {})
+    view = _preview_options(shown["points"], shown["normals"], used, SimpleNamespace(stats={"implied_hint": implied}))
+    info = render_preview(shown["points"], shown["normals"], path, confidence=shown["confidence"], **view,
+                          title=f"dipole-rs tiled orientation preview: a sample of the {report['points']:,} points")
+    progress.message(f"wrote a preview of {info.drawn} points to {path}")
+    cut = view.get("viewpoint")
+    return {"path": str(path), "views": [label for label, _ in info.panels],
+            "cut_at": None if cut is None else [float(v) for v in cut], "drawn": info.drawn,
+            "low_confidence": info.low_confidence}
 
 
 #: The `orient_tiled` report entries the CLI's --json repeats (the per-tile lists too).
@@ -1329,7 +1389,7 @@ CLI_REPORT = ("points", "tiles", "tile_size", "halo", "spacing", "edges", "edge_
               "core_points", "halo_points", "tile_seconds", "worker_peak_rss", "timings", "points_per_second")
 
 
-def _write_cli_report(path, inputs, out_dir, options, confidence, report):
+def _write_cli_report(path, inputs, out_dir, options, confidence, report, preview=None):
     """The tiled CLI's --json report, written atomically: version, inputs, options, hints (given
     and implied by the global sample) and `orient_tiled`'s report."""
     import json
@@ -1354,6 +1414,7 @@ def _write_cli_report(path, inputs, out_dir, options, confidence, report):
         "file_viewpoints": bool(report.get("file_viewpoints")),
         "sample_points": sample.get("points"),
         "tiled": {name: report[name] for name in CLI_REPORT if name in report},
+        **({} if preview is None else {"preview": preview}),
     }
     text = json.dumps(body, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
