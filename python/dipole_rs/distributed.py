@@ -954,7 +954,9 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         Also compute each point's confidence in its sign (see `orient_detailed`).
     return_report : bool, optional
         Also return a report dict: tiles, halo, spacing, signs and the rule that set them,
-        edges, worker peak RSS, seconds per phase, whether the files' scan positions were used.
+        edges, worker peak RSS, seconds per phase, whether the files' scan positions were used,
+        and ``preview``: about `PREVIEW_POINTS` of the points spread over the tiles, with their
+        final normals (``points``, ``normals``, ``confidence``, ``viewpoints``).
     file_viewpoints : bool, optional
         File sources whose every file carries scan positions (E57 scan poses, a PCD VIEWPOINT):
         each point's is its viewpoint, as `dipole-rs-cli` uses them on one machine (a
