@@ -18,7 +18,7 @@ Per cloud it reports the mean of each over the seeds, (a)/(b) and (a)/(c) of the
 how many seeds (a) beat (c); the targets are then: the mean over clouds of (a)/(b) at most
 1.10, and (a) below (c) on every noisy cloud, both on the means over the seeds.
 
-    python bench/reconstruct_seeds.py                    # 8 meshes x 3 conditions x 3 seeds, 15k points
+    python bench/reconstruct_seeds.py                    # 8 meshes x 3 conditions x 5 seeds, 15k points
     python bench/reconstruct_seeds.py --seeds 5 --conditions noisy-0.6 --meshes homer
 """
 
@@ -45,7 +45,7 @@ def parse_args(argv=None):
     ap.add_argument("--meshes", help=f"comma-separated mesh stems (default: {','.join(bench.MESHES)})")
     ap.add_argument("--conditions", help=f"comma-separated, from {','.join(bench.ALL_CONDITIONS)} "
                                          f"(default: {','.join(bench.CONDITIONS)})")
-    ap.add_argument("--seeds", type=int, default=3, help="base seeds 0 .. SEEDS-1 (default 3)")
+    ap.add_argument("--seeds", type=int, default=5, help="base seeds 0 .. SEEDS-1 (default 5)")
     ap.add_argument("--n", type=int, default=15_000, help="points per cloud (default 15000)")
     ap.add_argument("--name", default="reconstruct-seeds", help="result file stem (default reconstruct-seeds)")
     args = ap.parse_args(argv)
