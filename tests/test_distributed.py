@@ -408,6 +408,20 @@ def test_the_files_scan_positions_are_the_tiles_viewpoints(client, tmp_path):
         D.orient_tiled(files, client=client, file_viewpoints="yes")
 
 
+def test_scan_positions_the_global_sample_ignores_are_ignored_on_every_tile(client, tmp_path):
+    # A closed shape in a PCD whose VIEWPOINT sees only its near side: `orient` ignores such a
+    # viewpoint on the whole cloud, and so do the tiles (one tile of the far side alone would
+    # see nothing hiding it, and face the viewpoint: inward).
+    points, truth = bumpy_sphere(40_000, seed=4)
+    _write_pcd(tmp_path / "ball.pcd", points, (2.0, 0.0, 0.0))
+    normals, report = D.orient_tiled([tmp_path / "ball.pcd"], tile_size=5_000, client=client, return_report=True,
+                                     **OPTIONS)
+    assert report["file_viewpoints"] is False and "hidden" in report["file_viewpoints_ignored"]
+    # No tile was given them (a tile given them decides on its own, and half of them kept it).
+    assert not any("ignored_hints" in stats for stats in report["tile_stats"])
+    assert report["tiles"] >= 8 and agreement(normals[0], truth) >= 0.999
+
+
 def test_cli_tiles_use_the_files_scan_positions(tmp_path, capsys):
     import json
 

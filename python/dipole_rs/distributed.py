@@ -575,7 +575,9 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     # A tile is one piece of a cloud: the 100 000 representatives the tiled bench was sized
     # for, not the larger count a whole large cloud gets (`auto_max_points`).
     tile_options.setdefault("max_points", 100_000)
-    if tile_viewpoints is not None:
+    # The scan positions, unless the global sample's orientation ignored them (a viewpoint from
+    # which much of the cloud is hidden: a tile alone cannot see what hides it).
+    if tile_viewpoints is not None and _positions_ignored(sample) is None:
         tile_options["viewpoint"] = tile_viewpoints
     if sample is not None:
         near = _in_box(sample[0][:, :2], tile.lo, tile.hi, REFERENCE_MARGIN * halo)
@@ -606,7 +608,8 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
         "tile": tile.index, "core": n_core, "halo": len(halo_points), "records": records,
         "moments": (centroids, moments), "spacing": spacing, "k": result.k, "reference_agreement": agreement,
         "preview": preview,
-        "stats": {key: value for key, value in result.stats.items() if key in ("implied_hint", "mean_winding", "global_flip")},
+        "stats": {key: value for key, value in result.stats.items()
+                  if key in ("implied_hint", "mean_winding", "global_flip", "ignored_hints")},
         "seconds": time.perf_counter() - start, "peak_rss": _peak_rss_bytes(),
     }
     payload = {"rows": core_rows, "normals": core_normals,
@@ -742,6 +745,11 @@ def _solve_signs(weight, count):
         signs[worst] = -signs[worst]
     groups = [np.flatnonzero(roots == r) for r in np.unique(roots)]
     return signs, groups
+
+
+def _positions_ignored(sample):
+    """Why the global sample's orientation ignored its viewpoints (`orient`'s reason), or None."""
+    return None if sample is None else sample[2].get("ignored_hints", {}).get("viewpoint")
 
 
 def _hinted(options, sample, file_viewpoints=False):
@@ -1188,6 +1196,8 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
     # --- reconcile
     weight, count = _edges(summaries, n_tiles)
     signs, groups = _solve_signs(weight, count)
+    ignored = _positions_ignored(sample.result()) if positions else None
+    positions = positions and ignored is None
     signs, decisions = _group_signs(summaries, signs, groups, _hinted(options, sample.result(), positions))
     timings["reconcile"] = time.perf_counter() - phase
     phase = time.perf_counter()
@@ -1237,6 +1247,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             "worker_peak_rss": max(peaks) if peaks else None, "timings": timings,
             "sample": None if sample.result() is None else {"points": len(sample.result()[0]), "stats": sample.result()[2]},
             "file_viewpoints": positions,
+            "file_viewpoints_ignored": ignored,
             "preview": _preview_sample(summaries, signs),
             "points_per_second": points_total / max(timings["total"], 1e-9),
         }
@@ -1352,6 +1363,8 @@ def run_cli(args, progress, error):
                              file_viewpoints=not args.no_hints, **options)
     if report.get("file_viewpoints"):
         progress.message("hint: per-point viewpoints from the files' scan positions (--no-hints ignores them)")
+    elif report.get("file_viewpoints_ignored"):
+        progress.message(f"hint ignored: the files' scan positions: {report['file_viewpoints_ignored']}")
     progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
     preview = None if args.preview is None else _write_preview(Path(args.preview), options, report, progress)
@@ -1414,6 +1427,7 @@ def _write_cli_report(path, inputs, out_dir, options, confidence, report, previe
         "hints": {name: plain(options[name]) for name in ("viewpoint", "up") if options.get(name) is not None},
         "implied_hint": sample.get("stats", {}).get("implied_hint"),
         "file_viewpoints": bool(report.get("file_viewpoints")),
+        "file_viewpoints_ignored": report.get("file_viewpoints_ignored"),
         "sample_points": sample.get("points"),
         "tiled": {name: report[name] for name in CLI_REPORT if name in report},
         **({} if preview is None else {"preview": preview}),
