@@ -263,21 +263,28 @@ def _spatial_irregularity(points, seed):
     return best
 
 
+def _window(direction, centre, count):
+    """One angular window of `direction` (unit rows): the rows of the `count` nearest to the
+    unit `centre`, and which of them are inner (a window's outer fifth of angle has neighbours
+    outside it): ``(rows, inner)``."""
+    closeness = direction @ centre
+    rows = np.argpartition(-closeness, count - 1)[:count] if count < len(direction) else np.arange(len(direction))
+    angle = np.arccos(np.clip(closeness[rows], -1.0, 1.0))
+    return rows, angle <= 0.8 * np.arccos(np.clip(closeness[rows].min(), -1.0, 1.0))
+
+
 def _angular_windows(direction, rng):
     """Rows of `FRAME_WINDOWS` angular windows of `direction` (unit rows), each the
-    ``FRAME_WINDOW_POINTS / FRAME_WINDOWS`` nearest to a random one of them, so that every ray
-    in a window is complete, and which of those rows are inner (a window's outer fifth of
-    angle has neighbours outside it): ``(rows, inner)``."""
+    ``FRAME_WINDOW_POINTS / FRAME_WINDOWS`` nearest to a random one of them (`_window`), so
+    that every ray in a window is complete, and which of those rows are inner:
+    ``(rows, inner)``."""
     per_window = max(1, min(len(direction), FRAME_WINDOW_POINTS) // FRAME_WINDOWS)
     seeds = direction[rng.choice(len(direction), size=min(FRAME_WINDOWS, len(direction)), replace=False)]
     rows, interior = [], []
     for s in seeds:
-        closeness = direction @ s
-        chosen = (np.argpartition(-closeness, per_window - 1)[:per_window] if per_window < len(direction)
-                  else np.arange(len(direction)))
+        chosen, inner = _window(direction, s, per_window)
         rows.append(chosen)
-        edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
-        interior.append(chosen[np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge])
+        interior.append(chosen[inner])
     rows = np.unique(np.concatenate(rows))
     return rows, np.isin(rows, np.concatenate(interior))
 
@@ -460,11 +467,9 @@ def scan_statistics(points, normals, labels, areas, *, sample=None, seed=0):
     rng = np.random.default_rng(seed)
     # A cheap first look: one window of `SCAN_PRETEST_POINTS` rays around a random one
     # (random samples of a surface fail here, at a tenth of the whole test's cost).
-    count = min(len(scan_points), SCAN_PRETEST_POINTS)
-    closeness = direction @ direction[rng.integers(len(scan_points))]
-    chosen = np.argpartition(-closeness, count - 1)[:count] if count < len(scan_points) else np.arange(len(scan_points))
-    edge = np.arccos(np.clip(closeness[chosen].min(), -1.0, 1.0))
-    pretest, _ = _lattice_irregularity(direction[chosen], np.arccos(np.clip(closeness[chosen], -1.0, 1.0)) <= 0.8 * edge)
+    chosen, inner = _window(direction, direction[rng.integers(len(scan_points))],
+                            min(len(scan_points), SCAN_PRETEST_POINTS))
+    pretest, _ = _lattice_irregularity(direction[chosen], inner)
     if not pretest <= FRAME_IRREGULARITY:  # (NaN too: coordinates near the float limits)
         return {"irregularity": pretest}
     # Angular windows, as in `frame_statistics`: the spacing and occlusion tests see the
