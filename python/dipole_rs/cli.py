@@ -519,8 +519,8 @@ def _run(args, progress):
     write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
                       like=cloud)
     progress("write", 1.0)
-    preview = None if args.preview is None else _preview_options(cloud.points, oriented, kwargs, result)
-    extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence, preview=preview)
+    extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
+                           hints=_hints_used(kwargs, result.stats))
     progress.close()
     if args.json is not None:
         _write_report(Path(args.json), args, source, target, cloud, result, progress, extras)
@@ -620,35 +620,50 @@ def _check_extras(args, source, target):
         _matplotlib()
 
 
-def _preview_options(points, normals, kwargs, result):
-    """The --preview's views (and its viewpoint, to cut them at): from the sensor where a
-    viewpoint oriented the cloud (given, from the file or implied by its geometry), from above
-    where an up did, else the default ones."""
+def _hints_used(kwargs, stats):
+    """The viewpoint and up that oriented the cloud: given (or from the file) or implied by its
+    geometry, less those `orient` ignored (`stats`: `Orientation.stats`)."""
+    used = {name: kwargs[name] for name in ("viewpoint", "up") if kwargs.get(name) is not None}
+    used.update(stats.get("implied_hint", {}))
+    for name in stats.get("ignored_hints", {}):
+        used.pop(name, None)
+    return used
+
+
+def _write_preview(path, points, normals, confidence, hints, progress, title=None):
+    """The --preview picture (written atomically): from the sensor where a viewpoint oriented
+    the cloud (cut at it where it is one position), from above where an up did, else the
+    default views (`hints`: `_hints_used`). Returns what the --json report says of it."""
     import numpy as np
 
-    from dipole_rs.preview import sensor_views
+    from dipole_rs.preview import _one_position, render_preview, sensor_views
 
-    used = {name: kwargs[name] for name in ("viewpoint", "up") if kwargs.get(name) is not None}
-    used.update(result.stats.get("implied_hint", {}))
-    for name in result.stats.get("ignored_hints", {}):
-        used.pop(name, None)
-    if "viewpoint" in used:
-        viewpoint = np.asarray(used["viewpoint"], dtype=np.float64)
-        if viewpoint.ndim == 2 and len(viewpoint) and np.all(viewpoint == viewpoint[0]):
-            viewpoint = viewpoint[0]  # one station's per-point copies
-        return {"views": sensor_views(points, normals, viewpoint=viewpoint),
-                **({"viewpoint": viewpoint} if viewpoint.ndim == 1 else {})}
-    return {"views": sensor_views(points, normals, up=used.get("up"))}
+    options = {} if title is None else {"title": title}
+    if "viewpoint" in hints:
+        viewpoint = _one_position(np.asarray(hints["viewpoint"], dtype=np.float64))
+        options["views"] = sensor_views(points, normals, viewpoint=viewpoint)
+        if viewpoint.ndim == 1:
+            options["viewpoint"] = viewpoint
+    else:
+        options["views"] = sensor_views(points, normals, up=hints.get("up"))
+    progress("preview", 0.0)
+    info = render_preview(points, normals, path, confidence=confidence, **options)
+    progress("preview", 1.0)
+    progress.message(f"wrote a preview to {path}")
+    cut = options.get("viewpoint")
+    return {"path": str(info.path), "views": [label for label, _ in info.panels],
+            "cut_at": None if cut is None else [float(v) for v in cut],
+            "drawn": info.drawn, "low_confidence": info.low_confidence}
 
 
 #: `reconstruct`'s mesh metadata that the --json report repeats.
 MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k")
 
 
-def _write_extras(args, points, normals, progress, confidence=None, preview=None):
+def _write_extras(args, points, normals, progress, confidence=None, hints=None):
     """The --mesh and --preview outputs of an oriented cloud (each written atomically);
-    `preview`: `render_preview` options (views, viewpoint). Returns what the --json report says
-    of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
+    `hints`: the viewpoint and up that oriented it (`_hints_used`). Returns what the --json
+    report says of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
     written = {}
     if args.mesh is not None:
         import dipole_rs
@@ -667,16 +682,7 @@ def _write_extras(args, points, normals, progress, confidence=None, preview=None
         written["mesh"] = {"path": str(path), "vertices": len(mesh.vertices), "faces": len(mesh.faces),
                            **{name: mesh.metadata.get(name) for name in MESH_REPORT}}
     if args.preview is not None:
-        from dipole_rs.preview import render_preview
-
-        progress("preview", 0.0)
-        info = render_preview(points, normals, args.preview, confidence=confidence, **(preview or {}))
-        progress("preview", 1.0)
-        progress.message(f"wrote a preview to {args.preview}")
-        cut = (preview or {}).get("viewpoint")
-        written["preview"] = {"path": str(info.path), "views": [label for label, _ in info.panels],
-                              "cut_at": None if cut is None else [float(v) for v in cut],
-                              "drawn": info.drawn, "low_confidence": info.low_confidence}
+        written["preview"] = _write_preview(Path(args.preview), points, normals, confidence, hints or {}, progress)
     return written
 
 

@@ -1367,36 +1367,24 @@ def run_cli(args, progress, error):
         progress.message(f"hint ignored: the files' scan positions: {report['file_viewpoints_ignored']}")
     progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
-    preview = None if args.preview is None else _write_preview(Path(args.preview), options, report, progress)
+    preview = None
+    if args.preview is not None:
+        # The report's preview sample (about `PREVIEW_POINTS` of the cloud with their final
+        # normals), seen as the single-machine CLI sees a cloud.
+        from .cli import _write_preview
+
+        shown = report["preview"]
+        hints = {name: options[name] for name in ("viewpoint", "up") if options.get(name) is not None}
+        if "viewpoint" not in hints and shown["viewpoints"] is not None:
+            hints["viewpoint"] = shown["viewpoints"]
+        hints.update((report.get("sample") or {}).get("stats", {}).get("implied_hint", {}))
+        preview = _write_preview(Path(args.preview), shown["points"], shown["normals"], shown["confidence"], hints,
+                                 progress, title=f"dipole-rs tiled orientation preview: a sample of the "
+                                                 f"{report['points']:,} points")
     if args.json is not None:
         _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report, preview)
         progress.message(f"wrote a report to {args.json}")
     return 0
-
-
-def _write_preview(path, options, report, progress):
-    """The tiled CLI's --preview: `render_preview` of the report's preview sample (about
-    `PREVIEW_POINTS` of the cloud with their final normals), seen as the single-machine CLI
-    sees a cloud (from the sensor where a viewpoint or up oriented it). Returns what the
-    --json report says of it."""
-    from types import SimpleNamespace
-
-    from .cli import _preview_options
-    from .preview import render_preview
-
-    shown = report["preview"]
-    used = {name: options[name] for name in ("viewpoint", "up") if options.get(name) is not None}
-    if "viewpoint" not in used and shown["viewpoints"] is not None:
-        used["viewpoint"] = shown["viewpoints"]
-    implied = (report.get("sample") or {}).get("stats", {}).get("implied_hint", {})
-    view = _preview_options(shown["points"], shown["normals"], used, SimpleNamespace(stats={"implied_hint": implied}))
-    info = render_preview(shown["points"], shown["normals"], path, confidence=shown["confidence"], **view,
-                          title=f"dipole-rs tiled orientation preview: a sample of the {report['points']:,} points")
-    progress.message(f"wrote a preview of {info.drawn} points to {path}")
-    cut = view.get("viewpoint")
-    return {"path": str(path), "views": [label for label, _ in info.panels],
-            "cut_at": None if cut is None else [float(v) for v in cut], "drawn": info.drawn,
-            "low_confidence": info.low_confidence}
 
 
 #: The `orient_tiled` report entries the CLI's --json repeats (the per-tile lists too).

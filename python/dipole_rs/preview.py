@@ -202,8 +202,7 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         if viewpoint.ndim == 2 and len(viewpoint) != len(points):
             raise ValueError(f"viewpoint has {len(viewpoint)} rows but points has {len(points)}: give one "
                              "position (3,) or one per point")
-        if viewpoint.ndim == 2 and np.all(viewpoint == viewpoint[0]):
-            viewpoint = viewpoint[0]  # one station
+        viewpoint = _one_position(viewpoint)
         rays = viewpoint - points
         rays /= np.maximum(np.linalg.norm(rays, axis=1), 1e-300)[:, None]
         towards, label = rays.mean(axis=0), "sensor"
@@ -233,6 +232,14 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
         tilted_up = screen_up if name != "up" else np.cos(turn) * screen_up - np.sin(turn) * direction
         views.append((f"{label}, {SENSOR_VIEW_TURN:g}\N{DEGREE SIGN} {name}", tilted, tilted_up))
     return views
+
+
+def _one_position(viewpoint):
+    """(n, 3) viewpoints that are all one position (one station's per-point copies) as that
+    (3,) position; any other `viewpoint` as it is."""
+    if viewpoint.ndim == 2 and len(viewpoint) and np.all(viewpoint == viewpoint[0]):
+        return viewpoint[0]
+    return viewpoint
 
 
 #: `_facing_axis`: the least mean normal component along an axis that makes it screen up.
