@@ -51,6 +51,9 @@ LIT_FLOOR = 0.4
 #: red (0.25-0.55) always stays below blue (0.65-1.0).
 LIT_BASE = np.array([0.40, 0.62, 0.83])
 LIT_SPREAD = np.array([0.15, 0.30, 0.17])
+#: Splat radius in local spacings (mean distance to 7 neighbours): 1.2 spacings wide closes
+#: the gaps (in the panorama, the angle it subtends).
+SPLAT_RADIUS = 0.6
 #: Widest splat, in median local spacings.
 SPLAT_SPACING_CAP = 3.0
 #: Colours (RGB in [0, 1]).
@@ -275,7 +278,7 @@ def _panorama(xyz, normals, viewpoint, spacing):
     azimuth = -np.degrees(np.arctan2(ray[:, 1], ray[:, 0]))
     elevation = np.degrees(np.arcsin(np.clip(ray[:, 2], -1.0, 1.0)))
     lambert = -np.einsum("ij,ij->i", normals, ray)
-    radius = np.degrees(0.6 * spacing / safe)
+    radius = np.degrees(SPLAT_RADIUS * spacing / safe)
     return np.stack([azimuth, elevation], axis=1), -distance, lambert, radius, keep
 
 
@@ -492,8 +495,7 @@ def render_preview(
             xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
             depth = xyz @ direction
             lambert = nrm @ direction
-            # A splat 1.2 local spacings wide (mean distance to 7 neighbours) closes the gaps.
-            radius = 0.6 * spacing
+            radius = SPLAT_RADIUS * spacing
             keep = None if sensor is None else depth <= sensor @ direction
         colours = np.where((lambert > 0)[:, None], base_colour * (LIT_FLOOR + (1 - LIT_FLOOR) * lambert)[:, None],
                            np.asarray(FACING_AWAY))
@@ -509,7 +511,7 @@ def render_preview(
         else:
             shown = np.zeros(len(xyz), dtype=bool)
             if keep.any():
-                shown[keep] = _visible(xy[keep], depth[keep], radius[keep] if np.ndim(radius) else radius)
+                shown[keep] = _visible(xy[keep], depth[keep], radius[keep])
         order = np.flatnonzero(shown)[np.argsort(depth[shown], kind="stable")]  # far first
         axes.scatter(xy[order, 0], xy[order, 1], s=sizes[order], c=colours[order], marker="o",
                      linewidths=0, rasterized=True)
