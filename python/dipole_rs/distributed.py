@@ -328,17 +328,17 @@ def _read_xyz(path, viewpoints=False):
     from .io import read_point_cloud
 
     cloud = read_point_cloud(path)
-    return _with_viewpoints(cloud) if viewpoints else cloud.points
+    positions = _scan_positions(cloud) if viewpoints else None
+    return cloud.points if positions is None else np.hstack([cloud.points, positions])
 
 
-def _with_viewpoints(cloud):
-    """A cloud's points, with each point's scan position as three more columns where the file
-    has one (E57 poses, a PCD VIEWPOINT)."""
+def _scan_positions(cloud):
+    """Each point's scan position, (n, 3), where the file has one (E57 poses, a PCD
+    VIEWPOINT; a broadcast view for one position), else None."""
     positions = cloud.viewpoints if cloud.viewpoints is not None else cloud.viewpoint
     if positions is None or len(cloud.points) == 0:
-        return cloud.points
-    positions = np.broadcast_to(np.asarray(positions, dtype=np.float64), cloud.points.shape)
-    return np.hstack([cloud.points, positions])
+        return None
+    return np.broadcast_to(np.asarray(positions, dtype=np.float64), cloud.points.shape)
 
 
 def _scan_file(path):
@@ -356,10 +356,13 @@ def _scan_file(path):
             from .io import PointCloudFormatError
 
             raise PointCloudFormatError(path, f"unreadable LAS/LAZ header ({error})") from error
-    points = _read_xyz(path, viewpoints=True)
+    from .io import read_point_cloud
+
+    cloud = read_point_cloud(path)
+    points = cloud.points
     if len(points) == 0:
         return 0, np.zeros(3), np.zeros(3), False
-    return len(points), points[:, :3].min(axis=0), points[:, :3].max(axis=0), points.shape[1] == 6
+    return len(points), points.min(axis=0), points.max(axis=0), _scan_positions(cloud) is not None
 
 
 def _split_file(path, target):
@@ -563,8 +566,9 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
     start = time.perf_counter()
     tile_viewpoints = None
     if core_points.shape[1] == 6:  # each point's scan position after its coordinates
-        tile_viewpoints = np.concatenate([core_points[:, 3:], np.reshape(halo_points, (-1, 6))[:, 3:]])
-        core_points, halo_points = core_points[:, :3], np.reshape(halo_points, (-1, 6))[:, :3]
+        halo_points = np.reshape(halo_points, (-1, 6))
+        tile_viewpoints = np.concatenate([core_points[:, 3:], halo_points[:, 3:]])
+        core_points, halo_points = core_points[:, :3], halo_points[:, :3]
     n_core = len(core_points)
     if n_core == 0:
         summary = {"tile": tile.index, "core": 0, "halo": len(halo_points), "records": None, "moments": None,
