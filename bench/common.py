@@ -110,18 +110,23 @@ def sample_large(mesh, n, *, noise=0.0, seed=0, chunk=500_000):
     return points, normals
 
 
-def cached_cloud(tag, mesh_name, n, *, noise=0.0, seed=0):
-    """Paths ``(points.npy, normals.npy)`` of a cached large cloud, sampled on first use."""
+def cached_arrays(stem, make):
+    """Paths ``(STEM-points.npy, STEM-normals.npy)`` in the cache, made by ``make() -> (points,
+    normals)`` on first use (each written to a temporary file, then renamed)."""
     CACHE.mkdir(parents=True, exist_ok=True)
-    stem = f"{tag}-{mesh_name}-n{n}-noise{noise:g}-seed{seed}"
     pts, nrm = CACHE / f"{stem}-points.npy", CACHE / f"{stem}-normals.npy"
     if not (pts.exists() and nrm.exists()):
-        p, q = sample_large(load_mesh(mesh_name), n, noise=noise, seed=seed)
-        for path, arr in ((pts, p), (nrm, q)):
+        for path, arr in zip((pts, nrm), make()):
             tmp = path.with_suffix(".tmp.npy")
             np.save(tmp, arr)
             tmp.replace(path)
     return pts, nrm
+
+
+def cached_cloud(tag, mesh_name, n, *, noise=0.0, seed=0):
+    """Paths ``(points.npy, normals.npy)`` of a cached large cloud, sampled on first use."""
+    return cached_arrays(f"{tag}-{mesh_name}-n{n}-noise{noise:g}-seed{seed}",
+                         lambda: sample_large(load_mesh(mesh_name), n, noise=noise, seed=seed))
 
 
 # --------------------------------------------------------------------------------------------

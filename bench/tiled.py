@@ -88,27 +88,16 @@ def room_scan(n, seed=0):
 def cached(shape, n, seed=0):
     """Paths (points.npy, normals.npy) of a cached cloud."""
     if shape == "room-scan":
-        common.CACHE.mkdir(parents=True, exist_ok=True)
-        pts, nrm = (common.CACHE / f"tiled-room-scan-n{n}-seed{seed}-points.npy",
-                    common.CACHE / f"tiled-room-scan-n{n}-seed{seed}-normals.npy")
-        if not (pts.exists() and nrm.exists()):
-            for path, arr in zip((pts, nrm), room_scan(n, seed)):
-                tmp = path.with_suffix(".tmp.npy")
-                np.save(tmp, arr)
-                tmp.replace(path)
-        return pts, nrm
+        return common.cached_arrays(f"tiled-room-scan-n{n}-seed{seed}", lambda: room_scan(n, seed))
     if shape != "terrain":
         return common.cached_cloud("scaling", shape, n, noise=0.0003, seed=seed)
-    common.CACHE.mkdir(parents=True, exist_ok=True)
-    pts, nrm = common.CACHE / f"tiled-terrain-n{n}-seed{seed}-points.npy", common.CACHE / f"tiled-terrain-n{n}-seed{seed}-normals.npy"
-    if not (pts.exists() and nrm.exists()):
+
+    def make():
         side = np.sqrt(n / TERRAIN_DENSITY)
         points = terrain_box(np.random.default_rng(seed), n, 0, side, 0, side)
-        for path, arr in ((pts, points), (nrm, terrain_normals(points))):
-            tmp = path.with_suffix(".tmp.npy")
-            np.save(tmp, arr)
-            tmp.replace(path)
-    return pts, nrm
+        return points, terrain_normals(points)
+
+    return common.cached_arrays(f"tiled-terrain-n{n}-seed{seed}", make)
 
 
 def _write_laz_tile(job):
