@@ -191,7 +191,8 @@ def test_cli_tiles_to_out_dir(tmp_path, capsys):
     report = json.loads(report_path.read_text())
     assert report["version"] == dipole_rs.__version__ and report["model_version"]
     assert report["inputs"] == [str(f) for f in files]
-    assert report["output"] == {"out_dir": str(out), "confidence_property": None}
+    assert report["output"] == {"out_dir": str(out), "confidence_property": None, "min_confidence": None,
+                                "points": sum(len(t) for t in truths)}
     assert report["hints"] == {"up": [0.0, 0.0, 1.0]} and report["options"]["network"] is False
     tiled = report["tiled"]
     total = sum(len(t) for t in truths)
@@ -200,6 +201,62 @@ def test_cli_tiles_to_out_dir(tmp_path, capsys):
     assert tiled["timings"]["total"] > 0
     assert main([str(files[0]), "--out-dir", str(out), "--json", str(tmp_path / "missing" / "r.json")]) == 2
     assert "--json directory does not exist" in capsys.readouterr().err
+
+
+def test_min_confidence_leaves_the_doubtful_points_out_of_the_files(client, tmp_path):
+    # A noisy closed surface in two LAS files (a terrain's points, with its implied up, are all certain).
+    points, _ = bumpy_sphere(30_000, seed=5)
+    points += np.random.default_rng(5).normal(scale=0.01, size=points.shape)
+    files = [tmp_path / "west.las", tmp_path / "east.las"]
+    for path, half in zip(files, (points[:, 0] < 0, points[:, 0] >= 0)):
+        write_las(path, points[half])
+    everything, sure = tmp_path / "all", tmp_path / "sure"
+    everything.mkdir()
+    sure.mkdir()
+    common = dict(client=client, confidence=True, return_report=True, **OPTIONS)
+    _, full_report = D.orient_tiled(files, out_dir=everything, **common)
+    # A threshold that leaves out half the points that are not certain.
+    confidences = [read_point_cloud(everything / f.name).properties["orientation_confidence"] for f in files]
+    pooled = np.concatenate(confidences)
+    threshold = float(np.median(pooled[pooled < 1]))
+    _, report = D.orient_tiled(files, out_dir=sure, min_confidence=threshold, **common)
+    assert full_report["points_written"] == report["points"] == len(points)
+    assert report["min_confidence"] == threshold
+    assert report["points_written"] == sum(int((c >= threshold).sum()) for c in confidences) < report["points"]
+    for path, confidence in zip(files, confidences):
+        full, kept = read_point_cloud(everything / path.name), read_point_cloud(sure / path.name)
+        chosen = confidence >= threshold
+        assert kept.format == "las" and len(kept) == chosen.sum()
+        np.testing.assert_array_equal(kept.points, full.points[chosen])
+        np.testing.assert_array_equal(kept.normals, full.normals[chosen])
+        np.testing.assert_array_equal(kept.properties["intensity"], full.properties["intensity"][chosen])
+        assert kept.properties["orientation_confidence"].min() >= threshold
+    with pytest.raises(ValueError, match="min_confidence is for files written to out_dir"):
+        D.orient_tiled(files, client=client, min_confidence=0.5, **OPTIONS)
+    with pytest.raises(ValueError, match=r"min_confidence must be in \[0, 1\]"):
+        D.orient_tiled(files, client=client, out_dir=sure, min_confidence=2.0, **OPTIONS)
+    with pytest.raises(TypeError, match="min_confidence must be a number"):
+        D.orient_tiled(files, client=client, out_dir=sure, min_confidence="high", **OPTIONS)
+
+
+def test_cli_tiles_with_min_confidence(tmp_path, capsys):
+    from dipole_rs.cli import main
+
+    _, files, truths = _terrain_tiles(tmp_path, n=20_000)
+    out = tmp_path / "oriented"
+    out.mkdir()
+    report_path = tmp_path / "report.json"
+    assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network", "--min-confidence",
+                                           "0.99", "--json", str(report_path)]) == 0
+    import json
+
+    report = json.loads(report_path.read_text())
+    written = sum(len(read_point_cloud(out / f.name)) for f in files)
+    total = sum(len(t) for t in truths)
+    assert report["output"]["min_confidence"] == 0.99 and report["output"]["points"] == written <= total
+    assert f"{written} points of {total} ({total - written} below confidence 0.99 left out)" in capsys.readouterr().err
+    assert main([str(files[0]), "--out-dir", str(out), "--min-confidence", "7"]) == 2
+    assert "--min-confidence must be in 0-1" in capsys.readouterr().err
 
 
 def test_cli_several_inputs_need_out_dir(tmp_path, capsys):
@@ -265,7 +322,7 @@ def test_cli_no_hints_implies_none_on_the_tiles(tmp_path, monkeypatch):
 
     def orient_tiled(inputs, **kwargs):
         seen.update(kwargs)
-        return None, {"points": 0, "tiles": 0, "timings": {"total": 0.0}, "points_per_second": 1.0}
+        return None, {"points": 0, "points_written": 0, "tiles": 0, "timings": {"total": 0.0}, "points_per_second": 1.0}
 
     monkeypatch.setattr(D, "orient_tiled", orient_tiled)
     out = tmp_path / "out"

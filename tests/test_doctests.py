@@ -5,7 +5,8 @@ import importlib
 
 import pytest
 
-MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop", "dipole_rs.stacks", "dipole_rs.io")
+MODULES = ("dipole_rs.reconstruct", "dipole_rs.preview", "dipole_rs._interop", "dipole_rs.stacks", "dipole_rs.io",
+           "dipole_rs.io._common")
 
 
 @pytest.mark.parametrize("name", MODULES)

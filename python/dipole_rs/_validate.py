@@ -159,6 +159,14 @@ def non_negative_float(value, name, *, below=None):
     return value
 
 
+def unit_interval(value, name):
+    """``value`` as a float in ``[0, 1]``."""
+    value = non_negative_float(value, name)
+    if value > 1:
+        raise ValueError(f"{name} must be in [0, 1], got {value}")
+    return value
+
+
 def choice(value, name, options):
     """``value`` if it is one of ``options`` (TypeError for a non-string, ValueError for an
     unknown string)."""

@@ -115,6 +115,11 @@ def _parser():
     parser.add_argument("--confidence", action="store_true",
                         help="also write each point's confidence in its sign (0-1) as the "
                              "property orientation_confidence (PLY, LAS/LAZ, PCD, NPZ)")
+    parser.add_argument("--min-confidence", type=float, default=None, metavar="C",
+                        help="leave out of OUTPUT the points whose confidence in their sign is below C "
+                             "(0-1; e.g. 0.9: those right 99.8%% of the time in the bench); an "
+                             "organised PCD frame keeps its size (the points left out become NaN "
+                             "pixels), LAS its header; --mesh and --preview still use every point")
     parser.add_argument("--out-dir", metavar="DIR",
                         help="orient all INPUTs as tiles of one cloud on Dask (needs "
                              "dipole-rs[dask]) and write one oriented file per input into DIR")
@@ -453,6 +458,7 @@ def _run(args, progress):
         raise CliError(f"output directory does not exist: {target.parent}")
     if args.k is not None and args.k < 3:
         raise CliError(f"--k must be at least 3, got {args.k}")
+    _check_min_confidence(args, CliError)
     _check_confidence_output(args, [target])
     _check_extras(args, source, target)
     if args.json is not None and not Path(args.json).parent.is_dir():
@@ -490,7 +496,8 @@ def _run(args, progress):
                            f"({', '.join(reference.normal_names)})")
         kwargs["reference"] = (reference.points, reference.normals)
         progress.message(f"reference: {len(reference.points)} oriented points from {args.reference}")
-    kwargs["confidence"] = args.confidence or args.json is not None or args.preview is not None
+    kwargs["confidence"] = (args.confidence or args.json is not None or args.preview is not None
+                            or args.min_confidence is not None)
     try:
         with warnings.catch_warnings():  # an ignored hint is reported below, in one line
             warnings.simplefilter("ignore", UserWarning)
@@ -508,23 +515,34 @@ def _run(args, progress):
         # field): said, so that a wrong guess can be overruled with --viewpoint or --up.
         progress.message(f"hint implied by the cloud's geometry: {name} ({', '.join(f'{v:g}' for v in value)}); "
                          "--viewpoint or --up overrule it")
+    written, written_normals, written_confidence = cloud, oriented, result.confidence
+    if args.min_confidence is not None:
+        keep = result.confidence >= args.min_confidence
+        if not keep.any():
+            raise CliError(f"--min-confidence {args.min_confidence:g} leaves no point (the highest "
+                           f"confidence is {float(result.confidence.max()):.3f}); nothing was written")
+        written, written_normals, written_confidence = cloud.select(keep), oriented[keep], result.confidence[keep]
     stale = {"nx", "ny", "nz", *cloud.normal_names}
     stale.add(CONFIDENCE_PROPERTY)
-    properties = {name: values for name, values in cloud.properties.items()
+    properties = {name: values for name, values in written.properties.items()
                   if name not in stale}
     if args.confidence:
-        properties[CONFIDENCE_PROPERTY] = result.confidence
+        properties[CONFIDENCE_PROPERTY] = written_confidence
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     progress("write", 0.0)
-    write_point_cloud(target, cloud.points, oriented, properties, coord_dtype=coord_dtype,
-                      like=cloud)
+    write_point_cloud(target, written.points, written_normals, properties, coord_dtype=coord_dtype,
+                      like=written)
     progress("write", 1.0)
     extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
                            hints=_hints_used(kwargs, result.stats))
     progress.close()
     if args.json is not None:
-        _write_report(Path(args.json), args, source, target, cloud, result, progress, extras)
-    progress.message(f"wrote {n} points to {target} ({progress.clock() - progress.start:.2f} s)")
+        _write_report(Path(args.json), args, source, target, cloud, result, progress, extras,
+                      points_written=len(written.points))
+    left_out = "" if written is cloud else (f" of {n} ({n - len(written.points)} below confidence "
+                                            f"{args.min_confidence:g} left out)")
+    progress.message(f"wrote {len(written.points)} points{left_out} to {target} "
+                     f"({progress.clock() - progress.start:.2f} s)")
     return 0
 
 
@@ -548,7 +566,7 @@ def _confidence_summary(confidence):
     }
 
 
-def _write_report(path, args, source, target, cloud, result, progress, extras=None):
+def _write_report(path, args, source, target, cloud, result, progress, extras=None, points_written=None):
     """The --json report, written atomically; `extras`: what `_write_extras` wrote."""
     import json
 
@@ -561,7 +579,8 @@ def _write_report(path, args, source, target, cloud, result, progress, extras=No
         "model_version": model_version(),
         "input": {"path": str(source), "format": cloud.format, "points": len(cloud.points)},
         "output": {"path": str(target), "mesh": args.mesh, "preview": args.preview,
-                   "confidence_property": CONFIDENCE_PROPERTY if args.confidence else None},
+                   "confidence_property": CONFIDENCE_PROPERTY if args.confidence else None,
+                   "min_confidence": args.min_confidence, "points": points_written},
         "options": {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
                     "turn_normals": not args.keep_directions, "k": args.k, "normals": args.normals,
                     "threads": args.threads, "reference": args.reference,
@@ -578,6 +597,13 @@ def _write_report(path, args, source, target, cloud, result, progress, extras=No
     text = json.dumps(report, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
     progress.message(f"wrote a report to {path}")
+
+
+def _check_min_confidence(args, error):
+    """--min-confidence must be a number in [0, 1]."""
+    value = args.min_confidence
+    if value is not None and not 0.0 <= value <= 1.0:  # NaN fails too
+        raise error(f"--min-confidence must be in 0-1, got {value:g}")
 
 
 def _check_confidence_output(args, targets):

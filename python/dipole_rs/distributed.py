@@ -55,7 +55,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validate import as_rows, non_negative_float, positive_int
+from ._validate import as_rows, non_negative_float, positive_int, unit_interval
 
 #: Core points per tile aimed for (a tile is split in xy at its median until it has at most
 #: this many). 1.5M points orient in about 10 s and peak near 0.5 GB (bench/tiled.py).
@@ -839,13 +839,15 @@ def _group_signs(summaries, signs, groups, hinted=False):
 # Writing (on the workers)
 
 
-def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None):
+def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None, min_confidence=None):
+    """Write one input's oriented file (`like=` the input); the points whose confidence is below
+    `min_confidence` left out. Returns ``(points read, points written)``."""
     from .io import read_point_cloud, write_point_cloud
 
     cloud = read_point_cloud(part.path)
     n = len(cloud.points)
     normals = np.zeros((n, 3), np.float32)
-    conf = np.zeros(n, np.float32) if confidence_name else None
+    conf = np.zeros(n, np.float32) if confidence_name or min_confidence is not None else None
     filled = np.zeros(n, bool)
     for (tile_index, payload) in payloads:
         payload = _load_payload(payload)
@@ -858,16 +860,19 @@ def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None):
     stale = {"nx", "ny", "nz", *cloud.normal_names}
     if confidence_name:
         stale.add(confidence_name)
-    properties = {k: v for k, v in cloud.properties.items() if k not in stale}
-    if conf is not None:
-        properties[confidence_name] = conf
     coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
+    if min_confidence is not None:
+        keep = conf >= min_confidence
+        cloud, normals, conf = cloud.select(keep), normals[keep], conf[keep]
+    properties = {k: v for k, v in cloud.properties.items() if k not in stale}
+    if confidence_name:
+        properties[confidence_name] = conf
     write_point_cloud(out_path, cloud.points, normals, properties, coord_dtype=coord_dtype, like=cloud)
     if scratch is not None:  # this part's spilled tiles and coordinates are no longer needed
         for path in [p["path"] for _, p in payloads if "path" in p] + [_scratch_xyz(scratch, part)]:
             if os.path.exists(path):
                 os.remove(path)
-    return n
+    return n, len(cloud.points)
 
 
 # --------------------------------------------------------------------------------------------
@@ -935,7 +940,8 @@ def _is_file_source(source):
 
 
 def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None, progress=None,
-                 confidence=False, return_report=False, file_viewpoints=True, **orient_options):
+                 confidence=False, return_report=False, file_viewpoints=True, min_confidence=None,
+                 **orient_options):
     """Orient a cloud tile by tile on Dask workers, with globally consistent signs.
 
     Parameters
@@ -974,6 +980,11 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         each point's is its viewpoint, as `dipole-rs-cli` uses them on one machine (a
         registered multi-station scan in world coordinates shows no sensor in its geometry).
         Default True; a given ``viewpoint`` overrules them; False ignores them.
+    min_confidence : float in [0, 1], optional
+        With `out_dir`: leave out of the written files the points whose confidence in their
+        sign is below this (`dipole_rs.io.PointCloud.select`: LAS keeps its header, an organised
+        PCD frame its size, the points left out becoming NaN pixels; E57 its scans and poses).
+        The report's ``points_written`` counts those kept.
     **orient_options
         Passed to `orient_detailed` for every tile: ``viewpoint`` (one position), ``up``,
         ``network``, ``k``, ``method``, ``grid``, ``patch_size``, ``min_patch_size``,
@@ -1016,6 +1027,11 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         raise TypeError(f"confidence must be True or False, got {confidence!r}")
     if not isinstance(file_viewpoints, (bool, np.bool_)):
         raise TypeError(f"file_viewpoints must be True or False, got {file_viewpoints!r}")
+    if min_confidence is not None:
+        min_confidence = unit_interval(min_confidence, "min_confidence")
+        if out_dir is None:
+            raise ValueError("min_confidence is for files written to out_dir; without it, pass "
+                             "confidence=True and select the points yourself")
     files = None
     array = None
     if _is_file_source(source):
@@ -1048,7 +1064,7 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         raise TypeError(f"client must be a dask.distributed.Client, a scheduler address or None, got {type(client).__name__}")
     try:
         return _run(client, array, files, tile_size, halo, out_dir, progress, bool(confidence), return_report,
-                    orient_options, start, bool(file_viewpoints))
+                    orient_options, start, bool(file_viewpoints), min_confidence)
     finally:
         if own_cluster is not None:
             client.close()
@@ -1065,7 +1081,7 @@ def _report_progress(progress, stage, done, total, points_done, points_total, st
 
 
 def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
-         file_viewpoints):
+         file_viewpoints, min_confidence=None):
     if out_dir is None:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
                        options, start, None, file_viewpoints)
@@ -1075,14 +1091,16 @@ def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, r
     scratch = tempfile.mkdtemp(prefix=".dipole-rs-tiles-", dir=out_dir)
     try:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
-                       options, start, scratch, file_viewpoints)
+                       options, start, scratch, file_viewpoints, min_confidence)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
-            scratch, file_viewpoints):
+            scratch, file_viewpoints, min_confidence=None):
     distributed = _dask()
+    # The tiles compute confidences where they are returned, written or filtered by.
+    tile_confidence = confidence or min_confidence is not None
     timings = {}
     phase = time.perf_counter()
     # --- plan
@@ -1147,7 +1165,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             halo_rows = np.flatnonzero(_in_box(array[:, :2], tile.lo, tile.hi, halo) & (leaves != tile.leaf))
             core_f, halo_f = client.scatter([array[core_rows], array[halo_rows]])
             return client.submit(_orient_array_tile, tile, core_rows, core_f, _ids(0, halo_rows), halo_f, halo, rate,
-                                 options, confidence, sample, preview_rate=preview_rate, pure=False)
+                                 options, tile_confidence, sample, preview_rate=preview_rate, pure=False)
     else:
         strip_futures = {p.index: client.submit(_file_strips, p, tiles, halo, sample_rate, scratch, cones, pure=False)
                          for p in parts}
@@ -1157,8 +1175,8 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
 
         def submit(tile):
             pieces = [client.submit(_pick, strip_futures[i], tile.index, pure=False) for i in touching[tile.index]]
-            future = client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate, options, confidence,
-                                   sample, scratch, preview_rate=preview_rate, pure=False)
+            future = client.submit(_orient_file_tile, tile, parts[tile.part], pieces, halo, rate, options,
+                                   tile_confidence, sample, scratch, preview_rate=preview_rate, pure=False)
             # A part's strips are released once its last tile is submitted.
             for i in touching[tile.index]:
                 waiting[i] -= 1
@@ -1228,10 +1246,12 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
         for part in parts:
             mine = [(t.index, payloads[t.index]) for t in tiles if t.part == part.index]
             writes.append(client.submit(_write_file, part, str(out_dir / Path(part.path).name), mine, signs,
-                                        CONFIDENCE_PROPERTY if confidence else None, scratch, pure=False))
-        written = 0
+                                        CONFIDENCE_PROPERTY if confidence else None, scratch, min_confidence,
+                                        pure=False))
+        written = kept = 0
         for done, future in enumerate(distributed.as_completed(writes), 1):
-            written += future.result()
+            read, wrote = future.result()
+            written, kept = written + read, kept + wrote
             _report_progress(progress, "write", done, len(parts), written, points_total, start, phase)
         result = [None]
     else:
@@ -1254,6 +1274,8 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             "file_viewpoints_ignored": ignored,
             "preview": _preview_sample(summaries, signs),
             "points_per_second": points_total / max(timings["total"], 1e-9),
+            "points_written": kept if out_dir is not None else None,
+            "min_confidence": min_confidence,
         }
         result.append(report)
     return result[0] if len(result) == 1 else tuple(result)
@@ -1334,8 +1356,9 @@ def run_cli(args, progress, error):
     out_dir = Path(args.out_dir)
     if not out_dir.is_dir():
         raise error(f"--out-dir does not exist: {out_dir}")
-    from .cli import _check_confidence_output, _check_extras
+    from .cli import _check_confidence_output, _check_extras, _check_min_confidence
 
+    _check_min_confidence(args, error)
     _check_confidence_output(args, [out_dir / p.name for p in inputs])
     for p in inputs:  # --preview: a PNG, its folder there, matplotlib installed, no input or output
         _check_extras(args, p, out_dir / p.name)
@@ -1364,12 +1387,15 @@ def run_cli(args, progress, error):
                      f"{'a local Dask cluster' if client is None else client}")
     _, report = orient_tiled(inputs, client=client, out_dir=out_dir, confidence=bool(args.confidence),
                              progress=lambda info: progress.message(info.line()), return_report=True,
-                             file_viewpoints=not args.no_hints, **options)
+                             file_viewpoints=not args.no_hints, min_confidence=args.min_confidence, **options)
     if report.get("file_viewpoints"):
         progress.message("hint: per-point viewpoints from the files' scan positions (--no-hints ignores them)")
     elif report.get("file_viewpoints_ignored"):
         progress.message(f"hint ignored: the files' scan positions: {report['file_viewpoints_ignored']}")
-    progress.message(f"wrote {len(inputs)} file(s), {report['points']} points, {report['tiles']} tiles, to "
+    left_out = "" if args.min_confidence is None else (
+        f" of {report['points']} ({report['points'] - report['points_written']} below confidence "
+        f"{args.min_confidence:g} left out)")
+    progress.message(f"wrote {len(inputs)} file(s), {report['points_written']} points{left_out}, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
     preview = None
     if args.preview is not None:
@@ -1386,7 +1412,8 @@ def run_cli(args, progress, error):
                                  progress, title=f"dipole-rs tiled orientation preview: a sample of the "
                                                  f"{report['points']:,} points")
     if args.json is not None:
-        _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report, preview)
+        _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report, preview,
+                          min_confidence=args.min_confidence)
         progress.message(f"wrote a report to {args.json}")
     return 0
 
@@ -1396,7 +1423,7 @@ CLI_REPORT = ("points", "tiles", "tile_size", "halo", "spacing", "edges", "edge_
               "core_points", "halo_points", "tile_seconds", "worker_peak_rss", "timings", "points_per_second")
 
 
-def _write_cli_report(path, inputs, out_dir, options, confidence, report, preview=None):
+def _write_cli_report(path, inputs, out_dir, options, confidence, report, preview=None, min_confidence=None):
     """The tiled CLI's --json report, written atomically: version, inputs, options, hints (given
     and implied by the global sample) and `orient_tiled`'s report."""
     import json
@@ -1414,7 +1441,8 @@ def _write_cli_report(path, inputs, out_dir, options, confidence, report, previe
         "version": __version__,
         "model_version": model_version(),
         "inputs": [str(p) for p in inputs],
-        "output": {"out_dir": str(out_dir), "confidence_property": CONFIDENCE_PROPERTY if confidence else None},
+        "output": {"out_dir": str(out_dir), "confidence_property": CONFIDENCE_PROPERTY if confidence else None,
+                   "min_confidence": min_confidence, "points": report.get("points_written")},
         "options": {name: plain(value) for name, value in options.items() if name not in ("viewpoint", "up")},
         "hints": {name: plain(options[name]) for name in ("viewpoint", "up") if options.get(name) is not None},
         "implied_hint": sample.get("stats", {}).get("implied_hint"),

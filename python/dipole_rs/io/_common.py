@@ -118,6 +118,78 @@ class PointCloud:
         return np.column_stack([np.asarray(self.properties[name], dtype=np.float64)
                                 for name in self.normal_names])
 
+    def select(self, keep):
+        """The cloud of the points `keep` picks, with the file's context kept for writing back.
+
+        Parameters
+        ----------
+        keep : (n,) array_like of bool, or (m,) array_like of int
+            A mask over the points, or the indices of the points to keep (each at most once;
+            their order is the new order).
+
+        Returns
+        -------
+        PointCloud
+            The picked points, their properties and viewpoints, and a `meta` from which
+            `write_point_cloud(..., like=)` writes the same kind of file: LAS/LAZ keeps its
+            header and VLRs (the CRS) with the picked point records; an organised PCD frame
+            (HEIGHT > 1) keeps its WIDTH and HEIGHT, the points left out becoming invalid
+            pixels (NaN x, y, z, as PCL marks them); an unorganised PCD keeps the picked rows;
+            E57 keeps its scans' names and poses (a scan left with no point is dropped).
+
+        Raises
+        ------
+        TypeError
+            `keep` is neither booleans nor integers.
+        ValueError
+            A mask of another length, an index out of range or given twice.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from dipole_rs.io import PointCloud
+        >>> cloud = PointCloud(np.eye(3), {"intensity": np.array([5, 6, 7])})
+        >>> cloud.select(np.array([True, False, True])).properties["intensity"]
+        array([5, 7])
+        """
+        index = _selection(keep, len(self.points))
+        properties = {name: np.asarray(values)[index] for name, values in self.properties.items()}
+        meta = dict(self.meta)
+        if "las" in meta:
+            from . import las
+            meta["las"] = las.select_meta(meta["las"], index)
+        if "pcd" in meta:
+            from . import pcd
+            meta["pcd"] = pcd.select_meta(meta["pcd"], index)
+        if "e57" in meta:
+            from . import e57
+            meta["e57"], properties = e57.select_meta(meta["e57"], properties, len(index))
+        viewpoints = None if self.viewpoints is None else np.asarray(self.viewpoints)[index]
+        return PointCloud(self.points[index], properties, self.format, self.coord_dtype,
+                          viewpoint=self.viewpoint, viewpoints=viewpoints, up=self.up, meta=meta,
+                          normal_names=self.normal_names)
+
+
+def _selection(keep, n):
+    """`PointCloud.select`'s `keep` as (m,) int64 indices into n points."""
+    keep = np.asarray(keep)
+    if keep.dtype == bool:
+        if keep.shape != (n,):
+            raise ValueError(f"a mask must have one value per point ({n},), got shape {keep.shape}")
+        return np.flatnonzero(keep)
+    if keep.size == 0:
+        return np.zeros(0, np.int64)
+    if not np.issubdtype(keep.dtype, np.integer):
+        raise TypeError(f"keep must be a boolean mask or integer indices, got dtype {keep.dtype}")
+    if keep.ndim != 1:
+        raise ValueError(f"indices must be one-dimensional, got shape {keep.shape}")
+    if keep.min() < 0 or keep.max() >= n:
+        raise ValueError(f"indices must lie in [0, {n}), got {int(keep.min())} to {int(keep.max())}")
+    index = keep.astype(np.int64)
+    if len(np.unique(index)) != len(index):
+        raise ValueError("indices must be distinct (a point cannot be kept twice)")
+    return index
+
 
 def require(module, extra, what):
     """Import an optional dependency, or raise ImportError naming the extra that installs it.

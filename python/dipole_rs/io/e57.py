@@ -168,6 +168,22 @@ def _scans_to_write(points, properties, like):
     return [(np.arange(n), np.array([1.0, 0.0, 0.0, 0.0]), origin, "scan 0")]
 
 
+def select_meta(source, properties, n):
+    """``meta["e57"]`` and the properties of `PointCloud.select` (`properties` already picked,
+    `n` points): each scan's point count from the picked ``scan_index``; a scan left with no
+    point is dropped, and the indices of the later ones move down."""
+    scans = source["scans"]
+    index = properties.get("scan_index")
+    if index is None or len(scans) == 1:
+        return dict(source, scans=[dict(s, points=n) for s in scans[:1]]), properties
+    counts = np.bincount(np.asarray(index, dtype=np.int64), minlength=len(scans))
+    present = np.flatnonzero(counts)
+    renumber = np.zeros(len(scans), dtype=np.asarray(index).dtype)
+    renumber[present] = np.arange(len(present))
+    properties = dict(properties, scan_index=renumber[np.asarray(index, dtype=np.int64)])
+    return dict(source, scans=[dict(scans[i], points=int(counts[i])) for i in present]), properties
+
+
 def writer(points, normals, properties, like):
     """A ``write(file)`` function for E57 (libE57Format writes to the file's path).
 
@@ -188,6 +204,8 @@ def writer(points, normals, properties, like):
     pye57 = require("pye57", "e57", "writing E57")
     libe57 = pye57.libe57
     points = np.asarray(points, dtype=np.float64)
+    if len(points) == 0:  # libE57Format writes a scan of no points that it cannot read back
+        raise ValueError("E57 cannot store an empty cloud (a scan needs at least one point)")
     if not np.all(np.isfinite(points)):
         raise ValueError("E57 cannot store non-finite coordinates")
     # Colour is 8-bit and row/column 16-bit, as pye57 reads them back; 16-bit colour (LAS)

@@ -163,6 +163,12 @@ def read(path):
                       normal_names=NORMAL_NAMES)
 
 
+def select_meta(source, index):
+    """``meta["las"]`` of `PointCloud.select`: the header as it is (the writer updates its
+    counts and bounds), the point records at `index`."""
+    return {"header": source["header"], "points": source["points"][index]}
+
+
 def _extra_dtype(name, values):
     if values.dtype == bool:
         return np.dtype(np.uint8)

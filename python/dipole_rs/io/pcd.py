@@ -314,6 +314,26 @@ def read(path):
                       meta=meta, normal_names=NORMAL_NAMES)
 
 
+def select_meta(source, index):
+    """``meta["pcd"]`` of `PointCloud.select` (`index` into the finite points read).
+
+    An organised frame (HEIGHT > 1) keeps its size: the points left out become invalid pixels,
+    NaN x, y, z (and normals), as PCL marks them. An unorganised cloud keeps the picked rows
+    only (WIDTH their number), as does a frame whose coordinates are not floats (no NaN)."""
+    rows, kept = source["rows"], source["kept"]
+    in_frame = np.asarray(index) if kept is None else kept[index]
+    floats = all(code[0] == "f" for name, code, _ in source["fields"] if name in ("x", "y", "z"))
+    if source["height"] == 1 or not floats:
+        return dict(source, rows=rows[in_frame], kept=None, width=len(in_frame), height=1)
+    rows = rows.copy()
+    left_out = np.ones(len(rows), dtype=bool)
+    left_out[in_frame] = False
+    for name, code, _ in source["fields"]:
+        if name in ("x", "y", "z", *NORMAL_NAMES) and code[0] == "f":
+            rows[name][left_out] = np.nan
+    return dict(source, rows=rows, kept=in_frame)
+
+
 def _field_code(name, values):
     if values.dtype == bool:
         return "u1"
