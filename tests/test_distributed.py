@@ -173,7 +173,11 @@ def test_big_file_is_split_into_tiles(client, tmp_path):
     assert agreement(normals[0], truth) >= 0.999
 
 
-def test_cli_tiles_to_out_dir(tmp_path, capsys):
+def _cli_tiles(tmp_path, *flags):
+    """The CLI on four terrain tiles with --out-dir, --dask, --no-network, --json and `flags`:
+    ``(files, truths, out_dir, report)``."""
+    import json
+
     from dipole_rs.cli import main
 
     _, files, truths = _terrain_tiles(tmp_path, n=20_000)
@@ -181,14 +185,18 @@ def test_cli_tiles_to_out_dir(tmp_path, capsys):
     out.mkdir()
     report_path = tmp_path / "report.json"
     assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network", "--json",
-                                           str(report_path)]) == 0
+                                           str(report_path), *flags]) == 0
+    return files, truths, out, json.loads(report_path.read_text())
+
+
+def test_cli_tiles_to_out_dir(tmp_path, capsys):
+    from dipole_rs.cli import main
+
+    files, truths, out, report = _cli_tiles(tmp_path)
     err = capsys.readouterr().err
     assert "4/4 tiles" in err and "points/s" in err and "up (0, 0, 1)" in err
     for path, truth in zip(files, truths):
         assert agreement(read_point_cloud(out / path.name).normals, truth) >= 0.999
-    import json
-
-    report = json.loads(report_path.read_text())
     assert report["version"] == dipole_rs.__version__ and report["model_version"]
     assert report["inputs"] == [str(f) for f in files]
     assert report["output"] == {"out_dir": str(out), "confidence_property": None, "min_confidence": None,
@@ -242,15 +250,7 @@ def test_min_confidence_leaves_the_doubtful_points_out_of_the_files(client, tmp_
 def test_cli_tiles_with_min_confidence(tmp_path, capsys):
     from dipole_rs.cli import main
 
-    _, files, truths = _terrain_tiles(tmp_path, n=20_000)
-    out = tmp_path / "oriented"
-    out.mkdir()
-    report_path = tmp_path / "report.json"
-    assert main([str(f) for f in files] + ["--out-dir", str(out), "--dask", "--no-network", "--min-confidence",
-                                           "0.99", "--json", str(report_path)]) == 0
-    import json
-
-    report = json.loads(report_path.read_text())
+    files, truths, out, report = _cli_tiles(tmp_path, "--min-confidence", "0.99")
     written = sum(len(read_point_cloud(out / f.name)) for f in files)
     total = sum(len(t) for t in truths)
     assert report["output"]["min_confidence"] == 0.99 and report["output"]["points"] == written <= total
