@@ -1,4 +1,4 @@
-"""Property test: mutated LAS/LAZ, PCD, E57, NPY and NPZ files read cleanly or raise one line.
+"""Property test: mutated LAS/LAZ, PCD, E57, NPY, NPZ and PTX files read cleanly or raise one line.
 
 As tests/test_io_fuzz.py does for PLY/XYZ: byte flips, insertions, deletions, truncations and
 header edits must end in a clean `PointCloud` or a `PointCloudFormatError` naming the file,
@@ -15,17 +15,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_io_formats import FIELDS, make_e57, make_las, organised_fields, pcd_bytes
 from test_io_fuzz import mutate, mutation
+from test_io_ptx import affine, ptx_scan, rotation_z
 
 from dipole_rs.io import PointCloud, PointCloudFormatError, read_point_cloud, write_point_cloud
 
 BASE_NAMES = ["tile.las", "tile.laz", "ascii.pcd", "binary.pcd", "compressed.pcd",
-              "organised.pcd", "site.e57", "normals.e57", "cloud.npy", "cloud.npz"]
+              "organised.pcd", "site.e57", "normals.e57", "cloud.npy", "cloud.npz", "site.ptx"]
 HEADER_EDITS = [  # (base, old, new): header fields a corrupt writer might get wrong
     ("ascii.pcd", b"POINTS 4", b"POINTS 40"), ("binary.pcd", b"WIDTH 4", b"WIDTH 400000000"),
     ("compressed.pcd", b"SIZE 4 4 4 4 1 2", b"SIZE 4 4 4 4 1 8"),
     ("binary.pcd", b"TYPE F F F F U U", b"TYPE F F F F U F"),
     ("binary.pcd", b"FIELDS x y z", b"FIELDS x x z"), ("binary.pcd", b"DATA binary", b"DATA ascii"),
     ("organised.pcd", b"HEIGHT 2", b"HEIGHT 3"),
+    ("site.ptx", b"3\n4\n", b"3\n400000000\n"), ("site.ptx", b"3\n4\n", b"3\n-4\n"),
 ]
 
 
@@ -46,6 +48,12 @@ def bases(tmp_path_factory):
     np.save(folder / "cloud.npy", np.random.default_rng(0).normal(size=(8, 6)))
     np.savez(folder / "cloud.npz", points=np.zeros((8, 3)), normals=np.ones((8, 3)),
              label=np.arange(8), transform=np.eye(4))
+    rng = np.random.default_rng(0)
+    filled = np.arange(12) % 5 != 2
+    (folder / "site.ptx").write_text(
+        ptx_scan(rng.normal(size=(12, 3)) + 3, filled, 3, 4, affine(rotation_z(30), (1.0, 2.0, 3.0)),
+                 colours=rng.integers(0, 256, (12, 3)))
+        + ptx_scan(rng.normal(size=(4, 3)) + 3, np.ones(4, bool), 2, 2, np.eye(4)))
     return {name: (folder / name).read_bytes() for name in BASE_NAMES}
 
 

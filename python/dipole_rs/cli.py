@@ -64,11 +64,11 @@ def _parser():
     )
     parser.add_argument("input", metavar="INPUT", nargs="+",
                         help="point cloud: PLY, XYZ text (x y z [nx ny nz]), LAS/LAZ, PCD, E57, "
-                             "NPY or NPZ (the content decides, then the extension); several "
+                             "PTX, NPY or NPZ (the content decides, then the extension); several "
                              "(tiles of one capture) with --out-dir")
     parser.add_argument("-o", "--output", metavar="OUTPUT",
                         help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
-                             "in INPUT's format; PLY for PLY/XYZ input); its extension "
+                             "in INPUT's format; PLY for PLY/XYZ/PTX input); its extension "
                              "(.ply .xyz/.txt/.asc .las .laz .pcd .e57 .npy .npz) picks the format")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
@@ -343,12 +343,13 @@ def main(argv=None):
 def _default_output(source):
     """``<stem>.oriented.<ext>`` beside `source`, in the format its content has.
 
-    PLY and XYZ input gives binary PLY, as before formats grew.
+    PLY and XYZ input gives binary PLY, as before formats grew; so does PTX, which has no field
+    for normals.
     """
-    from dipole_rs.io import FORMATS, detect_format
+    from dipole_rs.io import FORMATS, READ_ONLY_FORMATS, detect_format
 
     found = detect_format(source)
-    if found in ("ply", "xyz"):
+    if found in ("ply", "xyz", *READ_ONLY_FORMATS):
         suffix = ".ply"
     elif found == "las" and source.suffix.lower() in (".las", ".laz"):
         suffix = source.suffix
@@ -454,6 +455,7 @@ def _run(args, progress):
     target = Path(args.output) if args.output else _default_output(source)
     if _same_file(source, target) and not args.overwrite:
         raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
+    _check_writable_format(target, "output")
     if not target.parent.is_dir():  # fail now rather than after a long orientation
         raise CliError(f"output directory does not exist: {target.parent}")
     if args.k is not None and args.k < 3:
@@ -597,6 +599,16 @@ def _write_report(path, args, source, target, cloud, result, progress, extras=No
     text = json.dumps(report, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
     progress.message(f"wrote a report to {path}")
+
+
+def _check_writable_format(target, what, error=None):
+    """Fail before any work when `target`'s format is read only (PTX)."""
+    from dipole_rs.io import READ_ONLY_FORMATS, output_format
+
+    found = output_format(target)
+    if found in READ_ONLY_FORMATS:
+        raise (error or CliError)(f"{what} {target} would be {found.upper()}, which is read only (no field for "
+                                  "normals): name an .e57 (scans and positions kept), .ply, .las/.laz or .pcd file")
 
 
 def _check_min_confidence(args, error):

@@ -1046,6 +1046,13 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
             for p in files:
                 if os.path.realpath(out_dir / p.name) == os.path.realpath(p):
                     raise ValueError(f"out_dir {out_dir} holds the input {p.name}: the output would replace it")
+            from .io import READ_ONLY_FORMATS, output_format
+
+            read_only = [p.name for p in files if output_format(p) in READ_ONLY_FORMATS]
+            if read_only:
+                raise ValueError(f"out_dir writes each input in its format, and {read_only[0]} is "
+                                 f"{output_format(read_only[0]).upper()}, which is read only (no field for "
+                                 "normals): convert the inputs first (e.g. to E57, which keeps the scans)")
     else:
         if out_dir is not None:
             raise ValueError("out_dir is for file sources; an array source returns its normals")
@@ -1356,9 +1363,11 @@ def run_cli(args, progress, error):
     out_dir = Path(args.out_dir)
     if not out_dir.is_dir():
         raise error(f"--out-dir does not exist: {out_dir}")
-    from .cli import _check_confidence_output, _check_extras, _check_min_confidence
+    from .cli import _check_confidence_output, _check_extras, _check_min_confidence, _check_writable_format
 
     _check_min_confidence(args, error)
+    for p in inputs:  # each input is written back in its format
+        _check_writable_format(out_dir / p.name, "--out-dir output", error)
     _check_confidence_output(args, [out_dir / p.name for p in inputs])
     for p in inputs:  # --preview: a PNG, its folder there, matplotlib installed, no input or output
         _check_extras(args, p, out_dir / p.name)

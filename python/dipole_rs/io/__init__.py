@@ -1,18 +1,20 @@
-"""Read and write point clouds: PLY, XYZ, LAS/LAZ, PCD, E57, NPY/NPZ.
+"""Read and write point clouds: PLY, XYZ, LAS/LAZ, PCD, E57, NPY/NPZ; read PTX.
 
 `read_point_cloud` chooses the format by content first (``ply``, ``LASF``, a PCD header, ``ASTM-
 E57``, ``\\x93NUMPY``, a zip archive), then by extension; anything else is read as XYZ text.
 `write_point_cloud` chooses by the target's extension (PLY when it is none of the others) and,
 given ``like=`` a cloud read before, writes that file's header, fields and context back.
 
-PLY, XYZ and NPY/NPZ need NumPy only; LAS/LAZ need the ``las`` extra (laspy, lazrs), PCD the
+PLY, XYZ, PTX and NPY/NPZ need NumPy only; LAS/LAZ need the ``las`` extra (laspy, lazrs), PCD the
 ``pcd`` extra (pypcd4), E57 the ``e57`` extra (pye57): a missing one raises ImportError naming
 it. Every malformed input raises `PointCloudFormatError` (a `ValueError`) whose message names
 the file, the problem and, where it applies, the line, byte offset or point index. Writes are
 atomic: a temporary file beside the target is written, synced and renamed over it, so a failed
 or interrupted write never leaves a partial file behind.
 
-One module per format: `ply`, `xyz`, `las`, `pcd`, `e57`, `npy`.
+PTX (Leica Cyclone's terrestrial scans) is read only: it has no field for normals.
+
+One module per format: `ply`, `xyz`, `las`, `pcd`, `e57`, `npy`, `ptx`.
 """
 
 from __future__ import annotations
@@ -22,12 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import e57, las, npy, pcd, ply, xyz
+from . import e57, las, npy, pcd, ply, ptx, xyz
 from ._common import (PointCloud, PointCloudFormatError, _atomic_write, check_normals,
                       check_points, check_properties)
 
 __all__ = ["PointCloud", "PointCloudFormatError", "read_point_cloud", "write_point_cloud",
-           "FORMATS", "detect_format", "output_format"]
+           "FORMATS", "READ_ONLY_FORMATS", "detect_format", "output_format"]
 
 _CHUNK_BYTES = 1 << 24  # text is tokenised in chunks of about this many bytes
 _CHUNK_ROWS = 1 << 20  # rows per write call
@@ -35,7 +37,9 @@ _CHUNK_ROWS = 1 << 20  # rows per write call
 #: Format name -> file extensions, the first one canonical.
 FORMATS = {"ply": (".ply",), "xyz": (".xyz", ".txt", ".asc"), "las": (".las",),
            "laz": (".laz",), "pcd": (".pcd",), "e57": (".e57",), "npy": (".npy",),
-           "npz": (".npz",)}
+           "npz": (".npz",), "ptx": (".ptx",)}
+#: Formats that are read but not written (PTX has no field for normals).
+READ_ONLY_FORMATS = ("ptx",)
 _BY_EXTENSION = {ext: name for name, exts in FORMATS.items() for ext in exts}
 _MISSING_SIGNATURE = {
     "ply": "not a PLY file: missing 'ply' magic number",
@@ -62,6 +66,8 @@ def _sniff(head):
         return "npz"
     if pcd.looks_like_pcd(head):
         return "pcd"
+    if ptx.looks_like_ptx(head):
+        return "ptx"
     return None
 
 
@@ -75,8 +81,9 @@ def detect_format(path):
     Returns
     -------
     str
-        ``"ply"``, ``"xyz"``, ``"las"`` (LAS and LAZ alike), ``"pcd"``, ``"e57"``, ``"npy"`` or
-        ``"npz"``: the content's signature when it has one, else the extension's format.
+        ``"ply"``, ``"xyz"``, ``"las"`` (LAS and LAZ alike), ``"pcd"``, ``"e57"``, ``"npy"``,
+        ``"npz"`` or ``"ptx"``: the content's signature when it has one (a PTX scan header for
+        PTX), else the extension's format.
     """
     path = Path(os.fspath(path))
     with open(path, "rb") as f:
@@ -89,10 +96,10 @@ def detect_format(path):
 
 
 def read_point_cloud(path):
-    """Read a point cloud: PLY, XYZ, LAS/LAZ, PCD, E57, NPY or NPZ.
+    """Read a point cloud: PLY, XYZ, LAS/LAZ, PCD, E57, NPY, NPZ or PTX.
 
     The content's signature decides (``ply``, ``LASF``, a PCD header, ``ASTM-E57``,
-    ``\\x93NUMPY``, a zip archive for NPZ); without one, a binary format's extension is an
+    ``\\x93NUMPY``, a zip archive for NPZ, a PTX scan header); without one, a binary format's extension is an
     error naming the missing signature and anything else is read as XYZ text.
 
     Parameters
@@ -104,8 +111,8 @@ def read_point_cloud(path):
     PointCloud
         ``points`` is (n, 3) float64 in file order; ``properties`` maps every other per-point
         attribute to its (n,) array; ``viewpoint``, ``viewpoints`` and ``up`` carry the
-        capture's context where the format has one (PCD VIEWPOINT, E57 scan poses, +z for
-        LAS); ``meta`` what writing the same file type back needs.
+        capture's context where the format has one (PCD VIEWPOINT, E57 scan poses and PTX
+        scanner positions, +z for LAS); ``meta`` what writing the same file type back needs.
 
     Raises
     ------
@@ -125,7 +132,10 @@ def read_point_cloud(path):
             expected = _BY_EXTENSION.get(path.suffix.lower())
             if expected in _MISSING_SIGNATURE:
                 raise PointCloudFormatError(path, _MISSING_SIGNATURE[expected], line=1)
-            found = "xyz"
+            if expected == "ptx":  # a PTX file whose first header is malformed: said as PTX
+                found = "ptx"
+            else:
+                found = "xyz"
         if found in ("ply", "xyz"):
             try:
                 if found == "ply":
@@ -137,7 +147,7 @@ def read_point_cloud(path):
                 raise PointCloudFormatError(path, f"malformed file ({type(e).__name__}: {e})") \
                     from e
     readers = {"las": las.read, "pcd": pcd.read, "e57": e57.read, "npy": npy.read_npy,
-               "npz": npy.read_npz}
+               "npz": npy.read_npz, "ptx": ptx.read}
     return readers[found](path)
 
 
@@ -214,6 +224,9 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
         format = output_format(path)
     elif format not in FORMATS:
         raise ValueError(f"unknown format {format!r} (expected one of {', '.join(FORMATS)})")
+    if format in READ_ONLY_FORMATS:
+        raise ValueError(f"{format.upper()} is read only (it has no field for normals): write E57 to keep "
+                         "the scans and their positions, or PLY, LAS/LAZ, PCD, XYZ, NPY/NPZ")
     if format in ("ply", "xyz"):
         columns = ply.columns(points, normals, properties, coord_dtype)
         if format == "xyz":

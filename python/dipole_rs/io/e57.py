@@ -161,6 +161,16 @@ def _scans_to_write(points, properties, like):
         index = np.asarray(index)
         return [(np.flatnonzero(index == i), s["rotation"], s["translation"], s["name"])
                 for i, s in enumerate(scans)]
+    if like is not None and like.viewpoints is not None and len(like.viewpoints) == n and n:
+        # Per-point sensor positions (a multi-scan PTX, a merged cloud): one scan per position,
+        # in file order of first appearance, at that position (the points are in the global
+        # frame, so the rotation is the identity).
+        positions, first, station = np.unique(np.asarray(like.viewpoints, dtype=np.float64), axis=0,
+                                              return_index=True, return_inverse=True)
+        order = np.argsort(first)
+        station = station.reshape(-1)
+        return [(np.flatnonzero(station == s), np.array([1.0, 0.0, 0.0, 0.0]), positions[s], f"scan {i}")
+                for i, s in enumerate(order)]
     # One scan; a cloud with a single sensor position keeps it as the scan's origin.
     origin = np.zeros(3)
     if like is not None and like.viewpoint is not None:
@@ -198,8 +208,9 @@ def writer(points, normals, properties, like):
         properties have no E57 field and are left out.
     like : PointCloud or None
         A cloud read from E57 with as many points (and its ``scan_index``): each scan is
-        written back with its name and pose. Otherwise one scan, at `like`'s viewpoint if it
-        has one.
+        written back with its name and pose. Else, where `like` has per-point ``viewpoints``
+        (several scanner positions, as a multi-scan PTX file), one scan per position, at it.
+        Otherwise one scan, at `like`'s viewpoint if it has one.
     """
     pye57 = require("pye57", "e57", "writing E57")
     libe57 = pye57.libe57

@@ -1,0 +1,196 @@
+"""Tests of reading PTX (Leica Cyclone's terrestrial scans) and of orienting a PTX scan."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dipole_rs import captures, cli
+from dipole_rs.io import PointCloudFormatError, detect_format, read_point_cloud, write_point_cloud
+
+
+def rotation_z(degrees):
+    t = np.radians(degrees)
+    return np.array([[np.cos(t), -np.sin(t), 0.0], [np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 1.0]])
+
+
+def ptx_scan(local, filled, columns, rows, matrix, *, colours=None, position=None, transposed=False):
+    """One scan's PTX text built by hand: `local` (columns * rows, 3) in grid order (column by
+    column), `filled` which cells have a return (the others are written 0 0 0), `matrix` (4, 4)
+    in the row-vector convention (written transposed with ``transposed=True``)."""
+    position = matrix[3, :3] if position is None else position
+    written = matrix.T if transposed else matrix
+    lines = [str(columns), str(rows), " ".join(f"{v:.17g}" for v in position)]
+    lines += [" ".join(f"{v:.17g}" for v in axis) for axis in matrix[:3, :3]]
+    lines += [" ".join(f"{v:.17g}" for v in row) for row in written]
+    for i in range(columns * rows):
+        xyz = local[i] if filled[i] else (0.0, 0.0, 0.0)
+        values = [f"{v:.17g}" for v in xyz] + [f"{0.25 + i / (4 * columns * rows):.6f}" if filled[i] else "0.5"]
+        if colours is not None:
+            values += [str(c) for c in colours[i]]
+        lines.append(" ".join(values))
+    return "\n".join(lines) + "\n"
+
+
+def affine(rotation, translation):
+    matrix = np.eye(4)
+    matrix[:3, :3], matrix[3, :3] = rotation, translation
+    return matrix
+
+
+def two_scans(tmp_path, transposed=False):
+    rng = np.random.default_rng(0)
+    first = rng.normal(size=(12, 3)) + 3
+    filled_first = np.ones(12, bool)
+    filled_first[[2, 7]] = False
+    second = rng.normal(size=(6, 3)) + 3
+    filled_second = np.ones(6, bool)
+    m1 = affine(rotation_z(90).T, (10.0, 20.0, 1.5))
+    m2 = affine(np.eye(3), (-4.0, 0.0, 2.0))
+    text = ptx_scan(first, filled_first, 3, 4, m1, transposed=transposed)
+    text += ptx_scan(second, filled_second, 2, 3, m2, transposed=transposed)
+    path = tmp_path / "site.ptx"
+    path.write_text(text)
+    return path, (first, filled_first, m1), (second, filled_second, m2)
+
+
+@pytest.mark.parametrize("transposed", [False, True])
+def test_every_scan_transformed_with_its_scanner_as_viewpoint(tmp_path, transposed):
+    path, (first, filled_first, m1), (second, filled_second, m2) = two_scans(tmp_path, transposed)
+    cloud = read_point_cloud(path)
+    assert cloud.format == "ptx" and len(cloud) == 10 + 6
+    expected = np.vstack([first[filled_first] @ m1[:3, :3] + m1[3, :3], second @ m2[:3, :3] + m2[3, :3]])
+    np.testing.assert_allclose(cloud.points, expected, atol=1e-12)
+    # rotated 90 degrees about z: local +x is global +y
+    np.testing.assert_allclose(cloud.points[0] - m1[3, :3], [-first[0, 1], first[0, 0], first[0, 2]], atol=1e-12)
+    assert cloud.viewpoint is None
+    np.testing.assert_array_equal(cloud.viewpoints[:10], np.tile([10, 20, 1.5], (10, 1)))
+    np.testing.assert_array_equal(cloud.viewpoints[10:], np.tile([-4, 0, 2], (6, 1)))
+    np.testing.assert_array_equal(cloud.properties["scan_index"], [0] * 10 + [1] * 6)
+    cells = np.flatnonzero(filled_first)
+    np.testing.assert_array_equal(cloud.properties["row"][:10], cells % 4)  # 4 rows, column by column
+    np.testing.assert_array_equal(cloud.properties["column"][:10], cells // 4)
+    assert cloud.properties["intensity"].dtype == np.float32
+    np.testing.assert_allclose(cloud.properties["intensity"][:2], [0.25, 0.25 + 1 / 48], atol=1e-6)
+    assert "red" not in cloud.properties
+    scans = cloud.meta["ptx"]["scans"]
+    assert [(s["columns"], s["rows"], s["points"]) for s in scans] == [(3, 4, 10), (2, 3, 6)]
+
+
+def test_one_scan_with_colour_and_a_sniffed_name(tmp_path):
+    rng = np.random.default_rng(1)
+    local = rng.normal(size=(6, 3)) + 2
+    colours = rng.integers(0, 256, (6, 3))
+    path = tmp_path / "scan.txt"  # a text name: the header tells it is PTX
+    path.write_text(ptx_scan(local, np.ones(6, bool), 2, 3, np.eye(4), colours=colours))
+    assert detect_format(path) == "ptx"
+    cloud = read_point_cloud(path)
+    np.testing.assert_array_equal(cloud.viewpoint, [0, 0, 0])
+    assert cloud.viewpoints is None and "scan_index" not in cloud.properties
+    for k, name in enumerate(("red", "green", "blue")):
+        assert cloud.properties[name].dtype == np.uint8
+        np.testing.assert_array_equal(cloud.properties[name], colours[:, k])
+    floats = tmp_path / "floats.ptx"  # colour as 0-1 floats, as some exporters write it
+    floats.write_text(ptx_scan(local, np.ones(6, bool), 2, 3, np.eye(4), colours=np.round(colours / 255, 4)))
+    np.testing.assert_array_equal(read_point_cloud(floats).properties["red"], colours[:, 0])
+
+
+def test_crlf_lines_and_a_trailing_blank_line(tmp_path):
+    local = np.random.default_rng(2).normal(size=(4, 3)) + 2
+    text = ptx_scan(local, np.ones(4, bool), 2, 2, np.eye(4))
+    path = tmp_path / "dos.ptx"
+    path.write_bytes((text + "\n").replace("\n", "\r\n").encode())
+    np.testing.assert_allclose(read_point_cloud(path).points, local, atol=1e-12)
+
+
+@pytest.mark.parametrize("mutate, message, line", [
+    (lambda lines: lines[:13], "4 point lines expected, the file ends after 3", 13),
+    (lambda lines: ["x"] + lines[1:], "positive number of columns or rows", 1),
+    (lambda lines: lines[:3] + ["1 0"] + lines[4:], "4 lines of 3 numbers", 1),
+    (lambda lines: lines[:9] + ["1 2 3 2"] + lines[10:], "not affine", 7),
+    (lambda lines: lines[:11] + ["1 2 3"] + lines[12:], "expected 4 values on every point line", 12),
+    (lambda lines: lines[:12] + ["1 2 three 0.5"] + lines[13:], "not a number", 13),
+])
+def test_malformed_files_name_the_line(tmp_path, mutate, message, line):
+    local = np.random.default_rng(3).normal(size=(4, 3)) + 2
+    lines = ptx_scan(local, np.ones(4, bool), 2, 2, np.eye(4)).splitlines()
+    path = tmp_path / "bad.ptx"
+    path.write_text("\n".join(mutate(lines)) + "\n")
+    with pytest.raises(PointCloudFormatError, match=message) as error:
+        read_point_cloud(path)
+    assert error.value.line == line
+
+
+def test_ptx_is_read_only(tmp_path):
+    target = tmp_path / "out.ptx"
+    with pytest.raises(ValueError, match="PTX is read only"):
+        write_point_cloud(target, np.zeros((3, 3)), None)
+    assert not target.exists()
+
+
+def test_a_multi_scan_ptx_is_written_as_e57_one_scan_per_position(tmp_path):
+    path, _, _ = two_scans(tmp_path)
+    cloud = read_point_cloud(path)
+    target = tmp_path / "site.e57"
+    write_point_cloud(target, cloud.points, np.tile([0.0, 0.0, 1.0], (len(cloud), 1)), cloud.properties, like=cloud)
+    back = read_point_cloud(target)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-12)
+    np.testing.assert_array_equal(back.viewpoints, cloud.viewpoints)
+    np.testing.assert_array_equal(back.properties["row"], cloud.properties["row"])
+    assert len(back.meta["e57"]["scans"]) == 2
+
+
+@pytest.fixture(scope="module")
+def room_ptx(tmp_path_factory):
+    """A room scanned from inside, written as a PTX scan in the scanner's coordinates with a
+    registration (a turn about z and a shift), and the true normals in the global frame."""
+    scene = captures.room_scene(seed=1)
+    station = np.array([2.0, 1.5, 1.4])
+    scan = captures.terrestrial_scan(scene, station, step_deg=1.0)
+    rows, columns = int(scan.pixel[:, 0].max()) + 1, 360
+    local = np.zeros((columns * rows, 3))
+    cell = scan.pixel[:, 1] * rows + scan.pixel[:, 0]  # column by column
+    local[cell] = scan.points
+    filled = np.zeros(columns * rows, bool)
+    filled[cell] = True
+    matrix = affine(rotation_z(30).T, (100.0, 200.0, 10.0))
+    path = tmp_path_factory.mktemp("ptx") / "room.ptx"
+    path.write_text(ptx_scan(local, filled, columns, rows, matrix))
+    order = np.argsort(cell)  # the file's order
+    return path, scan.normals[order] @ matrix[:3, :3], matrix[3, :3]
+
+
+def facing(cloud, truth, viewpoint):
+    rays = viewpoint - cloud.points
+    agree = np.einsum("ij,ij->i", cloud.normals, truth) > 0
+    seen = np.abs(np.einsum("ij,ij->i", truth, rays / np.linalg.norm(rays, axis=1, keepdims=True))) > 0.35
+    return float(agree[seen].mean())
+
+
+def test_the_cli_orients_a_ptx_scan_towards_its_scanner(room_ptx, tmp_path, capsys):
+    path, truth, scanner = room_ptx
+    out = tmp_path / "room.oriented.ply"
+    assert cli.main([str(path), "--no-network", "-o", str(out)]) == 0
+    assert "viewpoint (100, 200, 10) from the file's scan origin" in capsys.readouterr().err
+    assert facing(read_point_cloud(out), truth, scanner) >= 0.99
+    # Without the file's scanner position the closed room comes out inside out.
+    assert cli.main([str(path), "--no-network", "--no-hints", "-o", str(out), "-q"]) == 0
+    assert facing(read_point_cloud(out), truth, scanner) <= 0.05
+    # The default output is PLY beside it (PTX cannot hold normals); .ptx is refused up front.
+    assert cli.main([str(path), "--no-network", "-q"]) == 0
+    assert read_point_cloud(path.with_name("room.oriented.ply")).format.startswith("ply")
+    assert cli.main([str(path), "-o", str(tmp_path / "x.ptx")]) == 2
+    assert "read only" in capsys.readouterr().err and not (tmp_path / "x.ptx").exists()
+
+
+def test_tiles_of_ptx_cannot_be_written_back_as_ptx(tmp_path, capsys):
+    pytest.importorskip("dask.distributed")
+    from dipole_rs import distributed
+
+    path, _, _ = two_scans(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(ValueError, match="site.ptx is PTX, which is read only"):
+        distributed.orient_tiled([path], out_dir=out)
+    assert cli.main([str(path), "--out-dir", str(out)]) == 2
+    assert "read only" in capsys.readouterr().err and not any(out.iterdir())
