@@ -200,7 +200,7 @@ def test_cli_tiles_to_out_dir(tmp_path, capsys):
     assert report["version"] == dipole_rs.__version__ and report["model_version"]
     assert report["inputs"] == [str(f) for f in files]
     assert report["output"] == {"out_dir": str(out), "confidence_property": None, "min_confidence": None,
-                                "points": sum(len(t) for t in truths)}
+                                "points": sum(len(t) for t in truths), "out_format": None}
     assert report["hints"] == {"up": [0.0, 0.0, 1.0]} and report["options"]["network"] is False
     tiled = report["tiled"]
     total = sum(len(t) for t in truths)
@@ -306,6 +306,19 @@ def test_bad_inputs(client, tmp_path):
     write_las(tmp_path / "a.las", points)
     with pytest.raises(ValueError, match="would replace it"):
         D.orient_tiled([tmp_path / "a.las"], client=client, out_dir=tmp_path)
+    with pytest.raises(ValueError, match="would replace it"):  # a.las written as .LAS is a.las
+        D.orient_tiled([tmp_path / "a.las"], client=client, out_dir=tmp_path, out_format=".LAS")
+    with pytest.raises(ValueError, match="out_format is for files written to out_dir"):
+        D.orient_tiled([tmp_path / "a.las"], client=client, out_format="e57")
+    with pytest.raises(ValueError, match="out_format must be one of ply, xyz, las"):
+        D.orient_tiled([tmp_path / "a.las"], client=client, out_dir=tmp_path, out_format="ptx")
+    with pytest.raises(TypeError, match="out_format must be a format name"):
+        D.orient_tiled([tmp_path / "a.las"], client=client, out_dir=tmp_path, out_format=3)
+    (tmp_path / "twin").mkdir()
+    write_las(tmp_path / "twin" / "a.laz", points)
+    with pytest.raises(ValueError, match="same output name"):
+        D.orient_tiled([tmp_path / "a.las", tmp_path / "twin" / "a.laz"], client=client,
+                       out_dir=tmp_path / "twin", out_format="ply")
 
 
 def test_missing_dask_names_the_extra(monkeypatch):

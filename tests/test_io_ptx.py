@@ -194,3 +194,40 @@ def test_tiles_of_ptx_cannot_be_written_back_as_ptx(tmp_path, capsys):
         distributed.orient_tiled([path], out_dir=out)
     assert cli.main([str(path), "--out-dir", str(out)]) == 2
     assert "read only" in capsys.readouterr().err and not any(out.iterdir())
+
+
+def test_ptx_tiles_are_written_in_the_out_format(tmp_path, capsys):
+    pytest.importorskip("dask.distributed")
+    import json
+
+    path, _, _ = two_scans(tmp_path)
+    big = tmp_path / "stations"
+    big.mkdir()
+    # Two stations of the room as two PTX files, oriented as tiles of one cloud, written as E57.
+    scene = captures.room_scene(seed=2)
+    for name, station in (("a.ptx", (-1.5, -1.0, 1.4)), ("b.ptx", (1.8, 1.2, 1.2))):
+        scan = captures.terrestrial_scan(scene, np.array(station), step_deg=2.0)
+        rows = int(scan.pixel[:, 0].max()) + 1
+        local = np.zeros((180 * rows, 3))
+        cell = scan.pixel[:, 1] * rows + scan.pixel[:, 0]
+        local[cell] = scan.points
+        filled = np.zeros(len(local), bool)
+        filled[cell] = True
+        (big / name).write_text(ptx_scan(local, filled, 180, rows, affine(np.eye(3), station)))
+    out = tmp_path / "oriented"
+    out.mkdir()
+    report = tmp_path / "report.json"
+    assert cli.main([str(big / "a.ptx"), str(big / "b.ptx"), "--out-dir", str(out), "--dask", "--no-network",
+                     "--out-format", "e57", "--json", str(report), "-q"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["a.e57", "b.e57"]
+    assert json.loads(report.read_text())["output"]["out_format"] == "e57"
+    for name in ("a", "b"):
+        source, written = read_point_cloud(big / f"{name}.ptx"), read_point_cloud(out / f"{name}.e57")
+        np.testing.assert_allclose(written.points, source.points, atol=1e-9)
+        np.testing.assert_array_equal(written.viewpoint, source.viewpoint)
+        rays = source.viewpoint - written.points
+        assert np.mean(np.einsum("ij,ij->i", written.normals, rays) > 0) >= 0.98
+    assert cli.main([str(path), "--out-dir", str(out), "--out-format", "ptx"]) == 2
+    assert "--out-format: out_format must be one of" in capsys.readouterr().err
+    assert cli.main([str(path), "--out-format", "e57"]) == 2
+    assert "--out-format is for --out-dir" in capsys.readouterr().err

@@ -123,6 +123,10 @@ def _parser():
     parser.add_argument("--out-dir", metavar="DIR",
                         help="orient all INPUTs as tiles of one cloud on Dask (needs "
                              "dipole-rs[dask]) and write one oriented file per input into DIR")
+    parser.add_argument("--out-format", metavar="FMT",
+                        help="with --out-dir: write every output as FMT (e57, laz, las, ply, pcd, xyz, npy, "
+                             "npz), named <input stem>.<ext>, instead of in each input's format (PTX "
+                             "inputs need it: PTX has no field for normals)")
     parser.add_argument("--dask", metavar="ADDRESS", nargs="?", const="local",
                         help="with --out-dir: the Dask scheduler to run on (default, or no "
                              "ADDRESS: a local cluster on this machine)")
@@ -455,6 +459,8 @@ def _run(args, progress):
     target = Path(args.output) if args.output else _default_output(source)
     if _same_file(source, target) and not args.overwrite:
         raise CliError(f"output {target} is the input file; pass --overwrite to replace it")
+    if args.out_format is not None:
+        raise CliError("--out-format is for --out-dir (tiled orientation); name the output with -o")
     _check_writable_format(target, "output")
     if not target.parent.is_dir():  # fail now rather than after a long orientation
         raise CliError(f"output directory does not exist: {target.parent}")

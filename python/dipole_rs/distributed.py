@@ -941,7 +941,7 @@ def _is_file_source(source):
 
 def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None, progress=None,
                  confidence=False, return_report=False, file_viewpoints=True, min_confidence=None,
-                 **orient_options):
+                 out_format=None, **orient_options):
     """Orient a cloud tile by tile on Dask workers, with globally consistent signs.
 
     Parameters
@@ -985,6 +985,10 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         sign is below this (`dipole_rs.io.PointCloud.select`: LAS keeps its header, an organised
         PCD frame its size, the points left out becoming NaN pixels; E57 its scans and poses).
         The report's ``points_written`` counts those kept.
+    out_format : str, optional
+        With `out_dir`: write every output as this format (a key of `dipole_rs.io.FORMATS`:
+        ``"e57"``, ``"laz"``, ``"ply"`` ...), named ``<input stem>.<its extension>``, instead of
+        each input's own format (which a read-only input, PTX, cannot be written back as).
     **orient_options
         Passed to `orient_detailed` for every tile: ``viewpoint`` (one position), ``up``,
         ``network``, ``k``, ``method``, ``grid``, ``patch_size``, ``min_patch_size``,
@@ -1032,6 +1036,9 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         if out_dir is None:
             raise ValueError("min_confidence is for files written to out_dir; without it, pass "
                              "confidence=True and select the points yourself")
+    out_format = _out_format(out_format)
+    if out_format is not None and out_dir is None:
+        raise ValueError("out_format is for files written to out_dir")
     files = None
     array = None
     if _is_file_source(source):
@@ -1040,19 +1047,19 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
             out_dir = Path(out_dir)
             if not out_dir.is_dir():
                 raise FileNotFoundError(f"output directory does not exist: {out_dir}")
-            names = [p.name for p in files]
+            names = [output_name(p, out_format) for p in files]
             if len(set(names)) != len(names):
-                raise ValueError("two input files have the same name; their outputs would collide in out_dir")
-            for p in files:
-                if os.path.realpath(out_dir / p.name) == os.path.realpath(p):
+                raise ValueError("two input files have the same output name; their outputs would collide in out_dir")
+            for p, name in zip(files, names):
+                if os.path.realpath(out_dir / name) == os.path.realpath(p):
                     raise ValueError(f"out_dir {out_dir} holds the input {p.name}: the output would replace it")
             from .io import READ_ONLY_FORMATS, output_format
 
-            read_only = [p.name for p in files if output_format(p) in READ_ONLY_FORMATS]
+            read_only = [name for name in names if output_format(name) in READ_ONLY_FORMATS]
             if read_only:
                 raise ValueError(f"out_dir writes each input in its format, and {read_only[0]} is "
                                  f"{output_format(read_only[0]).upper()}, which is read only (no field for "
-                                 "normals): convert the inputs first (e.g. to E57, which keeps the scans)")
+                                 "normals): pass out_format (e.g. \"e57\", which keeps the scans)")
     else:
         if out_dir is not None:
             raise ValueError("out_dir is for file sources; an array source returns its normals")
@@ -1071,7 +1078,7 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         raise TypeError(f"client must be a dask.distributed.Client, a scheduler address or None, got {type(client).__name__}")
     try:
         return _run(client, array, files, tile_size, halo, out_dir, progress, bool(confidence), return_report,
-                    orient_options, start, bool(file_viewpoints), min_confidence)
+                    orient_options, start, bool(file_viewpoints), min_confidence, out_format)
     finally:
         if own_cluster is not None:
             client.close()
@@ -1087,8 +1094,32 @@ def _report_progress(progress, stage, done, total, points_done, points_total, st
                            points_done / max(now - stage_start, 1e-9)))
 
 
+def _out_format(value):
+    """`orient_tiled`'s ``out_format``: None, or a writable key of `dipole_rs.io.FORMATS`."""
+    if value is None:
+        return None
+    from .io import FORMATS, READ_ONLY_FORMATS
+
+    if not isinstance(value, str):
+        raise TypeError(f"out_format must be a format name such as 'e57', got {value!r:.40}")
+    name = value.lower().lstrip(".")
+    writable = [f for f in FORMATS if f not in READ_ONLY_FORMATS]
+    if name not in writable:
+        raise ValueError(f"out_format must be one of {', '.join(writable)}; got {value!r}")
+    return name
+
+
+def output_name(path, out_format=None):
+    """The file name `orient_tiled` writes for the input `path` in its out_dir: the same name,
+    or ``<stem>.<out_format's extension>``."""
+    from .io import FORMATS
+
+    path = Path(path)
+    return path.name if out_format is None else path.stem + FORMATS[out_format][0]
+
+
 def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
-         file_viewpoints, min_confidence=None):
+         file_viewpoints, min_confidence=None, out_format=None):
     if out_dir is None:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
                        options, start, None, file_viewpoints)
@@ -1098,13 +1129,13 @@ def _run(client, array, files, tile_size, halo, out_dir, progress, confidence, r
     scratch = tempfile.mkdtemp(prefix=".dipole-rs-tiles-", dir=out_dir)
     try:
         return _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report,
-                       options, start, scratch, file_viewpoints, min_confidence)
+                       options, start, scratch, file_viewpoints, min_confidence, out_format)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
 
 def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence, return_report, options, start,
-            scratch, file_viewpoints, min_confidence=None):
+            scratch, file_viewpoints, min_confidence=None, out_format=None):
     distributed = _dask()
     # The tiles compute confidences where they are returned, written or filtered by.
     tile_confidence = confidence or min_confidence is not None
@@ -1252,7 +1283,7 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
         writes = []
         for part in parts:
             mine = [(t.index, payloads[t.index]) for t in tiles if t.part == part.index]
-            writes.append(client.submit(_write_file, part, str(out_dir / Path(part.path).name), mine, signs,
+            writes.append(client.submit(_write_file, part, str(out_dir / output_name(part.path, out_format)), mine, signs,
                                         CONFIDENCE_PROPERTY if confidence else None, scratch, min_confidence,
                                         pure=False))
         written = kept = 0
@@ -1366,11 +1397,16 @@ def run_cli(args, progress, error):
     from .cli import _check_confidence_output, _check_extras, _check_min_confidence, _check_writable_format
 
     _check_min_confidence(args, error)
-    for p in inputs:  # each input is written back in its format
-        _check_writable_format(out_dir / p.name, "--out-dir output", error)
-    _check_confidence_output(args, [out_dir / p.name for p in inputs])
-    for p in inputs:  # --preview: a PNG, its folder there, matplotlib installed, no input or output
-        _check_extras(args, p, out_dir / p.name)
+    try:
+        out_format = _out_format(args.out_format)
+    except ValueError as exc:
+        raise error(f"--out-format: {exc}") from None
+    targets = [out_dir / output_name(p, out_format) for p in inputs]
+    for target in targets:  # without --out-format, each input is written back in its format
+        _check_writable_format(target, "--out-dir output", error)
+    _check_confidence_output(args, targets)
+    for p, target in zip(inputs, targets):  # --preview: a PNG, its folder there, matplotlib installed, no input or output
+        _check_extras(args, p, target)
     options = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,
                "turn_normals": not args.keep_directions, "method": args.normals}
     if args.k is not None:
@@ -1396,7 +1432,8 @@ def run_cli(args, progress, error):
                      f"{'a local Dask cluster' if client is None else client}")
     _, report = orient_tiled(inputs, client=client, out_dir=out_dir, confidence=bool(args.confidence),
                              progress=lambda info: progress.message(info.line()), return_report=True,
-                             file_viewpoints=not args.no_hints, min_confidence=args.min_confidence, **options)
+                             file_viewpoints=not args.no_hints, min_confidence=args.min_confidence,
+                             out_format=out_format, **options)
     if report.get("file_viewpoints"):
         progress.message("hint: per-point viewpoints from the files' scan positions (--no-hints ignores them)")
     elif report.get("file_viewpoints_ignored"):
@@ -1422,7 +1459,7 @@ def run_cli(args, progress, error):
                                                  f"{report['points']:,} points")
     if args.json is not None:
         _write_cli_report(Path(args.json), inputs, out_dir, options, bool(args.confidence), report, preview,
-                          min_confidence=args.min_confidence)
+                          min_confidence=args.min_confidence, out_format=out_format)
         progress.message(f"wrote a report to {args.json}")
     return 0
 
@@ -1432,7 +1469,8 @@ CLI_REPORT = ("points", "tiles", "tile_size", "halo", "spacing", "edges", "edge_
               "core_points", "halo_points", "tile_seconds", "worker_peak_rss", "timings", "points_per_second")
 
 
-def _write_cli_report(path, inputs, out_dir, options, confidence, report, preview=None, min_confidence=None):
+def _write_cli_report(path, inputs, out_dir, options, confidence, report, preview=None, min_confidence=None,
+                      out_format=None):
     """The tiled CLI's --json report, written atomically: version, inputs, options, hints (given
     and implied by the global sample) and `orient_tiled`'s report."""
     import json
@@ -1451,7 +1489,8 @@ def _write_cli_report(path, inputs, out_dir, options, confidence, report, previe
         "model_version": model_version(),
         "inputs": [str(p) for p in inputs],
         "output": {"out_dir": str(out_dir), "confidence_property": CONFIDENCE_PROPERTY if confidence else None,
-                   "min_confidence": min_confidence, "points": report.get("points_written")},
+                   "min_confidence": min_confidence, "points": report.get("points_written"),
+                   "out_format": out_format},
         "options": {name: plain(value) for name, value in options.items() if name not in ("viewpoint", "up")},
         "hints": {name: plain(options[name]) for name in ("viewpoint", "up") if options.get(name) is not None},
         "implied_hint": sample.get("stats", {}).get("implied_hint"),
