@@ -1,4 +1,4 @@
-"""Property test: mutated LAS/LAZ, PCD, E57, NPY, NPZ and PTX files read cleanly or raise one line.
+"""Property test: mutated LAS/LAZ, PCD, E57, NPY, NPZ, PTX and PTS files read cleanly or raise one line.
 
 As tests/test_io_fuzz.py does for PLY/XYZ: byte flips, insertions, deletions, truncations and
 header edits must end in a clean `PointCloud` or a `PointCloudFormatError` naming the file,
@@ -15,12 +15,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_io_formats import FIELDS, make_e57, make_las, organised_fields, pcd_bytes
 from test_io_fuzz import mutate, mutation
+from test_io_pts import pts_block
 from test_io_ptx import affine, ptx_scan, rotation_z
 
 from dipole_rs.io import PointCloud, PointCloudFormatError, read_point_cloud, write_point_cloud
 
 BASE_NAMES = ["tile.las", "tile.laz", "ascii.pcd", "binary.pcd", "compressed.pcd",
-              "organised.pcd", "site.e57", "normals.e57", "cloud.npy", "cloud.npz", "site.ptx"]
+              "organised.pcd", "site.e57", "normals.e57", "cloud.npy", "cloud.npz", "site.ptx",
+              "scan.pts"]
 HEADER_EDITS = [  # (base, old, new): header fields a corrupt writer might get wrong
     ("ascii.pcd", b"POINTS 4", b"POINTS 40"), ("binary.pcd", b"WIDTH 4", b"WIDTH 400000000"),
     ("compressed.pcd", b"SIZE 4 4 4 4 1 2", b"SIZE 4 4 4 4 1 8"),
@@ -54,6 +56,8 @@ def bases(tmp_path_factory):
         ptx_scan(rng.normal(size=(12, 3)) + 3, filled, 3, 4, affine(rotation_z(30), (1.0, 2.0, 3.0)),
                  colours=rng.integers(0, 256, (12, 3)))
         + ptx_scan(rng.normal(size=(4, 3)) + 3, np.ones(4, bool), 2, 2, np.eye(4)))
+    (folder / "scan.pts").write_text(pts_block(np.c_[rng.normal(size=(10, 3)), rng.integers(-2048, 2048, 10),
+                                                     rng.integers(0, 256, (10, 3))]) + pts_block(np.c_[rng.normal(size=(3, 4)), rng.integers(0, 256, (3, 3))]))
     return {name: (folder / name).read_bytes() for name in BASE_NAMES}
 
 

@@ -64,11 +64,11 @@ def _parser():
     )
     parser.add_argument("input", metavar="INPUT", nargs="+",
                         help="point cloud: PLY, XYZ text (x y z [nx ny nz]), LAS/LAZ, PCD, E57, "
-                             "PTX, NPY or NPZ (the content decides, then the extension); several "
+                             "PTX, PTS, NPY or NPZ (the content decides, then the extension); several "
                              "(tiles of one capture) with --out-dir")
     parser.add_argument("-o", "--output", metavar="OUTPUT",
                         help="output file (default: <input stem>.oriented.<ext> beside INPUT, "
-                             "in INPUT's format; PLY for PLY/XYZ/PTX input); its extension "
+                             "in INPUT's format; PLY for PLY/XYZ/PTX/PTS input); its extension "
                              "(.ply .xyz/.txt/.asc .las .laz .pcd .e57 .npy .npz) picks the format")
     parser.add_argument("--overwrite", action="store_true",
                         help="allow OUTPUT to be INPUT itself (replaced atomically)")
@@ -126,7 +126,7 @@ def _parser():
     parser.add_argument("--out-format", metavar="FMT",
                         help="with --out-dir: write every output as FMT (e57, laz, las, ply, pcd, xyz, npy, "
                              "npz), named <input stem>.<ext>, instead of in each input's format (PTX "
-                             "inputs need it: PTX has no field for normals)")
+                             "and PTS inputs need it: they have no field for normals)")
     parser.add_argument("--dask", metavar="ADDRESS", nargs="?", const="local",
                         help="with --out-dir: the Dask scheduler to run on (default, or no "
                              "ADDRESS: a local cluster on this machine)")
@@ -347,8 +347,8 @@ def main(argv=None):
 def _default_output(source):
     """``<stem>.oriented.<ext>`` beside `source`, in the format its content has.
 
-    PLY and XYZ input gives binary PLY, as before formats grew; so does PTX, which has no field
-    for normals.
+    PLY and XYZ input gives binary PLY, as before formats grew; so do PTX and PTS, which have
+    no field for normals.
     """
     from dipole_rs.io import FORMATS, READ_ONLY_FORMATS, detect_format
 

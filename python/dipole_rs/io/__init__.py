@@ -1,20 +1,21 @@
-"""Read and write point clouds: PLY, XYZ, LAS/LAZ, PCD, E57, NPY/NPZ; read PTX.
+"""Read and write point clouds: PLY, XYZ, LAS/LAZ, PCD, E57, NPY/NPZ; read PTX and PTS.
 
 `read_point_cloud` chooses the format by content first (``ply``, ``LASF``, a PCD header, ``ASTM-
 E57``, ``\\x93NUMPY``, a zip archive), then by extension; anything else is read as XYZ text.
 `write_point_cloud` chooses by the target's extension (PLY when it is none of the others) and,
 given ``like=`` a cloud read before, writes that file's header, fields and context back.
 
-PLY, XYZ, PTX and NPY/NPZ need NumPy only; LAS/LAZ need the ``las`` extra (laspy, lazrs), PCD the
+PLY, XYZ, PTX, PTS and NPY/NPZ need NumPy only; LAS/LAZ need the ``las`` extra (laspy, lazrs), PCD the
 ``pcd`` extra (pypcd4), E57 the ``e57`` extra (pye57): a missing one raises ImportError naming
 it. Every malformed input raises `PointCloudFormatError` (a `ValueError`) whose message names
 the file, the problem and, where it applies, the line, byte offset or point index. Writes are
 atomic: a temporary file beside the target is written, synced and renamed over it, so a failed
 or interrupted write never leaves a partial file behind.
 
-PTX (Leica Cyclone's terrestrial scans) is read only: it has no field for normals.
+PTX and PTS (Leica Cyclone's terrestrial scan exports) are read only: they have no field for
+normals.
 
-One module per format: `ply`, `xyz`, `las`, `pcd`, `e57`, `npy`, `ptx`.
+One module per format: `ply`, `xyz`, `las`, `pcd`, `e57`, `npy`, `ptx`, `pts`.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import e57, las, npy, pcd, ply, ptx, xyz
+from . import e57, las, npy, pcd, ply, pts, ptx, xyz
 from ._common import (PointCloud, PointCloudFormatError, _atomic_write, check_normals,
                       check_points, check_properties)
 
@@ -37,9 +38,9 @@ _CHUNK_ROWS = 1 << 20  # rows per write call
 #: Format name -> file extensions, the first one canonical.
 FORMATS = {"ply": (".ply",), "xyz": (".xyz", ".txt", ".asc"), "las": (".las",),
            "laz": (".laz",), "pcd": (".pcd",), "e57": (".e57",), "npy": (".npy",),
-           "npz": (".npz",), "ptx": (".ptx",)}
-#: Formats that are read but not written (PTX has no field for normals).
-READ_ONLY_FORMATS = ("ptx",)
+           "npz": (".npz",), "ptx": (".ptx",), "pts": (".pts",)}
+#: Formats that are read but not written (PTX and PTS have no field for normals).
+READ_ONLY_FORMATS = ("ptx", "pts")
 _BY_EXTENSION = {ext: name for name, exts in FORMATS.items() for ext in exts}
 _MISSING_SIGNATURE = {
     "ply": "not a PLY file: missing 'ply' magic number",
@@ -68,6 +69,8 @@ def _sniff(head):
         return "pcd"
     if ptx.looks_like_ptx(head):
         return "ptx"
+    if pts.looks_like_pts(head):
+        return "pts"
     return None
 
 
@@ -82,8 +85,8 @@ def detect_format(path):
     -------
     str
         ``"ply"``, ``"xyz"``, ``"las"`` (LAS and LAZ alike), ``"pcd"``, ``"e57"``, ``"npy"``,
-        ``"npz"`` or ``"ptx"``: the content's signature when it has one (a PTX scan header for
-        PTX), else the extension's format.
+        ``"npz"``, ``"ptx"`` or ``"pts"``: the content's signature when it has one (a scan
+        header for PTX, a point count then a point line for PTS), else the extension's format.
     """
     path = Path(os.fspath(path))
     with open(path, "rb") as f:
@@ -96,10 +99,10 @@ def detect_format(path):
 
 
 def read_point_cloud(path):
-    """Read a point cloud: PLY, XYZ, LAS/LAZ, PCD, E57, NPY, NPZ or PTX.
+    """Read a point cloud: PLY, XYZ, LAS/LAZ, PCD, E57, NPY, NPZ, PTX or PTS.
 
     The content's signature decides (``ply``, ``LASF``, a PCD header, ``ASTM-E57``,
-    ``\\x93NUMPY``, a zip archive for NPZ, a PTX scan header); without one, a binary format's extension is an
+    ``\\x93NUMPY``, a zip archive for NPZ, a PTX scan header, a PTS count line); without one, a binary format's extension is an
     error naming the missing signature and anything else is read as XYZ text.
 
     Parameters
@@ -132,8 +135,8 @@ def read_point_cloud(path):
             expected = _BY_EXTENSION.get(path.suffix.lower())
             if expected in _MISSING_SIGNATURE:
                 raise PointCloudFormatError(path, _MISSING_SIGNATURE[expected], line=1)
-            if expected == "ptx":  # a PTX file whose first header is malformed: said as PTX
-                found = "ptx"
+            if expected in READ_ONLY_FORMATS:  # a malformed PTX/PTS start: said as such
+                found = expected
             else:
                 found = "xyz"
         if found in ("ply", "xyz"):
@@ -147,7 +150,7 @@ def read_point_cloud(path):
                 raise PointCloudFormatError(path, f"malformed file ({type(e).__name__}: {e})") \
                     from e
     readers = {"las": las.read, "pcd": pcd.read, "e57": e57.read, "npy": npy.read_npy,
-               "npz": npy.read_npz, "ptx": ptx.read}
+               "npz": npy.read_npz, "ptx": ptx.read, "pts": pts.read}
     return readers[found](path)
 
 
@@ -225,8 +228,8 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     elif format not in FORMATS:
         raise ValueError(f"unknown format {format!r} (expected one of {', '.join(FORMATS)})")
     if format in READ_ONLY_FORMATS:
-        raise ValueError(f"{format.upper()} is read only (it has no field for normals): write E57 to keep "
-                         "the scans and their positions, or PLY, LAS/LAZ, PCD, XYZ, NPY/NPZ")
+        raise ValueError(f"{format.upper()} is read only (it has no field for normals): write E57 (scans and "
+                         "scanner positions kept), PLY, LAS/LAZ, PCD, XYZ or NPY/NPZ")
     if format in ("ply", "xyz"):
         columns = ply.columns(points, normals, properties, coord_dtype)
         if format == "xyz":

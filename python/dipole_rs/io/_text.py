@@ -66,6 +66,68 @@ def _parse_floats(text, expected):
     return values if values.size == expected else None
 
 
+def line_bounds(data):
+    """``(starts, ends, n_lines)``: each line's first byte and the byte after its last (the
+    newline excluded) in `data`, and the number of lines (an empty last line not counted)."""
+    buf = np.frombuffer(data, dtype=np.uint8)
+    ends = np.flatnonzero(buf == 10)
+    starts = np.concatenate([[0], ends + 1])
+    ends = np.concatenate([ends, [len(data)]])
+    n_lines = len(starts) if ends[-1] > starts[-1] else len(starts) - 1
+    return starts, ends, n_lines
+
+
+def numbers(line):
+    """The numbers of a line (str or bytes), or None if a token is not one (as NumPy parses
+    data lines: no ``1_000``)."""
+    if isinstance(line, str):
+        line = line.encode("ascii", "replace")
+    values = [_token_float(token) for token in line.split()]
+    return None if any(v is None for v in values) else values
+
+
+def parse_lines(data, starts, ends, first, count, widths, path, what="point line", block_lines=1 << 20):
+    """``(values (count, width), width)``: the numbers of lines ``first .. first + count - 1`` of
+    `data`, each with as many as the first (which must be one of `widths`).
+
+    Raises `PointCloudFormatError` naming the first line with another count or a non-number."""
+    from ._common import PointCloudFormatError
+
+    width = len(data[starts[first]:ends[first]].split())
+    if width not in widths:
+        raise PointCloudFormatError(path, f"a {what} has {' or '.join(map(str, widths))} values, found {width}",
+                                    line=first + 1)
+    out = np.empty((count, width))
+    for block in range(first, first + count, block_lines):
+        last = min(block + block_lines, first + count) - 1
+        text = data[starts[block]:ends[last]]
+        values = _parse_floats(text, (last - block + 1) * width)
+        if values is None:
+            counts, _ = _line_token_counts(text + b"\n")
+            wrong = np.flatnonzero(counts[:last - block + 1] != width)
+            if wrong.size:
+                raise PointCloudFormatError(path, f"expected {width} values on every {what}, found "
+                                                  f"{int(counts[wrong[0]])}", line=block + int(wrong[0]) + 1)
+            bad = next(i for i in range(block, last + 1) if numbers(data[starts[i]:ends[i]]) is None)
+            raise PointCloudFormatError(path, "a value that is not a number", line=bad + 1)
+        out[block - first:last - first + 1] = values.reshape(-1, width)
+    return out, width
+
+
+def colour_column(values, path, line):
+    """(n,) uint8 colour from 0-255 integers, or 0-1 floats (scaled), as scan exports write it."""
+    from ._common import PointCloudFormatError
+
+    if not np.all(np.isfinite(values)):
+        raise PointCloudFormatError(path, "non-finite colour values", line=line)
+    if values.size and values.max() <= 1.0 and np.any(values != np.round(values)):
+        values = values * 255.0
+    values = np.round(values)
+    if values.size and (values.min() < 0 or values.max() > 255):
+        raise PointCloudFormatError(path, "colour values must lie in 0-255 (or 0-1)", line=line)
+    return values.astype(np.uint8)
+
+
 def _token_float(token):
     """float(token) or None, accepting what `numpy.fromstring` accepts."""
     if b"_" in token:

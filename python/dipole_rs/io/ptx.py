@@ -22,22 +22,11 @@ from __future__ import annotations
 import numpy as np
 
 from ._common import PointCloud, PointCloudFormatError
-from ._text import _line_token_counts, _parse_floats, _token_float
+from ._text import colour_column, line_bounds, numbers, parse_lines
 
 HEADER_LINES = 10
-#: Lines parsed at once (bounds the temporary arrays of a large scan).
-_BLOCK_LINES = 1 << 20
 #: How far the matrix's affine column or row may stray from (0, 0, 0, 1).
 _AFFINE_TOLERANCE = 1e-6
-
-
-def _numbers(line):
-    """The numbers of a line (str or bytes), or None if a token is not one (as NumPy parses
-    the point lines: no ``1_000``)."""
-    if isinstance(line, str):
-        line = line.encode("ascii", "replace")
-    values = [_token_float(token) for token in line.split()]
-    return None if any(v is None for v in values) else values
 
 
 def _header_numbers(lines):
@@ -51,8 +40,8 @@ def _header_numbers(lines):
         if len(tokens) != 1 or not tokens[0].isdigit() or int(tokens[0]) == 0:
             return f"expected a positive number of columns or rows, got {line.strip()[:40]!r}"
         sizes.append(int(tokens[0]))
-    rows3 = [_numbers(line) for line in lines[2:6]]
-    rows4 = [_numbers(line) for line in lines[6:10]]
+    rows3 = [numbers(line) for line in lines[2:6]]
+    rows4 = [numbers(line) for line in lines[6:10]]
     if any(r is None or len(r) != 3 for r in rows3):
         return "the scanner position and axes must be 4 lines of 3 numbers"
     if any(r is None or len(r) != 4 for r in rows4):
@@ -86,18 +75,6 @@ def _row_vector_matrix(matrix):
     return None
 
 
-def _colour(values, path, line):
-    """(n,) uint8 colour from PTX's 0-255 integers, or 0-1 floats (scaled)."""
-    if not np.all(np.isfinite(values)):
-        raise PointCloudFormatError(path, "non-finite colour values", line=line)
-    if values.size and values.max() <= 1.0 and np.any(values != np.round(values)):
-        values = values * 255.0
-    values = np.round(values)
-    if values.size and (values.min() < 0 or values.max() > 255):
-        raise PointCloudFormatError(path, "colour values must lie in 0-255 (or 0-1)", line=line)
-    return values.astype(np.uint8)
-
-
 def read(path):
     """Read every scan of a PTX file.
 
@@ -124,11 +101,7 @@ def read(path):
     data = path.read_bytes()
     if b"\r" in data:
         data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    buf = np.frombuffer(data, dtype=np.uint8)
-    ends = np.flatnonzero(buf == 10)
-    starts = np.concatenate([[0], ends + 1])
-    ends = np.concatenate([ends, [len(data)]])
-    n_lines = len(starts) if ends[-1] > starts[-1] else len(starts) - 1  # no empty last line
+    starts, ends, n_lines = line_bounds(data)
     scans, parts = [], []
     line = 0
     while line < n_lines and not data[starts[line]:ends[line]].strip():
@@ -149,7 +122,8 @@ def read(path):
             raise PointCloudFormatError(path, f"scan {len(scans)}: {columns} x {rows} = {cells} point lines "
                                               f"expected, the file ends after {n_lines - first}",
                                         line=n_lines)
-        values, width = _read_cells(data, starts, ends, first, cells, path)
+        values, width = parse_lines(data, starts, ends, first, cells, (4, 7), path,
+                                    what="point line (x y z intensity [red green blue])")
         local = values[:, :3]
         filled = np.any(local != 0.0, axis=1)
         kept = np.flatnonzero(filled)
@@ -158,7 +132,7 @@ def read(path):
         attributes = {"intensity": values[kept, 3].astype(np.float32)}
         if width == 7:
             for k, name in enumerate(("red", "green", "blue")):
-                attributes[name] = _colour(values[kept, 4 + k], path, first + 1)
+                attributes[name] = colour_column(values[kept, 4 + k], path, first + 1)
         attributes["row"] = (kept % rows).astype(np.uint32)
         attributes["column"] = (kept // rows).astype(np.uint32)
         parts.append((xyz, attributes))
@@ -183,27 +157,3 @@ def read(path):
         viewpoints = np.repeat(np.array([s["viewpoint"] for s in scans]), counts, axis=0)
     return PointCloud(points, properties, "ptx", np.dtype(np.float64), viewpoint=viewpoint,
                       viewpoints=viewpoints, meta={"ptx": {"scans": scans}})
-
-
-def _read_cells(data, starts, ends, first, cells, path):
-    """The (cells, width) numbers of a scan's point lines ``first .. first + cells - 1`` (width
-    4 or 7, from the first line; every line must have as many)."""
-    width = len(data[starts[first]:ends[first]].split())
-    if width not in (4, 7):
-        raise PointCloudFormatError(path, f"a point line has x y z intensity [red green blue]: 4 or 7 "
-                                          f"values, found {width}", line=first + 1)
-    out = np.empty((cells, width))
-    for block in range(first, first + cells, _BLOCK_LINES):
-        last = min(block + _BLOCK_LINES, first + cells) - 1
-        text = data[starts[block]:ends[last]]
-        values = _parse_floats(text, (last - block + 1) * width)
-        if values is None:
-            counts, _ = _line_token_counts(text + b"\n")
-            wrong = np.flatnonzero(counts[:last - block + 1] != width)
-            if wrong.size:
-                raise PointCloudFormatError(path, f"expected {width} values on every point line of the scan, "
-                                                  f"found {int(counts[wrong[0]])}", line=block + int(wrong[0]) + 1)
-            bad = next(i for i in range(block, last + 1) if _numbers(data[starts[i]:ends[i]]) is None)
-            raise PointCloudFormatError(path, "a value that is not a number", line=bad + 1)
-        out[block - first:last - first + 1] = values.reshape(-1, width)
-    return out, width
