@@ -66,15 +66,19 @@ def _parse_floats(text, expected):
     return values if values.size == expected else None
 
 
-def line_bounds(data):
-    """``(starts, ends, n_lines)``: each line's first byte and the byte after its last (the
-    newline excluded) in `data`, and the number of lines (an empty last line not counted)."""
+def read_lines(path):
+    """``(data, starts, ends, n_lines)``: a text file's bytes (CR LF and CR line ends made LF),
+    each line's first byte and the byte after its last (the newline excluded), and the number of
+    lines (an empty last line not counted)."""
+    data = path.read_bytes()
+    if b"\r" in data:
+        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
     buf = np.frombuffer(data, dtype=np.uint8)
     ends = np.flatnonzero(buf == 10)
     starts = np.concatenate([[0], ends + 1])
     ends = np.concatenate([ends, [len(data)]])
     n_lines = len(starts) if ends[-1] > starts[-1] else len(starts) - 1
-    return starts, ends, n_lines
+    return data, starts, ends, n_lines
 
 
 def numbers(line):

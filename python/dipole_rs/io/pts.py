@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._common import NORMAL_NAMES, PointCloud, PointCloudFormatError
-from ._text import colour_column, line_bounds, numbers, parse_lines
+from ._text import colour_column, numbers, parse_lines, read_lines
 
 #: Values per point line that PTS files hold.
 WIDTHS = (3, 4, 6, 7)
@@ -52,10 +52,7 @@ def read(path):
     PointCloudFormatError
         A missing or wrong count, a line with another number of values, a non-number.
     """
-    data = path.read_bytes()
-    if b"\r" in data:
-        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    starts, ends, n_lines = line_bounds(data)
+    data, starts, ends, n_lines = read_lines(path)
     blocks, line, width = [], 0, None
     while line < n_lines:
         text = data[starts[line]:ends[line]]

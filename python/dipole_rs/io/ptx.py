@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._common import PointCloud, PointCloudFormatError
-from ._text import colour_column, line_bounds, numbers, parse_lines
+from ._text import colour_column, numbers, parse_lines, read_lines
 
 HEADER_LINES = 10
 #: How far the matrix's affine column or row may stray from (0, 0, 0, 1).
@@ -98,10 +98,7 @@ def read(path):
         A malformed header, a point line with the wrong number of values, a non-number, or a
         scan cut short (the message names the line).
     """
-    data = path.read_bytes()
-    if b"\r" in data:
-        data = data.replace(b"\r\n", b"\n").replace(b"\r", b"\n")
-    starts, ends, n_lines = line_bounds(data)
+    data, starts, ends, n_lines = read_lines(path)
     scans, parts = [], []
     line = 0
     while line < n_lines and not data[starts[line]:ends[line]].strip():
