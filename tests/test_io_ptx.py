@@ -231,3 +231,22 @@ def test_ptx_tiles_are_written_in_the_out_format(tmp_path, capsys):
     assert "--out-format: out_format must be one of" in capsys.readouterr().err
     assert cli.main([str(path), "--out-format", "e57"]) == 2
     assert "--out-format is for --out-dir" in capsys.readouterr().err
+
+
+def test_cloudcompare_reads_the_same_coordinates(tmp_path):
+    # An independent reader of the format (its PTX filter) agrees on the matrix's convention.
+    import os
+    import shutil
+    import subprocess
+
+    if shutil.which("CloudCompare") is None:
+        pytest.skip("CloudCompare is not installed (Debian package cloudcompare)")
+    path, (first, filled, m1), _ = two_scans(tmp_path)
+    one = tmp_path / "one.ptx"
+    one.write_text("\n".join(path.read_text().splitlines()[:10 + 12]) + "\n")  # the first scan
+    subprocess.run(["CloudCompare", "-SILENT", "-O", str(one), "-C_EXPORT_FMT", "ASC", "-SAVE_CLOUDS"],
+                   cwd=tmp_path, env={**os.environ, "QT_QPA_PLATFORM": "offscreen"}, check=True, timeout=120,
+                   capture_output=True)
+    (saved,) = tmp_path.glob("one_*.asc")
+    theirs = np.loadtxt(saved)[:, :3]
+    np.testing.assert_allclose(theirs, read_point_cloud(one).points, atol=1e-5)  # theirs is float32
