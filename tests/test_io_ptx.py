@@ -250,3 +250,11 @@ def test_cloudcompare_reads_the_same_coordinates(tmp_path):
     (saved,) = tmp_path.glob("one_*.asc")
     theirs = np.loadtxt(saved)[:, :3]
     np.testing.assert_allclose(theirs, read_point_cloud(one).points, atol=1e-5)  # theirs is float32
+
+
+def test_a_subset_of_a_ptx_cloud_counts_its_scans_again(tmp_path):
+    path, _, _ = two_scans(tmp_path)
+    cloud = read_point_cloud(path)
+    picked = cloud.select(np.arange(len(cloud)) % 2 == 0)
+    assert [s["points"] for s in picked.meta["ptx"]["scans"]] == [5, 3]
+    np.testing.assert_array_equal(picked.viewpoints, cloud.viewpoints[::2])

@@ -185,9 +185,11 @@ def write_point_cloud(path, points, normals, properties=None, *, binary=True, co
     normal_y normal_z and new properties as fields.
     ``.npy``: one (n, 6) or (n, 3) array (properties are not written). ``.npz``: ``points``,
     ``normals`` and every property as named arrays.
-    ``.e57``: `like`'s scans in their poses (else one scan, at `like`'s viewpoint if it has
-    one), double-precision coordinates, normals as the ``nor`` extension, intensity, colour and
-    row/column (other properties have no E57 field).
+    ``.e57``: `like`'s scans in their poses (else one scan per scanner position of `like`'s
+    per-point viewpoints, or one scan at its viewpoint if it has one), double-precision
+    coordinates, normals as the ``nor`` extension, intensity, colour and row/column (other
+    properties have no E57 field).
+    ``.ptx`` and ``.pts`` are refused (`READ_ONLY_FORMATS`: no field for normals).
 
     Parameters
     ----------

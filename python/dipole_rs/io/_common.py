@@ -164,6 +164,10 @@ class PointCloud:
         if "e57" in meta:
             from . import e57
             meta["e57"], properties = e57.select_meta(meta["e57"], properties, len(index))
+        if "ptx" in meta:  # each scan's count of points read
+            scans, scan_index = meta["ptx"]["scans"], properties.get("scan_index")
+            counts = [len(index)] if scan_index is None else np.bincount(scan_index, minlength=len(scans))
+            meta["ptx"] = dict(meta["ptx"], scans=[dict(s, points=int(c)) for s, c in zip(scans, counts)])
         viewpoints = None if self.viewpoints is None else np.asarray(self.viewpoints)[index]
         return PointCloud(self.points[index], properties, self.format, self.coord_dtype,
                           viewpoint=self.viewpoint, viewpoints=viewpoints, up=self.up, meta=meta,
