@@ -295,8 +295,8 @@ def test_progress_lines_and_bar():
     progress.close()
     lines = [line.strip("\r ") for line in stream.getvalue().replace("\r", "\n").splitlines()]
     timed = [line for line in lines if line.endswith(" s") and "[" not in line[11:]]
-    assert timed == ["[dipole-rs] read            0.50 s", "[dipole-rs] prepare         3.50 s",
-                     "[dipole-rs] coherence       0.00 s"]
+    assert timed == ["[dipole-rs] read                0.50 s", "[dipole-rs] prepare             3.50 s",
+                     "[dipole-rs] coherence           0.00 s"]
     assert [stage for stage, _ in progress.timings] == ["read", "prepare", "coherence"]
 
 
@@ -315,7 +315,7 @@ def test_progress_quiet_and_not_a_tty():
     progress("prepare", 0.7)
     assert plain.getvalue() == ""  # no bar on a pipe
     progress("prepare", 1.0)
-    assert plain.getvalue() == "[dipole-rs] prepare         5.00 s\n"
+    assert plain.getvalue() == "[dipole-rs] prepare             5.00 s\n"
 
 
 def test_progress_bar_ticks_during_a_silent_stage():

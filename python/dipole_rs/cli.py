@@ -227,7 +227,7 @@ class Progress:
     def _draw(self, now):
         filled = int(round(self.fraction * self.width))
         bar = "#" * filled + "." * (self.width - filled)
-        text = (f"\r{_TAG} {self.stage:<12} [{bar}] {self.fraction * 100:3.0f}% "
+        text = (f"\r{_TAG} {self.stage:<16} [{bar}] {self.fraction * 100:3.0f}% "
                 f"{now - self.stage_start:7.1f} s")
         self.stream.write(text + " " * max(self.bar_len - len(text), 0))
         self.stream.flush()
@@ -246,7 +246,7 @@ class Progress:
         self.timings.append((self.stage, elapsed))
         if self.enabled:
             self._clear_bar()
-            self.stream.write(f"{_TAG} {self.stage:<12} {elapsed:7.2f} s\n")
+            self.stream.write(f"{_TAG} {self.stage:<16} {elapsed:7.2f} s\n")
             self.stream.flush()
         self.stage = None
 
