@@ -258,3 +258,40 @@ def test_a_subset_of_a_ptx_cloud_counts_its_scans_again(tmp_path):
     picked = cloud.select(np.arange(len(cloud)) % 2 == 0)
     assert [s["points"] for s in picked.meta["ptx"]["scans"]] == [5, 3]
     np.testing.assert_array_equal(picked.viewpoints, cloud.viewpoints[::2])
+
+
+def test_e57_from_ptx_keeps_each_scans_registration_as_its_pose(tmp_path):
+    import pye57
+
+    path, (first, filled, m1), _ = two_scans(tmp_path)
+    cloud = read_point_cloud(path)
+    target = tmp_path / "posed.e57"
+    write_point_cloud(target, cloud.points, None, cloud.properties, like=cloud)
+    back = read_point_cloud(target)
+    np.testing.assert_allclose(back.points, cloud.points, atol=1e-9)
+    np.testing.assert_array_equal(back.viewpoints, cloud.viewpoints)
+    e57 = pye57.E57(str(target))
+    header = e57.get_header(0)
+    raw = e57.read_scan_raw(0, ignore_unsupported_fields=True)
+    rotation = header.rotation_matrix
+    e57.close()
+    # The first scan (turned 90 degrees about z) is stored in its scanner's own frame, as in the PTX.
+    np.testing.assert_allclose(rotation, m1[:3, :3].T, atol=1e-12)
+    np.testing.assert_allclose(np.c_[raw["cartesianX"], raw["cartesianY"], raw["cartesianZ"]], first[filled],
+                               atol=1e-9)
+
+
+def test_quaternions_of_rotations_round_trip():
+    from dipole_rs.io.e57 import _quaternion, _rotation_matrix
+
+    rng = np.random.default_rng(7)
+    rotations = [np.eye(3), np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    for _ in range(50):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        rotations.append(q * np.sign(np.linalg.det(q)))
+    for rotation in rotations:
+        q = _quaternion(rotation)
+        assert q[0] >= 0 and np.isclose(np.linalg.norm(q), 1.0)
+        np.testing.assert_allclose(_rotation_matrix(q), rotation, atol=1e-12)
+    assert _quaternion(np.diag([1.0, 1.0, -1.0])) is None  # a reflection
+    assert _quaternion(2 * np.eye(3)) is None  # scaled

@@ -33,6 +33,31 @@ def _rotation_matrix(q):
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
 
 
+def _quaternion(rotation):
+    """The unit quaternion (w, x, y, z) of the rotation nearest `rotation` (3, 3), or None
+    when that is a reflection or far from any rotation (a scaled or sheared matrix)."""
+    u, _, vt = np.linalg.svd(np.asarray(rotation, dtype=np.float64))
+    nearest = u @ vt
+    if np.linalg.det(nearest) < 0 or not np.allclose(nearest, rotation, atol=1e-3):
+        return None
+    m = nearest
+    trace = np.trace(m)
+    if trace > 0:  # Shepperd's choice of the largest term, for precision
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = np.zeros(4)
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    q = np.asarray(q, dtype=np.float64)
+    return q / np.linalg.norm(q) * (1.0 if q[0] >= 0 else -1.0)
+
+
 def _read_normals(pye57, e57, header, fields):
     """The scan's nor:normal* values for its valid points (as read_scan keeps them), (m, 3)."""
     libe57 = pye57.libe57
@@ -161,6 +186,23 @@ def _scans_to_write(points, properties, like):
         index = np.asarray(index)
         return [(np.flatnonzero(index == i), s["rotation"], s["translation"], s["name"])
                 for i, s in enumerate(scans)]
+    ptx_scans = like.meta.get("ptx", {}).get("scans") if like is not None else None
+    if ptx_scans and sum(s["points"] for s in ptx_scans) == n and (len(ptx_scans) == 1 or (
+            index is not None and np.array_equal(
+                np.bincount(np.asarray(index, dtype=np.int64), minlength=len(ptx_scans)),
+                [s["points"] for s in ptx_scans]))):
+        # A PTX cloud: each scan in its registration's pose (``[x y z 1] @ transform`` is
+        # ``R @ local + t`` with R the transposed 3x3 block), or at its position alone when the
+        # block is no rotation.
+        written = []
+        for i, s in enumerate(ptx_scans):
+            rows = np.arange(n) if len(ptx_scans) == 1 else np.flatnonzero(np.asarray(index) == i)
+            if len(rows) == 0:
+                continue
+            rotation = _quaternion(s["transform"][:3, :3].T)
+            written.append((rows, np.array([1.0, 0.0, 0.0, 0.0]) if rotation is None else rotation,
+                            s["transform"][3, :3], f"scan {i}"))
+        return written
     if like is not None and like.viewpoints is not None and len(like.viewpoints) == n and n:
         # Per-point sensor positions (a multi-scan PTX, a merged cloud): one scan per position,
         # in file order of first appearance, at that position (the points are in the global
@@ -208,7 +250,8 @@ def writer(points, normals, properties, like):
         properties have no E57 field and are left out.
     like : PointCloud or None
         A cloud read from E57 with as many points (and its ``scan_index``): each scan is
-        written back with its name and pose. Else, where `like` has per-point ``viewpoints``
+        written back with its name and pose. A cloud read from PTX: each scan in its
+        registration's pose. Else, where `like` has per-point ``viewpoints``
         (several scanner positions, as a multi-scan PTX file), one scan per position, at it.
         Otherwise one scan, at `like`'s viewpoint if it has one.
     """

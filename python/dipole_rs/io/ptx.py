@@ -90,7 +90,8 @@ def read(path):
         blue`` (uint8, where every scan has them), ``row`` and ``column`` (the cell in the scan's
         grid) and, for several scans, ``scan_index``; ``viewpoint`` (3,) the scanner's position
         when there is one scan, else ``viewpoints`` (n, 3) each point's; ``meta["ptx"]["scans"]``
-        each scan's columns, rows, registered position and axes, and matrix.
+        each scan's columns, rows, registered position and axes, matrix as written and as
+        ``[x y z 1] @ transform``.
 
     Raises
     ------
@@ -134,7 +135,7 @@ def read(path):
         attributes["column"] = (kept // rows).astype(np.uint32)
         parts.append((xyz, attributes))
         scans.append({"columns": columns, "rows": rows, "points": len(kept), "position": position, "axes": axes,
-                      "matrix": matrix, "viewpoint": transform[3, :3].copy()})
+                      "matrix": matrix, "transform": transform, "viewpoint": transform[3, :3].copy()})
         line = first + cells
         while line < n_lines and not data[starts[line]:ends[line]].strip():
             line += 1
