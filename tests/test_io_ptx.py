@@ -295,3 +295,21 @@ def test_quaternions_of_rotations_round_trip():
         np.testing.assert_allclose(_rotation_matrix(q), rotation, atol=1e-12)
     assert _quaternion(np.diag([1.0, 1.0, -1.0])) is None  # a reflection
     assert _quaternion(2 * np.eye(3)) is None  # scaled
+
+
+def test_the_confident_points_of_a_ptx_written_as_e57_keep_their_scans_pose(tmp_path, monkeypatch):
+    import dipole_rs
+
+    path, _, (second, _, m2) = two_scans(tmp_path)
+    cloud = read_point_cloud(path)
+
+    def orient_detailed(points, normals=None, **kwargs):  # sure of the second scan only
+        confidence = (cloud.properties["scan_index"] == 1).astype(np.float32)
+        return dipole_rs.Orientation(np.tile(np.float32([0, 0, 1]), (len(points), 1)), confidence, k=20)
+
+    monkeypatch.setattr(dipole_rs, "orient_detailed", orient_detailed)
+    out = tmp_path / "sure.e57"
+    assert cli.main([str(path), "-o", str(out), "--min-confidence", "0.5", "-q"]) == 0
+    back = read_point_cloud(out)
+    np.testing.assert_allclose(back.points, second @ m2[:3, :3] + m2[3, :3], atol=1e-9)
+    np.testing.assert_array_equal(back.viewpoint, [-4, 0, 2])  # one scan left, at its scanner
