@@ -149,3 +149,28 @@ def test_an_empty_e57_is_refused_before_writing(tmp_path):
     with pytest.raises(ValueError, match="E57 cannot store an empty cloud"):
         write_point_cloud(target, empty.points, None, empty.properties, like=empty)
     assert not target.exists()
+
+
+def test_float_intensities_reach_las_scaled_or_refused(tmp_path):
+    # E57 and PTX intensities are 0-1 floats: LAS's 16-bit intensity gets them scaled, not cut to 0.
+    points = np.random.default_rng(0).normal(size=(4, 3))
+    target = tmp_path / "out.las"
+    write_point_cloud(target, points, None, {"intensity": np.array([0.0, 0.25, 0.5, 1.0], np.float32)})
+    np.testing.assert_array_equal(read_point_cloud(target).properties["intensity"], [0, 16384, 32768, 65535])
+    write_point_cloud(target, points, None, {"intensity": np.array([0.4, 300.6, 5e4, 3.0])})
+    np.testing.assert_array_equal(read_point_cloud(target).properties["intensity"], [0, 301, 50000, 3])
+    for bad in ([0.0, 1.0, 7e4, 2.0], [0.0, -3.0, 5.0, 2.0], [0.0, np.nan, 5.0, 2.0]):
+        with pytest.raises(ValueError, match="LAS dimension 'intensity'"):
+            write_point_cloud(tmp_path / "bad.las", points, None, {"intensity": np.array(bad)})
+    assert not (tmp_path / "bad.las").exists()
+
+
+def test_a_ptx_scan_written_as_las_keeps_its_intensity(tmp_path):
+    from test_io_ptx import two_scans
+
+    path, _, _ = two_scans(tmp_path)
+    cloud = read_point_cloud(path)
+    target = tmp_path / "site.las"
+    write_point_cloud(target, cloud.points, None, cloud.properties, like=cloud)
+    back = read_point_cloud(target)
+    np.testing.assert_allclose(back.properties["intensity"] / 65535, cloud.properties["intensity"], atol=1e-5)

@@ -163,6 +163,25 @@ def read(path):
                       normal_names=NORMAL_NAMES)
 
 
+def _integer_values(name, values, target):
+    """`values` for the integer LAS dimension `name` of dtype `target`: floats rounded, an
+    intensity in [0, 1] (E57 and PTX store it so) scaled to the dimension's range; ValueError
+    for non-finite values or values outside the range (never wrapped or cut to 0)."""
+    info = np.iinfo(target)
+    if values.dtype.kind == "f":
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"property {name!r} has non-finite values; LAS dimension {name!r} holds integers")
+        if name == "intensity" and len(values) and values.min() >= 0 and values.max() <= 1:
+            values = values * float(info.max)
+        values = np.round(values)
+    elif values.dtype.kind not in "iub":
+        raise TypeError(f"property {name!r} has dtype {values.dtype}; LAS dimension {name!r} holds integers")
+    if len(values) and (values.min() < info.min or values.max() > info.max):
+        raise ValueError(f"property {name!r} has values outside the range of LAS dimension {name!r} ({target}: "
+                         f"{info.min} to {info.max})")
+    return values
+
+
 def select_meta(source, index):
     """``meta["las"]`` of `PointCloud.select`: the header as it is (the writer updates its
     counts and bounds), the point records at `index`."""
@@ -279,11 +298,8 @@ def writer(points, normals, properties, like, compress):
             continue
         target = np.asarray(las[name]).dtype
         values = np.asarray(values)
-        if values.dtype.kind in "iub" and target.kind in "iu":
-            info = np.iinfo(target)
-            if n and (values.min() < info.min or values.max() > info.max):
-                raise ValueError(f"property {name!r} has values outside the range of LAS "
-                                 f"dimension {name!r} ({target})")
+        if target.kind in "iu":
+            values = _integer_values(name, values, target)
         las[name] = values.astype(target)
     las.update_header()
 
