@@ -174,3 +174,21 @@ def test_a_ptx_scan_written_as_las_keeps_its_intensity(tmp_path):
     write_point_cloud(target, cloud.points, None, cloud.properties, like=cloud)
     back = read_point_cloud(target)
     np.testing.assert_allclose(back.properties["intensity"] / 65535, cloud.properties["intensity"], atol=1e-5)
+
+
+def test_float_colour_reaches_e57_scaled_or_rounded(tmp_path):
+    points = np.random.default_rng(0).normal(size=(3, 3))
+    target = tmp_path / "out.e57"
+    write_point_cloud(target, points, None, {"red": np.array([0.0, 0.5, 1.0]), "green": np.array([0.2, 0.4, 0.6]),
+                                             "blue": np.array([1.0, 0.0, 0.25])})
+    np.testing.assert_array_equal(read_point_cloud(target).properties["red"], [0, 128, 255])
+    write_point_cloud(target, points, None, {c: np.array([3.0, 200.4, 255.0]) for c in ("red", "green", "blue")})
+    np.testing.assert_array_equal(read_point_cloud(target).properties["blue"], [3, 200, 255])
+
+
+def test_float_colour_reaches_las_scaled(tmp_path):
+    points = np.random.default_rng(0).normal(size=(3, 3))
+    target = tmp_path / "out.las"
+    colour = {c: np.array([0.0, 0.5, 1.0]) for c in ("red", "green", "blue")}
+    write_point_cloud(target, points, None, colour)
+    np.testing.assert_array_equal(read_point_cloud(target).properties["green"], [0, 32768, 65535])

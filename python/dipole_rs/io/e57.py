@@ -266,6 +266,14 @@ def writer(points, normals, properties, like):
     # keeps its high byte.
     properties = dict(properties)
     colours = [c for c in ("red", "green", "blue") if c in properties]
+    if len(colours) == 3 and len(points) and any(np.asarray(properties[c]).dtype.kind == "f" for c in colours):
+        # Float colour: 0-1 (as some PLY writers store it) scaled to 8 bits, else rounded.
+        floats = [np.asarray(properties[c], dtype=np.float64) for c in colours]
+        if not all(np.all(np.isfinite(v)) for v in floats):
+            raise ValueError("E57 colour cannot be non-finite")
+        unit = min(v.min() for v in floats) >= 0.0 and max(v.max() for v in floats) <= 1.0
+        for c, v in zip(colours, floats):
+            properties[c] = np.round(v * 255.0 if unit else v).astype(np.int64)
     if len(colours) == 3 and len(points) and max(
             np.asarray(properties[c]).max() for c in colours) > 255:
         for c in colours:

@@ -163,15 +163,20 @@ def read(path):
                       normal_names=NORMAL_NAMES)
 
 
+#: Integer LAS dimensions that a float property in [0, 1] fills to their range.
+_UNIT_SCALED = ("intensity", "red", "green", "blue")
+
+
 def _integer_values(name, values, target):
     """`values` for the integer LAS dimension `name` of dtype `target`: floats rounded, an
-    intensity in [0, 1] (E57 and PTX store it so) scaled to the dimension's range; ValueError
-    for non-finite values or values outside the range (never wrapped or cut to 0)."""
+    intensity or colour in [0, 1] (E57 and PTX store intensity so, some PLY writers colour)
+    scaled to the dimension's range; ValueError for non-finite values or values outside the
+    range (never wrapped or cut to 0)."""
     info = np.iinfo(target)
     if values.dtype.kind == "f":
         if not np.all(np.isfinite(values)):
             raise ValueError(f"property {name!r} has non-finite values; LAS dimension {name!r} holds integers")
-        if name == "intensity" and len(values) and values.min() >= 0 and values.max() <= 1:
+        if name in _UNIT_SCALED and len(values) and values.min() >= 0 and values.max() <= 1:
             values = values * float(info.max)
         values = np.round(values)
     elif values.dtype.kind not in "iub":
