@@ -96,3 +96,20 @@ def test_pts_is_read_only_and_the_cli_writes_ply(tmp_path, values, capsys):
     assert "intensity" in out.properties
     assert cli.main([str(path), "-o", str(tmp_path / "ball2.pts")]) == 2
     assert "PTS, which is read only" in capsys.readouterr().err
+
+
+def test_an_intensity_las_cannot_hold_is_said_before_the_orientation(tmp_path, values, monkeypatch, capsys):
+    import dipole_rs
+
+    def orient_detailed(*args, **kwargs):
+        raise AssertionError("the orientation ran")
+
+    monkeypatch.setattr(dipole_rs, "orient_detailed", orient_detailed)
+    xyz, intensity, colour = values  # Leica's -2048..2047
+    path = tmp_path / "scan.pts"
+    path.write_text(pts_block(np.c_[xyz, intensity, colour]))
+    out = tmp_path / "scan.las"
+    assert cli.main([str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "property 'intensity' has values outside the range of LAS dimension 'intensity'" in err
+    assert not out.exists()

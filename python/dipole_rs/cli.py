@@ -449,7 +449,7 @@ def _run(args, progress):
     import numpy as np
 
     import dipole_rs
-    from dipole_rs.io import read_point_cloud, write_point_cloud
+    from dipole_rs.io import check_output, read_point_cloud, write_point_cloud
 
     source = Path(args.input)
     if not source.exists():
@@ -480,6 +480,10 @@ def _run(args, progress):
     n = len(cloud.points)
     if n == 0:
         raise CliError(f"{source} contains no points")
+    try:  # the file's attributes must fit the output's format, before the orientation
+        check_output(target, cloud.properties, like=cloud)
+    except (ValueError, TypeError) as error:
+        raise CliError(f"{target}: {error}") from None
 
     normals = None
     kwargs = {"network": not args.no_network, "refine": not args.no_refine, "thin_walls": not args.no_thin_walls,

@@ -30,7 +30,7 @@ from ._common import (PointCloud, PointCloudFormatError, _atomic_write, check_no
                       check_points, check_properties)
 
 __all__ = ["PointCloud", "PointCloudFormatError", "read_point_cloud", "write_point_cloud",
-           "FORMATS", "READ_ONLY_FORMATS", "detect_format", "output_format"]
+           "FORMATS", "READ_ONLY_FORMATS", "detect_format", "output_format", "check_output"]
 
 _CHUNK_BYTES = 1 << 24  # text is tokenised in chunks of about this many bytes
 _CHUNK_ROWS = 1 << 20  # rows per write call
@@ -157,6 +157,21 @@ def read_point_cloud(path):
 #: Formats `write_point_cloud` writes no per-point properties to (beyond coordinates and
 #: normals; E57 keeps intensity, colour and row/column only).
 NO_PROPERTY_FORMATS = ("xyz", "npy", "e57")
+
+
+def check_output(path, properties, like=None):
+    """Raise now what `write_point_cloud` would raise for these properties in `path`'s format
+    (a value that does not fit the LAS dimension of its name), where that can be told without
+    writing: callers check before a long computation whose result they will write.
+
+    Parameters
+    ----------
+    path : str or Path
+    properties : dict of str to (n,) array_like
+    like : PointCloud, optional
+    """
+    if output_format(path) in ("las", "laz"):
+        las.check_properties({name: np.asarray(v) for name, v in properties.items()}, like)
 
 
 def output_format(path):

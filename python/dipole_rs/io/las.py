@@ -187,6 +187,31 @@ def _integer_values(name, values, target):
     return values
 
 
+def check_properties(properties, like=None):
+    """Raise now the ValueError or TypeError that `writer` would raise for a property that does
+    not fit the integer LAS dimension of its name (a PTS intensity of -2048, say), without
+    building the point records: so that a long orientation does not end in it.
+
+    Parameters
+    ----------
+    properties : dict of str to (n,) ndarray
+    like : PointCloud, optional
+        A cloud read from LAS/LAZ: its point format's dimensions; else those of the format
+        `writer` gives a new file (7 with colour, else 6).
+    """
+    laspy = _laspy("writing LAS")
+    source = like.meta.get("las") if like is not None else None
+    if source is not None:
+        point_format = source["header"].point_format
+    else:
+        point_format = laspy.PointFormat(7 if all(c in properties for c in ("red", "green", "blue")) else 6)
+    integer = {d.name: np.dtype(d.dtype) for d in point_format.dimensions
+               if d.dtype is not None and np.dtype(d.dtype).kind in "iu" and d.name not in _COORDINATES}
+    for name, values in properties.items():
+        if name in integer:
+            _integer_values(name, np.asarray(values), integer[name])
+
+
 def select_meta(source, index):
     """``meta["las"]`` of `PointCloud.select`: the header as it is (the writer updates its
     counts and bounds), the point records at `index`."""
