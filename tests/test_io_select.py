@@ -192,3 +192,20 @@ def test_float_colour_reaches_las_scaled(tmp_path):
     colour = {c: np.array([0.0, 0.5, 1.0]) for c in ("red", "green", "blue")}
     write_point_cloud(target, points, None, colour)
     np.testing.assert_array_equal(read_point_cloud(target).properties["green"], [0, 32768, 65535])
+
+
+def test_a_pcd_field_of_integers_gets_rounded_values_or_a_clear_error(tmp_path):
+    from test_io_formats import FIELDS, pcd_bytes
+
+    source = tmp_path / "in.pcd"
+    source.write_bytes(pcd_bytes(FIELDS, "binary"))
+    cloud = read_point_cloud(source)  # intensity is a U2 field
+    target = tmp_path / "out.pcd"
+    props = {**cloud.properties, "intensity": np.array([1.4, 2.6, 65535.0, 0.0])}
+    write_point_cloud(target, cloud.points, None, props, like=cloud)
+    np.testing.assert_array_equal(read_point_cloud(target).properties["intensity"], [1, 3, 65535, 0])
+    for bad in ([1.0, 2.0, 70000.0, 0.0], [1.0, -1.0, 2.0, 0.0], [1.0, np.inf, 2.0, 0.0]):
+        with pytest.raises(ValueError, match="PCD field 'intensity'"):
+            write_point_cloud(tmp_path / "bad.pcd", cloud.points, None, {**props, "intensity": np.array(bad)},
+                              like=cloud)
+    assert not (tmp_path / "bad.pcd").exists()

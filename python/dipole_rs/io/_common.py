@@ -257,6 +257,24 @@ def check_properties(properties, n):
     return checked
 
 
+def fit_integer(name, values, dtype, what):
+    """`values` of property `name` for an integer field of `dtype` in `what` (``"LAS
+    dimension 'intensity'"``): floats rounded; ValueError for non-finite values or values
+    outside the dtype's range, TypeError for non-numbers (never wrapped or cut silently)."""
+    values = np.asarray(values)
+    info = np.iinfo(dtype)
+    if values.dtype.kind == "f":
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"property {name!r} has non-finite values; {what} holds integers")
+        values = np.round(values)
+    elif values.dtype.kind not in "iub":
+        raise TypeError(f"property {name!r} has dtype {values.dtype}; {what} holds integers")
+    if len(values) and (values.min() < info.min or values.max() > info.max):
+        raise ValueError(f"property {name!r} has values outside the range of {what} ({np.dtype(dtype)}: "
+                         f"{info.min} to {info.max})")
+    return values
+
+
 def _new_file_mode(path):
     try:
         return os.stat(path).st_mode & 0o7777

@@ -16,7 +16,7 @@ import struct
 
 import numpy as np
 
-from ._common import PointCloud, PointCloudFormatError, first_line, require
+from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require
 
 NORMAL_NAMES = ("NormalX", "NormalY", "NormalZ")
 _COORDINATES = ("X", "Y", "Z")
@@ -172,19 +172,11 @@ def _integer_values(name, values, target):
     intensity or colour in [0, 1] (E57 and PTX store intensity so, some PLY writers colour)
     scaled to the dimension's range; ValueError for non-finite values or values outside the
     range (never wrapped or cut to 0)."""
-    info = np.iinfo(target)
-    if values.dtype.kind == "f":
-        if not np.all(np.isfinite(values)):
-            raise ValueError(f"property {name!r} has non-finite values; LAS dimension {name!r} holds integers")
-        if name in _UNIT_SCALED and len(values) and values.min() >= 0 and values.max() <= 1:
-            values = values * float(info.max)
-        values = np.round(values)
-    elif values.dtype.kind not in "iub":
-        raise TypeError(f"property {name!r} has dtype {values.dtype}; LAS dimension {name!r} holds integers")
-    if len(values) and (values.min() < info.min or values.max() > info.max):
-        raise ValueError(f"property {name!r} has values outside the range of LAS dimension {name!r} ({target}: "
-                         f"{info.min} to {info.max})")
-    return values
+    values = np.asarray(values)
+    if (values.dtype.kind == "f" and name in _UNIT_SCALED and len(values) and np.all(np.isfinite(values))
+            and values.min() >= 0 and values.max() <= 1):
+        values = values * float(np.iinfo(target).max)
+    return fit_integer(name, values, target, f"LAS dimension {name!r}")
 
 
 def check_properties(properties, like=None):

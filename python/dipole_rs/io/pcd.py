@@ -18,7 +18,7 @@ import struct
 
 import numpy as np
 
-from ._common import PointCloud, PointCloudFormatError, first_line, require
+from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require
 
 NORMAL_NAMES = ("normal_x", "normal_y", "normal_z")
 ENCODINGS = ("ascii", "binary", "binary_compressed")
@@ -334,6 +334,14 @@ def select_meta(source, index):
     return dict(source, rows=rows, kept=in_frame)
 
 
+def _fitted(name, values, dtype):
+    """`values` for a field of `dtype`: an integer field gets integers in its range (floats
+    rounded; ValueError otherwise, never a silent wrap), a float field anything numeric."""
+    if np.dtype(dtype).kind in "iu":
+        return fit_integer(name, values, dtype, f"PCD field {name!r}")
+    return values
+
+
 def _field_code(name, values):
     if values.dtype == bool:
         return "u1"
@@ -424,9 +432,9 @@ def writer(points, normals, properties, like, encoding, coord_dtype):
             continue
         if name in split:
             field_name, k = split[name]
-            rows[field_name][at, k] = values
+            rows[field_name][at, k] = _fitted(name, values, rows.dtype[field_name].base)
         else:
-            rows[name][at] = values
+            rows[name][at] = _fitted(name, values, rows.dtype[name].base)
     header = {"fields": fields, "width": width, "height": height, "viewpoint": viewpoint}
 
     def write(f):
