@@ -113,3 +113,17 @@ def test_an_intensity_las_cannot_hold_is_said_before_the_orientation(tmp_path, v
     err = capsys.readouterr().err
     assert "property 'intensity' has values outside the range of LAS dimension 'intensity'" in err
     assert not out.exists()
+
+
+def test_xyz_text_with_colour_keeps_it_as_colour(tmp_path, values):
+    # CloudCompare's ASCII export "x y z r g b": 0-255 integers are colour, not normals.
+    xyz, _, colour = values
+    path = tmp_path / "coloured.xyz"
+    path.write_text("".join(f"{a:.6f} {b:.6f} {c:.6f} {r} {g} {bl}\n" for (a, b, c), (r, g, bl) in zip(xyz, colour)))
+    cloud = read_point_cloud(path)
+    assert cloud.normals is None
+    np.testing.assert_array_equal(cloud.properties["green"], colour[:, 1])
+    assert cloud.properties["green"].dtype == np.uint8
+    axis_normals = tmp_path / "axes.xyz"  # integers of 0 and 1 are still normals
+    axis_normals.write_text("".join(f"{a} {b} {c} 0 0 1\n" for a, b, c in xyz))
+    np.testing.assert_array_equal(read_point_cloud(axis_normals).normals, np.tile([0, 0, 1], (20, 1)))

@@ -118,6 +118,13 @@ def parse_lines(data, starts, ends, first, count, widths, path, what="point line
     return out, width
 
 
+def is_colour(values):
+    """Whether (n, 3) values are 0-255 integers, not all 0 or 1: colour, not a normal."""
+    values = np.asarray(values)
+    return bool(values.size and np.all(np.isfinite(values)) and np.all(values == np.round(values))
+                and values.min() >= 0 and values.max() <= 255 and values.max() > 1)
+
+
 def colour_column(values, path, line):
     """(n,) uint8 colour from 0-255 integers, or 0-1 floats (scaled), as scan exports write it."""
     from ._common import PointCloudFormatError

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._common import NORMAL_NAMES, PointCloud, PointCloudFormatError
-from ._text import colour_column, numbers, parse_lines, read_lines
+from ._text import colour_column, is_colour, numbers, parse_lines, read_lines
 
 #: Values per point line that PTS files hold.
 WIDTHS = (3, 4, 6, 7)
@@ -81,7 +81,7 @@ def read(path):
     properties = {}
     if width in (4, 7):
         properties["intensity"] = values[:, 3].astype(np.float32)
-    if width == 6 and not _is_colour(values[:, 3:6]):
+    if width == 6 and not is_colour(values[:, 3:6]):
         for k, name in enumerate(NORMAL_NAMES):
             properties[name] = np.ascontiguousarray(values[:, 3 + k])
     elif width in (6, 7):
@@ -90,9 +90,3 @@ def read(path):
     if len(blocks) > 1:
         properties["scan_index"] = np.repeat(np.arange(len(blocks), dtype=np.uint32), [len(v) for v, _ in blocks])
     return PointCloud(points, properties, "pts", np.dtype(np.float64))
-
-
-def _is_colour(values):
-    """Whether three columns are 0-255 integers (colour) rather than a normal."""
-    return bool(np.all(np.isfinite(values)) and np.all(values == np.round(values))
-                and values.min() >= 0 and values.max() <= 255 and values.max() > 1)

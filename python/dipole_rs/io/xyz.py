@@ -1,11 +1,15 @@
-"""XYZ text: ``x y z [nx ny nz]`` per line (whitespace or comma separated, ``#`` comments)."""
+"""XYZ text: ``x y z [nx ny nz]`` per line (whitespace or comma separated, ``#`` comments).
+
+Six values a line are ``x y z nx ny nz``, or ``x y z red green blue`` where the last three are
+0-255 integers (not all 0 or 1): no normal is.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from ._common import NORMAL_NAMES, XYZ_NAMES, PointCloud, PointCloudFormatError
-from ._text import _chunks, _line_token_counts, _parse_floats, _show, _token_float, \
+from ._text import _chunks, _line_token_counts, _parse_floats, _show, _token_float, is_colour, \
     _write_text_rows
 
 
@@ -59,8 +63,12 @@ def read(data, path):
     properties = {}
     if six and len(points):
         normals = np.concatenate(normal_parts)
-        properties = {name: np.ascontiguousarray(normals[:, j])
-                      for j, name in enumerate(NORMAL_NAMES)}
+        # x y z r g b (CloudCompare's ASCII export with colour): integers of 0-255, which no
+        # normal is.
+        names = ("red", "green", "blue") if is_colour(normals) else NORMAL_NAMES
+        properties = {name: np.ascontiguousarray(normals[:, j].astype(np.uint8) if names[0] == "red"
+                                                 else normals[:, j])
+                      for j, name in enumerate(names)}
     return PointCloud(points, properties, "xyz", np.dtype(np.float64))
 
 
