@@ -479,16 +479,23 @@ def test_xyz_six_columns_are_normals(tmp_path):
     assert cloud.properties["nx"].dtype == np.float64
 
 
-@pytest.mark.parametrize("data", [
-    b"1 2 3 9\n4 5 6 9\n",  # four columns
-    b"1 2 3 0 0 1 9\n4 5 6 1 0 0 9\n",  # seven columns
-    b"1 2 3 0 0 1\n4 5 6 1\n",  # mixed widths
-    b"1 2 3 red green blue\n4 5 6 a b c\n",  # non-numeric extras
+@pytest.mark.parametrize("data, expected", [
+    (b"1 2 3 9\n4 5 6 9.5\n", {"column_3": [9, 9.5]}),  # four columns
+    (b"1 2 3 0.6 0 0.8 9\n4 5 6 1 0 0 7\n",  # seven columns
+     {"column_3": [0.6, 1], "column_4": [0, 0], "column_5": [0.8, 0], "column_6": [9, 7]}),
+    (b"1 2 3 -20 10 20 30\n4 5 6 5 200 0 255\n",  # x y z intensity r g b
+     {"column_3": [-20, 5], "red": [10, 200], "green": [20, 0], "blue": [30, 255]}),
+    (b"1 2 3 0 0 1\n4 5 6 1\n", {}),  # mixed widths: x y z only
+    (b"1 2 3 red green blue\n4 5 6 a b c\n", {}),  # non-numeric extras
 ])
-def test_xyz_other_extra_columns_are_ignored(tmp_path, data):
+def test_xyz_other_extra_columns_are_kept_by_position(tmp_path, data, expected):
     cloud = read_point_cloud(write(tmp_path, data, "a.xyz"))
     assert np.array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
-    assert cloud.properties == {}
+    assert list(cloud.properties) == list(expected)
+    for name, values in expected.items():
+        np.testing.assert_array_equal(cloud.properties[name], values)
+    if "red" in expected:
+        assert cloud.properties["red"].dtype == np.uint8
 
 
 @pytest.mark.parametrize("data, line, fragment", [

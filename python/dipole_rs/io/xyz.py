@@ -1,7 +1,8 @@
 """XYZ text: ``x y z [nx ny nz]`` per line (whitespace or comma separated, ``#`` comments).
 
 Six values a line are ``x y z nx ny nz``, or ``x y z red green blue`` where the last three are
-0-255 integers (not all 0 or 1): no normal is.
+0-255 integers (not all 0 or 1): no normal is. Other extra columns are kept by position
+(``column_3`` ...) where every line has as many.
 """
 
 from __future__ import annotations
@@ -22,11 +23,18 @@ def _strip_comments(chunk):
 
 
 def read(data, path):
-    """XYZ text: ``x y z [extra...]`` per line, whitespace or comma separated."""
+    """XYZ text: ``x y z [extra...]`` per line, whitespace or comma separated.
+
+    Where every line has the same number of values, the extra columns are kept: three as
+    normals ``nx ny nz`` (or colour ``red green blue`` where they are 0-255 integers), a
+    trailing colour triple after one more value as ``column_3`` and colour, any other as
+    ``column_3``, ``column_4`` ... (which column means what is the writer's, not the file's,
+    to say). Lines of different widths keep ``x y z`` only.
+    """
     if b"\r" in data and b"\n" not in data:  # classic Mac OS line endings
         data = data.replace(b"\r", b"\n")
-    xyz_parts, normal_parts = [], []
-    six = True  # every data line has exactly six numeric columns so far
+    xyz_parts, extra_parts = [], []
+    width = None  # the one number of values on every data line so far; -1 once they differ
     line_base = 1
     for _, raw in _chunks(data):
         chunk = _strip_comments(raw)
@@ -46,35 +54,42 @@ def read(data, path):
         elif values is not None:
             first = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
             xyz_parts.append(values[first[:, None] + np.arange(3)])
-            if six and np.all(widths == 6):
-                normal_parts.append(values[first[:, None] + np.arange(3, 6)])
-            else:
-                six = False
+            here = int(widths[0]) if np.all(widths == widths[0]) else -1
+            width = here if width in (None, here) else -1
+            if width > 3:
+                extra_parts.append(values.reshape(-1, width)[:, 3:])
         else:
-            xyz, normals = _parse_xyz_lines(chunk, path, line_base)
+            xyz, extras = _parse_xyz_lines(chunk, path, line_base)
             xyz_parts.append(xyz)
-            if six and normals is not None:
-                normal_parts.append(normals)
-            else:
-                six = False
+            here = -1 if extras is None else 3 + extras.shape[1]
+            width = here if width in (None, here) else -1
+            if width > 3:
+                extra_parts.append(extras)
         line_base += lines_here
     points = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))
     points = points.reshape(-1, 3)
     properties = {}
-    if six and len(points):
-        normals = np.concatenate(normal_parts)
-        # x y z r g b (CloudCompare's ASCII export with colour): integers of 0-255, which no
-        # normal is.
-        names = ("red", "green", "blue") if is_colour(normals) else NORMAL_NAMES
-        properties = {name: np.ascontiguousarray(normals[:, j].astype(np.uint8) if names[0] == "red"
-                                                 else normals[:, j])
-                      for j, name in enumerate(names)}
+    if width is not None and width > 3 and len(points):
+        properties = _extra_columns(np.concatenate(extra_parts))
     return PointCloud(points, properties, "xyz", np.dtype(np.float64))
 
 
+def _extra_columns(extras):
+    """The properties of the columns after x y z (see `read`)."""
+    if extras.shape[1] == 3:
+        if is_colour(extras):  # x y z r g b, CloudCompare's ASCII export with colour
+            return {name: extras[:, j].astype(np.uint8) for j, name in enumerate(("red", "green", "blue"))}
+        return {name: np.ascontiguousarray(extras[:, j]) for j, name in enumerate(NORMAL_NAMES)}
+    if extras.shape[1] == 4 and is_colour(extras[:, 1:]):  # x y z value r g b (PTS without its count)
+        return {"column_3": np.ascontiguousarray(extras[:, 0]),
+                **{name: extras[:, 1 + j].astype(np.uint8) for j, name in enumerate(("red", "green", "blue"))}}
+    return {f"column_{3 + j}": np.ascontiguousarray(extras[:, j]) for j in range(extras.shape[1])}
+
+
 def _parse_xyz_lines(chunk, path, line_base):
-    """Slow path for a chunk the fast parser rejected: find the bad token or ignore extras."""
-    xyz, extras, six = [], [], True
+    """Slow path for a chunk the fast parser rejected: find the bad token in x y z; the extra
+    columns as (m, w) where every line has the same number w of numbers after x y z, else None."""
+    xyz, extras, same = [], [], True
     for i, line in enumerate(chunk.split(b"\n")):
         tokens = line.split()
         if not tokens:
@@ -88,15 +103,16 @@ def _parse_xyz_lines(chunk, path, line_base):
                     line=line_base + i)
             row.append(value)
         xyz.append(row)
-        if six:
-            rest = [_token_float(t) for t in tokens[3:]] if len(tokens) == 6 else [None]
-            if any(v is None for v in rest):
-                six = False
+        if same:
+            rest = [_token_float(t) for t in tokens[3:]]
+            if any(v is None for v in rest) or (extras and len(rest) != len(extras[0])):
+                same = False
             else:
                 extras.append(rest)
     xyz = np.array(xyz, dtype=np.float64).reshape(-1, 3)
-    normals = np.array(extras, dtype=np.float64).reshape(-1, 3) if six else None
-    return xyz, normals
+    if not same or not extras or not extras[0]:
+        return xyz, (np.zeros((len(xyz), 0)) if same else None)
+    return xyz, np.array(extras, dtype=np.float64)
 
 
 def writer(columns, coord_dtype, with_normals):
