@@ -84,7 +84,7 @@ def test_a_las_subset_keeps_its_header(tmp_path, graded_orient):
 def test_the_mesh_and_preview_inputs_are_every_point(tmp_path, graded_orient, monkeypatch):
     seen = {}
 
-    def extras(args, points, normals, progress, confidence=None, hints=None):
+    def extras(args, points, normals, progress, confidence=None, hints=None, vertical=None):
         seen.update(points=len(points), confidence=len(confidence))
         return {}
 

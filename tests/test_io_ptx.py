@@ -313,3 +313,43 @@ def test_the_confident_points_of_a_ptx_written_as_e57_keep_their_scans_pose(tmp_
     back = read_point_cloud(out)
     np.testing.assert_allclose(back.points, second @ m2[:3, :3] + m2[3, :3], atol=1e-9)
     np.testing.assert_array_equal(back.viewpoint, [-4, 0, 2])  # one scan left, at its scanner
+
+
+def test_the_panorama_of_a_y_up_scan_is_drawn_upright(room_ptx, tmp_path):
+    # The room's PTX registered with z up, and the same scan registered into a y-up frame: the
+    # scanner's axes come with the file, so both panoramas are the same picture.
+    pytest.importorskip("matplotlib")
+    import matplotlib.image
+
+    path, _, _ = room_ptx
+    lines = path.read_text().splitlines()
+    z_to_y = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # row-vector: z -> +y, y -> -z
+    matrix = np.array([[float(v) for v in line.split()] for line in lines[6:10]])
+    matrix[:3, :3] = matrix[:3, :3] @ z_to_y
+    matrix[3, :3] = matrix[3, :3] @ z_to_y
+    y_up = tmp_path / "room-y-up.ptx"
+    y_up.write_text("\n".join(lines[:2] + [" ".join(f"{v:.17g}" for v in matrix[3, :3])]
+                              + [" ".join(f"{v:.17g}" for v in row) for row in matrix[:3, :3]]
+                              + [" ".join(f"{v:.17g}" for v in row) for row in matrix] + lines[10:]) + "\n")
+    pictures = []
+    for source in (path, y_up):
+        png = tmp_path / f"{source.stem}.png"
+        assert cli.main([str(source), "--no-network", "-o", str(tmp_path / f"{source.stem}.ply"), "--preview",
+                         str(png), "-q"]) == 0
+        pictures.append(matplotlib.image.imread(png)[..., :3])
+    # The same picture in every panel (the panorama, from above, from below, from the side): the
+    # same pixels drawn, and the same ones drawn in the facing-away red (the hues of the facing
+    # points follow the normals' directions in each file's frame, so they differ).
+    def drawn(picture):
+        return np.any(picture < 0.97, axis=2)
+
+    def away(picture):
+        return (picture[..., 0] > picture[..., 2] + 0.15) & (picture[..., 1] < 0.35)
+
+    a, b = pictures
+    assert drawn(a).mean() > 0.2
+    assert np.mean(drawn(a) != drawn(b)) < 0.01
+    assert np.mean(away(a) != away(b)) < 0.01
+    from dipole_rs.cli import _scanner_vertical
+
+    np.testing.assert_allclose(_scanner_vertical(read_point_cloud(y_up)), [0, 1, 0], atol=1e-12)

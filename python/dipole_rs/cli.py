@@ -546,7 +546,7 @@ def _run(args, progress):
                       like=written)
     progress("write", 1.0)
     extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
-                           hints=_hints_used(kwargs, result.stats))
+                           hints=_hints_used(kwargs, result.stats), vertical=_scanner_vertical(cloud))
     progress.close()
     if args.json is not None:
         _write_report(Path(args.json), args, source, target, cloud, result, progress, extras,
@@ -678,7 +678,23 @@ def _hints_used(kwargs, stats):
     return used
 
 
-def _write_preview(path, points, normals, confidence, hints, progress, title=None):
+def _scanner_vertical(cloud):
+    """The z axis of the scanner that captured a one-scan PTX or E57 file, in the cloud's frame
+    (the panorama's up), or None."""
+    import numpy as np
+
+    scans = cloud.meta.get("ptx", {}).get("scans")
+    if scans and len(scans) == 1:
+        return np.asarray(scans[0]["transform"][2, :3], dtype=np.float64)  # [0 0 1 0] @ transform
+    scans = cloud.meta.get("e57", {}).get("scans")
+    if scans and len(scans) == 1:
+        from dipole_rs.io.e57 import _rotation_matrix
+
+        return _rotation_matrix(scans[0]["rotation"])[:, 2]
+    return None
+
+
+def _write_preview(path, points, normals, confidence, hints, progress, title=None, vertical=None):
     """The --preview picture (written atomically): from the sensor where a viewpoint oriented
     the cloud (cut at it where it is one position), from above where an up did, else the
     default views (`hints`: `_hints_used`). Returns what the --json report says of it."""
@@ -689,9 +705,12 @@ def _write_preview(path, points, normals, confidence, hints, progress, title=Non
     options = {} if title is None else {"title": title}
     if "viewpoint" in hints:
         viewpoint = _one_position(np.asarray(hints["viewpoint"], dtype=np.float64))
-        options["views"] = sensor_views(points, normals, viewpoint=viewpoint)
+        options["views"] = sensor_views(points, normals, viewpoint=viewpoint,
+                                        vertical=vertical if viewpoint.ndim == 1 else None)
         if viewpoint.ndim == 1:
             options["viewpoint"] = viewpoint
+            if vertical is not None:
+                options["vertical"] = vertical
     else:
         options["views"] = sensor_views(points, normals, up=hints.get("up"))
     progress("preview", 0.0)
@@ -708,7 +727,7 @@ def _write_preview(path, points, normals, confidence, hints, progress, title=Non
 MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k")
 
 
-def _write_extras(args, points, normals, progress, confidence=None, hints=None):
+def _write_extras(args, points, normals, progress, confidence=None, hints=None, vertical=None):
     """The --mesh and --preview outputs of an oriented cloud (each written atomically);
     `hints`: the viewpoint and up that oriented it (`_hints_used`). Returns what the --json
     report says of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
@@ -730,7 +749,8 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None):
         written["mesh"] = {"path": str(path), "vertices": len(mesh.vertices), "faces": len(mesh.faces),
                            **{name: mesh.metadata.get(name) for name in MESH_REPORT}}
     if args.preview is not None:
-        written["preview"] = _write_preview(Path(args.preview), points, normals, confidence, hints or {}, progress)
+        written["preview"] = _write_preview(Path(args.preview), points, normals, confidence, hints or {}, progress,
+                                            vertical=vertical)
     return written
 
 

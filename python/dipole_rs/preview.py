@@ -145,7 +145,7 @@ SURROUNDED = 0.5
 SURROUNDED_VIEWS = ("panorama", "front", "back", "side")
 
 
-def sensor_views(points, normals=None, *, viewpoint=None, up=None):
+def sensor_views(points, normals=None, *, viewpoint=None, up=None, vertical=None):
     """Views of a cloud from the side its sensor saw it: for `render_preview`'s `views`.
 
     A frame or a scan is seen from one side, and its normals face the sensor: the default
@@ -169,6 +169,10 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     up : (3,) array_like of float, optional
         Where no viewpoint is given: the direction the surfaces face (aerial data: +z); the
         view is from there.
+    vertical : (3,) array_like of float, optional
+        A surrounded sensor's vertical axis (its scan pose's z axis), for the views besides its
+        panorama: from above, from below and from the side, upright. Default: the axes, as a
+        scan in its levelled scanner's own coordinates has them (`SURROUNDED_VIEWS`).
 
     Returns
     -------
@@ -221,7 +225,12 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None):
     # behind).
     if viewpoint is not None and not (length > SURROUNDED):
         # (Several stations, one per point: no one position to draw the panorama from or cut at.)
-        return list(SURROUNDED_VIEWS) if viewpoint.ndim == 1 else list(DEFAULT_VIEWS)
+        if viewpoint.ndim != 1:
+            return list(DEFAULT_VIEWS)
+        if vertical is None:
+            return list(SURROUNDED_VIEWS)
+        east, north, level_up = _vertical_frame(as_vector(vertical, "vertical", 3))
+        return [PANORAMA, ("above", level_up, north), ("below", -level_up, north), ("side", east, level_up)]
     if not (length > 1e-6 and np.isfinite(length)):
         return list(DEFAULT_VIEWS)
     up_axis = None if normals is None or label != "sensor" else _facing_axis(towards / length, normals)
@@ -265,19 +274,36 @@ def _facing_axis(direction, normals):
 PANORAMA = "panorama"
 
 
-def _panorama(xyz, normals, viewpoint, spacing):
+def _vertical_frame(vertical):
+    """``(east, north, up)``: unit axes with `up` along `vertical` (None: +z, when the frame is
+    the identity) and azimuth 0 towards `east` (the x axis, or y where x is nearly vertical,
+    made level)."""
+    if vertical is None:
+        return np.eye(3)
+    up = np.asarray(vertical, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    reference = np.eye(3)[0] if abs(up[0]) < 0.9 else np.eye(3)[1]
+    east = reference - (reference @ up) * up
+    east /= np.linalg.norm(east)
+    return np.stack([east, np.cross(up, east), up])
+
+
+def _panorama(xyz, normals, viewpoint, spacing, vertical=None):
     """The panorama from `viewpoint` (the cloud's frame): azimuth (turning right is rightwards)
-    and elevation above the xy plane, in degrees, as a levelled scanner's image is; depth the
-    negated range (far first), facing towards the viewpoint, splat radii by angle. Returns
-    ``(xy, depth, lambert, radius, keep)``, `keep` the points not at the viewpoint."""
+    and elevation above the plane across `vertical` (None: +z), in degrees, as a levelled
+    scanner's image is; depth the negated range (far first), facing towards the viewpoint,
+    splat radii by angle. Returns ``(xy, depth, lambert, radius, keep)``, `keep` the points
+    not at the viewpoint."""
     offset = xyz - viewpoint
     distance = np.linalg.norm(offset, axis=1)
     keep = distance > 0
     safe = np.where(keep, distance, 1.0)
     ray = offset / safe[:, None]
+    lambert = -np.einsum("ij,ij->i", normals, ray)
+    if vertical is not None:  # the rays in the scanner's level frame
+        ray = ray @ _vertical_frame(vertical).T
     azimuth = -np.degrees(np.arctan2(ray[:, 1], ray[:, 0]))
     elevation = np.degrees(np.arcsin(np.clip(ray[:, 2], -1.0, 1.0)))
-    lambert = -np.einsum("ij,ij->i", normals, ray)
     radius = np.degrees(SPLAT_RADIUS * spacing / safe)
     return np.stack([azimuth, elevation], axis=1), -distance, lambert, radius, keep
 
@@ -349,6 +375,7 @@ def render_preview(
     max_points=60_000,
     title=None,
     viewpoint=None,
+    vertical=None,
 ):
     """Write a PNG with several views of an oriented cloud, shaded by its normals.
 
@@ -385,6 +412,9 @@ def render_preview(
         viewpoint, so that a room scanned from inside is seen from inside, in section (its near
         walls would hide the rest, seen from behind). A frame's camera lies in front of the
         whole frame, and nothing is left out.
+    vertical : (3,) array_like of float, optional
+        The panorama's up: the scanner's vertical axis (a scan pose's z axis; the CLI takes it
+        from a PTX or E57 scan's pose). Default +z, a levelled scanner's own coordinates.
 
     Returns
     -------
@@ -442,6 +472,10 @@ def render_preview(
         raise ValueError(f"views: at most 12 panels, got {len(views)}")
     if viewpoint is not None:
         viewpoint = as_vector(viewpoint, "viewpoint", 3)
+    if vertical is not None:
+        vertical = as_vector(vertical, "vertical", 3)
+        if not np.linalg.norm(vertical) > 0:
+            raise ValueError("vertical must not be the zero vector")
     if any(isinstance(v, str) and v == PANORAMA for v in views) and viewpoint is None:
         raise ValueError(f"the {PANORAMA!r} view looks from the sensor: pass viewpoint=")
     parsed_views = [(PANORAMA, None, None, None) if isinstance(v, str) and v == PANORAMA else _view(v) for v in views]
@@ -490,7 +524,7 @@ def render_preview(
     for index, (label, direction, right, screen_up) in enumerate(parsed_views):
         axes = figure.add_subplot(grid[index // columns, index % columns])
         if direction is None:  # the panorama: what the sensor saw, all round
-            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, sensor, spacing)
+            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, sensor, spacing, vertical)
         else:
             xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
             depth = xyz @ direction
