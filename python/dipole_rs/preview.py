@@ -180,7 +180,8 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None, vertical=None
         ``(label, direction from the cloud towards the camera, screen up)`` per view;
         `DEFAULT_VIEWS` (as names) when neither is given; `SURROUNDED_VIEWS` (names: the
         panorama from the viewpoint and three axis views) when the cloud surrounds the
-        viewpoint (the mean unit ray to it is shorter than `SURROUNDED`): pass it to
+        viewpoint (the mean unit ray to it is shorter than `SURROUNDED`; with `vertical`, the
+        panorama and the views from above, below and the side along it): pass it to
         `render_preview` then, which draws the panorama from it and cuts each other view at it.
 
     Examples
