@@ -16,7 +16,7 @@ import uuid
 
 import numpy as np
 
-from ._common import PointCloud, PointCloudFormatError, first_line, require
+from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require
 
 _ATTRIBUTES = {"intensity": "intensity", "colorRed": "red", "colorGreen": "green",
                "colorBlue": "blue", "rowIndex": "row", "columnIndex": "column"}
@@ -343,7 +343,7 @@ def _write_scan(libe57, e57, imf, points, normals, properties, rows, rotation, t
             prototype.set(key, libe57.IntegerNode(imf, 0, 0, 255))
     if "row" in properties and "column" in properties:
         for key, c in (("rowIndex", "row"), ("columnIndex", "column")):
-            values = np.asarray(properties[c], dtype=np.uint16)[rows]
+            values = fit_integer(c, np.asarray(properties[c]), np.uint16, f"E57 {key}").astype(np.uint16)[rows]
             low = int(values.min()) if len(values) else 0
             high = int(values.max()) if len(values) else 0
             columns[key] = values
