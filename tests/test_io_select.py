@@ -209,3 +209,14 @@ def test_a_pcd_field_of_integers_gets_rounded_values_or_a_clear_error(tmp_path):
             write_point_cloud(tmp_path / "bad.pcd", cloud.points, None, {**props, "intensity": np.array(bad)},
                               like=cloud)
     assert not (tmp_path / "bad.pcd").exists()
+
+
+def test_las_colour_channels_are_scaled_together(tmp_path):
+    # One colour: a channel that happens to lie within 0-1 is not scaled when the others do not.
+    points = np.random.default_rng(0).normal(size=(3, 3))
+    target = tmp_path / "out.las"
+    write_point_cloud(target, points, None, {"red": np.array([0.0, 1.0, 1.0]), "green": np.array([3.0, 200.0, 255.0]),
+                                             "blue": np.array([0.0, 0.4, 1.0])})
+    back = read_point_cloud(target).properties
+    np.testing.assert_array_equal(back["red"], [0, 1, 1])
+    np.testing.assert_array_equal(back["blue"], [0, 0, 1])

@@ -171,7 +171,7 @@ def check_output(path, properties, like=None):
     like : PointCloud, optional
     """
     if output_format(path) in ("las", "laz"):
-        las.check_properties({name: np.asarray(v) for name, v in properties.items()}, like)
+        las.check_properties(properties, like)
 
 
 def output_format(path):

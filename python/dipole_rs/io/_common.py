@@ -164,10 +164,9 @@ class PointCloud:
         if "e57" in meta:
             from . import e57
             meta["e57"], properties = e57.select_meta(meta["e57"], properties, len(index))
-        if "ptx" in meta:  # each scan's count of points read
-            scans, scan_index = meta["ptx"]["scans"], properties.get("scan_index")
-            counts = [len(index)] if scan_index is None else np.bincount(scan_index, minlength=len(scans))
-            meta["ptx"] = dict(meta["ptx"], scans=[dict(s, points=int(c)) for s, c in zip(scans, counts)])
+        if "ptx" in meta:
+            from . import ptx
+            meta["ptx"] = ptx.select_meta(meta["ptx"], properties, len(index))
         viewpoints = None if self.viewpoints is None else np.asarray(self.viewpoints)[index]
         return PointCloud(self.points[index], properties, self.format, self.coord_dtype,
                           viewpoint=self.viewpoint, viewpoints=viewpoints, up=self.up, meta=meta,
@@ -255,6 +254,15 @@ def check_properties(properties, n):
             raise ValueError(f"property {name!r} must have shape ({n},), got {column.shape}")
         checked[name] = column
     return checked
+
+
+def unit_floats(arrays):
+    """Whether `arrays` (one quantity: an intensity, or the channels of a colour) are non-empty,
+    finite floats within [0, 1] together: normalised values, which an integer field gets scaled
+    to its range."""
+    arrays = [np.asarray(a) for a in arrays]
+    return bool(arrays) and all(a.dtype.kind == "f" and a.size and np.all(np.isfinite(a)) for a in arrays) \
+        and min(float(a.min()) for a in arrays) >= 0.0 and max(float(a.max()) for a in arrays) <= 1.0
 
 
 def fit_integer(name, values, dtype, what):

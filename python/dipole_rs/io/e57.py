@@ -16,7 +16,7 @@ import uuid
 
 import numpy as np
 
-from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require
+from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require, unit_floats
 
 _ATTRIBUTES = {"intensity": "intensity", "colorRed": "red", "colorGreen": "green",
                "colorBlue": "blue", "rowIndex": "row", "columnIndex": "column"}
@@ -171,40 +171,45 @@ def read(path):
                       normal_names=NORMAL_NAMES)
 
 
+def _scan_rows(scans, index, n):
+    """Each of `scans`' rows among n points, by ``scan_index`` `index` (all of them for one
+    scan), or None where their point counts do not match (the cloud is not those scans')."""
+    if not scans or sum(s["points"] for s in scans) != n:
+        return None
+    if len(scans) == 1:
+        return [np.arange(n)]
+    if index is None:
+        return None
+    index = np.asarray(index, dtype=np.int64)
+    if not np.array_equal(np.bincount(index, minlength=len(scans)), [s["points"] for s in scans]):
+        return None
+    return [np.flatnonzero(index == i) for i in range(len(scans))]
+
+
 def _scans_to_write(points, properties, like):
     """[(rows, rotation (w, x, y, z), translation, name)]: `like`'s scans, else one scan."""
     n = len(points)
-    scans = like.meta.get("e57", {}).get("scans") if like is not None else None
+    meta = like.meta if like is not None else {}
     index = properties.get("scan_index")
-    if scans and sum(s["points"] for s in scans) == n and (len(scans) == 1 or (
-            index is not None and np.array_equal(
-                np.bincount(np.asarray(index, dtype=np.int64), minlength=len(scans)),
-                [s["points"] for s in scans]))):
-        if len(scans) == 1:
-            return [(np.arange(n), scans[0]["rotation"], scans[0]["translation"],
-                     scans[0]["name"])]
-        index = np.asarray(index)
-        return [(np.flatnonzero(index == i), s["rotation"], s["translation"], s["name"])
-                for i, s in enumerate(scans)]
-    ptx_scans = like.meta.get("ptx", {}).get("scans") if like is not None else None
-    if ptx_scans and sum(s["points"] for s in ptx_scans) == n and (len(ptx_scans) == 1 or (
-            index is not None and np.array_equal(
-                np.bincount(np.asarray(index, dtype=np.int64), minlength=len(ptx_scans)),
-                [s["points"] for s in ptx_scans]))):
+    scans = meta.get("e57", {}).get("scans")
+    rows = _scan_rows(scans, index, n)
+    if rows is not None:
+        return [(r, s["rotation"], s["translation"], s["name"]) for r, s in zip(rows, scans)]
+    scans = meta.get("ptx", {}).get("scans")
+    rows = _scan_rows(scans, index, n)
+    if rows is not None:
         # A PTX cloud: each scan in its registration's pose (``[x y z 1] @ transform`` is
         # ``R @ local + t`` with R the transposed 3x3 block), or at its position alone when the
-        # block is no rotation.
+        # block is no rotation; a scan left with no point is not written.
         written = []
-        for i, s in enumerate(ptx_scans):
-            rows = np.arange(n) if len(ptx_scans) == 1 else np.flatnonzero(np.asarray(index) == i)
-            if len(rows) == 0:
-                continue
-            rotation = _quaternion(s["transform"][:3, :3].T)
-            written.append((rows, np.array([1.0, 0.0, 0.0, 0.0]) if rotation is None else rotation,
-                            s["transform"][3, :3], f"scan {i}"))
+        for i, (r, s) in enumerate(zip(rows, scans)):
+            if len(r):
+                rotation = _quaternion(s["transform"][:3, :3].T)
+                written.append((r, np.array([1.0, 0.0, 0.0, 0.0]) if rotation is None else rotation,
+                                s["transform"][3, :3], f"scan {i}"))
         return written
     if like is not None and like.viewpoints is not None and len(like.viewpoints) == n and n:
-        # Per-point sensor positions (a multi-scan PTX, a merged cloud): one scan per position,
+        # Per-point sensor positions (a merged cloud, several stations): one scan per position,
         # in file order of first appearance, at that position (the points are in the global
         # frame, so the rotation is the identity).
         positions, first, station = np.unique(np.asarray(like.viewpoints, dtype=np.float64), axis=0,
@@ -271,7 +276,7 @@ def writer(points, normals, properties, like):
         floats = [np.asarray(properties[c], dtype=np.float64) for c in colours]
         if not all(np.all(np.isfinite(v)) for v in floats):
             raise ValueError("E57 colour cannot be non-finite")
-        unit = min(v.min() for v in floats) >= 0.0 and max(v.max() for v in floats) <= 1.0
+        unit = unit_floats(floats)
         for c, v in zip(colours, floats):
             properties[c] = np.round(v * 255.0 if unit else v).astype(np.int64)
     if len(colours) == 3 and len(points) and max(

@@ -16,7 +16,7 @@ import struct
 
 import numpy as np
 
-from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require
+from ._common import PointCloud, PointCloudFormatError, first_line, fit_integer, require, unit_floats
 
 NORMAL_NAMES = ("NormalX", "NormalY", "NormalZ")
 _COORDINATES = ("X", "Y", "Z")
@@ -163,18 +163,23 @@ def read(path):
                       normal_names=NORMAL_NAMES)
 
 
-#: Integer LAS dimensions that a float property in [0, 1] fills to their range.
-_UNIT_SCALED = ("intensity", "red", "green", "blue")
+def _unit_scaled(properties):
+    """The names of the properties that fill their integer LAS dimension's range: an intensity,
+    or the colour channels (together), given as floats within [0, 1] (E57 and PTX store
+    intensity so, some PLY writers colour)."""
+    colours = [c for c in ("red", "green", "blue") if c in properties]
+    scaled = {"intensity"} if "intensity" in properties and unit_floats([properties["intensity"]]) else set()
+    if colours and unit_floats([properties[c] for c in colours]):
+        scaled.update(colours)
+    return scaled
 
 
-def _integer_values(name, values, target):
-    """`values` for the integer LAS dimension `name` of dtype `target`: floats rounded, an
-    intensity or colour in [0, 1] (E57 and PTX store intensity so, some PLY writers colour)
-    scaled to the dimension's range; ValueError for non-finite values or values outside the
-    range (never wrapped or cut to 0)."""
+def _integer_values(name, values, target, scaled):
+    """`values` for the integer LAS dimension `name` of dtype `target`: scaled to its range where
+    `name` is in `scaled` (`_unit_scaled`), floats rounded; ValueError for non-finite values or
+    values outside the range (never wrapped or cut to 0)."""
     values = np.asarray(values)
-    if (values.dtype.kind == "f" and name in _UNIT_SCALED and len(values) and np.all(np.isfinite(values))
-            and values.min() >= 0 and values.max() <= 1):
+    if name in scaled:
         values = values * float(np.iinfo(target).max)
     return fit_integer(name, values, target, f"LAS dimension {name!r}")
 
@@ -186,7 +191,7 @@ def check_properties(properties, like=None):
 
     Parameters
     ----------
-    properties : dict of str to (n,) ndarray
+    properties : dict of str to (n,) array_like
     like : PointCloud, optional
         A cloud read from LAS/LAZ: its point format's dimensions; else those of the format
         `writer` gives a new file (7 with colour, else 6).
@@ -199,9 +204,10 @@ def check_properties(properties, like=None):
         point_format = laspy.PointFormat(7 if all(c in properties for c in ("red", "green", "blue")) else 6)
     integer = {d.name: np.dtype(d.dtype) for d in point_format.dimensions
                if d.dtype is not None and np.dtype(d.dtype).kind in "iu" and d.name not in _COORDINATES}
+    scaled = _unit_scaled(properties)
     for name, values in properties.items():
         if name in integer:
-            _integer_values(name, np.asarray(values), integer[name])
+            _integer_values(name, np.asarray(values), integer[name], scaled)
 
 
 def select_meta(source, index):
@@ -292,6 +298,7 @@ def writer(points, normals, properties, like, compress):
             for axis, name in enumerate(NORMAL_NAMES):
                 columns[name] = np.asarray(normals[:, axis], dtype=np.float32)
     existing = set(las.point_format.dimension_names)
+    scaled = _unit_scaled(columns)
     # Array extra dimensions come back as name_0, name_1 ...; those set the array's elements.
     split = {}
     for dimension in las.point_format.extra_dimension_names:
@@ -321,7 +328,7 @@ def writer(points, normals, properties, like, compress):
         target = np.asarray(las[name]).dtype
         values = np.asarray(values)
         if target.kind in "iu":
-            values = _integer_values(name, values, target)
+            values = _integer_values(name, values, target, scaled)
         las[name] = values.astype(target)
     las.update_header()
 

@@ -155,3 +155,12 @@ def read(path):
         viewpoints = np.repeat(np.array([s["viewpoint"] for s in scans]), counts, axis=0)
     return PointCloud(points, properties, "ptx", np.dtype(np.float64), viewpoint=viewpoint,
                       viewpoints=viewpoints, meta={"ptx": {"scans": scans}})
+
+
+def select_meta(source, properties, n):
+    """``meta["ptx"]`` of `PointCloud.select` (`properties` already picked, `n` points): each
+    scan's count of the points kept, from the picked ``scan_index`` (a scan may be left with
+    none; its pose is kept)."""
+    scans, index = source["scans"], properties.get("scan_index")
+    counts = [n] if index is None else np.bincount(np.asarray(index, dtype=np.int64), minlength=len(scans))
+    return dict(source, scans=[dict(s, points=int(c)) for s, c in zip(scans, counts)])

@@ -49,19 +49,16 @@ def read(data, path):
                 path, f"expected at least 3 columns (x y z), found {int(counts[i])}",
                 line=line_base + i)
         values = _parse_floats(chunk, int(widths.sum()))
-        if not len(widths):
-            pass
-        elif values is not None:
-            first = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
-            xyz_parts.append(values[first[:, None] + np.arange(3)])
-            here = int(widths[0]) if np.all(widths == widths[0]) else -1
-            width = here if width in (None, here) else -1
-            if width > 3:
-                extra_parts.append(values.reshape(-1, width)[:, 3:])
-        else:
-            xyz, extras = _parse_xyz_lines(chunk, path, line_base)
+        if len(widths):
+            if values is not None:
+                first = np.concatenate([[0], np.cumsum(widths)[:-1]]).astype(np.int64)
+                xyz = values[first[:, None] + np.arange(3)]
+                here = int(widths[0]) if np.all(widths == widths[0]) else -1
+                extras = values.reshape(-1, here)[:, 3:] if here > 3 else None
+            else:
+                xyz, extras = _parse_xyz_lines(chunk, path, line_base)
+                here = -1 if extras is None else 3 + extras.shape[1]
             xyz_parts.append(xyz)
-            here = -1 if extras is None else 3 + extras.shape[1]
             width = here if width in (None, here) else -1
             if width > 3:
                 extra_parts.append(extras)
