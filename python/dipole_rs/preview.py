@@ -230,7 +230,7 @@ def sensor_views(points, normals=None, *, viewpoint=None, up=None, vertical=None
             return list(DEFAULT_VIEWS)
         if vertical is None:
             return list(SURROUNDED_VIEWS)
-        east, north, level_up = _vertical_frame(as_vector(vertical, "vertical", 3))
+        east, north, level_up = _vertical_frame(vertical)
         return [PANORAMA, ("above", level_up, north), ("below", -level_up, north), ("side", east, level_up)]
     if not (length > 1e-6 and np.isfinite(length)):
         return list(DEFAULT_VIEWS)
@@ -276,23 +276,24 @@ PANORAMA = "panorama"
 
 
 def _vertical_frame(vertical):
-    """``(east, north, up)``: unit axes with `up` along `vertical` (None: +z, when the frame is
-    the identity) and azimuth 0 towards `east` (the x axis, or y where x is nearly vertical,
-    made level)."""
-    if vertical is None:
-        return np.eye(3)
-    up = np.asarray(vertical, dtype=np.float64)
-    up = up / np.linalg.norm(up)
+    """``(east, north, up)`` as the rows of a (3, 3) array: unit axes with `up` along
+    `vertical` (validated: three finite numbers, not all zero) and azimuth 0 towards `east`
+    (the x axis, or y where x is nearly vertical, made level)."""
+    up = as_vector(vertical, "vertical", 3)
+    length = np.linalg.norm(up)
+    if not length > 0:
+        raise ValueError("vertical must not be the zero vector")
+    up = up / length
     reference = np.eye(3)[0] if abs(up[0]) < 0.9 else np.eye(3)[1]
     east = reference - (reference @ up) * up
     east /= np.linalg.norm(east)
     return np.stack([east, np.cross(up, east), up])
 
 
-def _panorama(xyz, normals, viewpoint, spacing, vertical=None):
+def _panorama(xyz, normals, viewpoint, spacing, level=None):
     """The panorama from `viewpoint` (the cloud's frame): azimuth (turning right is rightwards)
-    and elevation above the plane across `vertical` (None: +z), in degrees, as a levelled
-    scanner's image is; depth the negated range (far first), facing towards the viewpoint,
+    and elevation above the plane across the vertical (the `level` frame of `_vertical_frame`;
+    None: +z), in degrees, as a levelled scanner's image is; depth the negated range (far first), facing towards the viewpoint,
     splat radii by angle. Returns ``(xy, depth, lambert, radius, keep)``, `keep` the points
     not at the viewpoint."""
     offset = xyz - viewpoint
@@ -301,8 +302,8 @@ def _panorama(xyz, normals, viewpoint, spacing, vertical=None):
     safe = np.where(keep, distance, 1.0)
     ray = offset / safe[:, None]
     lambert = -np.einsum("ij,ij->i", normals, ray)
-    if vertical is not None:  # the rays in the scanner's level frame
-        ray = ray @ _vertical_frame(vertical).T
+    if level is not None:  # the rays in the scanner's level frame
+        ray = ray @ level.T
     azimuth = -np.degrees(np.arctan2(ray[:, 1], ray[:, 0]))
     elevation = np.degrees(np.arcsin(np.clip(ray[:, 2], -1.0, 1.0)))
     radius = np.degrees(SPLAT_RADIUS * spacing / safe)
@@ -473,10 +474,7 @@ def render_preview(
         raise ValueError(f"views: at most 12 panels, got {len(views)}")
     if viewpoint is not None:
         viewpoint = as_vector(viewpoint, "viewpoint", 3)
-    if vertical is not None:
-        vertical = as_vector(vertical, "vertical", 3)
-        if not np.linalg.norm(vertical) > 0:
-            raise ValueError("vertical must not be the zero vector")
+    level = None if vertical is None else _vertical_frame(vertical)
     if any(isinstance(v, str) and v == PANORAMA for v in views) and viewpoint is None:
         raise ValueError(f"the {PANORAMA!r} view looks from the sensor: pass viewpoint=")
     parsed_views = [(PANORAMA, None, None, None) if isinstance(v, str) and v == PANORAMA else _view(v) for v in views]
@@ -525,7 +523,7 @@ def render_preview(
     for index, (label, direction, right, screen_up) in enumerate(parsed_views):
         axes = figure.add_subplot(grid[index // columns, index % columns])
         if direction is None:  # the panorama: what the sensor saw, all round
-            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, sensor, spacing, vertical)
+            xy, depth, lambert, radius, keep = _panorama(xyz, nrm, sensor, spacing, level)
         else:
             xy = np.stack([xyz @ right, xyz @ screen_up], axis=1)
             depth = xyz @ direction
