@@ -193,7 +193,8 @@ def test_tiles_of_ptx_cannot_be_written_back_as_ptx(tmp_path, capsys):
     with pytest.raises(ValueError, match="site.ptx is PTX, which is read only"):
         distributed.orient_tiled([path], out_dir=out)
     assert cli.main([str(path), "--out-dir", str(out)]) == 2
-    assert "read only" in capsys.readouterr().err and not any(out.iterdir())
+    err = capsys.readouterr().err
+    assert "read only" in err and "pass --out-format" in err and not any(out.iterdir())
 
 
 def test_ptx_tiles_are_written_in_the_out_format(tmp_path, capsys):

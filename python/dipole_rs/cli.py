@@ -446,10 +446,8 @@ def _scanline_viewpoints(cloud):
 
 def _run(args, progress):
 
-    import numpy as np
-
     import dipole_rs
-    from dipole_rs.io import check_output, read_point_cloud, write_point_cloud
+    from dipole_rs.io import check_output, read_point_cloud
 
     source = Path(args.input)
     if not source.exists():
@@ -527,23 +525,16 @@ def _run(args, progress):
         # field): said, so that a wrong guess can be overruled with --viewpoint or --up.
         progress.message(f"hint implied by the cloud's geometry: {name} ({', '.join(f'{v:g}' for v in value)}); "
                          "--viewpoint or --up overrule it")
-    written, written_normals, written_confidence = cloud, oriented, result.confidence
+    keep = None
     if args.min_confidence is not None:
         keep = result.confidence >= args.min_confidence
         if not keep.any():
             raise CliError(f"--min-confidence {args.min_confidence:g} leaves no point (the highest "
                            f"confidence is {float(result.confidence.max()):.3f}); nothing was written")
-        written, written_normals, written_confidence = cloud.select(keep), oriented[keep], result.confidence[keep]
-    stale = {"nx", "ny", "nz", *cloud.normal_names}
-    stale.add(CONFIDENCE_PROPERTY)
-    properties = {name: values for name, values in written.properties.items()
-                  if name not in stale}
-    if args.confidence:
-        properties[CONFIDENCE_PROPERTY] = written_confidence
-    coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
     progress("write", 0.0)
-    write_point_cloud(target, written.points, written_normals, properties, coord_dtype=coord_dtype,
-                      like=written)
+    written = write_oriented(target, cloud, oriented, confidence=result.confidence, keep=keep,
+                             confidence_property=CONFIDENCE_PROPERTY if args.confidence else None,
+                             stale=(CONFIDENCE_PROPERTY,))
     progress("write", 1.0)
     extras = _write_extras(args, cloud.points, oriented, progress, confidence=result.confidence,
                            hints=_hints_used(kwargs, result.stats), vertical=_scanner_vertical(cloud))
@@ -560,6 +551,27 @@ def _run(args, progress):
 
 #: The per-point property the CLI writes the confidence to (PLY/LAS/PCD/NPZ).
 CONFIDENCE_PROPERTY = "orientation_confidence"
+
+
+def write_oriented(target, cloud, normals, *, confidence=None, confidence_property=None, keep=None, stale=()):
+    """Write `cloud` to `target` (`like=` itself, so its format's context is kept) with
+    `normals`: its own normal columns and the `stale` properties dropped, `confidence` as the
+    property `confidence_property` where that is given, and only the `keep` points (a mask)
+    where that is given (`PointCloud.select`). Returns the cloud written."""
+    import numpy as np
+
+    from dipole_rs.io import write_point_cloud
+
+    coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
+    if keep is not None:
+        cloud, normals = cloud.select(keep), normals[keep]
+        confidence = None if confidence is None else confidence[keep]
+    dropped = {"nx", "ny", "nz", *cloud.normal_names, *stale}
+    properties = {name: values for name, values in cloud.properties.items() if name not in dropped}
+    if confidence_property:
+        properties[confidence_property] = confidence
+    write_point_cloud(target, cloud.points, normals, properties, coord_dtype=coord_dtype, like=cloud)
+    return cloud
 
 
 def _confidence_summary(confidence):
@@ -611,14 +623,15 @@ def _write_report(path, args, source, target, cloud, result, progress, extras=No
     progress.message(f"wrote a report to {path}")
 
 
-def _check_writable_format(target, what, error=None):
-    """Fail before any work when `target`'s format is read only (PTX)."""
+def _check_writable_format(target, what, error=None,
+                           remedy="name an .e57 (scans and positions kept), .ply, .las/.laz or .pcd file"):
+    """Fail before any work when `target`'s format is read only (PTX, PTS)."""
     from dipole_rs.io import READ_ONLY_FORMATS, output_format
 
     found = output_format(target)
     if found in READ_ONLY_FORMATS:
         raise (error or CliError)(f"{what} {target} would be {found.upper()}, which is read only (no field for "
-                                  "normals): name an .e57 (scans and positions kept), .ply, .las/.laz or .pcd file")
+                                  f"normals): {remedy}")
 
 
 def _check_min_confidence(args, error):

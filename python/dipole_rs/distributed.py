@@ -842,7 +842,8 @@ def _group_signs(summaries, signs, groups, hinted=False):
 def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None, min_confidence=None):
     """Write one input's oriented file (`like=` the input); the points whose confidence is below
     `min_confidence` left out. Returns ``(points read, points written)``."""
-    from .io import read_point_cloud, write_point_cloud
+    from .cli import write_oriented
+    from .io import read_point_cloud
 
     cloud = read_point_cloud(part.path)
     n = len(cloud.points)
@@ -857,22 +858,14 @@ def _write_file(part, out_path, payloads, signs, confidence_name, scratch=None, 
             conf[payload["rows"]] = payload["confidence"]
     if not filled.all():
         raise RuntimeError(f"{part.path}: {int((~filled).sum())} points were in no tile (the file changed?)")
-    stale = {"nx", "ny", "nz", *cloud.normal_names}
-    if confidence_name:
-        stale.add(confidence_name)
-    coord_dtype = np.float32 if cloud.coord_dtype == np.float32 else np.float64
-    if min_confidence is not None:
-        keep = conf >= min_confidence
-        cloud, normals, conf = cloud.select(keep), normals[keep], conf[keep]
-    properties = {k: v for k, v in cloud.properties.items() if k not in stale}
-    if confidence_name:
-        properties[confidence_name] = conf
-    write_point_cloud(out_path, cloud.points, normals, properties, coord_dtype=coord_dtype, like=cloud)
+    written = write_oriented(out_path, cloud, normals, confidence=conf, confidence_property=confidence_name,
+                             keep=None if min_confidence is None else conf >= min_confidence,
+                             stale=(confidence_name,) if confidence_name else ())
     if scratch is not None:  # this part's spilled tiles and coordinates are no longer needed
         for path in [p["path"] for _, p in payloads if "path" in p] + [_scratch_xyz(scratch, part)]:
             if os.path.exists(path):
                 os.remove(path)
-    return n, len(cloud.points)
+    return n, len(written.points)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1403,7 +1396,7 @@ def run_cli(args, progress, error):
         raise error(f"--out-format: {exc}") from None
     targets = [out_dir / output_name(p, out_format) for p in inputs]
     for target in targets:  # without --out-format, each input is written back in its format
-        _check_writable_format(target, "--out-dir output", error)
+        _check_writable_format(target, "--out-dir output", error, remedy="pass --out-format (e57 keeps the scans)")
     _check_confidence_output(args, targets)
     for p, target in zip(inputs, targets):  # --preview: a PNG, its folder there, matplotlib installed, no input or output
         _check_extras(args, p, target)
