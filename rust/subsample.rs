@@ -51,6 +51,36 @@ pub fn representatives(points: &[Vec3], target: usize) -> Vec<u32> {
     reps
 }
 
+/// The distinct rows of an `(n, width)` row-major table (bit-exact, with -0.0 equal to 0.0):
+/// `(first, inverse)`, the index of each distinct row's first occurrence (ascending) and, for
+/// every row, the position in `first` of its copy. Duplicate points (quantised LiDAR, merged
+/// overlapping scans) carry no geometry of their own but crowd the neighbourhoods that every
+/// fit relies on; the pipeline orients the distinct rows and hands each copy the result.
+pub fn distinct_rows(values: &[f64], width: usize) -> (Vec<u32>, Vec<u32>) {
+    let width = width.max(1);
+    let n = values.len() / width;
+    let bits: Vec<u64> = values[..n * width].par_iter().map(|v| (v + 0.0).to_bits()).collect();
+    let row = |i: u32| &bits[i as usize * width..(i as usize + 1) * width];
+    let mut order: Vec<u32> = (0..n as u32).collect();
+    // Ties broken by index: each run of copies starts at its first occurrence.
+    order.par_sort_unstable_by(|&a, &b| row(a).cmp(row(b)).then(a.cmp(&b)));
+    let mut leader = vec![0u32; n];
+    let mut first = Vec::new();
+    for run in order.chunk_by(|&a, &b| row(a) == row(b)) {
+        first.push(run[0]);
+        for &i in run {
+            leader[i as usize] = run[0];
+        }
+    }
+    first.par_sort_unstable();
+    let mut slot = vec![0u32; n];
+    for (position, &i) in first.iter().enumerate() {
+        slot[i as usize] = position as u32;
+    }
+    let inverse = leader.par_iter().map(|&i| slot[i as usize]).collect();
+    (first, inverse)
+}
+
 /// Orients every point's unoriented `normals` by a distance-weighted vote of its `k` nearest
 /// representatives' oriented normals.
 pub fn transfer(points: &[Vec3], normals: &[Vec3], rep_points: &[Vec3], rep_normals: &[Vec3], k: usize) -> Vec<Vec3> {
@@ -151,6 +181,17 @@ pub fn reference_evidence(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn distinct_rows_find_copies_in_first_occurrence_order() {
+        let values = [1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0, 2.0, 3.0, -0.0, 0.0, 0.0, 1.0, 2.0, 3.5];
+        let (first, inverse) = distinct_rows(&values, 3);
+        assert_eq!(first, vec![0, 1, 4]);
+        assert_eq!(inverse, vec![0, 1, 0, 1, 2]);
+        let (first, inverse) = distinct_rows(&values, 5);
+        assert_eq!((first, inverse), (vec![0, 1, 2], vec![0, 1, 2]));
+        assert_eq!(distinct_rows(&[], 3), (vec![], vec![]));
+    }
 
     #[test]
     fn representatives_are_spread_and_close_to_target() {

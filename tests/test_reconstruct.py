@@ -302,6 +302,7 @@ def test_poisson_inputs_are_what_reconstruct_hands_poisson():
     np.testing.assert_allclose(normals, R.refit_directions(points, estimated, k, agreement=R.WIDE_REFIT_AGREEMENT),
                                atol=1e-9)
     mesh = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=True)
+    np.testing.assert_array_equal(info.pop("rows"), np.arange(len(points)))
     assert info == {key: mesh.metadata[key] for key in ("refit_k", "refit_degree", "refit_agreement", "denoise_k")}
     by_hand = dipole_rs.reconstruct(samples, normals, depth=6, refit_normals=False, denoise=False)
     np.testing.assert_array_equal(mesh.faces, by_hand.faces)

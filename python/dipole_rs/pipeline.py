@@ -78,12 +78,14 @@ class Orientation:
         hints was found to be a single view (``{"viewpoint": [0, 0, 0]}`` or
         ``{"up": [0, 0, 1]}``); ``ignored_hints`` when a given viewpoint could not be the
         sensor (`hints.check_visibility`: too many points hidden behind others from it), with
-        the reason.
+        the reason; ``duplicate_points`` (rows that copy an earlier one exactly, oriented once
+        with it: `distinct_rows`) and ``far_points`` (points far from the bulk of the cloud,
+        oriented on their own: `far_apart`).
     timings : dict
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``probe`` (no hint given:
         does the cloud imply one), ``network``, ``propagation``, ``refine``, ``thin walls``,
         ``stacks``, ``winding slope``, ``winding islands``, ``winding gradient``, ``transfer``,
-        ``confidence``), in the order they ran.
+        ``confidence``, ``far points``), in the order they ran.
     """
 
     normals: np.ndarray
@@ -165,7 +167,10 @@ def orient(
         so does a scan in its scanner's coordinates taken from inside, open or closed (a room
         from a tripod: `hints.scanned_from_origin`);
         any other open surface faces the side where its winding number is lower (the convex
-        side).
+        side). Exact copies of a row get the same normal (they are oriented once). Points far
+        from the bulk of the cloud (`pipeline.far_apart`: junk records, stray returns) are
+        oriented on their own, with the hint the bulk implied; fewer than three such points
+        face the hint, else away from the bulk, with confidence 0.
     confidence : (n,) float32
         Only with ``return_confidence=True``: how sure the pipeline is of each point's sign,
         in [0, 1] (see `orient_detailed`).
@@ -348,11 +353,9 @@ def orient_detailed(
     turn_normals = bool(turn_normals)
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
-    max_points = auto_max_points(n) if max_points is None else positive_int(max_points, "max_points", minimum=0)
-    oriented_points = min(n, max_points) if max_points else n
-    patch_size = auto_patch_size(oriented_points) if patch_size is None else positive_int(patch_size, "patch_size")
-    min_patch_size = (max(1, patch_size // 2) if min_patch_size is None
-                      else positive_int(min_patch_size, "min_patch_size"))
+    max_points = None if max_points is None else positive_int(max_points, "max_points", minimum=0)
+    patch_size = None if patch_size is None else positive_int(patch_size, "patch_size")
+    min_patch_size = None if min_patch_size is None else positive_int(min_patch_size, "min_patch_size")
     softening = non_negative_float(softening, "softening")
     diffusion_passes = positive_int(diffusion_passes, "diffusion_passes", minimum=0)
     check_memory(n)
@@ -362,6 +365,156 @@ def orient_detailed(
         if reason is not None:
             warnings.warn(f"viewpoint ignored: {reason}", UserWarning, stacklevel=2)
             ignored["viewpoint"], viewpoint = reason, None
+    options = dict(
+        implied_hints=implied_hints, confidence=confidence, network=network, k=k, method=method, grid=grid,
+        patch_size=patch_size, min_patch_size=min_patch_size, softening=softening, diffusion_passes=diffusion_passes,
+        refine=refine, thin_walls=thin_walls, turn_normals=turn_normals, max_points=max_points,
+        reference=reference, reference_distance=reference_distance,
+    )
+    rows = _Rows(points, normals, viewpoint, known)
+    copies = distinct_rows(points, normals, known, viewpoint)
+    if copies is not None:  # the distinct rows are oriented; each copy takes its row's result
+        rows = rows.take(copies[0])
+    result, referenced = _orient_pieces(rows, up, progress, _capture, options)
+    if copies is not None:
+        result.normals = result.normals[copies[1]]
+        result.confidence = None if result.confidence is None else result.confidence[copies[1]]
+        referenced = None if referenced is None else referenced[copies[1]]
+    result.stats["points"] = n
+    result.stats["duplicate_points"] = 0 if copies is None else n - len(copies[0])
+    result.stats.setdefault("far_points", 0)
+    if ignored:
+        result.stats["ignored_hints"] = ignored
+    result.hints = hints.describe(viewpoint, up, known, referenced)
+    return result
+
+
+@dataclass
+class _Rows:
+    """The per-point inputs of `orient_detailed`, validated: points, and normals, viewpoints
+    (one per point, or one for all) and the known mask or None."""
+
+    points: np.ndarray
+    normals: np.ndarray | None
+    viewpoint: np.ndarray | None
+    known: np.ndarray | None
+
+    def take(self, index):
+        def part(values):
+            return None if values is None else values[index]
+
+        per_point = self.viewpoint is not None and np.ndim(self.viewpoint) == 2
+        return _Rows(self.points[index], part(self.normals), part(self.viewpoint) if per_point else self.viewpoint,
+                     part(self.known))
+
+
+def _orient_pieces(rows, up, progress, capture, options):
+    """`_orient_rows` for the points of `rows` near the bulk of the cloud, and for those far
+    apart (`far_apart`) on their own: ``(Orientation, referenced)``."""
+    far = far_apart(rows.points)
+    if far is None:
+        return _orient_rows(rows, up, progress, capture, **options)
+    near, far = np.flatnonzero(~far), np.flatnonzero(far)
+    bulk, referenced = _orient_rows(rows.take(near), up, progress, capture, **options)
+    apart = rows.take(far)
+    implied = bulk.stats.get("implied_hint")
+    if implied and apart.viewpoint is None and up is None:
+        # The far points are of the same capture: the sensor the bulk implied saw them too.
+        apart = _Rows(apart.points, apart.normals, np.asarray(implied.get("viewpoint"), dtype=np.float64)
+                      if "viewpoint" in implied else None, apart.known)
+        apart_up = np.asarray(implied["up"], dtype=np.float64) if "up" in implied else None
+    else:
+        apart_up = up
+    start = time.perf_counter()
+    if len(far) >= MIN_DISTINCT_ROWS:
+        rest, rest_referenced = _orient_pieces(apart, apart_up, None, None, options)
+        rest_normals, rest_confidence = rest.normals, rest.confidence
+    else:
+        rest_normals, rest_confidence = _isolated_normals(apart, apart_up, rows.points[near].mean(axis=0))
+        rest_referenced = None if referenced is None else np.zeros(len(far), dtype=bool)
+        rest_confidence = rest_confidence if options["confidence"] else None
+    normals = np.empty((len(rows.points), 3), dtype=np.float32)
+    normals[near], normals[far] = bulk.normals, rest_normals
+    confidence = None
+    if bulk.confidence is not None:
+        confidence = np.empty(len(rows.points), dtype=np.float32)
+        confidence[near], confidence[far] = bulk.confidence, rest_confidence
+    if referenced is not None:
+        whole = np.zeros(len(rows.points), dtype=bool)
+        whole[near], whole[far] = referenced, rest_referenced
+        referenced = whole
+    bulk.normals, bulk.confidence = normals, confidence
+    bulk.stats["far_points"] = bulk.stats.get("far_points", 0) + len(far)
+    bulk.timings["far points"] = time.perf_counter() - start
+    return bulk, referenced
+
+
+#: `far_apart`: the box that holds all but this share of the points at each end of each axis
+#: is the cloud's bulk ...
+FAR_QUANTILE = 0.001
+#: ... and points more than this many of its longest sides outside it are far apart.
+FAR_MARGIN = 1.0
+
+
+def far_apart(points):
+    """(n,) bool mask of the points far from the bulk of the cloud, or None where there are none.
+
+    The bulk is the box between the `FAR_QUANTILE` and ``1 - FAR_QUANTILE`` quantiles of each
+    coordinate; a point more than `FAR_MARGIN` times the box's longest side outside it is far
+    apart. Such points (junk records at the origin of a LiDAR tile, stray returns kilometres
+    away) stretch the bounding box that the voxel patches, the representatives and the
+    field's tree are laid out in: two points 10 or 20 tile widths from autzen's tile left it
+    279 patches instead of 1484 and facing down (3% of its ground up against 99.8%), and took
+    4-6 times as long. `orient_detailed` orients the far points on their own.
+    """
+    if len(points) < 2:
+        return None
+    lo, hi = np.quantile(points, [FAR_QUANTILE, 1.0 - FAR_QUANTILE], axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):  # spans past the largest float: the core names them
+        side = float(np.max(hi - lo))
+        if not (side > 0 and np.isfinite(side)):
+            return None
+        margin = FAR_MARGIN * side
+        far = np.any((points < lo - margin) | (points > hi + margin), axis=1)
+    return far if far.any() else None
+
+
+def _isolated_normals(rows, up, centre):
+    """Normals of fewer than `MIN_DISTINCT_ROWS` far points, which no neighbourhood surrounds:
+    facing the viewpoint or `up` where given, else away from `centre` (the bulk's mean); given
+    normals keep their direction (and, where known, their sign). Confidence 0 (1 where known)."""
+    points = rows.points
+    if rows.viewpoint is not None:
+        towards = rows.viewpoint - points
+    elif up is not None:
+        towards = np.broadcast_to(up, points.shape)
+    else:
+        towards = points - centre
+    length = np.linalg.norm(towards, axis=1, keepdims=True)
+    towards = np.where(length > 0, towards / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
+    confidence = np.zeros(len(points), dtype=np.float32)
+    if rows.normals is None:
+        return _unit_float32(towards), confidence
+    given = hints.unit_rows(rows.normals)
+    normals = np.where(np.einsum("ij,ij->i", given, towards)[:, None] < 0, -given, given)
+    if rows.known is not None:
+        normals[rows.known] = given[rows.known]
+        confidence[rows.known] = 1.0
+    return _unit_float32(normals), confidence
+
+
+def _orient_rows(rows, up, progress, _capture, *, implied_hints, confidence, network, k, method, grid, patch_size,
+                 min_patch_size, softening, diffusion_passes, refine, thin_walls, turn_normals, max_points, reference,
+                 reference_distance):
+    """`orient_detailed` on validated, distinct `rows`: ``(Orientation, referenced)``, the
+    latter the (n,) bool mask of the points that the reference gave evidence about (None
+    without a reference)."""
+    points, normals, viewpoint, known = rows.points, rows.normals, rows.viewpoint, rows.known
+    n = len(points)
+    max_points = auto_max_points(n) if max_points is None else max_points
+    oriented_points = min(n, max_points) if max_points else n
+    patch_size = auto_patch_size(oriented_points) if patch_size is None else patch_size
+    min_patch_size = max(1, patch_size // 2) if min_patch_size is None else min_patch_size
     report = progress if progress is not None else (lambda stage, fraction: None)
     timings = {}
     clock = _Stages(report, timings)
@@ -425,16 +578,47 @@ def orient_detailed(
             conf = conf if confidence else None
     k = stats.pop("k")
     stats["points"] = n
-    if ignored:
-        stats["ignored_hints"] = ignored
+    referenced = None if reference_vectors is None else np.linalg.norm(reference_vectors, axis=1) > 0
     return Orientation(
         normals=out if out.dtype == np.float32 else _unit_float32(out),
         confidence=np.ascontiguousarray(conf, dtype=np.float32) if confidence else None,
         k=int(k),
-        hints=hints.describe(viewpoint, up, known, None if reference_vectors is None else np.linalg.norm(reference_vectors, axis=1)),
+        hints={},
         stats=stats,
         timings=timings,
-    )
+    ), referenced
+
+
+#: Fewest distinct rows worth orienting apart from their copies (or from the rest, for far
+#: points): below it the cloud goes through whole (and gets the core's error for too few or
+#: coincident points, by its count).
+MIN_DISTINCT_ROWS = 3
+
+
+def distinct_rows(points, normals=None, known=None, viewpoint=None):
+    """``(first, inverse)`` (int64) of the distinct rows of the inputs (a point with the same
+    given normal, trust and per-point viewpoint, bit for bit), or None where every row is
+    distinct (or fewer than `MIN_DISTINCT_ROWS` are).
+
+    Exact copies of a point crowd its neighbourhoods without adding geometry: on a LiDAR tile
+    quantised to 1 cm where 60% of the points are copies (laspy's ``plane.laz``), `auto_k`
+    took 60 instead of 38 and the stacked-sheet test read the coincident points as sheets,
+    turning 5% of the plane's normals more than 60 degrees (0.9% faced down); its 18k distinct
+    points gave none that faced down. `orient_detailed` orients ``points[first]``; row ``i``
+    takes the result of ``first[inverse[i]]``, so copies always agree.
+    """
+    columns = [points]
+    if normals is not None:
+        columns.append(normals)
+    if known is not None:
+        columns.append(np.asarray(known, dtype=np.float64)[:, None])
+    if viewpoint is not None and np.ndim(viewpoint) == 2:
+        columns.append(viewpoint)
+    table = np.ascontiguousarray(np.hstack(columns) if len(columns) > 1 else points, dtype=np.float64)
+    first, inverse = _core.distinct_rows(table)
+    if len(first) == len(points) or len(first) < MIN_DISTINCT_ROWS:
+        return None
+    return first, inverse
 
 
 class _Stages:
@@ -1263,7 +1447,8 @@ def estimate_normals(points, *, k=20, method="jet"):
     ----------
     points : (n, 3) array_like of float
     k : int, optional
-        Neighbours of each fit (>= 3; clamped to the number of points).
+        Neighbours of each fit (>= 3; clamped to the number of points). Exact copies of a
+        point count once (`distinct_rows`) and all get its normal.
     method : {"jet", "pca"}, optional
         Degree-2 jet fitting in the local PCA frame (CGAL-style) or plain PCA.
 
@@ -1274,4 +1459,7 @@ def estimate_normals(points, *, k=20, method="jet"):
     points = as_rows(points, "points")
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
-    return _unit_float32(_core.estimate_normals(points, k, method))
+    copies = distinct_rows(points)
+    if copies is None:
+        return _unit_float32(_core.estimate_normals(points, k, method))
+    return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]

@@ -675,6 +675,10 @@ def reconstruct(
 ):
     """A triangle mesh of the surface the cloud samples (screened Poisson, trimmed).
 
+    Points far from the rest of the cloud (`dipole_rs.pipeline.far_apart`: junk records, stray
+    returns) support no surface and are left out of it, as are exact copies of a point and its
+    normal (`poisson_inputs` says which rows Poisson gets).
+
     Parameters
     ----------
     points : (n, 3) array_like of float, Open3D PointCloud, trimesh PointCloud or Trimesh
@@ -799,10 +803,10 @@ def reconstruct(
         raise DipoleRsError(f"reconstruct needs at least 3 points, got {len(points)}")
     pymeshlab = _pymeshlab()  # before the (slower) orientation, so a missing extra fails fast
     # `samples` in the centred unit frame (see `_surface_inputs`), mapped back at the end.
-    samples, normals, info, measured, (centre, scale) = _surface_inputs(
+    samples, normals, info, measured, (centre, scale), _ = _surface_inputs(
         points, normals, refit_normals, denoise, orient_options)
     if depth is None:
-        depth = default_depth(len(points))
+        depth = default_depth(len(samples))
     if point_weight is None:
         # The points as given were measured already where the settings were chosen.
         point_weight = default_point_weight(samples) if measured is None else _point_weight_for_noise(measured)
@@ -861,14 +865,16 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
 
     Returns
     -------
-    samples : (n, 3) float64
+    samples : (m, 3) float64
         The points Poisson gets, in the input's coordinates: the input's own, or moved onto
-        their jets where the cloud is denoised.
-    normals : (n, 3) float64
+        their jets where the cloud is denoised; ``m <= n``: points far from the rest
+        (`dipole_rs.pipeline.far_apart`) and exact copies (the same point and normal) are left out.
+    normals : (m, 3) float64
         Their unit normals, outward (refitted or as given).
     info : dict
         ``refit_k``, ``refit_degree``, ``refit_agreement`` and ``denoise_k`` as in
-        `reconstruct`'s ``mesh.metadata`` (None where a step did not run).
+        `reconstruct`'s ``mesh.metadata`` (None where a step did not run), and ``rows``:
+        ``(m,)`` int64, the input rows of the samples (ascending).
 
     Raises
     ------
@@ -903,8 +909,9 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
     refit_normals = _surface_options(normals, refit_normals, denoise, orient_options)
     if len(points) < 3:
         raise DipoleRsError(f"poisson_inputs needs at least 3 points, got {len(points)}")
-    samples, normals, info, _, (centre, scale) = _surface_inputs(points, normals, refit_normals, denoise,
-                                                                 orient_options)
+    samples, normals, info, _, (centre, scale), rows = _surface_inputs(points, normals, refit_normals, denoise,
+                                                                       orient_options)
+    info["rows"] = np.arange(len(points)) if rows is None else rows
     return samples * scale + centre, normals, info
 
 
@@ -937,6 +944,9 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
         # true normals' 1.1144 -> 1.1155, Open3D's better on 2 noisy clouds instead of 1).
         normals = orient(points, **{"turn_normals": False, **(orient_options or {})})
     normals = unit_rows(normals, len(points))
+    rows = _surface_rows(points, normals)
+    if rows is not None:
+        points, normals = points[rows], normals[rows]
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
     # from the origin (say at 1e6 m) keeps its detail, and map the result back in float64. The
@@ -966,7 +976,22 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
     measured = settings[3] if settings is not None and samples is points else None
     info = {"refit_k": surface_k, "refit_degree": surface_degree, "refit_agreement": surface_agreement,
             "denoise_k": denoise_k}
-    return samples, normals, info, measured, (centre, scale)
+    return samples, normals, info, measured, (centre, scale), rows
+
+
+def _surface_rows(points, normals):
+    """Indices (ascending) of the rows that give the surface, or None for all: points far from
+    the rest (`dipole_rs.pipeline.far_apart`) support no surface, and one of them stretched
+    Poisson's octree over itself (a sphere of 5000 points and one point 1000 radii away: 6
+    vertices); exact copies (the same point and normal) only crowd the fits' neighbourhoods."""
+    from .pipeline import distinct_rows, far_apart
+
+    far = far_apart(points)
+    rows = np.arange(len(points)) if far is None else np.flatnonzero(~far)
+    copies = distinct_rows(points[rows], normals[rows])
+    if copies is not None:
+        rows = rows[copies[0]]
+    return None if len(rows) == len(points) else rows
 
 
 def _unit_frame(points):

@@ -1,6 +1,6 @@
 //! Bindings for large clouds: representative subsets and orientation transfer.
 
-use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2};
+use numpy::{IntoPyArray, PyArray1, PyArray2, PyReadonlyArray1, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::prelude::*;
 
 use super::{rows, rows_to_py, run_detached, vector};
@@ -18,6 +18,18 @@ fn representatives<'py>(py: Python<'py>, points: PyReadonlyArray2<'py, f64>, tar
         Ok(subsample::representatives(&unit, target.max(1)))
     })?;
     Ok(reps.into_iter().map(i64::from).collect::<Vec<_>>().into_pyarray(py))
+}
+
+/// `(first, inverse)` (int64) of the distinct rows of `table` (n, m), as
+/// `subsample::distinct_rows`: `table[first][inverse]` is `table`.
+#[pyfunction]
+#[pyo3(signature = (table))]
+fn distinct_rows<'py>(py: Python<'py>, table: PyReadonlyArray2<'py, f64>) -> PyResult<(Bound<'py, PyArray1<i64>>, Bound<'py, PyArray1<i64>>)> {
+    let n = table.shape()[0];
+    let (values, width) = super::table(&table, "table", n)?;
+    let (first, inverse) = run_detached(py, |_| Ok(subsample::distinct_rows(values, width)))?;
+    let as_i64 = |v: Vec<u32>| v.into_iter().map(i64::from).collect::<Vec<_>>().into_pyarray(py);
+    Ok((as_i64(first), as_i64(inverse)))
 }
 
 /// Orients `normals` (n, 3) by a vote of the `k` nearest oriented representatives; with
@@ -89,6 +101,7 @@ fn reference_evidence<'py>(
 
 pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(representatives, m)?)?;
+    m.add_function(wrap_pyfunction!(distinct_rows, m)?)?;
     m.add_function(wrap_pyfunction!(transfer_orientation, m)?)?;
     m.add_function(wrap_pyfunction!(reference_evidence, m)?)?;
     Ok(())

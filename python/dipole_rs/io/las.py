@@ -245,6 +245,16 @@ def _new_header(laspy, points, properties):
     return header
 
 
+def _without_copc(header):
+    """`header` without its COPC records (the info VLR and the hierarchy EVLR, user id
+    "copc"): the points are written as a plain LAS/LAZ file, whose octree laspy cannot write
+    (a COPC file read in is written back as LAZ with its other VLRs, the CRS among them)."""
+    header.vlrs = type(header.vlrs)([v for v in header.vlrs if v.user_id != "copc"])
+    if header.evlrs is not None:
+        header.evlrs = type(header.evlrs)([v for v in header.evlrs if v.user_id != "copc"])
+    return header
+
+
 def writer(points, normals, properties, like, compress):
     """A ``write(file)`` function for LAS (or LAZ when `compress`).
 
@@ -279,7 +289,7 @@ def writer(points, normals, properties, like, compress):
         raise ValueError("LAS cannot store non-finite coordinates")
     source = like.meta.get("las") if like is not None else None
     if source is not None and len(source["points"]) == n:
-        header = copy.deepcopy(source["header"])
+        header = _without_copc(copy.deepcopy(source["header"]))
         las = laspy.LasData(header=header, points=source["points"].copy())
     else:
         las = laspy.LasData(header=_new_header(laspy, points, properties))

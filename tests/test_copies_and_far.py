@@ -1,0 +1,281 @@
+"""Exact copies of points and points far from the rest of the cloud.
+
+Copies (quantised LiDAR, merged overlapping scans) are oriented once, and every copy gets the
+same normal and confidence; points far apart (junk records at a tile's origin, stray returns)
+are oriented on their own, so that they cannot stretch the layout of the rest.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dipole_rs
+import dipole_rs.pipeline as pipeline
+from dipole_rs import io, orient, orient_detailed
+
+from conftest import fibonacci_sphere
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+def quantised_tile(seed=0, n=18_000, copies=10_000, step=0.01):
+    """A gently curved, slightly noisy ground patch in UTM-like coordinates, quantised to
+    `step` as a LAS file stores it (scale 0.01), with `copies` extra exact copies of its points."""
+    rng = np.random.default_rng(seed)
+    xy = rng.random((n, 2)) * [2.2, 2.0]
+    z = 0.02 * np.sin(2 * xy[:, 0]) + 0.004 * rng.standard_normal(n)
+    points = np.round(np.c_[xy, z] / step) * step + [1.4e6, 4.2e6, 68.0]
+    points = np.vstack([points, points[rng.integers(0, n, copies)]])
+    return points[rng.permutation(len(points))]
+
+
+# ------------------------------------------------------------------------------------------
+# Copies
+
+
+def test_distinct_rows_first_occurrences_and_inverse():
+    points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [0, 1, 0], [-0.0, 0, 0], [1, 0, 0]])
+    first, inverse = pipeline.distinct_rows(points)
+    assert first.tolist() == [0, 1, 3] and inverse.tolist() == [0, 1, 0, 2, 0, 1]
+    assert np.array_equal(points[first][inverse], points)
+    assert pipeline.distinct_rows(points[[0, 1, 3]]) is None  # all distinct
+    assert pipeline.distinct_rows(np.repeat(points[:2], 5, axis=0)) is None  # too few to orient apart
+
+
+def test_rows_differ_by_normal_trust_or_viewpoint():
+    points = np.zeros((4, 3)) + [[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0]]
+    normals = np.array([[0, 0, 1.0], [0, 1.0, 0], [0, 0, 1], [0, 0, 1]])
+    assert pipeline.distinct_rows(points) is not None
+    assert pipeline.distinct_rows(points, normals) is None
+    assert pipeline.distinct_rows(points, None, None, np.eye(4, 3)) is None
+    same = normals.copy()
+    same[1] = same[0]
+    assert pipeline.distinct_rows(points, same, np.array([True, False, True, True])) is None
+    assert pipeline.distinct_rows(points, same, np.array([True, True, False, False])) is not None
+
+
+def test_copies_get_their_rows_orientation_exactly():
+    points, truth = fibonacci_sphere(2000)
+    rng = np.random.default_rng(3)
+    picked = rng.integers(0, 2000, 700)
+    cloud = np.vstack([points, points[picked]])
+    once = orient_detailed(points)
+    twice = orient_detailed(cloud)
+    # The distinct rows come first here, in order: the same cloud as `points` alone.
+    assert np.array_equal(twice.normals[:2000], once.normals)
+    assert np.array_equal(twice.normals[2000:], once.normals[picked])
+    assert np.array_equal(twice.confidence[2000:], once.confidence[picked])
+    assert twice.stats["points"] == 2700 and twice.stats["duplicate_points"] == 700
+    assert once.stats["duplicate_points"] == 0
+    # Shuffled, copies still agree bit for bit.
+    order = rng.permutation(len(cloud))
+    shuffled = orient(cloud[order])
+    back = np.empty_like(shuffled)
+    back[order] = shuffled
+    assert np.array_equal(back[2000:], back[picked])
+    assert np.mean(np.einsum("ij,ij->i", back[:2000], truth) > 0) >= 0.99
+
+
+@pytest.mark.parametrize("method", ["jet", "pca"])
+def test_estimate_normals_counts_copies_once(method):
+    points, _ = fibonacci_sphere(1000)
+    cloud = np.vstack([points, points[::3], points[::7]])
+    normals = dipole_rs.estimate_normals(cloud, k=12, method=method)
+    assert np.array_equal(normals[:1000], dipole_rs.estimate_normals(points, k=12, method=method))
+    assert np.array_equal(normals[1000:1334], normals[:1000:3])
+
+
+def test_quantised_tile_with_copies_faces_up():
+    """60% of a 1 cm-quantised tile's rows are copies: before, `auto_k` took 60 and the stacked-
+    sheet test read the coincident points as sheets (29 of 28k facing down, 2636 more than 60
+    degrees off vertical with the up hint); the distinct rows give none."""
+    points = quantised_tile()
+    result = orient_detailed(points, up=(0, 0, 1))
+    assert result.stats["duplicate_points"] == len(points) - len(np.unique(points, axis=0))
+    assert np.count_nonzero(result.normals[:, 2] < 0.5) == 0
+    assert result.hints == {"up": [0.0, 0.0, 1.0]}
+
+
+def test_known_counts_every_given_row():
+    points, truth = fibonacci_sphere(1500)
+    cloud = np.vstack([points, points[:300]])
+    normals = np.vstack([truth, truth[:300]])
+    known = np.zeros(len(cloud), dtype=bool)
+    known[:50] = known[1500:1550] = True
+    result = orient_detailed(cloud, normals, known=known)
+    assert result.stats["duplicate_points"] == 300
+    assert result.hints["known"] == 100
+    assert np.array_equal(result.normals[1500:], result.normals[:300])
+    assert np.all(np.einsum("ij,ij->i", result.normals[known], normals[known]) > 0.999)
+
+
+# ------------------------------------------------------------------------------------------
+# Far points
+
+
+def autzen_crop():
+    return io.read_point_cloud(DATA / "real" / "autzen_crop.las").points
+
+
+def test_far_apart_finds_only_outlying_points():
+    tile = autzen_crop()
+    assert pipeline.far_apart(tile) is None
+    side = np.ptp(tile, axis=0).max()
+    junk = np.vstack([tile, [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], tile[:1] + [0, 0, 3 * side]])
+    far = pipeline.far_apart(junk)
+    assert far is not None and np.flatnonzero(far).tolist() == [len(tile), len(tile) + 1, len(tile) + 2]
+    assert pipeline.far_apart(np.zeros((1, 3))) is None
+    assert pipeline.far_apart(np.zeros((50, 3))) is None
+    with np.errstate(all="raise"):
+        assert pipeline.far_apart(np.array([[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]])) is None
+
+
+@pytest.mark.parametrize("distance", [10.0, 300.0, 1e5])
+def test_junk_points_far_away_leave_the_tile_as_it_was(distance):
+    """Two records far from the tile (junk at a LAS file's origin: laspy's append-bug-cpy.laz
+    has two at 0, 0, 0, six million units off): before, two points 10 or 20 tile widths away
+    left autzen's tile facing down and took 4-6 times as long."""
+    tile = autzen_crop()
+    alone = orient_detailed(tile)
+    side = np.ptp(tile, axis=0).max()
+    junk = tile.min(axis=0) - distance * side * np.array([[1.0, 1.0, 0.0], [1.0, 0.99, 0.0]])
+    both = orient_detailed(np.vstack([tile, junk]))
+    assert np.array_equal(both.normals[:len(tile)], alone.normals)
+    assert np.array_equal(both.confidence[:len(tile)], alone.confidence)
+    assert both.stats["far_points"] == 2 and alone.stats["far_points"] == 0
+    assert both.stats["points"] == len(tile) + 2
+    # Too few to fit: facing the up the tile implied, with no confidence.
+    assert np.allclose(both.normals[len(tile):], [0, 0, 1]) and np.all(both.confidence[len(tile):] == 0)
+    assert "far points" in both.timings
+
+
+def test_a_far_cluster_is_oriented_as_a_cloud_of_its_own(monkeypatch):
+    # A cluster below the quantile (0.1% of the points) is a few points: a larger quantile
+    # lets one of 400 points (12%) count as far, to orient it on its own.
+    monkeypatch.setattr(pipeline, "FAR_QUANTILE", 0.15)
+    sphere, truth = fibonacci_sphere(3000)
+    small, small_truth = fibonacci_sphere(400)
+    far = 0.2 * small + [80.0, 0.0, 0.0]
+    result = orient_detailed(np.vstack([sphere, far]))
+    assert result.stats["far_points"] == 400
+    normals = result.normals
+    assert np.mean(np.einsum("ij,ij->i", normals[:3000], truth) > 0) >= 0.99
+    assert np.mean(np.einsum("ij,ij->i", normals[3000:], small_truth) > 0) >= 0.99
+
+
+def test_isolated_far_points_follow_the_hints():
+    points, _ = fibonacci_sphere(1500)
+    cloud = np.vstack([points, [[500.0, 0, 0]]])
+    normals = orient(cloud, viewpoint=(0.0, 0.0, 0.0))  # a room scanned from its centre
+    assert np.allclose(normals[-1], [-1, 0, 0])
+    normals, confidence = orient(cloud, return_confidence=True)
+    assert np.allclose(normals[-1], [1, 0, 0]) and confidence[-1] == 0  # away from the bulk
+    normals = orient(cloud, up=(0, 1, 0))
+    assert np.allclose(normals[-1], [0, 1, 0])
+    given = np.vstack([points, [[0.0, 0.0, 1.0]]])
+    known = np.zeros(len(cloud), dtype=bool)
+    known[-1] = True
+    given[-1] = [0, 0, -1]
+    normals, confidence = orient(cloud, given, known=known, return_confidence=True)
+    assert np.allclose(normals[-1], [0, 0, -1]) and confidence[-1] == 1
+
+
+def test_far_points_in_a_large_cloud_and_without_confidence():
+    sphere, truth = fibonacci_sphere(6000)
+    cloud = np.vstack([sphere, [[1e6, 1e6, 1e6]]])
+    normals = orient(cloud, max_points=2000)
+    assert np.mean(np.einsum("ij,ij->i", normals[:6000], truth) > 0) >= 0.99
+    result = orient_detailed(cloud, confidence=False)
+    assert result.confidence is None and result.stats["far_points"] == 1
+    assert np.all(np.isfinite(result.normals))
+
+
+def test_copies_and_far_points_through_the_cli(tmp_path):
+    tile = autzen_crop()
+    cloud = np.vstack([tile, tile[:100], [[0.0, 0.0, 0.0]] * 2])
+    path = tmp_path / "junk.xyz"
+    np.savetxt(path, cloud, fmt="%.3f")
+    report = tmp_path / "report.json"
+    from dipole_rs.cli import main
+
+    assert main([str(path), "-o", str(tmp_path / "out.ply"), "--json", str(report)]) == 0
+    import json
+
+    counts = json.loads(report.read_text())["counts"]
+    assert counts["duplicate_points"] == 101 and counts["far_points"] == 1
+    out = io.read_point_cloud(tmp_path / "out.ply")
+    assert len(out.points) == len(cloud)
+    assert np.array_equal(out.normals[len(tile):len(tile) + 100], out.normals[:100])
+
+
+# ------------------------------------------------------------------------------------------
+# Surfaces
+
+
+def test_a_far_point_stays_out_of_the_surface():
+    """One point 1000 radii from a 5000-point sphere stretched Poisson's octree over itself:
+    the mesh had 6 vertices. Left out, the sphere's mesh is as without it."""
+    from dipole_rs.reconstruct import poisson_inputs
+
+    points, truth = fibonacci_sphere(5000)
+    alone = dipole_rs.reconstruct(points, truth)
+    cloud = np.vstack([points, [[1e3, 0.0, 0.0]]])
+    normals = np.vstack([truth, [[1.0, 0.0, 0.0]]])
+    mesh = dipole_rs.reconstruct(cloud, normals)
+    assert len(mesh.vertices) == len(alone.vertices) and mesh.metadata["poisson_depth"] == alone.metadata["poisson_depth"]
+    assert np.allclose(mesh.vertices, alone.vertices)
+    samples, _, info = poisson_inputs(cloud, normals)
+    assert np.array_equal(info["rows"], np.arange(5000)) and len(samples) == 5000
+
+
+def test_copies_are_one_sample_of_the_surface():
+    from dipole_rs.reconstruct import poisson_inputs
+
+    points, truth = fibonacci_sphere(3000)
+    cloud, normals = np.vstack([points, points[:1000]]), np.vstack([truth, truth[:1000]])
+    samples, _, info = poisson_inputs(cloud, normals)
+    assert np.array_equal(info["rows"], np.arange(3000))
+    assert np.allclose(samples, poisson_inputs(points, truth)[0])
+    # The same point with another normal is another sample.
+    flipped = normals.copy()
+    flipped[3000:] = -flipped[3000:]
+    assert len(poisson_inputs(cloud, flipped)[2]["rows"]) == 4000
+
+
+# ------------------------------------------------------------------------------------------
+# Real files: a dense tile at its scale, and COPC
+
+
+def test_dense_laz_tile_at_its_scale_faces_up(tmp_path):
+    """laspy's plane.laz: 60% of its records copy another's (1 cm scale, 1.2 cm spacing).
+    With the copies in its neighbourhoods 257 of its 28,185 normals faced down under the LAS
+    up hint; oriented once, 11."""
+    from dipole_rs.cli import main
+
+    out = tmp_path / "plane.laz"
+    assert main([str(DATA / "real" / "plane.laz"), "-o", str(out)]) == 0
+    normals = io.read_point_cloud(out).normals
+    assert len(normals) == 28_185
+    assert np.count_nonzero(normals[:, 2] < 0) <= 28
+
+
+def test_copc_input_is_written_as_plain_laz_with_its_crs(tmp_path):
+    laspy = pytest.importorskip("laspy")
+    from dipole_rs.cli import main
+
+    source = DATA / "real" / "simple.copc.laz"
+    out = tmp_path / "simple.laz"
+    assert main([str(source), "-o", str(out), "--min-confidence", "0"]) == 0
+    written, original = laspy.read(out), laspy.read(source)
+    assert not any(v.user_id == "copc" for v in [*written.header.vlrs, *(written.header.evlrs or [])])
+    def wkt(header):
+        return [v.string for v in header.vlrs if v.record_id == 2112]
+
+    assert wkt(written.header) == wkt(original.header) and wkt(original.header)
+    assert np.array_equal(written.x, original.x) and np.array_equal(written.classification, original.classification)
+    normals = io.read_point_cloud(out).normals
+    assert np.mean(normals[:, 2] > 0) > 0.99  # aerial: up
+    cloud = io.read_point_cloud(source)
+    io.write_point_cloud(tmp_path / "again.laz", cloud.points, normals, like=cloud)
+    assert len(laspy.read(tmp_path / "again.laz").points) == len(original.points)
