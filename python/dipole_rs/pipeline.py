@@ -479,6 +479,91 @@ def far_apart(points):
     return far if far.any() else None
 
 
+#: `dequantised`: an axis is dithered where its grid step is at least this share of the
+#: point spacing (see `dequantised`).
+DITHER_SHARE = 0.4
+#: Points of the sample the grid steps are looked for in (an even stride), and of the random
+#: sample whose nearest-neighbour distances estimate the spacing.
+STEP_SAMPLE = 20_000
+SPACING_SAMPLE = 50_000
+#: A step holds where every coordinate lies within this share of a step of the grid, and
+#: where the sample has at most this many distinct values a point (levels shared by two points
+#: on average).
+STEP_TOLERANCE = 1e-3
+STEP_SHARING = 0.5
+
+
+def coordinate_steps(points):
+    """(3,) float64: per axis, the step of the grid every coordinate lies on (a LAS file's
+    scale, the last decimal of a text file), or 0 where the values lie on none (a constant
+    axis, floats as sampled)."""
+    steps = np.zeros(3)
+    stride = max(1, len(points) // STEP_SAMPLE)
+    for axis in range(3):
+        sample = points[::stride, axis]
+        values = np.unique(sample)
+        # A grid that points share: on a line or a curve sampled at even steps each value is
+        # one point's own, and no cell holds more than the point it was placed at.
+        if len(values) < 3 or len(values) > STEP_SHARING * len(sample):
+            continue
+        step = float(np.min(np.diff(values)))
+        with np.errstate(over="ignore", invalid="ignore"):
+            levels = (points[:, axis] - values[0]) / step
+            if step > 0 and np.all(np.abs(levels - np.round(levels)) <= STEP_TOLERANCE):
+                steps[axis] = step
+    return steps
+
+
+def spacing_estimate(points):
+    """The median nearest-neighbour distance: over a random sample of at most
+    `SPACING_SAMPLE` points, scaled by ``sqrt(m / n)`` as a surface's spacing scales."""
+    n = len(points)
+    m = min(n, SPACING_SAMPLE)
+    sample = points if m == n else points[np.sort(np.random.default_rng(0).choice(n, m, replace=False))]
+    nearest = _core.knn(np.ascontiguousarray(sample), 2)[:, 1]
+    with np.errstate(over="ignore", invalid="ignore"):  # spans past the largest float: no dither
+        return float(np.median(np.linalg.norm(sample[nearest] - sample, axis=1))) * np.sqrt(m / n)
+
+
+def dequantised(points):
+    """`points`, or a copy with each coarsely quantised axis dithered: moved by up to half its
+    grid step (`coordinate_steps`), uniformly, by a hash of the point's coordinates (the same
+    point gets the same move, whatever its row), on the axes whose step is at least
+    `DITHER_SHARE` of the spacing.
+
+    A surface along an axis that is quantised that coarsely is a stack of terraces one step
+    apart, which the thin-wall and stack stages read as sheets: a gently curved ground patch
+    (18k points, 1.6 cm spacing, noise 0.13-0.5 spacings) quantised to 0.64 or 0.96 spacings
+    came out 41-75% facing down without hints; dithered, none did. Below 0.5 spacings no
+    quantisation turned any, and on curved mesh clouds (6 meshes, 10k points, steps of 0.5
+    and 1 spacing) it changed the outward share by at most 0.5% either way, dithered or not.
+    The true position is anywhere in its cell: the dither turns the terraces into the noise
+    the quantisation was.
+    """
+    steps = coordinate_steps(points)
+    if not np.any(steps > 0):
+        return points
+    coarse = steps >= DITHER_SHARE * spacing_estimate(points)
+    if not np.any(coarse):
+        return points
+    bits = np.ascontiguousarray(points + 0.0).view(np.uint64)
+    key = bits[:, 0] ^ np.left_shift(bits[:, 1], np.uint64(21)) ^ np.right_shift(bits[:, 1], np.uint64(43)) \
+        ^ np.left_shift(bits[:, 2], np.uint64(42)) ^ np.right_shift(bits[:, 2], np.uint64(22))
+    out = points.copy()
+    for axis in np.flatnonzero(coarse):
+        out[:, axis] += (_unit_hash(key + np.uint64(axis + 1)) - 0.5) * steps[axis]
+    return out
+
+
+def _unit_hash(keys):
+    """Uniform floats in [0, 1) from uint64 keys (SplitMix64's finaliser)."""
+    z = keys * np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    z = z ^ (z >> np.uint64(31))
+    return (z >> np.uint64(11)).astype(np.float64) / float(2**53)
+
+
 def _isolated_normals(rows, up, centre):
     """Normals of fewer than `MIN_DISTINCT_ROWS` far points, which no neighbourhood surrounds:
     facing the viewpoint or `up` where given, else away from `centre` (the bulk's mean); given
@@ -511,6 +596,7 @@ def _orient_rows(rows, up, progress, _capture, *, implied_hints, confidence, net
     without a reference)."""
     points, normals, viewpoint, known = rows.points, rows.normals, rows.viewpoint, rows.known
     n = len(points)
+    points = dequantised(points)  # the positions the stages see; the normals are the rows'
     max_points = auto_max_points(n) if max_points is None else max_points
     oriented_points = min(n, max_points) if max_points else n
     patch_size = auto_patch_size(oriented_points) if patch_size is None else patch_size

@@ -1,8 +1,9 @@
-"""Exact copies of points and points far from the rest of the cloud.
+"""Raw captures: exact copies of points, points far from the rest, coarsely quantised coordinates.
 
 Copies (quantised LiDAR, merged overlapping scans) are oriented once, and every copy gets the
 same normal and confidence; points far apart (junk records at a tile's origin, stray returns)
-are oriented on their own, so that they cannot stretch the layout of the rest.
+are oriented on their own, so that they cannot stretch the layout of the rest; axes quantised
+to a coarse grid are dithered within its cells, so that terraces do not read as sheets.
 """
 
 from pathlib import Path
@@ -279,3 +280,49 @@ def test_copc_input_is_written_as_plain_laz_with_its_crs(tmp_path):
     cloud = io.read_point_cloud(source)
     io.write_point_cloud(tmp_path / "again.laz", cloud.points, normals, like=cloud)
     assert len(laspy.read(tmp_path / "again.laz").points) == len(original.points)
+
+
+# ------------------------------------------------------------------------------------------
+# Coarsely quantised coordinates
+
+
+def ground_patch(step, noise, seed=0, n=18_000):
+    """A gently curved ground patch (1.56 cm spacing), `noise` Gaussian, quantised to `step`
+    and shifted to UTM-like coordinates, copies removed (as `orient` would)."""
+    rng = np.random.default_rng(seed)
+    xy = rng.random((n, 2)) * [2.2, 2.0]
+    z = 0.02 * np.sin(2 * xy[:, 0]) + noise * rng.standard_normal(n)
+    points = np.round(np.c_[xy, z] / step) * step
+    return np.unique(points, axis=0) + [1.4e6, 4.2e6, 68.0]
+
+
+def test_coordinate_steps_find_the_grid_of_each_axis():
+    points = ground_patch(0.01, 0.004)
+    np.testing.assert_allclose(pipeline.coordinate_steps(points), 0.01, rtol=1e-6)
+    rng = np.random.default_rng(1)
+    assert np.all(pipeline.coordinate_steps(rng.random((5000, 3))) == 0)
+    flat = np.c_[np.round(rng.random((5000, 2)) * 100) / 100, np.zeros(5000)]
+    np.testing.assert_allclose(pipeline.coordinate_steps(flat), [0.01, 0.01, 0.0], rtol=1e-6)
+    tile = autzen_crop()  # scale 1 cm, spacing about a metre: nothing to dither
+    assert pipeline.dequantised(tile) is tile
+
+
+def test_dither_stays_in_the_cell_and_follows_the_point_not_its_row():
+    points = ground_patch(0.015, 0.004)
+    moved = pipeline.dequantised(points)
+    assert moved is not points
+    offset = moved - points
+    assert np.all(np.abs(offset) <= 0.0075 + 1e-9)
+    assert np.abs(offset.mean(axis=0)).max() < 0.0005 and offset.std(axis=0).min() > 0.003  # uniform over the cell
+    order = np.random.default_rng(2).permutation(len(points))
+    np.testing.assert_array_equal(pipeline.dequantised(points[order]), moved[order])
+
+
+@pytest.mark.parametrize("step, noise", [(0.01, 0.002), (0.015, 0.002), (0.015, 0.004), (0.015, 0.008)])
+def test_coarsely_quantised_ground_faces_up_without_hints(step, noise):
+    """Quantised to 0.64-0.96 spacings, the terraces read as stacked sheets: 41-75% of these
+    patches faced down with no hint before the dither; none do now."""
+    points = ground_patch(step, noise)
+    result = orient_detailed(points)
+    assert result.stats.get("implied_hint") == {"up": [0.0, 0.0, 1.0]}
+    assert np.mean(result.normals[:, 2] > 0) >= 0.999
