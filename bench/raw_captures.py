@@ -1,0 +1,121 @@
+"""Raw captures as files hold them: exact copies, junk points far away, coarse quantisation.
+
+Each cloud is a ground surface, so the truth is the aerial rule of data/real/README.md: points
+whose reference normal (PCA of 30 neighbours) is within 45 degrees of vertical face up (+z).
+
+* autzen.las (data/real), as is and with two junk records: at the file's origin (0, 0, 0; a
+  million feet off) and 10 tile widths away (what `pipeline.far_apart` orients on its own);
+* plane.laz (data/real, laspy's test data): a dense patch stored at its LAS scale of 1 cm, 60%
+  of its records exact copies of another (`pipeline.distinct_rows` orients them once);
+* a simulated ground patch quantised to 0.64 and 0.96 point spacings, with noise of 0.13
+  spacings (`pipeline.dequantised` dithers it for the stages).
+
+dipole-rs is run without a hint (`orient(points)`: the geometry implies up) and with the up hint
+the CLI gives LAS files; Open3D's PCA normals + MST (`orient_normals_consistent_tangent_plane`,
+k = 20) are scored sign-free (it cannot know up), in the same run, and the time ratio reported.
+
+    python bench/raw_captures.py               # about a minute
+    python bench/raw_captures.py --skip-open3d
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import common  # noqa: E402  (puts the working tree's python/ first on sys.path)
+from common import REPO, fmt, fmt_seconds, md_table  # noqa: E402
+
+import dipole_rs  # noqa: E402
+from dipole_rs import _core  # noqa: E402
+from dipole_rs.io import read_point_cloud  # noqa: E402
+
+#: A judged point's reference normal is within this many degrees of vertical.
+JUDGED_DEGREES = 45.0
+
+
+def ground_patch(step_spacings, noise_spacings, n=18_000, seed=0):
+    """A gently curved 2.2 m x 2 m ground patch of `n` points (1.56 cm spacing) with Gaussian
+    noise, quantised to the given step and shifted to UTM-like coordinates."""
+    spacing = float(np.sqrt(2.2 * 2.0 / n))
+    rng = np.random.default_rng(seed)
+    xy = rng.random((n, 2)) * [2.2, 2.0]
+    z = 0.02 * np.sin(2 * xy[:, 0]) + noise_spacings * spacing * rng.standard_normal(n)
+    step = step_spacings * spacing
+    return np.round(np.c_[xy, z] / step) * step + [1.4e6, 4.2e6, 68.0]
+
+
+def clouds():
+    """``[(name, points, judged rows)]``: the judged rows are the original points (junk records
+    are never judged)."""
+    autzen = read_point_cloud(REPO / "data" / "real" / "autzen.las").points
+    side = float(np.ptp(autzen, axis=0).max())
+    far = autzen.min(axis=0) - 10 * side * np.array([[1.0, 1.0, 0.0], [1.0, 0.99, 0.0]])
+    out = [
+        ("autzen.las", autzen, len(autzen)),
+        ("autzen.las + 2 junk points at (0, 0, 0)", np.vstack([autzen, np.zeros((2, 3))]), len(autzen)),
+        ("autzen.las + 2 junk points 10 tile widths away", np.vstack([autzen, far]), len(autzen)),
+    ]
+    plane = read_point_cloud(REPO / "data" / "real" / "plane.laz").points
+    out.append(("plane.laz (1 cm scale, 60% copies)", plane, len(plane)))
+    for step in (0.64, 0.96):
+        patch = ground_patch(step, 0.13)
+        out.append((f"ground patch quantised to {step:g} spacings, noise 0.13", patch, len(patch)))
+    return out
+
+
+def judged_rows(points):
+    """(n,) bool: the reference normal (PCA of 30 neighbours) within `JUDGED_DEGREES` of vertical."""
+    reference = _core.estimate_normals(np.ascontiguousarray(points), 30, "pca")
+    return np.abs(reference[:, 2]) > np.cos(np.radians(JUDGED_DEGREES))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--skip-open3d", action="store_true", help="leave Open3D's MST out")
+    args = ap.parse_args(argv)
+    env = common.environment()
+    rows, raw = [], []
+    every = clouds()
+    dipole_rs.orient(every[0][1][:5000])  # warm-up: the network's sessions load once per process
+    for name, points, n_judged in every:
+        judged = np.zeros(len(points), dtype=bool)
+        judged[:n_judged] = judged_rows(points[:n_judged])
+        result, seconds = common.timed(dipole_rs.orient_detailed, points)
+        hinted, hinted_seconds = common.timed(dipole_rs.orient, points, up=(0, 0, 1))
+        entry = {"cloud": name, "points": len(points), "judged": int(judged.sum()),
+                 "no_hint": float(np.mean(result.normals[judged, 2] > 0)), "no_hint_seconds": seconds,
+                 "up_hint": float(np.mean(hinted[judged, 2] > 0)), "up_hint_seconds": hinted_seconds,
+                 "duplicate_points": result.stats["duplicate_points"], "far_points": result.stats["far_points"],
+                 "implied_hint": result.stats.get("implied_hint")}
+        if not args.skip_open3d:
+            try:
+                normals, o3d_seconds = common.timed(common.open3d_orient, points)
+                up = float(np.mean(normals[judged, 2] > 0))
+                entry.update(open3d=max(up, 1 - up), open3d_seconds=o3d_seconds)
+            except Exception as exc:  # Qhull refuses some flat clouds
+                entry.update(open3d=None, open3d_error=f"{type(exc).__name__}: {exc}"[:120])
+        raw.append(entry)
+        o3d = entry.get("open3d")
+        rows.append([name, f"{len(points):,}", f"{entry['judged']:,}", entry["duplicate_points"], entry["far_points"],
+                     fmt(entry["no_hint"], 4), fmt_seconds(seconds), fmt(entry["up_hint"], 4), fmt_seconds(hinted_seconds),
+                     "—" if args.skip_open3d else ("error" if o3d is None else fmt(o3d, 4)),
+                     "—" if o3d is None else fmt_seconds(entry["open3d_seconds"]),
+                     "—" if o3d is None else f"{seconds / entry['open3d_seconds']:.2f}×"])
+        print(" | ".join(map(str, rows[-1])), flush=True)
+    headers = ["cloud", "points", "judged", "copies", "far points", "dipole-rs no hint (up)", "time",
+               "dipole-rs up hint", "time", "Open3D MST sign-free", "time", "dipole-rs (no hint) / Open3D time"]
+    note = ("Share of the judged points facing up (reference normal, PCA of 30 neighbours, within "
+            f"{JUDGED_DEGREES:g} degrees of vertical; junk records never judged). copies / far points: "
+            "`Orientation.stats` `duplicate_points` / `far_points`. " + common.environment_line(env))
+    table = md_table(headers, rows) + "\n\n" + note
+    common.publish("raw-captures", "# Raw captures (`python bench/raw_captures.py`)\n\n" + table, table,
+                   {"rows": raw, "environment": env})
+
+
+if __name__ == "__main__":
+    main()
