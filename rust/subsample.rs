@@ -61,15 +61,23 @@ pub fn distinct_rows(values: &[f64], width: usize) -> (Vec<u32>, Vec<u32>) {
     let n = values.len() / width;
     let bits: Vec<u64> = values[..n * width].par_iter().map(|v| (v + 0.0).to_bits()).collect();
     let row = |i: u32| &bits[i as usize * width..(i as usize + 1) * width];
-    let mut order: Vec<u32> = (0..n as u32).collect();
-    // Ties broken by index: each run of copies starts at its first occurrence.
-    order.par_sort_unstable_by(|&a, &b| row(a).cmp(row(b)).then(a.cmp(&b)));
+    // Sorted by a hash of the row (pairs of integers sort fast); rows of one hash are compared
+    // in full, so a collision only costs a sort of its run.
+    let mut keyed: Vec<(u64, u32)> = (0..n as u32).into_par_iter().map(|i| (row_hash(row(i)), i)).collect();
+    keyed.par_sort_unstable();
     let mut leader = vec![0u32; n];
     let mut first = Vec::new();
-    for run in order.chunk_by(|&a, &b| row(a) == row(b)) {
-        first.push(run[0]);
-        for &i in run {
-            leader[i as usize] = run[0];
+    for run in keyed.chunk_by(|a, b| a.0 == b.0) {
+        let mut members: Vec<u32> = run.iter().map(|&(_, i)| i).collect();
+        if members.len() > 1 {
+            // Ties broken by index: each group of copies starts at its first occurrence.
+            members.sort_unstable_by(|&a, &b| row(a).cmp(row(b)).then(a.cmp(&b)));
+        }
+        for group in members.chunk_by(|&a, &b| row(a) == row(b)) {
+            first.push(group[0]);
+            for &i in group {
+                leader[i as usize] = group[0];
+            }
         }
     }
     first.par_sort_unstable();
@@ -79,6 +87,15 @@ pub fn distinct_rows(values: &[f64], width: usize) -> (Vec<u32>, Vec<u32>) {
     }
     let inverse = leader.par_iter().map(|&i| slot[i as usize]).collect();
     (first, inverse)
+}
+
+/// SplitMix64's finaliser folded over a row's bits.
+fn row_hash(row: &[u64]) -> u64 {
+    row.iter().fold(0x9E37_79B9_7F4A_7C15u64, |h, &v| {
+        let mut z = (h ^ v).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    })
 }
 
 /// Orients every point's unoriented `normals` by a distance-weighted vote of its `k` nearest
@@ -191,6 +208,29 @@ mod tests {
         let (first, inverse) = distinct_rows(&values, 5);
         assert_eq!((first, inverse), (vec![0, 1, 2], vec![0, 1, 2]));
         assert_eq!(distinct_rows(&[], 3), (vec![], vec![]));
+    }
+
+    #[test]
+    fn distinct_rows_match_a_plain_sort() {
+        // 20k rows of few distinct values: many copies, every group checked against a sort.
+        let values: Vec<f64> = (0..60_000u64).map(|i| ((i * 2_654_435_761) % 7) as f64 * 0.5).collect();
+        let (first, inverse) = distinct_rows(&values, 3);
+        let rows: Vec<&[f64]> = values.chunks(3).collect();
+        let mut seen: Vec<&[f64]> = Vec::new();
+        let mut expected_first = Vec::new();
+        let mut expected_inverse = Vec::new();
+        for (i, r) in rows.iter().enumerate() {
+            match seen.iter().position(|s| s == r) {
+                Some(p) => expected_inverse.push(p as u32),
+                None => {
+                    seen.push(r);
+                    expected_first.push(i as u32);
+                    expected_inverse.push((seen.len() - 1) as u32);
+                }
+            }
+        }
+        assert_eq!(first, expected_first);
+        assert_eq!(inverse, expected_inverse);
     }
 
     #[test]

@@ -454,13 +454,15 @@ def _orient_pieces(rows, up, progress, capture, options):
 FAR_QUANTILE = 0.001
 #: ... and points more than this many of its longest sides outside it are far apart.
 FAR_MARGIN = 1.0
+#: Rows of the even stride through a cloud whose quantiles give the bulk's box.
+FAR_SAMPLE = 200_000
 
 
 def far_apart(points):
     """(n,) bool mask of the points far from the bulk of the cloud, or None where there are none.
 
     The bulk is the box between the `FAR_QUANTILE` and ``1 - FAR_QUANTILE`` quantiles of each
-    coordinate; a point more than `FAR_MARGIN` times the box's longest side outside it is far
+    coordinate (over at most about `FAR_SAMPLE` rows, an even stride); a point more than `FAR_MARGIN` times the box's longest side outside it is far
     apart. Such points (junk records at the origin of a LiDAR tile, stray returns kilometres
     away) stretch the bounding box that the voxel patches, the representatives and the
     field's tree are laid out in: two points 10 or 20 tile widths from autzen's tile left it
@@ -469,7 +471,9 @@ def far_apart(points):
     """
     if len(points) < 2:
         return None
-    lo, hi = np.quantile(points, [FAR_QUANTILE, 1.0 - FAR_QUANTILE], axis=0)
+    # The box from an even stride through a large cloud; every point is tested against it.
+    sample = points[::max(1, len(points) // FAR_SAMPLE)]
+    lo, hi = np.quantile(sample, [FAR_QUANTILE, 1.0 - FAR_QUANTILE], axis=0)
     with np.errstate(over="ignore", invalid="ignore"):  # spans past the largest float: the core names them
         side = float(np.max(hi - lo))
         if not (side > 0 and np.isfinite(side)):
