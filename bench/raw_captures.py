@@ -4,11 +4,11 @@ Each cloud is a ground surface, so the truth is the aerial rule of data/real/REA
 whose reference normal (PCA of 30 neighbours) is within 45 degrees of vertical face up (+z).
 
 * autzen.las (data/real), as is and with two junk records: at the file's origin (0, 0, 0; a
-  million feet off) and 10 tile widths away (what `pipeline.far_apart` orients on its own);
+  million feet off) and 10 tile widths away (what `artefacts.far_apart` orients on its own);
 * plane.laz (data/real, laspy's test data): a dense patch stored at its LAS scale of 1 cm, 60%
-  of its records exact copies of another (`pipeline.distinct_rows` orients them once);
+  of its records exact copies of another (`artefacts.distinct_rows` orients them once);
 * a simulated ground patch quantised to 0.64 and 0.96 point spacings, with noise of 0.13
-  spacings (`pipeline.dequantised` dithers it for the stages).
+  spacings (`artefacts.dequantised` dithers it for the stages).
 
 dipole-rs is run without a hint (`orient(points)`: the geometry implies up) and with the up hint
 the CLI gives LAS files; Open3D's PCA normals + MST (`orient_normals_consistent_tangent_plane`,

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import dipole_rs
-import dipole_rs.pipeline as pipeline
+import dipole_rs.artefacts as artefacts
 from dipole_rs import io, orient, orient_detailed
 
 from conftest import fibonacci_sphere
@@ -37,23 +37,23 @@ def quantised_tile(seed=0, n=18_000, copies=10_000, step=0.01):
 
 def test_distinct_rows_first_occurrences_and_inverse():
     points = np.array([[0.0, 0, 0], [1, 0, 0], [0, 0, 0], [0, 1, 0], [-0.0, 0, 0], [1, 0, 0]])
-    first, inverse = pipeline.distinct_rows(points)
+    first, inverse = artefacts.distinct_rows(points)
     assert first.tolist() == [0, 1, 3] and inverse.tolist() == [0, 1, 0, 2, 0, 1]
     assert np.array_equal(points[first][inverse], points)
-    assert pipeline.distinct_rows(points[[0, 1, 3]]) is None  # all distinct
-    assert pipeline.distinct_rows(np.repeat(points[:2], 5, axis=0)) is None  # too few to orient apart
+    assert artefacts.distinct_rows(points[[0, 1, 3]]) is None  # all distinct
+    assert artefacts.distinct_rows(np.repeat(points[:2], 5, axis=0)) is None  # too few to orient apart
 
 
 def test_rows_differ_by_normal_trust_or_viewpoint():
     points = np.zeros((4, 3)) + [[0, 0, 0], [0, 0, 0], [1, 0, 0], [0, 1, 0]]
     normals = np.array([[0, 0, 1.0], [0, 1.0, 0], [0, 0, 1], [0, 0, 1]])
-    assert pipeline.distinct_rows(points) is not None
-    assert pipeline.distinct_rows(points, normals) is None
-    assert pipeline.distinct_rows(points, None, None, np.eye(4, 3)) is None
+    assert artefacts.distinct_rows(points) is not None
+    assert artefacts.distinct_rows(points, normals) is None
+    assert artefacts.distinct_rows(points, None, None, np.eye(4, 3)) is None
     same = normals.copy()
     same[1] = same[0]
-    assert pipeline.distinct_rows(points, same, np.array([True, False, True, True])) is None
-    assert pipeline.distinct_rows(points, same, np.array([True, True, False, False])) is not None
+    assert artefacts.distinct_rows(points, same, np.array([True, False, True, True])) is None
+    assert artefacts.distinct_rows(points, same, np.array([True, True, False, False])) is not None
 
 
 def test_copies_get_their_rows_orientation_exactly():
@@ -121,15 +121,15 @@ def autzen_crop():
 
 def test_far_apart_finds_only_outlying_points():
     tile = autzen_crop()
-    assert pipeline.far_apart(tile) is None
+    assert artefacts.far_apart(tile) is None
     side = np.ptp(tile, axis=0).max()
     junk = np.vstack([tile, [[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]], tile[:1] + [0, 0, 3 * side]])
-    far = pipeline.far_apart(junk)
+    far = artefacts.far_apart(junk)
     assert far is not None and np.flatnonzero(far).tolist() == [len(tile), len(tile) + 1, len(tile) + 2]
-    assert pipeline.far_apart(np.zeros((1, 3))) is None
-    assert pipeline.far_apart(np.zeros((50, 3))) is None
+    assert artefacts.far_apart(np.zeros((1, 3))) is None
+    assert artefacts.far_apart(np.zeros((50, 3))) is None
     with np.errstate(all="raise"):
-        assert pipeline.far_apart(np.array([[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]])) is None
+        assert artefacts.far_apart(np.array([[-1e308, 0, 0], [1e308, 0, 0], [0, 1, 0]])) is None
 
 
 @pytest.mark.parametrize("distance", [10.0, 300.0, 1e5])
@@ -154,7 +154,7 @@ def test_junk_points_far_away_leave_the_tile_as_it_was(distance):
 def test_a_far_cluster_is_oriented_as_a_cloud_of_its_own(monkeypatch):
     # A cluster below the quantile (0.1% of the points) is a few points: a larger quantile
     # lets one of 400 points (12%) count as far, to orient it on its own.
-    monkeypatch.setattr(pipeline, "FAR_QUANTILE", 0.15)
+    monkeypatch.setattr(artefacts, "FAR_QUANTILE", 0.15)
     sphere, truth = fibonacci_sphere(3000)
     small, small_truth = fibonacci_sphere(400)
     far = 0.2 * small + [80.0, 0.0, 0.0]
@@ -182,6 +182,15 @@ def test_isolated_far_points_follow_the_hints():
     assert np.allclose(normals[-1], [0, 0, -1]) and confidence[-1] == 1
 
 
+def test_far_junk_that_no_fit_holds_gets_the_isolated_normals():
+    points, truth = fibonacci_sphere(3000)
+    junk = np.array([[1e308, 0.0, 0.0], [-1e308, 0.0, 0.0], [0.0, 1e308, 0.0]])
+    alone = orient(points)
+    normals, confidence = orient(np.vstack([points, junk]), return_confidence=True)
+    assert np.array_equal(normals[:3000], alone)
+    assert np.allclose(normals[3000:], [[1, 0, 0], [-1, 0, 0], [0, 1, 0]]) and np.all(confidence[3000:] == 0)
+
+
 def test_far_points_in_a_large_cloud_and_without_confidence():
     sphere, truth = fibonacci_sphere(6000)
     cloud = np.vstack([sphere, [[1e6, 1e6, 1e6]]])
@@ -192,7 +201,7 @@ def test_far_points_in_a_large_cloud_and_without_confidence():
     assert np.all(np.isfinite(result.normals))
 
 
-def test_copies_and_far_points_through_the_cli(tmp_path):
+def test_copies_and_far_points_through_the_cli(tmp_path, capsys):
     tile = autzen_crop()
     cloud = np.vstack([tile, tile[:100], [[0.0, 0.0, 0.0]] * 2])
     path = tmp_path / "junk.xyz"
@@ -205,6 +214,8 @@ def test_copies_and_far_points_through_the_cli(tmp_path):
 
     counts = json.loads(report.read_text())["counts"]
     assert counts["duplicate_points"] == 101 and counts["far_points"] == 1
+    said = capsys.readouterr().err
+    assert "101 points are exact copies of others" in said and "1 point lies far from the rest" in said
     out = io.read_point_cloud(tmp_path / "out.ply")
     assert len(out.points) == len(cloud)
     assert np.array_equal(out.normals[len(tile):len(tile) + 100], out.normals[:100])
@@ -298,24 +309,24 @@ def ground_patch(step, noise, seed=0, n=18_000):
 
 def test_coordinate_steps_find_the_grid_of_each_axis():
     points = ground_patch(0.01, 0.004)
-    np.testing.assert_allclose(pipeline.coordinate_steps(points), 0.01, rtol=1e-6)
+    np.testing.assert_allclose(artefacts.coordinate_steps(points), 0.01, rtol=1e-6)
     rng = np.random.default_rng(1)
-    assert np.all(pipeline.coordinate_steps(rng.random((5000, 3))) == 0)
+    assert np.all(artefacts.coordinate_steps(rng.random((5000, 3))) == 0)
     flat = np.c_[np.round(rng.random((5000, 2)) * 100) / 100, np.zeros(5000)]
-    np.testing.assert_allclose(pipeline.coordinate_steps(flat), [0.01, 0.01, 0.0], rtol=1e-6)
+    np.testing.assert_allclose(artefacts.coordinate_steps(flat), [0.01, 0.01, 0.0], rtol=1e-6)
     tile = autzen_crop()  # scale 1 cm, spacing about a metre: nothing to dither
-    assert pipeline.dequantised(tile) is tile
+    assert artefacts.dequantised(tile) is tile
 
 
 def test_dither_stays_in_the_cell_and_follows_the_point_not_its_row():
     points = ground_patch(0.015, 0.004)
-    moved = pipeline.dequantised(points)
+    moved = artefacts.dequantised(points)
     assert moved is not points
     offset = moved - points
     assert np.all(np.abs(offset) <= 0.0075 + 1e-9)
     assert np.abs(offset.mean(axis=0)).max() < 0.0005 and offset.std(axis=0).min() > 0.003  # uniform over the cell
     order = np.random.default_rng(2).permutation(len(points))
-    np.testing.assert_array_equal(pipeline.dequantised(points[order]), moved[order])
+    np.testing.assert_array_equal(artefacts.dequantised(points[order]), moved[order])
 
 
 @pytest.mark.parametrize("step, noise", [(0.01, 0.002), (0.015, 0.002), (0.015, 0.004), (0.015, 0.008)])

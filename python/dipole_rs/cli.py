@@ -525,6 +525,7 @@ def _run(args, progress):
         # field): said, so that a wrong guess can be overruled with --viewpoint or --up.
         progress.message(f"hint implied by the cloud's geometry: {name} ({', '.join(f'{v:g}' for v in value)}); "
                          "--viewpoint or --up overrule it")
+    _report_artefacts(progress, result.stats)
     keep = None
     if args.min_confidence is not None:
         keep = result.confidence >= args.min_confidence
@@ -551,6 +552,18 @@ def _run(args, progress):
 
 #: The per-point property the CLI writes the confidence to (PLY/LAS/PCD/NPZ).
 CONFIDENCE_PROPERTY = "orientation_confidence"
+
+
+def _report_artefacts(progress, stats):
+    """Says how many rows were copies of others and how many points lay far from the rest
+    (`dipole_rs.artefacts`): both change what a point's normal was decided from."""
+    copies, far = stats.get("duplicate_points", 0), stats.get("far_points", 0)
+    if copies:
+        progress.message(f"{copies:,} {'point is an exact copy' if copies == 1 else 'points are exact copies'} "
+                         "of others: each oriented with its original")
+    if far:
+        progress.message(f"{far:,} {'point lies' if far == 1 else 'points lie'} far from the rest of the cloud: "
+                         "oriented on their own")
 
 
 def write_oriented(target, cloud, normals, *, confidence=None, confidence_property=None, keep=None, stale=()):

@@ -675,7 +675,7 @@ def reconstruct(
 ):
     """A triangle mesh of the surface the cloud samples (screened Poisson, trimmed).
 
-    Points far from the rest of the cloud (`dipole_rs.pipeline.far_apart`: junk records, stray
+    Points far from the rest of the cloud (`dipole_rs.artefacts.far_apart`: junk records, stray
     returns) support no surface and are left out of it, as are exact copies of a point and its
     normal (`poisson_inputs` says which rows Poisson gets).
 
@@ -868,7 +868,7 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
     samples : (m, 3) float64
         The points Poisson gets, in the input's coordinates: the input's own, or moved onto
         their jets where the cloud is denoised; ``m <= n``: points far from the rest
-        (`dipole_rs.pipeline.far_apart`) and exact copies (the same point and normal) are left out.
+        (`dipole_rs.artefacts.far_apart`) and exact copies (the same point and normal) are left out.
     normals : (m, 3) float64
         Their unit normals, outward (refitted or as given).
     info : dict
@@ -981,10 +981,10 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
 
 def _surface_rows(points, normals):
     """Indices (ascending) of the rows that give the surface, or None for all: points far from
-    the rest (`dipole_rs.pipeline.far_apart`) support no surface, and one of them stretched
+    the rest (`dipole_rs.artefacts.far_apart`) support no surface, and one of them stretched
     Poisson's octree over itself (a sphere of 5000 points and one point 1000 radii away: 6
     vertices); exact copies (the same point and normal) only crowd the fits' neighbourhoods."""
-    from .pipeline import distinct_rows, far_apart
+    from .artefacts import distinct_rows, far_apart
 
     far = far_apart(points)
     rows = np.arange(len(points)) if far is None else np.flatnonzero(~far)
