@@ -48,9 +48,8 @@ Needs the ``dask`` extra: ``pip install "dipole-rs[dask]"``.
 from __future__ import annotations
 
 import os
-import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
