@@ -239,13 +239,37 @@ fn occupied_cells(points: &[Vec3], grid: usize) -> usize {
     cells.len()
 }
 
+/// Finest automatic grid: cells 2^-20 of the cube, the resolution the field's tree keeps.
+const MAX_AUTO_GRID: usize = 1 << 20;
+
 /// The grid for [`PatchParams::grid`] = 0: occupied cells grow like `grid^2` on a surface,
-/// so one trial grid tells the size that gives about `target_size` points per cell.
+/// so one trial grid tells the size that gives about `target_size` points per cell. The trial
+/// must be fine enough to show that growth: where halving its cells does not even double the
+/// occupied ones (objects far apart in the cube, each within a few cells; the bench's clouds
+/// grow 2.6-4.1 times), it is refined until they do. Two copies of a 10k-point cow 300 of their
+/// sizes apart got 8 cells, two or so patches a cow, from the first trial.
 pub fn auto_grid(points: &[Vec3], target_size: usize) -> usize {
-    let trial = 8;
-    let occupied = occupied_cells(points, trial).max(1) as f64;
     let wanted = (points.len() as f64 / target_size.max(1) as f64).max(1.0);
-    ((trial as f64 * (wanted / occupied).sqrt()).round() as usize).clamp(2, 256)
+    let mut trial = 8;
+    let mut occupied = occupied_cells(points, trial);
+    while (occupied as f64) < wanted && trial < MAX_AUTO_GRID {
+        let finer = occupied_cells(points, 2 * trial);
+        if finer >= 2 * occupied {
+            break;
+        }
+        trial *= 2;
+        occupied = finer;
+    }
+    let extrapolate = |grid: usize, occupied: usize, finest: usize| {
+        ((grid as f64 * (wanted / occupied.max(1) as f64).sqrt()).round() as usize).clamp(2, finest)
+    };
+    if trial == 8 {
+        return extrapolate(8, occupied, 256); // at most 256 cells an axis, as ever
+    }
+    // A refined trial is only starting to grow like a surface: the grid it gives is checked
+    // once more.
+    let grid = extrapolate(trial, occupied, MAX_AUTO_GRID);
+    extrapolate(grid, occupied_cells(points, grid), MAX_AUTO_GRID)
 }
 
 /// Cuts `points` (unit cube) into patches. `knn` is the kNN graph, `k` entries a row with
@@ -354,6 +378,33 @@ mod tests {
 
     use super::*;
     use crate::knn::{knn_graph, PointIndex};
+
+    #[test]
+    fn auto_grid_refines_a_trial_too_coarse_to_show_the_surface() {
+        // Two spheres of 2000 points, 1/400 of the cube across, at opposite corners: the first
+        // trial sees two cells; the refined grid gives cells of about the target population.
+        let sphere = |centre: Vec3| -> Vec<Vec3> {
+            (0..2000)
+                .map(|i| {
+                    let z = 1.0 - 2.0 * (i as f64 + 0.5) / 2000.0;
+                    let t = i as f64 * 2.399_963;
+                    let r = (1.0 - z * z).sqrt();
+                    [centre[0] + 0.00125 * r * t.cos(), centre[1] + 0.00125 * r * t.sin(), centre[2] + 0.00125 * z]
+                })
+                .collect()
+        };
+        let mut points = sphere([-0.498, -0.498, -0.498]);
+        points.extend(sphere([0.498, 0.498, 0.498]));
+        assert!(occupied_cells(&points, 16) < 2 * occupied_cells(&points, 8));
+        let grid = auto_grid(&points, 200);
+        let cells = occupied_cells(&points, grid) as f64;
+        assert!((10.0..=40.0).contains(&cells), "grid {grid}: {cells} cells for 20 wanted");
+        // A cloud that fills the trial grid keeps its one extrapolation.
+        let spread: Vec<Vec3> = (0..4000).map(|i| sphere([0.0; 3])[i % 2000].map(|c| c * 300.0 + 1e-4 * (i / 2000) as f64)).collect();
+        assert!(occupied_cells(&spread, 16) >= 2 * occupied_cells(&spread, 8));
+        let first = 8.0 * (20.0 / occupied_cells(&spread, 8) as f64).sqrt();
+        assert_eq!(auto_grid(&spread, 200), (first.round() as usize).clamp(2, 256));
+    }
 
     fn sphere(n: usize) -> Vec<Vec3> {
         let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());

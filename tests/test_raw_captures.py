@@ -337,3 +337,25 @@ def test_coarsely_quantised_ground_faces_up_without_hints(step, noise):
     result = orient_detailed(points)
     assert result.stats.get("implied_hint") == {"up": [0.0, 0.0, 1.0]}
     assert np.mean(result.normals[:, 2] > 0) >= 0.999
+
+
+# ------------------------------------------------------------------------------------------
+# Objects far apart in one cloud
+
+
+@pytest.mark.parametrize("apart", [30.0, 300.0])
+def test_objects_far_apart_keep_their_patches(apart):
+    """Two copies of a cow, `apart` of its sizes from each other: the patch grid's first trial
+    saw each within a few cells, and the cloud got 22 (30 apart) or 2 (300 apart) patches
+    instead of about twice the 238 of one cow alone, each cow 0.9874-0.9897 outward instead of
+    0.9913. Both objects as one cloud now orient as each alone."""
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(DATA / "meshes" / "cow.obj"), 10_000, seed=0)
+    alone = orient_detailed(points)
+    shift = [apart * np.ptp(points, axis=0).max(), 0.0, 0.0]
+    both = orient_detailed(np.vstack([points, points + shift]))
+    assert both.stats["far_points"] == 0
+    assert both.stats["patches"] >= 1.5 * alone.stats["patches"]
+    for half in (both.normals[:10_000], both.normals[10_000:]):
+        assert np.mean(np.einsum("ij,ij->i", half, truth) > 0) >= np.mean(np.einsum("ij,ij->i", alone.normals, truth) > 0) - 0.002
