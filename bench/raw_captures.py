@@ -10,6 +10,11 @@ whose reference normal (PCA of 30 neighbours) is within 45 degrees of vertical f
 * a simulated ground patch quantised to 0.64 and 0.96 point spacings, with noise of 0.13
   spacings (`artefacts.dequantised` dithers it for the stages).
 
+A second table takes closed meshes (spot, cow, fandisk; 10k points) with points scattered
+uniformly in their boxes (10% and 20% as many), scored outward on the surface's points
+against the mesh's face normals (the final winding check, `refine.surface_level`, turns back a
+surface the stages flipped).
+
 dipole-rs is run without a hint (`orient(points)`: the geometry implies up) and with the up hint
 the CLI gives LAS files; Open3D's PCA normals + MST (`orient_normals_consistent_tangent_plane`,
 k = 20) are scored sign-free (it cannot know up), in the same run, and the time ratio reported.
@@ -36,6 +41,9 @@ from dipole_rs.io import read_point_cloud  # noqa: E402
 
 #: A judged point's reference normal is within this many degrees of vertical.
 JUDGED_DEGREES = 45.0
+#: The second table: closed meshes and the shares of scattered points added to them.
+SCATTERED_MESHES = ("spot", "cow", "fandisk")
+SCATTERED_SHARES = (0.1, 0.2)
 
 
 def ground_patch(step_spacings, noise_spacings, n=18_000, seed=0):
@@ -107,12 +115,33 @@ def main(argv=None):
                      "—" if o3d is None else fmt_seconds(entry["open3d_seconds"]),
                      "—" if o3d is None else f"{seconds / entry['open3d_seconds']:.2f}×"])
         print(" | ".join(map(str, rows[-1])), flush=True)
+    scattered_rows = []
+    for name in SCATTERED_MESHES:
+        points, truth = common.cloud(common.load_mesh(name), 10_000, 0.0, 1.0, common.stable_seed(name, "clean", 10_000))
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        for share in SCATTERED_SHARES:
+            extra = lo + (hi - lo) * np.random.default_rng(1).random((int(share * len(points)), 3))
+            cloud = np.vstack([points, extra])
+            result, seconds = common.timed(dipole_rs.orient_detailed, cloud)
+            entry = {"mesh": name, "scattered_share": share, "outward": common.outward(result.normals[:len(points)], truth),
+                     "seconds": seconds, "final_flip": result.stats["final_flip"]}
+            if not args.skip_open3d:
+                normals, o3d_seconds = common.timed(common.open3d_orient, cloud)
+                entry.update(open3d=common.sign_free(common.outward(normals[:len(points)], truth)), open3d_seconds=o3d_seconds)
+            raw.append(entry)
+            scattered_rows.append([name, f"{share:.0%}", fmt(entry["outward"], 4), "yes" if entry["final_flip"] else "no",
+                                   fmt_seconds(seconds), "—" if args.skip_open3d else fmt(entry["open3d"], 4),
+                                   "—" if args.skip_open3d else fmt_seconds(entry["open3d_seconds"])])
+            print(" | ".join(map(str, scattered_rows[-1])), flush=True)
     headers = ["cloud", "points", "judged", "copies", "far points", "dipole-rs no hint (up)", "time",
                "dipole-rs up hint", "time", "Open3D MST sign-free", "time", "dipole-rs (no hint) / Open3D time"]
     note = ("Share of the judged points facing up (reference normal, PCA of 30 neighbours, within "
             f"{JUDGED_DEGREES:g} degrees of vertical; junk records never judged). copies / far points: "
             "`Orientation.stats` `duplicate_points` / `far_points`. " + common.environment_line(env))
-    table = md_table(headers, rows) + "\n\n" + note
+    scattered = md_table(["mesh (10k points)", "scattered points", "dipole-rs outward", "final winding flip", "time",
+                          "Open3D MST sign-free", "time"], scattered_rows)
+    table = (md_table(headers, rows) + "\n\n" + note + "\n\nClosed meshes with scattered points (outward share of "
+             "the surface's points against the face normals; Open3D sign-free):\n\n" + scattered)
     common.publish("raw-captures", "# Raw captures (`python bench/raw_captures.py`)\n\n" + table, table,
                    {"rows": raw, "environment": env})
 

@@ -89,7 +89,7 @@ def test_progress_reports_each_stage(sphere):
     dipole_rs.orient(sphere[0], network=False, progress=lambda stage, f: seen.append((stage, f)))
     stages = [s for s, f in seen if f == 1.0]
     assert stages == ["prepare", "coherence", "probe", "propagation", "refine", "thin walls", "stacks", "winding slope",
-                      "winding islands", "winding gradient"]
+                      "winding islands", "winding gradient", "global sign"]
     seen.clear()
     known = np.zeros(len(sphere[0]), dtype=bool)
     known[:10] = True

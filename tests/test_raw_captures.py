@@ -359,3 +359,24 @@ def test_objects_far_apart_keep_their_patches(apart):
     assert both.stats["patches"] >= 1.5 * alone.stats["patches"]
     for half in (both.normals[:10_000], both.normals[10_000:]):
         assert np.mean(np.einsum("ij,ij->i", half, truth) > 0) >= np.mean(np.einsum("ij,ij->i", alone.normals, truth) > 0) - 0.002
+
+
+# ------------------------------------------------------------------------------------------
+# Scattered points off the surface
+
+
+@pytest.mark.parametrize("name, share", [("spot", 0.1), ("fandisk", 0.2), ("cow", 0.2)])
+def test_scattered_points_do_not_turn_a_closed_cloud_inside_out(name, share):
+    """Points uniform in the box (10-20% as many as the surface's): the stack pass read them as
+    sheets across the surface and flipped all of it (0.00-0.06 outward); the winding number of
+    the final normals, about -1/2 at most points, now turns it back."""
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(DATA / "meshes" / f"{name}.obj"), 10_000, seed=0)
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    scattered = lo + (hi - lo) * np.random.default_rng(1).random((int(share * 10_000), 3))
+    result = orient_detailed(np.vstack([points, scattered]))
+    assert result.stats["final_flip"]
+    assert np.mean(np.einsum("ij,ij->i", result.normals[:10_000], truth) > 0) >= 0.94
+    clean = orient_detailed(points)
+    assert not clean.stats["final_flip"]

@@ -221,3 +221,18 @@ def test_the_neighbour_tests_are_the_numpy_rule():
         _core.slope_rows(points, normals, neighbours, spacing=0.0, smooth=0.5, parallel=0.8, sheet_gap=0.7)
     with pytest.raises(ValueError, match="neighbours"):
         _core.slope_rows(points, normals, neighbours[:-1], spacing=1.0, smooth=0.5, parallel=0.8, sheet_gap=0.7)
+
+
+def test_surface_level_tells_a_closed_cloud_from_itself_inside_out():
+    from dipole_rs.refine import surface_level
+    from conftest import fibonacci_sphere
+
+    points, normals = fibonacci_sphere(3000)
+    assert 0.4 < surface_level(points, normals) < 0.6
+    assert -0.6 < surface_level(points, -normals) < -0.4
+    # An open cap encloses little either way.
+    cap = points[:, 2] > 0.7
+    assert abs(surface_level(points[cap], normals[cap])) < 0.2
+    # Pairs 1e-12 apart: read off the points, the level stays finite and the same.
+    twins = np.vstack([points, points + 1e-12])
+    assert 0.4 < surface_level(twins, np.vstack([normals, normals])) < 0.6

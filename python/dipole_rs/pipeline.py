@@ -72,7 +72,9 @@ class Orientation:
         Counts from the stages: ``points``, ``oriented_points`` (representatives on large
         clouds), ``patches``, ``anchored_patches``, ``diffusion_flips``, ``nesting_flips``,
         ``global_flip``, ``mean_winding``, ``refine_flips``, ``wall_flips``, ``stack_flips``,
-        ``slope_flips``, ``island_flips`` (points each of those stages flipped), ``gradient_turns`` (normals
+        ``slope_flips``, ``island_flips`` (points each of those stages flipped), ``final_flip`` (the
+        stages had turned an enclosing cloud inside out and the final winding number turned it
+        back), ``gradient_turns`` (normals
         `refine.winding_gradient` turned to the winding number's slope), ``sheet_normals``,
         ``noisy_stack``, ``network`` (whether the ensemble ran: not where own-sheet normals
         replaced the jets, nor on a cloud that is mostly thin walls); and ``implied_hint`` when an open cloud without
@@ -86,7 +88,7 @@ class Orientation:
         Seconds per stage (``normals``, ``prepare``, ``coherence``, ``probe`` (no hint given:
         does the cloud imply one), ``network``, ``propagation``, ``refine``, ``thin walls``,
         ``stacks``, ``winding slope``, ``winding islands``, ``winding gradient``, ``transfer``,
-        ``confidence``, ``far points``), in the order they ran.
+        ``global sign``, ``confidence``, ``far points``), in the order they ran.
     """
 
     normals: np.ndarray
@@ -593,6 +595,11 @@ AUTO_K = 0
 #: autzen), RGB-D frames less (0.08-0.09).
 OPEN_WINDING = 0.25
 
+#: Below this winding number (the mean at the points after propagation; the median after the
+#: stages) a cloud encloses too little to tell inside from outside: the propagation's own
+#: threshold (``ENCLOSING_WINDING`` in rust/propagate.rs).
+ENCLOSING_WINDING = 0.1
+
 #: A world-coordinate frame (`hints.implied`'s specific frame test) may enclose a little more:
 #: the probe measured 0.20-0.29 on simulated 240-640 pixel frames.
 FRAME_WINDING = 0.35
@@ -1053,6 +1060,22 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 out, turned, field_strength, field_cosine = winding_gradient(
                     unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1], theta=SLOPE_THETA,
                     return_field=True)
+    final_flip = False
+    if undecided and (side is not None or slope_flips is not None) and abs(result["mean_winding"]) > ENCLOSING_WINDING:
+        # The wall, stack and winding stages flip regions; none may turn a cloud that encloses
+        # (as the propagation found it) inside out, whose global sign the winding number fixes:
+        # +1/2 on the surface at most of its points with outward normals, -1/2 inside out
+        # (`refine.surface_level`; the median: scattered points off the surface read 0 or 1).
+        # Such points inside a closed surface
+        # (10-20% of spot's, cow's and fandisk's 10k points, uniform in their boxes) had the
+        # stack pass flip the whole surface.
+        from .refine import surface_level
+
+        with clock("global sign"):
+            level = surface_level(unit_points, out, areas=areas, neighbours=graph[:, :SLOPE_NEIGHBOURS + 1],
+                                  theta=SLOPE_THETA)
+        if level < -ENCLOSING_WINDING:
+            out, final_flip = -out, True
     conf = None
     if confidence:
         with clock("confidence"):
@@ -1100,6 +1123,7 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         "slope_flips": 0 if slope_flips is None else int(slope_flips.sum()),
         "island_flips": 0 if island_flips is None else int(island_flips.sum()),
         "gradient_turns": 0 if turned is None else int(turned.sum()),
+        "final_flip": final_flip,
     }
     if implied is not None:
         stats["implied_hint"] = {implied[0]: [float(v) for v in implied[1]]}

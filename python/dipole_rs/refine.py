@@ -62,7 +62,7 @@ import numpy as np
 from . import _core
 from ._validate import as_rows, as_vector, non_negative_float, positive_int, scaled_rows, unit_rows
 
-__all__ = ["refine", "winding_slope", "winding_gradient"]
+__all__ = ["refine", "winding_slope", "winding_gradient", "surface_level"]
 
 #: A cloud whose median on-surface winding number is under this is treated as open and left
 #: alone: closed clouds measured 0.37-0.52 (1k to 10k points, noise up to 0.6%), open sheets
@@ -644,6 +644,42 @@ SOFTENING_PER_NOISE = 4.0
 #: Residual charges ``|w_i - m|`` under this are left out of the Coulomb field (speed).
 COULOMB_FLOOR = 0.05
 SOFTENING_RANGE = (0.5, 2.0)
+
+
+#: `surface_level`: points of the even stride it measures at most.
+SURFACE_LEVEL_SAMPLE = 20_000
+
+
+def surface_level(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5):
+    """The median over the points (an even stride of at most `SURFACE_LEVEL_SAMPLE`) of the
+    winding number on the surface: the mean of the levels a step ahead of a point and a step
+    behind it, as `winding_slope` steps.
+
+    The winding number jumps by one across any consistently signed sheet, so the slope tests
+    cannot tell a closed cloud from the same cloud inside out; its level can: about +1/2 on
+    the surface with outward normals, -1/2 inside out, near 0 on an open sheet. Stepping off
+    the points keeps the reading finite where points nearly coincide.
+
+    Parameters
+    ----------
+    points, normals, areas, neighbours, k, softening, theta
+        As for `winding_slope`.
+
+    Returns
+    -------
+    float
+    """
+    points, unit, k, softening, theta, areas, neighbours, _ = _winding_stage_inputs(
+        points, normals, areas, neighbours, k, softening, theta, None, min_k=2)
+    if len(points) < 4:
+        return 0.0
+    neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
+    if not spacing > 0:
+        return 0.0
+    rows = np.arange(0, len(points), max(1, len(points) // SURFACE_LEVEL_SAMPLE))
+    _, nearest_sheet = _slope_rows(points, unit, neighbours, spacing)
+    level, _, _ = _ahead_and_behind(points, unit, areas, rows, nearest_sheet, spacing, theta, softening)
+    return float(np.median(0.5 * (level[:len(rows)] + level[len(rows):])))
 
 
 def _ahead_and_behind(points, unit, areas, rows, nearest_sheet, spacing, theta, softening):
