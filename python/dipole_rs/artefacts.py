@@ -32,8 +32,8 @@ def distinct_rows(points, normals=None, known=None, viewpoint=None):
     quantised to 1 cm where 60% of the points are copies (laspy's ``plane.laz``), `auto_k`
     took 60 instead of 38 and the stacked-sheet test read the coincident points as sheets,
     turning 5% of the plane's normals more than 60 degrees (0.9% faced down); its 18k distinct
-    points gave none that faced down. `dipole_rs.orient_detailed` orients ``points[first]``; row ``i``
-    takes the result of ``first[inverse[i]]``, so copies always agree.
+    points gave none that faced down. `dipole_rs.orient_detailed` orients ``points[first]``;
+    row ``i`` takes the result of ``first[inverse[i]]``, so copies always agree.
     """
     columns = [points]
     if normals is not None:
@@ -62,8 +62,8 @@ def far_apart(points):
     """(n,) bool mask of the points far from the bulk of the cloud, or None where there are none.
 
     The bulk is the box between the `FAR_QUANTILE` and ``1 - FAR_QUANTILE`` quantiles of each
-    coordinate (over at most about `FAR_SAMPLE` rows, an even stride); a point more than `FAR_MARGIN` times the box's longest side outside it is far
-    apart. Such points (junk records at the origin of a LiDAR tile, stray returns kilometres
+    coordinate (over at most about `FAR_SAMPLE` rows, an even stride); a point more than
+    `FAR_MARGIN` times the box's longest side outside it is far apart. Such points (junk records at the origin of a LiDAR tile, stray returns kilometres
     away) stretch the bounding box that the voxel patches, the representatives and the
     field's tree are laid out in: two points 10 or 20 tile widths from autzen's tile left it
     279 patches instead of 1484 and facing down (3% of its ground up against 99.8%), and took
