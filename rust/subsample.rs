@@ -68,11 +68,15 @@ pub fn distinct_rows(values: &[f64], width: usize) -> (Vec<u32>, Vec<u32>) {
     let mut leader = vec![0u32; n];
     let mut first = Vec::new();
     for run in keyed.chunk_by(|a, b| a.0 == b.0) {
-        let mut members: Vec<u32> = run.iter().map(|&(_, i)| i).collect();
-        if members.len() > 1 {
-            // Ties broken by index: each group of copies starts at its first occurrence.
-            members.sort_unstable_by(|&a, &b| row(a).cmp(row(b)).then(a.cmp(&b)));
+        if let [(_, i)] = run {
+            // A hash of its own (nearly every row of a cloud without copies): no sort.
+            first.push(*i);
+            leader[*i as usize] = *i;
+            continue;
         }
+        let mut members: Vec<u32> = run.iter().map(|&(_, i)| i).collect();
+        // Ties broken by index: each group of copies starts at its first occurrence.
+        members.sort_unstable_by(|&a, &b| row(a).cmp(row(b)).then(a.cmp(&b)));
         for group in members.chunk_by(|&a, &b| row(a) == row(b)) {
             first.push(group[0]);
             for &i in group {

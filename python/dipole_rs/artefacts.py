@@ -63,11 +63,11 @@ def far_apart(points):
 
     The bulk is the box between the `FAR_QUANTILE` and ``1 - FAR_QUANTILE`` quantiles of each
     coordinate (over at most about `FAR_SAMPLE` rows, an even stride); a point more than
-    `FAR_MARGIN` times the box's longest side outside it is far apart. Such points (junk records at the origin of a LiDAR tile, stray returns kilometres
-    away) stretch the bounding box that the voxel patches, the representatives and the
-    field's tree are laid out in: two points 10 or 20 tile widths from autzen's tile left it
-    279 patches instead of 1484 and facing down (3% of its ground up against 99.8%), and took
-    4-6 times as long. `dipole_rs.orient_detailed` orients the far points on their own.
+    `FAR_MARGIN` times the box's longest side outside it is far apart. Such points (junk
+    records at the origin of a LiDAR tile, stray returns kilometres away) stretch the bounding
+    box that the voxel patches, the representatives and the field's tree are laid out in: two
+    points 10 or 20 tile widths from autzen's tile left it 279 patches instead of 1484 and
+    facing down (3% of its ground up against 99.8%), and took 4-6 times as long. `dipole_rs.orient_detailed` orients the far points on their own.
     """
     if len(points) < 2:
         return None

@@ -423,7 +423,7 @@ def _orient_pieces(rows, up, progress, capture, options):
     implied = bulk.stats.get("implied_hint")
     if implied and apart.viewpoint is None and up is None:
         # The far points are of the same capture: the sensor the bulk implied saw them too.
-        apart = _Rows(apart.points, apart.normals, np.asarray(implied.get("viewpoint"), dtype=np.float64)
+        apart = _Rows(apart.points, apart.normals, np.asarray(implied["viewpoint"], dtype=np.float64)
                       if "viewpoint" in implied else None, apart.known)
         apart_up = np.asarray(implied["up"], dtype=np.float64) if "up" in implied else None
     else:
@@ -1066,9 +1066,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
         # (as the propagation found it) inside out, whose global sign the winding number fixes:
         # +1/2 on the surface at most of its points with outward normals, -1/2 inside out
         # (`refine.surface_level`; the median: scattered points off the surface read 0 or 1).
-        # Such points inside a closed surface
-        # (10-20% of spot's, cow's and fandisk's 10k points, uniform in their boxes) had the
-        # stack pass flip the whole surface.
+        # Such points inside a closed surface (10-20% of spot's, cow's and fandisk's 10k
+        # points, uniform in their boxes) had the stack pass flip the whole surface.
         from .refine import surface_level
 
         with clock("global sign"):
