@@ -222,6 +222,20 @@ def test_hidden_share_tells_single_views_from_closed_objects():
     assert hints.hidden_share(sphere_points, np.zeros(3)) == 0.0  # a room seen from inside
 
 
+def test_directions_along_one_ray_are_no_error():
+    # Points on one ray: each one deeper than a quarter past the nearest is hidden by it.
+    ray = np.c_[np.zeros(50), np.zeros(50), np.linspace(1.0, 2.0, 50)]
+    assert hints.hidden_share(ray, np.zeros(3)) == pytest.approx(np.mean(ray[:, 2] > 1.25))
+    # A tiny cloud seen from far away: its directions are one to the core's kNN, which had
+    # raised "all points coincide"; the viewpoint is taken, as from any distance its depth
+    # cannot tell.
+    points, truth = fibonacci_sphere(800)
+    for scale in (1e-3, 1e-12):
+        normals = dipole_rs.orient(points * scale, viewpoint=[0.0, 0.0, 5.0], network=False)
+        assert np.mean(normals[:, 2] > 0) > 0.9  # facing the viewpoint (but the grazing rim)
+    assert hints._lattice_irregularity(np.tile([0.0, 0.0, 1.0], (20, 1)), np.ones(20, bool)) == (np.inf, None)
+
+
 def test_weak_tests_off_leaves_height_fields_alone():
     from dipole_rs import _core
 

@@ -41,7 +41,22 @@ def test_distinct_rows_first_occurrences_and_inverse():
     assert first.tolist() == [0, 1, 3] and inverse.tolist() == [0, 1, 0, 2, 0, 1]
     assert np.array_equal(points[first][inverse], points)
     assert artefacts.distinct_rows(points[[0, 1, 3]]) is None  # all distinct
-    assert artefacts.distinct_rows(np.repeat(points[:2], 5, axis=0)) is None  # too few to orient apart
+    first, inverse = artefacts.distinct_rows(np.repeat(points[:2], 5, axis=0))  # too few to orient: said below
+    assert first.tolist() == [0, 5] and inverse.tolist() == [0] * 5 + [1] * 5
+
+
+def test_copies_of_fewer_than_three_points_are_an_error_that_says_so():
+    # 500 copies of one point and one other point are two points, as for a cloud of two rows.
+    points = np.vstack([np.ones((500, 3)), [[2.0, 2.0, 2.0]]])
+    for call in (lambda: orient(points), lambda: orient(points, up=[0, 0, 1]),
+                 lambda: orient(points, viewpoint=[0, 0, 5]), lambda: dipole_rs.transfer_orientation(
+                     points, np.tile([0.0, 0, 1], (501, 1)), *fibonacci_sphere(300))):
+        with pytest.raises(dipole_rs.DipoleRsError, match=r"at least 3 distinct points are needed, got 2 \(the other 499"):
+            call()
+    from dipole_rs.reconstruct import poisson_inputs
+
+    with pytest.raises(dipole_rs.DipoleRsError, match="at least 3 distinct points near each other, got 2"):
+        poisson_inputs(points, np.tile([0.0, 0, 1], (501, 1)))
 
 
 def test_rows_differ_by_normal_trust_or_viewpoint():

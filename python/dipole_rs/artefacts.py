@@ -26,7 +26,8 @@ MIN_DISTINCT_ROWS = 3
 def distinct_rows(points, normals=None, known=None, viewpoint=None):
     """``(first, inverse)`` (int64) of the distinct rows of the inputs (a point with the same
     given normal, trust and per-point viewpoint, bit for bit), or None where every row is
-    distinct (or fewer than `MIN_DISTINCT_ROWS` are).
+    distinct. There may be fewer than `MIN_DISTINCT_ROWS` distinct rows: the caller decides
+    what that means (`orient_detailed` cannot orient them).
 
     Exact copies of a point crowd its neighbourhoods without adding geometry: on a LiDAR tile
     quantised to 1 cm where 60% of the points are copies (laspy's ``plane.laz``), `auto_k`
@@ -44,7 +45,7 @@ def distinct_rows(points, normals=None, known=None, viewpoint=None):
         columns.append(viewpoint)
     table = np.ascontiguousarray(np.hstack(columns) if len(columns) > 1 else points, dtype=np.float64)
     first, inverse = _core.distinct_rows(table)
-    if len(first) == len(points) or len(first) < MIN_DISTINCT_ROWS:
+    if len(first) == len(points):
         return None
     return first, inverse
 

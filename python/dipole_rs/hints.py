@@ -228,19 +228,39 @@ def _irregularity(neighbours, distance, inner):
         return float(np.median(np.abs(np.log(nearest / local))[inner]))
 
 
-def _lattice_irregularity(directions, inner):
-    """`_irregularity` of the nearest-neighbour angles of unit `directions` (m, 3) over their
-    `inner` rows, and their `OCCLUSION_K` direction neighbours: ``(irregularity, neighbours)``."""
+#: Unit directions that all lie within this of one another (the core's kNN takes a cloud so
+#: small against its coordinates for coincident points) lie along one ray: a viewpoint a
+#: trillion times the cloud's size away, or copies of a point.
+ONE_RAY_SPREAD = 1e-12
+
+
+def _direction_neighbours(directions):
+    """(m, `OCCLUSION_K`) int64: each of the unit `directions`' nearest others, or None where
+    they all lie along one ray (`ONE_RAY_SPREAD`) and have no neighbours to tell apart."""
     from . import _core
 
     directions = np.ascontiguousarray(directions)
-    neighbours = _core.knn(directions, OCCLUSION_K + 1)[:, 1:]
+    if not np.ptp(directions, axis=0).max() > ONE_RAY_SPREAD:
+        return None
+    return _core.knn(directions, OCCLUSION_K + 1)[:, 1:]
+
+
+def _lattice_irregularity(directions, inner):
+    """`_irregularity` of the nearest-neighbour angles of unit `directions` (m, 3) over their
+    `inner` rows, and their `OCCLUSION_K` direction neighbours: ``(irregularity, neighbours)``.
+    Directions along one ray are no lattice: ``(inf, None)``."""
+    neighbours = _direction_neighbours(directions)
+    if neighbours is None:
+        return np.inf, None
     nearest = np.linalg.norm(directions[neighbours[:, 0]] - directions, axis=1)
     return _irregularity(neighbours, nearest, inner), neighbours
 
 
 def _hidden_rows(depth, neighbours):
-    """(m,) bool: the rows with a direction neighbour `OCCLUSION_DEPTH` nearer or more."""
+    """(m,) bool: the rows with a direction neighbour `OCCLUSION_DEPTH` nearer or more
+    (`neighbours` None: all rows lie along one ray, and each has every other as neighbour)."""
+    if neighbours is None:
+        return depth.min() < (1.0 - OCCLUSION_DEPTH) * depth
     return (depth[neighbours] < (1.0 - OCCLUSION_DEPTH) * depth[:, None]).any(axis=1)
 
 
@@ -641,17 +661,13 @@ def hidden_share(points, viewpoint):
     from outside). Direction neighbours: the `OCCLUSION_K` nearest on the unit sphere around
     the viewpoint; hidden: one of them is `OCCLUSION_DEPTH` nearer or more.
     """
-    from . import _core
-
     offset = points - viewpoint
     depth = np.linalg.norm(offset, axis=1)
     valid = depth > 0
     if valid.sum() < OCCLUSION_K + 1:
         return 0.0
-    direction = np.ascontiguousarray(offset[valid] / depth[valid, None])
-    depth = depth[valid]
-    neighbours = _core.knn(direction, OCCLUSION_K + 1)[:, 1:]
-    return float(_hidden_rows(depth, neighbours).mean())
+    direction = offset[valid] / depth[valid, None]
+    return float(_hidden_rows(depth[valid], _direction_neighbours(direction)).mean())
 
 
 def check_visibility(points, viewpoint):

@@ -376,6 +376,14 @@ def orient_detailed(
     )
     rows = _Rows(points, normals, viewpoint, known)
     copies = distinct_rows(points, normals, known, viewpoint)
+    if copies is not None and len(copies[0]) < MIN_DISTINCT_ROWS:
+        # As for a cloud of fewer rows: copies add no geometry (500 copies of one point and one
+        # other point are two points, whose normals no fit defines). Points that all coincide
+        # are left to the core, which says so for the whole cloud.
+        if not _all_coincide(points[copies[0]]):
+            raise _core.DipoleRsError(f"at least {MIN_DISTINCT_ROWS} distinct points are needed, got "
+                                      f"{len(copies[0])} (the other {n - len(copies[0])} rows copy them exactly)")
+        copies = None
     if copies is not None:  # the distinct rows are oriented; each copy takes its row's result
         rows = rows.take(copies[0])
     result, referenced = _orient_pieces(rows, up, progress, _capture, options)
@@ -390,6 +398,15 @@ def orient_detailed(
         result.stats["ignored_hints"] = ignored
     result.hints = hints.describe(viewpoint, up, known, referenced)
     return result
+
+
+def _all_coincide(points):
+    """Whether the core takes (m, 3) `points` for one point (its relative precision)."""
+    try:
+        _core.knn(np.ascontiguousarray(points), 1)
+    except _core.DipoleRsError:
+        return True
+    return False
 
 
 @dataclass

@@ -946,6 +946,9 @@ def _surface_inputs(points, normals, refit_normals, denoise, orient_options):
     normals = unit_rows(normals, len(points))
     rows = _surface_rows(points, normals)
     if rows is not None:
+        if len(rows) < 3:
+            raise DipoleRsError(f"the surface needs at least 3 distinct points near each other, got {len(rows)} "
+                                f"(of {len(points)}: the others copy them exactly or lie far from them)")
         points, normals = points[rows], normals[rows]
 
     # MeshLab stores coordinates in float32: work in a centred unit frame so that a scan far
