@@ -478,3 +478,62 @@ def test_cli_mesh_write_failure_leaves_no_file(tmp_path, sphere, capsys, monkeyp
     assert "No space left on device" in capsys.readouterr().err
     assert not out.exists()
     assert not [name for name in os.listdir(tmp_path) if name.endswith(".tmp")]
+
+
+# ------------------------------------------------------------------------------------------
+# Pieces far apart, each in an octree of its own
+
+
+def test_separate_pieces_cuts_only_across_wide_empty_slabs():
+    ball = np.random.default_rng(3).normal(size=(400, 3))
+    pieces = reconstruct_module.separate_pieces
+    assert [len(r) for r in pieces(np.vstack([ball, ball + [30.0, 0, 0], ball + [0, 0, 90.0]]))] == [400, 400, 400]
+    assert len(pieces(np.vstack([ball, ball + [4.0, 0, 0]]))) == 1  # nearer than they are wide
+    # A handful of points (under 5% of the cloud) stays with it, however far.
+    assert len(pieces(np.vstack([ball, ball[:15] + [30.0, 0, 0]]))) == 1
+    sphere_points, _ = fibonacci_sphere(5000)
+    assert len(pieces(sphere_points)) == 1
+    # A flat sheet with a tenfold density change is one surface.
+    rng = np.random.default_rng(4)
+    sheet = np.c_[rng.random((6000, 2)) * [1.0, 1.0], np.zeros(6000)]
+    sheet = sheet[(sheet[:, 0] < 0.5) | (rng.random(6000) < 0.1)]
+    assert len(pieces(sheet)) == 1
+    rows = pieces(np.vstack([ball, ball + [0, 50.0, 0]]))
+    assert all(np.array_equal(r, np.sort(r)) for r in rows) and sorted(np.concatenate(rows)) == list(range(800))
+
+
+def test_objects_far_apart_are_each_meshed_as_alone():
+    points, normals = fibonacci_sphere(3000)
+    alone = dipole_rs.reconstruct(points, normals)
+    for distance in (30.0, 1e6):
+        both = dipole_rs.reconstruct(np.vstack([points, points + [distance, 0, 0]]), np.vstack([normals, normals]))
+        assert both.metadata["poisson_pieces"] == 2 and both.metadata["poisson_pieces_without_surface"] == []
+        assert both.metadata["poisson_piece_depths"] == [alone.metadata["poisson_depth"]] * 2
+        assert len(both.vertices) == 2 * len(alone.vertices)
+        near = both.vertices[:, 0] < distance / 2
+        for part, centre in ((near, 0.0), (~near, distance)):
+            radius = np.linalg.norm(both.vertices[part] - [centre, 0, 0], axis=1)
+            assert np.abs(radius - 1).max() < 0.03
+        assert both.volume == pytest.approx(2 * alone.volume, rel=1e-3)
+    assert alone.metadata["poisson_pieces"] == 1
+
+
+def test_a_piece_without_a_surface_is_left_out_and_said(monkeypatch):
+    points, normals = fibonacci_sphere(2000)
+    cloud = np.vstack([points, points[:300] * 0.5 + [40.0, 0, 0]])
+    inner = reconstruct_module._poisson
+
+    def no_surface_for_the_small_piece(pymeshlab, samples, *args):
+        if len(samples) == 300:
+            raise DipoleRsError("screened Poisson produced no surface from 300 points (depth 6)")
+        return inner(pymeshlab, samples, *args)
+
+    monkeypatch.setattr(reconstruct_module, "_poisson", no_surface_for_the_small_piece)
+    mesh = dipole_rs.reconstruct(cloud, np.vstack([normals, normals[:300]]))
+    assert mesh.metadata["poisson_pieces"] == 2
+    assert mesh.metadata["poisson_pieces_without_surface"] == [
+        "300 points: screened Poisson produced no surface from 300 points (depth 6)"]
+    assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.03  # the sphere alone
+    monkeypatch.setattr(reconstruct_module, "_poisson", lambda *a: (_ for _ in ()).throw(DipoleRsError("none")))
+    with pytest.raises(DipoleRsError, match="no surface from any of the 2 pieces"):
+        dipole_rs.reconstruct(cloud, np.vstack([normals, normals[:300]]))

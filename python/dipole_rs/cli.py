@@ -750,7 +750,8 @@ def _write_preview(path, points, normals, confidence, hints, progress, title=Non
 
 
 #: `reconstruct`'s mesh metadata that the --json report repeats.
-MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k")
+MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k",
+               "poisson_pieces", "poisson_piece_depths", "poisson_pieces_without_surface")
 
 
 def _write_extras(args, points, normals, progress, confidence=None, hints=None, vertical=None):
@@ -770,8 +771,12 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None, 
         path = Path(args.mesh)
         _atomic_write(path, lambda f: mesh.export(file_obj=f, file_type=path.suffix.lower()[1:]))
         progress("mesh", 1.0)
+        pieces = mesh.metadata["poisson_pieces"]
+        apart = "" if pieces == 1 else f"; {pieces} pieces apart, each in its own octree"
         progress.message(f"wrote a mesh of {len(mesh.faces)} faces (Poisson depth "
-                         f"{mesh.metadata['poisson_depth']}) to {path}")
+                         f"{mesh.metadata['poisson_depth']}{apart}) to {path}")
+        for failure in mesh.metadata["poisson_pieces_without_surface"]:
+            progress.message(f"mesh: a piece of {failure} (left out)")
         written["mesh"] = {"path": str(path), "vertices": len(mesh.vertices), "faces": len(mesh.faces),
                            **{name: mesh.metadata.get(name) for name in MESH_REPORT}}
     if args.preview is not None:

@@ -312,7 +312,7 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 
-__all__ = ["reconstruct", "poisson_inputs", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
+__all__ = ["reconstruct", "poisson_inputs", "separate_pieces", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
            "refit_degree", "refit_directions", "denoise_points"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
@@ -753,7 +753,12 @@ def reconstruct(
         neighbours, jet degree and agreement (cosine) the normals Poisson got were refitted
         with in ``mesh.metadata["refit_k"]``, ``mesh.metadata["refit_degree"]`` and
         ``mesh.metadata["refit_agreement"]`` (None: not refitted), the neighbours the points were denoised with in
-        ``mesh.metadata["denoise_k"]`` (None: not denoised).
+        ``mesh.metadata["denoise_k"]`` (None: not denoised). Pieces of the cloud that lie apart
+        (`separate_pieces`) are meshed each in an octree of its own: their number in
+        ``mesh.metadata["poisson_pieces"]``, their depths in
+        ``mesh.metadata["poisson_piece_depths"]`` (``poisson_depth`` is the deepest), and why a
+        piece gave no surface (it is left out; only when none does is it an error) in
+        ``mesh.metadata["poisson_pieces_without_surface"]``.
 
     Raises
     ------
@@ -762,7 +767,7 @@ def reconstruct(
     TypeError, ValueError
         Bad points, normals or options (the message names the argument).
     DipoleRsError
-        Fewer than 3 points, all points coincide, or Poisson produced no surface.
+        Fewer than 3 points, all points coincide, or Poisson produced no surface (from any piece).
 
     Examples
     --------
@@ -805,11 +810,55 @@ def reconstruct(
     # `samples` in the centred unit frame (see `_surface_inputs`), mapped back at the end.
     samples, normals, info, measured, (centre, scale), _ = _surface_inputs(
         points, normals, refit_normals, denoise, orient_options)
-    if depth is None:
-        depth = default_depth(len(samples))
     if point_weight is None:
         # The points as given were measured already where the settings were chosen.
         point_weight = default_point_weight(samples) if measured is None else _point_weight_for_noise(measured)
+    pieces = separate_pieces(samples)
+    meshed, depths, failures = [], [], []
+    for rows in pieces:
+        piece_depth = default_depth(len(rows)) if depth is None else depth
+        try:
+            if len(pieces) == 1:
+                meshed.append(_poisson(pymeshlab, samples, normals, piece_depth, point_weight, samples_per_node,
+                                       threads, trim))
+            else:
+                # Each piece in its own unit frame: MeshLab's float32 keeps a small piece's detail.
+                piece_centre, piece_scale = _unit_frame(samples[rows])
+                vertices, faces, density = _poisson(
+                    pymeshlab, (samples[rows] - piece_centre) / piece_scale, normals[rows], piece_depth, point_weight,
+                    samples_per_node, threads, trim)
+                meshed.append((vertices * piece_scale + piece_centre, faces, density))
+            depths.append(piece_depth)
+        except DipoleRsError as exc:
+            if len(pieces) == 1:
+                raise
+            failures.append(f"{len(rows)} points: {exc}")
+    if not meshed:
+        raise DipoleRsError(f"screened Poisson produced no surface from any of the {len(pieces)} pieces of the cloud "
+                            f"({'; '.join(failures)})")
+    offsets = np.cumsum([0] + [len(v) for v, _, _ in meshed[:-1]])
+    vertices = np.concatenate([v for v, _, _ in meshed])
+    faces = np.concatenate([f + o for (_, f, _), o in zip(meshed, offsets)])
+    density = np.concatenate([d for _, _, d in meshed])
+    depth = max(depths)
+
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices * scale + centre, faces, process=False)
+    mesh.vertex_attributes["poisson_density"] = density
+    mesh.metadata["poisson_depth"] = depth
+    mesh.metadata["poisson_point_weight"] = point_weight
+    mesh.metadata["poisson_pieces"] = len(pieces)
+    mesh.metadata["poisson_piece_depths"] = depths
+    mesh.metadata["poisson_pieces_without_surface"] = failures
+    mesh.metadata.update(info)
+    return mesh
+
+
+def _poisson(pymeshlab, samples, normals, depth, point_weight, samples_per_node, threads, trim):
+    """Screened Poisson over (m, 3) samples in a unit frame, trimmed: ``(vertices, faces,
+    density)``; DipoleRsError where it gives no surface or the trim leaves none."""
+    from ._core import DipoleRsError
 
     mesh_set = pymeshlab.MeshSet()
     mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=samples, v_normals_matrix=normals))
@@ -826,7 +875,7 @@ def reconstruct(
     density = (np.asarray(result.vertex_scalar_array(), dtype=np.float64)
                if result.has_vertex_scalar() else np.zeros(len(vertices)))
     if len(faces) == 0:
-        raise DipoleRsError(f"screened Poisson produced no surface from {len(points)} points (depth {depth})")
+        raise DipoleRsError(f"screened Poisson produced no surface from {len(samples)} points (depth {depth})")
     if trim > 0:
         vertices, faces, density = _trim(vertices, faces, density, trim)
         if len(faces) == 0:
@@ -834,15 +883,82 @@ def reconstruct(
                 f"trimming at {trim} levels below the median density removed the whole surface; "
                 "lower trim or pass trim=0"
             )
+    return vertices, faces, density
 
-    import trimesh
 
-    mesh = trimesh.Trimesh(vertices * scale + centre, faces, process=False)
-    mesh.vertex_attributes["poisson_density"] = density
-    mesh.metadata["poisson_depth"] = depth
-    mesh.metadata["poisson_point_weight"] = point_weight
-    mesh.metadata.update(info)
-    return mesh
+#: `separate_pieces` cuts a piece in two only where each side holds at least this share of it.
+PIECE_MIN_SHARE = 0.05
+
+
+def separate_pieces(points):
+    """The pieces of a cloud that lie apart, each to be reconstructed in an octree of its own:
+    a list of (m_i, ) int64 row indices (ascending; one piece, every row, where none do).
+
+    Poisson's octree spans the bounding box of what it is given, so a cloud of objects far
+    apart gives each of them the cells of the whole: two spheres of 5000 points 30 radii apart
+    came out in 2044 vertices, ten times farther from the spheres than either alone (15966
+    vertices), 100 radii apart in 220, 1000 apart in 12. A piece is cut in two at the widest
+    empty slab across it along an axis that is wider than the longest side of the smaller part's
+    bounding box, where both parts hold at least `PIECE_MIN_SHARE` of its points; the parts
+    are cut again the same way. A connected surface has no empty slab wider than its spacing,
+    so it stays one piece; points far from the bulk (`dipole_rs.artefacts.far_apart`) are left
+    out before this.
+
+    Parameters
+    ----------
+    points : (n, 3) array_like of float
+
+    Returns
+    -------
+    list of (m_i,) int64
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from dipole_rs.reconstruct import separate_pieces
+    >>> ball = np.random.default_rng(0).normal(size=(500, 3))
+    >>> [len(rows) for rows in separate_pieces(np.vstack([ball, ball + [40.0, 0, 0]]))]
+    [500, 500]
+    >>> len(separate_pieces(np.vstack([ball, ball + [3.0, 0, 0]])))  # overlapping: one
+    1
+    """
+    points = as_rows(points, "points")
+    pending, pieces = [np.arange(len(points))], []
+    while pending:
+        rows = pending.pop()
+        cut = _widest_cut(points[rows])
+        if cut is None:
+            pieces.append(rows)
+        else:
+            axis, at = cut
+            below = points[rows, axis] <= at
+            pending += [rows[~below], rows[below]]
+    return sorted(pieces, key=lambda rows: rows[0])
+
+
+def _widest_cut(points):
+    """``(axis, coordinate)`` of `separate_pieces`' cut of (m, 3) `points` (the parts: the
+    points at or below the coordinate along the axis, and the rest), or None."""
+    m = len(points)
+    least = max(3, math.ceil(PIECE_MIN_SHARE * m))
+    if m < 2 * least:
+        return None
+    best = None
+    for axis in range(3):
+        order = np.argsort(points[:, axis], kind="stable")
+        ordered = points[order]
+        # Bounding boxes of the first i + 1 points in this order and of the others.
+        below = (np.maximum.accumulate(ordered) - np.minimum.accumulate(ordered)).max(axis=1)
+        above = (np.maximum.accumulate(ordered[::-1]) - np.minimum.accumulate(ordered[::-1])).max(axis=1)[::-1]
+        at = np.arange(least - 1, m - least)  # the last point below the cut
+        gap = ordered[at + 1, axis] - ordered[at, axis]
+        smaller = np.minimum(below[at], above[at + 1])
+        wide = np.flatnonzero(gap > smaller)
+        if len(wide):
+            i = wide[np.argmax(gap[wide])]
+            if best is None or gap[i] > best[0]:
+                best = (gap[i], axis, ordered[at[i], axis])
+    return None if best is None else best[1:]
 
 
 def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, orient_options=None):
@@ -852,7 +968,8 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
     None, the normals refitted (`refit_directions`) and the points denoised (`denoise_points`)
     where `reconstruct` would do it, with the same neighbours, degrees and cuts. Feed the
     result to another implementation (Open3D's ``create_from_point_cloud_poisson``, say) to
-    get what dipole-rs's surfaces are built from.
+    get what dipole-rs's surfaces are built from (`reconstruct` meshes the pieces of them that
+    `separate_pieces` finds each on its own).
 
     Parameters
     ----------
