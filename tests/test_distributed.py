@@ -74,6 +74,19 @@ def test_tiled_agrees_with_single_machine(client, shape):
     assert "tiles" in seen[-1].line()
 
 
+def test_the_report_counts_copies_and_far_points(client):
+    points, truth = terrain(20_000)
+    copies = np.random.default_rng(1).integers(0, len(points), 500)
+    junk = np.array([[-2000.0, 5000.0, 30.0], [3000.0, -4000.0, 0.0]])
+    cloud = np.vstack([points, points[copies], junk])
+    normals, report = D.orient_tiled(cloud, tile_size=10_000, client=client, return_report=True, **OPTIONS)
+    assert report["duplicate_points"] == 500 and report["far_points"] == 2
+    assert agreement(normals[:len(points)], truth) >= 0.999
+    assert np.array_equal(normals[len(points):len(points) + 500], normals[copies])  # each as its original
+    plain = D.orient_tiled(points, tile_size=10_000, client=client, return_report=True, **OPTIONS)[1]
+    assert plain["duplicate_points"] == 0 and plain["far_points"] == 0
+
+
 def _flipping(monkeypatch, which):
     """Make `_orient_tile` return tile `which` (a predicate on the Tile) with its sign flipped,
     as a tile oriented the wrong way round would come back."""

@@ -554,6 +554,20 @@ def _reference_agreement(ids, points, normals, reference):
     return float(np.sum(evidence))
 
 
+def _core_artefacts(points, n_core, viewpoints):
+    """How many of a tile's first `n_core` rows of `points` (core, then halo) are exact copies of
+    other core rows (with their per-point `viewpoints`, None where there are none) and how many
+    lie far from the tile's bulk (`dipole_rs.artefacts`), as `orient_detailed` treats them: a
+    copy has its original's coordinates, so both lie in the same tile's core."""
+    from .artefacts import distinct_rows, far_apart
+
+    core_viewpoints = None if viewpoints is None else viewpoints[:n_core]
+    copies = distinct_rows(points[:n_core], None, None, core_viewpoints)
+    far = far_apart(points)
+    return {"duplicate_points": 0 if copies is None else n_core - len(copies[0]),
+            "far_points": 0 if far is None else int(np.count_nonzero(far[:n_core]))}
+
+
 def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, halo, rate, options, confidence, sample,
                  preview_rate=0.0):
     """Orient one tile (core + halo), consistently with the oriented global `sample`.
@@ -588,6 +602,7 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
             tile_options["reference"] = (sample[0][near], sample[1][near])
     result = orient_detailed(points, confidence=confidence, **tile_options)
     normals = result.normals
+    artefacts = _core_artefacts(points, n_core, tile_viewpoints)
     core_normals = normals[:n_core]
     # Halo-agreement records: core points within halo/2 of the box edge, and halo points within
     # halo/2 of the box (there both tiles have full neighbourhoods on both sides).
@@ -611,8 +626,8 @@ def _orient_tile(tile, core_rows, core_points, halo_ids, halo_points, core_ids, 
         "tile": tile.index, "core": n_core, "halo": len(halo_points), "records": records,
         "moments": (centroids, moments), "spacing": spacing, "k": result.k, "reference_agreement": agreement,
         "preview": preview,
-        "stats": {key: value for key, value in result.stats.items()
-                  if key in ("implied_hint", "mean_winding", "global_flip", "ignored_hints")},
+        "stats": {**{key: value for key, value in result.stats.items()
+                     if key in ("implied_hint", "mean_winding", "global_flip", "ignored_hints")}, **artefacts},
         "seconds": time.perf_counter() - start, "peak_rss": _peak_rss_bytes(),
     }
     payload = {"rows": core_rows, "normals": core_normals,
@@ -965,7 +980,8 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
     return_report : bool, optional
         Also return a report dict: tiles, halo, spacing, signs and the rule that set them,
         edges, worker peak RSS, seconds per phase, whether the files' scan positions were used,
-        and ``preview``: about `PREVIEW_POINTS` of the points spread over the tiles, with their
+        ``duplicate_points`` and ``far_points`` (as in `orient_detailed`'s stats, summed over
+        the tiles' cores; far: from the rest of their tile), and ``preview``: about `PREVIEW_POINTS` of the points spread over the tiles, with their
         final normals (``points``, ``normals``, ``confidence``, ``viewpoints``).
     file_viewpoints : bool, optional
         File sources whose every file carries scan positions (E57 scan poses, a PCD VIEWPOINT):
@@ -1295,6 +1311,8 @@ def _run_in(client, array, files, tile_size, halo, out_dir, progress, confidence
             "points": points_total, "tiles": n_tiles, "tile_size": tile_size, "halo": halo, "spacing": spacing,
             "core_points": [s["core"] for s in summaries], "halo_points": [s["halo"] for s in summaries],
             "tile_seconds": [s["seconds"] for s in summaries], "tile_stats": [s["stats"] for s in summaries],
+            "duplicate_points": sum(s["stats"].get("duplicate_points", 0) for s in summaries),
+            "far_points": sum(s["stats"].get("far_points", 0) for s in summaries),
             "signs": signs.astype(int).tolist(), "groups": decisions,
             "edges": int(np.count_nonzero(np.triu(count >= MIN_SHARED, 1))),
             "edge_agreement": _edge_agreement(weight, count, signs),
@@ -1433,6 +1451,9 @@ def run_cli(args, progress, error):
     left_out = "" if args.min_confidence is None else (
         f" of {report['points']} ({report['points'] - report['points_written']} below confidence "
         f"{args.min_confidence:g} left out)")
+    from .cli import _report_artefacts
+
+    _report_artefacts(progress, report)
     progress.message(f"wrote {len(inputs)} file(s), {report['points_written']} points{left_out}, {report['tiles']} tiles, to "
                      f"{out_dir} ({report['timings']['total']:.1f} s, {report['points_per_second'] / 1e3:.0f}k points/s)")
     preview = None
@@ -1458,6 +1479,7 @@ def run_cli(args, progress, error):
 
 #: The `orient_tiled` report entries the CLI's --json repeats (the per-tile lists too).
 CLI_REPORT = ("points", "tiles", "tile_size", "halo", "spacing", "edges", "edge_agreement", "signs", "groups",
+              "duplicate_points", "far_points",
               "core_points", "halo_points", "tile_seconds", "worker_peak_rss", "timings", "points_per_second")
 
 
