@@ -516,6 +516,9 @@ def test_objects_far_apart_are_each_meshed_as_alone():
             assert np.abs(radius - 1).max() < 0.03
         assert both.volume == pytest.approx(2 * alone.volume, rel=1e-3)
     assert alone.metadata["poisson_pieces"] == 1
+    samples, _, info = reconstruct_module.poisson_inputs(np.vstack([points, points + [30.0, 0, 0]]),
+                                                         np.vstack([normals, normals]))
+    assert [r.tolist() for r in info["pieces"]] == [list(range(3000)), list(range(3000, 6000))]
 
 
 def test_a_piece_without_a_surface_is_left_out_and_said(monkeypatch):

@@ -990,8 +990,10 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
         Their unit normals, outward (refitted or as given).
     info : dict
         ``refit_k``, ``refit_degree``, ``refit_agreement`` and ``denoise_k`` as in
-        `reconstruct`'s ``mesh.metadata`` (None where a step did not run), and ``rows``:
-        ``(m,)`` int64, the input rows of the samples (ascending).
+        `reconstruct`'s ``mesh.metadata`` (None where a step did not run), ``rows``:
+        ``(m,)`` int64, the input rows of the samples (ascending), and ``pieces``: the pieces of
+        the samples that lie apart (`separate_pieces`, rows of `samples`), which `reconstruct`
+        meshes each in an octree of its own.
 
     Raises
     ------
@@ -1029,6 +1031,7 @@ def poisson_inputs(points, normals=None, *, refit_normals=None, denoise=None, or
     samples, normals, info, _, (centre, scale), rows = _surface_inputs(points, normals, refit_normals, denoise,
                                                                        orient_options)
     info["rows"] = np.arange(len(points)) if rows is None else rows
+    info["pieces"] = separate_pieces(samples)
     return samples * scale + centre, normals, info
 
 
