@@ -303,6 +303,8 @@ def test_poisson_inputs_are_what_reconstruct_hands_poisson():
                                atol=1e-9)
     mesh = dipole_rs.reconstruct(points, estimated, depth=6, refit_normals=True)
     np.testing.assert_array_equal(info.pop("rows"), np.arange(len(points)))
+    assert [rows.tolist() for rows in info.pop("pieces")] == [list(range(len(points)))]
+    assert mesh.metadata["poisson_pieces"] == 1
     assert info == {key: mesh.metadata[key] for key in ("refit_k", "refit_degree", "refit_agreement", "denoise_k")}
     by_hand = dipole_rs.reconstruct(samples, normals, depth=6, refit_normals=False, denoise=False)
     np.testing.assert_array_equal(mesh.faces, by_hand.faces)
