@@ -448,6 +448,9 @@ def test_cli_mesh_refits_estimated_normals_only(tmp_path, monkeypatch, extra, re
         (["--mesh", "{tmp}/sphere.ply"], "is the input or the output file"),
         (["--mesh-depth", "6"], "--mesh-depth needs --mesh"),
         (["--mesh", "{tmp}/out.ply", "--mesh-depth", "20"], "--mesh-depth must be in 2-14, got 20"),
+        (["--mesh-trim", "1"], "--mesh-trim needs --mesh"),
+        (["--mesh", "{tmp}/out.ply", "--mesh-trim", "-1"], "--mesh-trim must be a number of levels >= 0, got -1"),
+        (["--mesh", "{tmp}/out.ply", "--mesh-trim", "nan"], "--mesh-trim must be .* got nan"),
     ],
 )
 def test_cli_mesh_errors(tmp_path, sphere, capsys, extra, message):
@@ -457,6 +460,25 @@ def test_cli_mesh_errors(tmp_path, sphere, capsys, extra, message):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and re.search(message, err), err
     assert sorted(os.listdir(tmp_path)) == ["sphere.ply"]  # nothing written
+
+
+def test_cli_mesh_trim_and_a_surface_it_removes_whole(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    source = _write_cloud(tmp_path / "few.ply", rng.random((12, 3)))
+    out = tmp_path / "few.mesh.ply"
+    # Twelve points: the default trim leaves no surface, in the CLI's terms.
+    assert main([str(source), "--no-network", "--mesh", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "removed the whole surface; lower --mesh-trim or pass --mesh-trim 0" in err
+    assert "(the oriented cloud was written)" in err and not out.exists()
+    assert (tmp_path / "few.oriented.ply").exists()
+    report = tmp_path / "report.json"
+    assert main([str(source), "--no-network", "--mesh", str(out), "--mesh-trim", "0", "--overwrite",
+                 "--json", str(report), "-q"]) == 0
+    import json
+
+    mesh = json.loads(report.read_text())["mesh"]
+    assert mesh["poisson_trim"] == 0.0 and mesh["poisson_pieces"] == 1 and mesh["faces"] > 0 and out.exists()
 
 
 def test_cli_mesh_without_pymeshlab_fails_before_work(tmp_path, sphere, capsys, no_pymeshlab):

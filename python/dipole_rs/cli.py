@@ -2,7 +2,8 @@
 
     dipole-rs-cli INPUT [-o OUTPUT] [--overwrite] [--network | --no-network] [--k K]
                   [--normals {jet,pca,keep}] [--viewpoint X Y Z] [--up X Y Z] [--no-hints]
-                  [--mesh MESH [--mesh-depth D]] [--preview PNG] [--threads N] [--quiet]
+                  [--mesh MESH [--mesh-depth D] [--mesh-trim LEVELS]] [--preview PNG] [--threads N]
+                  [--quiet]
     dipole-rs-cli INPUT... --out-dir DIR [--dask [ADDRESS]]   (tiles of one cloud, on Dask)
     dipole-rs-cli --version
 
@@ -104,6 +105,10 @@ def _parser():
     parser.add_argument("--mesh-depth", type=int, default=None, metavar="D",
                         help=f"Poisson octree depth for --mesh ({MESH_DEPTHS[0]}-{MESH_DEPTHS[1]}; "
                              "default: from the point count)")
+    parser.add_argument("--mesh-trim", type=float, default=None, metavar="LEVELS",
+                        help="for --mesh: trim the surface where Poisson's sample density is more than "
+                             "LEVELS octree levels below its median (default 1.25: the unsupported shell "
+                             "of an open scan; 0 keeps Poisson's whole closed surface)")
     parser.add_argument("--preview", metavar="PNG",
                         help="also write a picture of the oriented cloud from several views: from "
                              "its sensor and around it where a viewpoint or up oriented it, else along "
@@ -679,6 +684,11 @@ def _check_extras(args, source, target):
             raise CliError(f"{flag} directory does not exist: {path.parent}")
         if _same_file(path, source) or _same_file(path, target):
             raise CliError(f"{flag} {path} is the input or the output file")
+    if args.mesh_trim is not None:
+        if args.mesh is None:
+            raise CliError("--mesh-trim needs --mesh")
+        if not 0 <= args.mesh_trim < float("inf"):  # NaN fails too
+            raise CliError(f"--mesh-trim must be a number of levels >= 0, got {args.mesh_trim:g}")
     if args.mesh_depth is not None:
         if args.mesh is None:
             raise CliError("--mesh-depth needs --mesh")
@@ -750,7 +760,7 @@ def _write_preview(path, points, normals, confidence, hints, progress, title=Non
 
 
 #: `reconstruct`'s mesh metadata that the --json report repeats.
-MESH_REPORT = ("poisson_depth", "poisson_point_weight", "refit_k", "refit_degree", "refit_agreement", "denoise_k",
+MESH_REPORT = ("poisson_depth", "poisson_point_weight", "poisson_trim", "refit_k", "refit_degree", "refit_agreement", "denoise_k",
                "poisson_pieces", "poisson_piece_depths", "poisson_pieces_without_surface")
 
 
@@ -760,14 +770,24 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None, 
     report says of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
     written = {}
     if args.mesh is not None:
+        import importlib
+
         import dipole_rs
         from dipole_rs.io import _atomic_write
 
+        reconstruct_module = importlib.import_module("dipole_rs.reconstruct")  # the attribute is the function
         progress("mesh", 0.0)
         # Estimated normals are refitted over their agreeing neighbours for the surface (signs
         # kept); a file's own normals (--normals keep) are used as they are.
-        mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads,
-                                     refit_normals=args.normals != "keep")
+        trim = reconstruct_module.DEFAULT_TRIM if args.mesh_trim is None else args.mesh_trim
+        try:
+            mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads, trim=trim,
+                                         refit_normals=args.normals != "keep")
+        except dipole_rs.DipoleRsError as exc:
+            # In the CLI's own terms (reconstruct's message names its `trim` argument); the
+            # oriented cloud is written already.
+            reason = str(exc).replace("lower trim or pass trim=0", "lower --mesh-trim or pass --mesh-trim 0")
+            raise CliError(f"--mesh {args.mesh}: {reason} (the oriented cloud was written)") from None
         path = Path(args.mesh)
         _atomic_write(path, lambda f: mesh.export(file_obj=f, file_type=path.suffix.lower()[1:]))
         progress("mesh", 1.0)

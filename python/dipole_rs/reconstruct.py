@@ -318,6 +318,8 @@ __all__ = ["reconstruct", "poisson_inputs", "separate_pieces", "default_depth", 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
 
+#: `reconstruct`'s density trim: octree levels below the median vertex density (see the notes).
+DEFAULT_TRIM = 1.25
 #: Screening weights `default_point_weight` picks for a clean cloud and for a noisy one.
 CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 64.0, 1.0
 #: The noise, in point spacings, at which `default_point_weight` reaches its low weight: it is
@@ -665,7 +667,7 @@ def reconstruct(
     normals=None,
     *,
     depth=None,
-    trim=1.25,
+    trim=DEFAULT_TRIM,
     point_weight=None,
     samples_per_node=1.5,
     threads=None,
@@ -749,7 +751,8 @@ def reconstruct(
         so that face normals point the way the input normals do (outward). The Poisson
         density of each vertex is in ``mesh.vertex_attributes["poisson_density"]``
         (``(m,)`` float64); the depth and screening weight used are in
-        ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]``, the
+        ``mesh.metadata["poisson_depth"]`` and ``mesh.metadata["poisson_point_weight"]`` (the
+        trim in ``mesh.metadata["poisson_trim"]``), the
         neighbours, jet degree and agreement (cosine) the normals Poisson got were refitted
         with in ``mesh.metadata["refit_k"]``, ``mesh.metadata["refit_degree"]`` and
         ``mesh.metadata["refit_agreement"]`` (None: not refitted), the neighbours the points were denoised with in
@@ -848,6 +851,7 @@ def reconstruct(
     mesh.vertex_attributes["poisson_density"] = density
     mesh.metadata["poisson_depth"] = depth
     mesh.metadata["poisson_point_weight"] = point_weight
+    mesh.metadata["poisson_trim"] = trim
     mesh.metadata["poisson_pieces"] = len(pieces)
     mesh.metadata["poisson_piece_depths"] = depths
     mesh.metadata["poisson_pieces_without_surface"] = failures
