@@ -195,11 +195,11 @@ def test_two_parallel_planes_each_consistent():
 def test_disconnected_spheres_are_all_outward(count, n):
     """Spheres of radius 1, 0.5 and 2, n points each, well apart: each must be outward.
 
-    KNOWN BUG (rust/propagate.rs; the code changed while this was written): the greedy
-    patch signs are only meaningful inside one connected object, and a separate object can
-    come out entirely inverted (0% outward) unless a per-object outward decision follows.
-    With diffusion on, a small sphere that is a single patch is also flipped point by point by
-    the field of the far-away other sphere (about 300 of 500 points flipped, 60-74% outward).
+    A regression test: the greedy patch signs are only meaningful inside one connected
+    object, and a separate object once came out entirely inverted (0% outward) before a
+    per-object outward decision followed; with diffusion on, a small sphere that is a single
+    patch was also flipped point by point by the field of the far-away other sphere (about
+    300 of 500 points flipped, 60-74% outward).
     """
     specs = [((0.0, 0.0, 0.0), 1.0), ((5.0, 0.0, 0.0), 0.5), ((0.0, 7.0, 3.0), 2.0)][:count]
     parts = [fibonacci_sphere(n, r, c) for c, r in specs]
@@ -276,13 +276,11 @@ def test_below_the_relative_precision_is_coincident():
 def test_one_outlier_far_away():
     """A unit sphere plus one point 1e5 away: the sphere must still be outward.
 
-    KNOWN BUG (rust/pipeline.rs `prepare` areas/spacing, rust/propagate.rs global sign): the
-    outlier's kNN area (pi r_k^2 / k with r_k ~ 1 unit cube) is ~1e11 times a sphere point's,
-    so it dominates every area-weighted statistic: `spacing = sqrt(mean(areas))` is 0.0089
-    while the sphere's own spacing is ~7.7e-7 (softening 10^4 times too large), and the
-    area-weighted mean winding number is ~0 (the outlier's), so the global sign falls back to
-    the open/flat rule and inverts the sphere (0% outward). Capping areas at a multiple of the
-    median area, or median-based statistics, would make this robust.
+    A regression test: the outlier's kNN area (pi r_k^2 / k with r_k ~ 1 unit cube) is ~1e11
+    times a sphere point's, and it once dominated every area-weighted statistic (the spacing
+    10^4 times too large, the mean winding number the outlier's ~0), so that the global sign
+    fell back to the open/flat rule and inverted the sphere (0% outward). Far points are now
+    oriented apart from the bulk (`dipole_rs.artefacts.far_apart`).
     """
     points, truth = fibonacci_sphere(2000)
     cloud = np.vstack([points, [[1e5, 0.0, 0.0]]])
@@ -389,9 +387,9 @@ def test_queries_extremely_close_to_a_source_are_finite(theta, gap):
     """A query `gap` away from a source, with the default softening 0.
 
     The exact value is finite (|u| ~ 1/gap^2 < 1e308 for gap > 1e-154, and the tangential
-    query sees 0 from that source). KNOWN BUG (rust/field/kernel.rs and the source lanes in
-    rust/field/tree.rs): `s * s.sqrt()` underflows to 0 / `1 / s` overflows to inf once
-    s = gap^2 < ~1e-205, giving -inf (radial) and NaN (tangential, 0 / 0 or 0 * inf).
+    query sees 0 from that source). A regression test (rust/field/kernel.rs and the source
+    lanes in rust/field/tree.rs): `s * s.sqrt()` underflowed to 0 / `1 / s` overflowed to inf
+    once s = gap^2 < ~1e-205, giving -inf (radial) and NaN (tangential, 0 / 0 or 0 * inf).
     """
     points = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
     normals = np.tile([[1.0, 0.0, 0.0]], (4, 1))
@@ -408,9 +406,10 @@ def test_queries_extremely_close_to_a_source_are_finite(theta, gap):
 def test_queries_very_far_away_are_finite_and_tiny(theta, distance):
     """Far from a unit sphere the field decays like distance^-3 (0 once that underflows).
 
-    KNOWN BUG (rust/field/tree.rs, `apply_field` / `apply_potential`, octupole terms): for
-    theta > 0 and a distance above ~1e102, `orrr = O(r,r,r)` overflows to inf while `a^(9/2)`
-    underflows to 0, and `105 * orrr * a92` is NaN (same for the potential's `a52 * a`).
+    A regression test (rust/field/tree.rs, `apply_field` / `apply_potential`, octupole
+    terms): for theta > 0 and a distance above ~1e102, `orrr = O(r,r,r)` overflowed to inf
+    while `a^(9/2)` underflowed to 0, and `105 * orrr * a92` was NaN (the potential's
+    `a52 * a` likewise).
     """
     q = np.array([[distance, 0.0, 0.0], [0.0, -distance, distance]])
     w = winding_number(q, P, N, theta=theta)
@@ -422,10 +421,10 @@ def test_queries_very_far_away_are_finite_and_tiny(theta, distance):
 def test_winding_number_of_a_huge_cloud_with_default_areas():
     """Default areas of a 1e200-sized cloud: pi r_k^2 overflows to inf.
 
-    KNOWN BUG (python/dipole_rs/field.py `point_areas`): the areas are computed in the
-    input units, so for coordinates beyond ~1e154 they overflow and the user gets
+    A regression test (python/dipole_rs/field.py `point_areas`): the areas were computed in
+    the input units, so for coordinates beyond ~1e154 they overflowed and the user got
     "areas: ... non-finite values" for an argument they never passed (the winding number is
-    scale invariant; the answer should match the unit-scale one).
+    scale invariant; the answer must match the unit-scale one).
     """
     q = 0.5 * P[:5]
     expected = winding_number(q, P, N)

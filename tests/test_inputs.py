@@ -319,6 +319,8 @@ BAD_OPTIONS = [
     ("orient", dict(patch_size=-10), ValueError),
     ("orient", dict(patch_size=60.0), TypeError),
     ("orient", dict(max_points=-1), ValueError),
+    ("orient", dict(max_points=1), ValueError),  # one representative "coincides" with itself
+    ("orient", dict(max_points=2), ValueError),
     ("orient", dict(max_points="all"), TypeError),
     ("orient", dict(max_points=1e6), TypeError),
     ("orient", dict(min_patch_size=0), ValueError),
@@ -390,9 +392,9 @@ def _option_id(case):
 
 @pytest.mark.parametrize("case", BAD_OPTIONS, ids=[_option_id(c) for c in BAD_OPTIONS])
 def test_bad_options_raise_before_any_work(case, monkeypatch):
-    """KNOWN BUG (python/dipole_rs/field.py): `winding_number` computes the default areas
-    (`point_areas`: a kNN over all points) before it checks `theta` and `softening`, so a
-    bad option on a big cloud costs a full kNN first. Suggested: validate both first."""
+    """Every option is checked before any work (a regression test: `winding_number` once
+    computed its default areas, a kNN over all points, before it checked `theta` and
+    `softening`)."""
     fn, kwargs, exc = case
     # With the native module replaced by a tripwire, the error can only come from validation.
     monkeypatch.setattr(dipole_rs.pipeline, "_core", Tripwire())

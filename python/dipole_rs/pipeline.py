@@ -357,6 +357,9 @@ def orient_detailed(
     if progress is not None and not callable(progress):
         raise TypeError(f"progress must be a callable progress(stage, fraction) or None, got {progress!r}")
     max_points = None if max_points is None else positive_int(max_points, "max_points", minimum=0)
+    if max_points is not None and 0 < max_points < MIN_DISTINCT_ROWS:
+        raise ValueError(f"max_points must be 0 (never subsample) or at least {MIN_DISTINCT_ROWS} "
+                         f"representatives, got {max_points}")
     patch_size = None if patch_size is None else positive_int(patch_size, "patch_size")
     min_patch_size = None if min_patch_size is None else positive_int(min_patch_size, "min_patch_size")
     softening = non_negative_float(softening, "softening")
