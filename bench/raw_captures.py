@@ -15,6 +15,12 @@ uniformly in their boxes (10% and 20% as many), scored outward on the surface's 
 against the mesh's face normals (the final winding check, `refine.surface_level`, turns back a
 surface the stages flipped).
 
+A third table reconstructs objects far apart in one cloud: a cow (10k points, its face normals)
+alone and with a copy 30 or 300 of its sizes away, `dipole_rs.reconstruct` (each piece in an
+octree of its own, `reconstruct.separate_pieces`) against Open3D's screened Poisson
+(`create_from_point_cloud_poisson`, the same depth, the same normals) in the same run; Chamfer
+distance to the true meshes, in thousandths of one cow's diagonal.
+
 dipole-rs is run without a hint (`orient(points)`: the geometry implies up) and with the up hint
 the CLI gives LAS files; Open3D's PCA normals + MST (`orient_normals_consistent_tangent_plane`,
 k = 20) are scored sign-free (it cannot know up), in the same run, and the time ratio reported.
@@ -44,6 +50,47 @@ JUDGED_DEGREES = 45.0
 #: The second table: closed meshes and the shares of scattered points added to them.
 SCATTERED_MESHES = ("spot", "cow", "fandisk")
 SCATTERED_SHARES = (0.1, 0.2)
+#: The third table: how far apart (in the mesh's diagonals) the copy of the mesh lies.
+APART_MESH, APART_DISTANCES = "cow", (None, 30.0, 300.0)
+
+
+def apart_rows(skip_open3d):
+    """The third table: a mesh alone and with a copy far away, reconstructed by dipole-rs and
+    by Open3D's Poisson (the face normals for both)."""
+    import trimesh
+    from reconstruct import TrueSurface
+
+    mesh = common.load_mesh(APART_MESH)
+    points, normals = common.cloud(mesh, 10_000, 0.0, 1.0, common.stable_seed(APART_MESH, "apart", 10_000))
+    diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
+    rows, raw = [], []
+    for apart in APART_DISTANCES:
+        if apart is None:
+            cloud, cloud_normals, truth_mesh = points, normals, mesh
+        else:
+            shift = np.array([apart * diagonal, 0.0, 0.0])
+            cloud, cloud_normals = np.vstack([points, points + shift]), np.vstack([normals, normals])
+            truth_mesh = trimesh.util.concatenate([mesh, mesh.copy().apply_translation(shift)])
+        truth = TrueSurface(truth_mesh, common.stable_seed(APART_MESH, "apart-truth"))
+        scale = truth.diagonal / diagonal * 1e3  # thousandths of one mesh's diagonal
+        ours, seconds = common.timed(dipole_rs.reconstruct, cloud, cloud_normals)
+        entry = {"apart": apart, "points": len(cloud), "pieces": ours.metadata["poisson_pieces"],
+                 "depth": ours.metadata["poisson_depth"], "chamfer": truth.chamfer(ours, 0)[0] * scale, "seconds": seconds}
+        if not skip_open3d:
+            import open3d as o3d
+
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
+            pcd.normals = o3d.utility.Vector3dVector(cloud_normals)
+            (theirs, _), o3d_seconds = common.timed(o3d.geometry.TriangleMesh.create_from_point_cloud_poisson, pcd,
+                                                    depth=int(entry["depth"]))
+            theirs = trimesh.Trimesh(np.asarray(theirs.vertices), np.asarray(theirs.triangles), process=False)
+            entry.update(open3d=truth.chamfer(theirs, 0)[0] * scale, open3d_seconds=o3d_seconds)
+        raw.append(entry)
+        rows.append(["alone" if apart is None else f"a copy {apart:g} sizes away", f"{len(cloud):,}", entry["pieces"],
+                     fmt(entry["chamfer"], 3), fmt_seconds(seconds),
+                     "—" if skip_open3d else fmt(entry["open3d"], 3), "—" if skip_open3d else fmt_seconds(o3d_seconds)])
+        print(" | ".join(map(str, rows[-1])), flush=True)
+    return rows, raw
 
 
 def ground_patch(step_spacings, noise_spacings, n=18_000, seed=0):
@@ -133,6 +180,8 @@ def main(argv=None):
                                    fmt_seconds(seconds), "—" if args.skip_open3d else fmt(entry["open3d"], 4),
                                    "—" if args.skip_open3d else fmt_seconds(entry["open3d_seconds"])])
             print(" | ".join(map(str, scattered_rows[-1])), flush=True)
+    far_rows, far_raw = apart_rows(args.skip_open3d)
+    raw += far_raw
     headers = ["cloud", "points", "judged", "copies", "far points", "dipole-rs no hint (up)", "time",
                "dipole-rs up hint", "time", "Open3D MST sign-free", "time", "dipole-rs (no hint) / Open3D time"]
     note = ("Share of the judged points facing up (reference normal, PCA of 30 neighbours, within "
@@ -141,7 +190,11 @@ def main(argv=None):
     scattered = md_table(["mesh (10k points)", "scattered points", "dipole-rs outward", "final winding flip", "time",
                           "Open3D MST sign-free", "time"], scattered_rows)
     table = (md_table(headers, rows) + "\n\n" + note + "\n\nClosed meshes with scattered points (outward share of "
-             "the surface's points against the face normals; Open3D sign-free):\n\n" + scattered)
+             "the surface's points against the face normals; Open3D sign-free):\n\n" + scattered
+             + f"\n\nObjects far apart, reconstructed ({APART_MESH}, 10k points, its face normals; Chamfer distance "
+             "to the true meshes in thousandths of one mesh's diagonal; Open3D's Poisson at dipole-rs's depth, "
+             "untrimmed):\n\n"
+             + md_table(["cloud", "points", "pieces", "dipole-rs reconstruct", "time", "Open3D Poisson", "time"], far_rows))
     common.publish("raw-captures", "# Raw captures (`python bench/raw_captures.py`)\n\n" + table, table,
                    {"rows": raw, "environment": env})
 
