@@ -188,7 +188,8 @@ def orient(
         Wrong shape, NaN/inf coordinates (the message gives their count and first index),
         or a bad option value.
     DipoleRsError
-        A cloud that cannot be oriented: fewer than 3 points, or all points coincide.
+        A cloud that cannot be oriented: fewer than 3 distinct points (exact copies count
+        once), or all points coincide.
 
     Examples
     --------
