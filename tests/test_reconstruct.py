@@ -561,6 +561,10 @@ def test_a_piece_without_a_surface_is_left_out_and_said(monkeypatch):
     assert mesh.metadata["poisson_pieces_without_surface"] == [
         "300 points: screened Poisson produced no surface from 300 points (depth 6)"]
     assert np.abs(np.linalg.norm(mesh.vertices, axis=1) - 1).max() < 0.03  # the sphere alone
+    monkeypatch.setattr(reconstruct_module, "_poisson", inner)
+    # A piece at one position (its rows differ by their normals only) has no surface either.
+    one_place = dipole_rs.reconstruct(np.vstack([points, np.full((300, 3), 40.0)]), np.vstack([normals, normals[:300]]))
+    assert one_place.metadata["poisson_pieces_without_surface"] == ["300 points: all its points coincide"]
     monkeypatch.setattr(reconstruct_module, "_poisson", lambda *a: (_ for _ in ()).throw(DipoleRsError("none")))
     with pytest.raises(DipoleRsError, match="no surface from any of the 2 pieces"):
         dipole_rs.reconstruct(cloud, np.vstack([normals, normals[:300]]))

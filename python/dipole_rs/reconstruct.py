@@ -312,8 +312,8 @@ import numpy as np
 from ._interop import as_points_and_normals
 from ._validate import as_rows, non_negative_float, positive_int, unit_rows
 
-__all__ = ["reconstruct", "poisson_inputs", "separate_pieces", "default_depth", "default_point_weight", "noise_in_spacings", "refit_k",
-           "refit_degree", "refit_directions", "denoise_points"]
+__all__ = ["reconstruct", "poisson_inputs", "separate_pieces", "default_depth", "default_point_weight",
+           "noise_in_spacings", "refit_k", "refit_degree", "refit_directions", "denoise_points"]
 
 #: Octree depths accepted by `reconstruct` (PoissonRecon's memory grows about 4x a level).
 MIN_DEPTH, MAX_DEPTH = 2, 14
@@ -827,6 +827,8 @@ def reconstruct(
             else:
                 # Each piece in its own unit frame: MeshLab's float32 keeps a small piece's detail.
                 piece_centre, piece_scale = _unit_frame(samples[rows])
+                if not piece_scale > 0:  # one position with several normals
+                    raise DipoleRsError("all its points coincide")
                 vertices, faces, density = _poisson(
                     pymeshlab, (samples[rows] - piece_centre) / piece_scale, normals[rows], piece_depth, point_weight,
                     samples_per_node, threads, trim)
