@@ -89,7 +89,7 @@ def test_three_points_normal_is_the_triangle_normal():
 @pytest.mark.parametrize("n", [1, 2, 50, 5000])
 def test_all_points_identical(fn, n):
     points = np.tile([[3.0, -1.0, 2.5]], (n, 1))
-    with pytest.raises(DipoleRsError, match="coincide"):
+    with pytest.raises(DipoleRsError, match=f"all {n} points coincide"):  # every row counted, not the one distinct
         fn(points)
 
 
