@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import inspect
 import os
+import re
 from pathlib import Path
 
 import laspy
+
 import numpy as np
 import pytest
 from test_io_formats import FIELDS, make_e57, make_las, organised_fields, pcd_bytes
@@ -151,6 +153,21 @@ def test_output_extension_chooses_the_format(tmp_path, fake_orient):
     # LAS coordinates survive a PCD detour at float64
     np.testing.assert_array_equal(read_point_cloud(tmp_path / "o.pcd").points,
                                   read_point_cloud(source).points)
+
+
+@pytest.mark.parametrize(("name", "message"), [
+    ("o.foo", "output .*o.foo has extension '.foo', which names no format: end it in .ply, .xyz"),
+    ("o", "output .*o has no extension, which names no format"),
+    ("o.ptx", "would be PTX, which is read only"),
+])
+def test_an_output_name_that_names_no_format_is_refused(tmp_path, fake_orient, capsys, name, message):
+    # A mistyped extension had been written as binary PLY under that name.
+    source = tmp_path / "ball.ply"
+    write_point_cloud(source, np.random.default_rng(0).normal(size=(20, 3)), None)
+    assert cli.main([str(source), "--no-network", "-q", "-o", str(tmp_path / name)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(message, err), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ball.ply"]
 
 
 @pytest.mark.parametrize("suffix", [".xyz", ".txt", ".asc"])

@@ -465,6 +465,7 @@ def _run(args, progress):
     if args.out_format is not None:
         raise CliError("--out-format is for --out-dir (tiled orientation); name the output with -o")
     _check_writable_format(target, "output")
+    _check_output_extension(target)
     if not target.parent.is_dir():  # fail now rather than after a long orientation
         raise CliError(f"output directory does not exist: {target.parent}")
     if args.k is not None and args.k < 3:
@@ -639,6 +640,17 @@ def _write_report(path, args, source, target, cloud, result, progress, extras=No
     text = json.dumps(report, indent=2, default=float) + "\n"
     _atomic_write(path, lambda f: f.write(text.encode()))
     progress.message(f"wrote a report to {path}")
+
+
+def _check_output_extension(target):
+    """-o must name a format by its extension: `write_point_cloud` writes PLY for any other,
+    which a mistyped name (``scan.lsa``) would get silently."""
+    from dipole_rs.io import FORMATS, READ_ONLY_FORMATS
+
+    written = [ext for name, exts in FORMATS.items() if name not in READ_ONLY_FORMATS for ext in exts]
+    if target.suffix.lower() not in written:
+        found = f"extension {target.suffix!r}" if target.suffix else "no extension"
+        raise CliError(f"output {target} has {found}, which names no format: end it in {', '.join(written)}")
 
 
 def _check_writable_format(target, what, error=None,
