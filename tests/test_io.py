@@ -498,6 +498,44 @@ def test_xyz_other_extra_columns_are_kept_by_position(tmp_path, data, expected):
         assert cloud.properties["red"].dtype == np.uint8
 
 
+@pytest.mark.parametrize("data", [
+    # CloudCompare's ASCII export with -ADD_HEADER (space or comma separator), and -ADD_PTS_COUNT
+    b"//X Y Z R G B intensity Nx Ny Nz\n1 2 3 29 43 135 0.5 0 0 1\n4 5 6 0 255 7 0.25 1 0 0\n",
+    b"//X,Y,Z,R,G,B,intensity,Nx,Ny,Nz\n1,2,3,29,43,135,0.5,0,0,1\n4,5,6,0,255,7,0.25,1,0,0\n",
+    b"//X Y Z R G B intensity Nx Ny Nz\n2\n1 2 3 29 43 135 0.5 0 0 1\n4 5 6 0 255 7 0.25 1 0 0\n",
+])
+def test_xyz_cloudcompare_header_names_the_columns(tmp_path, data):
+    cloud = read_point_cloud(write(tmp_path, data, "cc.asc"))
+    assert cloud.format == "xyz" and np.array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]])
+    assert sorted(cloud.properties) == ["blue", "green", "intensity", "nx", "ny", "nz", "red"]
+    np.testing.assert_array_equal(cloud.normals, [[0, 0, 1], [1, 0, 0]])
+    assert cloud.properties["red"].dtype == np.uint8 and cloud.properties["green"].tolist() == [43, 255]
+    np.testing.assert_array_equal(cloud.properties["intensity"], [0.5, 0.25])
+
+
+@pytest.mark.parametrize("name", ["mesh.obj", "mesh.OFF", "mesh.stl"])
+def test_mesh_files_are_refused_by_name(tmp_path, name):
+    path = write(tmp_path, b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", name)
+    raises_format(path, f"{name.split('.')[1].upper()} is a mesh format, which dipole-rs does not read as a cloud")
+    # A point-cloud file under such a name is read by its content.
+    ply_named_obj = tmp_path / "cloud.obj"
+    write_point_cloud(ply_named_obj.with_suffix(".ply"), np.eye(3), None)
+    ply_named_obj.write_bytes(ply_named_obj.with_suffix(".ply").read_bytes())
+    assert len(read_point_cloud(ply_named_obj)) == 3
+
+
+def test_xyz_cloudcompare_header_that_does_not_fit_is_skipped(tmp_path):
+    # A scalar field named with a space ("Scalar field") splits into two names: by position then.
+    data = b"//X Y Z Scalar field Nx Ny Nz\n1 2 3 7 0 0 1\n4 5 6 8 1 0 0\n"
+    cloud = read_point_cloud(write(tmp_path, data, "cc.asc"))
+    assert np.array_equal(cloud.points, [[1, 2, 3], [4, 5, 6]]) and "column_3" in cloud.properties
+    only = read_point_cloud(write(tmp_path, b"//X Y Z\n1 2 3\n4 5 6\n", "plain.txt"))
+    assert np.array_equal(only.points, [[1, 2, 3], [4, 5, 6]]) and only.properties == {}
+    error = raises_format(write(tmp_path, b"//X Y Z\n5\n1 2 3\n4 5 6\n", "count.xyz"),
+                          "the count line says 5 points but 2 follow", "line 2")
+    assert error.line == 2
+
+
 @pytest.mark.parametrize("data, line, fragment", [
     (b"1 2 3\n\n4 x 6\n", 3, "bad number 'x' in column 2"),
     (b"# c\n1 2 3\n1 2\n", 3, "at least 3 columns"),

@@ -39,6 +39,8 @@ _CHUNK_ROWS = 1 << 20  # rows per write call
 FORMATS = {"ply": (".ply",), "xyz": (".xyz", ".txt", ".asc"), "las": (".las",),
            "laz": (".laz",), "pcd": (".pcd",), "e57": (".e57",), "npy": (".npy",),
            "npz": (".npz",), "ptx": (".ptx",), "pts": (".pts",)}
+#: Mesh file extensions `read_point_cloud` refuses by name (without a point-cloud signature).
+MESH_EXTENSIONS = (".obj", ".off", ".stl", ".glb", ".gltf", ".3mf", ".dae")
 #: Formats that are read but not written (PTX and PTS have no field for normals).
 READ_ONLY_FORMATS = ("ptx", "pts")
 _BY_EXTENSION = {ext: name for name, exts in FORMATS.items() for ext in exts}
@@ -131,6 +133,11 @@ def read_point_cloud(path):
         head = f.read(4096)
         f.seek(0)
         found = _sniff(head)
+        if found is None and path.suffix.lower() in MESH_EXTENSIONS:
+            # Read as XYZ text, an OBJ failed on its first "v" with "bad number 'v'".
+            raise PointCloudFormatError(
+                path, f"{path.suffix.lower()[1:].upper()} is a mesh format, which dipole-rs does not read as a cloud; "
+                      f"write its vertices as PLY first (trimesh: trimesh.load(path).export('cloud.ply'))")
         if found is None:
             expected = _BY_EXTENSION.get(path.suffix.lower())
             if expected in _MISSING_SIGNATURE:

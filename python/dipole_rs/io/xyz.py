@@ -2,7 +2,9 @@
 
 Six values a line are ``x y z nx ny nz``, or ``x y z red green blue`` where the last three are
 0-255 integers (not all 0 or 1): no normal is. Other extra columns are kept by position
-(``column_3`` ...) where every line has as many.
+(``column_3`` ...) where every line has as many. CloudCompare's ASCII export may start with a
+header of column names (``//X Y Z R G B intensity Nx Ny Nz``) and a point count: the names then
+say what each column is.
 """
 
 from __future__ import annotations
@@ -33,10 +35,11 @@ def read(data, path):
     """
     if b"\r" in data and b"\n" not in data:  # classic Mac OS line endings
         data = data.replace(b"\r", b"\n")
+    names, count, start, skipped = _cloudcompare_header(data)
     xyz_parts, extra_parts = [], []
     width = None  # the one number of values on every data line so far; -1 once they differ
-    line_base = 1
-    for _, raw in _chunks(data):
+    line_base = 1 + skipped
+    for _, raw in _chunks(data, start):
         chunk = _strip_comments(raw)
         counts, starts = _line_token_counts(chunk)
         lines_here = len(counts) if raw.endswith(b"\n") else len(counts) - 1
@@ -65,10 +68,60 @@ def read(data, path):
         line_base += lines_here
     points = np.concatenate(xyz_parts) if xyz_parts else np.zeros((0, 3))
     points = points.reshape(-1, 3)
+    if count is not None and count != len(points):
+        raise PointCloudFormatError(path, f"the count line says {count} points but {len(points)} follow", line=skipped)
     properties = {}
     if width is not None and width > 3 and len(points):
-        properties = _extra_columns(np.concatenate(extra_parts))
+        extras = np.concatenate(extra_parts)
+        named = names is not None and len(names) == width and [n.lower() for n in names[:3]] == list(XYZ_NAMES)
+        properties = _named_columns(names[3:], extras) if named else _extra_columns(extras)
     return PointCloud(points, properties, "xyz", np.dtype(np.float64))
+
+
+#: CloudCompare's ASCII header names for the columns dipole-rs reads by meaning.
+_CLOUDCOMPARE_NAMES = {"nx": "nx", "ny": "ny", "nz": "nz", "r": "red", "g": "green", "b": "blue", "a": "alpha"}
+
+
+def _cloudcompare_header(data):
+    """``(names, count, offset, lines)`` of what precedes the points: CloudCompare's header
+    line of column names (``//X Y Z ...``, spaces or commas; None where there is none), then a
+    line holding just the point count (its ``-ADD_PTS_COUNT``; None where there is none), and
+    the byte offset and number of lines after them."""
+    names = count = None
+    start = lines = 0
+
+    def line_at(pos):
+        end = data.find(b"\n", pos)
+        return (data[pos:], len(data)) if end == -1 else (data[pos:end], end + 1)
+
+    line, after = line_at(0)
+    if line.lstrip().startswith(b"//"):
+        names = [n.decode("utf-8", "replace") for n in line.lstrip()[2:].replace(b",", b" ").split()]
+        start, lines = after, 1
+        line, after = line_at(start)
+    tokens = _strip_comments(line).split()
+    if len(tokens) == 1 and tokens[0].isdigit():
+        count, start, lines = int(tokens[0]), after, lines + 1
+    return names, count, start, lines
+
+
+def _named_columns(names, extras):
+    """The properties of the columns after x y z by their names in CloudCompare's header:
+    normals, colour (0-255 integers as uint8) and the scalar fields under their own names."""
+    properties = {}
+    for j, name in enumerate(names):
+        key = _CLOUDCOMPARE_NAMES.get(name.lower(), "".join(c if c.isalnum() else "_" for c in name))
+        while key in properties or key in XYZ_NAMES:
+            key += "_"
+        column = np.ascontiguousarray(extras[:, j])
+        colour = key in ("red", "green", "blue", "alpha") and np.all((column >= 0) & (column <= 255)
+                                                                       & (column == np.round(column)))
+        properties[key] = column.astype(np.uint8) if colour else column
+    if not all(name in properties for name in NORMAL_NAMES):
+        for name in NORMAL_NAMES:  # a lone nx is no normal
+            if name in properties:
+                properties[f"column_{name}"] = properties.pop(name)
+    return properties
 
 
 def _extra_columns(extras):
