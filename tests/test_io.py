@@ -524,6 +524,19 @@ def test_mesh_files_are_refused_by_name(tmp_path, name):
     assert len(read_point_cloud(ply_named_obj)) == 3
 
 
+@pytest.mark.parametrize("name", ["header_space.asc", "header_comma.asc", "header_count.asc"])
+def test_cloudcompare_ascii_exports_read_as_their_source(name):
+    from pathlib import Path
+
+    folder = Path(__file__).parent / "data" / "cloudcompare"
+    source, cloud = read_point_cloud(folder / "source.ply"), read_point_cloud(folder / name)
+    np.testing.assert_allclose(cloud.points, source.points, atol=1e-6)  # 12 decimals of float32 values
+    np.testing.assert_allclose(cloud.normals, source.normals, atol=2e-3)  # CloudCompare quantises normals
+    for colour in ("red", "green", "blue"):
+        np.testing.assert_array_equal(cloud.properties[colour], source.properties[colour])
+    np.testing.assert_allclose(cloud.properties["intensity"], source.properties["intensity"], atol=1e-6)
+
+
 def test_xyz_cloudcompare_header_that_does_not_fit_is_skipped(tmp_path):
     # A scalar field named with a space ("Scalar field") splits into two names: by position then.
     data = b"//X Y Z Scalar field Nx Ny Nz\n1 2 3 7 0 0 1\n4 5 6 8 1 0 0\n"
