@@ -16,7 +16,7 @@ against the mesh's face normals (the final winding check, `refine.surface_level`
 surface the stages flipped).
 
 A third table reconstructs objects far apart in one cloud: a cow (10k points, its face normals)
-alone and with a copy 30 or 300 of its sizes away, `dipole_rs.reconstruct` (each piece in an
+alone, with a copy 30 or 300 of its sizes away and with a ball of 1% of its points 30 sizes away, `dipole_rs.reconstruct` (each piece in an
 octree of its own, `reconstruct.separate_pieces`) against Open3D's screened Poisson
 (`create_from_point_cloud_poisson`, the same depth, the same normals) in the same run; Chamfer
 distance to the true meshes, in thousandths of one cow's diagonal.
@@ -52,6 +52,8 @@ SCATTERED_MESHES = ("spot", "cow", "fandisk")
 SCATTERED_SHARES = (0.1, 0.2)
 #: The third table: how far apart (in the mesh's diagonals) the copy of the mesh lies.
 APART_MESH, APART_DISTANCES = "cow", (None, 30.0, 300.0)
+#: ... and a small ball (this share of the mesh's points, a tenth of its size) this far away.
+APART_BALL_SHARE, APART_BALL_DISTANCE = 0.01, 30.0
 
 
 def apart_rows(skip_open3d):
@@ -64,9 +66,16 @@ def apart_rows(skip_open3d):
     points, normals = common.cloud(mesh, 10_000, 0.0, 1.0, common.stable_seed(APART_MESH, "apart", 10_000))
     diagonal = float(np.linalg.norm(np.ptp(mesh.vertices, axis=0)))
     rows, raw = [], []
-    for apart in APART_DISTANCES:
+    for apart in (*APART_DISTANCES, "ball"):
         if apart is None:
             cloud, cloud_normals, truth_mesh = points, normals, mesh
+        elif apart == "ball":
+            ball = trimesh.creation.icosphere(4, radius=0.05 * diagonal)
+            ball.apply_translation([APART_BALL_DISTANCE * diagonal, 0.0, 0.0])
+            ball_points, ball_normals = common.cloud(ball, int(APART_BALL_SHARE * len(points)), 0.0, 1.0,
+                                                     common.stable_seed(APART_MESH, "apart-ball"))
+            cloud, cloud_normals = np.vstack([points, ball_points]), np.vstack([normals, ball_normals])
+            truth_mesh = trimesh.util.concatenate([mesh, ball])
         else:
             shift = np.array([apart * diagonal, 0.0, 0.0])
             cloud, cloud_normals = np.vstack([points, points + shift]), np.vstack([normals, normals])
@@ -86,7 +95,9 @@ def apart_rows(skip_open3d):
             theirs = trimesh.Trimesh(np.asarray(theirs.vertices), np.asarray(theirs.triangles), process=False)
             entry.update(open3d=truth.chamfer(theirs, 0)[0] * scale, open3d_seconds=o3d_seconds)
         raw.append(entry)
-        rows.append(["alone" if apart is None else f"a copy {apart:g} sizes away", f"{len(cloud):,}", entry["pieces"],
+        label = ("alone" if apart is None else f"a ball of {APART_BALL_SHARE:.0%} of its points {APART_BALL_DISTANCE:g} "
+                 "sizes away" if apart == "ball" else f"a copy {apart:g} sizes away")
+        rows.append([label, f"{len(cloud):,}", entry["pieces"],
                      fmt(entry["chamfer"], 3), fmt_seconds(seconds),
                      "—" if skip_open3d else fmt(entry["open3d"], 3), "—" if skip_open3d else fmt_seconds(o3d_seconds)])
         print(" | ".join(map(str, rows[-1])), flush=True)

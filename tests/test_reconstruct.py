@@ -513,8 +513,10 @@ def test_separate_pieces_cuts_only_across_wide_empty_slabs():
     pieces = reconstruct_module.separate_pieces
     assert [len(r) for r in pieces(np.vstack([ball, ball + [30.0, 0, 0], ball + [0, 0, 90.0]]))] == [400, 400, 400]
     assert len(pieces(np.vstack([ball, ball + [4.0, 0, 0]]))) == 1  # nearer than they are wide
-    # A handful of points (under 5% of the cloud) stays with it, however far.
+    # Fewer than 20 points stay with it, however far (`far_apart` leaves such points out of the
+    # surface where they are few enough); a small object of more is a piece of its own.
     assert len(pieces(np.vstack([ball, ball[:15] + [30.0, 0, 0]]))) == 1
+    assert [len(r) for r in pieces(np.vstack([ball, ball[:40] * 0.1 + [30.0, 0, 0]]))] == [400, 40]
     sphere_points, _ = fibonacci_sphere(5000)
     assert len(pieces(sphere_points)) == 1
     # A flat sheet with a tenfold density change is one surface.

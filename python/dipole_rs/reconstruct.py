@@ -892,8 +892,9 @@ def _poisson(pymeshlab, samples, normals, depth, point_weight, samples_per_node,
     return vertices, faces, density
 
 
-#: `separate_pieces` cuts a piece in two only where each side holds at least this share of it.
-PIECE_MIN_SHARE = 0.05
+#: `separate_pieces` cuts a piece in two only where each side holds at least this many points
+#: (fewer far from the rest are `dipole_rs.artefacts.far_apart`'s, and left out of the surface).
+PIECE_MIN_POINTS = 20
 
 
 def separate_pieces(points):
@@ -905,8 +906,11 @@ def separate_pieces(points):
     came out in 2044 vertices, ten times farther from the spheres than either alone (15966
     vertices), 100 radii apart in 220, 1000 apart in 12. A piece is cut in two at the widest
     empty slab across it along an axis that is wider than the longest side of the smaller part's
-    bounding box, where both parts hold at least `PIECE_MIN_SHARE` of its points; the parts
-    are cut again the same way. A connected surface has no empty slab wider than its spacing,
+    bounding box, where both parts hold at least `PIECE_MIN_POINTS` points; the parts are cut
+    again the same way. A small object far away is as ruinous as a large one: a cow of 10k
+    points with a ball of 50-300 points 30 or 300 of its sizes away came out 80-330 times
+    farther from the cow than alone (Chamfer 28-112 against 0.345 thousandths of its
+    diagonal), 3 sizes away 3 times farther; now as alone. A connected surface has no empty slab wider than its spacing,
     so it stays one piece; points far from the bulk (`dipole_rs.artefacts.far_apart`) are left
     out before this.
 
@@ -946,7 +950,7 @@ def _widest_cut(points):
     """``(axis, coordinate)`` of `separate_pieces`' cut of (m, 3) `points` (the parts: the
     points at or below the coordinate along the axis, and the rest), or None."""
     m = len(points)
-    least = max(3, math.ceil(PIECE_MIN_SHARE * m))
+    least = PIECE_MIN_POINTS
     if m < 2 * least:
         return None
     best = None
