@@ -772,8 +772,8 @@ def _write_preview(path, points, normals, confidence, hints, progress, title=Non
 
 
 #: `reconstruct`'s mesh metadata that the --json report repeats.
-MESH_REPORT = ("poisson_depth", "poisson_point_weight", "poisson_trim", "refit_k", "refit_degree", "refit_agreement", "denoise_k",
-               "poisson_pieces", "poisson_piece_depths", "poisson_pieces_without_surface")
+MESH_REPORT = ("poisson_depth", "poisson_point_weight", "poisson_trim", "refit_k", "refit_degree", "refit_agreement",
+               "denoise_k", "poisson_pieces", "poisson_piece_depths", "poisson_pieces_without_surface")
 
 
 def _write_extras(args, points, normals, progress, confidence=None, hints=None, vertical=None):
@@ -782,16 +782,14 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None, 
     report says of them: ``{"mesh": {...}, "preview": {...}}`` for those written."""
     written = {}
     if args.mesh is not None:
-        import importlib
-
         import dipole_rs
         from dipole_rs.io import _atomic_write
+        from dipole_rs.reconstruct import DEFAULT_TRIM
 
-        reconstruct_module = importlib.import_module("dipole_rs.reconstruct")  # the attribute is the function
         progress("mesh", 0.0)
         # Estimated normals are refitted over their agreeing neighbours for the surface (signs
         # kept); a file's own normals (--normals keep) are used as they are.
-        trim = reconstruct_module.DEFAULT_TRIM if args.mesh_trim is None else args.mesh_trim
+        trim = DEFAULT_TRIM if args.mesh_trim is None else args.mesh_trim
         try:
             mesh = dipole_rs.reconstruct(points, normals, depth=args.mesh_depth, threads=args.threads, trim=trim,
                                          refit_normals=args.normals != "keep")

@@ -135,9 +135,10 @@ def read_point_cloud(path):
         found = _sniff(head)
         if found is None and path.suffix.lower() in MESH_EXTENSIONS:
             # Read as XYZ text, an OBJ failed on its first "v" with "bad number 'v'".
+            kind = path.suffix.lower()[1:].upper()
             raise PointCloudFormatError(
-                path, f"{path.suffix.lower()[1:].upper()} is a mesh format, which dipole-rs does not read as a cloud; "
-                      f"write its vertices as PLY first (trimesh: trimesh.load(path).export('cloud.ply'))")
+                path, f"{kind} is a mesh format, which dipole-rs does not read as a cloud; write its vertices "
+                      "as PLY first (trimesh: trimesh.load(path).export('cloud.ply'))")
         if found is None:
             expected = _BY_EXTENSION.get(path.suffix.lower())
             if expected in _MISSING_SIGNATURE:
