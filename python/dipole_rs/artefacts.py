@@ -68,7 +68,8 @@ def far_apart(points):
     records at the origin of a LiDAR tile, stray returns kilometres away) stretch the bounding
     box that the voxel patches, the representatives and the field's tree are laid out in: two
     points 10 or 20 tile widths from autzen's tile left it 279 patches instead of 1484 and
-    facing down (3% of its ground up against 99.8%), and took 4-6 times as long. `dipole_rs.orient_detailed` orients the far points on their own.
+    facing down (3% of its ground up against 99.8%), and took 4-6 times as long.
+    `dipole_rs.orient_detailed` orients the far points on their own.
     """
     if len(points) < 2:
         return None

@@ -784,7 +784,7 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None, 
     if args.mesh is not None:
         import dipole_rs
         from dipole_rs.io import _atomic_write
-        from dipole_rs.reconstruct import DEFAULT_TRIM
+        from dipole_rs.reconstruct import DEFAULT_TRIM, TRIM_ADVICE
 
         progress("mesh", 0.0)
         # Estimated normals are refitted over their agreeing neighbours for the surface (signs
@@ -796,7 +796,7 @@ def _write_extras(args, points, normals, progress, confidence=None, hints=None, 
         except dipole_rs.DipoleRsError as exc:
             # In the CLI's own terms (reconstruct's message names its `trim` argument); the
             # oriented cloud is written already.
-            reason = str(exc).replace("lower trim or pass trim=0", "lower --mesh-trim or pass --mesh-trim 0")
+            reason = str(exc).replace(TRIM_ADVICE, "lower --mesh-trim or pass --mesh-trim 0")
             raise CliError(f"--mesh {args.mesh}: {reason} (the oriented cloud was written)") from None
         path = Path(args.mesh)
         _atomic_write(path, lambda f: mesh.export(file_obj=f, file_type=path.suffix.lower()[1:]))

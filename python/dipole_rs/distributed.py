@@ -981,8 +981,9 @@ def orient_tiled(source, *, tile_size=None, halo=None, client=None, out_dir=None
         Also return a report dict: tiles, halo, spacing, signs and the rule that set them,
         edges, worker peak RSS, seconds per phase, whether the files' scan positions were used,
         ``duplicate_points`` and ``far_points`` (as in `orient_detailed`'s stats, summed over
-        the tiles' cores; far: from the rest of their tile), and ``preview``: about `PREVIEW_POINTS` of the points spread over the tiles, with their
-        final normals (``points``, ``normals``, ``confidence``, ``viewpoints``).
+        the tiles' cores; far: from the rest of their tile), and ``preview``: about
+        `PREVIEW_POINTS` of the points spread over the tiles, with their final normals
+        (``points``, ``normals``, ``confidence``, ``viewpoints``).
     file_viewpoints : bool, optional
         File sources whose every file carries scan positions (E57 scan poses, a PCD VIEWPOINT):
         each point's is its viewpoint, as `dipole-rs-cli` uses them on one machine (a

@@ -1452,6 +1452,6 @@ def estimate_normals(points, *, k=20, method="jet"):
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     copies = distinct_rows(points)
-    if copies is None or len(copies[0]) == 1:  # one point: the core says so for every row
+    if copies is None or _all_coincide(points[copies[0]]):  # one point: the core says so for every row
         return _unit_float32(_core.estimate_normals(points, k, method))
     return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]

@@ -320,6 +320,8 @@ MIN_DEPTH, MAX_DEPTH = 2, 14
 
 #: `reconstruct`'s density trim: octree levels below the median vertex density (see the notes).
 DEFAULT_TRIM = 1.25
+#: What the error of a surface the trim removes whole advises (the CLI says it in its own terms).
+TRIM_ADVICE = "lower trim or pass trim=0"
 #: Screening weights `default_point_weight` picks for a clean cloud and for a noisy one.
 CLEAN_POINT_WEIGHT, NOISY_POINT_WEIGHT = 64.0, 1.0
 #: The noise, in point spacings, at which `default_point_weight` reaches its low weight: it is
@@ -886,8 +888,7 @@ def _poisson(pymeshlab, samples, normals, depth, point_weight, samples_per_node,
         vertices, faces, density = _trim(vertices, faces, density, trim)
         if len(faces) == 0:
             raise DipoleRsError(
-                f"trimming at {trim} levels below the median density removed the whole surface; "
-                "lower trim or pass trim=0"
+                f"trimming at {trim} levels below the median density removed the whole surface; {TRIM_ADVICE}"
             )
     return vertices, faces, density
 
