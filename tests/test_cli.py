@@ -143,6 +143,22 @@ def test_keep_without_normals_fails(ply_sphere, capsys):
     assert not ply_sphere.with_name("ball.oriented.ply").exists()
 
 
+def test_a_line_is_refused_in_the_cli_terms(tmp_path, capsys):
+    """A cloud on one line has no normals to estimate: the refusal names the CLI's way out
+    (the file's own normals, signs only), no output is written, and that way works."""
+    t = np.linspace(0.0, 1.0, 100)
+    line, with_normals = tmp_path / "line.xyz", tmp_path / "line_normals.xyz"
+    np.savetxt(line, np.c_[t, t, t])
+    np.savetxt(with_normals, np.c_[t, t, t, np.tile([1.0, -1.0, 0.0], (100, 1))])
+    out = tmp_path / "out.ply"
+    assert cli.main([str(line), "-o", str(out), "--no-network"]) == 2
+    error = one_line_error(capsys.readouterr().err)
+    assert "lie on one line" in error and "--normals keep" in error and "normals=" not in error
+    assert not out.exists()
+    assert cli.main([str(with_normals), "--normals", "keep", "-o", str(out), "--no-network"]) == 0
+    assert out.exists()
+
+
 def test_overwrites_a_distinct_existing_output(ply_sphere, capsys):
     output = ply_sphere.with_name("ball.oriented.ply")
     output.write_bytes(b"old")

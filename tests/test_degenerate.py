@@ -57,11 +57,38 @@ def test_empty_cloud_is_a_clear_error(fn):
 @pytest.mark.parametrize("n", [1, 2])
 def test_one_or_two_points(fn, n):
     points = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, 3.0]])[:n]
-    if fn is orient_nn:
-        with pytest.raises(DipoleRsError, match="at least 3|coincide"):
-            fn(points)
-    else:
-        result_or_clear_error(fn, points)
+    with pytest.raises(DipoleRsError, match="at least 3|coincide|one line"):
+        fn(points)
+
+
+@BOTH
+@pytest.mark.parametrize("copies", [0, 7])
+@pytest.mark.parametrize("offset", [0.0, 1e6])
+def test_points_on_one_line_are_a_clear_error(fn, copies, offset):
+    """A line has no surface normal: refused by name, not given arbitrary perpendiculars
+    (which the fits once returned, all alike)."""
+    t = np.linspace(0.0, 1.0, 60)
+    points = np.c_[t, 2.0 * t + 1.0, -3.0 * t] + offset
+    points = np.vstack([points, points[:copies]])
+    with pytest.raises(DipoleRsError, match=f"all {len(points)} points lie on one line"):
+        fn(points)
+
+
+def test_a_line_with_given_normals_is_oriented():
+    """With normals given only their signs are chosen, which a line allows."""
+    t = np.linspace(0.0, 1.0, 60)
+    points = np.c_[t, t, np.zeros_like(t)]
+    given = np.tile([0.0, 0.0, 1.0], (60, 1)) * np.where(np.arange(60) % 2, -1.0, 1.0)[:, None]
+    out = orient_nn(points, normals=given)
+    assert np.allclose(np.abs(out[:, 2]), 1.0)
+
+
+@BOTH
+def test_near_a_line_is_oriented(fn):
+    """Points off a line by more than rounding are a (very thin) surface, not refused."""
+    t = np.linspace(0.0, 1.0, 200)
+    wiggle = np.random.default_rng(0).normal(0.0, 1e-6, 200)
+    assert_unit_normals(fn(np.c_[t, wiggle, np.zeros_like(t)]), 200)
 
 
 @BOTH

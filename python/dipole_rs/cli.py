@@ -519,6 +519,13 @@ def _run(args, progress):
             warnings.simplefilter("ignore", UserWarning)
             result = dipole_rs.orient_detailed(cloud.points, normals, **kwargs)
         oriented = result.normals
+    except dipole_rs.DipoleRsError as error:
+        from dipole_rs.pipeline import LINE_ADVICE
+
+        if LINE_ADVICE not in str(error):
+            raise
+        raise CliError(str(error).replace(LINE_ADVICE, "give the file's normals and pass --normals keep to choose "
+                                          "only their signs")) from None
     except FileNotFoundError as error:
         if kwargs["network"]:
             raise CliError(f"{_one_line(error)} (the network ensemble is missing; pass "

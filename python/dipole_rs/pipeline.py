@@ -189,7 +189,7 @@ def orient(
         or a bad option value.
     DipoleRsError
         A cloud that cannot be oriented: fewer than 3 distinct points (exact copies count
-        once), or all points coincide.
+        once), all points coincide, or (without `normals`) all lie on one line.
 
     Examples
     --------
@@ -388,6 +388,8 @@ def orient_detailed(
             raise _core.DipoleRsError(f"at least {MIN_DISTINCT_ROWS} distinct points are needed, got "
                                       f"{len(copies[0])} (the other {n - len(copies[0])} rows copy them exactly)")
         copies = None
+    if normals is None and n >= MIN_DISTINCT_ROWS and _all_collinear(points if copies is None else points[copies[0]]):
+        raise _core.DipoleRsError(f"all {n} points lie on one line: a line has no surface normal ({LINE_ADVICE})")
     if copies is not None:  # the distinct rows are oriented; each copy takes its row's result
         rows = rows.take(copies[0])
     result, referenced = _orient_pieces(rows, up, progress, _capture, options)
@@ -411,6 +413,46 @@ def _all_coincide(points):
     except _core.DipoleRsError:
         return True
     return False
+
+
+#: Points that all lie within this share of their coordinates' magnitude of one line are
+#: collinear: the core's precision (`_all_coincide`), below which detail is rounding noise.
+COLLINEAR_PRECISION = 1e-12
+#: `_all_collinear` looks at this many points (evenly spread) before it reads them all, in
+#: chunks of `COLLINEAR_CHUNK` rows.
+COLLINEAR_SAMPLE = 1024
+COLLINEAR_CHUNK = 1 << 20
+#: What `orient_detailed`'s refusal of a line advises (the CLI words it in its own terms).
+LINE_ADVICE = "pass normals= to choose only their signs"
+
+
+def _all_collinear(points):
+    """Whether (m, 3) distinct `points` all lie on one line (within `COLLINEAR_PRECISION`)
+    without all coinciding: no fit defines their normals. A sample off the line settles it
+    without a pass over every point (or a search)."""
+    sample = points[np.linspace(0, len(points) - 1, min(len(points), COLLINEAR_SAMPLE)).astype(np.int64)]
+    return _on_line(sample, sample) and _on_line(points, sample) and not _all_coincide(points)
+
+
+def _on_line(points, reference):
+    """Whether every row of `points` lies on the line through `reference`'s mean along its
+    principal axis, within `COLLINEAR_PRECISION` of the coordinates' magnitude (in chunks: no
+    copy of a large cloud). False where `reference` coincides (it has no axis)."""
+    centre = reference.mean(axis=0)
+    centred = reference - centre
+    extent = np.abs(centred).max()
+    if not extent > 0.0:
+        return False
+    axis = np.linalg.svd(centred / extent, full_matrices=False)[2][0]
+    # As the core measures coincidence: a width against the bounding box centre's magnitude
+    # (or the extent, for a line through the origin).
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    limit = COLLINEAR_PRECISION * max(float(np.abs(0.5 * lo + 0.5 * hi).max()), float((hi - lo).max()))
+    for start in range(0, len(points), COLLINEAR_CHUNK):
+        chunk = points[start:start + COLLINEAR_CHUNK] - centre
+        if not 2.0 * np.abs(chunk - np.outer(chunk @ axis, axis)).max() <= limit:  # the width off the line
+            return False
+    return True
 
 
 @dataclass
@@ -1447,11 +1489,18 @@ def estimate_normals(points, *, k=20, method="jet"):
     Returns
     -------
     (n, 3) float32
+
+    Raises
+    ------
+    DipoleRsError
+        All points coincide, or all lie on one line (no fit defines a normal).
     """
     points = as_rows(points, "points")
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     copies = distinct_rows(points)
+    if len(points) >= 2 and _all_collinear(points if copies is None else points[copies[0]]):  # two points too
+        raise _core.DipoleRsError(f"all {len(points)} points lie on one line: a line has no surface normal")
     if copies is None or _all_coincide(points[copies[0]]):  # one point: the core says so for every row
         return _unit_float32(_core.estimate_normals(points, k, method))
     return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]
