@@ -70,8 +70,20 @@ def test_points_on_one_line_are_a_clear_error(fn, copies, offset):
     t = np.linspace(0.0, 1.0, 60)
     points = np.c_[t, 2.0 * t + 1.0, -3.0 * t] + offset
     points = np.vstack([points, points[:copies]])
-    with pytest.raises(DipoleRsError, match=f"all {len(points)} points lie on one line"):
+    with pytest.raises(DipoleRsError, match="the points lie on one line"):
         fn(points)
+
+
+def test_a_line_beside_far_junk_is_refused_and_far_junk_on_a_line_is_not():
+    """The test is of the bulk: far records neither hide a line nor make a sphere one (at
+    their scale a sphere of radius 1 is below the coordinates' precision)."""
+    t = np.linspace(0.0, 1.0, 1000)
+    far = np.array([[1e12, 0.0, 0.0], [-1e12, 0.0, 0.0], [0.0, 1e12, 0.0]])
+    with pytest.raises(DipoleRsError, match=r"lie on one line \(1000 distinct, apart from 3 far away\)"):
+        orient_nn(np.vstack([np.c_[t, t, t], far]))
+    points, truth = fibonacci_sphere(3000)
+    normals = orient_nn(np.vstack([points, far * 1e296]))  # near the float range: no line test of theirs
+    assert outward(normals[:3000], truth) >= 0.99
 
 
 def test_a_line_with_given_normals_is_oriented():

@@ -388,8 +388,6 @@ def orient_detailed(
             raise _core.DipoleRsError(f"at least {MIN_DISTINCT_ROWS} distinct points are needed, got "
                                       f"{len(copies[0])} (the other {n - len(copies[0])} rows copy them exactly)")
         copies = None
-    if normals is None and n >= MIN_DISTINCT_ROWS and _all_collinear(points if copies is None else points[copies[0]]):
-        raise _core.DipoleRsError(f"all {n} points lie on one line: a line has no surface normal ({LINE_ADVICE})")
     if copies is not None:  # the distinct rows are oriented; each copy takes its row's result
         rows = rows.take(copies[0])
     result, referenced = _orient_pieces(rows, up, progress, _capture, options)
@@ -437,21 +435,23 @@ def _all_collinear(points):
 def _on_line(points, reference):
     """Whether every row of `points` lies on the line through `reference`'s mean along its
     principal axis, within `COLLINEAR_PRECISION` of the coordinates' magnitude (in chunks: no
-    copy of a large cloud). False where `reference` coincides (it has no axis)."""
-    centre = reference.mean(axis=0)
-    centred = reference - centre
-    extent = np.abs(centred).max()
-    if not extent > 0.0:
-        return False
-    axis = np.linalg.svd(centred / extent, full_matrices=False)[2][0]
-    # As the core measures coincidence: a width against the bounding box centre's magnitude
-    # (or the extent, for a line through the origin).
-    lo, hi = points.min(axis=0), points.max(axis=0)
-    limit = COLLINEAR_PRECISION * max(float(np.abs(0.5 * lo + 0.5 * hi).max()), float((hi - lo).max()))
-    for start in range(0, len(points), COLLINEAR_CHUNK):
-        chunk = points[start:start + COLLINEAR_CHUNK] - centre
-        if not 2.0 * np.abs(chunk - np.outer(chunk @ axis, axis)).max() <= limit:  # the width off the line
+    copy of a large cloud). False where `reference` coincides (it has no axis) and where the
+    coordinates span past the float range (the core refuses those by name)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        # As the core measures coincidence: a width against the bounding box centre's
+        # magnitude (or the extent, for a line through the origin).
+        limit = COLLINEAR_PRECISION * max(float(np.abs(0.5 * lo + 0.5 * hi).max()), float((hi - lo).max()))
+        centre = reference.mean(axis=0)
+        centred = reference - centre
+        extent = np.abs(centred).max()
+        if not (np.isfinite(limit) and np.isfinite(extent) and extent > 0.0):
             return False
+        axis = np.linalg.svd(centred / extent, full_matrices=False)[2][0]
+        for start in range(0, len(points), COLLINEAR_CHUNK):
+            chunk = points[start:start + COLLINEAR_CHUNK] - centre
+            if not 2.0 * np.abs(chunk - np.outer(chunk @ axis, axis)).max() <= limit:  # the width off the line
+                return False
     return True
 
 
@@ -478,6 +478,13 @@ def _orient_pieces(rows, up, progress, capture, options):
     """`_orient_rows` for the points of `rows` near the bulk of the cloud, and for those far
     apart (`far_apart`) on their own: ``(Orientation, referenced)``."""
     far = far_apart(rows.points)
+    if rows.normals is None:
+        bulk = rows.points if far is None else rows.points[~far]
+        if len(bulk) >= MIN_DISTINCT_ROWS and _all_collinear(bulk):
+            # (Far points on a line are junk, which the caller gives isolated normals.)
+            apart = "" if far is None else f", apart from {int(far.sum())} far away"
+            raise _core.DipoleRsError(f"the points lie on one line ({len(bulk)} distinct{apart}): a line has no "
+                                      f"surface normal ({LINE_ADVICE})")
     if far is None:
         return _orient_rows(rows, up, progress, capture, **options)
     near, far = np.flatnonzero(~far), np.flatnonzero(far)
@@ -1500,7 +1507,7 @@ def estimate_normals(points, *, k=20, method="jet"):
     method = choice(method, "method", METHODS)
     copies = distinct_rows(points)
     if len(points) >= 2 and _all_collinear(points if copies is None else points[copies[0]]):  # two points too
-        raise _core.DipoleRsError(f"all {len(points)} points lie on one line: a line has no surface normal")
+        raise _core.DipoleRsError(f"the points lie on one line ({len(points)} points): a line has no surface normal")
     if copies is None or _all_coincide(points[copies[0]]):  # one point: the core says so for every row
         return _unit_float32(_core.estimate_normals(points, k, method))
     return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]
