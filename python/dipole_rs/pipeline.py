@@ -1506,8 +1506,9 @@ def estimate_normals(points, *, k=20, method="jet"):
     k = positive_int(k, "k", minimum=3)
     method = choice(method, "method", METHODS)
     copies = distinct_rows(points)
-    if len(points) >= 2 and _all_collinear(points if copies is None else points[copies[0]]):  # two points too
-        raise _core.DipoleRsError(f"the points lie on one line ({len(points)} points): a line has no surface normal")
+    distinct = points if copies is None else points[copies[0]]
+    if len(points) >= 2 and _all_collinear(distinct):  # two points too
+        raise _core.DipoleRsError(f"the points lie on one line ({len(distinct)} distinct): a line has no surface normal")
     if copies is None or _all_coincide(points[copies[0]]):  # one point: the core says so for every row
         return _unit_float32(_core.estimate_normals(points, k, method))
     return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]
