@@ -424,12 +424,17 @@ COLLINEAR_CHUNK = 1 << 20
 LINE_ADVICE = "pass normals= to choose only their signs"
 
 
-def _all_collinear(points):
-    """Whether (m, 3) distinct `points` all lie on one line (within `COLLINEAR_PRECISION`)
-    without all coinciding: no fit defines their normals. A sample off the line settles it
-    without a pass over every point (or a search)."""
-    sample = points[np.linspace(0, len(points) - 1, min(len(points), COLLINEAR_SAMPLE)).astype(np.int64)]
-    return _on_line(sample, sample) and _on_line(points, sample) and not _all_coincide(points)
+def _all_collinear(points, rows=None):
+    """Whether (m, 3) distinct `points` (those of `rows`, an index array, where given) all lie
+    on one line (within `COLLINEAR_PRECISION`) without all coinciding: no fit defines their
+    normals. A sample off the line settles it without a pass over every point (or a search)."""
+    count = len(points) if rows is None else len(rows)
+    picks = np.linspace(0, count - 1, min(count, COLLINEAR_SAMPLE)).astype(np.int64)
+    sample = points[picks if rows is None else rows[picks]]
+    if not _on_line(sample, sample):
+        return False
+    points = points if rows is None else points[rows]
+    return _on_line(points, sample) and not _all_coincide(points)
 
 
 def _on_line(points, reference):
@@ -479,11 +484,12 @@ def _orient_pieces(rows, up, progress, capture, options):
     apart (`far_apart`) on their own: ``(Orientation, referenced)``."""
     far = far_apart(rows.points)
     if rows.normals is None:
-        bulk = rows.points if far is None else rows.points[~far]
-        if len(bulk) >= MIN_DISTINCT_ROWS and _all_collinear(bulk):
+        bulk = None if far is None else np.flatnonzero(~far)
+        count = len(rows.points) if bulk is None else len(bulk)
+        if count >= MIN_DISTINCT_ROWS and _all_collinear(rows.points, bulk):
             # (Far points on a line are junk, which the caller gives isolated normals.)
             apart = "" if far is None else f", apart from {int(far.sum())} far away"
-            raise _core.DipoleRsError(f"the points lie on one line ({len(bulk)} distinct{apart}): a line has no "
+            raise _core.DipoleRsError(f"the points lie on one line ({count} distinct{apart}): a line has no "
                                       f"surface normal ({LINE_ADVICE})")
     if far is None:
         return _orient_rows(rows, up, progress, capture, **options)
