@@ -13,6 +13,12 @@ all clouds:
 
     python bench/confidence.py            # everything, 10k points a cloud
     python bench/confidence.py --quick    # 3 meshes, 2 thin shapes, 5k points
+    python bench/confidence.py --seeds 0,1,2,3,4
+                                          # the figures over all clouds per draw (base seed),
+                                          # confidence-seeds.md; not the README
+
+One draw of the clouds is not the clouds: `--seeds` repeats the whole set for several base seeds
+(seed 0 is the default run's draw) and reports the pooled figures of each draw and their range.
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ def parse_args(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--no-network", action="store_true", help="network off (default: the library default, on)")
+    ap.add_argument("--seeds", help="comma-separated base seeds: the pooled figures per draw (confidence-seeds.md)")
     args = ap.parse_args(argv)
     cloud_args = accuracy.parse_args(
         (["--quick"] if args.quick else []) + ["--n", str(args.n if not args.quick else 5000), "--seed", str(args.seed)]
@@ -63,12 +70,12 @@ def calibration(confidence, wrong):
     }
 
 
-def main(argv=None):
-    args, cloud_args = parse_args(argv)
-    env = common.environment()
+def evaluate(cloud_args, network):
+    """``(pooled, rows)``: per set (condition, and "all") the confidences and wrong masks of
+    its clouds, and a row of figures per cloud."""
     pooled, rows = {}, []
     for kind, name, cond, mesh, points, truth, extra in accuracy.clouds(cloud_args):
-        result, seconds = common.timed(dipole_rs.orient_detailed, points, network=not args.no_network)
+        result, seconds = common.timed(dipole_rs.orient_detailed, points, network=network)
         wrong = np.einsum("ij,ij->i", result.normals, truth) <= 0
         conf = result.confidence.astype(np.float64)
         row = {"name": name, "condition": cond, "held_out": name in common.HELD_OUT, "seconds": seconds,
@@ -81,6 +88,43 @@ def main(argv=None):
         print(f"{name:>16s} {cond:<10s} outward {row['outward']:.4f}  >=0.9: {row['sure_share']:.2f} of points, "
               f"precision {fmt(row['precision_at_sure'], 4)}  wrong in bottom 5%: {fmt(row['wrong_in_bottom'], 2)}",
               flush=True)
+    return pooled, rows
+
+
+def over_seeds(args, env):
+    """The pooled figures over all clouds for each base seed of ``args.seeds``."""
+    seeds = [int(s) for s in args.seeds.split(",")]
+    summaries = {}
+    for seed in seeds:
+        _, cloud_args = parse_args((["--quick"] if args.quick else []) + ["--seed", str(seed), "--n", str(args.n)])
+        pooled, _ = evaluate(cloud_args, not args.no_network)
+        summaries[seed] = {key: calibration(np.concatenate(c), np.concatenate(w)) for key, (c, w) in pooled.items()}
+        s = summaries[seed]["all"]
+        print(f"seed {seed}: right among the sure {s['precision_at_sure']:.4f}, wrong in the bottom 5% "
+              f"{s['wrong_in_bottom']:.3f}", flush=True)
+    headers = ["base seed", "outward", f"share with confidence >= {SURE}", "right among them",
+               "wrong points in the bottom 5%"]
+    table = [[seed, fmt(s["all"]["outward"], 4), fmt(s["all"]["sure_share"], 3), fmt(s["all"]["precision_at_sure"], 4),
+              fmt(s["all"]["wrong_in_bottom"], 3)] for seed, s in summaries.items()]
+    precision = [s["all"]["precision_at_sure"] for s in summaries.values()]
+    bottom = [s["all"]["wrong_in_bottom"] for s in summaries.values()]
+    met = min(precision) >= 0.99 and min(bottom) >= 0.5
+    line = (f"Over base seeds {args.seeds} ({len(seeds)} draws of every cloud of `bench/confidence.py`, pooled per "
+            f"draw): right among the points with confidence >= {SURE} {min(precision):.4f}-{max(precision):.4f} "
+            f"(target >= 0.99), wrong points in the bottom 5% {min(bottom):.3f}-{max(bottom):.3f} (target >= 0.5): "
+            f"{'met on every draw' if met else 'missed on some draw'}.")
+    markdown = "\n".join([f"# Confidence over several draws (`python bench/confidence.py --seeds {args.seeds}`)", "",
+                          common.environment_line(env), "", line, "", common.md_table(headers, table)])
+    common.write_result("confidence-seeds", markdown, {"seeds": seeds, "summaries": summaries, "environment": env})
+    print(line)
+
+
+def main(argv=None):
+    args, cloud_args = parse_args(argv)
+    env = common.environment()
+    if args.seeds:
+        return over_seeds(args, env)
+    pooled, rows = evaluate(cloud_args, not args.no_network)
     order = [key for key in pooled if key != "all"] + ["all"]
     summary = {key: calibration(np.concatenate(pooled[key][0]), np.concatenate(pooled[key][1])) for key in order}
     headers = ["points of", "clouds", "outward", f"share with confidence >= {SURE}", "right among them",

@@ -351,6 +351,13 @@ fn pieces_with(n: usize, same: &[[u32; 2]], apart: &AcrossPartners, joins: impl 
 /// of their total, for [`tree_signs`] to tie the two pieces' signs.
 pub const TREE_MIN_WEIGHT: f64 = 6.0;
 pub const TREE_MIN_SHARE: f64 = 0.3;
+/// Least net weight of a tie, per point of the smaller of the two trees it would join: a
+/// tie sets the sign of a whole tree, so it must be strong for the tree's size. Adjacent faces
+/// of a stack overlap over their whole area (net weights of 1.5-3 a point of the smaller
+/// face); on the clean teapot (bench/accuracy.py, seed 2) the lid, 1402 points, was tied to
+/// the body (8326) through a piece of 3 points (net 15 on one side, -6 on the other), and
+/// the tree turned the lid inside out.
+pub const TREE_MIN_WEIGHT_PER_POINT: f64 = 0.1;
 
 /// Signs of whole pieces from the relations between them, in place: each pair of pieces that
 /// their relations tie (net weight, kept minus broken, at least [`TREE_MIN_WEIGHT`] and
@@ -380,9 +387,15 @@ pub fn tree_signs(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], acr
         .map(|((a, b), (net, _))| (a, b, net))
         .collect();
     ties.sort_by(|x, y| y.2.abs().total_cmp(&x.2.abs()).then((x.0, x.1).cmp(&(y.0, y.1))));
-    // Union-find with each piece's parity (flipped or not) relative to its parent.
+    let mut size = vec![0usize; count];
+    for &l in &labels {
+        size[l as usize] += 1;
+    }
+    // Union-find with each piece's parity (flipped or not) relative to its parent, and each
+    // root's tree size in points.
     let mut parent: Vec<u32> = (0..count as u32).collect();
     let mut parity = vec![false; count];
+    let mut tree_size = size.clone();
     fn root(parent: &mut [u32], parity: &mut [bool], i: u32) -> (u32, bool) {
         let mut path = Vec::new();
         let mut r = i;
@@ -402,16 +415,14 @@ pub fn tree_signs(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], acr
     for (a, b, net) in ties {
         let (ra, pa) = root(&mut parent, &mut parity, a);
         let (rb, pb) = root(&mut parent, &mut parity, b);
-        if ra == rb {
+        let smaller = tree_size[ra as usize].min(tree_size[rb as usize]);
+        if ra == rb || net.abs() < TREE_MIN_WEIGHT_PER_POINT * smaller as f64 {
             continue;
         }
         let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
         parent[hi as usize] = lo;
         parity[hi as usize] = pa ^ pb ^ (net < 0.0);
-    }
-    let mut size = vec![0usize; count];
-    for &l in &labels {
-        size[l as usize] += 1;
+        tree_size[lo as usize] += tree_size[hi as usize];
     }
     let relative: Vec<(u32, bool)> = (0..count as u32).map(|c| root(&mut parent, &mut parity, c)).collect();
     // Per tree, the points its relative signs would flip; flipping the tree instead flips the rest.
@@ -1015,6 +1026,28 @@ mod tests {
         let trees = tree_signs(&mut given, &same, &across, 3.0).unwrap();
         assert_eq!(given, truth);
         assert!(trees.iter().all(|&t| t == 0));
+    }
+
+    #[test]
+    fn a_tie_too_weak_for_the_tree_it_joins_sets_no_sign() {
+        // Two large pieces, A (200 points, up) and B (100, down), tied only through a piece
+        // C of 3 points (down): strongly to A (five across relations kept, net 15), weakly to
+        // B (two broken, net -6). Through C the tree would turn B over; the weak tie may not
+        // decide a tree of 100 points (the clean teapot's lid, turned by such a piece).
+        let mut unit: Vec<Vec3> = (0..303).map(|i| if i < 200 { [0.0, 0.0, 1.0] } else { [0.0, 0.0, -1.0] }).collect();
+        let given = unit.clone();
+        let mut same: Vec<[u32; 2]> = (0..199).map(|i| [i, i + 1]).collect();
+        same.extend((200..299).map(|i| [i, i + 1]));
+        same.extend([[300, 301], [301, 302]]);
+        let mut across: Vec<[u32; 2]> = (0..5).map(|i| [10 * i, 300 + i % 3]).collect();
+        across.extend([[250, 300], [260, 301]]);
+        tree_signs(&mut unit, &same, &across, 3.0).unwrap();
+        assert_eq!(unit, given);
+        // A tie as strong as B is large does join it: 40 broken across relations, net -120.
+        across.extend((0..38).map(|i| [200 + 2 * i, 300 + i % 3]));
+        tree_signs(&mut unit, &same, &across, 3.0).unwrap();
+        assert!(unit[200..300].iter().all(|v| v[2] > 0.0), "B is turned to agree with its ties");
+        assert!(unit[..200].iter().all(|v| v[2] > 0.0));
     }
 
     #[test]

@@ -505,3 +505,18 @@ def test_own_sheet_smoothing_is_the_sum_over_each_points_own_sheet():
     got = _own_sheet_smoothing(points, normals, knn, 2)
     np.testing.assert_allclose(got, expected, atol=1e-12)
     assert np.mean(np.abs(got[:, 2])) > np.mean(np.abs(normals[:, 2]))  # smoother than the input
+
+
+@pytest.mark.parametrize("seed", [3994052347, 3995052350])  # bench/accuracy.py's clean teapot, base seeds 2 and 3
+def test_the_teapot_lid_keeps_its_sign(seed):
+    """A regression test: on half the draws of the clean teapot the tree signs turned its lid
+    (1400 of 10k points) inside out, 0.86 outward: the lid was tied to the body through a
+    piece of 3 points, a tie now too weak for the tree it would join
+    (`rust/stacks.rs` ``TREE_MIN_WEIGHT_PER_POINT``)."""
+    from conftest import MESHES
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(MESHES / "teapot.obj"), 10_000, seed=seed)
+    result = dipole_rs.orient_detailed(points)
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.97
+    assert result.stats["stack_flips"] < 200
