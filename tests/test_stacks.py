@@ -520,3 +520,32 @@ def test_the_teapot_lid_keeps_its_sign(seed):
     result = dipole_rs.orient_detailed(points)
     assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.97
     assert result.stats["stack_flips"] < 200
+
+
+def _two_slabs(n=10_000):
+    """Two 1 x 1 slabs one point spacing thick, one spacing apart (boxes; the spacing is
+    ``sqrt(area / n)``, found by a fixed point)."""
+    import trimesh
+
+    t = 0.02
+    for _ in range(10):
+        lower, upper = trimesh.creation.box(extents=[1, 1, t]), trimesh.creation.box(extents=[1, 1, t])
+        lower.apply_translation([0, 0, t / 2])
+        upper.apply_translation([0, 0, 2.5 * t])
+        mesh = trimesh.util.concatenate([lower, upper])
+        t = float(np.sqrt(mesh.area / n))
+    return mesh
+
+
+@pytest.mark.parametrize("seed", [24, 33])
+def test_noisy_slabs_at_the_probe_s_low_end_are_a_stack(seed):
+    """A regression test: on these draws the first planes give 0.073-0.075 of the points a face
+    across, under the probe's former 0.08, so the noisy stack was never looked for; the cloud
+    then read as a height field and every face was turned up (0.51 outward)."""
+    from dipole_rs.sampling import sample_cloud
+
+    points, truth = sample_cloud(_two_slabs(), 10_000, noise=0.003, seed=seed)
+    result = dipole_rs.orient_detailed(points)
+    assert result.stats["noisy_stack"]
+    assert "implied_hint" not in result.stats
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.9

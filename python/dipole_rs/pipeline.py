@@ -836,13 +836,16 @@ STACKED_FIT_BAND = 0.25
 #: 0.33-0.52, within 0.05 of the jets; noisy meshes 0.06-0.34, at most 0.03 above the jets.
 #: Those normals are looked for only where the first own-sheet planes (30 neighbours, no
 #: passes) give `NOISY_STACK_PROBE` of the points a face across (noisy walls and stacks at
-#: 0.3% noise 0.07-0.60, slabs one spacing apart 0.09, fins 0.18; noisy meshes at most 0.056).
+#: 0.3% noise 0.07-0.60, fins 0.18; noisy meshes at most 0.056 over 4 draws of the bench's 10k
+#: clouds). The probe only saves the look on clouds that are no stack: it was 0.08, and slabs
+#: one spacing apart measure 0.079-0.096 (8 draws), so on one draw in eight they were not looked
+#: at, read as a height field (implied up) and came out 0.50 outward instead of 0.95.
 #: A noisy stack then gets the stack pass of a clean cloud (pieces that keep across pairs
 #: apart, tree signs from the wall rule's side evidence, and turns): fins 1.5 spacings apart
 #: 0.77 -> 0.97. Four consistency passes rather than two: fins one spacing apart, normals more
 #: than 60 degrees off 22% -> 16% and 0.86 -> 0.90 outward (six: slabs one spacing apart
 #: 0.96 -> 0.85).
-NOISY_STACK_PROBE = 0.08
+NOISY_STACK_PROBE = 0.065
 NOISY_STACK_NEIGHBOURS = 60
 NOISY_SHEET_PASSES = 4
 NOISY_SHEET_SMOOTHING = 2
