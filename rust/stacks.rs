@@ -159,6 +159,16 @@ fn positive_after(sign: i8, e: &[u32; 2], flipped: &[bool]) -> bool {
 }
 
 /// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
+/// Least net gain of a piece's flip per point of the piece (beside `RoundParams::min_gain`): a
+/// wrong sheet of a stack has nearly every point's relations across broken (a gain of 3-6 a
+/// point), while on a noisy single surface a piece of hundreds of points (spot at 0.3% noise,
+/// 15k points: 611 points flipped, 500 of them wrong; bench/accuracy.py's noisy cow, draw 6:
+/// 0.94 outward) had its few broken relations at its rim. It was 0.02. At 0.1, together with
+/// `thin.wall_faces`' growth kept off noisy single surfaces, 10 of bench/accuracy.py's noisy mesh
+/// clouds changed over 8 draws, every one for the better (cow at 0.3% noise, draw 6: 0.943 ->
+/// 0.977), and the wall shapes by at most 0.0002.
+pub const MIN_GAIN_PER_POINT: f64 = 0.1;
+
 pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
     check_relations(unit.len(), same, across)?;
     // The rounds track which points they turned, and each relation's dot product's sign is read
@@ -196,7 +206,7 @@ pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p:
         let share: Vec<f64> = (0..pieces).map(|c| 0.5 - 0.5 * score[c] / total[c].max(1e-12)).collect();
         // Flipping a piece turns each of its relations to other pieces: the gain is -score.
         let mut candidates: Vec<usize> = (0..pieces)
-            .filter(|&c| -score[c] > p.min_gain.max(0.02 * size[c] as f64) && share[c] > p.broken_share)
+            .filter(|&c| -score[c] > p.min_gain.max(MIN_GAIN_PER_POINT * size[c] as f64) && share[c] > p.broken_share)
             .collect();
         if candidates.is_empty() {
             break;
@@ -1026,6 +1036,21 @@ mod tests {
         let trees = tree_signs(&mut given, &same, &across, 3.0).unwrap();
         assert_eq!(given, truth);
         assert!(trees.iter().all(|&t| t == 0));
+    }
+
+    #[test]
+    fn a_large_piece_is_not_flipped_for_a_few_relations_at_its_rim() {
+        // Pieces A (200 points) and B (50), both up, with three across relations between them
+        // (all broken): both are candidates by their share, but a gain of 9 is too little to
+        // turn 200 points; B, for which it is enough, is the one flipped.
+        let mut unit: Vec<Vec3> = vec![[0.0, 0.0, 1.0]; 250];
+        let mut same: Vec<[u32; 2]> = (0..199).map(|i| [i, i + 1]).collect();
+        same.extend((200..249).map(|i| [i, i + 1]));
+        let across = [[0, 200], [1, 201], [2, 202]];
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100, clean: false };
+        flip_rounds(&mut unit, &same, &across, &params).unwrap();
+        assert!(unit[..200].iter().all(|v| v[2] > 0.0), "A keeps its sign");
+        assert!(unit[200..].iter().all(|v| v[2] < 0.0), "B is flipped");
     }
 
     #[test]

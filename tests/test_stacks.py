@@ -549,3 +549,15 @@ def test_noisy_slabs_at_the_probe_s_low_end_are_a_stack(seed):
     assert result.stats["noisy_stack"]
     assert "implied_hint" not in result.stats
     assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.9
+
+
+def test_a_noisy_single_surface_keeps_its_large_pieces():
+    """A regression test (bench/accuracy.py's cow at 0.3% noise, draw 6): the noisy rounds
+    flipped pieces of hundreds of points for the few broken relations at their rims (0.943
+    outward); a flip now needs a gain of 0.1 a point (`rust/stacks.rs` ``MIN_GAIN_PER_POINT``)."""
+    from conftest import MESHES
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(MESHES / "cow.obj"), 10_000, noise=0.003, density_ratio=10.0, seed=1395175972)
+    result = dipole_rs.orient_detailed(points)
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.97

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+import dipole_rs
 from dipole_rs import _core, thin
 from dipole_rs.sampling import sample_cloud
 
@@ -512,3 +513,18 @@ def _grow_by_numpy(points, out, evidence, neighbours, strong):
         rest = np.flatnonzero(open_)
         cand = rest[changed[neighbours[rest]].any(axis=1)]
     return sign < 0
+
+
+@pytest.mark.parametrize("name, seed", [("bumpy-cube", 2264599718), ("fandisk", 194326510), ("face", 3582644208)])
+def test_noisy_single_surfaces_get_no_wall_growth(name, seed):
+    """A regression test (bench/accuracy.py's 0.6% noise clouds, draws 5, 5 and 6): on a noisy
+    single surface the side rule speaks on under 1% of the points, about half of them right,
+    and growth had spread a clump's flips over 230-430 points (0.966-0.978 outward); it now runs
+    only where the rule speaks on `NOISY_WALL_SHARE` of the points."""
+    from conftest import MESHES
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(MESHES / f"{name}.obj"), 10_000, noise=0.006, density_ratio=10.0, seed=seed)
+    result = dipole_rs.orient_detailed(points)
+    assert result.stats["wall_flips"] < 100
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.995

@@ -519,7 +519,8 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
     share : float, optional
         Least share of agreeing neighbours among those with strong evidence, in (0, 1].
     grow : bool, optional
-        Run step 3.
+        Run step 3 (on a `noisy` cloud only where the rule speaks on at least
+        `NOISY_WALL_SHARE` of the points: walls, not a noisy single surface).
     noisy : bool, optional
         The cloud is noisy: where the rule speaks on at least `NOISY_WALL_SHARE` of the points
         (thin walls, not a noisy single surface), it is rerun over `NOISY_WALL_K` neighbours
@@ -589,7 +590,10 @@ def wall_faces(points, normals, knn=None, *, k=DEFAULT_K, strong=WALL_EVIDENCE, 
     gap = np.zeros(n, dtype=bool)
     if (region >= 0).any():
         out, flipped, gap = _read_regions(points, out, flipped, evidence, region, knn, neighbour_rule)
-    if grow:
+    # Growth fills in noisy walls, where the rule speaks on most points; on a noisy cloud where
+    # it speaks on fewer than `NOISY_WALL_SHARE` (a noisy single surface: its evidence is a clump
+    # of noise, about half right) it would spread a clump's flips over its neighbourhood.
+    if grow and not (noisy and np.mean(evidence != 0) < NOISY_WALL_SHARE):
         out, flipped = _grow(points, out, flipped, np.where(flipped, -evidence, evidence), neighbours[:, :GROW_K], strong)
     # Support for the final signs: in a region read as a gap, facing the mid-surface is right.
     return out, flipped, np.where(flipped ^ gap, -evidence, evidence)
