@@ -158,7 +158,6 @@ fn positive_after(sign: i8, e: &[u32; 2], flipped: &[bool]) -> bool {
     sign != 0 && ((sign > 0) != (flipped[e[0] as usize] != flipped[e[1] as usize]))
 }
 
-/// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
 /// Least net gain of a piece's flip per point of the piece (beside `RoundParams::min_gain`): a
 /// wrong sheet of a stack has nearly every point's relations across broken (a gain of 3-6 a
 /// point), while on a noisy single surface a piece of hundreds of points (spot at 0.3% noise,
@@ -169,6 +168,7 @@ fn positive_after(sign: i8, e: &[u32; 2], flipped: &[bool]) -> bool {
 /// 0.977), and the wall shapes by at most 0.0002.
 pub const MIN_GAIN_PER_POINT: f64 = 0.1;
 
+/// Runs the flip rounds on `unit` in place; returns the number of rounds that flipped.
 pub fn flip_rounds(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], p: &RoundParams) -> Result<usize> {
     check_relations(unit.len(), same, across)?;
     // The rounds track which points they turned, and each relation's dot product's sign is read

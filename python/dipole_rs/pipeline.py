@@ -483,17 +483,17 @@ def _orient_pieces(rows, up, progress, capture, options):
     """`_orient_rows` for the points of `rows` near the bulk of the cloud, and for those far
     apart (`far_apart`) on their own: ``(Orientation, referenced)``."""
     far = far_apart(rows.points)
+    near = None if far is None else np.flatnonzero(~far)
     if rows.normals is None:
-        bulk = None if far is None else np.flatnonzero(~far)
-        count = len(rows.points) if bulk is None else len(bulk)
-        if count >= MIN_DISTINCT_ROWS and _all_collinear(rows.points, bulk):
+        count = len(rows.points) if near is None else len(near)
+        if count >= MIN_DISTINCT_ROWS and _all_collinear(rows.points, near):
             # (Far points on a line are junk, which the caller gives isolated normals.)
-            apart = "" if far is None else f", apart from {int(far.sum())} far away"
+            apart = "" if far is None else f", apart from {len(rows.points) - count} far away"
             raise _core.DipoleRsError(f"the points lie on one line ({count} distinct{apart}): a line has no "
                                       f"surface normal ({LINE_ADVICE})")
     if far is None:
         return _orient_rows(rows, up, progress, capture, **options)
-    near, far = np.flatnonzero(~far), np.flatnonzero(far)
+    far = np.flatnonzero(far)
     bulk, referenced = _orient_rows(rows.take(near), up, progress, capture, **options)
     apart = rows.take(far)
     implied = bulk.stats.get("implied_hint")
@@ -1518,6 +1518,6 @@ def estimate_normals(points, *, k=20, method="jet"):
     distinct = points if copies is None else points[copies[0]]
     if len(points) >= 2 and _all_collinear(distinct):  # two points too
         raise _core.DipoleRsError(f"the points lie on one line ({len(distinct)} distinct): a line has no surface normal")
-    if copies is None or _all_coincide(points[copies[0]]):  # one point: the core says so for every row
+    if copies is None or _all_coincide(distinct):  # one point: the core says so for every row
         return _unit_float32(_core.estimate_normals(points, k, method))
-    return _unit_float32(_core.estimate_normals(points[copies[0]], k, method))[copies[1]]
+    return _unit_float32(_core.estimate_normals(distinct, k, method))[copies[1]]
