@@ -458,8 +458,10 @@ pub fn tree_signs(unit: &mut [Vec3], same: &[[u32; 2]], across: &[[u32; 2]], acr
 pub type StackResult = (Vec<Vec3>, Vec<f64>, Vec<f64>, Vec<i64>);
 
 /// The whole pass on `unit`: the relations and, when at least `min_broken` across relations
-/// are broken, the flip rounds and (on a clean cloud) the tree signs, then the agreement (see
-/// [`agreement`]) of the result.
+/// are broken and at least `min_across` points have a face across (as [`across_share`] counts
+/// them: a stack, not a single surface with a few thin parts), the flip rounds and (on a clean
+/// cloud) the tree signs, then the agreement (see [`agreement`]) of the result.
+#[allow(clippy::too_many_arguments)]
 pub fn stack_flips(
     points: &[Vec3],
     unit: &[Vec3],
@@ -468,12 +470,18 @@ pub fn stack_flips(
     relation: &RelationParams,
     rounds: &RoundParams,
     min_broken: usize,
+    min_across: usize,
 ) -> Result<StackResult> {
     let (mut same, across) = relations(points, unit, knn, m, relation)?;
     let broken = across.iter().filter(|e| !kept(unit, e, false)).count();
+    let mut has_across = vec![false; points.len()];
+    for e in &across {
+        has_across[e[0] as usize] = true;
+    }
+    let with_across = has_across.iter().filter(|&&has| has).count();
     let mut out = unit.to_vec();
     let mut trees = Vec::new();
-    if broken >= min_broken {
+    if broken >= min_broken && with_across >= min_across {
         if rounds.clean {
             // The surest same-sheet relations join pieces first (see `sheet_pieces`): by depth,
             // the offset along the first point's normal, ties by the pair.
@@ -1073,6 +1081,25 @@ mod tests {
         tree_signs(&mut unit, &same, &across, 3.0).unwrap();
         assert!(unit[200..300].iter().all(|v| v[2] > 0.0), "B is turned to agree with its ties");
         assert!(unit[..200].iter().all(|v| v[2] > 0.0));
+    }
+
+    #[test]
+    fn the_rounds_run_only_where_enough_points_have_a_face_across() {
+        let (points, truth) = stack(None);
+        let (_, given) = stack(Some(1));
+        let knn = brute_knn(&points, 31);
+        let rp = RelationParams { spacing: 1.0, parallel: 0.9, same_sheet: 0.3, gap: 0.6, reach: 3.0, lateral: 1.2 };
+        let params = RoundParams { across_weight: 3.0, broken_share: 0.65, min_gain: 5.0, per_round: 4, max_rounds: 100, clean: true };
+        let with_across = (across_share(&points, &given, &knn, 31, &rp).unwrap() * points.len() as f64).round() as usize;
+        assert!(with_across > points.len() / 2);
+        let (out, _, _, trees) = stack_flips(&points, &given, &knn, 31, &rp, &params, 1, with_across).unwrap();
+        assert_eq!(out, truth);
+        assert_eq!(trees.len(), points.len());
+        // One point more than have a face across: no rounds, no trees, the agreement still read.
+        let (out, share, weight, trees) = stack_flips(&points, &given, &knn, 31, &rp, &params, 1, with_across + 1).unwrap();
+        assert_eq!(out, given);
+        assert!(trees.is_empty());
+        assert!(weight.iter().all(|&w| w > 0.0) && share.iter().any(|&a| a < 1.0));
     }
 
     #[test]

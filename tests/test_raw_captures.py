@@ -380,18 +380,38 @@ def test_objects_far_apart_keep_their_patches(apart):
 # Scattered points off the surface
 
 
-@pytest.mark.parametrize("name, share", [("spot", 0.1), ("fandisk", 0.2), ("cow", 0.2)])
-def test_scattered_points_do_not_turn_a_closed_cloud_inside_out(name, share):
-    """Points uniform in the box (10-20% as many as the surface's): the stack pass read them as
-    sheets across the surface and flipped all of it (0.00-0.06 outward); the winding number of
-    the final normals, about -1/2 at most points, now turns it back."""
+def _with_scattered_points(name, share):
     from dipole_rs.sampling import load_mesh, sample_cloud
 
     points, truth = sample_cloud(load_mesh(DATA / "meshes" / f"{name}.obj"), 10_000, seed=0)
     lo, hi = points.min(axis=0), points.max(axis=0)
     scattered = lo + (hi - lo) * np.random.default_rng(1).random((int(share * 10_000), 3))
-    result = orient_detailed(np.vstack([points, scattered]))
-    assert result.stats["final_flip"]
+    return points, np.vstack([points, scattered]), truth
+
+
+@pytest.mark.parametrize("name, share", [("spot", 0.1), ("fandisk", 0.2), ("cow", 0.2)])
+def test_scattered_points_do_not_turn_a_closed_cloud_inside_out(name, share):
+    """Points uniform in the box (10-20% as many as the surface's): the stack pass read them as
+    sheets across the surface and flipped all of it (0.00-0.06 outward). Few points have a face
+    across here, so the rounds no longer run (`stacks.MIN_ACROSS_SHARE`)."""
+    _, cloud, truth = _with_scattered_points(name, share)
+    result = orient_detailed(cloud)
+    assert result.stats["stack_flips"] == 0
+    assert np.mean(np.einsum("ij,ij->i", result.normals[:10_000], truth) > 0) >= 0.98
+
+
+@pytest.mark.parametrize("name, share", [("spot", 0.1), ("cow", 0.2)])
+def test_a_cloud_turned_inside_out_is_turned_back_by_its_winding_number(name, share, monkeypatch):
+    """With the stack rounds forced on (every cloud, however few faces across), the scattered
+    points turn the whole surface inside out; the winding number of the final normals, about
+    -1/2 at most points, turns it back."""
+    import dipole_rs.stacks
+
+    rounds = dipole_rs.stacks.stack_consistency
+    monkeypatch.setattr(dipole_rs.stacks, "stack_consistency", lambda *a, **kw: rounds(*a, **{**kw, "min_across": 0.0}))
+    points, cloud, truth = _with_scattered_points(name, share)
+    result = orient_detailed(cloud)
+    assert result.stats["final_flip"] and result.stats["stack_flips"] > 5000
     assert np.mean(np.einsum("ij,ij->i", result.normals[:10_000], truth) > 0) >= 0.94
     clean = orient_detailed(points)
     assert not clean.stats["final_flip"]

@@ -561,3 +561,41 @@ def test_a_noisy_single_surface_keeps_its_large_pieces():
     points, truth = sample_cloud(load_mesh(MESHES / "cow.obj"), 10_000, noise=0.003, density_ratio=10.0, seed=1395175972)
     result = dipole_rs.orient_detailed(points)
     assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.97
+
+
+@pytest.mark.parametrize("name, seed", [("cheburashka", 2180672854), ("decimated-knight", 3061308257)])
+def test_a_sparse_single_surface_gets_no_stack_rounds(name, seed):
+    """A regression test (bench/accuracy.py's 1k-point clouds, draws 7 and 2): on a single
+    surface the faces across are few (under 0.1 of the points, at its thin parts), and the
+    rounds and tree signs there turned hundreds of right signs (0.881 and 0.935 outward); they
+    now need `stacks.MIN_ACROSS_SHARE` of the points with a face across."""
+    from conftest import mesh_path
+    from dipole_rs.sampling import load_mesh, sample_cloud
+
+    points, truth = sample_cloud(load_mesh(mesh_path(name)), 1000, seed=seed)
+    result = dipole_rs.orient_detailed(points)
+    assert result.stats["stack_flips"] == 0
+    assert np.mean(np.einsum("ij,ij->i", result.normals, truth) > 0) >= 0.97
+
+
+def test_min_across_gates_the_rounds_and_is_checked():
+    slabs, truth = _slabs(seed=5)
+    sheet = len(slabs) // 4
+    # As many points again on a single sheet far above: half the points have no face across.
+    rng = np.random.default_rng(6)
+    alone = np.column_stack([rng.uniform(0, 2, (len(slabs), 2)), np.full(len(slabs), 5.0)])
+    points = np.vstack([slabs, alone])
+    truth = np.vstack([truth, np.tile([0.0, 0.0, 1.0], (len(alone), 1))])
+    given = truth.copy()
+    given[sheet:2 * sheet] *= -1
+    share = dipole_rs.stacks.across_share(points, given)
+    assert 0.4 < share < 0.6
+    fixed, flips = stack_consistency(points, given, min_across=share)
+    assert np.all(np.einsum("ij,ij->i", fixed, truth) > 0)
+    fixed, flips, agreement, weight = stack_consistency(points, given, min_across=share + 0.01, return_agreement=True)
+    assert not flips.any() and np.allclose(fixed, given)
+    assert (agreement[:len(slabs)] < 1).any() and (weight[:len(slabs)] > 0).all()  # the relations are still read
+    with pytest.raises(ValueError, match="min_across"):
+        stack_consistency(points, given, min_across=1.5)
+    with pytest.raises(ValueError, match="min_across"):
+        stack_consistency(points, given, min_across=-0.1)

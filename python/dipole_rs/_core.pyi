@@ -18,7 +18,7 @@ def knn(points: F64, k: int) -> I64: ...
 def stack_flips(
     points: F64, unit: F64, knn: I64, *, spacing: float, parallel: float, same_sheet: float, gap: float,
     reach: float, lateral: float, across_weight: float, broken_share: float, min_gain: float, per_round: int,
-    max_rounds: int, min_broken: int, clean: bool,
+    max_rounds: int, min_broken: int, min_across: int, clean: bool,
 ) -> Tuple[F64, F64, F64, I64]:
     """Normals, agreement, relation weight and tree labels ((0,) where the rounds did not run)."""
 def across_share(

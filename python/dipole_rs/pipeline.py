@@ -886,6 +886,12 @@ GRADIENT_CONFIDENCE_SPAN = 0.39
 #: between it and the field, a = `refine.GRADIENT_AGREEMENT` (0.85): 1/2 where the field
 #: barely left it as it is.
 
+#: A wall stage that turned at least this share of the signs has the stack rounds check its
+#: reading however few points have a face across (`stacks.MIN_ACROSS_SHARE`): a ground patch
+#: quantised to 0.96 spacings at 0.4% noise read as a wall (24% of the points turned) and the
+#: rounds turned them back (0.88 -> 1.00 up). The wall stage turns at most 4% of the 1k-point
+#: mesh clouds (8 draws), where the rounds are kept off.
+WALL_RECHECK_SHARE = 0.1
 #: A nesting band that no winding number leaves: no nesting pass (on a piece of a cloud, whose
 #: winding numbers say nothing about the whole).
 NO_NESTING = (-1e300, 1e300)
@@ -1099,6 +1105,8 @@ def _orient_all(points, normals, *, evidence, clock, network, k, method, grid, p
                 # `stacks.NOISY_STACK_NOISE`).
                 noise = min(_noise(unit_points, out, stack_knn()), NOISY_STACK_NOISE)
                 stack_options = dict(clean=True, evidence=side, noise=noise)
+            if np.mean(wall_flips) >= WALL_RECHECK_SHARE:
+                stack_options["min_across"] = 0.0  # see WALL_RECHECK_SHARE
             out, stack_flips, agreement, relation_weight = stack_consistency(
                 unit_points, out, k=STACKED_NEIGHBOURS, return_agreement=True, neighbours=stack_knn(), **stack_options)
         side = np.where(stack_flips, -side, side)  # relative to the final normals

@@ -97,6 +97,17 @@ TREE_MIN_SHARE = 0.01
 #: ... and at most this many trees (each costs a winding-number evaluation over the cloud).
 TREE_MAX = 32
 TREE_FIELD_BUDGET = 5_000_000  # 40 MB of float64
+#: Least share of the points with a face across (as `across_share` counts them) for the rounds
+#: and the tree signs to run. A stack has most of its points facing another sheet; a single
+#: surface has a face across only at its thin parts, and there the rounds did more harm than
+#: good. Measured (``bench/accuracy.py``'s clouds, with the relations of `orient`): meshes
+#: 0.014-0.081 (clean, 0.3% noise and 1k points, 8 draws of the 1k clouds), walls, plates and
+#: stacks 0.53-0.89. On the 1k-point mesh clouds over draws 0-7, the rounds ran on 6 clouds
+#: and made 139 signs right and 234 wrong (cheburashka, draw 7: 0.980 -> 0.881; decimated-
+#: knight, draw 2: 0.976 -> 0.935); at 10k points with 0.3% noise they made no cloud better by
+#: more than 0.0003. A body with a small stack of its own (fins on a block) can fall under it
+#: and keeps propagation's and the wall stage's signs.
+MIN_ACROSS_SHARE = 0.15
 #: A point's own sheet for its area (`_sheet_areas`), in 4th-neighbour distances.
 SHEET_AREA_BAND = 0.3
 #: Consistency passes of `sheet_normals` (measured, walls one spacing apart: normals more than
@@ -106,7 +117,7 @@ SHEET_PASSES = 2
 
 def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SAME_SHEET, gap=GAP, reach=REACH,
                       lateral=LATERAL,
-                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
+                      broken_share=0.65, per_round=4, max_rounds=100, min_broken=0.01, min_across=MIN_ACROSS_SHARE, max_noise=MAX_NOISE, min_gain=5.0, return_agreement=False,
                       neighbours=None, clean=None, evidence=None, noise=None):
     """Flip the regions whose signs break the alternation of stacked parallel sheets.
 
@@ -140,6 +151,10 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     min_broken : float, optional
         The pass runs only when the broken across relations are at least this share of the
         points (a cloud without stacks skips it after the relations).
+    min_across : float, optional
+        The pass runs only when at least this share of the points has a face across
+        (`MIN_ACROSS_SHARE`; a single surface with a few thin parts skips it after the
+        relations), in [0, 1].
     max_noise : float, optional
         The pass runs only on clouds whose noise (`MAX_NOISE`) is under this.
     min_gain : float, optional
@@ -222,6 +237,9 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     per_round = positive_int(per_round, "per_round", minimum=1)
     max_rounds = positive_int(max_rounds, "max_rounds", minimum=0)
     min_broken = non_negative_float(min_broken, "min_broken")
+    min_across = non_negative_float(min_across, "min_across")
+    if min_across > 1:
+        raise ValueError(f"min_across must be in [0, 1], got {min_across}")
     max_noise = non_negative_float(max_noise, "max_noise")
     min_gain = non_negative_float(min_gain, "min_gain")
     if clean is not None and not isinstance(clean, (bool, np.bool_)):
@@ -249,7 +267,7 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
         np.ascontiguousarray(points), np.ascontiguousarray(unit), np.ascontiguousarray(knn, dtype=np.int64),
         spacing=spacing, parallel=parallel, same_sheet=same_sheet, gap=gap, reach=reach, lateral=lateral,
         across_weight=ACROSS_WEIGHT, broken_share=broken_share, min_gain=min_gain, per_round=per_round,
-        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), clean=bool(noise < CLEAN_NOISE if clean is None else clean),
+        max_rounds=max_rounds, min_broken=int(np.ceil(min_broken * n)), min_across=int(np.ceil(min_across * n)), clean=bool(noise < CLEAN_NOISE if clean is None else clean),
     )
     winding = None
     if len(trees):

@@ -14,7 +14,8 @@ use crate::normalize::UnitCube;
 /// `((n, 3) float64 normals, (n,) agreement, (n,) relation weight, (n,) or (0,) int64 tree
 /// labels)`: `unit` (n, 3) unit normals, `knn` (n, m) int64 with the point itself first.
 /// The rounds and (`clean`, see `stacks::RoundParams`) the tree signs run only when the broken
-/// across relations number at least `min_broken` (no tree labels otherwise); the agreement (see `stacks::agreement`) is of the
+/// across relations number at least `min_broken` and at least `min_across` points have a face
+/// across (no tree labels otherwise); the agreement (see `stacks::agreement`) is of the
 /// returned normals.
 type StackFlips<'py> = (
     Bound<'py, PyArray2<f64>>,
@@ -24,7 +25,7 @@ type StackFlips<'py> = (
 );
 
 #[pyfunction]
-#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken, clean))]
+#[pyo3(signature = (points, unit, knn, *, spacing, parallel, same_sheet, gap, reach, lateral, across_weight, broken_share, min_gain, per_round, max_rounds, min_broken, min_across, clean))]
 #[allow(clippy::too_many_arguments)]
 fn stack_flips<'py>(
     py: Python<'py>,
@@ -43,6 +44,7 @@ fn stack_flips<'py>(
     per_round: usize,
     max_rounds: usize,
     min_broken: usize,
+    min_across: usize,
     clean: bool,
 ) -> PyResult<StackFlips<'py>> {
     let points = rows(&points, "points")?;
@@ -51,7 +53,7 @@ fn stack_flips<'py>(
     let rp = RelationParams { spacing, parallel, same_sheet, gap, reach, lateral };
     let params = RoundParams { across_weight, broken_share, min_gain, per_round, max_rounds, clean };
     let (out, share, weight, trees) =
-        run_detached(py, |_| stack_flips_core(points, unit, knn, m, &rp, &params, min_broken))?;
+        run_detached(py, |_| stack_flips_core(points, unit, knn, m, &rp, &params, min_broken, min_across))?;
     Ok((rows_to_py(py, out), share.into_pyarray(py), weight.into_pyarray(py), trees.into_pyarray(py)))
 }
 
