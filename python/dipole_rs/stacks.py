@@ -48,7 +48,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import _core, hints
-from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_rows
+from ._validate import as_rows, as_vector, non_negative_float, positive_int, unit_interval, unit_rows
 from .refine import STAGE_THETA, _graph, _noise
 
 __all__ = ["across_share", "sheet_normals", "stack_consistency", "wide_sheet_normals"]
@@ -237,9 +237,7 @@ def stack_consistency(points, normals, *, k=30, parallel=PARALLEL, same_sheet=SA
     per_round = positive_int(per_round, "per_round", minimum=1)
     max_rounds = positive_int(max_rounds, "max_rounds", minimum=0)
     min_broken = non_negative_float(min_broken, "min_broken")
-    min_across = non_negative_float(min_across, "min_across")
-    if min_across > 1:
-        raise ValueError(f"min_across must be in [0, 1], got {min_across}")
+    min_across = unit_interval(min_across, "min_across")
     max_noise = non_negative_float(max_noise, "max_noise")
     min_gain = non_negative_float(min_gain, "min_gain")
     if clean is not None and not isinstance(clean, (bool, np.bool_)):
