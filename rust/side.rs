@@ -456,11 +456,22 @@ pub fn grow_signs(
     Ok(Some(sign.iter().map(|&s| s < 0.0).collect()))
 }
 
+/// Edges that stay in a point's tangent plane: the offset to the neighbour may lie along the
+/// point's normal by at most `max_normal_share` of its length (0.3: 17 degrees out of the
+/// plane), so that sheets stacked a spacing or two apart (a wall's faces, a gap's) part.
+#[derive(Clone, Copy)]
+pub struct TangentEdges<'a> {
+    pub points: &'a [Vec3],
+    pub max_normal_share: f64,
+}
+
 /// Pieces of the points in `mask` connected through neighbour edges whose normals are within
 /// `|n_i . n_j| >= parallel` (`signed`: `n_i . n_j >= parallel`, so that opposite normals part
-/// the pieces; either end's row makes the edge): `(n,)` labels `0..` numbered by each piece's
-/// smallest index, -1 outside `mask` and for pieces of fewer than `minimum` points.
-/// `neighbours` row-major, `m` columns (the point itself need not be among them).
+/// the pieces; either end's row makes the edge), and with `tangent` only the edges in the
+/// row's point's tangent plane: `(n,)` labels `0..` numbered by each piece's smallest index, -1
+/// outside `mask` and for pieces of fewer than `minimum` points. `neighbours` row-major, `m`
+/// columns (the point itself need not be among them).
+#[allow(clippy::too_many_arguments)]
 pub fn parallel_components(
     mask: &[bool],
     neighbours: &[i64],
@@ -469,6 +480,7 @@ pub fn parallel_components(
     parallel: f64,
     minimum: usize,
     signed: bool,
+    tangent: Option<TangentEdges>,
 ) -> Result<Vec<i64>> {
     let n = mask.len();
     if unit.len() != n || neighbours.len() != n * m {
@@ -478,13 +490,34 @@ pub fn parallel_components(
             neighbours.len()
         )));
     }
+    if let Some(edges) = tangent {
+        if edges.points.len() != n {
+            return Err(DipoleError::InvalidArgument(format!(
+                "parallel_components: {} points for {n} normals",
+                edges.points.len()
+            )));
+        }
+        if !(0.0..=1.0).contains(&edges.max_normal_share) {
+            return Err(DipoleError::InvalidArgument(format!(
+                "max_normal_share must be in [0, 1], got {}",
+                edges.max_normal_share
+            )));
+        }
+    }
     check_indices(neighbours, n, "neighbours")?;
+    let in_plane = |i: usize, j: usize| match tangent {
+        None => true,
+        Some(edges) => {
+            let offset = sub(edges.points[j], edges.points[i]);
+            dot(offset, unit[i]).abs() <= edges.max_normal_share * norm(offset)
+        }
+    };
     let mut sets = crate::patches::UnionFind::new(n);
     for i in (0..n).filter(|&i| mask[i]) {
         for &j in &neighbours[i * m..(i + 1) * m] {
             let j = j as usize;
             let cosine = dot(unit[i], unit[j]);
-            if mask[j] && (if signed { cosine } else { cosine.abs() }) >= parallel {
+            if mask[j] && (if signed { cosine } else { cosine.abs() }) >= parallel && in_plane(i, j) {
                 sets.union(i as u32, j as u32);
             }
         }
@@ -513,16 +546,41 @@ mod tests {
         let mask = [true, true, true, true, true, true, true, false];
         // One neighbour a row (the next point), so edges go one way only.
         let neighbours: Vec<i64> = vec![1, 2, 3, 4, 5, 6, 5, 0];
-        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, false).unwrap();
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, false, None).unwrap();
         // 2 is anti-parallel (|cos| counts); 3-4 is not parallel; 4-5-6 are; 7 is masked out.
         assert_eq!(labels, vec![0, 0, 0, 0, 1, 1, 1, -1]);
-        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 4, false).unwrap();
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 4, false, None).unwrap();
         assert_eq!(labels, vec![0, 0, 0, 0, -1, -1, -1, -1]);
         // Signed: the anti-parallel 2 parts 0-1 from 3 (and is a piece of its own).
-        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, true).unwrap();
+        let labels = super::parallel_components(&mask, &neighbours, 1, &unit, 0.7, 1, true, None).unwrap();
         assert_eq!(labels, vec![0, 0, 1, 2, 3, 3, 3, -1]);
-        assert!(super::parallel_components(&mask, &neighbours, 1, &unit[..7], 0.7, 1, false).is_err());
-        assert!(super::parallel_components(&mask, &[1, 2, 3, 4, 5, 6, 5, 8], 1, &unit, 0.7, 1, false).is_err());
+        assert!(super::parallel_components(&mask, &neighbours, 1, &unit[..7], 0.7, 1, false, None).is_err());
+        assert!(super::parallel_components(&mask, &[1, 2, 3, 4, 5, 6, 5, 8], 1, &unit, 0.7, 1, false, None).is_err());
+    }
+
+    #[test]
+    fn tangent_edges_part_stacked_sheets() {
+        // Two rows of points along x, the second 1.5 above the first, all normals +z, each
+        // point's neighbours the next along its row and the one above or below it.
+        let up = [0.0, 0.0, 1.0];
+        let points: Vec<Vec3> = (0..8).map(|i| [(i % 4) as f64, 0.0, if i < 4 { 0.0 } else { 1.5 }]).collect();
+        let unit = vec![up; 8];
+        let mask = vec![true; 8];
+        let neighbours: Vec<i64> = (0..8).flat_map(|i: i64| [if i % 4 == 3 { i - 1 } else { i + 1 }, (i + 4) % 8]).collect();
+        let joined = super::parallel_components(&mask, &neighbours, 2, &unit, 0.5, 1, true, None).unwrap();
+        assert_eq!(joined, vec![0; 8]);
+        let tangent = super::TangentEdges { points: &points, max_normal_share: 0.3 };
+        let parted = super::parallel_components(&mask, &neighbours, 2, &unit, 0.5, 1, true, Some(tangent)).unwrap();
+        assert_eq!(parted, vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        // An edge half a unit out of the plane over a unit along it (0.45 of its length) joins at 0.5.
+        let tilted: Vec<Vec3> = points.iter().map(|p| [p[0], 0.0, p[2] + 0.5 * p[0]]).collect();
+        let loose = super::TangentEdges { points: &tilted, max_normal_share: 0.5 };
+        let labels = super::parallel_components(&mask, &neighbours, 2, &unit, 0.5, 1, true, Some(loose)).unwrap();
+        assert_eq!(labels, vec![0, 0, 0, 0, 1, 1, 1, 1]);
+        assert!(super::parallel_components(&mask, &neighbours, 2, &unit, 0.5, 1, true,
+            Some(super::TangentEdges { points: &points[..7], max_normal_share: 0.3 })).is_err());
+        assert!(super::parallel_components(&mask, &neighbours, 2, &unit, 0.5, 1, true,
+            Some(super::TangentEdges { points: &points, max_normal_share: 1.5 })).is_err());
     }
 
     use super::*;

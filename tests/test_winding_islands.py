@@ -113,3 +113,71 @@ def test_orient_runs_it_without_hints_and_not_with_one():
     assert "winding islands" in result.timings and result.stats["island_flips"] >= 0
     hinted = dipole_rs.orient_detailed(points, network=False, viewpoint=[0.0, 0.0, 0.0])
     assert "winding islands" not in hinted.timings and hinted.stats["island_flips"] == 0
+
+
+def _box_faces(lower, upper, h):
+    """Points on the six faces of the box [lower, upper] on a grid of spacing ~h (cell centres,
+    so no two faces share a point) and their outward normals."""
+    lower, upper = np.asarray(lower, dtype=float), np.asarray(upper, dtype=float)
+    points, normals = [], []
+    for axis in range(3):
+        a, b = [c for c in range(3) if c != axis]
+        ua = np.linspace(lower[a], upper[a], max(int(round((upper[a] - lower[a]) / h)), 1) + 1)
+        ub = np.linspace(lower[b], upper[b], max(int(round((upper[b] - lower[b]) / h)), 1) + 1)
+        ga, gb = np.meshgrid((ua[:-1] + ua[1:]) / 2, (ub[:-1] + ub[1:]) / 2, indexing="ij")
+        for side, level in ((-1.0, lower[axis]), (1.0, upper[axis])):
+            face = np.zeros((ga.size, 3))
+            face[:, a], face[:, b], face[:, axis] = ga.ravel(), gb.ravel(), level
+            normal = np.zeros(3)
+            normal[axis] = side
+            points.append(face)
+            normals.append(np.tile(normal, (ga.size, 1)))
+    return np.vstack(points), np.vstack(normals)
+
+
+def _boxes_across_a_gap(h=0.04, gap=1.5):
+    """Two boxes whose facing sides are `gap` spacings apart, and a disc of their left box's
+    facing side (normal +x) turned: it then agrees with the right box's side across the gap."""
+    half = gap * h / 2
+    left, left_normals = _box_faces([-1.0, -0.5, -0.5], [-half, 0.5, 0.5], h)
+    right, right_normals = _box_faces([half, -0.5, -0.5], [1.0, 0.5, 0.5], h)
+    points, outward = np.vstack([left, right]), np.vstack([left_normals, right_normals])
+    facing = np.isclose(points[:, 0], -half) & (outward[:, 0] > 0)
+    disc = facing & (np.hypot(points[:, 1] - 0.1, points[:, 2] - 0.05) < 0.1)
+    return points, outward, disc
+
+
+def test_a_region_that_agrees_with_the_sheet_across_a_gap_is_flipped():
+    # The disc's points have the right box's facing side 1.5 spacings away among their 10
+    # nearest, with the same normals: only the tangent-plane cut parts them from it.
+    points, outward, disc = _boxes_across_a_gap()
+    assert 15 <= disc.sum() <= 40
+    normals = np.where(disc[:, None], -outward, outward)
+    fixed, flips = winding_islands(points, normals)
+    assert np.array_equal(flips, disc)
+    assert np.allclose(fixed, outward)
+
+
+def test_without_the_tangent_cut_the_region_joins_the_sheet_across(monkeypatch):
+    import dipole_rs.refine as refine
+
+    points, outward, disc = _boxes_across_a_gap()
+    normals = np.where(disc[:, None], -outward, outward)
+    monkeypatch.setattr(refine, "ISLAND_TANGENT", 1.0)
+    _, flips, margin = winding_islands(points, normals, return_margin=True)
+    assert not flips.any() and np.all(np.isinf(margin[disc]))  # one piece with the right box: untested
+
+
+def test_noisy_clouds_keep_every_agreeing_edge(monkeypatch):
+    # With the points scattered off their planes by a quarter of their spacing or more, the
+    # offsets along the normal are the noise's: the cut is off, as if its share were 1.
+    import dipole_rs.refine as refine
+
+    points, outward, disc = _boxes_across_a_gap()
+    noisy = points + 0.012 * np.random.default_rng(5).standard_normal(points.shape)
+    normals = np.where(disc[:, None], -outward, outward)
+    assert refine._noise(noisy, normals, _core.knn(noisy, 11)) >= refine.ISLAND_TANGENT_MAX_NOISE
+    with_cut = winding_islands(noisy, normals, return_margin=True)
+    monkeypatch.setattr(refine, "ISLAND_TANGENT", 1.0)
+    without = winding_islands(noisy, normals, return_margin=True)
+    assert all(np.array_equal(a, b) for a, b in zip(with_cut, without))

@@ -170,10 +170,12 @@ def grow_signs(points: F64, normals: F64, trusted: npt.NDArray[np.bool_], open: 
 
 def parallel_components(
     mask: npt.NDArray[np.bool_], neighbours: I64, unit: F64, *, parallel: float, minimum: int, signed: bool = False,
+    points: Optional[F64] = None, max_normal_share: float = 1.0,
 ) -> I64:
     """(n,) labels 0.. of the `mask` pieces joined by neighbour edges with ``|n_i . n_j| >=
     parallel`` (`signed`: ``n_i . n_j >= parallel``), by smallest index; -1 outside `mask` and
-    for pieces under `minimum` points."""
+    for pieces under `minimum` points. With `points`, an edge joins only where the offset
+    ``x_j - x_i`` lies along ``n_i`` by at most `max_normal_share` of its length (in [0, 1])."""
 def agreeing_jets(
     points: F64, normals: F64, k: int, *, agreement: float, degree: int, angle_scale: Optional[float], feet: bool,
     plane_test: Optional[float] = None,

@@ -363,6 +363,23 @@ ISLAND_NEIGHBOURS = 10
 ISLAND_AGREEMENT = 0.5
 ISLAND_SHARE = 0.02
 ISLAND_MARGIN = 0.05
+#: ... and only the edges in a point's tangent plane join: the offset to the neighbour lies along
+#: the point's normal by at most this share of its length (17 degrees out of the plane). A
+#: sheet a spacing or two from another (the faces of a gap or a wall) then parts from it: a
+#: region signed against its own sheet agrees with the sheet across and was joined to it
+#: (cheburashka's legs 2 spacings apart; cow's tail on its rump).
+ISLAND_TANGENT = 0.3
+#: ... on clean clouds only: where the points scatter off their tangent planes by this much of
+#: their spacing or more (`_noise`; 0.25-0.43 at 0.3-0.6% noise), the offsets along the normal
+#: are the noise's, and every edge joins as before. Measured as `orient`'s stage, against no
+#: cut: ``bench/accuracy.py``'s 120 clouds over draws 0-3, mean outward 0.98772 -> 0.98781 (46
+#: draws better, 14 worse; walls 0.99259 -> 0.99302, clean 0.99730 -> 0.99736, sparse-1k
+#: 0.98683 -> 0.98678, noisy sets unchanged); the 120 clouds of ``bench/reconstruct.py`` over 5
+#: draws, 8405 wrong signs -> 8319 (cow clean 857 -> 774, its mean (a)/(b) 1.146 -> 1.133).
+#: The cut on noisy clouds too turned homer at 0.3% noise's 439 wrong signs into 433 (334 at a
+#: share of 0.2), but face at 0.6% noise's 86 into 135, its surface 0.9% farther from the truth;
+#: shares of 0.2 and 0.4 there: 8221 and 8350 wrong signs, noisy walls 0.96461 and 0.96474.
+ISLAND_TANGENT_MAX_NOISE = 0.15
 
 
 def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softening=1.0, theta=0.5, protect=None,
@@ -373,8 +390,10 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     does not test those whose neighbours all agree with them: a region of a few dozen points
     signed against the surface around it keeps its inner points untested, and at its rim its
     own dipoles, a spacing away, outweigh the rest of the cloud. Here the cloud is cut into
-    islands, the pieces joined by kNN edges whose normals agree within 60 degrees (the first
-    10 neighbours of each point), so that such a region parts from the surface around it;
+    islands, the pieces joined by kNN edges whose normals agree within 60 degrees and, on a
+    clean cloud, that stay within 17 degrees of the point's tangent plane (the first 10
+    neighbours of each point), so that such a region parts from the surface around it and
+    from the sheet across a narrow gap or wall, whose normals it may share;
     each island of at most 2% of the points is tested against the winding number ``w`` of the
     cloud *without it* (the whole cloud's less its own dipoles', which is linear in them): a
     step behind each of its points (along the normal) less a step ahead, averaged over the
@@ -460,8 +479,11 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit, flips, margin)
+    clean = _noise(points, unit, neighbours) < ISLAND_TANGENT_MAX_NOISE
     label = _core.parallel_components(np.ones(n, dtype=bool), np.ascontiguousarray(neighbours[:, 1:ISLAND_NEIGHBOURS + 1]),
-                                      unit, parallel=ISLAND_AGREEMENT, minimum=1, signed=True)
+                                      unit, parallel=ISLAND_AGREEMENT, minimum=1, signed=True,
+                                      points=np.ascontiguousarray(points, dtype=np.float64),
+                                      max_normal_share=ISLAND_TANGENT if clean else 1.0)
     size = np.bincount(label)
     tested = np.flatnonzero(size[label] <= ISLAND_SHARE * n)
     if not len(tested):

@@ -97,10 +97,12 @@ fn grow_signs<'py>(
 }
 
 /// (n,) int64 piece labels of the `mask` points connected through near-parallel neighbour
-/// edges (`signed`: agreeing ones; see `side::parallel_components`): `neighbours` (n, m)
-/// int64, `unit` (n, 3).
+/// edges (`signed`: agreeing ones; with `points` (n, 3) only the edges within
+/// `max_normal_share` of each row's tangent plane; see `side::parallel_components`):
+/// `neighbours` (n, m) int64, `unit` (n, 3).
 #[pyfunction]
-#[pyo3(signature = (mask, neighbours, unit, *, parallel, minimum, signed = false))]
+#[pyo3(signature = (mask, neighbours, unit, *, parallel, minimum, signed = false, points = None, max_normal_share = 1.0))]
+#[allow(clippy::too_many_arguments)]
 fn parallel_components<'py>(
     py: Python<'py>,
     mask: PyReadonlyArray1<'py, bool>,
@@ -109,11 +111,15 @@ fn parallel_components<'py>(
     parallel: f64,
     minimum: usize,
     signed: bool,
+    points: Option<PyReadonlyArray2<'py, f64>>,
+    max_normal_share: f64,
 ) -> PyResult<Bound<'py, PyArray1<i64>>> {
     let unit = rows(&unit, "unit")?;
     let mask = vector(&mask, "mask", unit.len())?;
     let (neighbours, m) = table(&neighbours, "neighbours", unit.len())?;
-    let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum, signed))?;
+    let points = points.as_ref().map(|p| rows(p, "points")).transpose()?;
+    let tangent = points.map(|points| side::TangentEdges { points, max_normal_share });
+    let out = run_detached(py, |_| side::parallel_components(mask, neighbours, m, unit, parallel, minimum, signed, tangent))?;
     Ok(out.into_pyarray(py))
 }
 
