@@ -293,6 +293,26 @@ finds no two-sheet neighbourhoods there (its evidence on homer is as often wrong
 the least confident points (under 0.6-0.7: 240-657 points) hold 63-90 of the wrong ones mixed
 with right ones (components of them 25-50% wrong), so no test by region separates them.
 
+Where the signs still cost on the clean clouds (seed 0): cow's tail lies on its rump and passes
+into it (the mesh intersects itself: 100 of its 15k samples lie inside the solid, 53 of its
+162 wrong signs among them; at the crossing the tail's points sit in the rump's sheet with
+normals within 23 degrees of the rump's, so no cut of a graph by normals parts them), and
+cheburashka's wrong signs lie mostly along the 2-spacing gap between its legs (setting the 24
+there right closes 0.004 of the 0.006 its signs cost). The islands' tangent-plane cut
+(`refine.ISLAND_TANGENT`) turned 83 of cow's 857 wrong signs over 5 draws right. Measured and
+left out (2026-12-25): dropping from Poisson the points inside the cloud's own solid (its
+winding number above 0.75 both 1.5 spacings ahead and behind: cheburashka clean 0.175 ->
+0.183, cow's tail not found); 3 samples per node at 0.6% noise (dipole-rs's distance higher on
+12 of 16 draws). For the denoising (homer at 0.6% noise, every sign true, the mean distance of
+the moved points to the truth in thousandths of the diagonal): 1.50 with the refit's weights,
+1.27 with the true normals', 1.24 with the smooth true normals', 1.38 with the true normals
+carrying the refit's errors shuffled among the points and 1.35 with another draw's errors (as
+large and as smooth, but independent of these points' noise): what costs is that the refit's
+errors follow the points' own noise. Weights from the other half's normals, each half of the
+points fitted apart (1.53: half the points a fit), or from normals averaged over their 16
+nearest same-side neighbours (1.41, but Poisson's distance 0.3% higher over the 16 noisy-0.6
+draws of seeds 0-1, fandisk 3%; within 32 degrees: no gain) were left out.
+
 One draw of a cloud is not the cloud (``bench/reconstruct_seeds.py``: base seeds 0-4, seed 0
 being ``bench/reconstruct.py``'s draw). Homer at 0.6% noise came out at 1.014, 0.949, 0.939, 0.959
 and 0.966 times Open3D's pipeline's distance, homer at 0.3% at 0.829, 0.891, 1.023, 0.994 and
