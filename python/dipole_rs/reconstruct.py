@@ -316,11 +316,11 @@ draws of seeds 0-1, fandisk 3%; within 32 degrees: no gain) were left out.
 One draw of a cloud is not the cloud (``bench/reconstruct_seeds.py``: base seeds 0-4, seed 0
 being ``bench/reconstruct.py``'s draw). Homer at 0.6% noise came out at 1.014, 0.949, 0.939, 0.959
 and 0.966 times Open3D's pipeline's distance, homer at 0.3% at 0.829, 0.891, 1.023, 0.994 and
-0.970, spot at 0.6% at 0.986, 0.990, 0.978, 1.001 and 1.002: dipole-rs beat it on 74 of the 80
+0.970, spot at 0.6% at 0.986, 0.990, 0.978, 1.001 and 1.002: dipole-rs beat it on 75 of the 80
 noisy draws and on all 16 noisy clouds by the mean of their five. The mean ratio to the true
-normals' distance moves the other way, 1.0977 on seed 0 and 1.1013 on the means (1.1020 over
-seeds 0-2; cow, clean, 1.134 on seed 0 and 1.146 on the means: 1.1% of its signs wrong, most on
-parts under 3 spacings thick, its tail lying on its rump).
+normals' distance moves the other way, 1.0975 on seed 0 and 1.1002 on the means (cow, clean,
+1.129 on seed 0 and 1.133 on the means: 1% of its signs wrong, most on parts under 3 spacings
+thick, its tail lying on its rump).
 """
 
 from __future__ import annotations
