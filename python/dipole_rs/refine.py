@@ -479,11 +479,11 @@ def winding_islands(points, normals, *, areas=None, neighbours=None, k=20, softe
     neighbours, areas, spacing = _graph_areas_spacing(points, neighbours, areas, k)
     if not spacing > 0:
         return result(unit, flips, margin)
-    clean = _noise(points, unit, neighbours) < ISLAND_TANGENT_MAX_NOISE
+    # The tangent-plane cut on clean clouds only (see ISLAND_TANGENT_MAX_NOISE).
+    tangent = (dict(points=np.ascontiguousarray(points, dtype=np.float64), max_normal_share=ISLAND_TANGENT)
+               if _noise(points, unit, neighbours) < ISLAND_TANGENT_MAX_NOISE else {})
     label = _core.parallel_components(np.ones(n, dtype=bool), np.ascontiguousarray(neighbours[:, 1:ISLAND_NEIGHBOURS + 1]),
-                                      unit, parallel=ISLAND_AGREEMENT, minimum=1, signed=True,
-                                      points=np.ascontiguousarray(points, dtype=np.float64),
-                                      max_normal_share=ISLAND_TANGENT if clean else 1.0)
+                                      unit, parallel=ISLAND_AGREEMENT, minimum=1, signed=True, **tangent)
     size = np.bincount(label)
     tested = np.flatnonzero(size[label] <= ISLAND_SHARE * n)
     if not len(tested):
