@@ -46,7 +46,7 @@ impl Default for Options {
             method: NormalMethod::Jet,
             patch: PatchParams::default(),
             softening: 1.0,
-            diffusion_passes: 1,
+            diffusion_passes: crate::propagate::DIFFUSION_PASSES,
             near_factor: 2.0,
             search_k: 0,
             noisy_k: 0,

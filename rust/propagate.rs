@@ -20,7 +20,8 @@ pub struct PropagationParams {
     pub softening: f64,
     /// Patch pairs closer than `near_factor * (r_k + r_m)` interact exactly.
     pub near_factor: f64,
-    /// Diffusion passes after propagation (0 turns diffusion off).
+    /// Diffusion passes after propagation, at most (they stop at the first that flips
+    /// nothing; 0 turns diffusion off).
     pub diffusion_passes: usize,
     /// Winding numbers (smoothed over the sheet) outside this band flip a point in the
     /// nesting pass; see [`WINDING_BAND`].
@@ -31,9 +32,16 @@ pub struct PropagationParams {
     pub measure_agreement: bool,
 }
 
+/// Diffusion passes by default: passes repeat (each against the field of the signs the last
+/// one left) until one flips nothing, at most this many. The paper runs one; a second and third
+/// settle the points the first one's flips left disagreeing (bench/accuracy.py's clouds,
+/// draws 0-3: 80 better and 50 worse of 480; bench/reconstruct.py's meshes: fewer wrong signs
+/// on thin parts and in narrow gaps, which Poisson bridges).
+pub const DIFFUSION_PASSES: usize = 3;
+
 impl Default for PropagationParams {
     fn default() -> Self {
-        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: 1, nesting_band: WINDING_BAND, measure_agreement: false }
+        Self { softening: 0.01, near_factor: 2.0, diffusion_passes: DIFFUSION_PASSES, nesting_band: WINDING_BAND, measure_agreement: false }
     }
 }
 
@@ -865,6 +873,33 @@ mod tests {
         assert!(inward_share(&points, &out.normals) < 0.01);
         let agreeing = out.field_cos.iter().zip(&out.neighbour_agreement).filter(|(c, a)| **c > 0.5 && **a > 0.5).count();
         assert!(agreeing as f64 > 0.95 * points.len() as f64, "{agreeing}");
+    }
+
+    #[test]
+    fn diffusion_repeats_until_no_point_flips() {
+        // A cap turned inward across its patches (5% of the points): each pass turns the points
+        // whose other patches' field is now right, so the cap shrinks from its rim pass by pass.
+        let points = sphere(3000);
+        let prep = prepare(&points, None, &Options::default(), &NeverCancel).unwrap();
+        let mut coherent = crate::coherence::coherent_by_mst(&prep.points, &prep.normals, &prep.patches, prep.k, &prep.knn);
+        for (n, p) in coherent.iter_mut().zip(&points) {
+            if p[2] > 0.9 {
+                *n = [-n[0], -n[1], -n[2]];
+            }
+        }
+        let make = crate::pipeline::default_evaluator(prep.spacing);
+        let with_passes = |passes: usize| {
+            let params = PropagationParams { softening: prep.spacing, diffusion_passes: passes, ..Default::default() };
+            propagate(&prep.points, &coherent, &prep.areas, None, None, &prep.patches, (prep.k, &prep.knn), params, &make, &NeverCancel)
+                .unwrap()
+        };
+        let inward = |passes: usize| inward_share(&points, &with_passes(passes).normals);
+        let (none, one, default) = (inward(0), inward(1), inward(DIFFUSION_PASSES));
+        assert!(none > 0.04 && one < none && default < one, "{none} {one} {default}");
+        // Enough passes turn the whole cap, then stop: more flip nothing more.
+        let (settled, more) = (with_passes(200), with_passes(400));
+        assert!(inward_share(&points, &settled.normals) < 0.002, "{}", inward_share(&points, &settled.normals));
+        assert_eq!(settled.diffusion_flips, more.diffusion_flips);
     }
 
     #[test]

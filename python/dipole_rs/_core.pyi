@@ -73,7 +73,7 @@ class PreparedCloud:
         *,
         softening: float,
         near_factor: float = 2.0,
-        diffusion_passes: int = 1,
+        diffusion_passes: int = 3,
         nesting_band: tuple[float, float] = (-0.25, 1.0),
         measure_agreement: bool = False,
     ) -> dict[str, Any]:
@@ -112,7 +112,7 @@ def propagate(
     softening: float,
     k: int = 20,
     near_factor: float = 2.0,
-    diffusion_passes: int = 1,
+    diffusion_passes: int = 3,
     nesting_band: tuple[float, float] = (-0.25, 1.0),
     measure_agreement: bool = False,
     knn: Optional[npt.NDArray[np.uint32]] = None,

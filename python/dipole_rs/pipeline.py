@@ -115,7 +115,7 @@ def orient(
     patch_size=None,
     min_patch_size=None,
     softening=1.0,
-    diffusion_passes=1,
+    diffusion_passes=3,
     refine=True,
     thin_walls=True,
     turn_normals=True,
@@ -231,7 +231,7 @@ def orient_detailed(
     patch_size=None,
     min_patch_size=None,
     softening=1.0,
-    diffusion_passes=1,
+    diffusion_passes=3,
     refine=True,
     thin_walls=True,
     turn_normals=True,
@@ -292,7 +292,12 @@ def orient_detailed(
         blurs the field over whole parts: on a clean 10k-point cow, 98.9% of the normals
         came out outward at 1, 98.5% at 10, 95.5% at 20 and 58% at 50.
     diffusion_passes : int, optional
-        Passes of the diffusion step after propagation (0 turns it off).
+        Passes of the diffusion step after propagation, at most: each flips the points that
+        disagree with the field of all other patches as the last one left them, and they stop
+        at the first that flips nothing (0 turns diffusion off). The paper runs one; with up
+        to 3 (the default) the accuracy bench's clouds came out better on 80 of 480 draws and
+        worse on 50, and the reconstruction bench's ratio to the true normals fell on 4 of
+        5 draws.
     refine : bool, optional
         After propagation, flip the pieces of a closed cloud that keep its winding number off
         the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never

@@ -312,6 +312,17 @@ errors follow the points' own noise. Weights from the other half's normals, each
 points fitted apart (1.53: half the points a fit), or from normals averaged over their 16
 nearest same-side neighbours (1.41, but Poisson's distance 0.3% higher over the 16 noisy-0.6
 draws of seeds 0-1, fandisk 3%; within 32 degrees: no gain) were left out.
+Fewer samples per node on the clean clouds (seed 0; 1.0, the low end PoissonRecon documents
+for noise-free samples, instead of 1.5): dipole-rs's mean distance on the 8 clean clouds 0.171
+-> 0.150 and the true normals' 0.160 -> 0.133 (lilium 0.151 -> 0.103, homer 0.165 -> 0.129),
+their ratio 1.057 -> 1.100; 1.25 gave 0.160 and 0.148 (ratio 1.067). Left out: the same 8
+meshes sampled without noise but with the noisy conditions' tenfold density change came out
+worse at 1.0 (dipole-rs's mean 0.259 -> 0.313; bumpy-cube 0.090 -> 0.284, spot 0.251 -> 0.466:
+the octree refines below the sparse parts' spacing and opens holes there), so a lower setting
+needs a choice by local density. Also within noise (all 24 clouds, seed 0): 16 or 32
+Gauss-Seidel iterations instead of 8 (mean ratio 1.0977 -> 1.0983, 1.0980; the distances
+within 0.05%), a full octree to depth 6 instead of 5 (noisy clouds: dipole-rs's distance 0.2%
+lower, the ratio 1.1179 -> 1.1187).
 
 One draw of a cloud is not the cloud (``bench/reconstruct_seeds.py``: base seeds 0-4, seed 0
 being ``bench/reconstruct.py``'s draw). Homer at 0.6% noise came out at 1.014, 0.949, 0.939, 0.959

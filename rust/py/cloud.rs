@@ -264,7 +264,7 @@ impl PreparedCloud {
     /// Dipole propagation, diffusion, the global sign and nesting over coherent patches, on the
     /// shared graph and patches; see the module function `propagate` for the arguments and the
     /// keys of the returned dict. `softening` is in unit-cube coordinates.
-    #[pyo3(signature = (normals, confidence=None, prior=None, *, softening, near_factor=2.0, diffusion_passes=1, nesting_band=propagate::WINDING_BAND, measure_agreement=false))]
+    #[pyo3(signature = (normals, confidence=None, prior=None, *, softening, near_factor=2.0, diffusion_passes=propagate::DIFFUSION_PASSES, nesting_band=propagate::WINDING_BAND, measure_agreement=false))]
     #[allow(clippy::too_many_arguments)]
     fn propagate<'py>(
         &self,

@@ -79,7 +79,7 @@ fn coherent_patches<'py>(
 
 /// Dipole propagation, diffusion and the global sign over coherent patches.
 #[pyfunction]
-#[pyo3(signature = (points, normals, labels, areas, confidence=None, prior=None, *, softening, k=20, near_factor=2.0, diffusion_passes=1, nesting_band=crate::propagate::WINDING_BAND, measure_agreement=false, knn=None))]
+#[pyo3(signature = (points, normals, labels, areas, confidence=None, prior=None, *, softening, k=20, near_factor=2.0, diffusion_passes=crate::propagate::DIFFUSION_PASSES, nesting_band=crate::propagate::WINDING_BAND, measure_agreement=false, knn=None))]
 #[allow(clippy::too_many_arguments)]
 fn propagate<'py>(
     py: Python<'py>,
