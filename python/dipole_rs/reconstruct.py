@@ -325,13 +325,14 @@ within 0.05%), a full octree to depth 6 instead of 5 (noisy clouds: dipole-rs's 
 lower, the ratio 1.1179 -> 1.1187).
 
 One draw of a cloud is not the cloud (``bench/reconstruct_seeds.py``: base seeds 0-4, seed 0
-being ``bench/reconstruct.py``'s draw). Homer at 0.6% noise came out at 1.014, 0.949, 0.939, 0.959
-and 0.966 times Open3D's pipeline's distance, homer at 0.3% at 0.829, 0.891, 1.023, 0.994 and
-0.970, spot at 0.6% at 0.986, 0.990, 0.978, 1.001 and 1.002: dipole-rs beat it on 75 of the 80
-noisy draws and on all 16 noisy clouds by the mean of their five. The mean ratio to the true
-normals' distance moves the other way, 1.0975 on seed 0 and 1.1002 on the means (cow, clean,
-1.129 on seed 0 and 1.133 on the means: 1% of its signs wrong, most on parts under 3 spacings
-thick, its tail lying on its rump).
+being ``bench/reconstruct.py``'s draw). With up to 3 diffusion passes (`dipole_rs.orient`'s
+default since 2026-12-25; one before): homer at 0.6% noise came out at 1.013, 0.932, 0.909,
+0.957 and 0.965 times Open3D's pipeline's distance, homer at 0.3% at 0.827, 0.894, 1.003, 0.993
+and 0.946, spot at 0.6% at 0.986, 0.988, 0.978, 1.001 and 1.002: dipole-rs beat it on 75 of the
+80 noisy draws and on all 16 noisy clouds by the mean of their five. The mean ratio to the true
+normals' distance is 1.0969 on seed 0 and 1.0987 on the means (one pass: 1.0975 and 1.1002;
+cow, clean, 1.135 on the means: 1% of its signs wrong, most on parts under 3 spacings thick,
+its tail lying on its rump).
 """
 
 from __future__ import annotations
