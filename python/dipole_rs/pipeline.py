@@ -296,8 +296,8 @@ def orient_detailed(
         disagree with the field of all other patches as the last one left them, and they stop
         at the first that flips nothing (0 turns diffusion off). The paper runs one; with up
         to 3 (the default) the accuracy bench's clouds came out better on 80 of 480 draws and
-        worse on 50, and the reconstruction bench's ratio to the true normals fell on 4 of
-        5 draws.
+        worse on 50, and ``bench/reconstruct_seeds.py``'s mean ratio to the true normals went
+        from 1.1002 to 1.0987.
     refine : bool, optional
         After propagation, flip the pieces of a closed cloud that keep its winding number off
         the on-surface level (`dipole_rs.refine.refine`: inside-out ears, legs, tails), never
